@@ -1,0 +1,1 @@
+"""Simulated world: MuJoCo scenes per task, interaction policies, dataset writer, sim service."""
