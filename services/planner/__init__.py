@@ -1,0 +1,1 @@
+"""MPPI planner over a learned particle world model: costs, closed loop, HTTP API, service."""
