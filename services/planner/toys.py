@@ -108,3 +108,43 @@ class PushedDisc:
     def distance(self, state: torch.Tensor) -> float:
         """Distance of a (S,) state's disc to the goal."""
         return float(torch.linalg.norm(state[2:] - state.new_tensor(self.goal)))
+
+
+class PushModel:
+    """An analytic particle world model with the WorldModel rollout API (for tests and benches).
+
+    Every object particle within ``radius`` of a tool point after a step is pushed out along the
+    line from that tool point until it is ``radius`` away (quasi-static pushing of loose
+    particles); tool points move by their arm's action. Known materials: rigid, granular, rope.
+
+    Shape legend as in the WorldModel API: B samples, H horizon, N particles, M tool points.
+    """
+
+    kind = "analytic-push"
+    materials = [1, 2, 3]
+
+    def __init__(self, name: str = "push", radius: float = 0.03, n_arms: int = 1) -> None:
+        self.name = name
+        self.radius = radius
+        self.action_dim = 3 * n_arms
+        self.n_arms = n_arms
+
+    @torch.no_grad()
+    def rollout(self, points, material, ee_points, ee_arm, actions) -> torch.Tensor:
+        """(B, N, 3), (N,), (B, M, 3), (M,), (B, H, A) -> (B, H, N, 3) particles after each step."""
+        x = torch.as_tensor(points, dtype=torch.float32)
+        tool = torch.as_tensor(ee_points, dtype=torch.float32)
+        arm = torch.as_tensor(ee_arm).long()
+        u = torch.as_tensor(actions, dtype=torch.float32)
+        b, h, a = u.shape
+        u = u.reshape(b, h, a // 3, 3)
+        out = []
+        for step in range(h):
+            tool = tool + u[:, step][:, arm]  # (B, M, 3)
+            for j in range(tool.shape[1]):  # M is small; one tool point at a time keeps memory O(BN)
+                offset = x - tool[:, j : j + 1]  # (B, N, 3)
+                offset = torch.cat([offset[..., :2], torch.zeros_like(offset[..., 2:])], dim=-1)
+                dist = torch.linalg.norm(offset, dim=-1, keepdim=True).clamp(min=1e-9)
+                x = x + torch.clamp(self.radius - dist, min=0.0) * offset / dist
+            out.append(x)
+        return torch.stack(out, dim=1)

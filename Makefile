@@ -1,0 +1,39 @@
+# ParticleFormer: set-up, tests and the demo on a fresh Debian machine (run as root).
+PYTHON ?= python3
+VENV := .venv
+PY := $(VENV)/bin/python
+PIP := $(PY) -m pip
+DEBIAN_PACKAGES := libusb-1.0-0 libgomp1 libegl1 libegl-mesa0 libgl1 libgl1-mesa-dri libgbm1
+TORCH := torch==2.13.0
+PYTEST_ARGS ?=
+
+.PHONY: setup system-deps test demo results clean
+
+$(VENV)/.done: pyproject.toml
+	$(MAKE) system-deps
+	$(PYTHON) -m venv $(VENV)
+	$(PIP) install --upgrade pip
+	# CPU torch first, pinned: an unpinned torch would resolve a multi-GB CUDA build.
+	$(PIP) install $(TORCH)
+	$(PIP) install -e '.[dev]'
+	touch $@
+
+setup: $(VENV)/.done
+
+system-deps:
+	@if command -v apt-get >/dev/null 2>&1; then \
+	  missing=""; for p in $(DEBIAN_PACKAGES); do dpkg -s $$p >/dev/null 2>&1 || missing="$$missing $$p"; done; \
+	  if [ -n "$$missing" ]; then \
+	    echo "installing Debian packages:$$missing"; \
+	    apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq --no-install-recommends $$missing; \
+	  fi; \
+	fi
+
+test: $(VENV)/.done
+	MUJOCO_GL=egl $(PY) -m pytest $(PYTEST_ARGS)
+
+demo: $(VENV)/.done
+	MUJOCO_GL=egl $(VENV)/bin/pf demo
+
+clean:
+	rm -rf $(VENV) build *.egg-info

@@ -1,0 +1,376 @@
+"""The Zenoh bus: sessions from settings and typed pub/sub/query helpers over the codec.
+
+Callback safety: Zenoh runs subscriber and queryable callbacks on its own threads. Every callback
+installed here is wrapped so that an exception never escapes into Zenoh: a payload that does not
+decode is counted as `bad_message`, a handler that raises as `handler_error` (once-per-kind
+logging, see `FaultCounter`), and a queryable always answers, with `reply_err` carrying
+`{"v": 1, "code", "message"}` (SPEC section 4) when it cannot serve.
+
+Typical use inside a service's `main(settings, bus)`::
+
+    pub = bus.publisher(keys.particles(scene), ParticleSnapshot)
+    bus.subscribe(keys.robot_state(arm), RobotState, on_state)
+    bus.queryable(keys.sim_control(scene), SimControl, on_control)   # returns a reply message
+    status = bus.query(keys.sim_control(scene), SimControl(command="status"), SimStatus, timeout=1.0)
+"""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import os
+import socket
+import threading
+import time
+from collections.abc import Callable, Iterator
+from typing import Any, Generic, TypeVar
+
+import zenoh
+
+from services.common import keys
+from services.common.codec import WireError
+from services.common.logs import FaultCounter
+from services.common.messages import ErrorReply
+from services.common.schema import Message
+from services.common.settings import ServiceSettings
+
+log = logging.getLogger(__name__)
+M = TypeVar("M", bound=Message)
+R = TypeVar("R", bound=Message)
+
+
+class BusError(Exception):
+    """Base of the bus's query errors."""
+
+
+class NoReply(BusError):
+    """No queryable answered within the timeout (nobody serves the key, or it is too slow)."""
+
+
+class RemoteError(BusError):
+    """The queryable answered with an error reply carrying a SPEC error code."""
+
+    def __init__(self, code: str, message: str, key: str = ""):
+        super().__init__(f"{key}: {code}: {message}" if key else f"{code}: {message}")
+        self.code = code
+        self.message = message
+        self.key = key
+
+
+def zenoh_config(settings: ServiceSettings) -> zenoh.Config:
+    """A Zenoh config from the shared transport settings."""
+    conf = zenoh.Config()
+    conf.insert_json5("mode", f'"{settings.mode}"')
+    if settings.listen:
+        conf.insert_json5("listen/endpoints", _json_list(settings.listen))
+    if settings.connect:
+        conf.insert_json5("connect/endpoints", _json_list(settings.connect))
+    conf.insert_json5("scouting/multicast/enabled", "true" if settings.multicast_scouting else "false")
+    if settings.namespace:
+        keys.chunk(settings.namespace.replace("/", "_"), "namespace")  # reject wildcards
+        conf.insert_json5("namespace", f'"{settings.namespace}"')
+    return conf
+
+
+def _json_list(values: list[str]) -> str:
+    return "[" + ", ".join(f'"{v}"' for v in values) + "]"
+
+
+def default_instance() -> str:
+    """`<host>-<pid>`, sanitised to one key chunk."""
+    raw = f"{socket.gethostname()}-{os.getpid()}"
+    return "".join(c if c.isalnum() or c in "-_" else "-" for c in raw)
+
+
+class Publisher(Generic[M]):
+    """A typed publisher: `put(msg)` encodes with the message's Zenoh encoding."""
+
+    def __init__(self, pub: zenoh.Publisher, msg_type: type[M], key: str):
+        self._pub = pub
+        self.msg_type = msg_type
+        self.key = key
+        self.sent = 0
+
+    def put(self, msg: M) -> None:
+        if not isinstance(msg, self.msg_type):
+            raise TypeError(f"{self.key} carries {self.msg_type.NAME}, got {type(msg).__name__}")
+        self._pub.put(msg.encode(), encoding=self.msg_type.encoding())
+        self.sent += 1
+
+
+class Latest(Generic[M]):
+    """The newest message on a key, with its arrival time (monotonic)."""
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self._msg: M | None = None
+        self._t = 0.0
+        self._key = ""
+        self.received = 0
+        self.updated = threading.Event()
+
+    def _set(self, msg: M, key: str) -> None:
+        with self._lock:
+            self._msg, self._t, self._key = msg, time.monotonic(), key
+            self.received += 1
+        self.updated.set()
+
+    def get(self) -> M | None:
+        with self._lock:
+            return self._msg
+
+    def age(self) -> float:
+        """Seconds since the newest message arrived (inf if none yet)."""
+        with self._lock:
+            return time.monotonic() - self._t if self._msg is not None else float("inf")
+
+    def wait(self, timeout: float) -> M | None:
+        """The newest message, waiting up to `timeout` s for a first one."""
+        if self.get() is None:
+            self.updated.wait(timeout)
+        return self.get()
+
+
+class PendingQuery(Generic[M]):
+    """A query held for a deferred reply from any thread. Reply exactly once."""
+
+    def __init__(self, query: zenoh.Query, request: M | None, key: str, reply_key: str,
+                 faults: FaultCounter):
+        self._query = query
+        self.request = request
+        self.key = key
+        self._reply_key = reply_key
+        self._faults = faults
+        self._lock = threading.Lock()
+        self._done = False
+        self.received_at = time.monotonic()
+
+    @property
+    def done(self) -> bool:
+        return self._done
+
+    def reply(self, msg: Message) -> None:
+        with self._lock:
+            if self._done:
+                return
+            self._done = True
+            try:
+                self._query.reply(self._reply_key, msg.encode(), encoding=type(msg).encoding())
+            except Exception as exc:  # encoding bug or a closed session: never escape
+                self._faults.count("reply_failed", f"{self.key}: {exc!r}")
+            finally:
+                self._query.drop()
+
+    def reply_error(self, code: str, message: str) -> None:
+        with self._lock:
+            if self._done:
+                return
+            self._done = True
+            try:
+                self._query.reply_err(ErrorReply(code=code, message=message).encode())
+            except Exception as exc:
+                self._faults.count("reply_failed", f"{self.key}: {exc!r}")
+            finally:
+                self._query.drop()
+
+
+class Bus:
+    """A Zenoh session plus typed helpers, fault counters and the service's liveliness token."""
+
+    def __init__(self, session: zenoh.Session, service: str = "tool", instance: str = ""):
+        self.session = session
+        self.service = keys.chunk(service, "service")
+        self.instance = keys.chunk(instance or default_instance(), "instance")
+        self.faults = FaultCounter(logging.getLogger(f"services.{service}.faults"))
+        self._declared: list[Any] = []
+        self._token = session.liveliness().declare_token(keys.alive(self.service, self.instance))
+
+    @classmethod
+    @contextlib.contextmanager
+    def open(cls, settings: ServiceSettings, service: str = "tool",
+             instance: str | None = None) -> Iterator[Bus]:
+        """Open a session from settings; closes it (and every declaration) on exit."""
+        conf = zenoh_config(settings)
+        with zenoh.open(conf) as session:
+            bus = cls(session, service, instance or settings.instance)
+            try:
+                yield bus
+            finally:
+                bus._undeclare_all()
+
+    def _undeclare_all(self) -> None:
+        for decl in reversed(self._declared):
+            with contextlib.suppress(Exception):
+                decl.undeclare()
+        self._declared.clear()
+        with contextlib.suppress(Exception):
+            self._token.undeclare()
+
+    @property
+    def counters(self) -> dict[str, int]:
+        """Faults counted so far by kind."""
+        return self.faults.snapshot()
+
+    # --- pub/sub --------------------------------------------------------------------------
+    def publisher(self, key: str, msg_type: type[M]) -> Publisher[M]:
+        pub = self.session.declare_publisher(key, encoding=msg_type.encoding())
+        self._declared.append(pub)
+        return Publisher(pub, msg_type, key)
+
+    def put(self, key: str, msg: Message) -> None:
+        """Publish once without declaring a publisher."""
+        self.session.put(key, msg.encode(), encoding=type(msg).encoding())
+
+    def put_raw(self, key: str, payload: bytes = b"") -> None:
+        """Publish raw bytes (e.g. the empty e-stop message)."""
+        self.session.put(key, payload)
+
+    def subscribe(self, key: str, msg_type: type[M] | None,
+                  handler: Callable[[Any, str], None]) -> zenoh.Subscriber:
+        """Call `handler(msg, key)` for each decodable sample; `msg_type=None` passes raw bytes."""
+
+        def on_sample(sample: zenoh.Sample) -> None:
+            skey = str(sample.key_expr)
+            try:
+                raw = sample.payload.to_bytes()
+                msg = msg_type.decode(raw) if msg_type is not None else raw
+            except WireError as exc:
+                self.faults.count(f"bad_message:{msg_type.NAME}", f"{skey}: {exc.message}")
+                return
+            except Exception as exc:
+                self.faults.count("bad_message:undecodable", f"{skey}: {exc!r}")
+                return
+            try:
+                handler(msg, skey)
+            except Exception as exc:
+                self.faults.count(f"handler_error:{type(exc).__name__}", f"{skey}: {exc!r}")
+                log.debug("handler for %s raised", skey, exc_info=True)
+
+        sub = self.session.declare_subscriber(key, on_sample)
+        self._declared.append(sub)
+        return sub
+
+    def subscribe_latest(self, key: str, msg_type: type[M]) -> Latest[M]:
+        """Keep only the newest message on `key` (and everything it matches)."""
+        latest: Latest[M] = Latest()
+        self.subscribe(key, msg_type, lambda msg, k: latest._set(msg, k))
+        return latest
+
+    # --- queryables -----------------------------------------------------------------------
+    def _decode_request(self, query: zenoh.Query, req_type: type[M] | None, key: str) -> M | None:
+        payload = query.payload
+        raw = payload.to_bytes() if payload is not None else b""
+        if req_type is None:
+            return None
+        if not raw:
+            raise WireError("bad_request", f"{key} needs a {req_type.NAME} payload")
+        return req_type.decode(raw)
+
+    def _reply_key(self, key: str, query: zenoh.Query) -> str:
+        return key if "*" not in key and "$" not in key else str(query.key_expr)
+
+    def queryable(self, key: str, req_type: type[M] | None,
+                  handler: Callable[[Any, str], Message], *, allow_empty: bool = False) -> zenoh.Queryable:
+        """Serve `key`: `handler(request, key)` returns the reply message, or raises WireError.
+
+        `req_type=None` ignores the payload; `allow_empty=True` passes None for an empty payload
+        (e.g. "read the state") and decodes a non-empty one as `req_type`.
+        """
+
+        def on_query(query: zenoh.Query) -> None:
+            # Every path below replies once; PendingQuery drops the query after replying.
+            pending = PendingQuery(query, None, key, self._reply_key(key, query), self.faults)
+            try:
+                if allow_empty and (query.payload is None or not query.payload.to_bytes()):
+                    request = None
+                else:
+                    request = self._decode_request(query, req_type, key)
+                pending.request = request
+                reply = handler(request, str(query.key_expr))
+                if not isinstance(reply, Message):
+                    raise TypeError(f"handler for {key} returned {type(reply).__name__}, not a message")
+                pending.reply(reply)
+            except WireError as exc:
+                self.faults.count(f"request_{exc.code}:{key}", exc.message)
+                pending.reply_error(exc.code, exc.message)
+            except Exception as exc:
+                self.faults.count(f"handler_error:{type(exc).__name__}", f"{key}: {exc!r}")
+                log.debug("queryable %s raised", key, exc_info=True)
+                pending.reply_error("internal", f"{type(exc).__name__}: {exc}")
+
+        qbl = self.session.declare_queryable(key, on_query)
+        self._declared.append(qbl)
+        return qbl
+
+    def queryable_deferred(self, key: str, req_type: type[M],
+                           handler: Callable[[PendingQuery[M]], None]) -> zenoh.Queryable:
+        """Serve `key` with replies sent later: `handler(pending)` must return quickly (enqueue),
+        and some thread calls `pending.reply(msg)` or `pending.reply_error(code, message)`.
+        A WireError raised by the handler (e.g. `overloaded`) is answered at once."""
+
+        def on_query(query: zenoh.Query) -> None:
+            pending = PendingQuery(query, None, key, self._reply_key(key, query), self.faults)
+            try:
+                pending.request = self._decode_request(query, req_type, key)
+                handler(pending)
+            except WireError as exc:
+                self.faults.count(f"request_{exc.code}:{key}", exc.message)
+                pending.reply_error(exc.code, exc.message)
+            except Exception as exc:
+                self.faults.count(f"handler_error:{type(exc).__name__}", f"{key}: {exc!r}")
+                pending.reply_error("internal", f"{type(exc).__name__}: {exc}")
+
+        qbl = self.session.declare_queryable(key, on_query)
+        self._declared.append(qbl)
+        return qbl
+
+    # --- queries --------------------------------------------------------------------------
+    def query(self, key: str, request: Message | None, reply_type: type[R], timeout: float = 2.0) -> R:
+        """One reply to `request` on `key`.
+
+        Raises:
+            NoReply: nobody answered within `timeout` seconds.
+            RemoteError: the replier answered with an error (`.code` is the SPEC code).
+            WireError: the reply did not decode as `reply_type`.
+        """
+        replies = self._get(key, request, timeout)
+        for reply in replies:
+            return self._unwrap(reply, reply_type, key)
+        raise NoReply(f"no reply on {key} within {timeout:.2f} s")
+
+    def query_all(self, key: str, request: Message | None, reply_type: type[R],
+                  timeout: float = 2.0) -> list[R | RemoteError]:
+        """Every reply (e.g. from a wildcard key), error replies as RemoteError items."""
+        out: list[R | RemoteError] = []
+        for reply in self._get(key, request, timeout):
+            try:
+                out.append(self._unwrap(reply, reply_type, key))
+            except RemoteError as exc:
+                out.append(exc)
+        return out
+
+    def _get(self, key: str, request: Message | None, timeout: float):
+        kwargs: dict[str, Any] = {"timeout": timeout}
+        if request is not None:
+            kwargs["payload"] = request.encode()
+            kwargs["encoding"] = type(request).encoding()
+        return self.session.get(key, **kwargs)
+
+    @staticmethod
+    def _unwrap(reply: zenoh.Reply, reply_type: type[R], key: str) -> R:
+        if reply.ok is not None:
+            return reply_type.decode(reply.ok.payload.to_bytes())
+        raw = reply.err.payload.to_bytes()
+        try:
+            err = ErrorReply.decode(raw)
+        except WireError:
+            raise RemoteError("internal", f"undecodable error reply {raw[:80]!r}", key) from None
+        raise RemoteError(err.code, err.message, key)
+
+    def alive(self, pattern: str = keys.ALIVE_ALL, timeout: float = 1.0) -> list[str]:
+        """Keys of the liveliness tokens matching `pattern` (which services are up)."""
+        found = []
+        for reply in self.session.liveliness().get(pattern, timeout=timeout):
+            if reply.ok is not None:
+                found.append(str(reply.ok.key_expr))
+        return sorted(found)

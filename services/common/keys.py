@@ -1,0 +1,121 @@
+"""Every Zenoh key expression of the system (SPEC section 3), in one place.
+
+Services import builders and patterns from here; no key string is spelled out in service code.
+Each variable chunk (`scene`, `cam`, `arm`, `model`, `service`, `instance`) is one chunk of
+`[A-Za-z0-9_-]`; a builder rejects anything else with `InvalidKey`, so a stray `/`, `*` or `$`
+can never widen a subscription or a query. A deployment may prefix every key with Zenoh's
+`namespace` setting (see `services.common.settings`); nothing here hard-codes a prefix.
+"""
+
+from __future__ import annotations
+
+import re
+
+ROOT = "pf"
+_CHUNK = re.compile(r"[A-Za-z0-9_-]+")
+
+
+class InvalidKey(ValueError):
+    """A key chunk that is not a single `[A-Za-z0-9_-]+` chunk."""
+
+
+def chunk(value: str, what: str = "chunk") -> str:
+    """Validate one variable chunk of a key expression and return it."""
+    if not isinstance(value, str) or not _CHUNK.fullmatch(value):
+        raise InvalidKey(f"{what} must be one chunk of [A-Za-z0-9_-], got {value!r}")
+    return value
+
+
+def _key(*parts: str) -> str:
+    return "/".join((ROOT, *parts))
+
+
+# --- camera ---------------------------------------------------------------------------------
+def camera_stereo(cam: str) -> str:
+    """`pf/camera/<cam>/stereo`: StereoFrame, pub/sub."""
+    return _key("camera", chunk(cam, "cam"), "stereo")
+
+
+CAMERA_ALL = _key("camera", "*", "stereo")
+
+
+# --- particles ------------------------------------------------------------------------------
+def particles(scene: str) -> str:
+    """`pf/particles/<scene>`: ParticleSnapshot, pub/sub + queryable (latest)."""
+    return _key("particles", chunk(scene, "scene"))
+
+
+PARTICLES_ALL = _key("particles", "**")
+
+
+# --- world model ----------------------------------------------------------------------------
+def worldmodel_rollout(model: str) -> str:
+    """`pf/worldmodel/<model>/rollout`: RolloutRequest -> RolloutReply, queryable."""
+    return _key("worldmodel", chunk(model, "model"), "rollout")
+
+
+def worldmodel_info(model: str) -> str:
+    """`pf/worldmodel/<model>/info`: ModelCard, queryable."""
+    return _key("worldmodel", chunk(model, "model"), "info")
+
+
+WORLDMODEL_INFO_ALL = _key("worldmodel", "*", "info")
+
+
+# --- planner --------------------------------------------------------------------------------
+def planner_goal(scene: str) -> str:
+    """`pf/planner/<scene>/goal`: Goal, pub/sub."""
+    return _key("planner", chunk(scene, "scene"), "goal")
+
+
+def planner_plan(scene: str) -> str:
+    """`pf/planner/<scene>/plan`: Plan, pub/sub."""
+    return _key("planner", chunk(scene, "scene"), "plan")
+
+
+# --- robot ----------------------------------------------------------------------------------
+def robot_state(arm: str) -> str:
+    """`pf/robot/<arm>/state`: RobotState, pub/sub at 10 Hz or more."""
+    return _key("robot", chunk(arm, "arm"), "state")
+
+
+def robot_command(arm: str) -> str:
+    """`pf/robot/<arm>/command`: RobotCommand -> CommandAck, queryable."""
+    return _key("robot", chunk(arm, "arm"), "command")
+
+
+def robot_estop(arm: str) -> str:
+    """`pf/robot/<arm>/estop`: empty payload, pub/sub; the bridge stops the arm at once."""
+    return _key("robot", chunk(arm, "arm"), "estop")
+
+
+ROBOT_STATE_ALL = _key("robot", "*", "state")
+ROBOT_ESTOP_ALL = _key("robot", "*", "estop")
+
+
+# --- simulator ------------------------------------------------------------------------------
+def sim_control(scene: str) -> str:
+    """`pf/sim/<scene>/control`: SimControl -> SimStatus, queryable."""
+    return _key("sim", chunk(scene, "scene"), "control")
+
+
+def sim_robot(scene: str, arm: str) -> str:
+    """`pf/sim/<scene>/robot/<arm>`: RobotCommand (or empty) -> RobotState, queryable."""
+    return _key("sim", chunk(scene, "scene"), "robot", chunk(arm, "arm"))
+
+
+# --- service bookkeeping --------------------------------------------------------------------
+def service_stats(service: str, instance: str) -> str:
+    """`pf/stats/<service>/<instance>`: Stats, pub/sub + queryable (counters and timings)."""
+    return _key("stats", chunk(service, "service"), chunk(instance, "instance"))
+
+
+STATS_ALL = _key("stats", "**")
+
+
+def alive(service: str, instance: str) -> str:
+    """`pf/alive/<service>/<instance>`: liveliness token of every running service."""
+    return _key("alive", chunk(service, "service"), chunk(instance, "instance"))
+
+
+ALIVE_ALL = _key("alive", "**")

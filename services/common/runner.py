@@ -1,0 +1,109 @@
+"""The small runner every service uses: settings, logging, the Zenoh session, clean shutdown.
+
+`run_service(name, SettingsCls, main, argv)` parses settings (defaults < file < env < flags),
+configures logging once, opens the bus in a `with` block and calls `main(settings, bus)`.
+SIGINT and SIGTERM raise `ServiceExit` in the main thread, which unwinds `main` and closes the
+session (a callback subscriber would otherwise keep the process alive). If non-daemon threads
+are still alive shortly after, the process exits anyway so a stop never takes more than ~1 s;
+a second signal exits at once.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import os
+import signal
+import sys
+import threading
+import time
+from collections.abc import Callable
+from typing import TypeVar
+
+from services.common.bus import Bus
+from services.common.logs import setup_logging
+from services.common.settings import ServiceSettings, add_settings_arguments, settings_from_args
+
+log = logging.getLogger(__name__)
+S = TypeVar("S", bound=ServiceSettings)
+EXIT_GRACE_S = 0.6
+
+
+class ServiceExit(SystemExit):
+    """Raised in the main thread by SIGINT/SIGTERM to unwind a service cleanly."""
+
+    def __init__(self, signum: int):
+        super().__init__(0)
+        self.signum = signum
+
+
+def install_signal_handlers() -> None:
+    """SIGINT/SIGTERM -> ServiceExit in the main thread; a second signal exits at once."""
+    state = {"count": 0}
+
+    def handler(signum, frame):
+        state["count"] += 1
+        if state["count"] > 1:
+            os._exit(128 + signum)
+        raise ServiceExit(signum)
+
+    signal.signal(signal.SIGINT, handler)
+    signal.signal(signal.SIGTERM, handler)
+
+
+def wait_forever(poll_s: float = 0.5) -> None:
+    """Block the main thread until a signal unwinds it."""
+    forever = threading.Event()
+    while True:
+        forever.wait(poll_s)
+
+
+def build_parser(name: str, settings_cls: type[ServiceSettings], description: str | None = None,
+                 parser: argparse.ArgumentParser | None = None) -> argparse.ArgumentParser:
+    parser = parser or argparse.ArgumentParser(prog=f"pf {name}", description=description)
+    add_settings_arguments(parser, settings_cls)
+    return parser
+
+
+def run_service(name: str, settings_cls: type[S], main: Callable[[S, Bus], None],
+                argv: list[str] | None = None, description: str | None = None,
+                args: argparse.Namespace | None = None) -> int:
+    """Run one service process to completion; returns its exit code."""
+    if args is None:
+        args = build_parser(name, settings_cls, description).parse_args(argv)
+    try:
+        settings = settings_from_args(settings_cls, args)
+    except Exception as exc:  # pydantic ValidationError, a bad config file
+        print(f"pf {name}: invalid settings: {exc}", file=sys.stderr)
+        return 2
+    setup_logging(settings.log_level, settings.log_json, name)
+    install_signal_handlers()
+    code = 0
+    try:
+        with Bus.open(settings, service=name) as bus:
+            log.info("%s up as %s (mode %s, listen %s, connect %s)", name, bus.instance,
+                     settings.mode, settings.listen or "-", settings.connect or "-")
+            main(settings, bus)
+    except ServiceExit as exc:
+        log.info("%s stopping on %s", name, signal.Signals(exc.signum).name)
+    except KeyboardInterrupt:
+        log.info("%s stopping on interrupt", name)
+    except Exception:
+        log.exception("%s failed", name)
+        code = 1
+    _exit_soon(code)
+    return code
+
+
+def _exit_soon(code: int) -> None:
+    """Leave at once if worker threads would keep the interpreter alive past the grace period."""
+    deadline = time.monotonic() + EXIT_GRACE_S
+    while time.monotonic() < deadline:
+        others = [t for t in threading.enumerate() if t is not threading.main_thread() and not t.daemon]
+        if not others:
+            return
+        time.sleep(0.02)
+    log.warning("threads still running at exit (%s); exiting anyway",
+                ", ".join(t.name for t in others))
+    logging.shutdown()
+    os._exit(code)

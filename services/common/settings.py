@@ -1,0 +1,154 @@
+"""Typed settings for every service: defaults < config file < `PF_*` env vars < CLI flags.
+
+Each service subclasses `ServiceSettings` with its own fields. `load_settings(cls, argv)` builds
+an argparse parser from the fields (so every service gets `--help` for free), reads an optional
+YAML or TOML file (`--config FILE` or `PF_CONFIG`), then environment variables with the `PF_`
+prefix (lists and maps as JSON, e.g. `PF_CONNECT='["tcp/10.0.0.2:7447"]'`), then the flags given
+on the command line. Field names map to flags with dashes: `control_period` -> `--control-period`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextvars
+import json
+import os
+import tomllib
+import types
+import typing
+from pathlib import Path
+from typing import Any, Literal, TypeVar
+
+import yaml
+from pydantic import Field, field_validator
+from pydantic.fields import FieldInfo
+from pydantic_settings import BaseSettings, PydanticBaseSettingsSource, SettingsConfigDict
+
+S = TypeVar("S", bound="ServiceSettings")
+_FILE_VALUES: contextvars.ContextVar[dict] = contextvars.ContextVar("pf_file_values", default={})
+
+
+class _FileSource(PydanticBaseSettingsSource):
+    """Values read from the `--config` file (lowest precedence above the defaults)."""
+
+    def get_field_value(self, field: FieldInfo, field_name: str) -> tuple[Any, str, bool]:
+        values = _FILE_VALUES.get()
+        return values.get(field_name), field_name, False
+
+    def __call__(self) -> dict[str, Any]:
+        fields = self.settings_cls.model_fields
+        return {k: v for k, v in _FILE_VALUES.get().items() if k in fields}
+
+
+class ServiceSettings(BaseSettings):
+    """Settings every service shares: Zenoh transport, identity, logging."""
+
+    model_config = SettingsConfigDict(env_prefix="PF_", extra="forbid", validate_default=True)
+
+    mode: Literal["peer", "client", "router"] = Field(
+        "peer", description="Zenoh mode: peer (embedded default) or client of a router"
+    )
+    listen: list[str] = Field(default_factory=list, description="Zenoh endpoints to listen on, e.g. tcp/127.0.0.1:7447")
+    connect: list[str] = Field(default_factory=list, description="Zenoh endpoints to connect to, e.g. tcp/zenoh:7447")
+    multicast_scouting: bool = Field(False, description="Zenoh multicast scouting (off: use explicit endpoints)")
+    namespace: str = Field("", description="Zenoh namespace prefixed to every key (empty: none)")
+    instance: str = Field("", description="instance name for the liveliness token (default: host-pid)")
+    log_level: str = Field("INFO", description="logging level: DEBUG, INFO, WARNING, ERROR")
+    log_json: bool = Field(False, description="log one JSON object per line instead of text")
+
+    @classmethod
+    def settings_customise_sources(
+        cls, settings_cls, init_settings, env_settings, dotenv_settings, file_secret_settings
+    ):
+        return (init_settings, env_settings, _FileSource(settings_cls))
+
+    @field_validator("log_level")
+    @classmethod
+    def _level(cls, value: str) -> str:
+        value = value.upper()
+        if value not in {"DEBUG", "INFO", "WARNING", "ERROR", "CRITICAL"}:
+            raise ValueError(f"log_level must be DEBUG, INFO, WARNING or ERROR, got {value!r}")
+        return value
+
+    @field_validator("listen", "connect")
+    @classmethod
+    def _endpoints(cls, value: list[str]) -> list[str]:
+        for endpoint in value:
+            if "/" not in endpoint:
+                raise ValueError(f"a Zenoh endpoint looks like tcp/HOST:PORT, got {endpoint!r}")
+        return value
+
+
+def read_config_file(path: str | os.PathLike) -> dict[str, Any]:
+    """A YAML (.yaml/.yml/.json) or TOML (.toml) file as a flat dict of field values."""
+    path = Path(path)
+    text = path.read_text()
+    if path.suffix == ".toml":
+        data = tomllib.loads(text)
+    else:
+        data = yaml.safe_load(text) or {}
+    if not isinstance(data, dict):
+        raise ValueError(f"{path}: a settings file holds one mapping, got {type(data).__name__}")
+    return {str(k).replace("-", "_"): v for k, v in data.items()}
+
+
+def _flag(name: str) -> str:
+    return "--" + name.replace("_", "-")
+
+
+def _origin(annotation: Any) -> tuple[Any, tuple]:
+    origin = typing.get_origin(annotation)
+    args = typing.get_args(annotation)
+    if origin in (typing.Union, types.UnionType):
+        inner = [a for a in args if a is not type(None)]
+        if len(inner) == 1:
+            return _origin(inner[0])
+    return origin, args
+
+
+def add_settings_arguments(parser: argparse.ArgumentParser, cls: type[ServiceSettings]) -> None:
+    """Add one flag per settings field (default None: only flags the user gives override)."""
+    parser.add_argument("--config", metavar="FILE", help="YAML or TOML settings file (also PF_CONFIG)")
+    group = parser.add_argument_group("settings (also from PF_<NAME> env vars or the --config file)")
+    for name, info in cls.model_fields.items():
+        origin, args = _origin(info.annotation)
+        default = info.get_default(call_default_factory=True)
+        help_text = f"{info.description or name} (default: {default!r})"
+        kwargs: dict[str, Any] = {"dest": name, "default": None, "help": help_text}
+        if info.annotation is bool or (origin is None and info.annotation is bool):
+            group.add_argument(_flag(name), action=argparse.BooleanOptionalAction, **kwargs)
+        elif origin is list:
+            item = args[0] if args and args[0] in (int, float, str) else str
+            group.add_argument(_flag(name), nargs="*", type=item, metavar="VALUE", **kwargs)
+        elif origin is dict:
+            group.add_argument(_flag(name), type=json.loads, metavar="JSON", **kwargs)
+        elif origin is Literal:
+            group.add_argument(_flag(name), choices=list(args), **kwargs)
+        elif info.annotation in (int, float, str):
+            group.add_argument(_flag(name), type=info.annotation, **kwargs)
+        else:
+            group.add_argument(_flag(name), metavar="VALUE", **kwargs)
+
+
+def settings_from_args(cls: type[S], args: argparse.Namespace) -> S:
+    """Build settings from parsed flags over env vars over the config file over defaults."""
+    config = getattr(args, "config", None) or os.environ.get("PF_CONFIG")
+    file_values = read_config_file(config) if config else {}
+    overrides = {
+        name: getattr(args, name)
+        for name in cls.model_fields
+        if getattr(args, name, None) is not None
+    }
+    token = _FILE_VALUES.set(file_values)
+    try:
+        return cls(**overrides)
+    finally:
+        _FILE_VALUES.reset(token)
+
+
+def load_settings(cls: type[S], argv: list[str] | None = None, prog: str | None = None,
+                  description: str | None = None) -> S:
+    """Parse `argv` for a service whose only arguments are its settings."""
+    parser = argparse.ArgumentParser(prog=prog, description=description)
+    add_settings_arguments(parser, cls)
+    return settings_from_args(cls, parser.parse_args(argv))

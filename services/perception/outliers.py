@@ -1,0 +1,57 @@
+"""Outlier removal for one object's points: depth MAD, then statistical outliers (open3d).
+
+Legend: N points.
+"""
+
+from __future__ import annotations
+
+import logging
+
+import numpy as np
+import open3d as o3d
+
+log = logging.getLogger(__name__)
+
+MAD_TO_SIGMA = 1.4826  # MAD of a normal distribution times this is its standard deviation
+
+
+def depth_mad_filter(depth: np.ndarray, k: float) -> np.ndarray:
+    """Keep depths within k robust sigmas of the median.
+
+    Args:
+        depth: (N,) metres.
+        k: threshold in robust sigmas (1.4826 * MAD).
+
+    Returns:
+        (N,) bool keep mask.
+    """
+    if depth.size == 0:
+        return np.zeros(0, bool)
+    med = np.median(depth)
+    mad = np.median(np.abs(depth - med))
+    if mad == 0:
+        return np.abs(depth - med) <= 1e-6
+    return np.abs(depth - med) <= k * MAD_TO_SIGMA * mad
+
+
+def statistical_filter(points: np.ndarray, neighbors: int, std_ratio: float) -> np.ndarray:
+    """Drop points whose mean distance to their neighbours is unusually large.
+
+    A point is kept when its mean distance to its `neighbors` nearest points is within
+    `std_ratio` standard deviations of the mean over all points (open3d's
+    `remove_statistical_outlier`).
+
+    Args:
+        points: (N, 3).
+
+    Returns:
+        (N,) bool keep mask.
+    """
+    n = points.shape[0]
+    if neighbors <= 0 or n <= neighbors:
+        return np.ones(n, bool)
+    cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points.astype(np.float64)))
+    _, kept = cloud.remove_statistical_outlier(nb_neighbors=neighbors, std_ratio=std_ratio)
+    keep = np.zeros(n, bool)
+    keep[np.asarray(kept, dtype=np.int64)] = True
+    return keep

@@ -1,0 +1,283 @@
+"""Planning costs: task distance to a goal plus penalties (paper section 3.4).
+
+The total cost of a sample is
+
+    c = task + w_ws * workspace + w_pen * penetration + w_act * action
+
+Task terms (one, chosen at construction from the goal):
+
+- **Cloud goal** (the paper's "normalised CD + HD"): the predicted final cloud is compared with
+  the goal cloud by Chamfer (CD) and Hausdorff (HD) distance (``services.common.geometry``). Each
+  is divided by its value at the *reference* state (the cloud when the goal was set), then the
+  two are averaged: ``task = (CD / CD_ref + HD / HD_ref) / 2``. So the task cost is unitless,
+  1.0 means "no better than when we started", 0 means "on the goal", and CD and HD weigh the same
+  whatever the scene's scale. The reach test uses the raw Chamfer distance in metres.
+- **Pose goal** (rigid task): the object's planar pose (centroid x, y and yaw) is read from its
+  particles. The yaw of the current cloud is its principal axis in the xy plane; the predicted
+  yaw is that plus the rotation (2-D Kabsch, particles keep their correspondence through a
+  rollout) from the current to the predicted particles. Box yaw is compared modulo
+  ``yaw_symmetry`` (pi for a rectangular box). ``task = |dp| / pos_scale + |dyaw| / yaw_scale``.
+
+Penalties (both goal kinds), each a mean over samples' steps so they do not scale with H:
+
+- workspace: how far tool points (and, if ``object_workspace``, predicted particles) leave the
+  workspace box, in units of ``workspace_margin``;
+- penetration: tool point paths (segment from one step's position to the next) passing closer than
+  ``clearance`` to particles of ``no_pass_materials`` (the objects at the start of that step, as
+  predicted), in units of ``clearance``; the tool may touch but not go through;
+- action: mean squared step length in units of ``action_scale``.
+
+Shape legend: B samples, H horizon (T = H with a trajectory, 1 with final states only),
+A action width, N object particles, M end-effector points, K goal points.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import torch
+
+from services.common.geometry import chamfer_hausdorff
+from services.planner.state import PlanState, tool_path
+
+
+@dataclass
+class CostConfig:
+    """Weights and scales of the planning cost.
+
+    Attributes:
+        workspace_low, workspace_high: corners of the workspace box (m, base frame).
+        workspace_margin: metres outside the box that cost 1 per point-step.
+        workspace_weight: weight of the workspace penalty.
+        object_workspace: also penalise predicted particles leaving the box.
+        no_pass_materials: material codes the tool must not pass through.
+        clearance: a tool path closer than this to such a particle is penetrating (m).
+        penetration_weight: weight of the penetration penalty.
+        action_scale: step length that costs 1 (m).
+        action_weight: weight of the action magnitude penalty.
+        task_materials: material codes compared with the goal cloud (None: all particles).
+        pos_scale, yaw_scale: position (m) and yaw (rad) errors that cost 1 (pose goals).
+        yaw_symmetry: yaw period of the object's shape (rad); pi for a box.
+    """
+
+    workspace_low: tuple[float, float, float] = (-1.0, -1.0, -0.05)
+    workspace_high: tuple[float, float, float] = (1.0, 1.0, 1.0)
+    workspace_margin: float = 0.02
+    workspace_weight: float = 1.0
+    object_workspace: bool = False
+    no_pass_materials: tuple[int, ...] = (1,)
+    clearance: float = 0.01
+    penetration_weight: float = 0.5
+    action_scale: float = 0.02
+    action_weight: float = 0.01
+    task_materials: tuple[int, ...] | None = None
+    pos_scale: float = 0.05
+    yaw_scale: float = math.radians(30.0)
+    yaw_symmetry: float = math.pi
+
+    def __post_init__(self) -> None:
+        if len(self.workspace_low) != 3 or len(self.workspace_high) != 3:
+            raise ValueError(f"CostConfig.workspace_low/high need 3 values, got {self.workspace_low!r}, {self.workspace_high!r}")
+        if any(lo >= hi for lo, hi in zip(self.workspace_low, self.workspace_high)):
+            raise ValueError(f"CostConfig.workspace_low must be below workspace_high, got {self.workspace_low!r}")
+        for name in ("workspace_margin", "clearance", "action_scale", "pos_scale", "yaw_scale", "yaw_symmetry"):
+            value = getattr(self, name)
+            if not value > 0:
+                raise ValueError(f"CostConfig.{name} must be > 0, got {value!r}")
+        for name in ("workspace_weight", "penetration_weight", "action_weight"):
+            value = getattr(self, name)
+            if not value >= 0:
+                raise ValueError(f"CostConfig.{name} must be >= 0, got {value!r}")
+
+
+def wrap_angle(x: torch.Tensor, period: float) -> torch.Tensor:
+    """Angle difference wrapped to [-period/2, period/2)."""
+    return torch.remainder(x + period / 2, period) - period / 2
+
+
+def planar_yaw(points: torch.Tensor) -> torch.Tensor:
+    """Yaw of the principal axis of (..., N, 3) points in the xy plane, in (-pi/2, pi/2]. (...,)"""
+    xy = points[..., :2] - points[..., :2].mean(dim=-2, keepdim=True)
+    sxx = (xy[..., 0] ** 2).mean(-1)
+    syy = (xy[..., 1] ** 2).mean(-1)
+    sxy = (xy[..., 0] * xy[..., 1]).mean(-1)
+    return 0.5 * torch.atan2(2 * sxy, sxx - syy)
+
+
+def planar_rotation(ref: torch.Tensor, moved: torch.Tensor) -> torch.Tensor:
+    """Yaw of the best 2-D rotation taking (N, 3) ``ref`` to (..., N, 3) ``moved`` (Kabsch). (...,)"""
+    a = ref[..., :2] - ref[..., :2].mean(dim=-2, keepdim=True)  # (N, 2)
+    b = moved[..., :2] - moved[..., :2].mean(dim=-2, keepdim=True)  # (..., N, 2)
+    dot = (a * b).sum((-1, -2))
+    cross = (a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]).sum(-1)
+    return torch.atan2(cross, dot)
+
+
+def pose_from_matrix(pose: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """(4, 4) pose -> ((2,) xy position, () yaw about z)."""
+    return pose[:2, 3], torch.atan2(pose[1, 0], pose[0, 0])
+
+
+def point_segment_distance(p: torch.Tensor, a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """Distance of points (..., 1, N, 3) to segments a->b (..., M, 1, 3). Returns (..., M, N)."""
+    ab = b - a
+    t = ((p - a) * ab).sum(-1, keepdim=True) / (ab * ab).sum(-1, keepdim=True).clamp(min=1e-12)
+    closest = a + t.clamp(0.0, 1.0) * ab
+    return torch.linalg.norm(p - closest, dim=-1)
+
+
+class PlanningCost:
+    """``cost(state, actions (B, H, A), trajectory (B, T, N, 3)) -> (B,)`` for one goal.
+
+    Args:
+        config: a ``CostConfig``.
+        goal_points: (K, 3) goal cloud, or None with ``goal_pose``.
+        goal_pose: (object_id, (4, 4) pose) of the object to bring to a pose.
+        reference: state the cloud task cost is normalised against (required for a cloud goal).
+    """
+
+    def __init__(
+        self,
+        config: CostConfig,
+        *,
+        goal_points: torch.Tensor | None = None,
+        goal_pose: tuple[int, torch.Tensor] | None = None,
+        reference: PlanState | None = None,
+    ) -> None:
+        if (goal_points is None) == (goal_pose is None):
+            raise ValueError("PlanningCost needs exactly one of goal_points and goal_pose")
+        self.config = config
+        c = config
+        self._low = torch.tensor(c.workspace_low, dtype=torch.float32)
+        self._high = torch.tensor(c.workspace_high, dtype=torch.float32)
+        self._no_pass = torch.tensor(list(c.no_pass_materials), dtype=torch.uint8)
+        if goal_points is not None:
+            if reference is None:
+                raise ValueError("a cloud goal needs the reference state it is normalised against")
+            self.goal_points = torch.as_tensor(goal_points, dtype=torch.float32)  # (K, 3)
+            cd, hd = self.distances(reference, reference.points[None])
+            self.cd_ref = float(cd[0].clamp(min=1e-6))
+            self.hd_ref = float(hd[0].clamp(min=1e-6))
+            self._task = self._cloud_task
+        else:
+            self.goal_object, pose = goal_pose
+            self.goal_xy, self.goal_yaw = pose_from_matrix(torch.as_tensor(pose, dtype=torch.float32))
+            self._task = self._pose_task
+
+    # ---- task terms --------------------------------------------------------------------------
+    def _task_mask(self, state: PlanState) -> torch.Tensor | None:
+        if self.config.task_materials is None:
+            return None
+        codes = torch.tensor(list(self.config.task_materials), dtype=torch.uint8, device=state.material.device)
+        return torch.isin(state.material, codes)
+
+    def distances(self, state: PlanState, clouds: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Raw (CD, HD) in metres of (B, N, 3) clouds of ``state``'s particles to the goal. (B,), (B,)"""
+        mask = self._task_mask(state)
+        if mask is not None:
+            clouds = clouds[:, mask]
+        goal = self.goal_points.to(clouds.device)[None]  # (1, K, 3)
+        return chamfer_hausdorff(clouds, goal)
+
+    def _cloud_task(self, state: PlanState, final: torch.Tensor) -> torch.Tensor:
+        cd, hd = self.distances(state, final)
+        return 0.5 * (cd / self.cd_ref + hd / self.hd_ref)
+
+    def object_pose(self, state: PlanState, clouds: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Planar pose of the goal object in (B, N, 3) clouds of ``state``: (B, 2) xy, (B,) yaw."""
+        sel = state.object_id == self.goal_object
+        if not bool(sel.any()):
+            raise ValueError(f"goal object {self.goal_object} has no particles in the snapshot")
+        ref = state.points[sel]  # (n, 3)
+        moved = clouds[:, sel]  # (B, n, 3)
+        yaw = planar_yaw(ref) + planar_rotation(ref, moved)
+        return moved[..., :2].mean(dim=1), yaw
+
+    def _pose_task(self, state: PlanState, final: torch.Tensor) -> torch.Tensor:
+        xy, yaw = self.object_pose(state, final)
+        dp = torch.linalg.norm(xy - self.goal_xy.to(xy.device), dim=-1)
+        dyaw = wrap_angle(yaw - self.goal_yaw.to(yaw.device), self.config.yaw_symmetry).abs()
+        return dp / self.config.pos_scale + dyaw / self.config.yaw_scale
+
+    # ---- penalties ---------------------------------------------------------------------------
+    def _outside(self, points: torch.Tensor) -> torch.Tensor:
+        """Per-point distance outside the workspace box, in margins. (..., P, 3) -> (...)"""
+        low, high = self._low.to(points.device), self._high.to(points.device)
+        out = torch.relu(low - points) + torch.relu(points - high)
+        return (out.sum(-1) / self.config.workspace_margin).mean(-1)
+
+    def _penetration(self, state: PlanState, tool: torch.Tensor, trajectory: torch.Tensor) -> torch.Tensor:
+        """Tool segments through no-pass particles. tool (B, H, M, 3), trajectory (B, T, N, 3) -> (B,)"""
+        sel = torch.isin(state.material, self._no_pass.to(state.material.device))
+        if not bool(sel.any()):
+            return tool.new_zeros(tool.shape[0])
+        b, h = tool.shape[:2]
+        start = torch.cat([state.ee_points.expand(b, 1, -1, -1), tool[:, :-1]], dim=1)  # (B, H, M, 3)
+        current = state.points[sel].expand(b, 1, -1, -1)  # (B, 1, n, 3)
+        if trajectory.shape[1] == h:  # objects as predicted at the start of each step
+            obstacles = torch.cat([current, trajectory[:, :-1][:, :, sel]], dim=1)  # (B, H, n, 3)
+        else:  # final states only: the objects where they are now
+            obstacles = current.expand(b, h, -1, -1)
+        dist = point_segment_distance(
+            obstacles.unsqueeze(2), start.unsqueeze(3), tool.unsqueeze(3)
+        )  # (B, H, M, n)
+        depth = torch.relu(self.config.clearance - dist) / self.config.clearance
+        return depth.amax(dim=-1).mean(dim=(1, 2))
+
+    # ---- total -------------------------------------------------------------------------------
+    def terms(self, state: PlanState, actions: torch.Tensor, trajectory: torch.Tensor) -> dict[str, torch.Tensor]:
+        """Every cost term, each (B,), before weighting.
+
+        Args:
+            state: the current state.
+            actions: (B, H, A) action sequences.
+            trajectory: (B, T, N, 3) predicted particles after each step (T = H) or the final
+                ones only (T = 1).
+        """
+        c = self.config
+        tool = tool_path(state.ee_points, state.ee_arm, actions)  # (B, H, M, 3)
+        workspace = self._outside(tool).mean(dim=1)
+        if c.object_workspace:
+            workspace = workspace + self._outside(trajectory).mean(dim=1)
+        return {
+            "task": self._task(state, trajectory[:, -1]),
+            "workspace": workspace,
+            "penetration": self._penetration(state, tool, trajectory),
+            "action": ((actions / c.action_scale) ** 2).sum(-1).mean(-1),
+        }
+
+    def __call__(self, state: PlanState, actions: torch.Tensor, trajectory: torch.Tensor) -> torch.Tensor:
+        c = self.config
+        t = self.terms(state, actions, trajectory)
+        return (
+            t["task"]
+            + c.workspace_weight * t["workspace"]
+            + c.penetration_weight * t["penetration"]
+            + c.action_weight * t["action"]
+        )
+
+    def reached(self, state: PlanState, tolerance: float, yaw_tolerance: float) -> tuple[bool, float]:
+        """Whether ``state`` is at the goal, and the error compared with the tolerance.
+
+        Cloud goals: raw Chamfer distance (m) <= tolerance. Pose goals: position error (m) <=
+        tolerance and yaw error <= yaw_tolerance; the error returned is the position error.
+        """
+        if self._task == self._cloud_task:
+            cd, _ = self.distances(state, state.points[None])
+            return float(cd[0]) <= tolerance, float(cd[0])
+        xy, yaw = self.object_pose(state, state.points[None])
+        dp = float(torch.linalg.norm(xy[0] - self.goal_xy))
+        dyaw = float(wrap_angle(yaw[0] - self.goal_yaw, self.config.yaw_symmetry).abs())
+        return dp <= tolerance and dyaw <= yaw_tolerance, dp
+
+
+def goal_cost(config: CostConfig, goal, reference: PlanState) -> PlanningCost:
+    """Build the cost for a decoded ``Goal`` message (cloud, else the first object's pose)."""
+    if goal.points is not None:
+        return PlanningCost(config, goal_points=torch.tensor(goal.points, dtype=torch.float32), reference=reference)
+    return PlanningCost(
+        config,
+        goal_pose=(int(goal.object_ids[0]), torch.tensor(goal.object_pose[0], dtype=torch.float32)),
+        reference=reference,
+    )

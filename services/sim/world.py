@@ -1,0 +1,234 @@
+"""A compiled MuJoCo scene driven one control period at a time, with particle read-out.
+
+A task builder (``services.sim.tasks``) produces a `SceneSpec`: the MJCF text, the objects, how to
+read each object's particles, and the tools (mocap bodies standing in for the robot's end
+effectors). `World` compiles it, moves the tools by per-arm displacements and reads particles with
+a fixed correspondence.
+
+Legend: N object particles, M tool points, K arms, V flex vertices, A = 3 * K action width.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+
+import mujoco
+import numpy as np
+
+log = logging.getLogger(__name__)
+
+TIMESTEP = 0.004          # s; 4 ms matched 2 ms within 2% of object displacement
+CONTROL_PERIOD = 0.1      # s; one frame, one world-model step
+SUBSTEPS = round(CONTROL_PERIOD / TIMESTEP)
+TABLE_HALF = np.array([0.40, 0.35])       # table top half-extent (m) around TABLE_CENTER
+TABLE_CENTER = np.array([0.45, 0.0])      # table centre in the base frame (robot base at origin)
+WORKSPACE_LO = np.array([0.15, -0.32, 0.0])   # tool workspace (m), base frame
+WORKSPACE_HI = np.array([0.78, 0.32, 0.30])
+
+
+@dataclasses.dataclass
+class ToolSpec:
+    """One end effector: a mocap body and the points that represent its shape.
+
+    Attributes:
+        body: mocap body name in the MJCF.
+        arm: arm index (column block of the action).
+        kind: "cylinder", "flat" or "gripper".
+        points: (m, 3) points in the mocap body's frame.
+        grasp: name of the `connect` equality that makes this tool hold a flex vertex, or "".
+    """
+
+    body: str
+    arm: int
+    kind: str
+    points: np.ndarray
+    grasp: str = ""
+
+
+@dataclasses.dataclass
+class Tracker:
+    """How to read one object's particles from the simulation state.
+
+    kind "body": ``local`` (P, 3) points fixed in body ``name``.
+    kind "flex": P points interpolated from vertices of flex ``name``: ``index`` (P, k) vertex
+    indices and ``weight`` (P, k) barycentric weights.
+    kind "bodies": one particle per body centre, body names in ``bodies``.
+    """
+
+    object_id: int
+    material: int
+    kind: str
+    name: str = ""
+    local: np.ndarray | None = None
+    index: np.ndarray | None = None
+    weight: np.ndarray | None = None
+    bodies: tuple[str, ...] = ()
+
+
+@dataclasses.dataclass
+class SceneSpec:
+    """Everything a World needs; produced by a task builder from a seed.
+
+    Attributes:
+        task: task name.
+        xml: MJCF text.
+        objects: list of {"id", "name", "material"}.
+        trackers: particle read-out per object.
+        tools: end effectors, arm order.
+        settle_s: seconds to simulate before recording (tools held still).
+        meta: builder facts the policy uses (object centres, rope end vertices, sizes...).
+    """
+
+    task: str
+    xml: str
+    objects: list[dict]
+    trackers: list[Tracker]
+    tools: list[ToolSpec]
+    settle_s: float = 0.2
+    meta: dict = dataclasses.field(default_factory=dict)
+
+    @property
+    def n_arms(self) -> int:
+        return 1 + max(t.arm for t in self.tools)
+
+
+def quat_yaw(yaw: float) -> np.ndarray:
+    """Quaternion (w, x, y, z) of a rotation by ``yaw`` about z."""
+    return np.array([np.cos(yaw / 2), 0.0, 0.0, np.sin(yaw / 2)])
+
+
+class World:
+    """A compiled scene stepped one control period at a time.
+
+    Args:
+        spec: the scene.
+    """
+
+    def __init__(self, spec: SceneSpec):
+        self.spec = spec
+        self.model = mujoco.MjModel.from_xml_string(spec.xml)
+        self.data = mujoco.MjData(self.model)
+        m = self.model
+        self._mocap = np.array([m.body_mocapid[m.body(t.body).id] for t in spec.tools])
+        self._grasp = [m.equality(t.grasp).id if t.grasp else -1 for t in spec.tools]
+        self._flex_adr = {m.flex(i).name: int(m.flex_vertadr[i]) for i in range(m.nflex)}
+        self._body_ids = {tr.object_id: np.array([m.body(b).id for b in tr.bodies]) for tr in spec.trackers
+                          if tr.kind == "bodies"}
+        self.material = np.concatenate([np.full(self._count(tr), tr.material, np.uint8) for tr in spec.trackers])
+        self.object_id = np.concatenate([np.full(self._count(tr), tr.object_id, np.uint16) for tr in spec.trackers])
+        self.tool_arm = np.concatenate([np.full(len(t.points), t.arm, np.uint8) for t in spec.tools])
+        mujoco.mj_forward(self.model, self.data)
+        self.time_steps = 0
+
+    @staticmethod
+    def _count(tr: Tracker) -> int:
+        if tr.kind == "body":
+            return len(tr.local)
+        if tr.kind == "flex":
+            return len(tr.index)
+        return len(tr.bodies)
+
+    @property
+    def n_arms(self) -> int:
+        return self.spec.n_arms
+
+    # -- tools -------------------------------------------------------------------------------------------------
+    def tool_pos(self) -> np.ndarray:
+        """(K, 3) tool positions."""
+        return self.data.mocap_pos[self._mocap].copy()
+
+    def place_tool(self, arm: int, pos: np.ndarray, yaw: float | None = None) -> None:
+        """Teleport arm ``arm``'s tool (used before recording starts)."""
+        k = self._mocap[arm]
+        self.data.mocap_pos[k] = pos
+        if yaw is not None:
+            self.data.mocap_quat[k] = quat_yaw(yaw)
+        mujoco.mj_forward(self.model, self.data)
+
+    def grasp(self, arm: int, flex: str, vertex: int) -> None:
+        """Make arm ``arm``'s gripper hold flex vertex ``vertex``: the gripper moves onto the vertex
+        and a `connect` equality with zero offset ties them."""
+        eq = self._grasp[arm]
+        if eq < 0:
+            raise ValueError(f"arm {arm} has no grasp constraint")
+        m, d = self.model, self.data
+        vid = self._flex_adr[flex] + vertex
+        d.mocap_pos[self._mocap[arm]] = d.flexvert_xpos[vid]
+        m.eq_obj2id[eq] = m.flex_vertbodyid[vid]
+        m.eq_data[eq, :6] = 0.0
+        d.eq_active[eq] = 1
+        mujoco.mj_forward(m, d)
+
+    def ee_pose(self) -> np.ndarray:
+        """(K, 7) xyz + quaternion (w, x, y, z) per arm."""
+        return np.concatenate([self.data.mocap_pos[self._mocap], self.data.mocap_quat[self._mocap]], axis=1)
+
+    def tool_points(self) -> np.ndarray:
+        """(M, 3) tool points in the base frame."""
+        out = []
+        for t, k in zip(self.spec.tools, self._mocap):
+            R = np.empty(9)
+            mujoco.mju_quat2Mat(R, self.data.mocap_quat[k])
+            out.append(t.points @ R.reshape(3, 3).T + self.data.mocap_pos[k])
+        return np.concatenate(out).astype(np.float32)
+
+    # -- stepping ----------------------------------------------------------------------------------------------
+    def step(self, action: np.ndarray) -> None:
+        """Advance one control period, moving each tool by its displacement linearly over the substeps.
+
+        Args:
+            action: (A,) displacement per arm, arm a in columns 3a:3a+3.
+        """
+        delta = np.asarray(action, float).reshape(self.n_arms, 3)
+        start = self.data.mocap_pos[self._mocap].copy()
+        for s in range(SUBSTEPS):
+            self.data.mocap_pos[self._mocap] = start + delta * ((s + 1) / SUBSTEPS)
+            mujoco.mj_step(self.model, self.data)
+        self.time_steps += 1
+
+    def settle(self, seconds: float) -> None:
+        """Simulate ``seconds`` with the tools held still."""
+        for _ in range(round(seconds / TIMESTEP)):
+            mujoco.mj_step(self.model, self.data)
+
+    # -- state -------------------------------------------------------------------------------------------------
+    _STATE = mujoco.mjtState.mjSTATE_INTEGRATION
+
+    def get_state(self) -> np.ndarray:
+        """Full integration state (positions, velocities, mocap, equality activity, plastic state)."""
+        out = np.empty(mujoco.mj_stateSize(self.model, self._STATE))
+        mujoco.mj_getState(self.model, self.data, out, self._STATE)
+        return out
+
+    def set_state(self, state: np.ndarray) -> None:
+        mujoco.mj_setState(self.model, self.data, np.asarray(state, float), self._STATE)
+        mujoco.mj_forward(self.model, self.data)
+
+    # -- read-out ----------------------------------------------------------------------------------------------
+    def particles(self) -> np.ndarray:
+        """(N, 3) object particles, fixed order (trackers in spec order)."""
+        d = self.data
+        out = []
+        for tr in self.spec.trackers:
+            if tr.kind == "body":
+                bid = self.model.body(tr.name).id
+                out.append(tr.local @ d.xmat[bid].reshape(3, 3).T + d.xpos[bid])
+            elif tr.kind == "flex":
+                verts = d.flexvert_xpos[self._flex_adr[tr.name]:]
+                out.append(np.einsum("pk,pkc->pc", tr.weight, verts[tr.index]))
+            else:
+                out.append(d.xpos[self._body_ids[tr.object_id]])
+        return np.concatenate(out).astype(np.float32)
+
+    def penetration(self) -> float:
+        """Deepest contact penetration now (m, >= 0)."""
+        n = self.data.ncon
+        return float(max(0.0, -self.data.contact.dist[:n].min())) if n else 0.0
+
+    def edge_strain(self) -> float:
+        """Largest |length / rest length - 1| over all flex edges (0 without flexes)."""
+        m = self.model
+        if m.nflexedge == 0:
+            return 0.0
+        return float(np.abs(self.data.flexedge_length / m.flexedge_length0 - 1.0).max())

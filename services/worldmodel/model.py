@@ -1,0 +1,288 @@
+"""ParticleFormer: a Transformer over object and end-effector particles (paper section 3.2).
+
+One step of the world model (Eq. 1), read top to bottom:
+
+- ``f_proj`` (Eq. 2): per particle ``z = f_proj([x, m, u])`` with normalised position ``x``, the
+  material one-hot ``m`` (all zeros for end-effector particles) and the normalised motion ``u``
+  (zero for object particles, the commanded displacement of its arm for tool particles).
+- ``f_dyn`` (Eq. 3): ``n_layers`` (L=3) pre-norm Transformer encoder blocks of multi-head
+  self-attention over all N+M particles. No positional encoding: ``z`` already carries position
+  and motion, and the model is a set function (invariant to permuting particles).
+- ``f_pred`` (Eq. 4-5): a shared MLP maps each object token to a displacement, ``x' = x + dx``.
+  Tool particles are inputs, not predictions: they move by their arm's commanded motion.
+
+Normalisation is explicit (``Normalizer``): positions are centred and scaled by one isotropic
+scale, motions and predicted displacements by their own scales; all four are buffers, so they
+travel in the state dict and the checkpoint.
+
+Legend: B samples, H horizon, N object particles, M end-effector (tool) points, S = N + M tokens,
+C materials known to the model, A action width (3 per arm), D model width, h heads.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+log = logging.getLogger(__name__)
+
+KIND = "particleformer"
+
+
+@dataclasses.dataclass
+class ParticleFormerConfig:
+    """Every hyperparameter of the ParticleFormer network.
+
+    Attributes:
+        materials: material codes the one-hot covers (0 end_effector is implicit: all zeros).
+        action_dim: A, 3 per arm.
+        d_model: token width D.
+        n_heads: attention heads; must divide d_model.
+        n_layers: encoder blocks L (the paper uses 3).
+        ffn_ratio: hidden width of each block's MLP as a multiple of d_model.
+        dropout: dropout in attention and MLPs (0 for deterministic rollouts).
+    """
+
+    materials: tuple[int, ...] = (1,)
+    action_dim: int = 3
+    d_model: int = 64
+    n_heads: int = 4
+    n_layers: int = 3
+    ffn_ratio: int = 4
+    dropout: float = 0.0
+
+    def __post_init__(self) -> None:
+        self.materials = tuple(int(m) for m in self.materials)
+        if not self.materials or any(not 1 <= m <= 255 for m in self.materials):
+            raise ValueError(f"materials must be non-empty codes in 1..255, got {self.materials}")
+        if len(set(self.materials)) != len(self.materials):
+            raise ValueError(f"materials must be distinct, got {self.materials}")
+        if self.action_dim < 3 or self.action_dim % 3:
+            raise ValueError(f"action_dim must be a positive multiple of 3, got {self.action_dim}")
+        for name in ("d_model", "n_heads", "n_layers", "ffn_ratio"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if self.d_model % self.n_heads:
+            raise ValueError(f"d_model ({self.d_model}) must be divisible by n_heads ({self.n_heads})")
+        if not 0.0 <= self.dropout < 1.0:
+            raise ValueError(f"dropout must be in [0, 1), got {self.dropout}")
+
+    @property
+    def n_arms(self) -> int:
+        return self.action_dim // 3
+
+    @property
+    def in_features(self) -> int:
+        return 3 + len(self.materials) + 3
+
+
+class Normalizer(nn.Module):
+    """Input/output scaling saved with the model.
+
+    Buffers: ``pos_center`` (3,), ``pos_scale`` (), ``motion_scale`` (), ``delta_scale`` () in metres.
+    """
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.register_buffer("pos_center", torch.zeros(3))
+        self.register_buffer("pos_scale", torch.ones(()))
+        self.register_buffer("motion_scale", torch.ones(()))
+        self.register_buffer("delta_scale", torch.ones(()))
+
+    def set(self, pos_center, pos_scale, motion_scale, delta_scale) -> None:
+        """Set all four statistics (scales must be > 0)."""
+        for name, v in (("pos_scale", pos_scale), ("motion_scale", motion_scale), ("delta_scale", delta_scale)):
+            if not float(v) > 0:
+                raise ValueError(f"{name} must be > 0, got {float(v)}")
+        with torch.no_grad():
+            self.pos_center.copy_(torch.as_tensor(pos_center, dtype=torch.float32))
+            self.pos_scale.fill_(float(pos_scale))
+            self.motion_scale.fill_(float(motion_scale))
+            self.delta_scale.fill_(float(delta_scale))
+
+    def as_dict(self) -> dict:
+        return {"pos_center": [float(v) for v in self.pos_center], "pos_scale": float(self.pos_scale),
+                "motion_scale": float(self.motion_scale), "delta_scale": float(self.delta_scale)}
+
+
+class SelfAttention(nn.Module):
+    """Multi-head self-attention on PyTorch's fused kernel, with optional explicit weights."""
+
+    def __init__(self, cfg: ParticleFormerConfig) -> None:
+        super().__init__()
+        self.n_heads = cfg.n_heads
+        self.qkv = nn.Linear(cfg.d_model, 3 * cfg.d_model)
+        self.out = nn.Linear(cfg.d_model, cfg.d_model)
+        self.dropout = cfg.dropout
+
+    def forward(self, z: torch.Tensor, key_mask: torch.Tensor | None, need_weights: bool = False):
+        """Args: z (B, S, D); key_mask (B, S) bool, True = real token. Returns (B, S, D), weights|None."""
+        B, S, D = z.shape
+        q, k, v = self.qkv(z).view(B, S, 3, self.n_heads, D // self.n_heads).permute(2, 0, 3, 1, 4)  # (B, h, S, D/h)
+        bias = None if key_mask is None else key_mask[:, None, None, :]  # (B, 1, 1, S) broadcast over queries
+        weights = None
+        if need_weights:
+            # Analysis path: the same attention written out, so the weights can be returned.
+            scores = (q @ k.transpose(-2, -1)) * (q.shape[-1] ** -0.5)  # (B, h, S, S)
+            if bias is not None:
+                scores = scores.masked_fill(~bias, float("-inf"))
+            weights = scores.softmax(dim=-1)
+            y = weights @ v
+        else:
+            y = F.scaled_dot_product_attention(q, k, v, attn_mask=bias,
+                                               dropout_p=self.dropout if self.training else 0.0)
+        y = y.transpose(1, 2).reshape(B, S, D)  # (B, S, D)
+        return self.out(y), weights
+
+
+class EncoderBlock(nn.Module):
+    """Pre-norm Transformer encoder block: z + attn(LN z), then z + MLP(LN z)."""
+
+    def __init__(self, cfg: ParticleFormerConfig) -> None:
+        super().__init__()
+        self.ln1 = nn.LayerNorm(cfg.d_model)
+        self.attn = SelfAttention(cfg)
+        self.ln2 = nn.LayerNorm(cfg.d_model)
+        self.mlp = nn.Sequential(
+            nn.Linear(cfg.d_model, cfg.ffn_ratio * cfg.d_model), nn.GELU(),
+            nn.Linear(cfg.ffn_ratio * cfg.d_model, cfg.d_model), nn.Dropout(cfg.dropout))
+
+    def forward(self, z, key_mask, need_weights=False):
+        a, w = self.attn(self.ln1(z), key_mask, need_weights)
+        z = z + a
+        z = z + self.mlp(self.ln2(z))
+        return z, w
+
+
+class ParticleFormer(nn.Module):
+    """The network ``x_{t+1} = f(x_t, u_t, M)`` (paper Eq. 1-5), batched with padding masks."""
+
+    kind = KIND
+
+    def __init__(self, cfg: ParticleFormerConfig) -> None:
+        super().__init__()
+        self.cfg = cfg
+        self.norm = Normalizer()
+        D = cfg.d_model
+        self.f_proj = nn.Sequential(nn.Linear(cfg.in_features, D), nn.GELU(), nn.Linear(D, D))  # Eq. 2
+        self.f_dyn = nn.ModuleList(EncoderBlock(cfg) for _ in range(cfg.n_layers))  # Eq. 3
+        self.ln_f = nn.LayerNorm(D)
+        self.f_pred = nn.Sequential(nn.Linear(D, D), nn.GELU(), nn.Linear(D, 3))  # Eq. 4
+        # Material code -> one-hot row; code 0 (end effector) and unknown codes map to the zero row.
+        lut = torch.zeros(256, len(cfg.materials))
+        for i, m in enumerate(cfg.materials):
+            lut[m, i] = 1.0
+        self.register_buffer("material_lut", lut, persistent=False)
+        known = torch.zeros(256, dtype=torch.bool)
+        known[list(cfg.materials)] = True
+        self.register_buffer("material_known", known, persistent=False)
+        self.apply(self._init)
+        # Start as the identity dynamics (dx = 0): training moves away from "nothing moves".
+        nn.init.zeros_(self.f_pred[-1].weight)
+        nn.init.zeros_(self.f_pred[-1].bias)
+
+    @staticmethod
+    def _init(m: nn.Module) -> None:
+        if isinstance(m, nn.Linear):
+            nn.init.normal_(m.weight, std=0.02)
+            nn.init.zeros_(m.bias)
+
+    def material_onehot(self, material: torch.Tensor) -> torch.Tensor:
+        """(..., N) integer codes -> (..., N, C) float one-hot. Raises ValueError on unknown codes."""
+        material = material.long()
+        if not bool(self.material_known[material].all()):
+            bad = sorted(set(material.flatten().tolist()) - set(self.cfg.materials))
+            raise ValueError(f"material codes {bad} unknown to this model (knows {list(self.cfg.materials)})")
+        return self.material_lut[material]
+
+    def step(
+        self,
+        obj_x: torch.Tensor,
+        obj_onehot: torch.Tensor,
+        tool_x: torch.Tensor,
+        tool_u: torch.Tensor,
+        obj_mask: torch.Tensor | None = None,
+        tool_mask: torch.Tensor | None = None,
+        need_weights: bool = False,
+    ):
+        """One world-model step.
+
+        Args:
+            obj_x: (B, N, 3) object particles, metres.
+            obj_onehot: (B, N, C) or (N, C) material one-hot (``material_onehot``).
+            tool_x: (B, M, 3) tool points before the step.
+            tool_u: (B, M, 3) commanded displacement of each tool point for this step.
+            obj_mask, tool_mask: optional (B, N) / (B, M) bool, True = real particle.
+            need_weights: also return each layer's attention weights (slower path).
+
+        Returns:
+            (B, N, 3) object particles after the step; with ``need_weights`` also a list of L
+            tensors (B, h, S, S), tokens ordered objects then tool points.
+        """
+        B, N, _ = obj_x.shape
+        nm = self.norm
+        if obj_onehot.dim() == 2:
+            obj_onehot = obj_onehot.expand(B, -1, -1)
+        C = obj_onehot.shape[-1]
+        obj_in = torch.cat([(obj_x - nm.pos_center) / nm.pos_scale, obj_onehot,
+                            obj_x.new_zeros(B, N, 3)], dim=-1)  # (B, N, 3+C+3); u = 0 for objects
+        tool_in = torch.cat([(tool_x - nm.pos_center) / nm.pos_scale, tool_x.new_zeros(B, tool_x.shape[1], C),
+                             tool_u / nm.motion_scale], dim=-1)  # (B, M, 3+C+3); m = 0 for the tool
+        z = self.f_proj(torch.cat([obj_in, tool_in], dim=1))  # (B, S, D)
+        key_mask = None
+        if obj_mask is not None or tool_mask is not None:
+            om = obj_mask if obj_mask is not None else obj_x.new_ones(B, N, dtype=torch.bool)
+            tm = tool_mask if tool_mask is not None else tool_x.new_ones(B, tool_x.shape[1], dtype=torch.bool)
+            key_mask = torch.cat([om, tm], dim=1)  # (B, S)
+        weights = []
+        for block in self.f_dyn:
+            z, w = block(z, key_mask, need_weights)
+            weights.append(w)
+        dx = self.f_pred(self.ln_f(z[:, :N])) * nm.delta_scale  # (B, N, 3), Eq. 4
+        x_next = obj_x + dx  # Eq. 5
+        return (x_next, weights) if need_weights else x_next
+
+    def rollout(
+        self,
+        obj_x: torch.Tensor,
+        material: torch.Tensor,
+        tool_x: torch.Tensor,
+        tool_arm: torch.Tensor,
+        actions: torch.Tensor,
+        obj_mask: torch.Tensor | None = None,
+        tool_mask: torch.Tensor | None = None,
+    ) -> torch.Tensor:
+        """Autoregressive H-step rollout, fed its own predictions (differentiable).
+
+        Args:
+            obj_x: (B, N, 3) object particles at the start.
+            material: (N,) or (B, N) material codes.
+            tool_x: (B, M, 3) tool points at the start.
+            tool_arm: (M,) or (B, M) arm index of each tool point.
+            actions: (B, H, A) commanded displacement per arm and step.
+            obj_mask, tool_mask: optional padding masks (B, N) / (B, M).
+
+        Returns:
+            (B, H, N, 3) object particles after each step.
+        """
+        B, H, A = actions.shape
+        if A != self.cfg.action_dim:
+            raise ValueError(f"actions have width {A}, model expects action_dim={self.cfg.action_dim}")
+        onehot = self.material_onehot(material)  # (N, C) or (B, N, C)
+        arm = tool_arm.long()
+        if arm.dim() == 1:
+            arm = arm.expand(B, -1)  # (B, M)
+        # Tool motion per point: columns 3a..3a+3 of its arm's action, for all steps at once.
+        cols = (3 * arm.unsqueeze(-1) + torch.arange(3, device=arm.device)).unsqueeze(1).expand(B, H, -1, 3)
+        tool_u = actions.unsqueeze(2).expand(B, H, arm.shape[1], A).gather(3, cols)  # (B, H, M, 3)
+        out = []
+        x, tx = obj_x, tool_x
+        for t in range(H):
+            x = self.step(x, onehot, tx, tool_u[:, t], obj_mask, tool_mask)
+            tx = tx + tool_u[:, t]
+            out.append(x)
+        return torch.stack(out, dim=1)  # (B, H, N, 3)
