@@ -24,7 +24,9 @@ Penalties (both goal kinds), each a mean over samples' steps so they do not scal
   workspace box, in units of ``workspace_margin``;
 - penetration: tool point paths (segment from one step's position to the next) passing closer than
   ``clearance`` to particles of ``no_pass_materials`` (the objects at the start of that step, as
-  predicted), in units of ``clearance``; the tool may touch but not go through;
+  predicted), in units of ``clearance``; the tool may touch but not go through. Particles are a
+  sampling of the object, so ``clearance`` should be about the particle spacing: a path may slip
+  between particles further apart than that;
 - action: mean squared step length in units of ``action_scale``.
 
 Shape legend: B samples, H horizon (T = H with a trajectory, 1 with final states only),

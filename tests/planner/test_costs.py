@@ -1,0 +1,155 @@
+"""Planning costs: each term responds to what it should, and MPPI with them moves particles to a goal."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+
+from services.planner.costs import CostConfig, PlanningCost, planar_yaw, wrap_angle
+from services.planner.mppi import MPPI, MPPIConfig
+from services.planner.state import PlanState, tool_path
+from services.planner.toys import PushModel
+
+
+def box_cloud(cx: float = 0.0, cy: float = 0.0, yaw: float = 0.0, n: tuple[int, int] = (8, 4)) -> torch.Tensor:
+    """(N, 3) particles of a 0.16 x 0.08 box at (cx, cy) rotated by yaw."""
+    gx, gy = torch.meshgrid(torch.linspace(-0.08, 0.08, n[0]), torch.linspace(-0.04, 0.04, n[1]), indexing="ij")
+    xy = torch.stack([gx.flatten(), gy.flatten()], 1)
+    c, s = math.cos(yaw), math.sin(yaw)
+    xy = xy @ torch.tensor([[c, s], [-s, c]]) + torch.tensor([cx, cy])
+    return torch.cat([xy, torch.full((xy.shape[0], 1), 0.02)], 1)
+
+
+def make_state(points: torch.Tensor, material: int = 1, ee=((-0.2, 0.0, 0.02),)) -> PlanState:
+    n = points.shape[0]
+    ee_points = torch.tensor(ee, dtype=torch.float32)
+    return PlanState(
+        points=points, material=torch.full((n,), material, dtype=torch.uint8),
+        object_id=torch.zeros(n, dtype=torch.long), ee_points=ee_points,
+        ee_arm=torch.zeros(len(ee_points), dtype=torch.long),
+    )
+
+
+def pose(x: float, y: float, yaw: float) -> torch.Tensor:
+    m = torch.eye(4)
+    m[:2, :2] = torch.tensor([[math.cos(yaw), -math.sin(yaw)], [math.sin(yaw), math.cos(yaw)]])
+    m[0, 3], m[1, 3] = x, y
+    return m
+
+
+def test_cloud_task_is_one_at_the_reference_and_zero_at_the_goal() -> None:
+    start = make_state(box_cloud())
+    goal = box_cloud(0.1, 0.05, 0.3)
+    cost = PlanningCost(CostConfig(), goal_points=goal, reference=start)
+    zero = torch.zeros(3, 4, 3)
+    clouds = torch.stack([start.points, 0.5 * (start.points + goal), goal])[:, None]  # (3, 1, N, 3)
+    task = cost.terms(start, zero, clouds)["task"]
+    assert task[0] == pytest.approx(1.0, abs=1e-5)
+    assert task[2] == pytest.approx(0.0, abs=1e-5)
+    assert 0.1 < task[1] < 0.9
+    assert cost.reached(make_state(goal), tolerance=0.005, yaw_tolerance=0.1)[0]
+    assert not cost.reached(start, tolerance=0.005, yaw_tolerance=0.1)[0]
+
+
+def test_task_materials_restrict_the_compared_particles() -> None:
+    pts = torch.cat([box_cloud(), box_cloud(0.5, 0.5)])
+    state = make_state(pts)
+    material = torch.cat([torch.full((32,), 1), torch.full((32,), 2)]).to(torch.uint8)
+    state = PlanState(pts, material, state.object_id, state.ee_points, state.ee_arm)
+    cost = PlanningCost(CostConfig(task_materials=(2,)), goal_points=box_cloud(0.5, 0.5), reference=state)
+    assert cost.reached(state, tolerance=1e-4, yaw_tolerance=0.1)[0]
+
+
+@pytest.mark.parametrize("yaw", [0.0, 0.4, -1.2, 2.5])
+def test_pose_is_read_from_particles(yaw: float) -> None:
+    start = make_state(box_cloud(0.1, -0.1, 0.2))
+    cost = PlanningCost(CostConfig(), goal_pose=(0, pose(0.3, 0.2, yaw)))
+    moved = box_cloud(0.3, 0.2, yaw)[None]
+    xy, got = cost.object_pose(start, moved)
+    assert torch.allclose(xy[0], torch.tensor([0.3, 0.2]), atol=1e-5)
+    assert abs(float(wrap_angle(got[0] - yaw, math.pi))) < 1e-4
+    assert float(cost.terms(start, torch.zeros(1, 2, 3), moved[:, None])["task"][0]) < 1e-3
+    off = box_cloud(0.35, 0.2, yaw + 0.3)[None, None]
+    task = float(cost.terms(start, torch.zeros(1, 2, 3), off)["task"][0])
+    assert task == pytest.approx(0.05 / 0.05 + 0.3 / math.radians(30), rel=1e-3)
+
+
+def test_box_yaw_is_symmetric_under_half_turns() -> None:
+    assert abs(float(planar_yaw(box_cloud(yaw=0.3))) - 0.3) < 1e-4
+    assert abs(float(planar_yaw(box_cloud(yaw=0.3 + math.pi))) - 0.3) < 1e-4
+
+
+def test_workspace_penalty_counts_only_outside_the_box() -> None:
+    state = make_state(box_cloud(), ee=((0.45, 0.0, 0.02),))
+    cfg = CostConfig(workspace_low=(-0.5, -0.5, 0.0), workspace_high=(0.5, 0.5, 0.5))
+    cost = PlanningCost(cfg, goal_points=box_cloud(), reference=state)
+    actions = torch.zeros(2, 3, 3)
+    actions[1, :, 0] = 0.04  # 0.49, 0.53, 0.57: two steps outside by 0.03 and 0.07
+    traj = state.points.expand(2, 1, -1, -1)
+    ws = cost.terms(state, actions, traj)["workspace"]
+    assert ws[0] == 0
+    assert float(ws[1]) == pytest.approx((0.03 + 0.07) / 0.02 / 3, rel=1e-3)
+
+
+def test_penetration_penalises_passing_through_not_touching() -> None:
+    # particles about 1 cm apart, as the clearance assumes; the tool passes 5.7 mm from a row
+    state = make_state(box_cloud(n=(16, 8)), ee=((-0.2, 0.0, 0.02),))
+    cost = PlanningCost(CostConfig(), goal_points=box_cloud(), reference=state)
+    actions = torch.zeros(3, 2, 3)
+    actions[1, :, 0] = 0.055  # stops at x = -0.09, 1 cm before the face at -0.08
+    actions[2, :, 0] = 0.2  # sweeps straight through the box
+    traj = state.points.expand(3, 1, -1, -1)  # final-only: objects stay where they are
+    pen = cost.terms(state, actions, traj)["penetration"]
+    assert pen[0] == 0 and pen[1] == 0
+    assert pen[2] > 0.3
+    granular = make_state(box_cloud(n=(16, 8)), material=2)  # not a no-pass material
+    pen_g = PlanningCost(CostConfig(), goal_points=box_cloud(), reference=granular).terms(granular, actions, traj)
+    assert torch.all(pen_g["penetration"] == 0)
+
+
+def test_action_penalty_and_tool_path() -> None:
+    ee = torch.tensor([[0.0, 0.0, 0.0], [1.0, 0.0, 0.0]])
+    arm = torch.tensor([0, 1])
+    actions = torch.tensor([[[0.01, 0, 0, 0, 0.02, 0], [0.01, 0, 0, 0, 0.02, 0]]])  # (1, 2, 6)
+    path = tool_path(ee, arm, actions)
+    assert torch.allclose(path[0, 1], torch.tensor([[0.02, 0, 0], [1.0, 0.04, 0]]))
+    state = make_state(box_cloud())
+    cost = PlanningCost(CostConfig(action_scale=0.01), goal_points=box_cloud(), reference=state)
+    one_arm = torch.full((1, 4, 3), 0.01)
+    assert float(cost.terms(state, one_arm, state.points[None, None])["action"][0]) == pytest.approx(3.0)
+
+
+def test_config_validation_names_the_field() -> None:
+    with pytest.raises(ValueError, match="clearance"):
+        CostConfig(clearance=0.0)
+    with pytest.raises(ValueError, match="workspace_low"):
+        CostConfig(workspace_low=(1, 0, 0), workspace_high=(0, 1, 1))
+    with pytest.raises(ValueError, match="exactly one"):
+        PlanningCost(CostConfig())
+
+
+def test_mppi_with_the_cloud_cost_pushes_particles_to_a_goal() -> None:
+    torch.manual_seed(0)
+    grid = torch.stack(torch.meshgrid(torch.arange(5) * 0.012, torch.arange(5) * 0.012, indexing="ij"), -1)
+    pts = torch.cat([grid.reshape(-1, 2) - 0.024, torch.full((25, 1), 0.01)], 1)
+    pusher = torch.stack([torch.full((7,), -0.06), torch.linspace(-0.036, 0.036, 7), torch.full((7,), 0.01)], 1)
+    state = make_state(pts, material=2, ee=pusher.tolist())
+    goal = pts + torch.tensor([0.06, 0.0, 0.0])  # a pose the model never "saw": any goal works
+    model = PushModel(radius=0.02)
+    cost = PlanningCost(CostConfig(), goal_points=goal, reference=state)
+
+    def dynamics(s: PlanState, actions: torch.Tensor) -> torch.Tensor:
+        b = actions.shape[0]
+        return model.rollout(s.points.expand(b, -1, -1), s.material, s.ee_points.expand(b, -1, -1), s.ee_arm, actions)
+
+    config = MPPIConfig(horizon=5, num_samples=48, action_dim=3, noise_sigma=(0.01, 0.01, 1e-4),
+                        action_low=(-0.015, -0.015, 0.0), action_high=(0.015, 0.015, 0.0), iterations=2)
+    planner = MPPI(dynamics, cost, config)
+    start = cost.reached(state, 0.01, 1.0)[1]
+    for _ in range(15):
+        result = planner.command(state)
+        new = dynamics(state, result.action[None, None])[0, 0]
+        state = PlanState(new, state.material, state.object_id, state.ee_points + result.action, state.ee_arm)
+    assert cost.reached(state, 0.01, 1.0)[1] < 0.5 * start
