@@ -28,6 +28,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from services.worldmodel.registry import register_arch
+
 log = logging.getLogger(__name__)
 
 KIND = "particleformer"
@@ -286,3 +288,6 @@ class ParticleFormer(nn.Module):
             tx = tx + tool_u[:, t]
             out.append(x)
         return torch.stack(out, dim=1)  # (B, H, N, 3)
+
+
+register_arch(KIND, ParticleFormerConfig, ParticleFormer)

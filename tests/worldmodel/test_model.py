@@ -1,0 +1,114 @@
+"""ParticleFormer network: set semantics, padding, attention weights, tool motion, config checks."""
+
+import pytest
+import torch
+
+from services.worldmodel.model import ParticleFormer, ParticleFormerConfig
+
+
+def _net(seed=0, **kw):
+    torch.manual_seed(seed)
+    cfg = ParticleFormerConfig(materials=(1, 3), action_dim=6, d_model=32, n_heads=4, **kw)
+    net = ParticleFormer(cfg).eval()
+    # Non-zero output layer (it starts at zero = identity dynamics) so the tests see real outputs.
+    torch.nn.init.normal_(net.f_pred[-1].weight, std=0.5)
+    net.norm.set([0.3, 0.0, 0.05], 0.2, 0.01, 0.01)
+    return net
+
+
+def _scene(B=3, N=20, M=6, H=4, seed=1):
+    g = torch.Generator().manual_seed(seed)
+    x = torch.rand(B, N, 3, generator=g) * 0.3
+    mat = torch.tensor([1, 3] * (N // 2), dtype=torch.uint8)
+    tool = torch.rand(B, M, 3, generator=g) * 0.3
+    arm = torch.tensor([0, 1] * (M // 2), dtype=torch.uint8)
+    act = (torch.rand(B, H, 6, generator=g) - 0.5) * 0.02
+    return x, mat, tool, arm, act
+
+
+def test_rollout_shape_and_object_permutation_equivariance():
+    net = _net()
+    x, mat, tool, arm, act = _scene()
+    with torch.no_grad():
+        out = net.rollout(x, mat, tool, arm, act)
+        assert out.shape == (3, 4, 20, 3)
+        perm = torch.randperm(20, generator=torch.Generator().manual_seed(3))
+        out_p = net.rollout(x[:, perm], mat[perm], tool, arm, act)
+        torch.testing.assert_close(out_p, out[:, :, perm], rtol=1e-5, atol=1e-6)
+        tperm = torch.randperm(6, generator=torch.Generator().manual_seed(4))
+        out_t = net.rollout(x, mat, tool[:, tperm], arm[tperm], act)
+        torch.testing.assert_close(out_t, out, rtol=1e-5, atol=1e-6)
+
+
+def test_padding_masks_give_the_same_result_as_unpadded_scenes():
+    net = _net()
+    x, mat, tool, arm, act = _scene(B=2)
+    with torch.no_grad():
+        small = net.rollout(x[:1, :12], mat[:12], tool[:1, :4], arm[:4], act[:1])
+        xp = x.clone()
+        xp[0, 12:] = 5.0  # junk in padded slots must not leak into real particles
+        tp = tool.clone()
+        tp[0, 4:] = -3.0
+        om = torch.ones(2, 20, dtype=torch.bool)
+        om[0, 12:] = False
+        tm = torch.ones(2, 6, dtype=torch.bool)
+        tm[0, 4:] = False
+        mat_b = mat.expand(2, -1)
+        padded = net.rollout(xp, mat_b, tp, arm.expand(2, -1), act, obj_mask=om, tool_mask=tm)
+        torch.testing.assert_close(padded[0, :, :12], small[0], rtol=1e-5, atol=1e-6)
+        full = net.rollout(x[1:], mat, tool[1:], arm, act[1:])
+        torch.testing.assert_close(padded[1], full[0], rtol=1e-5, atol=1e-6)
+
+
+def test_attention_weights_path_matches_fused_path_and_respects_mask():
+    net = _net()
+    x, mat, tool, arm, act = _scene(B=2)
+    onehot = net.material_onehot(mat)
+    u = act[:, 0, :3].unsqueeze(1).expand(-1, 6, -1)
+    om = torch.ones(2, 20, dtype=torch.bool)
+    om[1, 15:] = False
+    with torch.no_grad():
+        fused = net.step(x, onehot, tool, u, obj_mask=om)
+        explicit, weights = net.step(x, onehot, tool, u, obj_mask=om, need_weights=True)
+    torch.testing.assert_close(explicit, fused, rtol=1e-5, atol=1e-6)
+    assert len(weights) == 3 and weights[0].shape == (2, 4, 26, 26)
+    torch.testing.assert_close(weights[0].sum(-1), torch.ones(2, 4, 26))
+    assert float(weights[2][1, :, :, 15:20].abs().max()) == 0.0
+
+
+def test_untrained_network_predicts_no_motion_and_tool_moves_by_its_arm():
+    torch.manual_seed(0)
+    net = ParticleFormer(ParticleFormerConfig(materials=(1,), action_dim=3, d_model=16, n_heads=2)).eval()
+    x = torch.rand(2, 10, 3)
+    with torch.no_grad():
+        out = net.rollout(x, torch.ones(10, dtype=torch.uint8), torch.rand(2, 3, 3),
+                          torch.zeros(3, dtype=torch.uint8), torch.full((2, 5, 3), 0.01))
+    torch.testing.assert_close(out, x.unsqueeze(1).expand(-1, 5, -1, -1))
+
+
+def test_tool_motion_reaches_objects():
+    net = _net()
+    x, mat, tool, arm, act = _scene(B=1, H=1)
+    with torch.no_grad():
+        a = net.rollout(x, mat, tool, arm, act)
+        b = net.rollout(x, mat, tool, arm, act * 3)
+    assert float((a - b).abs().max()) > 1e-5
+
+
+def test_unknown_material_and_bad_action_width_raise():
+    net = _net()
+    x, mat, tool, arm, act = _scene()
+    bad = mat.clone()
+    bad[0] = 2
+    with pytest.raises(ValueError, match=r"material codes \[2\]"):
+        net.rollout(x, bad, tool, arm, act)
+    with pytest.raises(ValueError, match="action_dim"):
+        net.rollout(x, mat, tool, arm, act[..., :3])
+
+
+@pytest.mark.parametrize("field,value", [("d_model", 30), ("action_dim", 4), ("materials", ()), ("dropout", 1.0),
+                                          ("materials", (0, 1)), ("n_layers", 0)])
+def test_config_validation_names_field(field, value):
+    kw = {"materials": (1,), "d_model": 32, "n_heads": 4, field: value}
+    with pytest.raises(ValueError, match=field if field != "d_model" else "d_model"):
+        ParticleFormerConfig(**kw)
