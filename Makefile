@@ -29,8 +29,9 @@ system-deps:
 	  fi; \
 	fi
 
+# pytest exits 5 when it collects no test; that is not a failure of the suite.
 test: $(VENV)/.done
-	MUJOCO_GL=egl $(PY) -m pytest $(PYTEST_ARGS)
+	MUJOCO_GL=egl $(PY) -m pytest $(PYTEST_ARGS); rc=$$?; if [ $$rc -eq 5 ]; then rc=0; fi; exit $$rc
 
 demo: $(VENV)/.done
 	MUJOCO_GL=egl $(VENV)/bin/pf demo

@@ -4,19 +4,38 @@ from __future__ import annotations
 
 import argparse
 
+from services.common.settings import ServiceSettings
+
 
 def register(sub: argparse._SubParsersAction) -> None:
-    bus = sub.add_parser("bus", help="Zenoh bus tools", description="Zenoh bus tools")
+    from services.common.runner import build_parser
+
+    bus = sub.add_parser("bus", help="Zenoh bus tools: check, echo", description="Zenoh bus tools")
     bus_sub = bus.add_subparsers(dest="bus_command", metavar="COMMAND", required=True)
     check = bus_sub.add_parser(
-        "check", help="round-trip every message type over two loopback sessions",
-        description="Open two Zenoh sessions on tcp/127.0.0.1, round-trip every message type "
-        "through pub/sub and query, print latencies; exit 0 if all arrive intact, else 1.")
+        "check", help="round-trip every message type over real Zenoh sessions",
+        description="Round-trip every message type through pub/sub and query and print "
+        "latencies; exit 0 if all arrive intact, else 1. By default two sessions on "
+        "tcp/127.0.0.1 in this process; with --connect, against a running `pf bus echo`.")
     check.add_argument("--rounds", type=int, default=20, help="round trips per message type")
+    check.add_argument("--connect", nargs="*", default=None, metavar="ENDPOINT",
+                       help="endpoints of a running `pf bus echo` (e.g. tcp/127.0.0.1:7447)")
     check.set_defaults(func=_bus_check)
+    echo = bus_sub.add_parser(
+        "echo", help="serve the echo side of `pf bus check` (a minimal service)",
+        description="A minimal service: echoes every message type for `pf bus check --connect`.")
+    build_parser("bus-echo", ServiceSettings, parser=echo)
+    echo.set_defaults(func=_bus_echo)
 
 
 def _bus_check(args: argparse.Namespace) -> int:
     from services.common.buscheck import run_check
 
-    return 0 if run_check(rounds=args.rounds) else 1
+    return 0 if run_check(rounds=args.rounds, connect=args.connect) else 1
+
+
+def _bus_echo(args: argparse.Namespace) -> int:
+    from services.common.buscheck import echo_main
+    from services.common.runner import run_service
+
+    return run_service("buscheck", ServiceSettings, echo_main, args=args)

@@ -97,8 +97,8 @@ def to_wire_array(value: Any, dtype: np.dtype) -> np.ndarray:
     return np.ascontiguousarray(arr)
 
 
-def unpack(payload: bytes | bytearray | memoryview, max_bytes: int) -> dict:
-    """Unpack one message map, checking its size and schema version."""
+def unpack(payload: bytes | bytearray | memoryview, max_bytes: int, versioned: bool = True) -> dict:
+    """Unpack one message map, checking its size and (when `versioned`) its schema version."""
     size = len(payload)
     if size > max_bytes:
         raise bad_request(f"payload of {size} bytes exceeds the limit of {max_bytes} bytes")
@@ -109,7 +109,7 @@ def unpack(payload: bytes | bytearray | memoryview, max_bytes: int) -> dict:
     if not isinstance(obj, dict):
         raise bad_request(f"payload must be a msgpack map, got {type(obj).__name__}")
     v = obj.get("v")
-    if v != SCHEMA_VERSION:
+    if versioned and v != SCHEMA_VERSION:
         raise bad_request(f"unsupported schema version v={v!r} (this build speaks v={SCHEMA_VERSION})")
     return obj
 

@@ -140,7 +140,7 @@ class Message:
     @classmethod
     def decode(cls: type[M], payload: bytes | bytearray | memoryview) -> M:
         """Decode and validate a payload; raises `WireError("bad_request", ...)` on any fault."""
-        return cls.from_wire(codec.unpack(payload, cls.MAX_BYTES))
+        return cls.from_wire(codec.unpack(payload, cls.MAX_BYTES, versioned=cls.ENVELOPE))
 
     @classmethod
     def from_wire(cls: type[M], obj: Any, path: str = "") -> M:

@@ -134,6 +134,9 @@ def settings_from_args(cls: type[S], args: argparse.Namespace) -> S:
     """Build settings from parsed flags over env vars over the config file over defaults."""
     config = getattr(args, "config", None) or os.environ.get("PF_CONFIG")
     file_values = read_config_file(config) if config else {}
+    unknown = sorted(set(file_values) - set(cls.model_fields))
+    if unknown:
+        raise ValueError(f"{config}: unknown settings {unknown}; known: {sorted(cls.model_fields)}")
     overrides = {
         name: getattr(args, name)
         for name in cls.model_fields
