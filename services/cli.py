@@ -35,10 +35,19 @@ def build_parser() -> argparse.ArgumentParser:
             module = importlib.import_module(name)
         except ModuleNotFoundError as exc:
             if exc.name in (name, name.rsplit(".", 1)[0]):
-                continue  # that package has no commands yet
-            raise
+                continue  # that package has no commands
+            _unavailable(name, exc)
+            continue
+        except Exception as exc:
+            _unavailable(name, exc)
+            continue
         module.register(sub)
     return parser
+
+
+def _unavailable(name: str, exc: BaseException) -> None:
+    # One broken package must not take the other commands down with it; say so loudly.
+    print(f"pf: the commands of {name} are unavailable: {type(exc).__name__}: {exc}", file=sys.stderr)
 
 
 def main(argv: list[str] | None = None) -> int:
