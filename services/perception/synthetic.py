@@ -35,7 +35,7 @@ class SyntheticCamera:
     T_base_cam: np.ndarray
 
     @classmethod
-    def look_at(cls, eye, target, size=(640, 360), hfov_deg: float = 70.0,
+    def look_at(cls, eye, target, size=(640, 360), hfov_deg: float = 85.0,
                 baseline: float = 0.12) -> SyntheticCamera:
         """A camera at `eye` looking at `target` (base frame, z up), OpenCV axes."""
         eye, target = np.asarray(eye, float), np.asarray(target, float)

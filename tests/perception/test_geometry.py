@@ -1,0 +1,71 @@
+"""Back-projection, outlier filters and farthest-point sampling on known inputs."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from services.perception.backproject import backproject, project
+from services.perception.outliers import depth_mad_filter, statistical_filter
+from services.perception.sampling import farthest_point_sampling
+from services.perception.synthetic import SyntheticCamera
+
+
+def test_backproject_inverts_project():
+    cam = SyntheticCamera.look_at([0.3, -0.6, 0.7], [0.0, 0.0, 0.0])
+    rng = np.random.default_rng(0)
+    pts = rng.uniform([-0.2, -0.2, 0.0], [0.2, 0.2, 0.1], (500, 3))
+    uv, z = project(pts, cam.K, cam.T_base_cam)
+    back = backproject(uv[:, 0], uv[:, 1], z, cam.K, cam.T_base_cam)
+    assert back.dtype == np.float32
+    assert np.abs(back - pts).max() < 1e-5
+
+
+def test_backproject_optical_axis_lands_on_target():
+    cam = SyntheticCamera.look_at([0.0, -0.5, 0.5], [0.1, 0.0, 0.0], size=(641, 361))
+    dist = np.linalg.norm(np.array([0.1, 0.5, -0.5]))
+    p = backproject(np.array([320.0]), np.array([180.0]), np.array([dist]), cam.K, cam.T_base_cam)
+    assert p[0].tolist() == pytest.approx([0.1, 0.0, 0.0], abs=1e-6)
+
+
+def test_depth_mad_filter_removes_far_values():
+    rng = np.random.default_rng(1)
+    depth = np.concatenate([rng.normal(0.9, 0.003, 1000), [0.5, 1.4, 2.0]])
+    keep = depth_mad_filter(depth, 4.0)
+    assert keep[:1000].mean() > 0.99 and not keep[1000:].any()
+    assert depth_mad_filter(np.full(5, 1.0), 3.0).all()
+    assert depth_mad_filter(np.zeros(0), 3.0).size == 0
+
+
+def test_statistical_filter_drops_isolated_points():
+    rng = np.random.default_rng(2)
+    cloud = rng.uniform(0, 0.05, (800, 3))
+    stray = np.array([[0.3, 0.3, 0.3], [-0.2, 0.1, 0.0], [0.1, -0.3, 0.2]])
+    keep = statistical_filter(np.concatenate([cloud, stray]), 12, 2.0)
+    assert not keep[800:].any() and keep[:800].mean() > 0.95
+    assert statistical_filter(cloud[:5], 12, 2.0).all()  # too few to judge: keep
+
+
+def test_fps_is_deterministic_spread_and_order_independent():
+    rng = np.random.default_rng(3)
+    pts = rng.uniform(0, 1, (3000, 3)).astype(np.float32)
+    idx = farthest_point_sampling(pts, 64)
+    assert idx.shape == (64,) and len(set(idx.tolist())) == 64
+    assert (farthest_point_sampling(pts, 64) == idx).all()
+    perm = rng.permutation(3000)
+    idx_p = farthest_point_sampling(pts[perm], 64)
+    assert set(perm[idx_p].tolist()) == set(idx.tolist())
+    # coverage: every point is near a sample, much nearer than for a random subset
+    def cover(sel):
+        return np.sqrt(((pts[:, None] - pts[sel][None]) ** 2).sum(-1)).min(1).max()
+    assert cover(idx) < 0.8 * cover(rng.choice(3000, 64, replace=False))
+
+
+def test_fps_fills_the_budget_from_few_points_and_thins_large_clouds():
+    pts = np.arange(30, dtype=np.float32).reshape(10, 3)
+    idx = farthest_point_sampling(pts, 25)
+    assert idx.shape == (25,) and set(idx.tolist()) == set(range(10))
+    big = np.random.default_rng(4).uniform(0, 1, (20000, 3))
+    assert farthest_point_sampling(big, 10, max_input=1000).shape == (10,)
+    with pytest.raises(ValueError):
+        farthest_point_sampling(np.zeros((0, 3)), 5)
