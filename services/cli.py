@@ -41,7 +41,10 @@ def build_parser() -> argparse.ArgumentParser:
         except Exception as exc:
             _unavailable(name, exc)
             continue
-        module.register(sub)
+        try:
+            module.register(sub)
+        except Exception as exc:
+            _unavailable(name, exc)
     return parser
 
 
