@@ -1,0 +1,77 @@
+"""`pf worldmodel`, `pf planner`, `pf goal`, `pf status`.
+
+Registration stays light: torch, FastAPI and the services are imported inside the handlers.
+"""
+
+from __future__ import annotations
+
+import argparse
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    from services.common.runner import build_parser
+    from services.planner.settings import PlannerSettings
+    from services.worldmodel.service import WorldModelSettings
+
+    if "worldmodel" not in sub.choices:  # the world-model package may register it one day
+        wm = sub.add_parser(
+            "worldmodel", help="serve world-model rollouts over Zenoh (batched)",
+            description="Serve pf/worldmodel/<model>/rollout and /info for each --model NAME=CHECKPOINT; "
+            "concurrent queries are coalesced into batched forward passes on a worker thread.")
+        build_parser("worldmodel", WorldModelSettings, parser=wm)
+        wm.set_defaults(func=_worldmodel)
+
+    planner = sub.add_parser(
+        "planner", help="closed-loop MPPI planner with its HTTP status API",
+        description="Each control period: newest particle snapshot, MPPI plan with the world model "
+        "(over Zenoh or in process), first action to the robot bridge, Plan published. "
+        "Serves the HTTP API (status, goal, start/stop, metrics, live page).")
+    build_parser("planner", PlannerSettings, parser=planner)
+    planner.set_defaults(func=_planner)
+
+    goal = sub.add_parser("goal", help="send a goal to a running planner (HTTP)",
+                          description="POST a goal to a planner's HTTP API and optionally start it.")
+    goal.add_argument("--url", default="http://127.0.0.1:8700", help="planner API base URL")
+    goal.add_argument("--token", default=None, help="API token (also PF_PLANNER_TOKEN)")
+    kind = goal.add_mutually_exclusive_group(required=True)
+    kind.add_argument("--points", metavar="FILE", help=".npy file with a (K, 3) goal cloud")
+    kind.add_argument("--shift", nargs=3, type=float, metavar=("DX", "DY", "DZ"),
+                      help="goal = the current cloud shifted by DX DY DZ metres")
+    kind.add_argument("--pose", nargs=4, type=float, metavar=("ID", "X", "Y", "YAW"),
+                      help="planar goal pose of object ID (yaw in radians)")
+    goal.add_argument("--tolerance", type=float, default=None, help="goal tolerance (m)")
+    goal.add_argument("--start", action="store_true", help="start planning after setting the goal")
+    goal.set_defaults(func=_goal)
+
+    status = sub.add_parser("status", help="print a running planner's status (HTTP)",
+                            description="GET /status of a planner's HTTP API and print it as JSON.")
+    status.add_argument("--url", default="http://127.0.0.1:8700", help="planner API base URL")
+    status.add_argument("--watch", type=float, default=0.0, metavar="S", help="repeat every S seconds")
+    status.set_defaults(func=_status)
+
+
+def _worldmodel(args: argparse.Namespace) -> int:
+    from services.common.runner import run_service
+    from services.worldmodel.service import WorldModelSettings, main
+
+    return run_service("worldmodel", WorldModelSettings, main, args=args)
+
+
+def _planner(args: argparse.Namespace) -> int:
+    from services.common.runner import run_service
+    from services.planner.service import main
+    from services.planner.settings import PlannerSettings
+
+    return run_service("planner", PlannerSettings, main, args=args)
+
+
+def _goal(args: argparse.Namespace) -> int:
+    from services.planner.client import send_goal
+
+    return send_goal(args)
+
+
+def _status(args: argparse.Namespace) -> int:
+    from services.planner.client import show_status
+
+    return show_status(args)

@@ -1,0 +1,105 @@
+"""Settings of `pf planner` and `pf worldmodel` (torch-free, so `pf --help` stays instant)."""
+
+from __future__ import annotations
+
+import ipaddress
+from typing import Literal
+
+from pydantic import Field, field_validator, model_validator
+
+from services.common import keys
+from services.common.settings import ServiceSettings
+
+
+class WorldModelSettings(ServiceSettings):
+    """Settings of `pf worldmodel` (the rollout service)."""
+
+    model: list[str] = Field(default_factory=list, description="models to serve, each NAME=CHECKPOINT")
+    device: str = Field("cpu", description="torch device: cpu, cuda, cuda:1")
+    max_batch: int = Field(256, description="most samples in one forward pass (and per request)")
+    max_wait_ms: float = Field(2.0, description="longest a request waits to share a forward pass (ms)")
+    max_queue: int = Field(32, description="most queued requests per model; more get 'overloaded'")
+    max_horizon: int = Field(50, description="longest horizon H accepted")
+    max_particles: int = Field(4096, description="most object particles N accepted")
+    torch_threads: int = Field(0, description="torch intra-op threads (0: torch's default)")
+    stats_period: float = Field(1.0, description="seconds between Stats publications (0: never)")
+
+    @field_validator("model")
+    @classmethod
+    def _models(cls, value: list[str]) -> list[str]:
+        for spec in value:
+            name, sep, path = spec.partition("=")
+            if not sep or not path:
+                raise ValueError(f"--model takes NAME=CHECKPOINT, got {spec!r}")
+            keys.chunk(name, "model name")
+        return value
+
+
+def is_loopback(host: str) -> bool:
+    """Whether an HTTP bind address only listens on this machine."""
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False
+
+
+class PlannerSettings(ServiceSettings):
+    """Settings of `pf planner` (closed-loop MPPI and its HTTP API)."""
+
+    scene: str = Field("sim", description="scene whose particles are planned on")
+    model: str = Field("particleformer", description="world model name (pf/worldmodel/<model>)")
+    arm: list[str] = Field(default_factory=lambda: ["arm0"], description="arm(s) to command, in action order")
+    dynamics: Literal["zenoh", "local"] = Field("zenoh", description="world model over Zenoh or loaded in process")
+    checkpoint: str = Field("", description="checkpoint for --dynamics local")
+    device: str = Field("cpu", description="torch device for --dynamics local")
+    rollout_return: Literal["trajectory", "final"] = Field(
+        "trajectory", description="what the rollout service sends back (final: less data, coarser penalties)")
+    rollout_timeout: float = Field(2.0, description="seconds to wait for one rollout reply")
+    command_timeout: float = Field(0.5, description="seconds to wait for the robot bridge's ack")
+    control_period: float = Field(0.1, description="control period (s); one world-model step")
+    snapshot_max_age: float = Field(0.5, description="never act on a snapshot older than this (s)")
+    timeout: float = Field(120.0, description="give up (state failed) after this long planning (s)")
+    horizon: int = Field(5, description="MPPI horizon H (steps)")
+    samples: int = Field(64, description="MPPI samples B per iteration")
+    iterations: int = Field(2, description="MPPI refinement iterations per control step")
+    noise_sigma: float = Field(0.01, description="MPPI sampling std (m per step)")
+    temperature: float = Field(0.1, description="MPPI temperature (unitless, see mppi.py)")
+    smoothing: float = Field(0.5, description="temporal correlation of MPPI noise in [0, 1)")
+    max_step: float = Field(0.02, description="largest end-effector step per axis (m per period)")
+    planar: bool = Field(True, description="plan in the xy plane only (z steps are 0)")
+    seed: int = Field(0, description="MPPI sampling seed")
+    workspace_low: list[float] = Field(default_factory=lambda: [-0.6, -0.6, -0.02], description="workspace box low corner (m)")
+    workspace_high: list[float] = Field(default_factory=lambda: [0.6, 0.6, 0.6], description="workspace box high corner (m)")
+    no_pass_materials: list[int] = Field(default_factory=lambda: [1], description="materials the tool must not pass through")
+    clearance: float = Field(0.01, description="penetration clearance (m), about the particle spacing")
+    http_host: str = Field("127.0.0.1", description="HTTP API bind address (non-loopback needs --token)")
+    http_port: int = Field(8700, description="HTTP API port (0: no HTTP API)")
+    token: str = Field("", description="API token required on mutating routes (required off loopback)")
+
+    @field_validator("scene", "model")
+    @classmethod
+    def _chunk(cls, value: str) -> str:
+        return keys.chunk(value)
+
+    @field_validator("arm")
+    @classmethod
+    def _arms(cls, value: list[str]) -> list[str]:
+        if not value:
+            raise ValueError("arm: at least one arm")
+        return [keys.chunk(a, "arm") for a in value]
+
+    @model_validator(mode="after")
+    def _check(self) -> PlannerSettings:
+        for name in ("control_period", "snapshot_max_age", "timeout", "rollout_timeout", "command_timeout",
+                     "noise_sigma", "temperature", "max_step", "clearance"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"{name} must be > 0, got {getattr(self, name)!r}")
+        if self.dynamics == "local" and not self.checkpoint:
+            raise ValueError("dynamics 'local' needs --checkpoint")
+        if len(self.workspace_low) != 3 or len(self.workspace_high) != 3:
+            raise ValueError("workspace_low and workspace_high take 3 values each")
+        if self.http_port and not is_loopback(self.http_host) and not self.token:
+            raise ValueError(f"http_host {self.http_host!r} is not loopback: set a token (--token or PF_TOKEN)")
+        return self

@@ -1,0 +1,228 @@
+"""Coalesce concurrent rollout requests into batched forward passes on one worker thread.
+
+Requests are queued by the Zenoh callback (which must return at once) and served by a single
+worker per model. The worker takes the oldest request, then gathers every *compatible* queued
+request (same particle count, tool points, horizon, action width, material and arm codes: they
+can share one ``rollout`` call) until the batch holds ``max_batch`` samples or ``max_wait_s`` has
+passed since the oldest request arrived. When the worker was busy the oldest request has already
+waited, so under load batches form with no added delay. A full queue raises ``overloaded`` at
+submit time instead of growing without bound.
+
+Legend: B samples of one request, S samples of a batch (sum of B), H horizon, N particles,
+M tool points, A action width.
+"""
+
+from __future__ import annotations
+
+import logging
+import statistics
+import threading
+import time
+from collections import deque
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import torch
+
+from services.common.codec import WireError
+
+log = logging.getLogger(__name__)
+
+# rollout(points (S, N, 3), material (N,), ee_points (S, M, 3), ee_arm (M,), actions (S, H, A)) -> (S, H, N, 3)
+RolloutFn = Callable[[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor], torch.Tensor]
+
+
+@dataclass
+class BatcherConfig:
+    """Batching limits.
+
+    Attributes:
+        max_batch: most samples (sum of request B) in one forward pass; also the largest B one
+            request may ask for.
+        max_wait_s: longest a request waits for others to share its forward pass.
+        max_queue: most requests waiting; one more is refused with ``overloaded``.
+        window: how many recent batches the timing medians cover.
+    """
+
+    max_batch: int = 256
+    max_wait_s: float = 0.002
+    max_queue: int = 32
+    window: int = 200
+
+    def __post_init__(self) -> None:
+        for name in ("max_batch", "max_queue", "window"):
+            value = getattr(self, name)
+            if not isinstance(value, int) or value < 1:
+                raise ValueError(f"BatcherConfig.{name} must be an int >= 1, got {value!r}")
+        if not 0.0 <= self.max_wait_s <= 1.0:
+            raise ValueError(f"BatcherConfig.max_wait_s must be in [0, 1] s, got {self.max_wait_s!r}")
+
+
+@dataclass
+class BatchInfo:
+    """How a request was served: requests and samples in its forward pass, and its timings."""
+
+    requests: int
+    samples: int
+    queue_s: float
+    compute_s: float
+
+
+@dataclass
+class Job:
+    """One rollout request waiting for the worker.
+
+    Attributes:
+        points: (N, 3) object particles; material: (N,) codes; ee_points: (M, 3); ee_arm: (M,).
+        actions: (B, H, A) action sequences.
+        done: ``done(trajectory (B, H, N, 3) | None, error | None, info)``, called once on the
+            worker thread.
+    """
+
+    points: torch.Tensor
+    material: torch.Tensor
+    ee_points: torch.Tensor
+    ee_arm: torch.Tensor
+    actions: torch.Tensor
+    done: Callable[[torch.Tensor | None, Exception | None, BatchInfo], None]
+    enqueued: float = field(default_factory=time.monotonic)
+    group: tuple = ()
+
+    def __post_init__(self) -> None:
+        b, h, a = self.actions.shape
+        self.group = (
+            self.points.shape[0], self.ee_points.shape[0], h, a,
+            self.material.cpu().numpy().tobytes(), self.ee_arm.cpu().numpy().tobytes(),
+        )
+
+    @property
+    def samples(self) -> int:
+        return int(self.actions.shape[0])
+
+
+class RolloutBatcher:
+    """A bounded queue and one worker thread that runs coalesced rollouts.
+
+    Args:
+        rollout: the model's batched rollout (``WorldModel.rollout``).
+        config: a ``BatcherConfig``.
+        name: for the worker thread's name and logs.
+    """
+
+    def __init__(self, rollout: RolloutFn, config: BatcherConfig, name: str = "model") -> None:
+        self.rollout = rollout
+        self.config = config
+        self.name = name
+        self._pending: deque[Job] = deque()
+        self._cond = threading.Condition()
+        self._stop = False
+        self._counts = {"requests": 0, "samples": 0, "batches": 0, "coalesced_requests": 0,
+                        "max_batch_requests": 0, "overloaded": 0, "errors": 0}
+        self._queue_s: deque[float] = deque(maxlen=config.window)
+        self._compute_s: deque[float] = deque(maxlen=config.window)
+        self._batch_requests: deque[int] = deque(maxlen=config.window)
+        self._thread = threading.Thread(target=self._run, name=f"rollout-{name}", daemon=True)
+        self._thread.start()
+
+    # ---- producer side (Zenoh callback thread) ------------------------------------------------
+    def submit(self, job: Job) -> None:
+        """Queue a job; raises ``WireError('overloaded')`` when the queue is full."""
+        if job.samples > self.config.max_batch:
+            raise WireError("bad_request", f"batch of {job.samples} samples exceeds max_batch {self.config.max_batch}")
+        with self._cond:
+            if self._stop:
+                raise WireError("not_ready", f"model {self.name} is shutting down")
+            if len(self._pending) >= self.config.max_queue:
+                self._counts["overloaded"] += 1
+                raise WireError("overloaded", f"model {self.name}: {len(self._pending)} requests already queued")
+            self._pending.append(job)
+            self._cond.notify()
+
+    def close(self, timeout: float = 2.0) -> None:
+        """Stop the worker; queued jobs are answered with ``not_ready``."""
+        with self._cond:
+            self._stop = True
+            left = list(self._pending)
+            self._pending.clear()
+            self._cond.notify_all()
+        for job in left:
+            job.done(None, WireError("not_ready", "service stopping"), BatchInfo(0, 0, 0.0, 0.0))
+        self._thread.join(timeout)
+
+    def stats(self) -> tuple[dict[str, int], dict[str, float]]:
+        """(counters, timing medians in seconds) so far."""
+        with self._cond:
+            counts = dict(self._counts, queued=len(self._pending))
+            timings = {
+                "queue_s": statistics.median(self._queue_s) if self._queue_s else 0.0,
+                "compute_s": statistics.median(self._compute_s) if self._compute_s else 0.0,
+                "batch_requests": statistics.median(self._batch_requests) if self._batch_requests else 0.0,
+            }
+        return counts, timings
+
+    # ---- worker --------------------------------------------------------------------------------
+    def _take_batch(self) -> list[Job] | None:
+        """Block for the oldest job, then gather compatible ones until full or its wait is over."""
+        cfg = self.config
+        with self._cond:
+            while not self._pending and not self._stop:
+                self._cond.wait(0.5)
+            if self._stop:
+                return None
+            first = self._pending[0]
+            deadline = first.enqueued + cfg.max_wait_s
+            while True:
+                batch, total = [], 0
+                for job in self._pending:
+                    if job.group == first.group and total + job.samples <= cfg.max_batch:
+                        batch.append(job)
+                        total += job.samples
+                remaining = deadline - time.monotonic()
+                if total >= cfg.max_batch or remaining <= 0 or self._stop:
+                    break
+                self._cond.wait(remaining)
+            for job in batch:
+                self._pending.remove(job)
+            return batch
+
+    def _run(self) -> None:
+        while True:
+            batch = self._take_batch()
+            if batch is None:
+                return
+            self._serve(batch)
+
+    def _serve(self, batch: list[Job]) -> None:
+        started = time.monotonic()
+        first = batch[0]
+        sizes = [job.samples for job in batch]
+        try:
+            points = torch.cat([job.points.expand(job.samples, -1, -1) for job in batch])  # (S, N, 3)
+            ee_points = torch.cat([job.ee_points.expand(job.samples, -1, -1) for job in batch])  # (S, M, 3)
+            actions = torch.cat([job.actions for job in batch])  # (S, H, A)
+            trajectory = self.rollout(points, first.material, ee_points, first.ee_arm, actions)  # (S, H, N, 3)
+            parts = torch.split(trajectory, sizes)
+            error = None
+        except Exception as exc:  # one bad forward pass must not stop the worker
+            log.debug("rollout of %d requests failed", len(batch), exc_info=True)
+            parts, error = [None] * len(batch), exc
+        compute_s = time.monotonic() - started
+        with self._cond:
+            c = self._counts
+            c["requests"] += len(batch)
+            c["samples"] += sum(sizes)
+            c["batches"] += 1
+            if len(batch) > 1:
+                c["coalesced_requests"] += len(batch)
+            c["max_batch_requests"] = max(c["max_batch_requests"], len(batch))
+            c["errors"] += len(batch) if error is not None else 0
+            self._compute_s.append(compute_s)
+            self._batch_requests.append(len(batch))
+            for job in batch:
+                self._queue_s.append(started - job.enqueued)
+        for job, part in zip(batch, parts):
+            info = BatchInfo(len(batch), sum(sizes), started - job.enqueued, compute_s)
+            try:
+                job.done(part, error, info)
+            except Exception:  # a reply callback must not kill the worker either
+                log.exception("rollout reply callback failed")

@@ -1,0 +1,156 @@
+"""The rollout batcher: coalescing, limits, overload and failure handling (in-memory fake model)."""
+
+from __future__ import annotations
+
+import threading
+
+import pytest
+import torch
+
+from services.common.codec import WireError
+from services.worldmodel.batcher import BatcherConfig, Job, RolloutBatcher
+
+
+class GatedModel:
+    """Rollout = points shifted by the cumulative first action; the first call waits for a gate."""
+
+    def __init__(self, fail: bool = False) -> None:
+        self.calls: list[int] = []
+        self.gate = threading.Event()
+        self.entered = threading.Event()
+        self.fail = fail
+
+    def rollout(self, points, material, ee_points, ee_arm, actions):
+        self.calls.append(actions.shape[0])
+        self.entered.set()
+        self.gate.wait(5.0)
+        if self.fail:
+            raise RuntimeError("boom")
+        shift = actions[..., :3].cumsum(dim=1)  # (S, H, 3)
+        return points[:, None] + shift[:, :, None]  # (S, H, N, 3)
+
+
+class Results:
+    def __init__(self) -> None:
+        self.done = threading.Semaphore(0)
+        self.items: dict[int, tuple] = {}
+
+    def callback(self, i: int):
+        def done(traj, err, info):
+            self.items[i] = (traj, err, info)
+            self.done.release()
+        return done
+
+    def wait(self, n: int) -> None:
+        for _ in range(n):
+            assert self.done.acquire(timeout=5.0)
+
+
+def job(i: int, results: Results, b: int = 2, n: int = 4, h: int = 3) -> Job:
+    return Job(
+        points=torch.full((n, 3), float(i)), material=torch.ones(n, dtype=torch.uint8),
+        ee_points=torch.zeros(1, 3), ee_arm=torch.zeros(1, dtype=torch.uint8),
+        actions=torch.full((b, h, 3), 0.1 * i), done=results.callback(i),
+    )
+
+
+def test_requests_queued_while_busy_share_one_forward_pass() -> None:
+    model, results = GatedModel(), Results()
+    batcher = RolloutBatcher(model.rollout, BatcherConfig(max_batch=64, max_wait_s=0.0))
+    try:
+        batcher.submit(job(0, results))
+        assert model.entered.wait(5.0)
+        for i in range(1, 5):
+            batcher.submit(job(i, results))
+        model.gate.set()
+        results.wait(5)
+        assert model.calls == [2, 8]
+        counts, timings = batcher.stats()
+        assert counts["batches"] == 2 and counts["requests"] == 5 and counts["coalesced_requests"] == 4
+        assert counts["max_batch_requests"] == 4 and counts["samples"] == 10
+        for i in range(5):  # each request gets its own rows back
+            traj, err, info = results.items[i]
+            assert err is None and traj.shape == (2, 3, 4, 3)
+            assert torch.allclose(traj[:, -1], torch.full((2, 4, 3), i + 0.3 * i))
+            assert info.requests == (1 if i == 0 else 4)
+    finally:
+        batcher.close()
+
+
+def test_incompatible_requests_and_max_batch_split_batches() -> None:
+    model, results = GatedModel(), Results()
+    batcher = RolloutBatcher(model.rollout, BatcherConfig(max_batch=7, max_wait_s=0.0))
+    try:
+        batcher.submit(job(0, results, b=1))
+        assert model.entered.wait(5.0)
+        for i in range(1, 4):
+            batcher.submit(job(i, results, b=3))  # 3 + 3 fit in 7, a third does not
+        batcher.submit(job(4, results, b=1, n=5))  # other particle count: its own pass
+        model.gate.set()
+        results.wait(5)
+        assert sorted(model.calls[1:]) == [1, 3, 6]
+    finally:
+        batcher.close()
+
+
+def test_full_queue_is_refused_as_overloaded() -> None:
+    model, results = GatedModel(), Results()
+    batcher = RolloutBatcher(model.rollout, BatcherConfig(max_queue=2, max_wait_s=0.0))
+    try:
+        batcher.submit(job(0, results))
+        assert model.entered.wait(5.0)
+        batcher.submit(job(1, results))
+        batcher.submit(job(2, results))
+        with pytest.raises(WireError) as exc:
+            batcher.submit(job(3, results))
+        assert exc.value.code == "overloaded"
+        assert batcher.stats()[0]["overloaded"] == 1
+        model.gate.set()
+        results.wait(3)
+    finally:
+        batcher.close()
+
+
+def test_a_failing_forward_pass_answers_every_request_and_the_worker_goes_on() -> None:
+    model, results = GatedModel(fail=True), Results()
+    model.gate.set()
+    batcher = RolloutBatcher(model.rollout, BatcherConfig())
+    try:
+        batcher.submit(job(0, results))
+        results.wait(1)
+        assert isinstance(results.items[0][1], RuntimeError)
+        model.fail = False
+        batcher.submit(job(1, results))
+        results.wait(1)
+        assert results.items[1][1] is None
+        assert batcher.stats()[0]["errors"] == 1
+    finally:
+        batcher.close()
+
+
+def test_close_answers_queued_requests() -> None:
+    model, results = GatedModel(), Results()
+    batcher = RolloutBatcher(model.rollout, BatcherConfig(max_wait_s=0.0))
+    batcher.submit(job(0, results))
+    assert model.entered.wait(5.0)
+    batcher.submit(job(1, results))
+    threading.Timer(0.2, model.gate.set).start()
+    batcher.close()
+    results.wait(2)
+    assert isinstance(results.items[1][1], WireError) and results.items[1][1].code == "not_ready"
+
+
+def test_a_single_request_over_max_batch_is_a_bad_request() -> None:
+    batcher = RolloutBatcher(GatedModel().rollout, BatcherConfig(max_batch=4))
+    try:
+        with pytest.raises(WireError, match="max_batch"):
+            batcher.submit(job(0, Results(), b=5))
+    finally:
+        batcher.close()
+
+
+def test_config_validation() -> None:
+    with pytest.raises(ValueError, match="max_queue"):
+        BatcherConfig(max_queue=0)
+    with pytest.raises(ValueError, match="max_wait_s"):
+        BatcherConfig(max_wait_s=-1.0)
