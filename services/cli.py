@@ -17,6 +17,7 @@ COMMAND_MODULES = (
     "services.sim.cli",
     "services.perception.cli",
     "services.worldmodel.cli",
+    "services.worldmodel.evaluation.cli",
     "services.planner.cli",
     "services.robot_bridge.cli",
     "services.launcher.cli",
