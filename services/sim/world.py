@@ -112,7 +112,7 @@ class World:
         m = self.model
         self._mocap = np.array([m.body_mocapid[m.body(t.body).id] for t in spec.tools])
         self._grasp = [m.equality(t.grasp).id if t.grasp else -1 for t in spec.tools]
-        self._flex_adr = {m.flex(i).name: int(m.flex_vertadr[i]) for i in range(m.nflex)}
+        self._flex_adr = {mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_FLEX, i): int(m.flex_vertadr[i]) for i in range(m.nflex)}
         self._body_ids = {tr.object_id: np.array([m.body(b).id for b in tr.bodies]) for tr in spec.trackers
                           if tr.kind == "bodies"}
         self.material = np.concatenate([np.full(self._count(tr), tr.material, np.uint8) for tr in spec.trackers])

@@ -1,0 +1,320 @@
+"""The seven tasks: one scene builder each, randomised from a seed, plus its interaction policy.
+
+Randomisation ranges (uniform unless noted) are documented in ``docs/dataset.md``. Particle counts
+are fixed per task (so every episode of a task has the same N): box 150, rope 150, cloth 200,
+grains one particle per grain (granular 150, cloth_gathering 80, rope_sweeping 100).
+
+Granular piles take most of an episode's cost to settle, so the granular task draws one of
+`PILE_VARIANTS` pile layouts (settled once per process and cached, see ``services.sim.episode``)
+and moves the settled pile by a random planar rigid transform per episode.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Callable
+
+import mujoco
+import numpy as np
+
+from services.sim import mjcf
+from services.sim.dataset import CLOTH, GRANULAR, RIGID, ROPE
+from services.sim.policies import BimanualRopePolicy, GraspMovePolicy, PushPolicy
+from services.sim.world import SceneSpec, ToolSpec, Tracker, World
+
+PILE_VARIANTS = 16
+ROPE_SPACING = 0.015        # m between rope vertices (must exceed twice the radius)
+OBJ_LO = np.array([0.36, -0.12])   # region where objects are spawned (m)
+OBJ_HI = np.array([0.56, 0.12])
+
+
+@dataclasses.dataclass(frozen=True)
+class Task:
+    """A task: materials it contains, its scene builder and its policy factory.
+
+    Attributes:
+        name: CLI name.
+        materials: object material codes.
+        build: rng -> SceneSpec.
+        policy: (spec, rng) -> policy with ``reset(world, rng)`` and ``act(world, rng)``.
+        prepare: optional (world, spec, rng) -> None run after settling (per-episode transforms).
+    """
+
+    name: str
+    materials: tuple[int, ...]
+    build: Callable[[np.random.Generator], SceneSpec]
+    policy: Callable[[SceneSpec, np.random.Generator], object]
+    prepare: Callable[[World, SceneSpec, np.random.Generator], None] | None = None
+
+
+# -- shared pieces ------------------------------------------------------------------------------------------------
+
+def _rope_trackers(object_id: int, n_vert: int, n_points: int) -> Tracker:
+    """Points evenly spaced along the rope centreline, interpolated between neighbouring vertices."""
+    s = np.linspace(0, n_vert - 1, n_points)
+    i0 = np.minimum(np.floor(s).astype(int), n_vert - 2)
+    w1 = s - i0
+    return Tracker(object_id, ROPE, "flex", name="rope", index=np.stack([i0, i0 + 1], 1),
+                   weight=np.stack([1 - w1, w1], 1))
+
+
+def _cloth_tracker(object_id: int, n: int, n_points: int, rng: np.random.Generator) -> Tracker:
+    """Points at random places of the cloth, bilinear in their grid cell (vertex index = i * n + j)."""
+    uv = rng.uniform(0, n - 1, (n_points, 2))
+    ij = np.minimum(np.floor(uv).astype(int), n - 2)
+    f = uv - ij
+    i, j = ij[:, 0], ij[:, 1]
+    index = np.stack([i * n + j, (i + 1) * n + j, i * n + j + 1, (i + 1) * n + j + 1], 1)
+    weight = np.stack([(1 - f[:, 0]) * (1 - f[:, 1]), f[:, 0] * (1 - f[:, 1]), (1 - f[:, 0]) * f[:, 1],
+                       f[:, 0] * f[:, 1]], 1)
+    return Tracker(object_id, CLOTH, "flex", name="cloth", index=index, weight=weight)
+
+
+def _scatter(rng: np.random.Generator, n: int, radius: float, lo, hi, z: float, gap: float = 0.0015,
+             layers: int = 1) -> np.ndarray:
+    """(n, 3) non-overlapping sphere centres in an xy box, ``layers`` deep above height ``z``."""
+    lo, hi = np.asarray(lo, float), np.asarray(hi, float)
+    pts: list[np.ndarray] = []
+    for _ in range(200 * n):
+        p = np.array([*rng.uniform(lo, hi), z + (2 * radius + gap) * rng.integers(layers) + rng.uniform(0, gap)])
+        if not pts or np.linalg.norm(np.asarray(pts) - p, axis=1).min() > 2 * radius + gap:
+            pts.append(p)
+            if len(pts) == n:
+                return np.asarray(pts)
+    raise ValueError(f"could not place {n} grains of radius {radius} in {lo}..{hi} with {layers} layers")
+
+
+def _pile(rng: np.random.Generator, n: int, radius: float, centres: np.ndarray, spread: float) -> np.ndarray:
+    """(n, 3) non-overlapping centres heaped around ``centres`` (C, 2), to settle into piles."""
+    pts: list[np.ndarray] = []
+    for _ in range(400 * n):
+        c = centres[rng.integers(len(centres))]
+        r, a = spread * np.sqrt(rng.random()), rng.uniform(0, 2 * np.pi)
+        p = np.array([c[0] + r * np.cos(a), c[1] + r * np.sin(a), radius + 0.001 + rng.uniform(0, 6 * radius)])
+        if not pts or np.linalg.norm(np.asarray(pts) - p, axis=1).min() > 2.05 * radius:
+            pts.append(p)
+            if len(pts) == n:
+                return np.asarray(pts)
+    raise ValueError(f"could not heap {n} grains of radius {radius}")
+
+
+def _xy(rng: np.random.Generator, margin: float = 0.0) -> np.ndarray:
+    return rng.uniform(OBJ_LO + margin, OBJ_HI - margin)
+
+
+def _yaw_dir(yaw: float) -> np.ndarray:
+    return np.array([np.cos(yaw), np.sin(yaw), 0.0])
+
+
+def planar_transform(world: World, yaw: float, shift: np.ndarray, centre: np.ndarray) -> None:
+    """Rotate by ``yaw`` about the vertical through ``centre`` and shift by ``shift`` (xy) every body
+    that moves on three world-axis slide joints (grains, flex vertices); velocities rotate too."""
+    m, d = world.model, world.data
+    c, s = np.cos(yaw), np.sin(yaw)
+    R = np.array([[c, -s, 0], [s, c, 0], [0, 0, 1.0]])
+    for b in range(1, m.nbody):
+        if m.body_jntnum[b] != 3 or m.body_mocapid[b] >= 0:
+            continue
+        j = m.body_jntadr[b]
+        if not np.all(m.jnt_type[j:j + 3] == 2):
+            continue
+        qa, va = m.jnt_qposadr[j], m.jnt_dofadr[j]
+        p0 = m.body_pos[b] if m.body_parentid[b] == 0 else d.xpos[m.body_parentid[b]]
+        p = p0 + d.qpos[qa:qa + 3]
+        new = R @ (p - [centre[0], centre[1], 0]) + [centre[0] + shift[0], centre[1] + shift[1], 0]
+        d.qpos[qa:qa + 3] = new - p0
+        d.qvel[va:va + 3] = R @ d.qvel[va:va + 3]
+    mujoco.mj_forward(m, d)
+
+
+# -- pushing tasks ------------------------------------------------------------------------------------------------
+
+def build_box_pushing(rng: np.random.Generator) -> SceneSpec:
+    half = np.array([rng.uniform(0.025, 0.05), rng.uniform(0.025, 0.05), rng.uniform(0.02, 0.035)])
+    pos = np.array([*_xy(rng, 0.03), half[2]])
+    r = rng.uniform(0.01, 0.015)
+    xml = (mjcf.header("Newton", "implicitfast")
+           + mjcf.box_body("box", pos, rng.uniform(0, 2 * np.pi), half, rng.uniform(0.1, 0.4), rng.uniform(0.3, 0.7))
+           + mjcf.cylinder_pusher("pusher", r, 0.04) + mjcf.finish([]))
+    return SceneSpec("box_pushing", xml, [{"id": 1, "name": "box", "material": RIGID}],
+                     [Tracker(1, RIGID, "body", name="box", local=mjcf.box_surface_points(half, 150, rng))],
+                     [ToolSpec("pusher", 0, "cylinder", mjcf.cylinder_points(r))], settle_s=0.05,
+                     meta={"tool_radius": r})
+
+
+def build_rope(rng: np.random.Generator) -> SceneSpec:
+    n = int(round(rng.uniform(0.3, 0.45) / ROPE_SPACING)) + 1
+    radius = rng.uniform(0.004, 0.006)
+    r = rng.uniform(0.01, 0.015)
+    xml = (mjcf.header("Newton", "discrete")
+           + mjcf.rope_flex("rope", [*_xy(rng), radius + 0.0005], rng.uniform(0, np.pi), n, ROPE_SPACING, radius,
+                            rng.uniform(0.02, 0.06), 10 ** rng.uniform(4, 5), rng.uniform(0.4, 0.8))
+           + mjcf.cylinder_pusher("pusher", r, 0.04) + mjcf.finish([]))
+    return SceneSpec("rope", xml, [{"id": 1, "name": "rope", "material": ROPE}], [_rope_trackers(1, n, 150)],
+                     [ToolSpec("pusher", 0, "cylinder", mjcf.cylinder_points(r))], settle_s=0.1,
+                     meta={"tool_radius": r, "rope_vertices": n})
+
+
+def build_granular(rng: np.random.Generator) -> SceneSpec:
+    variant = int(rng.integers(PILE_VARIANTS))
+    # Everything that shapes the settled pile comes from the variant alone, so a cached settled state
+    # is the same whichever seed settled it first.
+    vr = np.random.default_rng(10_000 + variant)
+    radius = vr.uniform(0.0035, 0.0045)
+    centres = np.asarray([_xy(vr, 0.04) for _ in range(vr.integers(1, 4))])
+    grains = _pile(vr, 150, radius, centres, spread=0.045)
+    half_w = rng.uniform(0.035, 0.06)
+    xml = (mjcf.header("Newton", "implicitfast")
+           + mjcf.grain_bodies("g", grains, radius, 0.002, vr.uniform(0.4, 0.8))
+           + mjcf.flat_pusher("pusher", half_w, 0.005, 0.03) + mjcf.finish([]))
+    return SceneSpec("granular", xml, [{"id": 1, "name": "grains", "material": GRANULAR}],
+                     [Tracker(1, GRANULAR, "bodies", bodies=tuple(f"g{i}" for i in range(len(grains))))],
+                     [ToolSpec("pusher", 0, "flat", mjcf.flat_points(half_w))], settle_s=0.6,
+                     meta={"tool_radius": 0.006, "settle_key": f"granular/v{variant}", "yaw": rng.uniform(0, np.pi)})
+
+
+def prepare_granular(world: World, spec: SceneSpec, rng: np.random.Generator) -> None:
+    pts = world.particles()
+    centre = pts[:, :2].mean(0)
+    planar_transform(world, rng.uniform(0, 2 * np.pi), _xy(rng, 0.03) - centre, centre)
+
+
+def _push_policy(spec: SceneSpec, rng: np.random.Generator) -> PushPolicy:
+    tool = spec.tools[0]
+    return PushPolicy(tool_radius=spec.meta["tool_radius"], footprint=tool.points[:, :2] if tool.kind == "flat" else None,
+                      yaw=spec.meta.get("yaw"))
+
+
+# -- grasping tasks -----------------------------------------------------------------------------------------------
+
+CLOTH_N = 12
+
+
+def _cloth_xml(rng: np.random.Generator, side: float) -> tuple[str, np.ndarray, float]:
+    centre = np.array([*_xy(rng, 0.02), 0.0012])
+    yaw = rng.uniform(0, np.pi)
+    frag = mjcf.cloth_flex("cloth", centre, yaw, CLOTH_N, side / (CLOTH_N - 1), rng.uniform(0.03, 0.08),
+                           rng.uniform(3e5, 8e5), rng.uniform(0.6, 1.0))
+    return frag, centre, yaw
+
+
+def build_cloth(rng: np.random.Generator) -> SceneSpec:
+    side = rng.uniform(0.2, 0.3)
+    frag, _, _ = _cloth_xml(rng, side)
+    n = CLOTH_N
+    xml = (mjcf.header("CG", "discrete") + frag + mjcf.gripper("gripper")
+           + mjcf.finish([mjcf.connect("grasp0", "gripper", "cloth_0")]))
+    corners = (0, n - 1, (n - 1) * n, n * n - 1)
+    return SceneSpec("cloth", xml, [{"id": 1, "name": "cloth", "material": CLOTH}],
+                     [_cloth_tracker(1, n, 200, rng)],
+                     [ToolSpec("gripper", 0, "gripper", mjcf.gripper_points(), grasp="grasp0")], settle_s=0.05,
+                     meta={"grasp_vertices": corners, "side": side})
+
+
+def build_cloth_gathering(rng: np.random.Generator) -> SceneSpec:
+    side = rng.uniform(0.24, 0.3)
+    frag, centre, yaw = _cloth_xml(rng, side)
+    n = CLOTH_N
+    radius = rng.uniform(0.004, 0.005)
+    # grains scattered over the cloth's middle (in the cloth's frame, then rotated by its yaw)
+    local = _scatter(rng, 80, radius, [-0.3 * side] * 2, [0.3 * side] * 2, 0.0)
+    c, s = np.cos(yaw), np.sin(yaw)
+    grains = np.stack([centre[0] + c * local[:, 0] - s * local[:, 1], centre[1] + s * local[:, 0] + c * local[:, 1],
+                       np.full(len(local), 0.0025 + radius + 0.0005)], 1)
+    xml = (mjcf.header("CG", "discrete") + frag + mjcf.grain_bodies("g", grains, radius, 0.002, rng.uniform(0.4, 0.8))
+           + mjcf.gripper("gripper") + mjcf.finish([mjcf.connect("grasp0", "gripper", "cloth_0")]))
+    edge = tuple(int(i * n + j) for i in range(n) for j in range(n) if i in (0, n - 1) or j in (0, n - 1))
+    return SceneSpec("cloth_gathering", xml,
+                     [{"id": 1, "name": "cloth", "material": CLOTH}, {"id": 2, "name": "grains", "material": GRANULAR}],
+                     [_cloth_tracker(1, n, 200, rng), Tracker(2, GRANULAR, "bodies", bodies=tuple(
+                         f"g{i}" for i in range(len(grains))))],
+                     [ToolSpec("gripper", 0, "gripper", mjcf.gripper_points(), grasp="grasp0")], settle_s=0.15,
+                     meta={"grasp_vertices": edge, "side": side})
+
+
+def _cloth_policy(spec: SceneSpec, rng: np.random.Generator) -> GraspMovePolicy:
+    return GraspMovePolicy("cloth", spec.meta["grasp_vertices"], reach=0.5 * spec.meta["side"])
+
+
+def _gather_policy(spec: SceneSpec, rng: np.random.Generator) -> GraspMovePolicy:
+    return GraspMovePolicy("cloth", spec.meta["grasp_vertices"], reach=0.06, z=(0.04, 0.16), lift_first=True)
+
+
+# -- two-gripper rope tasks ---------------------------------------------------------------------------------------
+
+def _held_rope(rng: np.random.Generator) -> tuple[str, int, float, np.ndarray, float, float]:
+    n = int(round(rng.uniform(0.32, 0.42) / ROPE_SPACING)) + 1
+    radius = rng.uniform(0.004, 0.006)
+    yaw = rng.uniform(-0.4, 0.4) + np.pi / 2     # rope across the table, pushing away from or towards the robot
+    centre = np.array([*_xy(rng, 0.02), radius + 0.0005])
+    frag = mjcf.rope_flex("rope", centre, yaw, n, ROPE_SPACING, radius, rng.uniform(0.02, 0.05),
+                          10 ** rng.uniform(4, 5), rng.uniform(0.4, 0.8))
+    return frag, n, radius, centre, yaw, (n - 1) * ROPE_SPACING
+
+
+def _two_grippers(n: int) -> tuple[str, list[str], list[ToolSpec]]:
+    xml = mjcf.gripper("gripper0") + mjcf.gripper("gripper1")
+    eqs = [mjcf.connect("grasp0", "gripper0", "rope_0"), mjcf.connect("grasp1", "gripper1", f"rope_{n - 1}")]
+    tools = [ToolSpec("gripper0", 0, "gripper", mjcf.gripper_points(), grasp="grasp0"),
+             ToolSpec("gripper1", 1, "gripper", mjcf.gripper_points(), grasp="grasp1")]
+    return xml, eqs, tools
+
+
+def build_rope_maneuver(rng: np.random.Generator) -> SceneSpec:
+    frag, n, _, centre, yaw, length = _held_rope(rng)
+    normal = _yaw_dir(yaw + np.pi / 2) * (1 if rng.random() < 0.5 else -1)
+    half = np.array([rng.uniform(0.025, 0.04), rng.uniform(0.025, 0.04), rng.uniform(0.02, 0.03)])
+    box_pos = centre + normal * rng.uniform(0.07, 0.11)
+    box_pos[2] = half[2]
+    grip_xml, eqs, tools = _two_grippers(n)
+    xml = (mjcf.header("Newton", "discrete") + frag
+           + mjcf.box_body("box", box_pos, rng.uniform(0, 2 * np.pi), half, rng.uniform(0.05, 0.2), rng.uniform(0.3, 0.6))
+           + grip_xml + mjcf.finish(eqs))
+    return SceneSpec("rope_maneuver", xml,
+                     [{"id": 1, "name": "rope", "material": ROPE}, {"id": 2, "name": "box", "material": RIGID}],
+                     [_rope_trackers(1, n, 150), Tracker(2, RIGID, "body", name="box",
+                                                         local=mjcf.box_surface_points(half, 150, rng))],
+                     tools, settle_s=0.1, meta={"rope_vertices": n, "length": length, "target_id": 2})
+
+
+def build_rope_sweeping(rng: np.random.Generator) -> SceneSpec:
+    frag, n, _, centre, yaw, length = _held_rope(rng)
+    normal = _yaw_dir(yaw + np.pi / 2) * (1 if rng.random() < 0.5 else -1)
+    radius = rng.uniform(0.004, 0.005)
+    along = _yaw_dir(yaw)
+    # grains scattered in a patch in front of the rope
+    local = _scatter(rng, 100, radius, [-0.35 * length, 0.04], [0.35 * length, 0.16], 0.0)
+    grains = centre + local[:, :1] * along + local[:, 1:2] * normal
+    grains[:, 2] = radius + 0.0005
+    grip_xml, eqs, tools = _two_grippers(n)
+    xml = (mjcf.header("Newton", "discrete") + frag + mjcf.grain_bodies("g", grains, radius, 0.002, rng.uniform(0.4, 0.8))
+           + grip_xml + mjcf.finish(eqs))
+    return SceneSpec("rope_sweeping", xml,
+                     [{"id": 1, "name": "rope", "material": ROPE}, {"id": 2, "name": "grains", "material": GRANULAR}],
+                     [_rope_trackers(1, n, 150), Tracker(2, GRANULAR, "bodies", bodies=tuple(
+                         f"g{i}" for i in range(len(grains))))],
+                     tools, settle_s=0.1, meta={"rope_vertices": n, "length": length, "target_id": 2})
+
+
+def _bimanual_policy(spec: SceneSpec, rng: np.random.Generator) -> BimanualRopePolicy:
+    n = spec.meta["rope_vertices"]
+    return BimanualRopePolicy("rope", (0, n - 1), spec.meta["length"], spec.meta["target_id"])
+
+
+TASKS: dict[str, Task] = {t.name: t for t in (
+    Task("box_pushing", (RIGID,), build_box_pushing, _push_policy),
+    Task("rope", (ROPE,), build_rope, _push_policy),
+    Task("granular", (GRANULAR,), build_granular, _push_policy, prepare_granular),
+    Task("cloth", (CLOTH,), build_cloth, _cloth_policy),
+    Task("cloth_gathering", (CLOTH, GRANULAR), build_cloth_gathering, _gather_policy),
+    Task("rope_maneuver", (ROPE, RIGID), build_rope_maneuver, _bimanual_policy),
+    Task("rope_sweeping", (ROPE, GRANULAR), build_rope_sweeping, _bimanual_policy),
+)}
+
+
+def get_task(name: str) -> Task:
+    """The task called ``name``; ValueError listing the known tasks otherwise."""
+    try:
+        return TASKS[name]
+    except KeyError:
+        raise ValueError(f"unknown task {name!r}; known: {', '.join(TASKS)}") from None
