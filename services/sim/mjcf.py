@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from services.sim.render import stereo_cameras_xml
 from services.sim.world import TABLE_CENTER, TABLE_HALF, TIMESTEP
 
 
@@ -35,17 +36,17 @@ def header(solver: str = "Newton", integrator: str = "discrete", extra_assets: s
    width="512" height="512"/>
   <material name="table" texture="wood" texrepeat="6 6"/>
   <texture name="checker" type="2d" builtin="checker" rgb1=".85 .2 .15" rgb2=".95 .8 .2" width="256" height="256"/>
-  <material name="box" texture="checker" texrepeat="3 3" texuniform="true"/>
+  <material name="box" texture="checker" texrepeat="40 40" texuniform="true"/>
   <texture name="cloth" type="2d" builtin="checker" rgb1=".15 .35 .85" rgb2=".9 .9 .95" width="256" height="256"/>
-  <material name="cloth" texture="cloth" texrepeat="6 6"/>
+  <material name="cloth" texture="cloth" texrepeat="4 4"/>
   <material name="tool" rgba=".25 .25 .28 1"/>
   {extra_assets}
  </asset>
  <worldbody>
-  <light pos="{cx} 0 1.5" dir="0 0 -1" diffuse=".7 .7 .7" castshadow="true"/>
+  <light pos="{cx} 0 1.5" dir="0 0 -1" diffuse=".7 .7 .7" castshadow="false"/>
   <light pos="{cx + 0.8} {cy - 0.6} 1.0" dir="-0.6 0.5 -0.8" diffuse=".35 .35 .35" castshadow="false"/>
   <geom name="table" type="plane" pos="{cx} {cy} 0" size="{hx} {hy} 0.05" material="table" friction="0.6 0.005 0.0001"/>
-"""
+{stereo_cameras_xml()}"""
 
 
 FOOTER = " </worldbody>\n{equality}</mujoco>\n"
@@ -60,7 +61,7 @@ def box_body(name: str, pos, yaw: float, half, mass: float, friction: float) -> 
 
 
 def rope_flex(name: str, pos, yaw: float, n: int, spacing: float, radius: float, mass: float, young: float,
-              friction: float, rgba: str = "0.95 0.45 0.05 1") -> str:
+              friction: float, rgba: str = "0.1 0.95 0.95 1") -> str:
     """A 1D flexcomp rope along its local x axis: discrete elastic rod, box section (a circular section
     rolls freely on the table), stiff edge equality for inextensibility."""
     return (f'  <flexcomp name="{name}" type="grid" count="{n} 1 1" spacing="{spacing:.6g} 1 1" pos="{_f(pos)}" '
