@@ -26,6 +26,12 @@ def register(sub: argparse._SubParsersAction) -> None:
         description="A minimal service: echoes every message type for `pf bus check --connect`.")
     build_parser("bus-echo", ServiceSettings, parser=echo)
     echo.set_defaults(func=_bus_echo)
+    router = bus_sub.add_parser(
+        "router", help="run a Zenoh router (the embedded stand-in for zenohd)",
+        description="A Zenoh session in router mode that services connect to; `pf up` starts "
+        "one on loopback. In a deployment the official zenohd image plays this part.")
+    build_parser("router", ServiceSettings, parser=router)
+    router.set_defaults(func=_bus_router, mode="router")
 
 
 def _bus_check(args: argparse.Namespace) -> int:
@@ -39,3 +45,10 @@ def _bus_echo(args: argparse.Namespace) -> int:
     from services.common.runner import run_service
 
     return run_service("buscheck", ServiceSettings, echo_main, args=args)
+
+
+def _bus_router(args: argparse.Namespace) -> int:
+    from services.common.runner import run_service, wait_forever
+
+    args.mode = "router"
+    return run_service("router", ServiceSettings, lambda settings, bus: wait_forever(), args=args)

@@ -1,0 +1,24 @@
+# One image for every ParticleFormer service. CPU torch by default; the CUDA world model uses
+# docker-compose.cuda.yml, which rebuilds with TORCH_INDEX pointing at a CUDA wheel index.
+FROM python:3.11-slim-bookworm
+
+ARG TORCH_VERSION=2.13.0
+ARG TORCH_INDEX=https://download.pytorch.org/whl/cpu
+
+ENV DEBIAN_FRONTEND=noninteractive PYTHONUNBUFFERED=1 MUJOCO_GL=egl PIP_NO_CACHE_DIR=1
+RUN apt-get update \
+ && apt-get install -y --no-install-recommends libusb-1.0-0 libgomp1 libegl1 libegl-mesa0 libgl1 \
+      libgl1-mesa-dri libgbm1 \
+ && rm -rf /var/lib/apt/lists/*
+
+WORKDIR /app
+# torch first, from the chosen index, so the package install cannot pull another build
+RUN pip install "torch==${TORCH_VERSION}" --index-url "${TORCH_INDEX}"
+COPY pyproject.toml README.md ./
+COPY services ./services
+RUN pip install .
+COPY models ./models
+
+# every container runs one `pf` subcommand (see docker-compose.yml)
+ENTRYPOINT []
+CMD ["pf", "--help"]

@@ -1,0 +1,124 @@
+"""Which processes make up the system for a task, and their command lines.
+
+One function, `service_commands`, decides every service's `pf` command line for a task; the
+local launcher (`pf up`) runs those commands on loopback and `deploy/docker-compose.yml` runs the
+same commands in containers (a test checks that the two agree, transport flags aside).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import sys
+from pathlib import Path
+
+from services.common import keys
+
+REPO = Path(__file__).resolve().parents[2]
+MODELS_DIR = REPO / "models"
+
+#: arms each task uses (two-gripper tasks run two bridge instances)
+TASK_ARMS = {
+    "box_pushing": ("left",),
+    "rope": ("left",),
+    "granular": ("left",),
+    "cloth": ("left",),
+    "cloth_gathering": ("left",),
+    "rope_maneuver": ("left", "right"),
+    "rope_sweeping": ("left", "right"),
+}
+TASKS = tuple(TASK_ARMS)
+CAMERA = "zed"
+
+
+@dataclasses.dataclass(frozen=True)
+class SystemOptions:
+    """What `pf up` runs.
+
+    Attributes:
+        task: one of TASKS.
+        scene: the scene name used in every key.
+        model: checkpoint kind to plan with (`particleformer`, `gbnd`, `particleformer-cd`).
+        checkpoint: path of the checkpoint (default: the shipped one for task and model).
+        truth_particles: skip perception; the simulator publishes ground-truth snapshots.
+        planner: run the planner (False: the world only, for tools).
+        api_port: the planner's HTTP port.
+        seed: the simulator's episode seed.
+        real_time_factor: simulator speed (1.0 = real time).
+    """
+
+    task: str = "box_pushing"
+    scene: str = "demo"
+    model: str = "particleformer"
+    checkpoint: str | None = None
+    truth_particles: bool = False
+    planner: bool = True
+    api_port: int = 8700
+    seed: int = 0
+    real_time_factor: float = 1.0
+
+    def __post_init__(self) -> None:
+        if self.task not in TASK_ARMS:
+            raise ValueError(f"task must be one of {TASKS}, got {self.task!r}")
+        keys.chunk(self.scene, "scene")
+        keys.chunk(self.model.replace(".", "_"), "model")
+
+    @property
+    def arms(self) -> tuple[str, ...]:
+        return TASK_ARMS[self.task]
+
+    @property
+    def model_name(self) -> str:
+        """The served model's key chunk."""
+        return self.model
+
+    def checkpoint_path(self) -> str:
+        """Relative to the repository root (the working directory of every service)."""
+        return self.checkpoint or f"models/{self.task}/{self.model}.pt"
+
+
+def shipped_checkpoint(task: str, model: str = "particleformer") -> Path:
+    return MODELS_DIR / task / f"{model}.pt"
+
+
+def service_commands(opts: SystemOptions) -> dict[str, list[str]]:
+    """`pf` arguments (without the `pf` itself and without transport flags) per service name."""
+    cmds: dict[str, list[str]] = {
+        "sim": ["sim", "--task", opts.task, "--scene", opts.scene, "--seed", str(opts.seed),
+                "--real-time-factor", str(opts.real_time_factor)]
+        + ([] if opts.truth_particles else ["--render", "--cam", CAMERA])
+        + (["--publish-truth"] if opts.truth_particles else ["--no-publish-truth"]),
+    }
+    if not opts.truth_particles:
+        cmds["perception"] = ["perception", "--scene", opts.scene, "--source", "sim", "--cam", CAMERA,
+                              "--task", opts.task]
+    for arm in opts.arms:
+        cmds[f"bridge-{arm}"] = ["robot-bridge", "--arm", arm, "--backend", "sim", "--scene", opts.scene]
+    if opts.planner:
+        cmds["worldmodel"] = ["worldmodel", "--model", f"{opts.model_name}={opts.checkpoint_path()}"]
+        cmds["planner"] = ["planner", "--scene", opts.scene, "--model", opts.model_name,
+                           "--arm", *opts.arms, "--api-port", str(opts.api_port)]
+    return cmds
+
+
+#: the liveliness service name each command's process declares
+SERVICE_OF_COMMAND = {
+    "sim": "sim",
+    "perception": "perception",
+    "robot-bridge": "robot_bridge",
+    "worldmodel": "worldmodel",
+    "planner": "planner",
+}
+
+
+def alive_pattern(args: list[str]) -> str:
+    """Liveliness key expression that shows the service of `args` is up."""
+    return f"{keys.ROOT}/alive/{SERVICE_OF_COMMAND[args[0]]}/*"
+
+
+def pf_argv(args: list[str]) -> list[str]:
+    """The full argv that runs `pf ARGS` with this interpreter."""
+    return [sys.executable, "-m", "services.cli", *args]
+
+
+def transport_flags(endpoint: str, mode: str = "peer") -> list[str]:
+    return ["--mode", mode, "--connect", endpoint]
