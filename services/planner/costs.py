@@ -202,6 +202,10 @@ class PlanningCost:
         dyaw = wrap_angle(yaw - self.goal_yaw.to(yaw.device), self.config.yaw_symmetry).abs()
         return dp / self.config.pos_scale + dyaw / self.config.yaw_scale
 
+    def task(self, state: PlanState, clouds: torch.Tensor) -> torch.Tensor:
+        """The task term alone for (B, N, 3) clouds of ``state``'s particles. (B,)"""
+        return self._task(state, clouds)
+
     # ---- penalties ---------------------------------------------------------------------------
     def _outside(self, points: torch.Tensor) -> torch.Tensor:
         """Per-point distance outside the workspace box, in margins. (..., P, 3) -> (...)"""

@@ -1,0 +1,211 @@
+"""The planner's HTTP API (FastAPI), served by uvicorn inside the planner process.
+
+One router per resource: health (liveness, readiness), status (+ Prometheus metrics), goal,
+control (start/stop), plan, and the live page at ``/``. Mutating routes need the token when one
+is configured (``Authorization: Bearer <token>`` or ``X-PF-Token``); binding to anything but
+loopback without a token is refused when the app is created.
+"""
+
+from __future__ import annotations
+
+import hmac
+import logging
+import math
+from collections.abc import Callable
+from dataclasses import dataclass
+from importlib import resources
+from typing import Any
+
+import numpy as np
+from fastapi import APIRouter, Depends, FastAPI, Header, HTTPException
+from fastapi.responses import HTMLResponse, JSONResponse, PlainTextResponse
+from pydantic import BaseModel, Field
+
+from services.common.messages import Goal
+from services.planner.settings import PlannerSettings, is_loopback
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class Readiness:
+    """The real checks behind /readyz, each ``() -> (ok, detail)``."""
+
+    session: Callable[[], tuple[bool, str]]
+    model: Callable[[], tuple[bool, str]]
+    snapshot: Callable[[], tuple[bool, str]]
+
+    def run(self) -> dict[str, dict[str, Any]]:
+        out = {}
+        for name in ("session", "model", "snapshot"):
+            try:
+                ok, detail = getattr(self, name)()
+            except Exception as exc:  # a check that raises is a failed check
+                ok, detail = False, f"{type(exc).__name__}: {exc}"
+            out[name] = {"ok": bool(ok), "detail": detail}
+        return out
+
+
+class GoalBody(BaseModel):
+    """A goal: a cloud (``points``), the current cloud shifted (``shift``), or an object pose."""
+
+    points: list[list[float]] | None = Field(None, description="(K, 3) goal cloud, metres, base frame")
+    shift: list[float] | None = Field(None, min_length=3, max_length=3, description="goal = current cloud + shift")
+    object_id: int | None = Field(None, description="object whose pose is the goal")
+    pose: list[float] | None = Field(None, min_length=3, max_length=3, description="x, y (m), yaw (rad)")
+    tolerance: float | None = Field(None, gt=0, description="metres (Chamfer distance or position error)")
+    yaw_tolerance: float | None = Field(None, gt=0, description="radians (pose goals)")
+    name: str = ""
+    start: bool = Field(False, description="start planning at once")
+
+
+def goal_from_body(body: GoalBody, current_points: np.ndarray | None) -> Goal:
+    """Build a Goal message from the request body; raises ValueError for a bad one."""
+    given = [x is not None for x in (body.points, body.shift, body.pose)]
+    if sum(given) != 1:
+        raise ValueError("give exactly one of points, shift, pose")
+    extra = {k: v for k, v in (("tolerance", body.tolerance), ("yaw_tolerance", body.yaw_tolerance)) if v is not None}
+    if body.points is not None:
+        pts = np.asarray(body.points, dtype=np.float32)
+        if pts.ndim != 2 or pts.shape[1] != 3 or len(pts) == 0 or not np.isfinite(pts).all():
+            raise ValueError(f"points must be a non-empty finite (K, 3) list, got shape {pts.shape}")
+        return Goal(points=pts, name=body.name, **extra)
+    if body.shift is not None:
+        if current_points is None:
+            raise ValueError("no snapshot yet to shift")
+        return Goal(points=(np.asarray(current_points) + np.float32(body.shift)).astype(np.float32),
+                    name=body.name, **extra)
+    if body.object_id is None:
+        raise ValueError("a pose goal needs object_id")
+    x, y, yaw = body.pose
+    pose = np.eye(4)
+    pose[:2, :2] = [[math.cos(yaw), -math.sin(yaw)], [math.sin(yaw), math.cos(yaw)]]
+    pose[0, 3], pose[1, 3] = x, y
+    return Goal(object_ids=np.array([body.object_id], np.uint16), object_pose=pose[None], name=body.name, **extra)
+
+
+def metrics_text(status: dict) -> str:
+    """Prometheus text exposition of a status dict."""
+    lines: list[str] = []
+
+    def metric(name: str, kind: str, help_text: str, samples: list[tuple[str, float | None]]) -> None:
+        lines.append(f"# HELP pf_planner_{name} {help_text}")
+        lines.append(f"# TYPE pf_planner_{name} {kind}")
+        for labels, value in samples:
+            v = "NaN" if value is None else repr(float(value))
+            lines.append(f"pf_planner_{name}{labels} {v}")
+
+    states = ("idle", "planning", "holding", "reached", "failed", "stopped")
+    metric("state", "gauge", "1 for the current state", [(f'{{state="{s}"}}', float(status["state"] == s)) for s in states])
+    metric("cost", "gauge", "normalised task cost of the newest snapshot", [("", status["cost"])])
+    metric("best_cost", "gauge", "lowest task cost so far for this goal", [("", status["best_cost"])])
+    metric("error_meters", "gauge", "goal error (Chamfer or position, m)", [("", status["error_m"])])
+    metric("step_latency_seconds", "gauge", "median control step latency", [("", status["step_latency_s"])])
+    metric("control_rate_hertz", "gauge", "commands per second recently", [("", status["control_rate_hz"])])
+    metric("snapshot_age_seconds", "gauge", "age of the newest snapshot", [("", status["snapshot_age_s"])])
+    metric("iterations_total", "counter", "control steps that sent a command", [("", status["iteration"])])
+    events = sorted(status["counters"].items())
+    metric("events_total", "counter", "planner events by kind", [(f'{{event="{k}"}}', v) for k, v in events])
+    return "\n".join(lines) + "\n"
+
+
+def create_app(settings: PlannerSettings, controller: Any, readiness: Readiness,
+               on_goal: Callable[[Goal], None] | None = None,
+               current_points: Callable[[], np.ndarray | None] = lambda: None) -> FastAPI:
+    """Build the planner's FastAPI app.
+
+    Args:
+        settings: the planner's settings (bind address, token, names).
+        controller: a ``Controller`` (status, plan_json, set_goal, start, stop).
+        readiness: the checks behind /readyz.
+        on_goal: called with each accepted Goal (default: ``controller.set_goal``).
+        current_points: the newest snapshot's (N, 3) points, for shift goals.
+
+    Raises:
+        ValueError: a non-loopback bind address without a token.
+    """
+    if not is_loopback(settings.http_host) and not settings.token:
+        raise ValueError(f"refusing to serve on {settings.http_host!r} without a token")
+    on_goal = on_goal or controller.set_goal
+    token = settings.token
+
+    def require_token(authorization: str | None = Header(None), x_pf_token: str | None = Header(None)) -> None:
+        if not token:
+            return
+        given = x_pf_token or (authorization[7:] if authorization and authorization.startswith("Bearer ") else "")
+        if not hmac.compare_digest(given.encode(), token.encode()):
+            raise HTTPException(status_code=401, detail="missing or wrong token")
+
+    app = FastAPI(title="ParticleFormer planner", version="1",
+                  description="Closed-loop MPPI planner over a learned particle world model.")
+    mutate = [Depends(require_token)]
+
+    health = APIRouter(tags=["health"])
+
+    @health.get("/healthz", summary="liveness: the process answers")
+    def healthz() -> dict:
+        return {"status": "ok"}
+
+    @health.get("/readyz", summary="readiness: Zenoh session, world model, fresh snapshot")
+    def readyz() -> JSONResponse:
+        checks = readiness.run()
+        ready = all(c["ok"] for c in checks.values())
+        return JSONResponse({"ready": ready, "checks": checks}, status_code=200 if ready else 503)
+
+    status = APIRouter(tags=["status"])
+
+    @status.get("/status", summary="state, goal, costs, iteration, latency, rate, model, arms")
+    def get_status() -> dict:
+        return controller.status()
+
+    @status.get("/metrics", response_class=PlainTextResponse, summary="Prometheus metrics")
+    def metrics() -> PlainTextResponse:
+        return PlainTextResponse(metrics_text(controller.status()), media_type="text/plain; version=0.0.4")
+
+    goal = APIRouter(prefix="/goal", tags=["goal"])
+
+    @goal.post("", dependencies=mutate, summary="set the goal (cloud, shift of the current cloud, or pose)")
+    def post_goal(body: GoalBody) -> dict:
+        try:
+            msg = goal_from_body(body, current_points())
+        except ValueError as exc:
+            raise HTTPException(status_code=400, detail=str(exc)) from None
+        on_goal(msg)
+        if body.start:
+            controller.start()
+        return controller.status()
+
+    control = APIRouter(tags=["control"])
+
+    @control.post("/start", dependencies=mutate, summary="start planning towards the goal")
+    def start() -> dict:
+        try:
+            controller.start()
+        except ValueError as exc:
+            raise HTTPException(status_code=409, detail=str(exc)) from None
+        return controller.status()
+
+    @control.post("/stop", dependencies=mutate, summary="stop planning and stop the arm")
+    def stop() -> dict:
+        controller.stop()
+        return controller.status()
+
+    plan = APIRouter(prefix="/plan", tags=["plan"])
+
+    @plan.get("", summary="the latest plan with current, predicted and goal clouds")
+    def get_plan() -> dict:
+        out = controller.plan_json()
+        if out is None:
+            raise HTTPException(status_code=404, detail="no plan yet")
+        return out
+
+    page = APIRouter(tags=["page"])
+
+    @page.get("/", response_class=HTMLResponse, include_in_schema=False)
+    def index() -> HTMLResponse:
+        html = resources.files("services.planner").joinpath("static/index.html").read_text()
+        return HTMLResponse(html.replace("{{TITLE}}", f"planner {settings.scene} / {settings.model}"))
+
+    for router in (health, status, goal, control, plan, page):
+        app.include_router(router)
+    return app

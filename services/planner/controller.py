@@ -1,0 +1,321 @@
+"""The closed loop: each control period, newest snapshot -> MPPI plan -> first action -> Plan.
+
+States (``messages.PLANNER_STATES``): ``idle`` (no goal or not started), ``planning``,
+``holding`` (planning wanted but the world model or the robot bridge is gone, or the snapshot is
+stale: nothing is sent; it resumes by itself), ``reached`` (within the goal tolerance),
+``failed`` (timeout, or a goal that cannot be planned for), ``stopped`` (by request).
+
+Never acts on a stale snapshot: the snapshot's age (since it arrived here) must be under
+``snapshot_max_age`` both before planning and when the command is about to be sent; a command is
+only ever computed from a snapshot newer than the one behind the previous command.
+
+Everything the loop touches is injected (snapshot source, dynamics, robot link, plan publisher),
+so it runs the same with Zenoh or in-memory fakes.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import statistics
+import threading
+import time
+from collections import Counter, deque
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from services.common.messages import Goal, ParticleSnapshot, Plan
+from services.planner.costs import CostConfig, PlanningCost, goal_cost
+from services.planner.dynamics import ModelUnavailable
+from services.planner.mppi import MPPI, MPPIConfig, PlanResult
+from services.planner.robot import RobotUnavailable
+from services.planner.state import PlanState
+
+log = logging.getLogger(__name__)
+
+ACTIVE = ("planning", "holding")
+
+
+@dataclass
+class ControllerConfig:
+    """Loop settings (see ``PlannerSettings`` for their meaning)."""
+
+    scene: str = "sim"
+    model: str = "model"
+    arms: tuple[str, ...] = ("arm0",)
+    control_period: float = 0.1
+    snapshot_max_age: float = 0.5
+    timeout: float = 120.0
+    history: int = 600
+
+    def __post_init__(self) -> None:
+        for name in ("control_period", "snapshot_max_age", "timeout"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"ControllerConfig.{name} must be > 0, got {getattr(self, name)!r}")
+        if not self.arms:
+            raise ValueError("ControllerConfig.arms must name at least one arm")
+
+
+class Controller:
+    """The planner's state machine and control step.
+
+    Args:
+        config: a ``ControllerConfig``.
+        mppi_config: MPPI settings (action_dim = 3 per arm).
+        cost_config: cost settings.
+        dynamics: ``dynamics(PlanState, actions (B, H, A)) -> (B, T, N, 3)``, with ``ping()``.
+        snapshots: ``() -> (ParticleSnapshot | None, age_s)``, the newest snapshot.
+        robot: ``send(action (A,)) -> acks``, ``present() -> (bool, reason)``, ``stop()``.
+        publish: ``publish(Plan)``.
+    """
+
+    def __init__(self, config: ControllerConfig, mppi_config: MPPIConfig, cost_config: CostConfig,
+                 dynamics: Any, snapshots: Callable[[], tuple[ParticleSnapshot | None, float]],
+                 robot: Any, publish: Callable[[Plan], None] = lambda plan: None) -> None:
+        if mppi_config.action_dim != 3 * len(config.arms):
+            raise ValueError(f"MPPIConfig.action_dim {mppi_config.action_dim} != 3 x {len(config.arms)} arms")
+        self.config = config
+        self.cost_config = cost_config
+        self.dynamics = dynamics
+        self.snapshots = snapshots
+        self.robot = robot
+        self.publish = publish
+        self._lock = threading.RLock()
+        self._cost: PlanningCost | None = None
+        self._mppi = MPPI(dynamics, self._cost_fn, mppi_config)
+        self.state = "idle"
+        self.reason = "no goal"
+        self.goal: Goal | None = None
+        self.counters: Counter[str] = Counter()
+        self.iteration = 0
+        self.current_cost = math.nan
+        self.best_cost = math.nan
+        self.error_m = math.nan
+        self.last_plan: dict | None = None
+        self._last_seq = -1
+        self._started = 0.0
+        self._latency: deque[float] = deque(maxlen=50)
+        self._step_times: deque[float] = deque(maxlen=50)
+        self.cost_history: deque[tuple[float, float]] = deque(maxlen=config.history)
+        self._plan_seq = 0
+
+    def _cost_fn(self, state, actions, prediction):
+        return self._cost(state, actions, prediction)
+
+    # ---- commands (any thread) --------------------------------------------------------------
+    def set_goal(self, goal: Goal) -> None:
+        """Take a new goal; a running plan continues towards it, otherwise the planner waits."""
+        with self._lock:
+            self.goal = goal
+            self._cost = None  # built against the next snapshot
+            self._mppi.reset()
+            self.best_cost = math.nan
+            self.cost_history.clear()
+            if self.state not in ACTIVE:
+                self._set_state("idle", "goal set; waiting for start")
+            self.counters["goals"] += 1
+
+    def start(self) -> None:
+        """Start (or restart) planning towards the goal. Raises ValueError without a goal."""
+        with self._lock:
+            if self.goal is None:
+                raise ValueError("no goal: set one first")
+            self._cost = None
+            self._mppi.reset()
+            self._started = time.monotonic()
+            self._set_state("planning", "started")
+
+    def stop(self) -> None:
+        """Stop planning and ask the bridge to stop the arm(s)."""
+        with self._lock:
+            was_active = self.state in ACTIVE
+            self._set_state("stopped", "stop requested")
+        if was_active:
+            self.robot.stop()
+
+    def _set_state(self, state: str, reason: str) -> None:
+        if state != self.state:
+            log.info("planner %s -> %s (%s)", self.state, state, reason)
+            self.counters[f"entered_{state}"] += 1
+        self.state, self.reason = state, reason
+
+    def _hold(self, reason: str, kind: str) -> None:
+        with self._lock:
+            if self.state in ACTIVE:
+                if self.state != "holding":  # count holds, not the periods spent holding
+                    self.counters[f"hold_{kind}"] += 1
+                self.counters["held_periods"] += 1
+                self._set_state("holding", reason)
+                self._mppi.reset()  # the warm start is stale after a hold
+
+    def _finish(self, state: str, reason: str) -> None:
+        with self._lock:
+            self._set_state(state, reason)
+        self._publish_plan()
+
+    # ---- the control step (loop thread) ------------------------------------------------------
+    def step(self) -> None:
+        """One control period's work; never raises for a missing peer (holds instead)."""
+        with self._lock:
+            if self.state not in ACTIVE:
+                return
+            goal = self.goal
+            started = self._started
+        t0 = time.monotonic()
+        if t0 - started > self.config.timeout:
+            self._finish("failed", f"timeout after {self.config.timeout:.0f} s")
+            return
+        snap, age = self.snapshots()
+        if snap is None or age > self.config.snapshot_max_age:
+            self._hold(f"snapshot stale ({age:.2f} s old)" if snap else "no snapshot", "stale_snapshot")
+            return
+        if snap.seq == self._last_seq:
+            self.counters["no_new_snapshot"] += 1
+            return
+        present, why = self.robot.present()
+        if not present:
+            self._hold(f"robot bridge: {why}", "robot")
+            return
+        state = PlanState.from_snapshot(snap)
+        try:
+            if self._cost is None:
+                self._cost = goal_cost(self.cost_config, goal, reference=state)
+            reached, error = self._cost.reached(state, goal.tolerance, goal.yaw_tolerance)
+            current = float(self._cost.task(state, state.points[None])[0])
+        except ValueError as exc:
+            self._finish("failed", f"goal cannot be planned for: {exc}")
+            return
+        with self._lock:
+            self.error_m, self.current_cost = error, current
+            self.best_cost = current if math.isnan(self.best_cost) else min(self.best_cost, current)
+            self.cost_history.append((time.time(), current))
+        if reached:
+            self._finish("reached", f"error {error:.4f} <= tolerance {goal.tolerance:.4f}")
+            return
+        try:
+            result = self._mppi.command(state)
+        except ModelUnavailable as exc:
+            self._hold(f"world model {self.config.model}: {exc}", "model")
+            return
+        except ValueError as exc:  # the model refuses this scene (e.g. unknown material)
+            self._finish("failed", f"world model refused the scene: {exc}")
+            return
+        if time.monotonic() - t0 + age > self.config.snapshot_max_age:
+            self.counters["stale_plan_dropped"] += 1
+            self._hold("plan finished after the snapshot went stale", "stale_plan")
+            return
+        action = result.action.cpu().numpy()
+        try:
+            acks = self.robot.send(action)
+        except RobotUnavailable as exc:
+            self._hold(f"robot bridge: {exc}", "robot")
+            return
+        rejected = [a.reason for a in acks if not a.accepted]
+        with self._lock:
+            self._last_seq = snap.seq
+            self.iteration += 1
+            self.counters["commands_sent"] += 1
+            if rejected:
+                self.counters["commands_rejected"] += 1
+                self.reason = f"bridge rejected: {rejected[0]}"
+            elif self.state == "holding":
+                self._set_state("planning", "resumed")
+            else:
+                self.reason = "planning"
+            self._latency.append(time.monotonic() - t0)
+            self._step_times.append(time.monotonic())
+            self.last_plan = self._plan_dict(result, snap)
+        self._publish_plan()
+
+    def _plan_dict(self, result: PlanResult, snap: ParticleSnapshot) -> dict:
+        predicted = result.predicted[0, -1].cpu().numpy() if result.predicted is not None else None
+        return {
+            "actions": result.actions.cpu().numpy(), "cost": result.plan_cost, "best_sample_cost": result.best_cost,
+            "iteration_costs": result.iteration_costs, "compute_s": result.compute_s,
+            "snapshot_seq": int(snap.seq), "predicted": predicted, "current": np.asarray(snap.points),
+            "nonfinite": result.nonfinite,
+        }
+
+    def _publish_plan(self) -> None:
+        with self._lock:
+            plan = self.last_plan
+            if plan is None:
+                return
+            self._plan_seq += 1
+            msg = Plan(seq=self._plan_seq, scene=self.config.scene, model=self.config.model, state=self.state,
+                       actions=plan["actions"].astype(np.float32), cost=float(plan["cost"]),
+                       iteration=self.iteration, snapshot_seq=plan["snapshot_seq"],
+                       predicted=None if plan["predicted"] is None else plan["predicted"].astype(np.float32))
+        try:
+            self.publish(msg)
+            self.counters["plans_published"] += 1
+        except Exception as exc:
+            self.counters["plan_publish_failed"] += 1
+            log.debug("publishing the plan failed: %r", exc)
+
+    def run(self, stop: threading.Event) -> None:
+        """Run ``step`` every control period until ``stop`` is set (drift-free schedule)."""
+        period = self.config.control_period
+        next_t = time.monotonic()
+        while not stop.is_set():
+            try:
+                self.step()
+            except Exception:  # a bug in one step must not end the loop
+                self.counters["step_error"] += 1
+                log.exception("control step failed")
+            next_t += period
+            delay = next_t - time.monotonic()
+            if delay < 0:  # overran: start the next period now, do not try to catch up
+                self.counters["overruns"] += 1
+                next_t = time.monotonic()
+                delay = 0.0
+            stop.wait(delay)
+
+    # ---- read side (HTTP) ----------------------------------------------------------------------
+    def status(self) -> dict:
+        """Everything /status reports."""
+        with self._lock:
+            times = list(self._step_times)
+            rate = (len(times) - 1) / (times[-1] - times[0]) if len(times) > 2 and times[-1] > times[0] else 0.0
+            snap, age = self.snapshots()
+            goal = self.goal
+            return {
+                "state": self.state, "reason": self.reason, "scene": self.config.scene, "model": self.config.model,
+                "arms": list(self.config.arms),
+                "goal": None if goal is None else {
+                    "kind": "cloud" if goal.points is not None else "pose", "name": goal.name,
+                    "tolerance": goal.tolerance, "yaw_tolerance": goal.yaw_tolerance,
+                    "points": None if goal.points is None else len(goal.points)},
+                "cost": _finite(self.current_cost), "best_cost": _finite(self.best_cost),
+                "error_m": _finite(self.error_m),
+                "plan_cost": None if self.last_plan is None else _finite(self.last_plan["cost"]),
+                "iteration": self.iteration,
+                "step_latency_s": statistics.median(self._latency) if self._latency else None,
+                "control_rate_hz": rate,
+                "snapshot_age_s": _finite(age), "snapshot_seq": None if snap is None else int(snap.seq),
+                "elapsed_s": time.monotonic() - self._started if self._started else 0.0,
+                "counters": dict(self.counters),
+                "cost_history": [[t, c] for t, c in self.cost_history],
+            }
+
+    def plan_json(self) -> dict | None:
+        """The latest plan with the current, predicted and goal clouds, as JSON-ready lists."""
+        with self._lock:
+            plan, goal = self.last_plan, self.goal
+            if plan is None:
+                return None
+            return {
+                "state": self.state, "iteration": self.iteration, "cost": _finite(plan["cost"]),
+                "compute_s": plan["compute_s"], "snapshot_seq": plan["snapshot_seq"],
+                "actions": plan["actions"].tolist(), "iteration_costs": plan["iteration_costs"],
+                "current": np.asarray(plan["current"]).tolist(),
+                "predicted": None if plan["predicted"] is None else plan["predicted"].tolist(),
+                "goal": None if goal is None or goal.points is None else np.asarray(goal.points).tolist(),
+            }
+
+
+def _finite(x: float) -> float | None:
+    return float(x) if x is not None and math.isfinite(x) else None

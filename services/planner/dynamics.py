@@ -1,0 +1,122 @@
+"""The planner's dynamics callables: the world model in process, or the rollout service over Zenoh.
+
+Both are ``dynamics(state: PlanState, actions (B, H, A)) -> (B, T, N, 3)`` predicted particles,
+T = H (trajectory) or 1 (final states only). Failures of the remote model surface as
+``ModelUnavailable`` so the controller can hold and retry.
+
+Legend: B samples, H horizon, A action width, N particles, M tool points.
+"""
+
+from __future__ import annotations
+
+import logging
+from typing import Any
+
+import numpy as np
+import torch
+
+from services.common import keys
+from services.common.bus import Bus, NoReply, RemoteError
+from services.common.codec import WireError
+from services.common.messages import ObjectInfo, ParticleSnapshot, RolloutReply, RolloutRequest
+from services.planner.state import PlanState
+
+log = logging.getLogger(__name__)
+
+
+class ModelUnavailable(RuntimeError):
+    """The world model did not answer (gone, overloaded, not ready); ``code`` says which."""
+
+    def __init__(self, code: str, message: str) -> None:
+        super().__init__(f"{code}: {message}")
+        self.code = code
+
+
+class LocalDynamics:
+    """A WorldModel (``rollout`` API of the BRIEF) called in this process.
+
+    Args:
+        model: the WorldModel.
+        device: where inputs are put (the model's device).
+    """
+
+    def __init__(self, model: Any, device: str = "cpu") -> None:
+        self.model = model
+        self.device = torch.device(device)
+        self.name = str(getattr(model, "name", "local"))
+
+    def __call__(self, state: PlanState, actions: torch.Tensor) -> torch.Tensor:
+        dev = self.device
+        out = self.model.rollout(
+            state.points.to(dev)[None], state.material.to(dev), state.ee_points.to(dev)[None],
+            state.ee_arm.to(dev), actions.to(dev),
+        )  # (B, H, N, 3)
+        return out.to(actions.device)
+
+    def ping(self) -> bool:
+        return True
+
+
+def snapshot_of(state: PlanState, scene: str = "planner") -> ParticleSnapshot:
+    """The state as a ParticleSnapshot to put in a RolloutRequest (reuses the original if any)."""
+    if state.snapshot is not None:
+        return state.snapshot
+    ids = sorted(set(state.object_id.tolist()))
+    material = state.material.cpu().numpy()
+    oid = state.object_id.cpu().numpy()
+    objects = [ObjectInfo(id=int(i), name=f"object{i}", material=int(material[oid == i][0])) for i in ids]
+    return ParticleSnapshot(
+        seq=state.seq, scene=scene, points=state.points.cpu().numpy().astype(np.float32),
+        material=material.astype(np.uint8), object_id=oid.astype(np.uint16), objects=objects,
+        ee_points=state.ee_points.cpu().numpy().astype(np.float32),
+        ee_arm=state.ee_arm.cpu().numpy().astype(np.uint8), source="replay",
+    )
+
+
+class ZenohDynamics:
+    """A client of ``pf/worldmodel/<model>/rollout``.
+
+    Args:
+        bus: an open Bus.
+        model: the served model's name.
+        return_: "trajectory" (B, H, N, 3) or "final" (B, 1, N, 3) states from the service.
+        timeout: seconds to wait for one reply.
+    """
+
+    def __init__(self, bus: Bus, model: str, return_: str = "trajectory", timeout: float = 2.0) -> None:
+        if return_ not in ("trajectory", "final"):
+            raise ValueError(f"return_ must be 'trajectory' or 'final', got {return_!r}")
+        self.bus = bus
+        self.name = model
+        self.key = keys.worldmodel_rollout(model)
+        self.info_key = keys.worldmodel_info(model)
+        self.return_ = return_
+        self.timeout = timeout
+        self.last_compute_s = 0.0
+
+    def __call__(self, state: PlanState, actions: torch.Tensor) -> torch.Tensor:
+        req = RolloutRequest(state=snapshot_of(state), actions=actions.detach().cpu().numpy().astype(np.float32),
+                             return_=self.return_)
+        try:
+            reply = self.bus.query(self.key, req, RolloutReply, timeout=self.timeout)
+        except NoReply as exc:
+            raise ModelUnavailable("no_reply", str(exc)) from None
+        except RemoteError as exc:
+            if exc.code == "bad_request":
+                raise ValueError(f"world model refused the request: {exc.message}") from None
+            raise ModelUnavailable(exc.code, exc.message) from None
+        except WireError as exc:
+            raise ModelUnavailable("bad_reply", exc.message) from None
+        self.last_compute_s = reply.compute_s
+        states = torch.from_numpy(np.array(reply.states, dtype=np.float32)).to(actions.device)
+        return states if states.dim() == 4 else states[:, None]  # (B, T, N, 3)
+
+    def ping(self) -> bool:
+        """Whether the model answers its info query now."""
+        from services.common.messages import ModelCard
+
+        try:
+            self.bus.query(self.info_key, None, ModelCard, timeout=min(self.timeout, 1.0))
+            return True
+        except (NoReply, RemoteError, WireError):
+            return False

@@ -1,0 +1,147 @@
+"""`pf planner --scene S --model M --arm A`: the closed-loop planner service and its HTTP API.
+
+Wires the ``Controller`` to Zenoh: particles from ``pf/particles/<scene>`` (newest only), the
+world model over ``pf/worldmodel/<model>/rollout`` (or in process with ``--dynamics local``),
+commands to ``pf/robot/<arm>/command``, Plans on ``pf/planner/<scene>/plan``, goals from
+``pf/planner/<scene>/goal`` and from the HTTP API (which also publishes them). The control loop
+runs in the main thread; uvicorn serves the API on a daemon thread.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+
+import numpy as np
+
+from services.common import keys
+from services.common.bus import Bus
+from services.common.messages import Goal, ParticleSnapshot, Plan
+from services.planner.app import Readiness, create_app
+from services.planner.controller import Controller, ControllerConfig
+from services.planner.costs import CostConfig
+from services.planner.dynamics import LocalDynamics, ZenohDynamics
+from services.planner.mppi import MPPIConfig
+from services.planner.robot import BridgeLink
+from services.planner.settings import PlannerSettings
+
+log = logging.getLogger(__name__)
+
+
+def mppi_config(settings: PlannerSettings) -> MPPIConfig:
+    """MPPI settings for the planner's arms: x, y (and z unless planar) within +-max_step."""
+    n = len(settings.arm)
+    z = 0.0 if settings.planar else settings.max_step
+    z_sigma = 1e-6 if settings.planar else settings.noise_sigma  # sampled, then clipped to 0
+    return MPPIConfig(
+        horizon=settings.horizon, num_samples=settings.samples, action_dim=3 * n,
+        noise_sigma=(settings.noise_sigma, settings.noise_sigma, z_sigma) * n,
+        smoothing=settings.smoothing, temperature=settings.temperature, iterations=settings.iterations,
+        action_low=(-settings.max_step, -settings.max_step, -z) * n,
+        action_high=(settings.max_step, settings.max_step, z) * n, seed=settings.seed,
+    )
+
+
+def cost_config(settings: PlannerSettings) -> CostConfig:
+    return CostConfig(workspace_low=tuple(settings.workspace_low), workspace_high=tuple(settings.workspace_high),
+                      no_pass_materials=tuple(settings.no_pass_materials), clearance=settings.clearance,
+                      action_scale=settings.max_step)
+
+
+class CachedCheck:
+    """Run an expensive check at most every ``period`` seconds."""
+
+    def __init__(self, check, period: float = 1.0) -> None:
+        self.check, self.period = check, period
+        self._t, self._value = -1e9, (False, "not checked")
+
+    def __call__(self):
+        if time.monotonic() - self._t > self.period:
+            self._value, self._t = self.check(), time.monotonic()
+        return self._value
+
+
+def build(settings: PlannerSettings, bus: Bus):
+    """The controller and its app, wired to ``bus``. Returns (controller, app)."""
+    if settings.dynamics == "local":
+        from services.worldmodel.checkpoint import load_world_model
+
+        dynamics = LocalDynamics(load_world_model(settings.checkpoint, device=settings.device), settings.device)
+    else:
+        dynamics = ZenohDynamics(bus, settings.model, settings.rollout_return, settings.rollout_timeout)
+    latest = bus.subscribe_latest(keys.particles(settings.scene), ParticleSnapshot)
+    robot = BridgeLink(bus, settings.arm, settings.command_timeout, state_max_age=max(0.5, settings.snapshot_max_age))
+    plans = bus.publisher(keys.planner_plan(settings.scene), Plan)
+    config = ControllerConfig(scene=settings.scene, model=settings.model, arms=tuple(settings.arm),
+                              control_period=settings.control_period, snapshot_max_age=settings.snapshot_max_age,
+                              timeout=settings.timeout)
+    controller = Controller(config, mppi_config(settings), cost_config(settings), dynamics,
+                            lambda: (latest.get(), latest.age()), robot, plans.put)
+
+    goal_key = keys.planner_goal(settings.scene)
+    own_goals: set[float] = set()
+
+    def on_http_goal(goal: Goal) -> None:
+        own_goals.add(goal.stamp)
+        controller.set_goal(goal)
+        bus.put(goal_key, goal)  # for other observers; our own subscriber skips it by stamp
+
+    def on_bus_goal(goal: Goal, _key: str) -> None:
+        if goal.stamp in own_goals:
+            own_goals.discard(goal.stamp)
+            return
+        controller.set_goal(goal)
+
+    bus.subscribe(goal_key, Goal, on_bus_goal)
+
+    def snapshot_check():
+        age = latest.age()
+        return age <= settings.snapshot_max_age, f"snapshot age {age:.2f} s (bound {settings.snapshot_max_age} s)"
+
+    def model_check():
+        ok = dynamics.ping()
+        return ok, f"world model {settings.model} {'answers' if ok else 'does not answer'}"
+
+    def session_check():
+        closed = bus.session.is_closed()
+        return not closed, "session open" if not closed else "session closed"
+
+    def current_points():
+        snap = latest.get()
+        return None if snap is None else np.asarray(snap.points)
+
+    readiness = Readiness(session=session_check, model=CachedCheck(model_check), snapshot=snapshot_check)
+    app = create_app(settings, controller, readiness, on_goal=on_http_goal, current_points=current_points)
+    return controller, app
+
+
+def serve_http(app, host: str, port: int):
+    """Start uvicorn on a daemon thread; returns the server (set ``should_exit`` to stop it)."""
+    import uvicorn
+
+    server = uvicorn.Server(uvicorn.Config(app, host=host, port=port, log_level="warning", access_log=False,
+                                           lifespan="off"))
+    # uvicorn installs no signal handlers off the main thread: the runner keeps SIGINT/SIGTERM.
+    thread = threading.Thread(target=server.run, name="planner-http", daemon=True)
+    thread.start()
+    deadline = time.monotonic() + 10.0
+    while not server.started and thread.is_alive() and time.monotonic() < deadline:
+        time.sleep(0.02)
+    if not server.started:
+        raise RuntimeError(f"HTTP API did not start on {host}:{port}")
+    log.info("HTTP API on http://%s:%d", host, port)
+    return server
+
+
+def main(settings: PlannerSettings, bus: Bus) -> None:
+    """Entry point of `pf planner` (called by the runner with an open bus)."""
+    controller, app = build(settings, bus)
+    server = serve_http(app, settings.http_host, settings.http_port) if settings.http_port else None
+    stop = threading.Event()
+    try:
+        controller.run(stop)
+    finally:
+        stop.set()
+        if server is not None:
+            server.should_exit = True

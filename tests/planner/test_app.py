@@ -1,0 +1,126 @@
+"""The planner's HTTP API: FastAPI TestClient, then a real uvicorn server with the CLI clients."""
+
+from __future__ import annotations
+
+import argparse
+import json
+
+import httpx
+import pytest
+from fastapi.testclient import TestClient
+from pydantic import ValidationError
+
+from services.planner.app import Readiness, create_app
+from services.planner.client import send_goal, show_status
+from services.planner.service import serve_http
+from services.planner.settings import PlannerSettings
+from tests.conftest import free_port
+from tests.planner.test_controller import FakeWorld, make
+
+
+class Checks:
+    def __init__(self) -> None:
+        self.model_ok = True
+
+    def readiness(self, world: FakeWorld) -> Readiness:
+        return Readiness(session=lambda: (True, "open"), model=lambda: (self.model_ok, "model"),
+                         snapshot=lambda: (world.age < 0.5, f"age {world.age}"))
+
+
+def build(token: str = "", host: str = "127.0.0.1"):
+    world = FakeWorld()
+    ctl, _, _ = make(world)
+    checks = Checks()
+    settings = PlannerSettings(scene="test", model="push", http_host=host, token=token, http_port=8700)
+    app = create_app(settings, ctl, checks.readiness(world), current_points=lambda: world.snap.points)
+    return TestClient(app), ctl, world, checks
+
+
+def test_health_and_readiness_are_separate_and_real() -> None:
+    client, _, world, checks = build()
+    assert client.get("/healthz").json() == {"status": "ok"}
+    r = client.get("/readyz")
+    assert r.status_code == 200 and r.json()["ready"] is True
+    checks.model_ok = False
+    r = client.get("/readyz")
+    assert r.status_code == 503 and r.json()["checks"]["model"]["ok"] is False
+    checks.model_ok, world.age = True, 2.0
+    r = client.get("/readyz")
+    assert r.status_code == 503 and r.json()["checks"]["snapshot"]["ok"] is False
+    assert client.get("/healthz").status_code == 200  # alive while not ready
+
+
+def test_goal_start_plan_stop_and_metrics() -> None:
+    client, ctl, world, _ = build()
+    assert client.get("/plan").status_code == 404
+    assert client.post("/start").status_code == 409  # no goal yet
+    r = client.post("/goal", json={"shift": [0.03, 0.0, 0.0], "tolerance": 0.004})
+    assert r.status_code == 200 and r.json()["goal"]["kind"] == "cloud" and r.json()["state"] == "idle"
+    assert client.post("/goal", json={"shift": [0.1, 0, 0], "points": [[0, 0, 0]]}).status_code == 400
+    assert client.post("/goal", json={"points": [[0, 0]]}).status_code == 400
+    assert client.post("/start").json()["state"] == "planning"
+    ctl.step()
+    plan = client.get("/plan").json()
+    assert len(plan["actions"]) == 5 and len(plan["predicted"]) == 25 and len(plan["goal"]) == 25
+    status = client.get("/status").json()
+    for key in ("state", "goal", "cost", "best_cost", "iteration", "step_latency_s", "control_rate_hz",
+                "model", "arms", "snapshot_age_s"):
+        assert key in status
+    assert status["iteration"] == 1 and status["model"] == "push" and status["arms"] == ["arm0"]
+    text = client.get("/metrics").text
+    assert 'pf_planner_state{state="planning"} 1.0' in text
+    assert 'pf_planner_events_total{event="commands_sent"} 1' in text
+    assert "# TYPE pf_planner_iterations_total counter" in text
+    assert client.post("/stop").json()["state"] == "stopped" and world.stops == 1
+    pose = client.post("/goal", json={"object_id": 0, "pose": [0.1, 0.0, 0.3], "start": True})
+    assert pose.status_code == 200 and pose.json()["goal"]["kind"] == "pose" and pose.json()["state"] == "planning"
+
+
+def test_openapi_and_the_live_page() -> None:
+    client, _, _, _ = build()
+    paths = client.get("/openapi.json").json()["paths"]
+    for path in ("/healthz", "/readyz", "/status", "/goal", "/start", "/stop", "/plan", "/metrics"):
+        assert path in paths
+    html = client.get("/").text
+    assert "<canvas" in html and "planner test / push" in html and "fetch(\"status\")" in html
+
+
+def test_token_is_required_on_mutating_routes_only() -> None:
+    client, _, _, _ = build(token="s3cret")
+    assert client.post("/stop").status_code == 401
+    assert client.post("/stop", headers={"Authorization": "Bearer wrong"}).status_code == 401
+    assert client.post("/stop", headers={"Authorization": "Bearer s3cret"}).status_code == 200
+    assert client.post("/goal", json={"shift": [0, 0, 0]}, headers={"X-PF-Token": "s3cret"}).status_code == 200
+    assert client.get("/status").status_code == 200
+
+
+def test_refuses_to_bind_off_loopback_without_a_token() -> None:
+    with pytest.raises(ValidationError, match="token"):
+        PlannerSettings(http_host="0.0.0.0")
+    PlannerSettings(http_host="0.0.0.0", token="t")  # fine with one
+    settings = PlannerSettings.model_construct(http_host="0.0.0.0", token="", scene="s", model="m")
+    with pytest.raises(ValueError, match="without a token"):
+        create_app(settings, None, None)
+
+
+def test_real_uvicorn_server_with_the_cli_clients(capsys) -> None:
+    world = FakeWorld()
+    ctl, _, _ = make(world)
+    port = free_port()
+    settings = PlannerSettings(scene="test", model="push", http_port=port)
+    app = create_app(settings, ctl, Checks().readiness(world), current_points=lambda: world.snap.points)
+    server = serve_http(app, "127.0.0.1", port)
+    url = f"http://127.0.0.1:{port}"
+    try:
+        assert httpx.get(f"{url}/healthz").status_code == 200
+        args = argparse.Namespace(url=url, token=None, points=None, shift=[0.02, 0.0, 0.0], pose=None,
+                                  tolerance=0.01, start=True)
+        assert send_goal(args) == 0
+        assert json.loads(capsys.readouterr().out)["state"] == "planning"
+        ctl.step()
+        assert show_status(argparse.Namespace(url=url, watch=0.0)) == 0
+        status = json.loads(capsys.readouterr().out)
+        assert status["iteration"] == 1 and status["goal"]["tolerance"] == 0.01
+    finally:
+        server.should_exit = True
+    assert show_status(argparse.Namespace(url="http://127.0.0.1:1", watch=0.0)) == 1
