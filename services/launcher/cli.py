@@ -1,0 +1,67 @@
+"""`pf up` and `pf demo`."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from services.launcher.system import TASKS
+
+
+def _system_arguments(p: argparse.ArgumentParser, default_goal: str) -> None:
+    p.add_argument("--task", default="box_pushing", choices=TASKS, help="task (default box_pushing)")
+    p.add_argument("--goal", default=default_goal,
+                   help="'random' (an unseen goal drawn from --seed) or a named goal: forward, left, diagonal, turn")
+    p.add_argument("--model", default="particleformer",
+                   help="shipped model kind to plan with: particleformer, particleformer-cd, gbnd")
+    p.add_argument("--checkpoint", default=None, help="checkpoint file (default models/<task>/<model>.pt)")
+    p.add_argument("--truth-particles", action="store_true",
+                   help="skip perception and plan on the simulator's ground-truth particles")
+    p.add_argument("--scene", default="demo", help="scene name used in every key (default demo)")
+    p.add_argument("--seed", type=int, default=0, help="episode and goal seed (default 0)")
+    p.add_argument("--api-port", type=int, default=8700, help="planner HTTP API port (default 8700)")
+    p.add_argument("--real-time-factor", type=float, default=1.0, help="simulator speed (default 1.0)")
+    p.add_argument("--ready-timeout", type=float, default=180.0, help="seconds to wait for all services")
+    p.add_argument("--log-level", default="INFO", help="log level of the services")
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    up = sub.add_parser(
+        "up", help="start the whole system on loopback Zenoh (sim, perception, world model, planner, bridges)",
+        description="Start every service as a supervised local process on loopback Zenoh: a router, "
+        "pf sim, pf perception (unless --truth-particles), pf worldmodel, pf planner and one "
+        "pf robot-bridge per arm. Logs are prefixed per service; a crashed service is restarted "
+        "with backoff; Ctrl-C or SIGTERM stops everything.")
+    _system_arguments(up, default_goal="random")
+    up.add_argument("--no-planner", action="store_true", help="run the world only (sim, perception, bridges)")
+    up.set_defaults(func=_up)
+    demo = sub.add_parser(
+        "demo", help="closed-loop demo: push the box to an unseen goal pose, write a report",
+        description="Run `pf up`, give the planner a goal the models never saw, print a line per "
+        "control step, and write result.json and report.png into --out.")
+    _system_arguments(demo, default_goal="random")
+    demo.add_argument("--out", default="reports/demo", help="report folder (default reports/demo)")
+    demo.add_argument("--budget", type=float, default=240.0, help="seconds before giving up (default 240)")
+    demo.set_defaults(func=_demo)
+
+
+def _options(args: argparse.Namespace, planner: bool = True):
+    from services.launcher.system import SystemOptions
+
+    return SystemOptions(task=args.task, scene=args.scene, model=args.model, checkpoint=args.checkpoint,
+                         truth_particles=args.truth_particles, planner=planner, api_port=args.api_port,
+                         seed=args.seed, real_time_factor=args.real_time_factor)
+
+
+def _up(args: argparse.Namespace) -> int:
+    from services.launcher.up import run_up
+
+    return run_up(_options(args, planner=not args.no_planner), args.ready_timeout, args.log_level)
+
+
+def _demo(args: argparse.Namespace) -> int:
+    from services.launcher.demo import DemoOptions, run_demo
+
+    opts = DemoOptions(system=_options(args), goal=args.goal, out=Path(args.out), budget_s=args.budget,
+                       ready_timeout=args.ready_timeout)
+    return run_demo(opts)

@@ -1,0 +1,255 @@
+"""`pf demo`: the closed loop on the embedded simulator, from start to a report folder.
+
+It starts the system (`pf up`), draws a goal the models never saw, hands it to the planner over
+its HTTP API, prints one progress line per control step, and when the planner reaches the goal
+(or gives up, or the time budget runs out) judges the result against the simulator's ground
+truth and writes `result.json` and `report.png` into the report folder.
+
+Ground truth: the simulator always publishes its true particles (fixed correspondence) on
+`pf/particles/<scene>_truth`; with `--truth-particles` the planner also plans on them.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import logging
+import math
+import time
+from pathlib import Path
+
+import httpx
+import numpy as np
+
+from services.common import keys
+from services.common.bus import Bus, Latest
+from services.common.messages import ParticleSnapshot
+from services.launcher.system import SystemOptions
+from services.launcher.up import install_stop_signals, running_system
+
+log = logging.getLogger(__name__)
+
+#: named goals for the rigid task: (dx, dy, dyaw_deg) of the box relative to its start pose
+NAMED_GOALS = {
+    "forward": (0.08, 0.0, 0.0),
+    "left": (0.0, 0.07, 0.0),
+    "diagonal": (0.06, 0.05, 10.0),
+    "turn": (0.05, 0.0, 20.0),
+}
+GOAL_SEED_OFFSET = 1_000_003  # goal draws never share a stream with dataset seeds
+
+
+@dataclasses.dataclass(frozen=True)
+class PlanarPose:
+    x: float
+    y: float
+    yaw: float  # radians
+
+    def compose(self, dx: float, dy: float, dyaw: float) -> PlanarPose:
+        return PlanarPose(self.x + dx, self.y + dy, wrap(self.yaw + dyaw))
+
+
+def wrap(angle: float) -> float:
+    return (angle + math.pi) % (2 * math.pi) - math.pi
+
+
+def rigid_pose(reference: np.ndarray, points: np.ndarray) -> tuple[np.ndarray, float]:
+    """The planar rigid motion (translation of the centroid, yaw) taking `reference` to `points`.
+
+    Both are (N, 3) with the same particle order (ground truth keeps correspondence).
+    Returns (centroid xy of `points`, yaw relative to `reference`).
+    """
+    a = reference[:, :2] - reference[:, :2].mean(0)
+    b = points[:, :2] - points[:, :2].mean(0)
+    h = a.T @ b
+    yaw = math.atan2(h[0, 1] - h[1, 0], h[0, 0] + h[1, 1])
+    return points[:, :2].mean(0), yaw
+
+
+def draw_goal(name: str, seed: int) -> tuple[str, tuple[float, float, float]]:
+    """(label, (dx, dy, dyaw_rad)) for a named goal or `random` (seeded, unseen)."""
+    if name in NAMED_GOALS:
+        dx, dy, dyaw = NAMED_GOALS[name]
+        return name, (dx, dy, math.radians(dyaw))
+    if name != "random":
+        raise ValueError(f"goal must be 'random' or one of {sorted(NAMED_GOALS)}, got {name!r}")
+    rng = np.random.default_rng(seed + GOAL_SEED_OFFSET)
+    dist = rng.uniform(0.05, 0.09)
+    direction = rng.uniform(-math.pi / 3, math.pi / 3)  # ahead of the pusher's side of the box
+    dyaw = math.radians(rng.uniform(-15, 15))
+    return f"random-{seed}", (dist * math.cos(direction), dist * math.sin(direction), dyaw)
+
+
+@dataclasses.dataclass
+class DemoOptions:
+    system: SystemOptions
+    goal: str = "random"
+    out: Path = Path("reports/demo")
+    budget_s: float = 240.0
+    ready_timeout: float = 180.0
+    tolerance: float = 0.02
+    yaw_tolerance_deg: float = 10.0
+
+
+def run_demo(opts: DemoOptions) -> int:
+    stop = install_stop_signals()
+    opts.out.mkdir(parents=True, exist_ok=True)
+    sysopts = opts.system
+    base = f"http://127.0.0.1:{sysopts.api_port}"
+    t_start = time.monotonic()
+    with running_system(sysopts, opts.ready_timeout, out=_LogFile(opts.out / "services.log")) as (sup, bus, ready):
+        if not ready:
+            print("demo: the system did not come up; see", opts.out / "services.log")
+            return 1
+        truth: Latest[ParticleSnapshot] = bus.subscribe_latest(keys.particles(f"{sysopts.scene}_truth"),
+                                                                ParticleSnapshot)
+        first = truth.wait(20.0)
+        if first is None:
+            print("demo: no ground-truth snapshot from the simulator")
+            return 1
+        rigid = _rigid_object(first)
+        start_pts = np.array(first.points[first.object_id == rigid])
+        start_xy, _ = rigid_pose(start_pts, start_pts)
+        start = PlanarPose(float(start_xy[0]), float(start_xy[1]), 0.0)
+        label, (dx, dy, dyaw) = draw_goal(opts.goal, sysopts.seed)
+        goal = start.compose(dx, dy, dyaw)
+        print(f"demo: task {sysopts.task}, goal {label}: move the box by ({dx * 100:.1f}, {dy * 100:.1f}) cm, "
+              f"turn {math.degrees(dyaw):.1f} deg")
+        print(f"demo: planner status at {base}/  (JSON: {base}/status)")
+        client = httpx.Client(base_url=base, timeout=5.0)
+        goal_pose_abs = [goal.x, goal.y, _absolute_yaw(first, rigid, goal.yaw)]
+        resp = client.post("/goal", json={"object_id": int(rigid), "pose": goal_pose_abs,
+                                          "tolerance": opts.tolerance,
+                                          "yaw_tolerance": math.radians(opts.yaw_tolerance_deg),
+                                          "name": label, "start": True})
+        if resp.status_code >= 400:
+            print(f"demo: the planner refused the goal: {resp.status_code} {resp.text}")
+            return 1
+        history, state, last_step = [], "planning", -1
+        deadline = time.monotonic() + opts.budget_s
+        while time.monotonic() < deadline and not stop.is_set():
+            time.sleep(sysopts_period(sysopts))
+            try:
+                status = client.get("/status").json()
+            except httpx.HTTPError as exc:
+                print(f"demo: planner API unreachable ({exc}); waiting")
+                continue
+            state = status.get("state", "?")
+            snap = truth.get()
+            pos_err, yaw_err = _pose_error(start_pts, snap, rigid, goal)
+            step = int(status.get("iteration") or 0)
+            if step != last_step:
+                last_step = step
+                cost = status.get("cost")
+                history.append({"t": round(time.monotonic() - t_start, 2), "step": step,
+                                "cost": cost, "pos_err": pos_err, "yaw_err_deg": math.degrees(yaw_err)})
+                print(f"step {step:4d}  state {state:<9} cost {_fmt(cost)}  "
+                      f"distance to goal {pos_err * 100:5.2f} cm, yaw error {math.degrees(yaw_err):5.1f} deg")
+            if state in ("reached", "failed", "stopped"):
+                break
+        final = truth.get()
+        pos_err, yaw_err = _pose_error(start_pts, final, rigid, goal)
+        reached = pos_err <= opts.tolerance and abs(math.degrees(yaw_err)) <= opts.yaw_tolerance_deg
+        result = {
+            "task": sysopts.task, "model": sysopts.model, "goal": label,
+            "goal_offset": {"dx": dx, "dy": dy, "dyaw_deg": math.degrees(dyaw)},
+            "reached": bool(reached), "planner_state": state,
+            "final_position_error_m": pos_err, "final_yaw_error_deg": abs(math.degrees(yaw_err)),
+            "steps": last_step, "wall_time_s": round(time.monotonic() - t_start, 2),
+            "perception": not sysopts.truth_particles, "history": history,
+            "restarts": sup.restarts(),
+        }
+        (opts.out / "result.json").write_text(json.dumps(result, indent=2))
+        _plot(opts.out / "report.png", start_pts, _goal_cloud(start_pts, start, goal),
+              np.array(final.points[final.object_id == rigid]), first, final, history, label)
+    print(f"demo: {'REACHED' if reached else 'NOT reached'}: position error {pos_err * 100:.2f} cm, "
+          f"yaw error {abs(math.degrees(yaw_err)):.1f} deg after {last_step} steps; report in {opts.out}")
+    return 0 if reached else 1
+
+
+def sysopts_period(opts: SystemOptions) -> float:
+    return 0.1 / max(opts.real_time_factor, 1e-3)
+
+
+def _rigid_object(snap: ParticleSnapshot) -> int:
+    for obj in snap.objects:
+        if obj.material == 1:
+            return obj.id
+    raise ValueError("the scene has no rigid object to bring to a pose")
+
+
+def _absolute_yaw(first: ParticleSnapshot, rigid: int, rel_yaw: float) -> float:
+    # the planner's pose goal is in the base frame: the box's current yaw plus the turn
+    pts = np.asarray(first.points[first.object_id == rigid])
+    centred = pts[:, :2] - pts[:, :2].mean(0)
+    cov = centred.T @ centred
+    w, v = np.linalg.eigh(cov)
+    yaw0 = math.atan2(v[1, -1], v[0, -1])
+    return wrap(yaw0 + rel_yaw)
+
+
+def _pose_error(start_pts: np.ndarray, snap: ParticleSnapshot, rigid: int, goal: PlanarPose) -> tuple[float, float]:
+    pts = np.asarray(snap.points[snap.object_id == rigid])
+    xy, yaw = rigid_pose(start_pts, pts)
+    return float(np.hypot(xy[0] - goal.x, xy[1] - goal.y)), wrap(yaw - goal.yaw)
+
+
+def _goal_cloud(start_pts: np.ndarray, start: PlanarPose, goal: PlanarPose) -> np.ndarray:
+    c, s = math.cos(goal.yaw), math.sin(goal.yaw)
+    rel = start_pts[:, :2] - start_pts[:, :2].mean(0)
+    xy = rel @ np.array([[c, s], [-s, c]]) + [goal.x, goal.y]
+    return np.c_[xy, start_pts[:, 2]]
+
+
+def _fmt(x) -> str:
+    return f"{x:8.4f}" if isinstance(x, int | float) else f"{'-':>8}"
+
+
+def _plot(path: Path, start, goal, final, first: ParticleSnapshot, last: ParticleSnapshot, history, label) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, (ax, bx) = plt.subplots(1, 2, figsize=(11, 4.8))
+    ax.scatter(start[:, 0], start[:, 1], s=4, c="0.6", label="start")
+    ax.scatter(goal[:, 0], goal[:, 1], s=4, c="tab:green", label="goal")
+    ax.scatter(final[:, 0], final[:, 1], s=4, c="tab:blue", label="final")
+    ee = np.asarray(last.ee_points)
+    if len(ee):
+        ax.scatter(ee[:, 0], ee[:, 1], s=6, c="tab:red", label="pusher (final)")
+    ax.set_aspect("equal")
+    ax.set_title(f"top view, goal {label}")
+    ax.set_xlabel("x (m)")
+    ax.set_ylabel("y (m)")
+    ax.legend(loc="best", fontsize=8)
+    steps = [h["step"] for h in history]
+    bx.plot(steps, [h["pos_err"] * 100 for h in history], label="position error (cm)")
+    bx.plot(steps, [h["yaw_err_deg"] for h in history], label="yaw error (deg)")
+    costs = [h["cost"] for h in history]
+    if any(isinstance(c, int | float) for c in costs):
+        bx2 = bx.twinx()
+        bx2.plot(steps, [c if isinstance(c, int | float) else np.nan for c in costs], "k--", lw=1, label="cost")
+        bx2.set_ylabel("planner cost")
+    bx.set_xlabel("control step")
+    bx.legend(loc="upper right", fontsize=8)
+    bx.set_title("cost and error per step")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+class _LogFile:
+    """Service logs go to a file during the demo; the terminal shows progress lines only."""
+
+    def __init__(self, path: Path):
+        self._f = open(path, "w")  # noqa: SIM115 (closed with the process)
+
+    def write(self, text: str) -> None:
+        self._f.write(text)
+
+    def flush(self) -> None:
+        self._f.flush()
+
+    def isatty(self) -> bool:
+        return False
