@@ -67,7 +67,7 @@ class ModelKind:
 MODEL_KINDS: dict[str, ModelKind] = {
     "particleformer": ModelKind("particleformer", alpha=0.5),
     "particleformer-cd": ModelKind("particleformer", alpha=1.0),  # paper's "w/o Hybrid"
-    "gbnd": ModelKind("gbnd", alpha=1.0),
+    "gbnd": ModelKind("gbnd", alpha=0.5),  # the paper retrains GBND with the hybrid loss
 }
 
 _ARCHS: dict[str, Arch] = {}
