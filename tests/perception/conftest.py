@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from services.perception.config import PerceptionConfig
+from tests.conftest import REPO  # noqa: F401 (re-exported for tests)
 from services.perception.synthetic import Box, SyntheticCamera, render_stereo
 
 BLUE_BOX = Box(0, (0.0, 0.0, 0.03), (0.08, 0.06, 0.06), (40, 60, 200))

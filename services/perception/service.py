@@ -1,0 +1,249 @@
+"""`pf perception`: stereo frames in, ParticleSnapshot out on `pf/particles/<scene>`.
+
+Threads: the source (a Zenoh subscriber for `sim`, a reader thread for `replay` / `zed`) only
+drops each frame into a one-slot mailbox; one worker takes the newest frame, runs the pipeline
+and publishes. A frame replaced in the mailbox before the worker took it is counted as
+`dropped_stale`: the service always works on the newest frame and never queues. The newest
+snapshot is also served as a queryable on the same key; counters and median stage timings go
+to `pf/stats/perception/<instance>` and the log.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from collections import Counter, deque
+import numpy as np
+from services.common import keys
+from services.common.bus import Bus
+from services.common.codec import WireError
+from services.common.messages import ObjectInfo, ParticleSnapshot, StereoFrame, Stats
+from services.common.runner import wait_forever
+from services.perception.config import PerceptionConfig, load_config
+from services.perception.pipeline import STAGES, PerceptionResult, Pipeline
+from services.perception.settings import PerceptionSettings
+from services.perception.sources import (BadFrame, Frame, ReplaySource, ZedUvcSource, frame_from_stereo,
+                                         load_extrinsics)
+
+log = logging.getLogger(__name__)
+
+
+class FrameMailbox:
+    """One slot holding the newest frame; replacing an untaken frame counts it as stale."""
+
+    def __init__(self) -> None:
+        self._cond = threading.Condition()
+        self._frame: Frame | None = None
+        self.dropped = 0
+        self.received = 0
+
+    def put(self, frame: Frame) -> None:
+        with self._cond:
+            if self._frame is not None:
+                self.dropped += 1
+            self._frame = frame
+            self.received += 1
+            self._cond.notify()
+
+    def take(self, timeout: float) -> Frame | None:
+        """The newest frame (emptying the slot), or None after `timeout` seconds."""
+        with self._cond:
+            if self._frame is None:
+                self._cond.wait(timeout)
+            frame, self._frame = self._frame, None
+            return frame
+
+
+class PerceptionService:
+    """The service's state and threads; `main` wires it to a bus.
+
+    Args:
+        settings: service settings.
+        config: the pipeline configuration.
+        bus: an open bus.
+    """
+
+    def __init__(self, settings: PerceptionSettings, config: PerceptionConfig, bus: Bus):
+        self.settings = settings
+        self.config = config
+        self.bus = bus
+        self.pipeline = Pipeline(config)
+        self.mailbox = FrameMailbox()
+        self.counters: Counter[str] = Counter()
+        self.timings: dict[str, deque] = {s: deque(maxlen=50) for s in (*STAGES, "total", "latency")}
+        self.latest: ParticleSnapshot | None = None
+        self._lock = threading.Lock()
+        self._stop = threading.Event()
+        self._threads: list[threading.Thread] = []
+        self.key = keys.particles(settings.scene)
+        self.publisher = bus.publisher(self.key, ParticleSnapshot)
+        self.stats_key = keys.service_stats("perception", bus.instance)
+        self.stats_pub = bus.publisher(self.stats_key, Stats)
+        bus.queryable(self.key, None, self._on_query)
+
+    # --- inputs ---------------------------------------------------------------------------
+    def on_stereo(self, msg: StereoFrame, key: str) -> None:
+        """Subscriber callback: convert and drop into the mailbox (never blocks on compute)."""
+        try:
+            self.mailbox.put(frame_from_stereo(msg))
+        except BadFrame as exc:
+            self.bad_frame(exc)
+
+    def bad_frame(self, exc: BadFrame) -> None:
+        """Count a frame that could not be used, logged once per kind."""
+        with self._lock:
+            self.counters["bad_frames"] += 1
+            self.counters[f"bad_frame:{exc.kind}"] += 1
+        self.bus.faults.count(f"bad_frame:{exc.kind}", exc.message)
+
+    def run_source(self, frames) -> None:
+        """Reader thread body for replay / zed sources."""
+        try:
+            for item in frames:
+                if self._stop.is_set():
+                    return
+                if isinstance(item, BadFrame):
+                    self.bad_frame(item)
+                else:
+                    self.mailbox.put(item)
+            log.info("source ended after %d frames", self.mailbox.received)
+        except Exception:
+            log.exception("frame source failed")
+            with self._lock:
+                self.counters["source_errors"] += 1
+
+    # --- work -----------------------------------------------------------------------------
+    def process(self, frame: Frame) -> ParticleSnapshot | None:
+        """Perceive one frame and publish its snapshot; None when the frame is bad."""
+        try:
+            result = self.pipeline(frame.left, frame.right, frame.calib, frame.segmentation)
+        except ValueError as exc:  # images that disagree with the calibration, sim masks without labels
+            kind = "wrong_size" if "expects" in str(exc) or "differ" in str(exc) else "unusable"
+            self.bad_frame(BadFrame(kind, f"frame {frame.seq}: {exc}"))
+            return None
+        if result.all_absent:
+            self.bad_frame(BadFrame("empty_masks", f"frame {frame.seq}: no configured object was seen"))
+        snapshot = self.snapshot(frame, result)
+        self.publisher.put(snapshot)
+        with self._lock:
+            self.latest = snapshot
+            self.counters["published"] += 1
+            for stage, seconds in result.timings.items():
+                self.timings[stage].append(seconds)
+            self.timings["latency"].append(max(0.0, time.time() - frame.stamp))
+            for obj in result.objects:
+                if not obj.present:
+                    self.counters[f"absent:{obj.name}"] += 1
+        return snapshot
+
+    def snapshot(self, frame: Frame, result: PerceptionResult) -> ParticleSnapshot:
+        points, material, object_id = result.concatenated()
+        objects = [ObjectInfo(id=o.id, name=o.name, material=o.material, present=o.present)
+                   for o in result.objects]
+        return ParticleSnapshot(seq=frame.seq, scene=self.settings.scene, points=points, material=material,
+                                object_id=object_id, objects=objects, ee_points=np.zeros((0, 3), np.float32),
+                                source="replay" if self.settings.source == "replay" else "perception",
+                                stamp=frame.stamp)
+
+    def worker(self) -> None:
+        while not self._stop.is_set():
+            frame = self.mailbox.take(timeout=0.2)
+            if frame is None:
+                continue
+            try:
+                self.process(frame)
+            except Exception as exc:  # a bug on one frame must not stop the service
+                with self._lock:
+                    self.counters["pipeline_errors"] += 1
+                self.bus.faults.count(f"pipeline_error:{type(exc).__name__}", repr(exc))
+                log.debug("pipeline failed", exc_info=True)
+
+    def _on_query(self, request, key: str) -> ParticleSnapshot:
+        with self._lock:
+            latest = self.latest
+        if latest is None:
+            raise WireError("not_ready", f"no snapshot on {self.key} yet")
+        return latest
+
+    # --- reporting ------------------------------------------------------------------------
+    def stats(self) -> Stats:
+        with self._lock:
+            counters = dict(self.counters)
+            timings = {k: float(np.median(v)) for k, v in self.timings.items() if v}
+        counters.update(received=self.mailbox.received, dropped_stale=self.mailbox.dropped)
+        counters.update({f"bus:{k}": v for k, v in self.bus.counters.items()})
+        return Stats(service="perception", instance=self.bus.instance, counters=counters, timings=timings,
+                     info={"scene": self.settings.scene, "source": self.settings.source,
+                           "objects": [o.name for o in self.config.objects]})
+
+    def reporter(self) -> None:
+        last_published = 0
+        last_t = time.monotonic()
+        while not self._stop.wait(self.settings.stats_period):
+            stats = self.stats()
+            self.stats_pub.put(stats)
+            now = time.monotonic()
+            published = stats.counters.get("published", 0)
+            hz = (published - last_published) / (now - last_t)
+            last_published, last_t = published, now
+            stages = " ".join(f"{s}={stats.timings[s] * 1e3:.1f}" for s in (*STAGES, "total") if s in stats.timings)
+            log.info("%.1f Hz, %d published, %d stale dropped, %d bad; median ms: %s", hz, published,
+                     stats.counters["dropped_stale"], stats.counters.get("bad_frames", 0), stages or "-")
+
+    def start(self) -> None:
+        for name, target in (("perception-worker", self.worker), ("perception-stats", self.reporter)):
+            t = threading.Thread(target=target, name=name, daemon=True)
+            t.start()
+            self._threads.append(t)
+
+    def start_source(self, frames) -> None:
+        t = threading.Thread(target=self.run_source, args=(frames,), name="perception-source", daemon=True)
+        t.start()
+        self._threads.append(t)
+
+    def stop(self) -> None:
+        self._stop.set()
+        for t in self._threads:
+            t.join(timeout=2.0)
+
+
+def build_config(settings: PerceptionSettings) -> PerceptionConfig:
+    """The pipeline config from `--objects`, with `--masks` applied."""
+    if not settings.objects:
+        raise ValueError("--objects FILE (perception config YAML) is required")
+    config = load_config(settings.objects)
+    if settings.masks:
+        data = config.to_dict()
+        data["masks"] = settings.masks
+        config = PerceptionConfig.from_dict(data)
+    return config
+
+
+def main(settings: PerceptionSettings, bus: Bus) -> None:
+    """Run the perception service until a signal stops it."""
+    config = build_config(settings)
+    service = PerceptionService(settings, config, bus)
+    service.start()
+    source = None
+    try:
+        if settings.source == "sim":
+            bus.subscribe(keys.camera_stereo(settings.cam), StereoFrame, service.on_stereo)
+            log.info("perceiving %s -> %s", keys.camera_stereo(settings.cam), service.key)
+        elif settings.source == "replay":
+            source = ReplaySource(settings.replay, rate=settings.rate, loop=settings.loop)
+            service.start_source(source.frames())
+            log.info("replaying %d frames from %s -> %s", len(source), settings.replay, service.key)
+        else:
+            device: int | str = int(settings.device) if settings.device.isdigit() else settings.device
+            T = load_extrinsics(settings.extrinsics) if settings.extrinsics else None
+            source = ZedUvcSource(device, settings.calibration or None, T)
+            service.start_source(source.frames())
+            log.info("reading ZED UVC %s -> %s", settings.device, service.key)
+        wait_forever()
+    finally:
+        service.stop()
+        if isinstance(source, ZedUvcSource):
+            source.close()
+        log.info("final counters: %s", service.stats().counters)
+

@@ -1,0 +1,66 @@
+"""`pf perceive` over a small rendered dataset (written with the dataset API from synthetic renders)."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+
+import numpy as np
+
+from services.perception.synthetic import box_surface_points
+from services.sim.dataset import (Episode, Render, load_manifest, manifest_entry, new_manifest, read_episode,
+                                  upsert_entry, verify_dataset, write_episode, write_manifest)
+from tests.conftest import pf_command
+from tests.perception.conftest import BLUE_BOX, RED_CLOTH, REPO
+
+
+def _dataset(folder, scene):
+    box = box_surface_points(BLUE_BOX, 0.005)
+    lo_y = BLUE_BOX.center[1] - BLUE_BOX.size[1] / 2
+    box = box[(box[:, 2] > BLUE_BOX.size[2] - 1e-6) | (box[:, 1] < lo_y + 1e-6)]  # the faces the camera sees
+    cloth = box_surface_points(RED_CLOTH, 0.005)
+    cloth = cloth[cloth[:, 2] > RED_CLOTH.center[2]]  # its top face
+    pts = np.concatenate([box, cloth])
+    T = 2
+    cam = scene.camera
+    render = Render(left=np.stack([scene.left] * T), right=np.stack([scene.right] * T),
+                    depth=np.stack([scene.depth] * T), segmentation=np.stack([scene.segmentation] * T),
+                    K=cam.K.astype(np.float32), baseline=cam.baseline, T_base_cam=cam.T_base_cam.astype(np.float32))
+    ep = Episode(task="box_pushing", seed=0, points=np.stack([pts] * T).astype(np.float32),
+                 material=np.array([1] * len(box) + [4] * len(cloth), np.uint8),
+                 object_id=np.array([0] * len(box) + [1] * len(cloth), np.uint16),
+                 objects=[{"id": 0, "name": "box", "material": 1}, {"id": 1, "name": "cloth", "material": 4}],
+                 tool_points=np.zeros((T, 4, 3), np.float32), tool_arm=np.zeros(4, np.uint8),
+                 actions=np.zeros((T - 1, 3), np.float32), ee_pose=np.zeros((T, 1, 7), np.float32), render=render)
+    folder.mkdir()
+    write_episode(folder / "episode_000000.h5", ep)
+    manifest = new_manifest("box_pushing", [1, 4], {})
+    write_manifest(folder, upsert_entry(manifest, manifest_entry(folder, "episode_000000.h5", 0, "train", T)))
+    return ep
+
+
+def test_pf_perceive_stores_perceived_clouds_and_reports_accuracy(tmp_path, scene):
+    data = tmp_path / "data"
+    truth = _dataset(data, scene)
+    sha_before = load_manifest(data)["episodes"][0]["sha256"]
+    out = subprocess.run(pf_command("perceive", "--data", str(data), "--eval", "--json", str(tmp_path / "acc.json")),
+                         cwd=REPO, capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    assert "chamfer mm" in out.stdout
+    ep = read_episode(data / "episode_000000.h5", render=False)
+    P = int((truth.object_id == 0).sum() + (truth.object_id == 1).sum())  # budgets = ground-truth counts
+    assert ep.perceived.points.shape == (2, P, 3) and ep.perceived.valid.all()
+    assert (ep.perceived.material == truth.material).all()
+    assert load_manifest(data)["episodes"][0]["sha256"] != sha_before and verify_dataset(data) == []
+    rows = {r["object"]: r for r in json.loads((tmp_path / "acc.json").read_text())}
+    # Chamfer of a ~400-point sample against a 5 mm grid: sampling alone contributes ~4 mm
+    assert rows["box"]["frames"] == 2 and rows["box"]["chamfer_mm"] < 8
+    assert rows["cloth"]["chamfer_mm"] < 8 and rows["cloth"]["iou"] == 1.0  # sim masks
+
+
+def test_pf_perceive_bad_folder(tmp_path, capsys):
+    from services.cli import main
+
+    assert main(["perceive", "--data", str(tmp_path)]) == 1
+    assert "pf perceive" in capsys.readouterr().err
+    assert main(["perceive", "--data", str(tmp_path), "--masks", "hsv"]) == 2
