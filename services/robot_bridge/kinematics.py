@@ -15,6 +15,7 @@ Shapes: (6,) joint vector q in radians; (3,) positions in metres; (4,) quaternio
 from __future__ import annotations
 
 import logging
+import math
 from dataclasses import dataclass, field
 from importlib import resources
 
@@ -36,7 +37,8 @@ class KinematicsConfig:
     Attributes:
         tcp_offset: end-effector point in the flange frame, metres (a pusher's tip, say).
         damping: DLS damping lambda (metres / radians mixed; 0.05 keeps steps bounded near
-            the wrist singularity of the zero pose).
+            the wrist singularity of the zero pose). It is scaled down with the error, as in
+            Levenberg-Marquardt, so the last iterations converge fast.
         max_iterations: Newton-DLS iterations per IK step.
         tolerance_m: position error under which the solution counts as reached.
         orientation_tolerance_rad: orientation error under which the solution counts as reached.
@@ -117,8 +119,18 @@ def quat_to_matrix(quat: np.ndarray) -> np.ndarray:
 
 def rotation_error(current: np.ndarray, target: np.ndarray) -> np.ndarray:
     """(3,) axis-angle vector taking `current` (3, 3) to `target` (3, 3), in `base`."""
-    r = torch.as_tensor(target @ current.T, dtype=torch.float64)
-    return pk.matrix_to_axis_angle(r).numpy()
+    r = target @ current.T
+    cos = float(np.clip((np.trace(r) - 1.0) / 2.0, -1.0, 1.0))
+    axis = np.array([r[2, 1] - r[1, 2], r[0, 2] - r[2, 0], r[1, 0] - r[0, 1]])  # 2 sin(a) u
+    angle = math.acos(cos)
+    if angle < 1e-6:
+        return axis / 2.0
+    if math.pi - angle < 1e-3:  # near a half turn sin(a) vanishes: take u from R + I
+        m = (r + np.eye(3)) / 2.0
+        u = m[:, int(np.argmax(np.diag(m)))]
+        u = u / np.linalg.norm(u)
+        return angle * (u if float(u @ axis) >= 0.0 else -u)
+    return axis * (angle / (2.0 * math.sin(angle)))
 
 
 class XArm6Kinematics:
@@ -215,7 +227,6 @@ class XArm6Kinematics:
         target_p = np.asarray(position, dtype=np.float64).reshape(3)
         if rotation is None:
             rotation = self.fk(q).rotation
-        lam2 = cfg.damping ** 2
         err_p = np.inf
         err_r = np.inf
         pose = self.fk(q)
@@ -227,6 +238,7 @@ class XArm6Kinematics:
             if err_p < cfg.tolerance_m and err_r < cfg.orientation_tolerance_rad:
                 break
             e = np.concatenate([e_p, e_r])  # (6,)
+            lam2 = cfg.damping ** 2 * min(1.0, float(np.linalg.norm(e)) / 0.05) + 1e-8
             dq = jac.T @ np.linalg.solve(jac @ jac.T + lam2 * np.eye(6), e)  # (6,)
             q = q + dq
         else:

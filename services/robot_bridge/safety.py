@@ -137,19 +137,26 @@ class SafetyGuard:
     def estopped(self) -> bool:
         return self._estopped
 
+    @property
+    def last_motion_time(self) -> float:
+        """`time.monotonic()` of the last accepted motion command (-inf before the first)."""
+        return self._last_motion
+
+    def latch_estop(self) -> None:
+        """Refuse motion from now on, without waiting for the lock (a Zenoh callback calls
+        this; setting a bool is atomic). `emergency_stop` then stops the arm."""
+        self._estopped = True
+        self._armed = False
+
     def emergency_stop(self, source: str = "") -> None:
         """Stop the arm at once and refuse every motion command from now on (latched)."""
-        with self._lock:
-            already = self._estopped
-            self._estopped = True
-            self._armed = False
+        self.latch_estop()
         try:
             self.robot.emergency_stop()
         except Exception as exc:
             log.error("emergency stop on %s raised %r", self.robot.arm, exc)
-        if not already:
-            log.error("EMERGENCY STOP on arm %s%s; motion refused until restart", self.robot.arm,
-                      f" ({source})" if source else "")
+        log.error("EMERGENCY STOP on arm %s%s; motion refused until restart", self.robot.arm,
+                  f" ({source})" if source else "")
 
     def check_watchdog(self, now: float | None = None) -> bool:
         """Hold the arm if the last motion command is older than the watchdog period.
