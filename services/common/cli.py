@@ -26,12 +26,36 @@ def register(sub: argparse._SubParsersAction) -> None:
         description="A minimal service: echoes every message type for `pf bus check --connect`.")
     build_parser("bus-echo", ServiceSettings, parser=echo)
     echo.set_defaults(func=_bus_echo)
+    bench = sub.add_parser(
+        "bench", help="run a benchmark script of bench/ (bus, datagen, worldmodel, perception, planner, ...)",
+        description="Run bench/NAME.py with the remaining arguments; each prints a table of figures.")
+    bench.add_argument("name", help="benchmark name (a file bench/NAME.py)")
+    bench.add_argument("bench_args", nargs=argparse.REMAINDER, help="arguments for the benchmark")
+    bench.set_defaults(func=_bench)
     router = bus_sub.add_parser(
         "router", help="run a Zenoh router (the embedded stand-in for zenohd)",
         description="A Zenoh session in router mode that services connect to; `pf up` starts "
         "one on loopback. In a deployment the official zenohd image plays this part.")
     build_parser("router", ServiceSettings, parser=router)
     router.set_defaults(func=_bus_router, mode="router")
+
+
+def _bench(args: argparse.Namespace) -> int:
+    import runpy
+    import sys
+    from pathlib import Path
+
+    bench_dir = Path(__file__).resolve().parents[2] / "bench"
+    available = sorted(p.stem for p in bench_dir.glob("*.py"))
+    if args.name not in available:
+        print(f"pf bench: no benchmark {args.name!r}; available: {', '.join(available)}", file=sys.stderr)
+        return 2
+    sys.argv = [str(bench_dir / f"{args.name}.py"), *args.bench_args]
+    try:
+        runpy.run_path(sys.argv[0], run_name="__main__")
+    except SystemExit as exc:
+        return int(exc.code or 0)
+    return 0
 
 
 def _bus_check(args: argparse.Namespace) -> int:
