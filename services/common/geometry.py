@@ -44,6 +44,8 @@ __all__ = [
     "soft_hausdorff",
     "chamfer_hausdorff",
     "mse",
+    "masked_mean",
+    "log_mean_exp",
 ]
 
 _EPS_SQ = 1e-18  # squared-norm floor (1 nm): keeps sqrt's gradient finite at coincident points
@@ -147,14 +149,15 @@ def nearest_distances(
     return d_ab, d_ba, mask_a, mask_b
 
 
-def _masked_mean(d: torch.Tensor, mask: torch.Tensor | None) -> torch.Tensor:
+def masked_mean(d: torch.Tensor, mask: torch.Tensor | None) -> torch.Tensor:
+    """Mean of d (B, N) over dim 1, counting only valid entries (padded entries must be 0). (B,)"""
     if mask is None:
         return d.mean(dim=1)
     return d.sum(dim=1) / mask.sum(dim=1).to(d.dtype)
 
 
-def _soft_max(d: torch.Tensor, mask: torch.Tensor | None, temperature: float) -> torch.Tensor:
-    """Log-mean-exp of d over dim 1 at the given temperature, padded entries excluded. (B,)"""
+def log_mean_exp(d: torch.Tensor, mask: torch.Tensor | None, temperature: float) -> torch.Tensor:
+    """Log-mean-exp of distances d (B, N) >= 0 over dim 1 at a temperature, padded entries excluded. (B,)"""
     # Shift by the max first: m + T*log(mean(exp((d - m)/T))) keeps float32 accurate for large T.
     if mask is None:
         m = d.amax(dim=1, keepdim=True)  # (B, 1)
@@ -177,7 +180,7 @@ def chamfer(a, b, mask_a=None, mask_b=None) -> torch.Tensor:
         (B,) distances, in the units of the coordinates.
     """
     d_ab, d_ba, mask_a, mask_b = nearest_distances(a, b, mask_a, mask_b)
-    return _masked_mean(d_ab, mask_a) + _masked_mean(d_ba, mask_b)
+    return masked_mean(d_ab, mask_a) + masked_mean(d_ba, mask_b)
 
 
 def hausdorff(a, b, mask_a=None, mask_b=None) -> torch.Tensor:
@@ -209,7 +212,7 @@ def soft_hausdorff(a, b, mask_a=None, mask_b=None, temperature: float = 0.01) ->
     if not (isinstance(temperature, (int, float)) and temperature > 0 and math.isfinite(temperature)):
         raise ValueError(f"temperature must be a finite number > 0, got {temperature!r}")
     d_ab, d_ba, mask_a, mask_b = nearest_distances(a, b, mask_a, mask_b)
-    return _soft_max(d_ab, mask_a, temperature) + _soft_max(d_ba, mask_b, temperature)
+    return log_mean_exp(d_ab, mask_a, temperature) + log_mean_exp(d_ba, mask_b, temperature)
 
 
 def chamfer_hausdorff(a, b, mask_a=None, mask_b=None) -> tuple[torch.Tensor, torch.Tensor]:
@@ -219,7 +222,7 @@ def chamfer_hausdorff(a, b, mask_a=None, mask_b=None) -> tuple[torch.Tensor, tor
         ``(cd, hd)``, each (B,).
     """
     d_ab, d_ba, mask_a, mask_b = nearest_distances(a, b, mask_a, mask_b)
-    cd = _masked_mean(d_ab, mask_a) + _masked_mean(d_ba, mask_b)
+    cd = masked_mean(d_ab, mask_a) + masked_mean(d_ba, mask_b)
     hd = d_ab.amax(dim=1) + d_ba.amax(dim=1)
     return cd, hd
 
@@ -241,4 +244,4 @@ def mse(a: torch.Tensor, b: torch.Tensor, mask: torch.Tensor | None = None) -> t
     err = (a - b).pow(2).sum(-1)  # (B, N)
     if mask is not None:
         err = err.masked_fill(~mask, 0.0)
-    return _masked_mean(err, mask)
+    return masked_mean(err, mask)

@@ -182,16 +182,11 @@ class ParticleFormer(nn.Module):
         known = torch.zeros(256, dtype=torch.bool)
         known[list(cfg.materials)] = True
         self.register_buffer("material_known", known, persistent=False)
-        self.apply(self._init)
-        # Start as the identity dynamics (dx = 0): training moves away from "nothing moves".
+        # PyTorch's default (fan-in) init everywhere: at these widths it trains several times
+        # faster than GPT-style N(0, 0.02). The last layer starts at zero, i.e. the identity
+        # dynamics (dx = 0): training moves away from "nothing moves".
         nn.init.zeros_(self.f_pred[-1].weight)
         nn.init.zeros_(self.f_pred[-1].bias)
-
-    @staticmethod
-    def _init(m: nn.Module) -> None:
-        if isinstance(m, nn.Linear):
-            nn.init.normal_(m.weight, std=0.02)
-            nn.init.zeros_(m.bias)
 
     def material_onehot(self, material: torch.Tensor) -> torch.Tensor:
         """(..., N) integer codes -> (..., N, C) float one-hot. Raises ValueError on unknown codes."""

@@ -1,0 +1,340 @@
+"""k-step autoregressive training of any registered world-model architecture (paper section 3.3).
+
+Each iteration samples random windows (random episode, random start frame t), rolls the model
+out for k steps from the state at t, feeding it its own predictions, and minimises the hybrid
+loss against the clouds at t+1..t+k. AdamW (decay on matrices only), linear warm-up then cosine
+decay, gradient-norm clipping, one seeded ``torch.Generator`` for all sampling.
+
+Output folder:
+
+- ``last.pt``: checkpoint with ``training_state`` after every epoch; a rerun of the same command
+  resumes from it (same sampling stream, optimizer and schedule, so the result is the one an
+  uninterrupted run would give).
+- ``best.pt``: weights of the epoch with the lowest validation loss.
+- ``model.pt``: the final deliverable (best weights, final metrics, no training state).
+- ``log.jsonl``: one line per epoch (train/val losses, CD, HD, MSE, learning rate, time).
+- ``loss.png``: train and validation loss per epoch.
+
+CPU and CUDA share this code path: the data lives on the training device as padded tensors.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import logging
+import math
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from services.sim import dataset as ds
+from services.worldmodel import checkpoint as ckpt_io
+from services.worldmodel.data import SOURCES, EpisodeWindows, load_split
+from services.worldmodel.losses import hybrid_loss, rollout_metrics
+from services.worldmodel.registry import build_network, get_arch, model_kind
+
+log = logging.getLogger(__name__)
+
+
+@dataclasses.dataclass
+class TrainConfig:
+    """Training hyperparameters (the network's own live in ``net``, a dict of config overrides).
+
+    Attributes:
+        kind: ``particleformer``, ``particleformer-cd`` or another key of ``registry.MODEL_KINDS``.
+        alpha: Chamfer weight of the hybrid loss; None takes the kind's default (0.5 / 1.0).
+        temperature: soft-Hausdorff temperature in metres.
+        k: rollout steps per window (paper: 5).
+        batch_size: windows per iteration.
+        epochs: epochs of ``steps_per_epoch`` iterations each.
+        steps_per_epoch: optimizer steps per epoch.
+        lr: peak learning rate; weight_decay: AdamW decay (matrices only).
+        warmup_steps: linear warm-up length; min_lr_ratio: cosine floor as a fraction of lr.
+        grad_clip: max gradient norm (0 = off).
+        seed: seeds the network init, the sampling stream and dropout.
+        device: ``auto`` (CUDA if present), ``cpu``, ``cuda``, ``cuda:1``.
+        source: ``truth`` (ground-truth particles) or ``perceived`` (perceived clouds, no correspondence).
+        val_windows: fixed validation windows evaluated after every epoch.
+        net: overrides of the architecture config (e.g. ``{"d_model": 128}``).
+        threads: torch CPU threads (0 = leave torch's default).
+        max_minutes: stop cleanly after this long (0 = no limit); ``model.pt`` is still written.
+    """
+
+    kind: str = "particleformer"
+    alpha: float | None = None
+    temperature: float = 0.01
+    k: int = 5
+    batch_size: int = 16
+    epochs: int = 40
+    steps_per_epoch: int = 50
+    lr: float = 1e-3
+    weight_decay: float = 0.01
+    warmup_steps: int = 100
+    min_lr_ratio: float = 0.05
+    grad_clip: float = 1.0
+    seed: int = 0
+    device: str = "auto"
+    source: str = "truth"
+    val_windows: int = 256
+    net: dict = dataclasses.field(default_factory=dict)
+    threads: int = 0
+    max_minutes: float = 0.0
+
+    def __post_init__(self) -> None:
+        model_kind(self.kind)
+        if self.alpha is None:
+            self.alpha = model_kind(self.kind).alpha
+        if not 0.0 <= self.alpha <= 1.0:
+            raise ValueError(f"alpha must be in [0, 1], got {self.alpha}")
+        if self.source not in SOURCES:
+            raise ValueError(f"source must be one of {SOURCES}, got {self.source!r}")
+        for name in ("k", "batch_size", "epochs", "steps_per_epoch", "val_windows"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        for name in ("temperature", "lr"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
+        for name in ("weight_decay", "warmup_steps", "grad_clip", "threads", "max_minutes"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
+        if not 0.0 <= self.min_lr_ratio <= 1.0:
+            raise ValueError(f"min_lr_ratio must be in [0, 1], got {self.min_lr_ratio}")
+
+    @property
+    def total_steps(self) -> int:
+        return self.epochs * self.steps_per_epoch
+
+
+@dataclasses.dataclass
+class TrainResult:
+    """What ``train`` produced: paths, the per-epoch history and the final metrics."""
+
+    model_path: Path
+    history: list[dict]
+    metrics: dict
+    resumed_from_epoch: int
+
+
+def resolve_device(device: str) -> torch.device:
+    if device == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    dev = torch.device(device)
+    if dev.type == "cuda" and not torch.cuda.is_available():
+        raise ValueError(f"device {device!r} requested but CUDA is not available")
+    return dev
+
+
+def lr_factor(step: int, cfg: TrainConfig) -> float:
+    """Linear warm-up to 1, then cosine decay to ``min_lr_ratio`` at ``total_steps``."""
+    if cfg.warmup_steps and step < cfg.warmup_steps:
+        return (step + 1) / cfg.warmup_steps
+    span = max(1, cfg.total_steps - cfg.warmup_steps)
+    progress = min(1.0, (step - cfg.warmup_steps) / span)
+    return cfg.min_lr_ratio + (1 - cfg.min_lr_ratio) * 0.5 * (1 + math.cos(math.pi * progress))
+
+
+def make_optimizer(net: torch.nn.Module, cfg: TrainConfig) -> tuple[torch.optim.Optimizer, torch.optim.lr_scheduler.LambdaLR]:
+    decay = [p for p in net.parameters() if p.requires_grad and p.dim() >= 2]
+    no_decay = [p for p in net.parameters() if p.requires_grad and p.dim() < 2]
+    opt = torch.optim.AdamW([{"params": decay, "weight_decay": cfg.weight_decay},
+                             {"params": no_decay, "weight_decay": 0.0}], lr=cfg.lr)
+    sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: lr_factor(s, cfg))
+    return opt, sched
+
+
+@torch.no_grad()
+def evaluate(net: torch.nn.Module, windows: EpisodeWindows, index: torch.Tensor, alpha: float, temperature: float,
+             batch_size: int = 64) -> dict[str, float]:
+    """Mean loss, CD, HD (exact) and, with correspondence, MSE of k-step rollouts over ``index``."""
+    was_training = net.training
+    net.eval()
+    sums: dict[str, float] = {}
+    count = 0
+    for chunk in index.split(batch_size):
+        w = windows.batch(chunk)
+        pred = net.rollout(w.obj_x, w.material, w.tool_x, w.tool_arm, w.actions, w.obj_mask, w.tool_mask)
+        n = chunk.numel()
+        loss = hybrid_loss(pred, w.target, w.obj_mask, w.target_mask, alpha, temperature)
+        sums["loss"] = sums.get("loss", 0.0) + float(loss) * n
+        for key, v in rollout_metrics(pred, w.target, w.obj_mask, w.target_mask, w.corresponds).items():
+            sums[key] = sums.get(key, 0.0) + float(v.sum())
+        count += n
+    net.train(was_training)
+    return {key: v / count for key, v in sums.items()}
+
+
+def _rng_state(gen: torch.Generator) -> dict:
+    # All training randomness comes from these two: the sampling stream and torch's global RNG
+    # (dropout). Nothing here draws from numpy or Python's random.
+    return {"sampler": gen.get_state(), "torch": torch.get_rng_state()}
+
+
+def _set_rng_state(gen: torch.Generator, state: dict) -> None:
+    gen.set_state(state["sampler"])
+    torch.set_rng_state(state["torch"])
+
+
+def write_log(path: Path, history: list[dict]) -> None:
+    tmp = path.with_suffix(".jsonl.tmp")
+    tmp.write_text("".join(json.dumps(h) + "\n" for h in history))
+    tmp.replace(path)
+
+
+def plot_losses(path: Path, history: list[dict], title: str) -> None:
+    """Train and validation loss per epoch, log scale."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6, 4), dpi=100)
+    ep = [h["epoch"] for h in history]
+    ax.plot(ep, [h["train_loss"] for h in history], label="train")
+    if any("val_loss" in h for h in history):
+        ax.plot(ep, [h.get("val_loss", float("nan")) for h in history], label="val")
+    ax.set_yscale("log")
+    ax.set_xlabel("epoch")
+    ax.set_ylabel("hybrid loss (m)")
+    ax.set_title(title)
+    ax.grid(True, alpha=0.3)
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+
+
+def train(data_dir: str | Path, out_dir: str | Path, cfg: TrainConfig, task: str | None = None,
+          restart: bool = False, progress: bool = True, stop_after_epochs: int | None = None) -> TrainResult:
+    """Train (or resume training) a world model on a dataset folder.
+
+    Args:
+        data_dir: dataset folder with ``manifest.json`` (``services.sim.dataset`` layout).
+        out_dir: output folder (see module doc); an existing ``last.pt`` there is resumed.
+        cfg: training configuration.
+        task: expected task name; a mismatch with the manifest raises ValueError.
+        restart: ignore an existing ``last.pt`` and start over.
+        progress: show a tqdm bar with the running loss.
+        stop_after_epochs: stop after this many epochs of this call (simulates an interruption).
+
+    Returns:
+        TrainResult with the path of ``model.pt`` (None-free: the model is always written).
+    """
+    data_dir, out_dir = Path(data_dir), Path(out_dir)
+    manifest = ds.load_manifest(data_dir)
+    if task and manifest["task"] != task:
+        raise ValueError(f"dataset {data_dir} holds task {manifest['task']!r}, not {task!r}")
+    task = manifest["task"]
+    if cfg.threads:
+        torch.set_num_threads(cfg.threads)
+    device = resolve_device(cfg.device)
+    kind = model_kind(cfg.kind)
+    arch = get_arch(kind.arch)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    last_path = out_dir / "last.pt"
+    dataset_info = {"path": str(data_dir.resolve()), "manifest_sha256": ckpt_io.manifest_sha256(data_dir),
+                    "generator_version": manifest["generator_version"], "episodes": len(manifest["episodes"]),
+                    "source": cfg.source}
+
+    train_w = load_split(data_dir, "train", cfg.k, cfg.source, device)
+    if train_w is None:
+        raise ValueError(f"dataset {data_dir} has no train episodes")
+    val_w = load_split(data_dir, "val", cfg.k, cfg.source, device)
+    if val_w is None:
+        log.warning("dataset %s has no val episodes; validating on train windows", data_dir)
+        val_w = train_w
+    materials = sorted(set(train_w.materials) | set(val_w.materials)
+                       | {int(m) for m in manifest["materials"]} - {ds.END_EFFECTOR})
+
+    torch.manual_seed(cfg.seed)
+    gen = torch.Generator().manual_seed(cfg.seed)
+    resumed = None
+    if last_path.exists() and not restart:
+        resumed = ckpt_io.read_checkpoint(last_path)
+        if resumed.get("training_state") is None:
+            raise ValueError(f"{last_path} holds no training state; pass restart=True to start over")
+        for key, want in (("kind", cfg.kind), ("arch", kind.arch)):
+            if resumed[key] != want:
+                raise ValueError(f"{last_path} is a {key}={resumed[key]!r} run, this run asks for {want!r}")
+        if resumed["dataset"].get("manifest_sha256") != dataset_info["manifest_sha256"]:
+            raise ValueError(f"{last_path} was trained on another dataset (manifest hash differs); "
+                             "use a new --out or restart")
+        net = ckpt_io.network_from_checkpoint(resumed, device)
+    else:
+        net_cfg = arch.config_cls(**{**cfg.net, "materials": tuple(materials), "action_dim": train_w.action_dim})
+        net = arch.net_cls(net_cfg).to(device)
+        net.norm.set(**train_w.normalization())
+    net.train()
+    opt, sched = make_optimizer(net, cfg)
+    history: list[dict] = []
+    start_epoch, best_val, step = 0, math.inf, 0
+    if resumed is not None:
+        st = resumed["training_state"]
+        opt.load_state_dict(st["optimizer"])
+        sched.load_state_dict(st["scheduler"])
+        _set_rng_state(gen, st["rng"])
+        start_epoch, step, best_val, history = st["epoch"], st["step"], st["best_val"], list(st["history"])
+        log.info("resuming %s from epoch %d (step %d) of %s", cfg.kind, start_epoch, step, last_path)
+    val_index = torch.randperm(len(val_w), generator=torch.Generator().manual_seed(cfg.seed + 1))[: cfg.val_windows]
+    name = f"{cfg.kind}-{task}"
+    meta = dict(name=name, kind=cfg.kind, arch=kind.arch, task=task, dataset=dataset_info,
+                train_config=dataclasses.asdict(cfg))
+    t0 = time.monotonic() - (history[-1]["elapsed_s"] if history else 0.0)
+    t_call = time.monotonic()
+    epochs_done = 0
+    for epoch in range(start_epoch, cfg.epochs):
+        bar = tqdm(range(cfg.steps_per_epoch), desc=f"{name} epoch {epoch + 1}/{cfg.epochs}", disable=not progress,
+                   leave=False, dynamic_ncols=True)
+        running, losses = None, []
+        for _ in bar:
+            w = train_w.sample(cfg.batch_size, gen)
+            pred = net.rollout(w.obj_x, w.material, w.tool_x, w.tool_arm, w.actions, w.obj_mask, w.tool_mask)
+            loss = hybrid_loss(pred, w.target, w.obj_mask, w.target_mask, cfg.alpha, cfg.temperature)
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            if cfg.grad_clip:
+                torch.nn.utils.clip_grad_norm_(net.parameters(), cfg.grad_clip)
+            opt.step()
+            sched.step()
+            step += 1
+            value = loss.detach().item()
+            if not math.isfinite(value):
+                raise FloatingPointError(f"loss became {value} at step {step}; lower lr or check the data")
+            losses.append(value)
+            running = value if running is None else 0.9 * running + 0.1 * value
+            bar.set_postfix(loss=f"{running:.4g}")
+        bar.close()
+        val = evaluate(net, val_w, val_index, cfg.alpha, cfg.temperature)
+        entry = {"epoch": epoch + 1, "step": step, "train_loss": float(np.mean(losses)),
+                 **{f"val_{k}": v for k, v in val.items()}, "lr": sched.get_last_lr()[0],
+                 "elapsed_s": round(time.monotonic() - t0, 2), "time": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
+        history.append(entry)
+        log.info("epoch %d/%d train %.5f val %.5f (cd %.5f hd %.5f)", epoch + 1, cfg.epochs, entry["train_loss"],
+                 val["loss"], val["cd"], val["hd"])
+        if val["loss"] < best_val:
+            best_val = val["loss"]
+            ckpt_io.save_checkpoint(out_dir / "best.pt", ckpt_io.make_checkpoint(
+                net, **meta, metrics={"epoch": epoch + 1, **{f"val_{k}": v for k, v in val.items()}}))
+        state = {"epoch": epoch + 1, "step": step, "optimizer": opt.state_dict(), "scheduler": sched.state_dict(),
+                 "rng": _rng_state(gen), "best_val": best_val, "history": history}
+        ckpt_io.save_checkpoint(last_path, ckpt_io.make_checkpoint(net, **meta, metrics=entry, training_state=state))
+        write_log(out_dir / "log.jsonl", history)
+        epochs_done += 1
+        if stop_after_epochs is not None and epochs_done >= stop_after_epochs:
+            log.info("stopping after %d epochs as asked", epochs_done)
+            break
+        if cfg.max_minutes and time.monotonic() - t_call > 60 * cfg.max_minutes:
+            log.warning("time budget of %.1f min used up after epoch %d", cfg.max_minutes, epoch + 1)
+            break
+    write_log(out_dir / "log.jsonl", history)
+    plot_losses(out_dir / "loss.png", history, name)
+    best = ckpt_io.read_checkpoint(out_dir / "best.pt")
+    final = dict(best["metrics"], epochs_run=len(history), train_loss_last=history[-1]["train_loss"],
+                 elapsed_s=history[-1]["elapsed_s"])
+    best["metrics"] = final
+    best["training_state"] = None
+    model_path = ckpt_io.save_checkpoint(out_dir / "model.pt", best)
+    return TrainResult(model_path=model_path, history=history, metrics=final, resumed_from_epoch=start_epoch)
