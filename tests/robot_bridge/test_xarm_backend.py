@@ -204,3 +204,27 @@ def test_real_arm_small_step():
         time.sleep(1.0)
         end = robot.get_state()
         assert np.linalg.norm(end.ee_pose[:3] - start.ee_pose[:3]) < 0.002
+
+
+def test_guard_in_front_of_xarm_keeps_unsafe_commands_from_the_sdk():
+    from services.robot_bridge.safety import SafetyConfig, SafetyGuard
+
+    robot, fakes = make()
+    with robot:
+        fake = fakes[0]
+        tcp = robot.get_state().ee_pose[:3].astype(np.float64)
+        cfg = SafetyConfig(fence_min=(0.15, -0.4, tcp[2] - 0.005), min_command_interval=0.0)
+        guard = SafetyGuard(robot, KIN, cfg)
+        moves_before = fake.names().count("set_position")
+        for cmd, reason in ((delta(z=-0.01), "outside_fence"), (delta(0.05), "step_too_large"),
+                            (delta(float("nan")), "nan")):
+            ack = guard.handle(cmd)
+            assert not ack.accepted and ack.reason.startswith(reason), ack.reason
+        assert fake.names().count("set_position") == moves_before
+        ack = guard.handle(delta(0.01, speed=1.0))
+        assert ack.accepted and ack.applied.speed == pytest.approx(cfg.max_speed)
+        assert fake.calls[-1][2]["speed"] == pytest.approx(cfg.max_speed * 1000.0)
+        guard.emergency_stop("test")
+        assert fake.names()[-1] == "emergency_stop"
+        assert guard.handle(delta(0.001)).reason.startswith("estop")
+        assert fake.names().count("set_position") == moves_before + 1
