@@ -46,6 +46,7 @@ log = logging.getLogger(__name__)
 
 MODE_CARTESIAN_ONLINE = 7
 MODE_JOINT_ONLINE = 6
+MODE_SWITCH_TIMEOUT = 1.0  # s
 GRIPPER_OPEN_PULSE = 850.0  # xArm Gripper: 850 fully open, 0 closed
 ARM_STATES = {1: "moving", 2: "sleeping", 3: "paused", 4: "stopped", 5: "stopped"}
 
@@ -224,6 +225,13 @@ class XArmRobot(Robot):
     def _set_mode(self, mode: int) -> None:
         self._call("set_mode", self._api.set_mode(mode))
         self._call("set_state", self._api.set_state(0))
+        # the controller reports the new mode a moment later (UFACTORY's own examples wait 1 s)
+        deadline = time.monotonic() + MODE_SWITCH_TIMEOUT
+        while self._api.mode != mode and time.monotonic() < deadline:
+            time.sleep(0.02)
+        if self._api.mode != mode:
+            raise RobotCommandError("not_ready", f"controller did not enter mode {mode} "
+                                                 f"(reports {self._api.mode})")
         self._mode = mode
         self._target = None
 
