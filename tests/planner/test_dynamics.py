@@ -1,0 +1,47 @@
+"""The two dynamics callables agree, and a missing or refusing model surfaces as the right error."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from services.planner.dynamics import LocalDynamics, ModelUnavailable, ZenohDynamics, snapshot_of
+from services.planner.state import PlanState
+from services.worldmodel.batcher import BatcherConfig
+from services.worldmodel.service import Limits, ModelServer, RolloutService
+from tests.planner.helpers import grid_snapshot, tiny_particleformer
+
+torch.set_num_threads(1)
+
+
+def test_zenoh_and_local_dynamics_agree(bus_pair) -> None:
+    server_bus, client = bus_pair
+    model = tiny_particleformer()
+    service = RolloutService(server_bus, {"tiny": ModelServer("tiny", model, Limits(64, 10, 500), BatcherConfig())})
+    try:
+        state = PlanState.from_snapshot(grid_snapshot(4))
+        actions = torch.randn(6, 3, 3, generator=torch.Generator().manual_seed(0)) * 0.01
+        local = LocalDynamics(model)(state, actions)
+        remote = ZenohDynamics(client, "tiny", "trajectory", timeout=10.0)
+        assert remote.ping()
+        torch.testing.assert_close(remote(state, actions), local, atol=1e-5, rtol=1e-5)
+        final = ZenohDynamics(client, "tiny", "final", timeout=10.0)(state, actions)
+        assert final.shape == (6, 1, 16, 3)
+        torch.testing.assert_close(final[:, 0], local[:, -1], atol=1e-5, rtol=1e-5)
+        # A state built without a snapshot is sent as one.
+        bare = PlanState(state.points, state.material, state.object_id, state.ee_points, state.ee_arm)
+        assert snapshot_of(bare).objects[0].material == 2
+        torch.testing.assert_close(remote(bare, actions), local, atol=1e-5, rtol=1e-5)
+        with pytest.raises(ValueError, match="refused"):
+            remote(PlanState.from_snapshot(grid_snapshot(4, material=4)), actions)
+    finally:
+        service.close()
+
+
+def test_a_missing_model_is_unavailable(bus_pair) -> None:
+    _, client = bus_pair
+    remote = ZenohDynamics(client, "nobody", timeout=0.3)
+    assert not remote.ping()
+    with pytest.raises(ModelUnavailable) as exc:
+        remote(PlanState.from_snapshot(grid_snapshot(3)), torch.zeros(2, 2, 3))
+    assert exc.value.code == "no_reply"
