@@ -21,7 +21,7 @@ def header(solver: str = "Newton", integrator: str = "discrete", extra_assets: s
     cx, cy = TABLE_CENTER
     hx, hy = TABLE_HALF
     return f"""<mujoco model="pf">
- <compiler autolimits="true"/>
+ <compiler autolimits="true" angle="radian"/>
  <option timestep="{TIMESTEP}" integrator="{integrator}" solver="{solver}" cone="pyramidal" iterations="50">
   <flag refsafe="disable"/>
  </option>

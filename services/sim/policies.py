@@ -188,7 +188,7 @@ class BimanualRopePolicy:
     target_id: int
     z: tuple[float, float] = (0.008, 0.03)
     speed: tuple[float, float] = (0.008, 0.02)
-    spread: tuple[float, float] = (0.45, 0.9)
+    spread: tuple[float, float] = (0.6, 0.9)
 
     def __post_init__(self) -> None:
         if self.rope_length <= 0:
@@ -207,7 +207,7 @@ class BimanualRopePolicy:
             target[2] = mid[2]
             a = np.arctan2(*(target - mid)[1::-1]) + rng.uniform(-0.6, 0.6)
             d = np.array([np.cos(a), np.sin(a), 0.0])
-            goal_mid = target + d * rng.uniform(-0.02, 0.08)
+            goal_mid = target + d * rng.uniform(0.04, 0.15)
             goal_mid = mid + (goal_mid - mid) * rng.uniform(0.4, 1.0)
             side = np.array([-d[1], d[0], 0.0])
             # keep the arms' order along the side axis so the rope never crosses itself

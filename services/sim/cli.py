@@ -1,0 +1,91 @@
+"""`pf datagen`, `pf data check|show` and `pf sim` (the simulated world as a service)."""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import os
+import sys
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    dg = sub.add_parser("datagen", help="generate a simulated dataset (one HDF5 file per episode)",
+                        description="Generate episodes of one task with random interactions; resumes an "
+                        "interrupted run in the same --out folder.")
+    dg.add_argument("--task", required=True, help="box_pushing, rope, granular, cloth, cloth_gathering, "
+                    "rope_maneuver or rope_sweeping")
+    dg.add_argument("--episodes", type=int, required=True, help="episodes in the dataset")
+    dg.add_argument("--out", required=True, help="dataset folder")
+    dg.add_argument("--workers", type=int, default=1, help="worker processes (default 1; use one per core)")
+    dg.add_argument("--seed", type=int, default=0, help="base seed (default 0)")
+    dg.add_argument("--frames", type=int, default=30, help="frames per episode at 10 Hz (default 30)")
+    dg.add_argument("--render", action="store_true", help="also render the stereo pair, depth, segmentation")
+    dg.add_argument("--hd", action="store_true", help="render at 1280x720 instead of 640x360")
+    dg.add_argument("--no-progress", action="store_true", help="no progress bar")
+    dg.set_defaults(func=_datagen)
+
+    data = sub.add_parser("data", help="inspect a dataset: check, show", description="Dataset tools")
+    data_sub = data.add_subparsers(dest="data_command", metavar="COMMAND", required=True)
+    check = data_sub.add_parser("check", help="verify checksums and array shapes of a dataset",
+                                description="Verify every episode listed in manifest.json: present, SHA-256 "
+                                "matches, arrays consistent. Exit 0 if sound, 1 otherwise.")
+    check.add_argument("dir", help="dataset folder")
+    check.set_defaults(func=_check)
+    show = data_sub.add_parser("show", help="draw a contact sheet of frames from several episodes",
+                               description="Top-down and side views of particles (coloured by material) and "
+                               "tool points, several frames of several episodes, in one PNG.")
+    show.add_argument("dir", help="dataset folder")
+    show.add_argument("--out", required=True, help="PNG file to write")
+    show.add_argument("--episodes", type=int, default=4, help="episodes (rows) to draw (default 4)")
+    show.add_argument("--frames", type=int, default=5, help="frames (columns) per episode (default 5)")
+    show.set_defaults(func=_show)
+
+    try:
+        from services.sim.service import register_service
+    except ModuleNotFoundError as exc:  # the service needs services.common; datagen does not
+        if exc.name and not exc.name.startswith("services"):
+            raise
+        return
+    register_service(sub)
+
+
+def _datagen(args: argparse.Namespace) -> int:
+    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    if args.render:
+        os.environ.setdefault("MUJOCO_GL", "egl")
+    from services.sim.datagen import DatagenConfig, generate
+    try:
+        cfg = DatagenConfig(task=args.task, episodes=args.episodes, out=args.out, workers=args.workers,
+                            seed=args.seed, frames=args.frames, render=args.render,
+                            width=1280 if args.hd else 640, height=720 if args.hd else 360)
+        man = generate(cfg, progress=not args.no_progress)
+    except ValueError as exc:
+        print(f"pf datagen: {exc}", file=sys.stderr)
+        return 2
+    print(f"{len(man['episodes'])} episodes of {man['task']} in {args.out}")
+    return 0
+
+
+def _check(args: argparse.Namespace) -> int:
+    from services.sim.dataset import load_manifest, verify_dataset
+    problems = verify_dataset(args.dir)
+    for p in problems:
+        print(p)
+    if problems:
+        print(f"{len(problems)} problem(s) in {args.dir}")
+        return 1
+    man = load_manifest(args.dir)
+    splits = {s: sum(e["split"] == s for e in man["episodes"]) for s in ("train", "val", "test")}
+    print(f"ok: {len(man['episodes'])} episodes of {man['task']} ({splits}), checksums and shapes verified")
+    return 0
+
+
+def _show(args: argparse.Namespace) -> int:
+    from services.sim.sheet import contact_sheet
+    try:
+        path = contact_sheet(args.dir, args.out, episodes=args.episodes, frames=args.frames)
+    except (FileNotFoundError, ValueError) as exc:
+        print(f"pf data show: {exc}", file=sys.stderr)
+        return 2
+    print(f"wrote {path}")
+    return 0

@@ -1,0 +1,80 @@
+"""`pf datagen` / `pf data`: generation, resume after a killed run, checksums, the contact sheet."""
+
+import signal
+import subprocess
+import time
+
+import numpy as np
+import pytest
+
+from services.sim import dataset as ds
+from services.sim.datagen import DatagenConfig, episode_seed, generate
+from services.sim.episode import EpisodeConfig, run_episode
+from tests.conftest import pf_command, spawn, wait_until, REPO
+
+
+def test_generate_in_process_with_two_workers(tmp_path):
+    man = generate(DatagenConfig("box_pushing", episodes=4, out=str(tmp_path), workers=2, frames=5), progress=False)
+    assert [e["file"] for e in man["episodes"]] == [ds.episode_filename(i) for i in range(4)]
+    assert [e["split"] for e in man["episodes"]] == ["train", "train", "val", "test"]
+    assert ds.verify_dataset(tmp_path) == []
+    # the file equals a direct run with the recorded seed: same seed, same episode
+    e = man["episodes"][2]
+    assert e["seed"] == episode_seed(0, 2)
+    direct, _ = run_episode("box_pushing", e["seed"], EpisodeConfig(frames=5))
+    assert np.array_equal(ds.read_episode(tmp_path / e["file"]).points, direct.points)
+
+
+def test_resume_refuses_a_different_dataset(tmp_path):
+    generate(DatagenConfig("box_pushing", episodes=1, out=str(tmp_path), frames=3), progress=False)
+    with pytest.raises(ValueError, match="different dataset"):
+        generate(DatagenConfig("box_pushing", episodes=1, out=str(tmp_path), frames=4), progress=False)
+
+
+def test_config_validation():
+    with pytest.raises(ValueError, match="episodes"):
+        DatagenConfig("rope", episodes=0, out="x")
+    with pytest.raises(ValueError, match="unknown task"):
+        DatagenConfig("juggling", episodes=1, out="x")
+
+
+def test_killed_datagen_resumes_without_partial_episodes(tmp_path):
+    out = tmp_path / "ds"
+    args = ("datagen", "--task", "rope", "--episodes", "8", "--out", str(out), "--frames", "20",
+            "--workers", "2", "--no-progress")
+    proc = spawn(*args)
+    try:
+        # kill it hard once some, but not all, episodes are done (mid-episode for the others)
+        assert wait_until(lambda: len(list(out.glob("episode_*.h5"))) >= 2, 120), proc.stdout.read()
+        proc.send_signal(signal.SIGKILL)
+        proc.wait(10)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    done_before = {e["file"] for e in ds.load_manifest(out)["episodes"]}
+    assert 1 <= len(done_before) < 8
+    rerun = subprocess.run(pf_command(*args), cwd=REPO, capture_output=True, text=True, timeout=300)
+    assert rerun.returncode == 0, rerun.stdout + rerun.stderr
+    man = ds.load_manifest(out)
+    assert [e["file"] for e in man["episodes"]] == [ds.episode_filename(i) for i in range(8)]
+    assert not list(out.glob(".*.tmp"))
+    assert ds.verify_dataset(out) == []
+    # an episode finished after the kill equals a clean run of its seed
+    late = next(e for e in man["episodes"] if e["file"] not in done_before)
+    direct, _ = run_episode("rope", late["seed"], EpisodeConfig(frames=20))
+    assert np.array_equal(ds.read_episode(out / late["file"]).points, direct.points)
+    check = subprocess.run(pf_command("data", "check", str(out)), cwd=REPO, capture_output=True, text=True)
+    assert check.returncode == 0 and "ok: 8 episodes" in check.stdout
+
+
+def test_data_check_fails_on_corruption_and_show_draws(tmp_path):
+    generate(DatagenConfig("cloth", episodes=2, out=str(tmp_path), frames=3), progress=False)
+    sheet = tmp_path / "sheet.png"
+    shown = subprocess.run(pf_command("data", "show", str(tmp_path), "--out", str(sheet), "--frames", "3"),
+                           cwd=REPO, capture_output=True, text=True)
+    assert shown.returncode == 0, shown.stderr
+    assert sheet.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and sheet.stat().st_size > 10_000
+    f = tmp_path / ds.episode_filename(1)
+    f.write_bytes(f.read_bytes()[:-100])
+    check = subprocess.run(pf_command("data", "check", str(tmp_path)), cwd=REPO, capture_output=True, text=True)
+    assert check.returncode == 1 and "episode_000001.h5: sha256 mismatch" in check.stdout
