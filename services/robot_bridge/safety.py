@@ -59,7 +59,7 @@ class SafetyConfig:
         min_command_interval: motion commands closer together are rate limited, s.
     """
 
-    fence_min: tuple[float, float, float] = (0.15, -0.40, 0.005)
+    fence_min: tuple[float, float, float] = (0.15, -0.40, 0.0)
     fence_max: tuple[float, float, float] = (0.75, 0.40, 0.45)
     max_step: float = 0.03
     max_speed: float = 0.25

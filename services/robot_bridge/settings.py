@@ -23,7 +23,7 @@ class BridgeSettings(ServiceSettings):
     state_rate: float = Field(20.0, description="RobotState publish rate, Hz (>= 10)")
     connect_timeout: float = Field(15.0, description="seconds to keep trying to reach the arm at start")
     # --- safety (SafetyConfig) ---
-    fence_min: list[float] = Field(default_factory=lambda: [0.15, -0.40, 0.005],
+    fence_min: list[float] = Field(default_factory=lambda: [0.15, -0.40, 0.0],
                                    description="workspace fence lower corner in base, m")
     fence_max: list[float] = Field(default_factory=lambda: [0.75, 0.40, 0.45],
                                    description="workspace fence upper corner in base, m")
