@@ -1,0 +1,111 @@
+"""Markdown tables shaped like the paper's Table 1 / Table 2: metric blocks, rows method, columns task.
+
+Input is one or more ``results.json`` dicts (one per task, written by ``runner.run_eval``). A
+method is a row label: the paper's name for the model kind (``ParticleFormer``, ``ParticleFormer
+w/o Hybrid (CD only)``, ``GBND``), or the model name when one task holds two models of one kind.
+The best (lowest) value of each metric and task is bold. Values are printed with 4 significant
+digits in SI units (MSE in m^2, CD and CD+HD in m).
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+KIND_LABELS = {
+    "particleformer": "ParticleFormer",
+    "particleformer-cd": "ParticleFormer w/o Hybrid (CD only)",
+    "gbnd": "GBND",
+}
+KIND_ORDER = ("particleformer", "particleformer-cd", "gbnd")
+TABLE_METRICS = (("mse", "MSE (m²) ↓"), ("cd", "CD (m) ↓"), ("cd_hd", "CD+HD (m) ↓"))
+TASK_ORDER = ("rope", "granular", "cloth", "box_pushing", "cloth_gathering", "rope_maneuver", "rope_sweeping")
+MULTI_MATERIAL = ("cloth_gathering", "rope_maneuver", "rope_sweeping")
+
+
+def fmt(value: float | None) -> str:
+    """A table cell: 4 significant digits, or an en dash when absent."""
+    return "–" if value is None else f"{value:.4g}"
+
+
+def load_results(folders: list[str | Path]) -> list[dict]:
+    """``results.json`` of each folder (or the file itself)."""
+    out = []
+    for f in folders:
+        p = Path(f)
+        p = p / "results.json" if p.is_dir() else p
+        if not p.is_file():
+            raise FileNotFoundError(f"no results.json at {p}")
+        out.append(json.loads(p.read_text()))
+    return out
+
+
+def method_labels(models: list[dict]) -> list[str]:
+    """Row label of each model entry of one task's results."""
+    kinds = [m["kind"] for m in models]
+    return [KIND_LABELS.get(m["kind"], m["kind"]) if kinds.count(m["kind"]) == 1 else m["name"] for m in models]
+
+
+def _sort_key(label: str) -> tuple[int, str]:
+    labels = [KIND_LABELS[k] for k in KIND_ORDER]
+    return (labels.index(label), label) if label in labels else (len(labels), label)
+
+
+def results_table(results: list[dict], summary: str = "step1", digits_note: bool = True) -> str:
+    """One Markdown table over tasks for one summary (``step1`` or ``rollout``).
+
+    Args:
+        results: results dicts (one per task; a later one for the same task replaces an earlier).
+        summary: which summary of ``metrics.summarize`` to show.
+
+    Returns:
+        Markdown text (ends with a newline).
+    """
+    by_task: dict[str, dict] = {}
+    for r in results:
+        by_task[r["task"]] = r
+    tasks = sorted(by_task, key=lambda t: (TASK_ORDER.index(t) if t in TASK_ORDER else len(TASK_ORDER), t))
+    cells: dict[tuple[str, str], dict] = {}  # (label, task) -> metrics
+    labels: list[str] = []
+    for t in tasks:
+        models = by_task[t]["models"]
+        for label, m in zip(method_labels(models), models):
+            cells[(label, t)] = m["metrics"][summary]
+            if label not in labels:
+                labels.append(label)
+    labels.sort(key=_sort_key)
+    heads = [t + (" *" if t in MULTI_MATERIAL else "") for t in tasks]
+    lines = ["| Metric | Method | " + " | ".join(heads) + " |", "|---|---|" + "---|" * len(tasks)]
+    for key, title in TABLE_METRICS:
+        best = {t: min((cells[(lb, t)][key] for lb in labels if (lb, t) in cells), default=None) for t in tasks}
+        for j, lb in enumerate(labels):
+            row = []
+            for t in tasks:
+                v = cells.get((lb, t), {}).get(key)
+                s = fmt(v)
+                row.append(f"**{s}**" if v is not None and v == best[t] and len(labels) > 1 else s)
+            lines.append(f"| {title if j == 0 else ''} | {lb} | " + " | ".join(row) + " |")
+    text = "\n".join(lines) + "\n"
+    if digits_note:
+        k = {r.get("k") for r in results}
+        what = "one-step prediction" if summary == "step1" else f"mean over a {'/'.join(map(str, sorted(k)))}-step rollout"
+        text += (f"\n{what}; test split; * = multi-material task; best per task in bold; "
+                 f"windows per task: {', '.join(str(by_task[t]['models'][0]['metrics']['windows']) for t in tasks)}.\n")
+    return text
+
+
+def parse_table(text: str) -> dict[tuple[str, str, str], float]:
+    """Read a table written by ``results_table`` back: ``(metric key, method, task) -> value``."""
+    rows = [ln for ln in text.splitlines() if ln.startswith("|")]
+    tasks = [h.strip().rstrip(" *") for h in rows[0].strip("|").split("|")[2:]]
+    titles = {title: key for key, title in TABLE_METRICS}
+    out: dict[tuple[str, str, str], float] = {}
+    metric = None
+    for ln in rows[2:]:
+        cols = [c.strip() for c in ln.strip("|").split("|")]
+        metric = titles.get(cols[0], metric)
+        for t, c in zip(tasks, cols[2:]):
+            c = c.strip("*")
+            if c != "–":
+                out[(metric, cols[1], t)] = float(c)
+    return out
