@@ -1,0 +1,96 @@
+"""`pf train`: train a world model on a generated dataset.
+
+Presets (flags given explicitly override them):
+
+- ``cpu`` (default): sized for a 2-core laptop CPU, about 15 minutes per task on an idle
+  machine; a 3-layer ParticleFormer of width 64, batch 8, 30 epochs of 40 steps, k = 5, and a
+  20-minute cap (``--max-minutes``) so a busy machine still finishes (with fewer steps).
+- ``paper``: the larger GPU setting (width 256, 8 heads, batch 64, 100 epochs of 200 steps).
+  The paper does not list widths or batch sizes; these are our GPU-scale choices with its
+  L = 3 layers and k = 5 steps.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+
+PRESETS = {
+    "cpu": {"epochs": 30, "steps_per_epoch": 40, "batch_size": 8, "lr": 1e-3, "warmup_steps": 50,
+            "val_windows": 128, "net": {"d_model": 64, "n_heads": 4}, "max_minutes": 20.0},
+    "paper": {"epochs": 100, "steps_per_epoch": 200, "batch_size": 64, "lr": 3e-4, "warmup_steps": 500,
+              "net": {"d_model": 256, "n_heads": 8, "ffn_ratio": 4}, "max_minutes": 0.0},
+}
+
+_KINDS = ("particleformer", "particleformer-cd", "gbnd")
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "train", help="train a world model (ParticleFormer, its CD-only ablation, GBND) on a dataset",
+        description="Train a world model with the k-step hybrid loss on a dataset folder written by "
+        "`pf datagen`. Writes model.pt, best.pt, last.pt, log.jsonl and loss.png into --out. Rerunning "
+        "the same command after an interruption resumes from --out/last.pt.")
+    p.add_argument("--task", required=True, help="task name; must match the dataset's manifest")
+    p.add_argument("--data", required=True, help="dataset folder (with manifest.json)")
+    p.add_argument("--model", default="particleformer", choices=_KINDS,
+                   help="particleformer (hybrid loss), particleformer-cd (Chamfer only: the paper's "
+                   "'w/o Hybrid'), gbnd (graph baseline); default particleformer")
+    p.add_argument("--out", required=True, help="output folder")
+    p.add_argument("--preset", default="cpu", choices=sorted(PRESETS), help="hyperparameter preset (default cpu)")
+    p.add_argument("--source", default="truth", choices=("truth", "perceived"),
+                   help="supervise with ground-truth particles or perceived clouds (default truth)")
+    p.add_argument("--epochs", type=int, help="epochs")
+    p.add_argument("--steps-per-epoch", type=int, help="optimizer steps per epoch")
+    p.add_argument("--batch-size", type=int, help="windows per step")
+    p.add_argument("--k", type=int, help="rollout steps per window (default 5)")
+    p.add_argument("--lr", type=float, help="peak learning rate")
+    p.add_argument("--alpha", type=float, help="Chamfer weight of the hybrid loss (default by model)")
+    p.add_argument("--temperature", type=float, help="soft-Hausdorff temperature in metres (default 0.01)")
+    p.add_argument("--d-model", type=int, help="network width")
+    p.add_argument("--n-heads", type=int, help="attention heads")
+    p.add_argument("--seed", type=int, help="seed (default 0)")
+    p.add_argument("--device", help="auto (default), cpu, cuda, cuda:N")
+    p.add_argument("--threads", type=int, help="torch CPU threads (default: torch's choice)")
+    p.add_argument("--max-minutes", type=float, help="stop after this long (0 = no limit)")
+    p.add_argument("--restart", action="store_true", help="ignore --out/last.pt and start over")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument("--log-level", default="INFO", help="logging level (default INFO)")
+    p.set_defaults(func=_train)
+
+
+def build_config(args: argparse.Namespace):
+    """TrainConfig from a preset and the explicit flags."""
+    from services.worldmodel.train import TrainConfig
+
+    kw = dict(PRESETS[args.preset])
+    kw["net"] = dict(kw["net"])
+    flags = {"epochs": args.epochs, "steps_per_epoch": args.steps_per_epoch, "batch_size": args.batch_size,
+             "k": args.k, "lr": args.lr, "alpha": args.alpha, "temperature": args.temperature, "seed": args.seed,
+             "device": args.device, "threads": args.threads, "max_minutes": args.max_minutes}
+    kw.update({k: v for k, v in flags.items() if v is not None})
+    for flag, field in ((args.d_model, "d_model"), (args.n_heads, "n_heads")):
+        if flag is not None:
+            kw["net"][field] = flag
+    if args.model == "gbnd":
+        kw["net"] = {}  # the ParticleFormer widths do not apply; GBND keeps its own defaults
+    return TrainConfig(kind=args.model, source=args.source, **kw)
+
+
+def _train(args: argparse.Namespace) -> int:
+    from services.common.logs import setup_logging
+
+    setup_logging(args.log_level, service="train")
+    log = logging.getLogger(__name__)
+    from services.worldmodel.train import train
+
+    try:
+        cfg = build_config(args)
+        res = train(args.data, args.out, cfg, task=args.task, restart=args.restart, progress=not args.no_progress)
+    except (ValueError, FileNotFoundError) as e:
+        log.error("%s", e)
+        return 2
+    m = res.metrics
+    print(f"{res.model_path}  epochs {m['epochs_run']}  best epoch {m['epoch']}  val CD {m['val_cd']:.5f}  "
+          f"val HD {m['val_hd']:.5f}" + (f"  val MSE {m['val_mse']:.6f}" if "val_mse" in m else ""))
+    return 0
