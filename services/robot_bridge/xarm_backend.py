@@ -201,7 +201,10 @@ class XArmRobot(Robot):
                     f"cannot reach xArm at {self.config.address}: {exc}") from exc
             if not self._api.connected:
                 raise RobotConnectionError(f"cannot reach xArm at {self.config.address}")
-            self._enable()
+            try:
+                self._enable()
+            except RobotCommandError as exc:
+                raise RobotConnectionError(f"xArm at {self.config.address} not ready: {exc}") from exc
             self._check_model()
             self._estopped = False
             log.info("xarm %s connected at %s, mode %d", self.arm, self.config.address, self._mode)
@@ -305,7 +308,7 @@ class XArmRobot(Robot):
             try:
                 self._api.connect()
                 if self._api.connected:
-                    self._enable()
+                    self._enable()  # RobotCommandError / RobotConnectionError: try again
                     log.info("xarm %s: reconnected", self.arm)
                     return
             except (RobotConnectionError, RobotCommandError) as exc:

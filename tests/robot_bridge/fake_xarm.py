@@ -36,7 +36,7 @@ class FakeXArmAPI:
     """Fake `XArmAPI(port, is_radian=False, do_not_open=True)`."""
 
     def __init__(self, port=None, is_radian=False, do_not_open=False, *, kinematics=None,
-                 joints=None, boundary_mm=None, reachable=True, **kwargs):
+                 joints=None, boundary_mm=None, reachable=True, sticky_error=0, **kwargs):
         self.port = port
         self.is_radian = is_radian
         self.kin = kinematics or XArm6Kinematics()
@@ -46,7 +46,6 @@ class FakeXArmAPI:
         self._enabled = False
         self._state = 4
         self._mode = 0
-        self._error = 0
         self._warn = 0
         self._joints = np.array(joints if joints is not None else
                                 [0.0, -0.4, -0.6, 0.0, 1.0, 0.0], dtype=np.float64)
@@ -55,6 +54,8 @@ class FakeXArmAPI:
         self.gripper_pulse = 850.0
         self.gripper_enabled = False
         self.connect_count = 0
+        self.sticky_error = sticky_error  # an error clean_error cannot clear (C1: button pushed in)
+        self._error = sticky_error
         if not do_not_open:
             self.connect()
 
@@ -135,7 +136,7 @@ class FakeXArmAPI:
         self._log("clean_error")
         if not self._connected:
             return NOT_CONNECTED
-        self._error = 0
+        self._error = self.sticky_error
         return 0
 
     def motion_enable(self, enable=True, servo_id=None):

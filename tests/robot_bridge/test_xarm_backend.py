@@ -161,6 +161,12 @@ def test_unreachable_and_mismatched_controllers_refuse_to_connect():
         robot.connect()
 
 
+def test_uncleared_error_refuses_to_connect_with_readable_reason():
+    robot, fakes = make(sticky_error=1)
+    with pytest.raises(RobotConnectionError, match="C1 emergency stop button pushed"):
+        robot.connect()
+
+
 def test_not_connected_raises_typed_error():
     robot, _ = make()
     with pytest.raises(RobotNotConnectedError):
