@@ -40,13 +40,22 @@ def register(sub: argparse._SubParsersAction) -> None:
     show.add_argument("--frames", type=int, default=5, help="frames (columns) per episode (default 5)")
     show.set_defaults(func=_show)
 
-    try:
-        from services.sim.service import register_service
-    except ModuleNotFoundError as exc:  # the service needs services.common; datagen does not
-        if exc.name and not exc.name.startswith("services"):
-            raise
-        return
-    register_service(sub)
+    from services.common.runner import build_parser
+    from services.sim.settings import SimSettings
+    sim = sub.add_parser("sim", help="run the simulated world as a service",
+                         description="The simulated world: publishes ground-truth particles (and the stereo "
+                         "pair with --render) every control period; serves pf/sim/<scene>/control and "
+                         "pf/sim/<scene>/robot/<arm>.")
+    build_parser("sim", SimSettings, parser=sim)
+    sim.set_defaults(func=_sim)
+
+
+def _sim(args: argparse.Namespace) -> int:
+    from services.common.runner import run_service
+    from services.sim.settings import SimSettings
+    os.environ.setdefault("MUJOCO_GL", "egl")  # headless rendering when --render (or PF_RENDER) asks
+    from services.sim.service import main
+    return run_service("sim", SimSettings, main, args=args)
 
 
 def _datagen(args: argparse.Namespace) -> int:

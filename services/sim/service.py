@@ -1,0 +1,237 @@
+"""`pf sim`: the simulated world as a service (SPEC sections 3-5).
+
+Every control period (0.1 s of simulated time, paced by the real-time factor) the loop steps the
+world with each arm's queued motion and publishes a ground-truth ParticleSnapshot (source
+"sim-truth") on `pf/particles/<scene>` and, with rendering on, a StereoFrame on
+`pf/camera/<cam>/stereo`. It serves:
+
+- `pf/sim/<scene>/control`: SimControl -> SimStatus (reset with a seed or a named state, load a
+  task, pause, resume, step N periods, set the real-time factor, status). Requests are validated
+  on arrival and executed by the loop between periods, which then replies.
+- `pf/sim/<scene>/robot/<arm>`: RobotCommand -> RobotState after queueing the command; an empty
+  payload reads the state. `ee_delta` moves the tool by its displacement over the next period
+  (deltas that arrive within one period add up), `ee_target` approaches a point at `speed`,
+  `stop` clears the queue, `gripper` grasps (>= 0.5) or releases a flex vertex.
+- `pf/particles/<scene>` as a queryable: the latest snapshot.
+
+Bad requests get SPEC error replies and are counted; the world keeps stepping.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import queue
+import threading
+import time
+
+import numpy as np
+from services.common import keys
+from services.common.bus import Bus, PendingQuery
+from services.common.codec import WireError
+from services.common.messages import (
+    ObjectInfo,
+    ParticleSnapshot,
+    RobotCommand,
+    RobotState,
+    SimControl,
+    SimStatus,
+    StereoFrame,
+)
+from services.sim.settings import TASK_NAMES as TASKS
+from services.sim.settings import SimSettings
+from services.sim.simulator import NAMED_STATES, Simulator
+from services.sim.world import CONTROL_PERIOD
+
+log = logging.getLogger(__name__)
+
+
+class SimService:
+    """The loop and the handlers around one Simulator.
+
+    Args:
+        settings: service settings.
+        bus: an open Bus.
+    """
+
+    def __init__(self, settings: SimSettings, bus: Bus):
+        self.settings, self.bus = settings, bus
+        self.lock = threading.RLock()
+        self.sim = Simulator(settings.task, settings.seed, settings.max_step)
+        self.paused = settings.paused
+        self.rate = settings.real_time_factor
+        self.controls: queue.Queue[PendingQuery] = queue.Queue(maxsize=64)
+        self.seq = 0
+        self.behind = 0
+        self.latest: ParticleSnapshot | None = None
+        self.renderer = None
+        if settings.render:
+            from services.sim.render import StereoRenderer
+            self.renderer = StereoRenderer(settings.width, settings.height)
+        scene = settings.scene
+        self.pub_particles = bus.publisher(keys.particles(scene), ParticleSnapshot)
+        self.pub_stereo = bus.publisher(keys.camera_stereo(settings.cam), StereoFrame) if self.renderer else None
+        bus.queryable_deferred(keys.sim_control(scene), SimControl, self._on_control)
+        bus.queryable(keys.particles(scene), None, self._on_latest)
+        self._arm_queryables: set[str] = set()
+        self._declare_arms()
+
+    def _declare_arms(self) -> None:
+        for arm in ("left", "right"):
+            if arm not in self._arm_queryables:
+                self.bus.queryable(keys.sim_robot(self.settings.scene, arm), RobotCommand,
+                                   lambda req, key, arm=arm: self._on_robot(arm, req), allow_empty=True)
+                self._arm_queryables.add(arm)
+
+    # -- handlers (Zenoh threads) ------------------------------------------------------------------------------
+    def _on_control(self, pending: PendingQuery) -> None:
+        req: SimControl = pending.request
+        if req.command in ("reset", "load"):
+            if req.task is not None and req.task not in TASKS:
+                raise WireError("bad_request", f"unknown task {req.task!r}; known: {', '.join(TASKS)}")
+            if req.state is not None and req.state not in NAMED_STATES:
+                raise WireError("bad_request", f"unknown state {req.state!r}; known: {', '.join(NAMED_STATES)}")
+        if req.command == "step" and req.steps > 1000:
+            raise WireError("bad_request", f"steps must be <= 1000, got {req.steps}")
+        try:
+            self.controls.put_nowait(pending)
+        except queue.Full:
+            raise WireError("overloaded", "too many control requests waiting") from None
+
+    def _on_robot(self, arm: str, req: RobotCommand | None) -> RobotState:
+        with self.lock:
+            try:
+                if req is not None:
+                    self.sim.command(arm, req.kind, req.value, req.speed)
+                return self._robot_state(arm)
+            except ValueError as exc:
+                raise WireError("bad_request", str(exc)) from None
+
+    def _on_latest(self, req, key: str) -> ParticleSnapshot:
+        snap = self.latest
+        if snap is None:
+            raise WireError("not_ready", "no snapshot yet")
+        return snap
+
+    # -- messages ----------------------------------------------------------------------------------------------
+    def _robot_state(self, arm: str) -> RobotState:
+        i = self.sim.arm_index(arm)
+        mode = "paused" if self.paused else ("moving" if self.sim.moving(i) else "idle")
+        return RobotState(arm=arm, joints=np.zeros(6, np.float32), ee_pose=self.sim.world.ee_pose()[i].astype(np.float32),
+                          gripper=self.sim.gripper(i), mode=mode, error=0, connected=True, stamp=time.time())
+
+    def _status(self) -> SimStatus:
+        w = self.sim.world
+        return SimStatus(scene=self.settings.scene, task=self.sim.task, frame=self.sim.frame, sim_time=self.sim.sim_time,
+                         paused=self.paused, real_time_factor=self.rate, seed=self.sim.seed, arms=self.sim.arms,
+                         info={"state": self.sim.state_name, "particles": int(len(w.material)),
+                               "objects": w.spec.objects, "behind": self.behind, "named_states": list(NAMED_STATES)},
+                         stamp=time.time())
+
+    def _snapshot(self) -> ParticleSnapshot:
+        w = self.sim.world
+        return ParticleSnapshot(seq=self.seq, scene=self.settings.scene, points=w.particles(), material=w.material,
+                                object_id=w.object_id, objects=[ObjectInfo(**o) for o in w.spec.objects],
+                                ee_points=w.tool_points(), ee_arm=w.tool_arm, source="sim-truth", stamp=time.time())
+
+    def _stereo(self) -> StereoFrame:
+        from services.sim.render import BASELINE, camera_pose
+        f = self.renderer.render(self.sim.world)
+        return StereoFrame(seq=self.seq, cam=self.settings.cam, left=f["left"], right=f["right"],
+                           K=self.renderer.K.astype(np.float64), baseline=BASELINE, T_base_cam=camera_pose(0),
+                           depth=f["depth"], segmentation=f["segmentation"], stamp=time.time())
+
+    def publish(self) -> None:
+        """Publish the current state (snapshot, and the stereo pair when rendering)."""
+        with self.lock:
+            snap = self._snapshot()
+            frame = self._stereo() if self.renderer is not None else None
+        self.latest = snap
+        if self.settings.publish_truth:
+            self.pub_particles.put(snap)
+        if frame is not None:
+            self.pub_stereo.put(frame)
+        self.seq += 1
+
+    # -- loop (main thread) ------------------------------------------------------------------------------------
+    def _execute(self, pending: PendingQuery) -> None:
+        req: SimControl = pending.request
+        try:
+            with self.lock:
+                if req.command == "reset":
+                    self.sim.reset(req.seed, req.state)
+                elif req.command == "load":
+                    self.sim.load(req.task, self.sim.seed if req.seed is None else req.seed, req.state)
+                elif req.command == "pause":
+                    self.paused = True
+                elif req.command == "resume":
+                    self.paused = False
+                elif req.command == "rate":
+                    self.rate = float(req.real_time_factor)
+            if req.command in ("reset", "load"):
+                self.publish()
+            if req.command == "step":
+                for _ in range(req.steps):
+                    with self.lock:
+                        self.sim.step()
+                    self.publish()
+            with self.lock:
+                status = self._status()
+        except ValueError as exc:
+            self.bus.faults.count("request_bad_request:control", str(exc))
+            pending.reply_error("bad_request", str(exc))
+            return
+        except Exception as exc:  # a simulation fault: say so, keep serving
+            self.bus.faults.count(f"control_error:{type(exc).__name__}", repr(exc))
+            log.exception("control %s failed", req.command)
+            pending.reply_error("internal", f"{type(exc).__name__}: {exc}")
+            return
+        pending.reply(status)
+
+    def run(self, stop: threading.Event | None = None) -> None:
+        """Step and publish every period until ``stop`` is set (or forever)."""
+        stop = stop or threading.Event()
+        self.publish()
+        next_t = time.monotonic()
+        while not stop.is_set():
+            while True:
+                try:
+                    self._execute(self.controls.get_nowait())
+                except queue.Empty:
+                    break
+                next_t = time.monotonic()
+            if self.paused:
+                try:
+                    self._execute(self.controls.get(timeout=0.02))
+                except queue.Empty:
+                    pass
+                next_t = time.monotonic()
+                continue
+            now = time.monotonic()
+            if now < next_t:
+                try:  # sleep until the next period, but serve a control request at once
+                    self._execute(self.controls.get(timeout=next_t - now))
+                    continue
+                except queue.Empty:
+                    pass
+            with self.lock:
+                self.sim.step()
+            self.publish()
+            next_t += CONTROL_PERIOD / self.rate
+            if time.monotonic() > next_t + CONTROL_PERIOD:
+                self.behind += 1  # slower than the requested rate: run as fast as we can
+                if self.behind == 1 or self.behind % 100 == 0:
+                    log.warning("simulation is slower than real-time factor %.2f (%d periods late)",
+                                self.rate, self.behind)
+                next_t = time.monotonic()
+
+
+def main(settings: SimSettings, bus: Bus) -> None:
+    service = SimService(settings, bus)
+    log.info("sim %s on scene %s: arms %s%s", settings.task, settings.scene, service.sim.arms,
+             ", rendering" if service.renderer else "")
+    try:
+        service.run()
+    finally:
+        if service.renderer is not None:
+            service.renderer.close()

@@ -1,0 +1,54 @@
+"""Settings of `pf sim` (light to import: the CLI builds its flags from them)."""
+
+from __future__ import annotations
+
+from pydantic import Field, field_validator
+
+from services.common import keys
+from services.common.settings import ServiceSettings
+
+#: the task names (`services.sim.tasks.TASKS` holds the builders; a test keeps the two equal)
+TASK_NAMES = ("box_pushing", "rope", "granular", "cloth", "cloth_gathering", "rope_maneuver", "rope_sweeping")
+
+
+class SimSettings(ServiceSettings):
+    """Settings of `pf sim`."""
+
+    task: str = Field("box_pushing", description=f"task: {', '.join(TASK_NAMES)}")
+    scene: str = Field("default", description="scene name (the <scene> key chunk)")
+    seed: int = Field(0, description="episode seed of the initial world")
+    real_time_factor: float = Field(1.0, description="simulated seconds per wall-clock second "
+                                    "(large: as fast as possible)")
+    paused: bool = Field(False, description="start paused (advance with the `step` control)")
+    render: bool = Field(False, description="render and publish the stereo pair every period")
+    cam: str = Field("zed", description="camera name (the <cam> key chunk)")
+    width: int = Field(640, description="rendered image width")
+    height: int = Field(360, description="rendered image height")
+    publish_truth: bool = Field(True, description="publish ground-truth particle snapshots")
+    max_step: float = Field(0.05, description="longest tool displacement per control period (m)")
+
+    @field_validator("task")
+    @classmethod
+    def _task(cls, value: str) -> str:
+        if value not in TASK_NAMES:
+            raise ValueError(f"task must be one of {', '.join(TASK_NAMES)}, got {value!r}")
+        return value
+
+    @field_validator("scene", "cam")
+    @classmethod
+    def _chunk(cls, value: str) -> str:
+        return keys.chunk(value)
+
+    @field_validator("real_time_factor", "max_step")
+    @classmethod
+    def _positive(cls, value: float) -> float:
+        if not value > 0:
+            raise ValueError(f"must be > 0, got {value}")
+        return value
+
+    @field_validator("width", "height")
+    @classmethod
+    def _size(cls, value: int) -> int:
+        if value < 16:
+            raise ValueError(f"image size must be >= 16 pixels, got {value}")
+        return value
