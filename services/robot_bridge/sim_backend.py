@@ -80,6 +80,10 @@ class SimRobot(Robot):
         self._estopped = False
         self._joints = HOME_SEED.copy()
         self._tracked = False
+        # The simulator queues an ee_delta and applies it over the next period; its reply shows
+        # the pose before that. `_pending` is what was sent and not yet seen to move the tool.
+        self._pending = np.zeros(3)
+        self._last_pos: np.ndarray | None = None
         self._lock = threading.RLock()
 
     @property
@@ -107,6 +111,19 @@ class SimRobot(Robot):
         with self._lock:
             self._connected = False
 
+    # --- queued motion ---------------------------------------------------------------------
+    def _observe(self, state: RobotState) -> None:
+        """Account for queued motion: moving tool consumes `_pending`; an idle one has none."""
+        pos = np.asarray(state.ee_pose[:3], dtype=np.float64)
+        moved = np.zeros(3) if self._last_pos is None else pos - self._last_pos
+        self._last_pos = pos
+        if state.mode != "moving":
+            self._pending = np.zeros(3)
+        elif np.any(self._pending):
+            left = self._pending - moved
+            # moved past what was pending (clipping, an ee_target): nothing left to account for
+            self._pending = left if float(left @ self._pending) > 0.0 else np.zeros(3)
+
     # --- virtual joints ---------------------------------------------------------------------
     def _track(self, state: RobotState) -> RobotState:
         """Replace the state's joints with the virtual xArm-6 that reaches the tool."""
@@ -130,7 +147,9 @@ class SimRobot(Robot):
     # --- state ------------------------------------------------------------------------------
     def _query(self, command: RobotCommand | None) -> RobotState:
         try:
-            return self.bus.query(self.key, command, RobotState, timeout=self.config.timeout)
+            state = self.bus.query(self.key, command, RobotState, timeout=self.config.timeout)
+            self._observe(state)
+            return state
         except NoReply as exc:
             raise RobotLinkLostError(f"simulator on {self.key} did not answer") from exc
         except RemoteError as exc:
@@ -161,7 +180,7 @@ class SimRobot(Robot):
                 position = np.asarray(state.ee_pose[:3], dtype=np.float64)
             else:
                 position = self.kin.fk(self._joints).position
-            return Reference(self._joints.copy(), position, matrix_to_quat(rotation))
+            return Reference(self._joints.copy(), position + self._pending, matrix_to_quat(rotation))
 
     # --- commands ---------------------------------------------------------------------------
     def send(self, command: RobotCommand) -> RobotCommand:
@@ -170,6 +189,10 @@ class SimRobot(Robot):
             if self._estopped and command.kind != "stop":
                 raise RobotCommandError("estop", "emergency stop is latched; reconnect to move")
             self._track(self._query(command))
+            if command.kind == "ee_delta":
+                self._pending = self._pending + np.asarray(command.value[:3], dtype=np.float64)
+            elif command.kind in ("ee_target", "stop"):
+                self._pending = np.zeros(3)
             return command
 
     def hold(self) -> None:
