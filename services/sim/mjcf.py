@@ -133,7 +133,7 @@ def gripper(name: str, opening: float = 0.012) -> str:
 
 def connect(name: str, gripper_body: str, vertex_body: str) -> str:
     """Inactive `connect` equality between a gripper and a flex vertex body; `World.grasp` activates it."""
-    return f'  <connect name="{name}" body1="{gripper_body}" body2="{vertex_body}" anchor="0 0 0" active="false"/>\n'
+    return f'  <connect name="{name}" body1="{gripper_body}" body2="{vertex_body}" anchor="0 0 0" active="false" solref="0.004 1"/>\n'
 
 
 def finish(equalities: list[str]) -> str:

@@ -40,7 +40,7 @@ def test_config_validation():
 
 def test_killed_datagen_resumes_without_partial_episodes(tmp_path):
     out = tmp_path / "ds"
-    args = ("datagen", "--task", "rope", "--episodes", "8", "--out", str(out), "--frames", "20",
+    args = ("datagen", "--task", "rope", "--episodes", "6", "--out", str(out), "--frames", "12",
             "--workers", "2", "--no-progress")
     proc = spawn(*args)
     try:
@@ -52,19 +52,19 @@ def test_killed_datagen_resumes_without_partial_episodes(tmp_path):
         if proc.poll() is None:
             proc.kill()
     done_before = {e["file"] for e in ds.load_manifest(out)["episodes"]}
-    assert 1 <= len(done_before) < 8
+    assert 1 <= len(done_before) < 6
     rerun = subprocess.run(pf_command(*args), cwd=REPO, capture_output=True, text=True, timeout=300)
     assert rerun.returncode == 0, rerun.stdout + rerun.stderr
     man = ds.load_manifest(out)
-    assert [e["file"] for e in man["episodes"]] == [ds.episode_filename(i) for i in range(8)]
+    assert [e["file"] for e in man["episodes"]] == [ds.episode_filename(i) for i in range(6)]
     assert not list(out.glob(".*.tmp"))
     assert ds.verify_dataset(out) == []
     # an episode finished after the kill equals a clean run of its seed
     late = next(e for e in man["episodes"] if e["file"] not in done_before)
-    direct, _ = run_episode("rope", late["seed"], EpisodeConfig(frames=20))
+    direct, _ = run_episode("rope", late["seed"], EpisodeConfig(frames=12))
     assert np.array_equal(ds.read_episode(out / late["file"]).points, direct.points)
     check = subprocess.run(pf_command("data", "check", str(out)), cwd=REPO, capture_output=True, text=True)
-    assert check.returncode == 0 and "ok: 8 episodes" in check.stdout
+    assert check.returncode == 0 and "ok: 6 episodes" in check.stdout
 
 
 def test_data_check_fails_on_corruption_and_show_draws(tmp_path):

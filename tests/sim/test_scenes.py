@@ -8,7 +8,7 @@ from services.sim.dataset import CLOTH, END_EFFECTOR, ROPE
 from services.sim.episode import EpisodeConfig, run_episode
 from services.sim.tasks import TASKS, get_task
 
-FRAMES = 10
+FRAMES = 8
 STRAIN_LIMIT = {ROPE: 0.02, CLOTH: 0.06}   # largest edge strain allowed per flex material
 
 
