@@ -9,8 +9,9 @@ message-passing network predicts each object particle's displacement, read top t
   tool-to-tool pairs are never connected; tool-to-object edges follow the same rule. With
   ``tool_edges="all"`` every object instead receives from every tool point (the published
   ``connect_tools_all`` switch; the paper's "end-effector connected to all cloth particles").
-  The graph is a fixed number of candidate edges per receiver, E, with a validity mask, so memory
-  grows linearly with ``top_k`` (the scaling the paper's appendix measures).
+  The graph is E candidate edges per receiver with a validity mask, E the largest number of real
+  k-NN edges any receiver of the batch has (at most ``top_k``), so memory grows with ``top_k`` and
+  ``max_dist`` (the scaling the paper's appendix measures).
 - ``particle_encoder``: MLP of the node inputs ``[x, m, u]``: normalised position, material one-hot
   (zeros for tool points) and normalised motion (zero for objects) -- the inputs ParticleFormer
   gets (paper Eq. 2).
@@ -24,7 +25,7 @@ The linear layers over concatenations are written as sums of per-part linear map
 function), so the receiver part is computed once per node instead of once per edge.
 
 Legend: B samples, H horizon, N object particles, M end-effector (tool) points, S = N + M nodes,
-E candidate edges per receiver (min(top_k, S), plus M with ``tool_edges="all"``), C materials,
+E candidate edges per receiver (<= min(top_k, S), plus M with ``tool_edges="all"``), C materials,
 A action width, F node input width, D effect width.
 """
 
@@ -145,6 +146,10 @@ def build_graph(obj_x: torch.Tensor, tool_x: torch.Tensor, obj_mask: torch.Tenso
     k = min(top_k, S)
     near_d2, senders = torch.topk(d2, k, dim=-1, largest=False)  # (B, S, k), nearest first
     mask = near_d2 < max_dist * max_dist  # inf (disallowed) fails too
+    # Neighbours come nearest first, so each row's real edges are a prefix: drop the columns no
+    # receiver uses (memory then follows the real edge count, as with the published edge lists).
+    used = max(1, int(mask.sum(-1).max()))
+    senders, mask = senders[..., :used], mask[..., :used]
     if tool_edges == "all" and M:
         tool_idx = torch.arange(N, S, device=dev).expand(B, S, M)
         tool_ok = om.unsqueeze(2) & tm.unsqueeze(1)  # (B, N, M) object receivers only

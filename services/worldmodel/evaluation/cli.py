@@ -28,6 +28,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     ev.add_argument("--no-figures", action="store_true", help="skip the PNGs")
     ev.add_argument("--no-progress", action="store_true", help="no progress bars")
     ev.set_defaults(func=_eval, eval_parser=ev)
+    ev_sub = ev.add_subparsers(dest="eval_command", metavar="COMMAND")
+    _register_sweep(ev_sub)
+    _register_all(ev_sub)
 
 
 def _logging() -> None:
@@ -60,6 +63,117 @@ def _eval(args: argparse.Namespace) -> int:
                  figures=not args.no_figures, progress=not args.no_progress)
     except (FileNotFoundError, ValueError) as exc:
         print(f"pf eval: {exc}", file=sys.stderr)
+        return 2
+    from pathlib import Path
+
+    print((Path(args.out) / "table.md").read_text(), end="")
+    return 0
+
+
+def _overrides(items: list[str] | None, flag: str) -> dict:
+    """``["d_effect=32", "tool_edges=all"]`` -> dict, values read as JSON where they parse."""
+    import json
+
+    out = {}
+    for item in items or []:
+        key, sep, value = item.partition("=")
+        if not sep or not key:
+            raise ValueError(f"{flag} takes KEY=VALUE, got {item!r}")
+        try:
+            out[key] = json.loads(value)
+        except json.JSONDecodeError:
+            out[key] = value
+    return out
+
+
+def _register_sweep(ev_sub: argparse._SubParsersAction) -> None:
+    sw = ev_sub.add_parser(
+        "sweep", help="GBND top_k x max_dist sensitivity vs ParticleFormer: error, step time, memory",
+        description="Train a GBND for every (top_k, max_dist) and one ParticleFormer on the same dataset with the "
+        "same settings, then report test error, training step time and memory as sweep.md and sweep.png. "
+        "A rerun resumes unfinished trainings.")
+    sw.add_argument("--data", required=True, help="dataset folder (a multi-material task)")
+    sw.add_argument("--out", required=True, help="output folder")
+    sw.add_argument("--top-k", nargs="+", type=int, default=[5, 10, 15], help="top_k values (default 5 10 15)")
+    sw.add_argument("--max-dist", nargs="+", type=float, default=[0.02, 0.05, 0.1],
+                    help="max_dist values in metres (default 0.02 0.05 0.1)")
+    sw.add_argument("--epochs", type=int, default=10, help="epochs per model (default 10)")
+    sw.add_argument("--steps-per-epoch", type=int, default=40, help="steps per epoch (default 40)")
+    sw.add_argument("--batch-size", type=int, default=8, help="windows per step (default 8)")
+    sw.add_argument("--k", type=int, default=5, help="training rollout steps (default 5)")
+    sw.add_argument("--lr", type=float, default=1e-3, help="peak learning rate (default 1e-3)")
+    sw.add_argument("--max-minutes", type=float, default=0.0, help="time cap per model (default none)")
+    sw.add_argument("--threads", type=int, default=1,
+                    help="torch CPU threads (default 1: steadier timings on a shared machine; 0 = torch's choice)")
+    sw.add_argument("--gbnd", nargs="*", metavar="KEY=VALUE", help="GBND config overrides (e.g. d_effect=32)")
+    sw.add_argument("--pf", nargs="*", metavar="KEY=VALUE", help="ParticleFormer config overrides (e.g. d_model=32)")
+    sw.add_argument("--no-particleformer", action="store_true", help="GBND grid only")
+    sw.add_argument("--eval-k", type=int, default=5, help="rollout steps of the test metrics (default 5)")
+    sw.add_argument("--profile-steps", type=int, default=10, help="timed training steps per model (default 10)")
+    sw.add_argument("--device", default="cpu", help="torch device (default cpu)")
+    sw.add_argument("--no-progress", action="store_true", help="no progress bars")
+    sw.set_defaults(func=_sweep)
+
+
+def _sweep(args: argparse.Namespace) -> int:
+    _logging()
+    from services.worldmodel.evaluation.sweep import SweepConfig, run_sweep
+
+    try:
+        train = {"epochs": args.epochs, "steps_per_epoch": args.steps_per_epoch, "batch_size": args.batch_size,
+                 "k": args.k, "lr": args.lr, "max_minutes": args.max_minutes, "threads": args.threads,
+                 "warmup_steps": min(50, args.epochs * args.steps_per_epoch // 10)}
+        cfg = SweepConfig(top_k=tuple(args.top_k), max_dist=tuple(args.max_dist), train=train,
+                          gbnd_net=_overrides(args.gbnd, "--gbnd"), pf_net=_overrides(args.pf, "--pf"),
+                          particleformer=not args.no_particleformer, eval_k=args.eval_k,
+                          profile_steps=args.profile_steps)
+        run_sweep(args.data, args.out, cfg, device=args.device, progress=not args.no_progress)
+    except (FileNotFoundError, ValueError) as exc:
+        print(f"pf eval sweep: {exc}", file=sys.stderr)
+        return 2
+    from pathlib import Path
+
+    print((Path(args.out) / "sweep.md").read_text(), end="")
+    return 0
+
+
+def _register_all(ev_sub: argparse._SubParsersAction) -> None:
+    from services.worldmodel.evaluation.pipeline import ALL_KINDS, ALL_TASKS
+
+    al = ev_sub.add_parser(
+        "all", help="regenerate data from seeds, train every model per task, rebuild the whole table",
+        description="For each task: pf datagen (from --seed), pf data check, pf train for each model kind (reusing "
+        "a finished model.pt unless --retrain; resuming an interrupted one), pf eval; then one merged table.md. "
+        "Extra pf train flags go after --train-args.")
+    al.add_argument("--out", default="results", help="report folder (default results)")
+    al.add_argument("--data-dir", default="data", help="dataset root, one folder per task (default data)")
+    al.add_argument("--models-dir", default="models", help="checkpoint root, <task>/<kind>/ (default models)")
+    al.add_argument("--tasks", nargs="+", default=list(ALL_TASKS), choices=ALL_TASKS, help="tasks (default all 7)")
+    al.add_argument("--kinds", nargs="+", default=list(ALL_KINDS), choices=ALL_KINDS, help="models (default all 3)")
+    al.add_argument("--episodes", type=int, default=100, help="episodes per task (default 100)")
+    al.add_argument("--frames", type=int, default=30, help="frames per episode (default 30)")
+    al.add_argument("--seed", type=int, default=0, help="datagen base seed (default 0)")
+    al.add_argument("--workers", type=int, default=1, help="datagen worker processes (default 1)")
+    al.add_argument("--k", type=int, default=5, help="rollout steps of pf eval (default 5)")
+    al.add_argument("--device", default="cpu", help="pf train / pf eval device (default cpu)")
+    al.add_argument("--retrain", action="store_true", help="train again even where model.pt exists")
+    al.add_argument("--train-args", nargs=argparse.REMAINDER, default=[],
+                    help="the rest of the line is passed to every pf train (e.g. --epochs 2 --steps-per-epoch 5)")
+    al.set_defaults(func=_all)
+
+
+def _all(args: argparse.Namespace) -> int:
+    _logging()
+    from services.worldmodel.evaluation.pipeline import CommandFailed, PipelineConfig, run_all
+
+    try:
+        cfg = PipelineConfig(out=args.out, data_dir=args.data_dir, models_dir=args.models_dir, tasks=args.tasks,
+                             kinds=args.kinds, episodes=args.episodes, frames=args.frames, seed=args.seed,
+                             workers=args.workers, train_args=args.train_args, eval_k=args.k,
+                             retrain=args.retrain, device=args.device)
+        run_all(cfg)
+    except (ValueError, CommandFailed) as exc:
+        print(f"pf eval all: {exc}", file=sys.stderr)
         return 2
     from pathlib import Path
 
