@@ -202,7 +202,7 @@ def build_cloth(rng: np.random.Generator) -> SceneSpec:
     side = rng.uniform(0.2, 0.3)
     frag, _, _ = _cloth_xml(rng, side)
     n = CLOTH_N
-    xml = (mjcf.header("CG", "discrete") + frag + mjcf.gripper("gripper")
+    xml = (mjcf.header("Newton", "discrete") + frag + mjcf.gripper("gripper")
            + mjcf.finish([mjcf.connect("grasp0", "gripper", "cloth_0")]))
     corners = (0, n - 1, (n - 1) * n, n * n - 1)
     return SceneSpec("cloth", xml, [{"id": 1, "name": "cloth", "material": CLOTH}],
@@ -221,7 +221,7 @@ def build_cloth_gathering(rng: np.random.Generator) -> SceneSpec:
     c, s = np.cos(yaw), np.sin(yaw)
     grains = np.stack([centre[0] + c * local[:, 0] - s * local[:, 1], centre[1] + s * local[:, 0] + c * local[:, 1],
                        np.full(len(local), 0.0025 + radius + 0.0005)], 1)
-    xml = (mjcf.header("CG", "discrete") + frag + mjcf.grain_bodies("g", grains, radius, 0.002, rng.uniform(0.4, 0.8))
+    xml = (mjcf.header("Newton", "discrete") + frag + mjcf.grain_bodies("g", grains, radius, 0.002, rng.uniform(0.4, 0.8))
            + mjcf.gripper("gripper") + mjcf.finish([mjcf.connect("grasp0", "gripper", "cloth_0")]))
     edge = tuple(int(i * n + j) for i in range(n) for j in range(n) if i in (0, n - 1) or j in (0, n - 1))
     return SceneSpec("cloth_gathering", xml,
