@@ -73,10 +73,14 @@ def _perceive(args: argparse.Namespace) -> int:
         return 1
     if args.eval:
         rows = acc.table()
-        print(f"{'object':<14}{'chamfer mm':>12}{'p90 mm':>9}{'IoU':>7}{'IoU min':>9}{'frames':>8}{'absent':>8}")
+        print("median over frames; chamfer: to the ground-truth particles; oracle: rendered depth + sim masks "
+              "through the same stages; vs oracle: perceived vs oracle cloud")
+        print(f"{'object':<12}{'chamfer mm':>11}{'p90':>7}{'oracle':>8}{'vs oracle':>10}{'IoU':>7}{'IoU min':>8}"
+              f"{'|dz| mm':>8}{'valid':>7}{'frames':>7}{'absent':>7}")
         for r in rows:
-            print(f"{r['object']:<14}{r['chamfer_mm']:>12.2f}{r['chamfer_p90_mm']:>9.2f}{r['iou']:>7.3f}"
-                  f"{r['iou_min']:>9.3f}{r['frames']:>8d}{r['absent']:>8d}")
+            print(f"{r['object']:<12}{r['chamfer_mm']:>11.2f}{r['chamfer_p90_mm']:>7.2f}{r['oracle_mm']:>8.2f}"
+                  f"{r['vs_oracle_mm']:>10.2f}{r['iou']:>7.3f}{r['iou_min']:>8.3f}{r['depth_err_mm']:>8.2f}"
+                  f"{r['depth_valid']:>7.2f}{r['frames']:>7d}{r['absent']:>7d}")
         if args.json:
             with open(args.json, "w") as f:
                 json.dump(rows, f, indent=1)

@@ -17,9 +17,10 @@ s_hi, v_hi]; several ranges per object are OR-ed (red wraps around H = 0).
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
+import numpy as np
 import yaml
 
 MATERIALS = {0: "end_effector", 1: "rigid", 2: "granular", 3: "rope", 4: "cloth"}
@@ -36,6 +37,10 @@ class ObjectSpec:
         budget: particles per frame after farthest-point sampling.
         hsv: colour ranges [h_lo, s_lo, v_lo, h_hi, s_hi, v_hi] for the HSV mask provider.
         onnx_class: class index of this object in an ONNX segmentation model's output.
+        completion: "" (the visible surface as seen) or "box" (fit a box resting on the support
+            plane and sample all six faces; for rigid boxes).
+        surface_offset: metres to push points away from the camera (a grain's or the rope's
+            radius: the simulator's particles are sphere and tube centres).
     """
 
     id: int
@@ -44,8 +49,14 @@ class ObjectSpec:
     budget: int = 200
     hsv: tuple[tuple[int, ...], ...] = ()
     onnx_class: int | None = None
+    completion: str = ""
+    surface_offset: float = 0.0
 
     def __post_init__(self) -> None:
+        if self.completion not in ("", "box"):
+            raise ValueError(f"object {self.name!r} completion must be '' or 'box', got {self.completion!r}")
+        if not 0 <= self.surface_offset < 0.1:
+            raise ValueError(f"object {self.name!r} surface_offset must be in [0, 0.1) m, got {self.surface_offset}")
         if not 0 <= self.id < 65536:
             raise ValueError(f"object id must fit uint16, got {self.id}")
         if self.material not in MATERIALS or self.material == 0:
@@ -63,11 +74,18 @@ class ObjectSpec:
 
 @dataclass(frozen=True)
 class SgbmConfig:
-    """OpenCV StereoSGBM parameters (3-way mode)."""
+    """OpenCV StereoSGBM parameters (3-way mode).
+
+    Attributes:
+        depth_range: (near, far) metres the objects can be at; when given, min_disparity is set
+            from `far` once the camera's f * B is known, and num_disparities is raised (in
+            steps of 16) until `near` is covered.
+    """
 
     num_disparities: int = 64
     block_size: int = 3
     min_disparity: int = 0
+    depth_range: tuple[float, float] | None = None
     uniqueness_ratio: int = 10
     speckle_window: int = 100
     speckle_range: int = 2
@@ -81,6 +99,20 @@ class SgbmConfig:
             raise ValueError(f"block_size must be odd and >= 1, got {self.block_size}")
         if self.crop_margin < 0:
             raise ValueError(f"crop_margin must be >= 0, got {self.crop_margin}")
+        if self.depth_range is not None:
+            near, far = (float(v) for v in self.depth_range)
+            if not 0 < near < far:
+                raise ValueError(f"depth_range must be (near, far) with 0 < near < far, got {self.depth_range}")
+            object.__setattr__(self, "depth_range", (near, far))
+
+    def for_camera(self, focal_baseline: float) -> SgbmConfig:
+        """min/num disparities covering `depth_range` for a camera with this f * B (pixel-metres)."""
+        if self.depth_range is None:
+            return self
+        near, far = self.depth_range
+        lo = max(0, int(np.floor(focal_baseline / far)))
+        span = max(16, int(np.ceil((focal_baseline / near - lo) / 16.0)) * 16)
+        return replace(self, min_disparity=lo, num_disparities=span, depth_range=None)
 
 
 @dataclass(frozen=True)
@@ -93,6 +125,9 @@ class FilterConfig:
         stat_neighbors, stat_std: statistical outlier removal (open3d) parameters; 0 disables.
         min_points: fewer valid points than this marks the object absent.
         max_depth: points farther than this (metres) are dropped as invalid.
+        thin: an object's pixels are thinned by a fixed stride to at most thin * budget before
+            the statistical filter and sampling (their cost grows with the count; FPS coverage
+            barely changes).
     """
 
     erode: int = 1
@@ -101,8 +136,11 @@ class FilterConfig:
     stat_std: float = 2.5
     min_points: int = 20
     max_depth: float = 5.0
+    thin: float = 4.0
 
     def __post_init__(self) -> None:
+        if self.thin < 1:
+            raise ValueError(f"thin must be >= 1, got {self.thin}")
         if self.erode < 0:
             raise ValueError(f"erode must be >= 0, got {self.erode}")
         if self.mad_k <= 0:
@@ -126,6 +164,7 @@ class PerceptionConfig:
         depth: depth provider: "sgbm" or "onnx".
         onnx_masks, onnx_depth: model paths for the ONNX providers.
         onnx_input_size: (width, height) the ONNX models take.
+        support_z: height of the table in `base` (box completion puts the bottom face there).
     """
 
     objects: tuple[ObjectSpec, ...]
@@ -137,6 +176,7 @@ class PerceptionConfig:
     onnx_masks: str | None = None
     onnx_depth: str | None = None
     onnx_input_size: tuple[int, int] = (640, 360)
+    support_z: float = 0.0
 
     def __post_init__(self) -> None:
         objects = tuple(o if isinstance(o, ObjectSpec) else ObjectSpec(**o) for o in self.objects)

@@ -9,6 +9,8 @@ from __future__ import annotations
 import logging
 from typing import Protocol
 
+from dataclasses import replace
+
 import cv2
 import numpy as np
 
@@ -53,10 +55,24 @@ class SgbmDepthProvider:
     """
 
     def __init__(self, config: SgbmConfig | None = None, grayscale: bool = True):
-        self.config = config or SgbmConfig()
-        c = self.config
-        channels = 1 if grayscale else 3
+        self.requested = config or SgbmConfig()
         self.grayscale = grayscale
+        self._focal_baseline: float | None = None
+        self._build(replace(self.requested, depth_range=None))  # until `configure` knows the camera
+
+    def configure(self, focal_baseline: float) -> None:
+        """Fit the disparity search to the camera (only matters with `depth_range`)."""
+        if self.requested.depth_range is None or focal_baseline == self._focal_baseline:
+            return
+        self._focal_baseline = focal_baseline
+        self._build(self.requested.for_camera(focal_baseline))
+        log.info("SGBM disparities %d..%d for f*B = %.1f px m (depth %.2f..%.2f m)",
+                 self.config.min_disparity, self.config.min_disparity + self.config.num_disparities,
+                 focal_baseline, *self.requested.depth_range)
+
+    def _build(self, c: SgbmConfig) -> None:
+        self.config = c
+        channels = 1 if self.grayscale else 3
         self.matcher = cv2.StereoSGBM_create(
             minDisparity=c.min_disparity, numDisparities=c.num_disparities, blockSize=c.block_size,
             P1=8 * channels * c.block_size ** 2, P2=32 * channels * c.block_size ** 2,
@@ -154,3 +170,4 @@ def disparity_to_depth(disparity: np.ndarray, focal_baseline: float) -> np.ndarr
     valid = disparity > 0
     depth[valid] = focal_baseline / disparity[valid]
     return depth
+

@@ -12,7 +12,7 @@ Legend: T frames, N ground-truth particles, P perceived slots (the total budget)
 from __future__ import annotations
 
 import logging
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import cv2
@@ -41,33 +41,78 @@ def config_for_episode(ep, masks: str = "sim", min_budget: int = 50) -> Percepti
     return PerceptionConfig(objects=objects, masks=masks)
 
 
+class TruthDepth:
+    """A depth provider that returns the renderer's depth as disparity (the evaluation oracle)."""
+
+    def __init__(self) -> None:
+        self.depth: np.ndarray | None = None
+        self.focal_baseline = 1.0
+
+    def configure(self, focal_baseline: float) -> None:
+        self.focal_baseline = focal_baseline
+
+    def __call__(self, left, right, roi=None) -> np.ndarray:
+        return disparity_from_depth(self.depth, self.focal_baseline)
+
+
+def disparity_from_depth(depth: np.ndarray, focal_baseline: float) -> np.ndarray:
+    """(H, W) disparity from depth, 0 where the depth is not positive and finite."""
+    out = np.zeros(depth.shape, np.float32)
+    ok = np.isfinite(depth) & (depth > 0)
+    out[ok] = focal_baseline / depth[ok]
+    return out
+
+
+METRICS = ("chamfer", "oracle", "vs_oracle", "iou", "depth_err", "depth_valid")
+
+
 @dataclass
 class EpisodeAccuracy:
-    """Per object name: Chamfer (m) and IoU per frame; frames where it was absent."""
+    """Per object name, per frame: Chamfer to the ground-truth particles (`chamfer`), the same for
+    the oracle (rendered depth + simulator masks through the same stages: the floor that the
+    particle budget, visibility and ground-truth sampling leave), Chamfer between the dense
+    (before sampling) perceived and oracle clouds (`vs_oracle`: stereo + mask error alone), mask IoU, median |depth error| on the
+    object's pixels and the fraction of its pixels with a valid disparity. Metres, except IoU and
+    fractions. `absent` counts frames where the object was not perceived."""
 
-    chamfer: dict[str, list[float]] = field(default_factory=dict)
-    iou: dict[str, list[float]] = field(default_factory=dict)
+    values: dict[str, dict[str, list[float]]] = field(default_factory=dict)
     absent: dict[str, int] = field(default_factory=dict)
 
+    def add(self, metric: str, name: str, value: float) -> None:
+        self.values.setdefault(metric, {}).setdefault(name, []).append(float(value))
+
     def merge(self, other: EpisodeAccuracy) -> None:
-        for mine, theirs in ((self.chamfer, other.chamfer), (self.iou, other.iou)):
-            for k, v in theirs.items():
-                mine.setdefault(k, []).extend(v)
+        for metric, per in other.values.items():
+            for name, v in per.items():
+                self.values.setdefault(metric, {}).setdefault(name, []).extend(v)
         for k, v in other.absent.items():
             self.absent[k] = self.absent.get(k, 0) + v
 
     def table(self) -> list[dict]:
-        """One row per object: median Chamfer (mm), median IoU, frames, absent frames."""
+        """One row per object: medians over frames (mm for distances), IoU min, frame counts."""
+        names = sorted({n for per in self.values.values() for n in per} | set(self.absent))
         rows = []
-        for name in sorted(set(self.chamfer) | set(self.absent)):
-            cd = self.chamfer.get(name, [])
-            iou = self.iou.get(name, [])
-            rows.append({"object": name, "chamfer_mm": float(np.median(cd) * 1e3) if cd else float("nan"),
+        for name in names:
+            def med(metric, scale=1.0):
+                v = self.values.get(metric, {}).get(name, [])
+                return float(np.median(v) * scale) if v else float("nan")
+            cd = self.values.get("chamfer", {}).get(name, [])
+            iou = self.values.get("iou", {}).get(name, [])
+            rows.append({"object": name, "chamfer_mm": med("chamfer", 1e3),
                          "chamfer_p90_mm": float(np.percentile(cd, 90) * 1e3) if cd else float("nan"),
-                         "iou": float(np.median(iou)) if iou else float("nan"),
-                         "iou_min": float(np.min(iou)) if iou else float("nan"),
+                         "oracle_mm": med("oracle", 1e3), "vs_oracle_mm": med("vs_oracle", 1e3),
+                         "iou": med("iou"), "iou_min": float(np.min(iou)) if iou else float("nan"),
+                         "depth_err_mm": med("depth_err", 1e3), "depth_valid": med("depth_valid"),
                          "frames": len(cd), "absent": self.absent.get(name, 0)})
         return rows
+
+
+def _thin(points: np.ndarray, limit: int = 3000) -> np.ndarray:
+    return points[:: max(1, int(np.ceil(len(points) / limit)))]
+
+
+def _chamfer(a: np.ndarray, b: np.ndarray) -> float:
+    return float(chamfer(torch.from_numpy(a[None].astype(np.float32)), torch.from_numpy(b[None].astype(np.float32)))[0])
 
 
 def perceive_episode(ep, pipeline: Pipeline, evaluate: bool = False, progress: bool = False):
@@ -87,22 +132,41 @@ def perceive_episode(ep, pipeline: Pipeline, evaluate: bool = False, progress: b
     valid = np.zeros((T, config.total_budget), bool)
     material = None
     acc = EpisodeAccuracy() if evaluate else None
+    oracle = None
+    if evaluate:
+        truth_depth = TruthDepth()
+        oracle = Pipeline(replace(config, masks="sim"), depth=truth_depth)
     for t in tqdm(range(T), desc="frames", leave=False, disable=not progress):
         seg = r.segmentation[t]
         result = pipeline(r.left[t], r.right[t], calib, seg if config.masks == "sim" else None)
         points[t], valid[t], material = result.fixed(config)
         if acc is None:
             continue
-        gt_seg = (seg if seg.shape == result.labels.shape else
-                  cv2.resize(seg, result.labels.shape[::-1], interpolation=cv2.INTER_NEAREST))
-        for obj in result.objects:
+        truth_depth.depth = r.depth[t]
+        best = oracle(r.left[t], r.right[t], calib, seg)
+        shape = result.labels.shape
+        gt_seg = seg if seg.shape == shape else cv2.resize(seg, shape[::-1], interpolation=cv2.INTER_NEAREST)
+        gt_depth = r.depth[t] if seg.shape == shape else cv2.resize(r.depth[t], shape[::-1],
+                                                                      interpolation=cv2.INTER_NEAREST)
+        fb = pipeline.rectifier(calib).camera.focal_baseline
+        for obj, ref in zip(result.objects, best.objects):
+            pix = (gt_seg == obj.id) & (result.labels == obj.id)
+            if pix.any():
+                d = result.disparity[pix]
+                ok = d > 0
+                acc.add("depth_valid", obj.name, ok.mean())
+                if ok.any():
+                    acc.add("depth_err", obj.name, np.median(np.abs(fb / d[ok] - gt_depth[pix][ok])))
+            acc.add("iou", obj.name, mask_iou(result.labels, gt_seg, obj.id))
             truth = ep.points[t][ep.object_id == obj.id]
+            if ref.present:
+                acc.add("oracle", obj.name, _chamfer(ref.points, truth))
             if not obj.present:
                 acc.absent[obj.name] = acc.absent.get(obj.name, 0) + 1
                 continue
-            cd = chamfer(torch.from_numpy(obj.points[None]), torch.from_numpy(truth[None].astype(np.float32)))
-            acc.chamfer.setdefault(obj.name, []).append(float(cd[0]))
-            acc.iou.setdefault(obj.name, []).append(mask_iou(result.labels, gt_seg, obj.id))
+            acc.add("chamfer", obj.name, _chamfer(obj.points, truth))
+            if ref.present:  # dense clouds: the particle budget's sampling would dominate otherwise
+                acc.add("vs_oracle", obj.name, _chamfer(_thin(obj.dense), _thin(ref.dense)))
     return points, valid, material, acc
 
 

@@ -19,12 +19,13 @@ import numpy as np
 
 from services.perception.backproject import backproject
 from services.perception.calibration import StereoCalibration
+from services.perception.completion import complete_box, offset_from_camera
 from services.perception.config import PerceptionConfig
-from services.perception.depth import DepthProvider, disparity_to_depth, make_depth_provider
+from services.perception.depth import DepthProvider, disparity_to_depth, make_depth_provider, roi_box
 from services.perception.masks import BACKGROUND, MaskProvider, make_mask_provider
 from services.perception.outliers import depth_mad_filter, statistical_filter
 from services.perception.rectify import Rectifier
-from services.perception.sampling import farthest_point_sampling
+from services.perception.sampling import farthest_point_sampling_many
 
 log = logging.getLogger(__name__)
 
@@ -33,7 +34,8 @@ STAGES = ("rectify", "masks", "disparity", "backproject", "outliers", "sampling"
 
 @dataclass
 class ObjectCloud:
-    """One object's result. `points` is (K, 3) when present, None when not seen."""
+    """One object's result. `points` is (K, 3) when present, None when not seen; `dense` is the
+    filtered (and completed) cloud before sampling, for evaluation."""
 
     id: int
     name: str
@@ -43,6 +45,7 @@ class ObjectCloud:
     pixels: int = 0
     valid_depth: int = 0
     reason: str = ""
+    dense: np.ndarray | None = None
 
 
 @dataclass
@@ -114,6 +117,9 @@ class Pipeline:
         if key != self._rectifier_key:
             self._rectifier = Rectifier(calib, self.config.output_size)
             self._rectifier_key = key
+            configure = getattr(self.depth, "configure", None)
+            if configure is not None:
+                configure(self._rectifier.camera.focal_baseline)
         return self._rectifier
 
     def __call__(self, left: np.ndarray, right: np.ndarray, calib: StereoCalibration,
@@ -154,9 +160,18 @@ class Pipeline:
         timings["disparity"] = t3 - t2
 
         cam = rect.camera
-        objects = [self._object(spec, eroded, disparity, cam.K, cam.focal_baseline, cam.T_base_rect, timings)
+        box = roi_box(eroded >= 0)  # the objects' pixels lie in here: search only this window
+        objects = [self._object(spec, eroded, box, disparity, cam.K, cam.focal_baseline, cam.T_base_rect, timings)
                    for spec in self.config.objects]
+        ts = time.perf_counter()
+        present = [o for o in objects if o.present]
+        picks = farthest_point_sampling_many([o.points for o in present],
+                                             [spec.budget for spec in self.config.objects if
+                                              any(o.id == spec.id for o in present)])
+        for obj, idx in zip(present, picks):
+            obj.dense, obj.points = obj.points, obj.points[idx]
         t4 = time.perf_counter()
+        timings["sampling"] = t4 - ts
         timings["assemble"] = (t4 - t3) - timings["backproject"] - timings["outliers"] - timings["sampling"]
         timings["total"] = t4 - t0
         return PerceptionResult(objects=objects, labels=labels, disparity=disparity, timings=timings)
@@ -169,10 +184,15 @@ class Pipeline:
         edge = cv2.erode(lab, self._kernel) != cv2.dilate(lab, self._kernel)
         return np.where(edge, BACKGROUND, labels)
 
-    def _object(self, spec, labels, disparity, K, focal_baseline, T_base_rect, timings) -> ObjectCloud:
+    def _object(self, spec, labels, box, disparity, K, focal_baseline, T_base_rect, timings) -> ObjectCloud:
         f = self.config.filters
         t0 = time.perf_counter()
-        v, u = np.nonzero(labels == spec.id)
+        if box is None:
+            return ObjectCloud(spec.id, spec.name, spec.material, False, None, 0, 0, "not seen")
+        y0, y1, x0, x1 = box
+        v, u = np.nonzero(labels[y0:y1, x0:x1] == spec.id)
+        v += y0
+        u += x0
         pixels = u.size
         d = disparity[v, u]
         ok = d > 0
@@ -180,9 +200,14 @@ class Pipeline:
         u, v = u[ok], v[ok]
         near = depth <= f.max_depth
         u, v, depth = u[near], v[near], depth[near]
+        n_valid = int(depth.size)
+        limit = int(f.thin * spec.budget)
+        if depth.size > limit:  # fixed stride: deterministic, spread over the whole mask
+            keep = np.linspace(0, depth.size - 1, limit).astype(np.int64)
+            u, v, depth = u[keep], v[keep], depth[keep]
         t1 = time.perf_counter()
         timings["backproject"] += t1 - t0
-        absent = ObjectCloud(spec.id, spec.name, spec.material, False, None, pixels, int(depth.size))
+        absent = ObjectCloud(spec.id, spec.name, spec.material, False, None, pixels, n_valid)
         if depth.size < f.min_points:
             absent.reason = "not seen" if pixels == 0 else "too few valid depths"
             return absent
@@ -197,6 +222,9 @@ class Pipeline:
         if points.shape[0] < f.min_points:
             absent.reason = "too few points after outlier removal"
             return absent
-        sampled = points[farthest_point_sampling(points, spec.budget)]
-        timings["sampling"] += time.perf_counter() - t4
-        return ObjectCloud(spec.id, spec.name, spec.material, True, sampled, pixels, int(depth.size))
+        if spec.surface_offset:
+            points = offset_from_camera(points, T_base_rect[:3, 3], spec.surface_offset)
+        if spec.completion == "box":
+            points = complete_box(points, self.config.support_z)
+        # all filtered points for now; `__call__` samples every object's budget in one batch
+        return ObjectCloud(spec.id, spec.name, spec.material, True, points, pixels, n_valid)

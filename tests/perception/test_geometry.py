@@ -69,3 +69,36 @@ def test_fps_fills_the_budget_from_few_points_and_thins_large_clouds():
     assert farthest_point_sampling(big, 10, max_input=1000).shape == (10,)
     with pytest.raises(ValueError):
         farthest_point_sampling(np.zeros((0, 3)), 5)
+
+
+def test_complete_box_recovers_a_rotated_box_from_its_visible_faces():
+    from services.perception.completion import complete_box
+
+    yaw = np.radians(25.0)
+    R = np.array([[np.cos(yaw), -np.sin(yaw)], [np.sin(yaw), np.cos(yaw)]])
+    half = np.array([0.04, 0.025, 0.03])
+    rng = np.random.default_rng(5)
+    # the top face and the two faces towards -x / -y, with 1 mm noise
+    top = np.c_[rng.uniform(-half[0], half[0], 400), rng.uniform(-half[1], half[1], 400), np.full(400, 2 * half[2])]
+    side_x = np.c_[np.full(200, -half[0]), rng.uniform(-half[1], half[1], 200), rng.uniform(0, 2 * half[2], 200)]
+    side_y = np.c_[rng.uniform(-half[0], half[0], 200), np.full(200, -half[1]), rng.uniform(0, 2 * half[2], 200)]
+    seen = np.concatenate([top, side_x, side_y])
+    seen[:, :2] = seen[:, :2] @ R.T + [0.45, 0.05]
+    seen += rng.normal(0, 0.001, seen.shape)
+    full = complete_box(seen, support_z=0.0)
+    assert full[:, 2].min() == pytest.approx(0.0, abs=1e-6)
+    assert full[:, 2].max() == pytest.approx(0.06, abs=0.003)
+    local = (full[:, :2] - [0.45, 0.05]) @ R  # back into the box frame
+    assert np.abs(local).max(axis=0) == pytest.approx(half[:2], abs=0.004)
+    assert (full[:, 2] < 0.001).sum() > 100  # the hidden bottom face is there
+
+
+def test_offset_from_camera_moves_along_the_ray():
+    from services.perception.completion import offset_from_camera
+
+    cam = np.array([1.0, 0.0, 0.5])
+    pts = np.array([[0.5, 0.0, 0.0], [0.4, 0.1, 0.02]])
+    out = offset_from_camera(pts, cam, 0.005)
+    moved = out - pts
+    assert np.linalg.norm(moved, axis=1) == pytest.approx([0.005, 0.005], abs=1e-6)
+    assert (np.einsum("ij,ij->i", moved, pts - cam) > 0).all()  # away from the camera

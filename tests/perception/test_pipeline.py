@@ -33,8 +33,9 @@ def test_box_of_known_size(result):
     assert box.present and box.points.shape == (150, 3) and box.points.dtype == np.float32
     lo = np.asarray(BLUE_BOX.center) - np.asarray(BLUE_BOX.size) / 2
     hi = np.asarray(BLUE_BOX.center) + np.asarray(BLUE_BOX.size) / 2
-    # every particle lies on the box (within 5 mm), and the visible extent is the box's
-    assert (box.points > lo - 0.005).all() and (box.points < hi + 0.005).all()
+    # every particle lies on the box, and the visible extent is the box's
+    # depth noise is ~3 mm (1 sigma) at 0.9 m and FPS favours extremes: allow ~2.5 sigma
+    assert (box.points > lo - 0.008).all() and (box.points < hi + 0.008).all()
     assert box.points[:, 0].min() < lo[0] + 0.008 and box.points[:, 0].max() > hi[0] - 0.008
     assert box.points[:, 2].max() == pytest.approx(hi[2], abs=0.005)
     surface = box_surface_points(BLUE_BOX)

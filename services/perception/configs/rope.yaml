@@ -1,0 +1,6 @@
+# Perception config for the simulator's rope task. Rope: cyan (H ~90); particles are centreline
+# points, so the seen surface is pushed back by the rope radius (4-6 mm).
+objects:
+  - {id: 1, name: rope, material: 3, budget: 150, hsv: [[78, 110, 50, 100, 255, 255]], surface_offset: 0.005}
+masks: hsv
+sgbm: {depth_range: [0.45, 1.2]}
