@@ -19,11 +19,12 @@ Bad requests get SPEC error replies and are counted; the world keeps stepping.
 
 from __future__ import annotations
 
-import argparse
+import copy
 import logging
 import queue
 import threading
 import time
+import types
 
 import numpy as np
 from services.common import keys
@@ -64,13 +65,13 @@ class SimService:
         self.seq = 0
         self.behind = 0
         self.latest: ParticleSnapshot | None = None
-        self.renderer = None
-        if settings.render:
-            from services.sim.render import StereoRenderer
-            self.renderer = StereoRenderer(settings.width, settings.height)
+        self.render = settings.render
+        self._frame_ready = threading.Condition(self.lock)
+        self._to_render: tuple | None = None   # (seq, model, data copy, spec) of the newest period
+        self.rendered = 0
         scene = settings.scene
         self.pub_particles = bus.publisher(keys.particles(scene), ParticleSnapshot)
-        self.pub_stereo = bus.publisher(keys.camera_stereo(settings.cam), StereoFrame) if self.renderer else None
+        self.pub_stereo = bus.publisher(keys.camera_stereo(settings.cam), StereoFrame) if self.render else None
         bus.queryable_deferred(keys.sim_control(scene), SimControl, self._on_control)
         bus.queryable(keys.particles(scene), None, self._on_latest)
         self._arm_queryables: set[str] = set()
@@ -125,7 +126,8 @@ class SimService:
         return SimStatus(scene=self.settings.scene, task=self.sim.task, frame=self.sim.frame, sim_time=self.sim.sim_time,
                          paused=self.paused, real_time_factor=self.rate, seed=self.sim.seed, arms=self.sim.arms,
                          info={"state": self.sim.state_name, "particles": int(len(w.material)),
-                               "objects": w.spec.objects, "behind": self.behind, "named_states": list(NAMED_STATES)},
+                               "objects": w.spec.objects, "behind": self.behind, "named_states": list(NAMED_STATES),
+                               "stereo_frames": self.rendered},
                          stamp=time.time())
 
     def _snapshot(self) -> ParticleSnapshot:
@@ -134,24 +136,46 @@ class SimService:
                                 object_id=w.object_id, objects=[ObjectInfo(**o) for o in w.spec.objects],
                                 ee_points=w.tool_points(), ee_arm=w.tool_arm, source="sim-truth", stamp=time.time())
 
-    def _stereo(self) -> StereoFrame:
-        from services.sim.render import BASELINE, camera_pose
-        f = self.renderer.render(self.sim.world)
-        return StereoFrame(seq=self.seq, cam=self.settings.cam, left=f["left"], right=f["right"],
-                           K=self.renderer.K.astype(np.float64), baseline=BASELINE, T_base_cam=camera_pose(0),
-                           depth=f["depth"], segmentation=f["segmentation"], stamp=time.time())
-
     def publish(self) -> None:
-        """Publish the current state (snapshot, and the stereo pair when rendering)."""
+        """Publish the current state; with rendering on, hand a copy of it to the render thread."""
         with self.lock:
             snap = self._snapshot()
-            frame = self._stereo() if self.renderer is not None else None
+            if self.render:
+                w = self.sim.world
+                self._to_render = (self.seq, w.model, copy.copy(w.data), w.spec)
+                self._frame_ready.notify()
         self.latest = snap
         if self.settings.publish_truth:
             self.pub_particles.put(snap)
-        if frame is not None:
-            self.pub_stereo.put(frame)
         self.seq += 1
+
+    def render_loop(self, stop: threading.Event) -> None:
+        """Render and publish the newest period's stereo pair, as fast as rendering allows.
+
+        Software rendering (EGL on a CPU) takes a few hundred ms per pair, so it runs beside the
+        physics, which keeps its 10 Hz; a frame's `seq` is the snapshot `seq` it shows.
+        """
+        from services.sim.render import BASELINE, StereoRenderer, camera_pose
+        renderer = StereoRenderer(self.settings.width, self.settings.height)  # GL context of this thread
+        try:
+            while not stop.is_set():
+                with self.lock:
+                    if self._to_render is None:
+                        self._frame_ready.wait(0.1)
+                    job, self._to_render = self._to_render, None
+                if job is None:
+                    continue
+                seq, model, data, spec = job
+                f = renderer.render(types.SimpleNamespace(model=model, data=data, spec=spec))
+                self.pub_stereo.put(StereoFrame(
+                    seq=seq, cam=self.settings.cam, left=f["left"], right=f["right"], K=renderer.K.astype(np.float64),
+                    baseline=BASELINE, T_base_cam=camera_pose(0), depth=f["depth"], segmentation=f["segmentation"]))
+                self.rendered += 1
+        except Exception:
+            self.bus.faults.count("render_failed", "the render thread stopped")
+            log.exception("rendering failed; stereo frames stop, the simulation goes on")
+        finally:
+            renderer.close()
 
     # -- loop (main thread) ------------------------------------------------------------------------------------
     def _execute(self, pending: PendingQuery) -> None:
@@ -229,9 +253,15 @@ class SimService:
 def main(settings: SimSettings, bus: Bus) -> None:
     service = SimService(settings, bus)
     log.info("sim %s on scene %s: arms %s%s", settings.task, settings.scene, service.sim.arms,
-             ", rendering" if service.renderer else "")
+             ", rendering" if service.render else "")
+    stop = threading.Event()
+    renderer = None
+    if service.render:
+        renderer = threading.Thread(target=service.render_loop, args=(stop,), name="render", daemon=True)
+        renderer.start()
     try:
-        service.run()
+        service.run(stop)
     finally:
-        if service.renderer is not None:
-            service.renderer.close()
+        stop.set()
+        if renderer is not None:
+            renderer.join(2.0)

@@ -129,3 +129,29 @@ def test_pf_sim_subprocess_serves_and_stops_on_sigterm(endpoint):
     finally:
         if proc.poll() is None:
             proc.kill()
+
+
+def test_rendering_publishes_stereo_frames_beside_real_time_physics(bus_pair):
+    from services.common.messages import StereoFrame
+    server, client = bus_pair
+    svc = SimService(SimSettings(task="box_pushing", scene=SCENE, render=True, width=160, height=96,
+                                 multicast_scouting=False), server)
+    frames, snaps = [], []
+    client.subscribe(keys.camera_stereo("zed"), StereoFrame, lambda m, k: frames.append(m))
+    client.subscribe(keys.particles(SCENE), ParticleSnapshot, lambda m, k: snaps.append(time.monotonic()))
+    stop = threading.Event()
+    threads = [threading.Thread(target=svc.run, args=(stop,), daemon=True),
+               threading.Thread(target=svc.render_loop, args=(stop,), daemon=True)]
+    for t in threads:
+        t.start()
+    try:
+        assert wait_until(lambda: len(frames) >= 2 and len(snaps) >= 12, 30.0)
+    finally:
+        stop.set()
+        for t in threads:
+            t.join(5)
+    f = frames[-1]
+    assert f.left.shape == (96, 160, 3) and f.right.shape == (96, 160, 3) and f.baseline == pytest.approx(0.12)
+    assert 1 in np.unique(f.segmentation) and np.isfinite(f.depth).all()
+    assert not np.array_equal(f.left, f.right)   # two viewpoints
+    assert 0.08 <= statistics.median(np.diff(snaps)) <= 0.13   # physics keeps its period
