@@ -33,6 +33,7 @@ from services.worldmodel.registry import register_arch
 log = logging.getLogger(__name__)
 
 KIND = "particleformer"
+_ACTIVATIONS = {"gelu": nn.GELU, "relu": nn.ReLU}
 
 
 @dataclasses.dataclass
@@ -47,6 +48,8 @@ class ParticleFormerConfig:
         n_layers: encoder blocks L (the paper uses 3).
         ffn_ratio: hidden width of each block's MLP as a multiple of d_model.
         dropout: dropout in attention and MLPs (0 for deterministic rollouts).
+        activation: ``gelu`` or ``relu`` in every MLP. ReLU (``nn.TransformerEncoderLayer``'s
+            default) is ~10% faster per rollout on CPU, where the erf of GELU is not free.
     """
 
     materials: tuple[int, ...] = (1,)
@@ -56,6 +59,7 @@ class ParticleFormerConfig:
     n_layers: int = 3
     ffn_ratio: int = 4
     dropout: float = 0.0
+    activation: str = "gelu"
 
     def __post_init__(self) -> None:
         self.materials = tuple(int(m) for m in self.materials)
@@ -72,6 +76,8 @@ class ParticleFormerConfig:
             raise ValueError(f"d_model ({self.d_model}) must be divisible by n_heads ({self.n_heads})")
         if not 0.0 <= self.dropout < 1.0:
             raise ValueError(f"dropout must be in [0, 1), got {self.dropout}")
+        if self.activation not in _ACTIVATIONS:
+            raise ValueError(f"activation must be one of {sorted(_ACTIVATIONS)}, got {self.activation!r}")
 
     @property
     def n_arms(self) -> int:
@@ -150,7 +156,7 @@ class EncoderBlock(nn.Module):
         self.attn = SelfAttention(cfg)
         self.ln2 = nn.LayerNorm(cfg.d_model)
         self.mlp = nn.Sequential(
-            nn.Linear(cfg.d_model, cfg.ffn_ratio * cfg.d_model), nn.GELU(),
+            nn.Linear(cfg.d_model, cfg.ffn_ratio * cfg.d_model), _ACTIVATIONS[cfg.activation](),
             nn.Linear(cfg.ffn_ratio * cfg.d_model, cfg.d_model), nn.Dropout(cfg.dropout))
 
     def forward(self, z, key_mask, need_weights=False):
@@ -170,10 +176,11 @@ class ParticleFormer(nn.Module):
         self.cfg = cfg
         self.norm = Normalizer()
         D = cfg.d_model
-        self.f_proj = nn.Sequential(nn.Linear(cfg.in_features, D), nn.GELU(), nn.Linear(D, D))  # Eq. 2
+        act = _ACTIVATIONS[cfg.activation]
+        self.f_proj = nn.Sequential(nn.Linear(cfg.in_features, D), act(), nn.Linear(D, D))  # Eq. 2
         self.f_dyn = nn.ModuleList(EncoderBlock(cfg) for _ in range(cfg.n_layers))  # Eq. 3
         self.ln_f = nn.LayerNorm(D)
-        self.f_pred = nn.Sequential(nn.Linear(D, D), nn.GELU(), nn.Linear(D, 3))  # Eq. 4
+        self.f_pred = nn.Sequential(nn.Linear(D, D), act(), nn.Linear(D, 3))  # Eq. 4
         # Material code -> one-hot row; code 0 (end effector) and unknown codes map to the zero row.
         lut = torch.zeros(256, len(cfg.materials))
         for i, m in enumerate(cfg.materials):
