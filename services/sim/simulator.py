@@ -106,7 +106,7 @@ class Simulator:
             raise ValueError(f"the simulated tool has no joints: {kind!r} is not supported (use ee_delta/ee_target)")
 
     def _rotate(self, i: int, rotvec: np.ndarray) -> None:
-        k = self.world._mocap[i]
+        k = self.world.mocap_ids[i]
         dq = np.empty(4)
         mujoco.mju_axisAngle2Quat(dq, rotvec / max(np.linalg.norm(rotvec), 1e-12), float(np.linalg.norm(rotvec)))
         q = np.empty(4)
@@ -115,7 +115,7 @@ class Simulator:
 
     def _gripper(self, i: int, closed: float) -> None:
         w = self.world
-        eq = w._grasp[i]
+        eq = w.grasp_ids[i]
         if eq < 0:
             raise ValueError(f"arm {self.arms[i]} holds a pusher, not a gripper")
         if closed < 0.5:
@@ -165,7 +165,7 @@ class Simulator:
         return m.target is not None or bool(np.any(m.delta))
 
     def gripper(self, i: int) -> float:
-        eq = self.world._grasp[i]
+        eq = self.world.grasp_ids[i]
         return float(self.world.data.eq_active[eq]) if eq >= 0 else 0.0
 
     @property

@@ -103,6 +103,12 @@ class World:
 
     Args:
         spec: the scene.
+
+    Attributes:
+        model, data: the MuJoCo model and data.
+        material: (N,) uint8 and ``object_id``: (N,) uint16 per particle.
+        tool_arm: (M,) uint8 arm index per tool point.
+        mocap_ids: (K,) mocap index of each arm's tool; ``grasp_ids``: its `connect` equality or -1.
     """
 
     def __init__(self, spec: SceneSpec):
@@ -110,8 +116,8 @@ class World:
         self.model = mujoco.MjModel.from_xml_string(spec.xml)
         self.data = mujoco.MjData(self.model)
         m = self.model
-        self._mocap = np.array([m.body_mocapid[m.body(t.body).id] for t in spec.tools])
-        self._grasp = [m.equality(t.grasp).id if t.grasp else -1 for t in spec.tools]
+        self.mocap_ids = np.array([m.body_mocapid[m.body(t.body).id] for t in spec.tools])
+        self.grasp_ids = [m.equality(t.grasp).id if t.grasp else -1 for t in spec.tools]
         self._flex_adr = {mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_FLEX, i): int(m.flex_vertadr[i]) for i in range(m.nflex)}
         self._body_ids = {tr.object_id: np.array([m.body(b).id for b in tr.bodies]) for tr in spec.trackers
                           if tr.kind == "bodies"}
@@ -136,11 +142,11 @@ class World:
     # -- tools -------------------------------------------------------------------------------------------------
     def tool_pos(self) -> np.ndarray:
         """(K, 3) tool positions."""
-        return self.data.mocap_pos[self._mocap].copy()
+        return self.data.mocap_pos[self.mocap_ids].copy()
 
     def place_tool(self, arm: int, pos: np.ndarray, yaw: float | None = None) -> None:
         """Teleport arm ``arm``'s tool (used before recording starts)."""
-        k = self._mocap[arm]
+        k = self.mocap_ids[arm]
         self.data.mocap_pos[k] = pos
         if yaw is not None:
             self.data.mocap_quat[k] = quat_yaw(yaw)
@@ -149,12 +155,12 @@ class World:
     def grasp(self, arm: int, flex: str, vertex: int) -> None:
         """Make arm ``arm``'s gripper hold flex vertex ``vertex``: the gripper moves onto the vertex
         and a `connect` equality with zero offset ties them."""
-        eq = self._grasp[arm]
+        eq = self.grasp_ids[arm]
         if eq < 0:
             raise ValueError(f"arm {arm} has no grasp constraint")
         m, d = self.model, self.data
         vid = self._flex_adr[flex] + vertex
-        d.mocap_pos[self._mocap[arm]] = d.flexvert_xpos[vid]
+        d.mocap_pos[self.mocap_ids[arm]] = d.flexvert_xpos[vid]
         m.eq_obj2id[eq] = m.flex_vertbodyid[vid]
         m.eq_data[eq, :6] = 0.0
         d.eq_active[eq] = 1
@@ -162,12 +168,12 @@ class World:
 
     def ee_pose(self) -> np.ndarray:
         """(K, 7) xyz + quaternion (w, x, y, z) per arm."""
-        return np.concatenate([self.data.mocap_pos[self._mocap], self.data.mocap_quat[self._mocap]], axis=1)
+        return np.concatenate([self.data.mocap_pos[self.mocap_ids], self.data.mocap_quat[self.mocap_ids]], axis=1)
 
     def tool_points(self) -> np.ndarray:
         """(M, 3) tool points in the base frame."""
         out = []
-        for t, k in zip(self.spec.tools, self._mocap):
+        for t, k in zip(self.spec.tools, self.mocap_ids):
             R = np.empty(9)
             mujoco.mju_quat2Mat(R, self.data.mocap_quat[k])
             out.append(t.points @ R.reshape(3, 3).T + self.data.mocap_pos[k])
@@ -181,9 +187,9 @@ class World:
             action: (A,) displacement per arm, arm a in columns 3a:3a+3.
         """
         delta = np.asarray(action, float).reshape(self.n_arms, 3)
-        start = self.data.mocap_pos[self._mocap].copy()
+        start = self.data.mocap_pos[self.mocap_ids].copy()
         for s in range(SUBSTEPS):
-            self.data.mocap_pos[self._mocap] = start + delta * ((s + 1) / SUBSTEPS)
+            self.data.mocap_pos[self.mocap_ids] = start + delta * ((s + 1) / SUBSTEPS)
             mujoco.mj_step(self.model, self.data)
         self.time_steps += 1
 
