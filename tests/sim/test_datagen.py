@@ -78,3 +78,13 @@ def test_data_check_fails_on_corruption_and_show_draws(tmp_path):
     f.write_bytes(f.read_bytes()[:-100])
     check = subprocess.run(pf_command("data", "check", str(tmp_path)), cwd=REPO, capture_output=True, text=True)
     assert check.returncode == 1 and "episode_000001.h5: sha256 mismatch" in check.stdout
+
+
+def test_generate_with_rendering_stores_the_calibrated_pair(tmp_path):
+    man = generate(DatagenConfig("box_pushing", episodes=1, out=str(tmp_path), frames=2, render=True,
+                                 width=96, height=64), progress=False)
+    ep = ds.read_episode(tmp_path / man["episodes"][0]["file"])
+    assert ep.render.left.shape == (2, 64, 96, 3) and ep.render.segmentation.dtype == np.int32
+    assert ep.render.K[0, 2] == pytest.approx(47.5) and ep.render.baseline == pytest.approx(0.12)
+    assert 1 in np.unique(ep.render.segmentation)   # the box is in view
+    assert ds.read_episode(tmp_path / man["episodes"][0]["file"], render=False).render is None
