@@ -1,9 +1,11 @@
 """Dataset generation throughput per task: episodes per hour, with and without rendering.
 
 For each task it times `pf datagen`'s own code path (`services.sim.datagen.generate`, files written,
-manifest updated) with --workers W on a fresh folder, and reports the median seconds per episode
-of the in-worker simulation alongside wall-clock episodes per hour. The mixed figure is the
-throughput of a dataset with equally many episodes of every task (harmonic mean of the rates).
+manifest updated) with --workers W on a fresh folder and reports wall-clock episodes per hour,
+plus the median CPU seconds per episode (one process) and the rate those imply on W idle cores
+(the machine this runs on is often shared, which slows the wall clock but not the CPU time).
+The mixed figure is the rate of a dataset with equally many episodes of every task (harmonic
+mean of the rates).
 
     .venv/bin/python bench/datagen.py --episodes 8 --workers 2 --render-episodes 2
 """
@@ -26,13 +28,13 @@ from services.sim.tasks import TASKS  # noqa: E402
 
 
 def measure(task: str, episodes: int, workers: int, frames: int, render: bool) -> tuple[float, float]:
-    """(wall-clock episodes/hour, median in-worker seconds per episode)."""
+    """(wall-clock episodes/hour, median in-worker CPU seconds per episode; nan with workers > 1)."""
     seconds: list[float] = []
     original = dg._work
 
     def timed(job):
         r = original(job)
-        seconds.append(r["seconds"])
+        seconds.append(r["cpu_seconds"])
         return r
 
     with tempfile.TemporaryDirectory() as out:
@@ -47,7 +49,7 @@ def measure(task: str, episodes: int, workers: int, frames: int, render: bool) -
             dg._work = original
         wall = time.perf_counter() - t0
     assert len(man["episodes"]) == episodes
-    per_ep = statistics.median(seconds) if seconds else wall * workers / episodes
+    per_ep = statistics.median(seconds) if seconds else float("nan")
     return 3600.0 * episodes / wall, per_ep
 
 
@@ -61,24 +63,29 @@ def main() -> None:
     args = p.parse_args()
     print(f"frames/episode {args.frames}, workers {args.workers}, cpu count {os.cpu_count()}, "
           f"load average {os.getloadavg()[0]:.2f}")
-    print(f"{'task':16s} {'ep/h':>8s} {'s/ep (1 core)':>14s} {'ep/h render':>12s} {'s/ep render':>12s}")
-    rates, rates_r = [], []
+    w = args.workers
+    print(f"{'task':16s} {'ep/h wall':>10s} {'cpu s/ep':>9s} {f'ep/h {w} idle':>12s} | "
+          f"{'render: ep/h wall':>17s} {'cpu s/ep':>9s} {f'ep/h {w} idle':>12s}")
+    cols: list[list[float]] = []
     for task in args.tasks:
-        rate, _ = measure(task, args.episodes, args.workers, args.frames, False)
-        _, per_ep = measure(task, max(2, args.episodes // 4), 1, args.frames, False)
-        rates.append(rate)
-        line = f"{task:16s} {rate:8.0f} {per_ep:14.2f}"
+        rate, _ = measure(task, args.episodes, w, args.frames, False)
+        _, cpu = measure(task, max(2, args.episodes // 4), 1, args.frames, False)
+        row = [rate, cpu, w * 3600.0 / cpu]
         if args.render_episodes:
-            rate_r, per_r = measure(task, args.render_episodes, min(args.workers, args.render_episodes),
-                                    args.frames, True)
-            rates_r.append(rate_r)
-            line += f" {rate_r:12.0f} {per_r:12.2f}"
-        print(line, flush=True)
-    mixed = len(rates) / sum(1 / r for r in rates)
-    line = f"{'mixed':16s} {mixed:8.0f} {'':14s}"
-    if rates_r:
-        line += f" {len(rates_r) / sum(1 / r for r in rates_r):12.0f}"
-    print(line)
+            rate_r, _ = measure(task, args.render_episodes, min(w, args.render_episodes), args.frames, True)
+            _, cpu_r = measure(task, 1, 1, args.frames, True)
+            row += [rate_r, cpu_r, w * 3600.0 / cpu_r]
+        cols.append(row)
+        print(_row(task, row), flush=True)
+    mixed = [len(cols) / sum(1 / r[i] for r in cols) if i % 3 != 1 else float("nan") for i in range(len(cols[0]))]
+    print(_row("mixed", mixed))
+
+
+def _row(name: str, row: list[float]) -> str:
+    line = f"{name:16s} {row[0]:10.0f} {row[1]:9.2f} {row[2]:12.0f}"
+    if len(row) > 3:
+        line += f" | {row[3]:17.0f} {row[4]:9.2f} {row[5]:12.0f}"
+    return line
 
 
 if __name__ == "__main__":

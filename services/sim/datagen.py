@@ -85,12 +85,13 @@ def _work(job: tuple) -> dict:
     if render and _RENDERER is None:
         from services.sim.render import StereoRenderer
         _RENDERER = StereoRenderer(width=width, height=height)
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     ep, health = run_episode(task, seed, EpisodeConfig(frames=frames), renderer=_RENDERER if render else None)
     name = ds.episode_filename(index)
     ds.write_episode(Path(folder) / name, ep)
     return {"index": index, "file": name, "seed": seed, "frames": ep.n_frames,
             "sha256": ds.file_sha256(Path(folder) / name), "seconds": time.perf_counter() - t0,
+            "cpu_seconds": time.process_time() - c0,
             "max_penetration": health.max_penetration, "max_strain": health.max_strain}
 
 
