@@ -12,6 +12,7 @@ import dataclasses
 import logging
 import multiprocessing as mp
 import os
+import signal
 import time
 from pathlib import Path
 
@@ -160,7 +161,8 @@ def generate(cfg: DatagenConfig, progress: bool = True) -> dict:
         if cfg.workers == 1 or len(jobs) <= 1:
             results = map(_work, jobs)
         else:
-            pool = mp.get_context("fork").Pool(min(cfg.workers, len(jobs)), initializer=_worker_init)
+            pool = mp.get_context("fork").Pool(min(cfg.workers, len(jobs)), initializer=_worker_init,
+                                               initargs=(os.getpid(),))
             results = pool.imap_unordered(_work, jobs)
         for r in results:
             split = ds.assign_split(r["index"], cfg.episodes, cfg.val_fraction, cfg.test_fraction)
@@ -178,6 +180,15 @@ def generate(cfg: DatagenConfig, progress: bool = True) -> dict:
     return ds.load_manifest(folder)
 
 
-def _worker_init() -> None:
+def _worker_init(parent: int) -> None:
     # One simulation per core: keep numpy/BLAS from oversubscribing the cores we split across.
     os.environ.setdefault("OMP_NUM_THREADS", "1")
+    # A parent killed with SIGKILL runs no clean-up; without this its workers would live on
+    # (blocked on the task queue, or still writing an episode beside a resumed run).
+    try:
+        import ctypes
+        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
+    except (OSError, AttributeError):
+        log.debug("no prctl: workers will not follow a killed parent")
+    if os.getppid() != parent:
+        os._exit(0)  # the parent died before we could ask to follow it

@@ -51,6 +51,8 @@ def test_killed_datagen_resumes_without_partial_episodes(tmp_path):
     finally:
         if proc.poll() is None:
             proc.kill()
+    # its workers follow it (forked children share its command line)
+    assert wait_until(lambda: subprocess.run(["pgrep", "-f", str(out)], capture_output=True).returncode == 1, 10)
     done_before = {e["file"] for e in ds.load_manifest(out)["episodes"]}
     assert 1 <= len(done_before) < 6
     rerun = subprocess.run(pf_command(*args), cwd=REPO, capture_output=True, text=True, timeout=300)
