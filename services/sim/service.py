@@ -19,9 +19,11 @@ Bad requests get SPEC error replies and are counted; the world keeps stepping.
 
 from __future__ import annotations
 
+import collections
 import copy
 import logging
 import queue
+import statistics
 import threading
 import time
 import types
@@ -37,6 +39,7 @@ from services.common.messages import (
     RobotState,
     SimControl,
     SimStatus,
+    Stats,
     StereoFrame,
 )
 from services.sim.settings import TASK_NAMES as TASKS
@@ -69,11 +72,14 @@ class SimService:
         self._frame_ready = threading.Condition(self.lock)
         self._to_render: tuple | None = None   # (seq, model, data copy, spec) of the newest period
         self.rendered = 0
+        self.step_s: collections.deque[float] = collections.deque(maxlen=100)
+        self.render_s: collections.deque[float] = collections.deque(maxlen=20)
         scene = settings.scene
         self.pub_particles = bus.publisher(keys.particles(scene), ParticleSnapshot)
         self.pub_stereo = bus.publisher(keys.camera_stereo(settings.cam), StereoFrame) if self.render else None
         bus.queryable_deferred(keys.sim_control(scene), SimControl, self._on_control)
         bus.queryable(keys.particles(scene), None, self._on_latest)
+        bus.queryable(keys.service_stats("sim", bus.instance), None, lambda _req, _key: self.stats())
         self._arm_queryables: set[str] = set()
         self._declare_arms()
 
@@ -121,6 +127,16 @@ class SimService:
         return RobotState(arm=arm, joints=np.zeros(6, np.float32), ee_pose=self.sim.world.ee_pose()[i].astype(np.float32),
                           gripper=self.sim.gripper(i), mode=mode, error=0, connected=True, stamp=time.time())
 
+    def stats(self) -> Stats:
+        """Counters and median timings (step = one control period of physics, render = one pair)."""
+        timings = {"step": statistics.median(self.step_s) if self.step_s else 0.0}
+        if self.render_s:
+            timings["render"] = statistics.median(self.render_s)
+        counters = {"frames": self.sim.frame, "snapshots": self.seq, "stereo_frames": self.rendered,
+                    "behind": self.behind, **{f"bus.{k}": v for k, v in self.bus.counters.items()}}
+        return Stats(service="sim", instance=self.bus.instance, counters=counters, timings=timings,
+                     info={"task": self.sim.task, "scene": self.settings.scene, "paused": self.paused})
+
     def _status(self) -> SimStatus:
         w = self.sim.world
         return SimStatus(scene=self.settings.scene, task=self.sim.task, frame=self.sim.frame, sim_time=self.sim.sim_time,
@@ -166,7 +182,9 @@ class SimService:
                 if job is None:
                     continue
                 seq, model, data, spec = job
+                t0 = time.perf_counter()
                 f = renderer.render(types.SimpleNamespace(model=model, data=data, spec=spec))
+                self.render_s.append(time.perf_counter() - t0)
                 self.pub_stereo.put(StereoFrame(
                     seq=seq, cam=self.settings.cam, left=f["left"], right=f["right"], K=renderer.K.astype(np.float64),
                     baseline=BASELINE, T_base_cam=camera_pose(0), depth=f["depth"], segmentation=f["segmentation"]))
@@ -238,8 +256,10 @@ class SimService:
                     continue
                 except queue.Empty:
                     pass
+            t0 = time.perf_counter()
             with self.lock:
                 self.sim.step()
+            self.step_s.append(time.perf_counter() - t0)
             self.publish()
             next_t += CONTROL_PERIOD / self.rate
             if time.monotonic() > next_t + CONTROL_PERIOD:

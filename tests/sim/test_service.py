@@ -10,8 +10,8 @@ import numpy as np
 import pytest
 
 from services.common import keys
-from services.common.bus import Bus, RemoteError
-from services.common.messages import ParticleSnapshot, RobotCommand, RobotState, SimControl, SimStatus
+from services.common.bus import Bus, NoReply, RemoteError
+from services.common.messages import ParticleSnapshot, RobotCommand, RobotState, SimControl, SimStatus, Stats
 from services.sim.service import SimService
 from services.sim.settings import TASK_NAMES, SimSettings
 from services.sim.tasks import TASKS
@@ -27,6 +27,15 @@ def running_sim(bus_pair):
     stop = threading.Event()
     loop = threading.Thread(target=svc.run, args=(stop,), daemon=True)
     loop.start()
+
+    def answers() -> bool:  # declarations reach the client asynchronously
+        try:
+            control(client, command="status")
+            return True
+        except NoReply:
+            return False
+
+    assert wait_until(answers, 10.0)
     try:
         yield svc, client
     finally:
@@ -57,6 +66,8 @@ def test_snapshots_arrive_every_control_period(running_sim):
     assert seqs == sorted(seqs)
     latest = client.query(keys.particles(SCENE), None, ParticleSnapshot, timeout=2.0)
     assert latest.seq >= seqs[0]
+    stats = client.query(keys.service_stats("sim", svc.bus.instance), None, Stats, timeout=2.0)
+    assert stats.counters["frames"] >= 14 and 0 < stats.timings["step"] < 0.1   # real time with room
 
 
 def test_commanded_push_moves_the_box(running_sim):
