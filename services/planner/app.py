@@ -124,10 +124,10 @@ def create_app(settings: PlannerSettings, controller: Any, readiness: Readiness,
     Raises:
         ValueError: a non-loopback bind address without a token.
     """
-    if not is_loopback(settings.http_host) and not settings.token:
+    if not is_loopback(settings.http_host) and not settings.api_token:
         raise ValueError(f"refusing to serve on {settings.http_host!r} without a token")
     on_goal = on_goal or controller.set_goal
-    token = settings.token
+    token = settings.api_token
 
     def require_token(authorization: str | None = Header(None), x_pf_token: str | None = Header(None)) -> None:
         if not token:

@@ -32,7 +32,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     goal = sub.add_parser("goal", help="send a goal to a running planner (HTTP)",
                           description="POST a goal to a planner's HTTP API and optionally start it.")
     goal.add_argument("--url", default="http://127.0.0.1:8700", help="planner API base URL")
-    goal.add_argument("--token", default=None, help="API token (also PF_PLANNER_TOKEN)")
+    goal.add_argument("--token", default=None, help="API token (also PF_API_TOKEN)")
     kind = goal.add_mutually_exclusive_group(required=True)
     kind.add_argument("--points", metavar="FILE", help=".npy file with a (K, 3) goal cloud")
     kind.add_argument("--shift", nargs=3, type=float, metavar=("DX", "DY", "DZ"),

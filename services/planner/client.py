@@ -12,7 +12,7 @@ import httpx
 
 
 def _headers(token: str | None) -> dict[str, str]:
-    token = token or os.environ.get("PF_PLANNER_TOKEN", "")
+    token = token or os.environ.get("PF_API_TOKEN", "")
     return {"Authorization": f"Bearer {token}"} if token else {}
 
 

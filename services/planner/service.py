@@ -17,7 +17,7 @@ import numpy as np
 
 from services.common import keys
 from services.common.bus import Bus
-from services.common.messages import Goal, ParticleSnapshot, Plan
+from services.common.messages import Goal, ParticleSnapshot, Plan, Stats
 from services.planner.app import Readiness, create_app
 from services.planner.controller import Controller, ControllerConfig
 from services.planner.costs import CostConfig
@@ -111,9 +111,22 @@ def build(settings: PlannerSettings, bus: Bus):
         snap = latest.get()
         return None if snap is None else np.asarray(snap.points)
 
+    stats_key = keys.service_stats("planner", bus.instance)
+    bus.queryable(stats_key, None, lambda _req, _key: planner_stats(controller, bus))
+
     readiness = Readiness(session=session_check, model=CachedCheck(model_check), snapshot=snapshot_check)
     app = create_app(settings, controller, readiness, on_goal=on_http_goal, current_points=current_points)
     return controller, app
+
+
+def planner_stats(controller: Controller, bus: Bus) -> Stats:
+    """The controller's counters and timings as a Stats message."""
+    status = controller.status()
+    timings = {k: status[k] for k in ("step_latency_s", "snapshot_age_s") if status[k] is not None}
+    return Stats(service="planner", instance=bus.instance,
+                 counters={**status["counters"], **{f"bus.{k}": v for k, v in bus.counters.items()}},
+                 timings=timings, info={"state": status["state"], "reason": status["reason"],
+                                        "iteration": status["iteration"], "model": status["model"]})
 
 
 def serve_http(app, host: str, port: int):

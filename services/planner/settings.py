@@ -74,9 +74,9 @@ class PlannerSettings(ServiceSettings):
     workspace_high: list[float] = Field(default_factory=lambda: [0.6, 0.6, 0.6], description="workspace box high corner (m)")
     no_pass_materials: list[int] = Field(default_factory=lambda: [1], description="materials the tool must not pass through")
     clearance: float = Field(0.01, description="penetration clearance (m), about the particle spacing")
-    http_host: str = Field("127.0.0.1", description="HTTP API bind address (non-loopback needs --token)")
+    http_host: str = Field("127.0.0.1", description="HTTP API bind address (non-loopback needs --api-token)")
     http_port: int = Field(8700, description="HTTP API port (0: no HTTP API)")
-    token: str = Field("", description="API token required on mutating routes (required off loopback)")
+    api_token: str = Field("", description="HTTP API token required on mutating routes (required off loopback)")
 
     @field_validator("scene", "model")
     @classmethod
@@ -100,6 +100,6 @@ class PlannerSettings(ServiceSettings):
             raise ValueError("dynamics 'local' needs --checkpoint")
         if len(self.workspace_low) != 3 or len(self.workspace_high) != 3:
             raise ValueError("workspace_low and workspace_high take 3 values each")
-        if self.http_port and not is_loopback(self.http_host) and not self.token:
-            raise ValueError(f"http_host {self.http_host!r} is not loopback: set a token (--token or PF_TOKEN)")
+        if self.http_port and not is_loopback(self.http_host) and not self.api_token:
+            raise ValueError(f"http_host {self.http_host!r} is not loopback: set a token (--api-token or PF_API_TOKEN)")
         return self

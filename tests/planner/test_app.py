@@ -31,7 +31,7 @@ def build(token: str = "", host: str = "127.0.0.1"):
     world = FakeWorld()
     ctl, _, _ = make(world)
     checks = Checks()
-    settings = PlannerSettings(scene="test", model="push", http_host=host, token=token, http_port=8700)
+    settings = PlannerSettings(scene="test", model="push", http_host=host, api_token=token, http_port=8700)
     app = create_app(settings, ctl, checks.readiness(world), current_points=lambda: world.snap.points)
     return TestClient(app), ctl, world, checks
 
@@ -97,8 +97,8 @@ def test_token_is_required_on_mutating_routes_only() -> None:
 def test_refuses_to_bind_off_loopback_without_a_token() -> None:
     with pytest.raises(ValidationError, match="token"):
         PlannerSettings(http_host="0.0.0.0")
-    PlannerSettings(http_host="0.0.0.0", token="t")  # fine with one
-    settings = PlannerSettings.model_construct(http_host="0.0.0.0", token="", scene="s", model="m")
+    PlannerSettings(http_host="0.0.0.0", api_token="t")  # fine with one
+    settings = PlannerSettings.model_construct(http_host="0.0.0.0", api_token="", scene="s", model="m")
     with pytest.raises(ValueError, match="without a token"):
         create_app(settings, None, None)
 

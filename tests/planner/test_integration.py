@@ -131,8 +131,10 @@ def test_planner_and_world_model_processes_hold_and_resume(tmp_path) -> None:
             procs.append(wm)
             assert wait_until(lambda: len(world.commands) > n + 2, 60.0), get("/status").json()
             assert get("/status").json()["state"] == "planning"
-            stats = bus.query(keys.STATS_ALL, None, Stats, timeout=3.0)
-            assert stats.counters[f"{MODEL}.requests"] >= 3
+            stats = {s.service: s for s in bus.query_all(keys.STATS_ALL, None, Stats, timeout=3.0)
+                     if isinstance(s, Stats)}
+            assert stats["worldmodel"].counters[f"{MODEL}.requests"] >= 3
+            assert stats["planner"].counters["commands_sent"] >= 3
 
             # The bridge goes quiet: hold again, then resume when its state is back.
             world.robot_up.clear()
