@@ -45,3 +45,24 @@ def test_a_missing_model_is_unavailable(bus_pair) -> None:
     with pytest.raises(ModelUnavailable) as exc:
         remote(PlanState.from_snapshot(grid_snapshot(3)), torch.zeros(2, 2, 3))
     assert exc.value.code == "no_reply"
+
+
+def test_the_service_wires_an_in_process_model_from_a_checkpoint(bus_pair, tmp_path) -> None:
+    from fastapi.testclient import TestClient
+
+    from services.common import keys
+    from services.common.messages import Stats
+    from services.planner.service import build
+    from services.planner.settings import PlannerSettings
+    from tests.planner.helpers import save_tiny_checkpoint
+
+    server_bus, client = bus_pair
+    ckpt = save_tiny_checkpoint(tmp_path / "tiny.pt")
+    settings = PlannerSettings(scene="wire", model="tiny", dynamics="local", checkpoint=str(ckpt), http_port=0)
+    controller, app = build(settings, server_bus)
+    assert isinstance(controller.dynamics, LocalDynamics) and controller.dynamics.name == "pf-tiny"
+    http = TestClient(app)
+    ready = http.get("/readyz").json()
+    assert ready["checks"]["model"]["ok"] and not ready["checks"]["snapshot"]["ok"]  # no particles yet
+    stats = client.query(keys.service_stats("planner", server_bus.instance), None, Stats, timeout=5.0)
+    assert stats.info["state"] == "idle"

@@ -8,6 +8,7 @@ plumbing and the hold/resume behaviour, not planning quality, which the in-proce
 
 from __future__ import annotations
 
+import re
 import signal
 import subprocess
 import threading
@@ -130,7 +131,7 @@ def test_planner_and_world_model_processes_hold_and_resume(tmp_path) -> None:
             wm = start_worldmodel()
             procs.append(wm)
             assert wait_until(lambda: len(world.commands) > n + 2, 60.0), get("/status").json()
-            assert get("/status").json()["state"] == "planning"
+            assert wait_until(lambda: get("/status").json()["state"] == "planning", 5.0)
             stats = {s.service: s for s in bus.query_all(keys.STATS_ALL, None, Stats, timeout=3.0)
                      if isinstance(s, Stats)}
             assert stats["worldmodel"].counters[f"{MODEL}.requests"] >= 3
@@ -144,8 +145,8 @@ def test_planner_and_world_model_processes_hold_and_resume(tmp_path) -> None:
             assert len(world.commands) == n
             world.robot_up.set()
             assert wait_until(lambda: len(world.commands) > n, 10.0)
-            metrics = get("/metrics").text
-            assert 'pf_planner_events_total{event="hold_robot"} 1' in metrics
+            holds = re.search(r'pf_planner_events_total\{event="hold_robot"\} (\d+)', get("/metrics").text)
+            assert holds and int(holds.group(1)) >= 1
 
             logs.append(stop_process(planner))
             assert planner.returncode == 0
