@@ -21,25 +21,41 @@ log = logging.getLogger(__name__)
 
 
 def complete_box(points: np.ndarray, support_z: float = 0.0, spacing: float = 0.003,
-                 top_percentile: float = 97.0) -> np.ndarray:
+                 top_percentile: float = 97.0, trim: float = 1.0) -> np.ndarray:
     """Points on the six faces of the box that best explains a partial view.
+
+    The footprint is the minimum-area rectangle of the top face's points, the height the top
+    face's (robust) z above the support plane.
 
     Args:
         points: (N, 3) base frame, z up; the object rests on the plane z = support_z.
         support_z: height of the supporting table.
         spacing: grid spacing of the returned surface samples (metres).
         top_percentile: the top face height is this percentile of z (robust to noise).
+        trim: percent of the top face's points ignored at each end of each footprint axis.
 
     Returns:
         (K, 3) float32 surface points; the input unchanged when the fit is degenerate.
     """
     top = float(np.percentile(points[:, 2], top_percentile))
     height = top - support_z
-    (cx, cy), (w, d), angle = cv2.minAreaRect(points[:, :2].astype(np.float32))
-    if height <= spacing or min(w, d) <= spacing:
+    # The footprint comes from the top face alone: side-face points carry the larger depth
+    # errors of oblique views and any table pixel bleeding in at the bottom edge.
+    band = max(0.006, 0.15 * height)
+    top_face = points[points[:, 2] > top - band][:, :2].astype(np.float64)
+    if height <= spacing or top_face.shape[0] < 3:
         return points.astype(np.float32)
+    # Orientation from the minimum-area rectangle; extents from trimmed percentiles along its
+    # axes, so a few points that stereo placed off the box do not stretch it.
+    _, _, angle = cv2.minAreaRect(top_face.astype(np.float32))
     a = np.radians(angle)
     R = np.array([[np.cos(a), -np.sin(a)], [np.sin(a), np.cos(a)]])
+    local2 = top_face @ R  # (N, 2) in the rectangle's axes
+    lo, hi = np.percentile(local2, trim, axis=0), np.percentile(local2, 100 - trim, axis=0)
+    w, d = hi - lo
+    cx, cy = R @ ((lo + hi) / 2)
+    if min(w, d) <= spacing:
+        return points.astype(np.float32)
     half = np.array([w / 2, d / 2, height / 2])
     grids = [np.linspace(-h, h, max(2, int(np.ceil(2 * h / spacing)) + 1)) for h in half]
     faces = []

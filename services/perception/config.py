@@ -80,12 +80,18 @@ class SgbmConfig:
         depth_range: (near, far) metres the objects can be at; when given, min_disparity is set
             from `far` once the camera's f * B is known, and num_disparities is raised (in
             steps of 16) until `near` is covered.
+        lr_check: also match with the right image as reference and keep a left disparity only
+            where the right one agrees within `lr_max_diff` px. This removes the band that
+            SGBM fills with an occluder's disparity next to its left edge (where the right camera
+            cannot see the object behind it; the tool next to a pushed box, measured 4 cm off).
     """
 
     num_disparities: int = 64
     block_size: int = 3
     min_disparity: int = 0
     depth_range: tuple[float, float] | None = None
+    lr_check: bool = True
+    lr_max_diff: float = 1.0
     uniqueness_ratio: int = 10
     speckle_window: int = 100
     speckle_range: int = 2

@@ -91,7 +91,9 @@ class SgbmDepthProvider:
             return None
         m = self.config.crop_margin + self.config.block_size
         y0, y1, x0, x1 = box
-        return max(0, y0 - m), min(h, y1 + m), max(0, x0 - self.reach - m), min(w, x1 + m)
+        # the right-reference pass leaves its last num_disparities columns unmatched
+        right = self.config.num_disparities if self.config.lr_check else 0
+        return max(0, y0 - m), min(h, y1 + m), max(0, x0 - self.reach - m), min(w, x1 + right + m)
 
     def __call__(self, left: np.ndarray, right: np.ndarray, roi: np.ndarray | None = None) -> np.ndarray:
         if left.shape != right.shape:
@@ -106,12 +108,20 @@ class SgbmDepthProvider:
         if self.grayscale and lc.ndim == 3:
             lc = cv2.cvtColor(lc, cv2.COLOR_RGB2GRAY)
             rc = cv2.cvtColor(rc, cv2.COLOR_RGB2GRAY)
-        raw = self.matcher.compute(np.ascontiguousarray(lc), np.ascontiguousarray(rc))  # int16, 16x
-        d = raw.astype(np.float32) * (1.0 / 16.0)
-        d[raw < self.config.min_disparity * 16] = 0.0
-        d[raw <= 0] = 0.0
+        d = self._match(np.ascontiguousarray(lc), np.ascontiguousarray(rc))
+        if self.config.lr_check:
+            # right-reference disparity: match the mirrored pair, mirror the result back
+            d_right = self._match(np.ascontiguousarray(rc[:, ::-1]), np.ascontiguousarray(lc[:, ::-1]))[:, ::-1]
+            d = lr_consistent(d, d_right, self.config.lr_max_diff,
+                              unchecked_from=lc.shape[1] - self.config.min_disparity - self.config.num_disparities)
         disparity[y0:y1, x0:x1] = d
         return disparity
+
+    def _match(self, left: np.ndarray, right: np.ndarray) -> np.ndarray:
+        raw = self.matcher.compute(left, right)  # int16, 16x fixed point
+        d = raw.astype(np.float32) * (1.0 / 16.0)
+        d[(raw < self.config.min_disparity * 16) | (raw <= 0)] = 0.0
+        return d
 
 
 class OnnxDepthProvider:
@@ -150,6 +160,28 @@ class OnnxDepthProvider:
             out = cv2.resize(out, (w, h), interpolation=cv2.INTER_LINEAR) * (w / out.shape[1])
         out[~np.isfinite(out) | (out < 0)] = 0.0
         return out
+
+
+def lr_consistent(d_left: np.ndarray, d_right: np.ndarray, max_diff: float,
+                  unchecked_from: int | None = None) -> np.ndarray:
+    """Left disparities whose right-image partner agrees; the others set to 0.
+
+    Args:
+        d_left: (H, W) left-reference disparity (pixel x matches right column x - d).
+        d_right: (H, W) right-reference disparity (right column x matches left x + d).
+        max_diff: largest accepted |d_left(x) - d_right(x - d_left(x))| in pixels.
+        unchecked_from: right columns from here on have no right-reference value (the matcher
+            leaves them unmatched); left pixels that land there are kept unverified.
+    """
+    h, w = d_left.shape
+    cols = np.arange(w, dtype=np.float32)[None, :]
+    xr = np.rint(cols - d_left).astype(np.int64)
+    inside = (xr >= 0) & (d_left > 0)
+    partner = np.take_along_axis(d_right, np.clip(xr, 0, w - 1), axis=1)
+    ok = inside & (partner > 0) & (np.abs(d_left - partner) <= max_diff)
+    if unchecked_from is not None:
+        ok |= inside & (xr >= unchecked_from)
+    return np.where(ok, d_left, 0.0).astype(np.float32)
 
 
 def make_depth_provider(config: PerceptionConfig) -> DepthProvider:

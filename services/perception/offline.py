@@ -18,6 +18,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 import torch
+from scipy.spatial import cKDTree
 from tqdm import tqdm
 
 from services.common.geometry import chamfer
@@ -63,15 +64,15 @@ def disparity_from_depth(depth: np.ndarray, focal_baseline: float) -> np.ndarray
     return out
 
 
-METRICS = ("chamfer", "oracle", "vs_oracle", "iou", "depth_err", "depth_valid")
+METRICS = ("chamfer", "oracle", "surface", "iou", "depth_err", "depth_valid")
 
 
 @dataclass
 class EpisodeAccuracy:
     """Per object name, per frame: Chamfer to the ground-truth particles (`chamfer`), the same for
     the oracle (rendered depth + simulator masks through the same stages: the floor that the
-    particle budget, visibility and ground-truth sampling leave), Chamfer between the dense
-    (before sampling) perceived and oracle clouds (`vs_oracle`: stereo + mask error alone), mask IoU, median |depth error| on the
+    particle budget, visibility and ground-truth sampling leave), the mean distance from each
+    perceived particle to the oracle's dense surface (`surface`: stereo + mask error alone), mask IoU, median |depth error| on the
     object's pixels and the fraction of its pixels with a valid disparity. Metres, except IoU and
     fractions. `absent` counts frames where the object was not perceived."""
 
@@ -100,15 +101,11 @@ class EpisodeAccuracy:
             iou = self.values.get("iou", {}).get(name, [])
             rows.append({"object": name, "chamfer_mm": med("chamfer", 1e3),
                          "chamfer_p90_mm": float(np.percentile(cd, 90) * 1e3) if cd else float("nan"),
-                         "oracle_mm": med("oracle", 1e3), "vs_oracle_mm": med("vs_oracle", 1e3),
+                         "oracle_mm": med("oracle", 1e3), "surface_mm": med("surface", 1e3),
                          "iou": med("iou"), "iou_min": float(np.min(iou)) if iou else float("nan"),
                          "depth_err_mm": med("depth_err", 1e3), "depth_valid": med("depth_valid"),
                          "frames": len(cd), "absent": self.absent.get(name, 0)})
         return rows
-
-
-def _thin(points: np.ndarray, limit: int = 3000) -> np.ndarray:
-    return points[:: max(1, int(np.ceil(len(points) / limit)))]
 
 
 def _chamfer(a: np.ndarray, b: np.ndarray) -> float:
@@ -135,7 +132,8 @@ def perceive_episode(ep, pipeline: Pipeline, evaluate: bool = False, progress: b
     oracle = None
     if evaluate:
         truth_depth = TruthDepth()
-        oracle = Pipeline(replace(config, masks="sim"), depth=truth_depth)
+        # no thinning: the oracle's dense cloud is the whole true visible surface
+        oracle = Pipeline(replace(config, masks="sim", filters=replace(config.filters, thin=1e6)), depth=truth_depth)
     for t in tqdm(range(T), desc="frames", leave=False, disable=not progress):
         seg = r.segmentation[t]
         result = pipeline(r.left[t], r.right[t], calib, seg if config.masks == "sim" else None)
@@ -165,8 +163,8 @@ def perceive_episode(ep, pipeline: Pipeline, evaluate: bool = False, progress: b
                 acc.absent[obj.name] = acc.absent.get(obj.name, 0) + 1
                 continue
             acc.add("chamfer", obj.name, _chamfer(obj.points, truth))
-            if ref.present:  # dense clouds: the particle budget's sampling would dominate otherwise
-                acc.add("vs_oracle", obj.name, _chamfer(_thin(obj.dense), _thin(ref.dense)))
+            if ref.present:
+                acc.add("surface", obj.name, float(cKDTree(ref.dense).query(obj.points)[0].mean()))
     return points, valid, material, acc
 
 

@@ -18,6 +18,6 @@ def test_sgbm_on_middlebury_motorcycle():
     has_truth[:, :64] = False
     ok = has_truth & (disparity > 0)
     err = np.abs(disparity[ok] - truth[ok])
-    assert ok.sum() / has_truth.sum() > 0.9  # measured 0.947
+    assert ok.sum() / has_truth.sum() > 0.9  # measured 0.924 with the left-right check
     assert np.median(err) < 0.3  # measured 0.18 px
-    assert np.mean(err > 2) < 0.1  # measured 0.053
+    assert np.mean(err > 2) < 0.1  # measured 0.042
