@@ -21,7 +21,7 @@ from services.sim.world import WORKSPACE_HI, WORKSPACE_LO, World
 log = logging.getLogger(__name__)
 
 LIFT_Z = 0.10       # m, tool height when repositioning in the air
-MAX_AIR_STEP = 0.06  # m per control period when not in contact
+MAX_AIR_STEP = 0.08  # m per control period when not in contact
 
 
 def _segment(start: np.ndarray, end: np.ndarray, step: float) -> list[np.ndarray]:
@@ -49,6 +49,8 @@ class PushPolicy:
         yaw: tool yaw (fixed over the episode); pushes go along the tool's local x (a flat pusher's
             normal) within ``cone`` radians, either sign. None: any direction (cylinder).
         cone: half-angle of the allowed push directions around the yaw axis.
+        aim: if set, push towards the objects' centroid through the chosen point, within this many
+            radians (compact objects such as a box: pushes that graze it waste steps).
         keep_lo, keep_hi: xy box the pushed objects' centroid should stay in; pushes that would
             carry it out are redrawn (objects stay on the table).
     """
@@ -57,9 +59,10 @@ class PushPolicy:
     footprint: np.ndarray | None = None
     height: float = 0.004
     speed: tuple[float, float] = (0.005, 0.02)
-    length: tuple[float, float] = (0.04, 0.14)
+    length: tuple[float, float] = (0.06, 0.16)
     yaw: float | None = None
     cone: float = 0.5
+    aim: float | None = None
     keep_lo: tuple[float, float] = (0.30, -0.18)
     keep_hi: tuple[float, float] = (0.62, 0.18)
 
@@ -73,8 +76,10 @@ class PushPolicy:
         self._footprint = fp
         self._queue: collections.deque = collections.deque()
 
-    def _direction(self, rng: np.random.Generator) -> np.ndarray:
-        if self.yaw is None:
+    def _direction(self, rng: np.random.Generator, towards: np.ndarray) -> np.ndarray:
+        if self.yaw is None and self.aim is not None and np.linalg.norm(towards[:2]) > 1e-6:
+            a = np.arctan2(towards[1], towards[0]) + rng.uniform(-self.aim, self.aim)
+        elif self.yaw is None:
             a = rng.uniform(0, 2 * np.pi)
         else:
             a = self.yaw + rng.uniform(-self.cone, self.cone) + (np.pi if rng.random() < 0.5 else 0.0)
@@ -86,7 +91,7 @@ class PushPolicy:
         target[2] = self.height
         centroid = points.mean(0)
         for _ in range(20):
-            d = self._direction(rng)
+            d = self._direction(rng, centroid - target)
             length = rng.uniform(*self.length)
             after = centroid[:2] + d[:2] * length
             if np.any(after < self.keep_lo) or np.any(after > self.keep_hi):

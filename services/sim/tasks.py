@@ -182,7 +182,7 @@ def prepare_granular(world: World, spec: SceneSpec, rng: np.random.Generator) ->
 def _push_policy(spec: SceneSpec, rng: np.random.Generator) -> PushPolicy:
     tool = spec.tools[0]
     return PushPolicy(tool_radius=spec.meta["tool_radius"], footprint=tool.points[:, :2] if tool.kind == "flat" else None,
-                      yaw=spec.meta.get("yaw"))
+                      yaw=spec.meta.get("yaw"), aim=0.8 if spec.task == "box_pushing" else None)
 
 
 # -- grasping tasks -----------------------------------------------------------------------------------------------
