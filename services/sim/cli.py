@@ -62,12 +62,15 @@ def _datagen(args: argparse.Namespace) -> int:
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     if args.render:
         os.environ.setdefault("MUJOCO_GL", "egl")
-    from services.sim.datagen import DatagenConfig, generate
+    from services.sim.datagen import DatagenConfig, EpisodeFailures, generate
     try:
         cfg = DatagenConfig(task=args.task, episodes=args.episodes, out=args.out, workers=args.workers,
                             seed=args.seed, frames=args.frames, render=args.render,
                             width=1280 if args.hd else 640, height=720 if args.hd else 360)
         man = generate(cfg, progress=not args.no_progress)
+    except EpisodeFailures as exc:
+        print(f"pf datagen: {exc}", file=sys.stderr)
+        return 1
     except ValueError as exc:
         print(f"pf datagen: {exc}", file=sys.stderr)
         return 2

@@ -87,7 +87,10 @@ def _work(job: tuple) -> dict:
         from services.sim.render import StereoRenderer
         _RENDERER = StereoRenderer(width=width, height=height)
     t0, c0 = time.perf_counter(), time.process_time()
-    ep, health = run_episode(task, seed, EpisodeConfig(frames=frames), renderer=_RENDERER if render else None)
+    try:
+        ep, health = run_episode(task, seed, EpisodeConfig(frames=frames), renderer=_RENDERER if render else None)
+    except (FloatingPointError, ValueError) as exc:  # a diverged simulation or an unplaceable layout
+        return {"index": index, "seed": seed, "error": f"{type(exc).__name__}: {exc}"}
     name = ds.episode_filename(index)
     ds.write_episode(Path(folder) / name, ep)
     return {"index": index, "file": name, "seed": seed, "frames": ep.n_frames,
@@ -140,6 +143,9 @@ def generate(cfg: DatagenConfig, progress: bool = True) -> dict:
 
     Returns:
         The final manifest.
+
+    Raises:
+        EpisodeFailures: some episodes failed (all others are written; a rerun retries them).
     """
     folder = Path(cfg.out)
     folder.mkdir(parents=True, exist_ok=True)
@@ -157,6 +163,7 @@ def generate(cfg: DatagenConfig, progress: bool = True) -> dict:
     bar = tqdm(total=cfg.episodes, initial=cfg.episodes - len(jobs), desc=f"datagen {cfg.task}", unit="ep",
                disable=not progress, dynamic_ncols=True)
     pool = None
+    failed: list[dict] = []
     try:
         if cfg.workers == 1 or len(jobs) <= 1:
             results = map(_work, jobs)
@@ -165,6 +172,10 @@ def generate(cfg: DatagenConfig, progress: bool = True) -> dict:
                                                initargs=(os.getpid(),))
             results = pool.imap_unordered(_work, jobs)
         for r in results:
+            if "error" in r:
+                failed.append(r)
+                log.error("episode %d (seed %d) failed: %s", r["index"], r["seed"], r["error"])
+                continue
             split = ds.assign_split(r["index"], cfg.episodes, cfg.val_fraction, cfg.test_fraction)
             ds.upsert_entry(man, {"file": r["file"], "seed": r["seed"], "split": split, "sha256": r["sha256"],
                                   "frames": r["frames"]})
@@ -177,7 +188,18 @@ def generate(cfg: DatagenConfig, progress: bool = True) -> dict:
         if pool is not None:  # all results are in (or we are unwinding): stop the workers
             pool.terminate()
             pool.join()
+    if failed:
+        raise EpisodeFailures(failed)
     return ds.load_manifest(folder)
+
+
+class EpisodeFailures(RuntimeError):
+    """Some episodes could not be generated (the others are written and listed)."""
+
+    def __init__(self, failed: list[dict]):
+        super().__init__(f"{len(failed)} episode(s) failed: "
+                         + "; ".join(f"#{r['index']} seed {r['seed']}: {r['error']}" for r in failed[:5]))
+        self.failed = failed
 
 
 def _worker_init(parent: int) -> None:

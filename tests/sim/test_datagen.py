@@ -90,3 +90,20 @@ def test_generate_with_rendering_stores_the_calibrated_pair(tmp_path):
     assert ep.render.K[0, 2] == pytest.approx(47.5) and ep.render.baseline == pytest.approx(0.12)
     assert 1 in np.unique(ep.render.segmentation)   # the box is in view
     assert ds.read_episode(tmp_path / man["episodes"][0]["file"], render=False).render is None
+
+
+def test_a_failing_episode_is_reported_and_the_rest_written(tmp_path, monkeypatch):
+    from services.sim import datagen as dg
+    import services.sim.episode as episode_mod
+    real = episode_mod.run_episode
+    bad_seed = episode_seed(0, 1)
+
+    def flaky(task, seed, *a, **k):
+        if seed == bad_seed:
+            raise FloatingPointError("diverged")
+        return real(task, seed, *a, **k)
+
+    monkeypatch.setattr(episode_mod, "run_episode", flaky)
+    with pytest.raises(dg.EpisodeFailures, match="seed .*diverged"):
+        generate(DatagenConfig("box_pushing", episodes=3, out=str(tmp_path), frames=3), progress=False)
+    assert [e["file"] for e in ds.load_manifest(tmp_path)["episodes"]] == ["episode_000000.h5", "episode_000002.h5"]
