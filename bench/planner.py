@@ -2,10 +2,11 @@
 MPPI against pytorch-mppi on the same toy problem with the same sample budget.
 
     python bench/planner.py [--device cpu] [--threads 2] [--steps 3] [--skip-zenoh] [--skip-toy]
+                            [--rollout-return trajectory|final|cost] [--settings 64x5x200 ...]
 
 Part 1 serves a ParticleFormer (default size: d_model 64, 4 heads, 3 layers; untrained weights,
 which do not change the cost of a forward pass) with `pf worldmodel` in a subprocess and plans
-with it over Zenoh (`return="trajectory"`, what `pf planner` uses), then with the same network
+with it over Zenoh (`return="trajectory"` by default, what `pf planner` uses by default), then with the same network
 in this process, alternating the two. One planning step = one `MPPI.command` with `iterations` refinement rounds of B
 samples plus the evaluation of the plan. Medians over `--steps` steps after one warm-up;
 the transport share is measured directly from the service's reported compute time.
@@ -99,6 +100,8 @@ def interleaved_latency(local, remote, state: PlanState, b: int, h: int, steps: 
     """Alternate in-process and Zenoh planning steps (so machine load hits both alike)."""
     runs = {"local": (Timed(local), []), "remote": (Timed(remote), [])}
     planners = {k: make_planner(t, state, b, h) for k, (t, _) in runs.items()}
+    if hasattr(remote, "set_remote_task"):
+        remote.set_remote_task(planners["remote"].cost.remote_task())
     for p in planners.values():
         p.command(state)  # warm-up
     transport = []
@@ -138,15 +141,15 @@ def bench_zenoh(args) -> None:
                     if time.monotonic() > deadline:
                         raise
                     time.sleep(0.5)
-            remote = ZenohDynamics(bus, "bench", "trajectory", timeout=60.0)
+            remote = ZenohDynamics(bus, "bench", args.rollout_return, timeout=60.0)
             local = LocalDynamics(local_model, args.device)
-            for b, h, n in SETTINGS:
+            for b, h, n in args.settings:
                 rows.append((b, h, n, interleaved_latency(local, remote, scene(n), b, h, args.steps)))
     finally:
         proc.terminate()
         proc.wait(10)
     print(f"\nPlanning step latency, ParticleFormer d64x3, {ITERATIONS} iterations + plan evaluation, "
-          f"device {args.device}, {args.threads} torch thread(s), median of {args.steps}")
+          f"return={args.rollout_return}, device {args.device}, {args.threads} torch thread(s), median of {args.steps}")
     print("(overhead A/B = (Zenoh - in process) / Zenoh; transport = query wall time minus the service's own "
           "compute time, summed over the step's queries, as a share of the Zenoh step)")
     print(f"{'B':>5} {'H':>3} {'N':>5} {'in process s':>13} {'over Zenoh s':>13} {'overhead A/B':>13} "
@@ -220,6 +223,10 @@ def main() -> None:
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--steps", type=int, default=3)
     parser.add_argument("--skip-zenoh", action="store_true")
+    parser.add_argument("--rollout-return", default="trajectory", choices=["trajectory", "final", "cost"],
+                        help="what the rollout service returns over Zenoh")
+    parser.add_argument("--settings", nargs="*", default=SETTINGS, metavar="BxHxN",
+                        type=lambda v: tuple(int(x) for x in v.split("x")), help="(B, H, N) settings, e.g. 64x5x200")
     parser.add_argument("--skip-toy", action="store_true")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)

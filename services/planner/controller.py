@@ -183,6 +183,9 @@ class Controller:
         try:
             if self._cost is None:
                 self._cost = goal_cost(self.cost_config, goal, reference=state)
+                set_remote_task = getattr(self.dynamics, "set_remote_task", None)
+                if set_remote_task is not None:  # a rollout service that can compute the task cost
+                    set_remote_task(self._cost.remote_task())
             reached, error = self._cost.reached(state, goal.tolerance, goal.yaw_tolerance)
             current = float(self._cost.task(state, state.points[None])[0])
         except ValueError as exc:

@@ -18,6 +18,10 @@ Task terms (one, chosen at construction from the goal):
   rollout) from the current to the predicted particles. Box yaw is compared modulo
   ``yaw_symmetry`` (pi for a rectangular box). ``task = |dp| / pos_scale + |dyaw| / yaw_scale``.
 
+With ``pf planner --rollout-return cost`` the rollout service computes the cloud task term
+itself (``RemoteCosts``; the planner passes ``0.5 / CD_ref`` and ``0.5 / HD_ref`` as the
+service's cost weights, so the value is the same) and only B floats cross the network.
+
 Penalties (both goal kinds), each a mean over samples' steps so they do not scale with H:
 
 - workspace: how far tool points (and, if ``object_workspace``, predicted particles) leave the
@@ -38,6 +42,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+import numpy as np
 import torch
 
 from services.common.geometry import chamfer_hausdorff
@@ -91,6 +96,19 @@ class CostConfig:
             value = getattr(self, name)
             if not value >= 0:
                 raise ValueError(f"CostConfig.{name} must be >= 0, got {value!r}")
+
+
+@dataclass
+class RemoteCosts:
+    """What a rollout service answering ``return="cost"`` gives instead of clouds.
+
+    Attributes:
+        task: (B,) the task term, computed by the service with the weights of
+            ``PlanningCost.remote_task()``; the penalties are then computed here against the
+            objects where they are now (as with final states only).
+    """
+
+    task: torch.Tensor
 
 
 def wrap_angle(x: torch.Tensor, period: float) -> torch.Tensor:
@@ -239,15 +257,20 @@ class PlanningCost:
             state: the current state.
             actions: (B, H, A) action sequences.
             trajectory: (B, T, N, 3) predicted particles after each step (T = H) or the final
-                ones only (T = 1).
+                ones only (T = 1), or ``RemoteCosts`` from the rollout service.
         """
         c = self.config
+        if isinstance(trajectory, RemoteCosts):
+            task = trajectory.task.to(actions.device)
+            trajectory = state.points.expand(actions.shape[0], 1, -1, -1)  # (B, 1, N, 3) objects now
+        else:
+            task = self._task(state, trajectory[:, -1])
         tool = tool_path(state.ee_points, state.ee_arm, actions)  # (B, H, M, 3)
         workspace = self._outside(tool).mean(dim=1)
         if c.object_workspace:
             workspace = workspace + self._outside(trajectory).mean(dim=1)
         return {
-            "task": self._task(state, trajectory[:, -1]),
+            "task": task,
             "workspace": workspace,
             "penetration": self._penetration(state, tool, trajectory),
             "action": ((actions / c.action_scale) ** 2).sum(-1).mean(-1),
@@ -262,6 +285,14 @@ class PlanningCost:
             + c.penetration_weight * t["penetration"]
             + c.action_weight * t["action"]
         )
+
+    def remote_task(self) -> tuple[np.ndarray, dict[str, float]] | None:
+        """Goal cloud and ``cost_weights`` that make the rollout service's ``return="cost"``
+        (``w_cd * CD + w_hd * HD`` of the final cloud, every particle) equal this task term; None
+        where it cannot (pose goals, ``task_materials``)."""
+        if self._task != self._cloud_task or self.config.task_materials is not None:
+            return None
+        return self.goal_points.cpu().numpy(), {"chamfer": 0.5 / self.cd_ref, "hausdorff": 0.5 / self.hd_ref}
 
     def reached(self, state: PlanState, tolerance: float, yaw_tolerance: float) -> tuple[bool, float]:
         """Whether ``state`` is at the goal, and the error compared with the tolerance.

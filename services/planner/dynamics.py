@@ -1,7 +1,8 @@
 """The planner's dynamics callables: the world model in process, or the rollout service over Zenoh.
 
 Both are ``dynamics(state: PlanState, actions (B, H, A)) -> (B, T, N, 3)`` predicted particles,
-T = H (trajectory) or 1 (final states only). Failures of the remote model surface as
+T = H (trajectory) or 1 (final states only), or ``RemoteCosts`` when the service computes the
+task cost. Failures of the remote model surface as
 ``ModelUnavailable`` so the controller can hold and retry.
 
 Legend: B samples, H horizon, A action width, N particles, M tool points.
@@ -19,6 +20,7 @@ from services.common import keys
 from services.common.bus import Bus, NoReply, RemoteError
 from services.common.codec import WireError
 from services.common.messages import ObjectInfo, ParticleSnapshot, RolloutReply, RolloutRequest
+from services.planner.costs import RemoteCosts
 from services.planner.state import PlanState
 
 log = logging.getLogger(__name__)
@@ -79,13 +81,16 @@ class ZenohDynamics:
     Args:
         bus: an open Bus.
         model: the served model's name.
-        return_: "trajectory" (B, H, N, 3) or "final" (B, 1, N, 3) states from the service.
+        return_: "trajectory" (B, H, N, 3) or "final" (B, 1, N, 3) states from the service, or
+            "cost": ``RemoteCosts`` (B,) computed by the service against the goal given to
+            ``set_remote_task`` (until one is given, and for a batch of one, the plan's own
+            evaluation, it asks for final states so the Plan still carries a predicted cloud).
         timeout: seconds to wait for one reply.
     """
 
     def __init__(self, bus: Bus, model: str, return_: str = "trajectory", timeout: float = 2.0) -> None:
-        if return_ not in ("trajectory", "final"):
-            raise ValueError(f"return_ must be 'trajectory' or 'final', got {return_!r}")
+        if return_ not in ("trajectory", "final", "cost"):
+            raise ValueError(f"return_ must be 'trajectory', 'final' or 'cost', got {return_!r}")
         self.bus = bus
         self.name = model
         self.key = keys.worldmodel_rollout(model)
@@ -93,10 +98,21 @@ class ZenohDynamics:
         self.return_ = return_
         self.timeout = timeout
         self.last_compute_s = 0.0
+        self._task: tuple[np.ndarray, dict[str, float]] | None = None
 
-    def __call__(self, state: PlanState, actions: torch.Tensor) -> torch.Tensor:
+    def set_remote_task(self, task: tuple[np.ndarray, dict[str, float]] | None) -> None:
+        """Goal cloud (K, 3) and cost weights for ``return_="cost"`` (None: final states)."""
+        self._task = task
+
+    def __call__(self, state: PlanState, actions: torch.Tensor) -> torch.Tensor | RemoteCosts:
+        kind = "final" if self.return_ == "final" else "trajectory"
+        goal = weights = None
+        if self.return_ == "cost":
+            kind = "final"
+            if self._task is not None and actions.shape[0] > 1:
+                kind, (goal, weights) = "cost", self._task
         req = RolloutRequest(state=snapshot_of(state), actions=actions.detach().cpu().numpy().astype(np.float32),
-                             return_=self.return_)
+                             return_=kind, goal=goal, cost_weights=weights)
         try:
             reply = self.bus.query(self.key, req, RolloutReply, timeout=self.timeout)
         except NoReply as exc:
@@ -108,6 +124,8 @@ class ZenohDynamics:
         except WireError as exc:
             raise ModelUnavailable("bad_reply", exc.message) from None
         self.last_compute_s = reply.compute_s
+        if kind == "cost":
+            return RemoteCosts(torch.from_numpy(np.array(reply.costs, dtype=np.float32)).to(actions.device))
         states = torch.from_numpy(np.array(reply.states, dtype=np.float32)).to(actions.device)
         return states if states.dim() == 4 else states[:, None]  # (B, T, N, 3)
 

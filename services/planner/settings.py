@@ -54,8 +54,9 @@ class PlannerSettings(ServiceSettings):
     dynamics: Literal["zenoh", "local"] = Field("zenoh", description="world model over Zenoh or loaded in process")
     checkpoint: str = Field("", description="checkpoint for --dynamics local")
     device: str = Field("cpu", description="torch device for --dynamics local")
-    rollout_return: Literal["trajectory", "final"] = Field(
-        "trajectory", description="what the rollout service sends back (final: less data, coarser penalties)")
+    rollout_return: Literal["trajectory", "final", "cost"] = Field(
+        "trajectory", description="what the rollout service sends back: trajectory; final (less data, "
+        "penalties against the objects as they are now); cost (B floats: the service computes the task cost)")
     rollout_timeout: float = Field(2.0, description="seconds to wait for one rollout reply")
     command_timeout: float = Field(0.5, description="seconds to wait for the robot bridge's ack")
     control_period: float = Field(0.1, description="control period (s); one world-model step")

@@ -38,6 +38,30 @@ def test_zenoh_and_local_dynamics_agree(bus_pair) -> None:
         service.close()
 
 
+def test_the_service_computes_the_same_task_cost_as_the_planner(bus_pair) -> None:
+    from services.planner.costs import CostConfig, PlanningCost, RemoteCosts
+
+    server_bus, client = bus_pair
+    model = tiny_particleformer()
+    service = RolloutService(server_bus, {"tiny": ModelServer("tiny", model, Limits(64, 10, 500), BatcherConfig())})
+    try:
+        state = PlanState.from_snapshot(grid_snapshot(4, material=1))
+        actions = torch.randn(8, 3, 3, generator=torch.Generator().manual_seed(1)) * 0.02
+        cost = PlanningCost(CostConfig(), goal_points=state.points + torch.tensor([0.03, 0.01, 0.0]), reference=state)
+        remote = ZenohDynamics(client, "tiny", "cost", timeout=10.0)
+        assert remote(state, actions).shape == (8, 1, 16, 3)  # no task given yet: final states
+        remote.set_remote_task(cost.remote_task())
+        costs = remote(state, actions)
+        assert isinstance(costs, RemoteCosts) and costs.task.shape == (8,)
+        final = LocalDynamics(model)(state, actions)[:, -1:]  # (B, 1, N, 3)
+        torch.testing.assert_close(cost(state, actions, costs), cost(state, actions, final), atol=1e-4, rtol=1e-4)
+        assert remote(state, actions[:1]).shape == (1, 1, 16, 3)  # the plan's own evaluation: a cloud
+        pose = PlanningCost(CostConfig(), goal_pose=(0, torch.eye(4)))
+        assert pose.remote_task() is None
+    finally:
+        service.close()
+
+
 def test_a_missing_model_is_unavailable(bus_pair) -> None:
     _, client = bus_pair
     remote = ZenohDynamics(client, "nobody", timeout=0.3)

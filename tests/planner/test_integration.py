@@ -2,6 +2,7 @@
 
 Topology (explicit endpoints, scouting off): the planner listens on P and connects to the test's
 endpoint T; the world model connects to P and T, so a restarted world model reconnects by itself.
+The planner asks the service for costs (``--rollout-return cost``, the least data per query).
 The world model serves a real ParticleFormer checkpoint (small, untrained: this checks the
 plumbing and the hold/resume behaviour, not planning quality, which the in-process tests cover).
 """
@@ -99,7 +100,7 @@ def test_planner_and_world_model_processes_hold_and_resume(tmp_path) -> None:
         try:
             planner = spawn("planner", "--scene", SCENE, "--model", MODEL, "--arm", ARM, "--listen", p_ep,
                             "--connect", t_ep, "--http-port", str(port), "--samples", "16", "--horizon", "3",
-                            "--iterations", "1", "--rollout-timeout", "2.0", "--timeout", "600", env=env)
+                            "--iterations", "1", "--rollout-timeout", "2.0", "--rollout-return", "cost", "--timeout", "600", env=env)
             procs.append(planner)
             wm = start_worldmodel()
             procs.append(wm)
