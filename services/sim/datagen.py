@@ -168,8 +168,11 @@ def generate(cfg: DatagenConfig, progress: bool = True) -> dict:
         if cfg.workers == 1 or len(jobs) <= 1:
             results = map(_work, jobs)
         else:
-            pool = mp.get_context("fork").Pool(min(cfg.workers, len(jobs)), initializer=_worker_init,
-                                               initargs=(os.getpid(),))
+            # Rendering workers start from a clean forkserver: a child forked from a process that
+            # has used software OpenGL (llvmpipe keeps a thread pool) deadlocks in its first render.
+            method = "forkserver" if cfg.render else "fork"
+            pool = mp.get_context(method).Pool(min(cfg.workers, len(jobs)), initializer=_worker_init,
+                                               initargs=(os.getpid() if method == "fork" else None,))
             results = pool.imap_unordered(_work, jobs)
         for r in results:
             if "error" in r:
@@ -202,7 +205,7 @@ class EpisodeFailures(RuntimeError):
         self.failed = failed
 
 
-def _worker_init(parent: int) -> None:
+def _worker_init(parent: int | None) -> None:
     # One simulation per core: keep numpy/BLAS from oversubscribing the cores we split across.
     os.environ.setdefault("OMP_NUM_THREADS", "1")
     # A parent killed with SIGKILL runs no clean-up; without this its workers would live on
@@ -212,5 +215,6 @@ def _worker_init(parent: int) -> None:
         ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
     except (OSError, AttributeError):
         log.debug("no prctl: workers will not follow a killed parent")
-    if os.getppid() != parent:
-        os._exit(0)  # the parent died before we could ask to follow it
+    if parent is not None and os.getppid() != parent:
+        os._exit(0)  # the parent died before we could ask to follow it (a forkserver child follows
+        # the server, which exits with the parent)

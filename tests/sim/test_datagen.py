@@ -107,3 +107,12 @@ def test_a_failing_episode_is_reported_and_the_rest_written(tmp_path, monkeypatc
     with pytest.raises(dg.EpisodeFailures, match="seed .*diverged"):
         generate(DatagenConfig("box_pushing", episodes=3, out=str(tmp_path), frames=3), progress=False)
     assert [e["file"] for e in ds.load_manifest(tmp_path)["episodes"]] == ["episode_000000.h5", "episode_000002.h5"]
+
+
+def test_rendering_workers_after_rendering_in_this_process(tmp_path):
+    """Rendering here first, then with two workers: forked workers would deadlock in OpenGL."""
+    generate(DatagenConfig("box_pushing", episodes=1, out=str(tmp_path / "a"), frames=2, render=True,
+                           width=48, height=32), progress=False)
+    man = generate(DatagenConfig("box_pushing", episodes=2, out=str(tmp_path / "b"), frames=2, render=True,
+                                 width=48, height=32, workers=2), progress=False)
+    assert len(man["episodes"]) == 2 and ds.verify_dataset(tmp_path / "b") == []
