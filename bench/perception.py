@@ -15,7 +15,10 @@ A real pair follows when scikit-image is installed: Middlebury 2014 "Motorcycle"
 disparity and calibration): the SGBM provider's disparity against the truth, median error,
 valid fraction and depth error.
 
-Usage: python bench/perception.py [--frames 40] [--threads N]
+With `--data DIR --objects FILE` the first episode of a rendered dataset (`pf datagen --render`) is
+timed too, frame by frame, with that task's perception config.
+
+Usage: python bench/perception.py [--frames 40] [--threads N] [--data DIR --objects FILE]
 """
 
 from __future__ import annotations
@@ -112,6 +115,8 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--frames", type=int, default=40, help="timed frames per case")
     parser.add_argument("--threads", type=int, default=0, help="cv2.setNumThreads (0: OpenCV default)")
+    parser.add_argument("--data", default=None, help="rendered dataset folder: also time its first episode")
+    parser.add_argument("--objects", default=None, help="perception config YAML for --data")
     args = parser.parse_args()
     if args.threads:
         cv2.setNumThreads(args.threads)
@@ -134,6 +139,20 @@ def main() -> None:
          small.left, small.right, calib_small, False),
         ("640x360 rectified + encode", Pipeline(config), small.left, small.right, calib_small, True),
     ]
+    if args.data:
+        from services.perception.config import load_config
+        from services.sim.dataset import episode_paths, read_episode
+
+        ep = read_episode(episode_paths(args.data)[0])
+        r = ep.render
+        h, w = r.left.shape[1:3]
+        calib_ep = StereoCalibration.rectified(r.K.astype(np.float64), r.baseline, (w, h),
+                                               r.T_base_cam.astype(np.float64))
+        config_ep = load_config(args.objects) if args.objects else PerceptionConfig(objects=OBJECTS)
+        cases.append((f"sim {ep.task} (frame 0)", Pipeline(config_ep), r.left[0], r.right[0], calib_ep, True))
+        cases.append((f"sim {ep.task} no LR check", Pipeline(PerceptionConfig.from_dict(
+            {**config_ep.to_dict(), "sgbm": {**config_ep.to_dict()["sgbm"], "lr_check": False}})),
+            r.left[0], r.right[0], calib_ep, True))
     cols = (*STAGES, "encode", "total")
     print(f"perception pipeline, {args.frames} frames per case, median ms per stage "
           f"(cv2 threads {cv2.getNumThreads()})")

@@ -41,6 +41,8 @@ class ObjectSpec:
             plane and sample all six faces; for rigid boxes).
         surface_offset: metres to push points away from the camera (a grain's or the rope's
             radius: the simulator's particles are sphere and tube centres).
+        open_px: radius of the morphological opening that cleans the HSV mask (0 for objects
+            only a few pixels across, such as grains).
     """
 
     id: int
@@ -51,8 +53,11 @@ class ObjectSpec:
     onnx_class: int | None = None
     completion: str = ""
     surface_offset: float = 0.0
+    open_px: int = 1
 
     def __post_init__(self) -> None:
+        if not 0 <= self.open_px <= 10:
+            raise ValueError(f"object {self.name!r} open_px must be in 0..10, got {self.open_px}")
         if self.completion not in ("", "box"):
             raise ValueError(f"object {self.name!r} completion must be '' or 'box', got {self.completion!r}")
         if not 0 <= self.surface_offset < 0.1:

@@ -44,13 +44,16 @@ class HsvMaskProvider:
 
     Args:
         objects: objects with `hsv` ranges, in priority order.
-        open_px: morphological opening radius that removes speckle (0 disables).
+        open_px: morphological opening radius that removes speckle (0 disables); default: each
+            object's own `open_px`.
     """
 
-    def __init__(self, objects: tuple[ObjectSpec, ...], open_px: int = 1):
+    def __init__(self, objects: tuple[ObjectSpec, ...], open_px: int | None = None):
         self.objects = objects
-        self.kernel = (cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * open_px + 1, 2 * open_px + 1))
-                       if open_px > 0 else None)
+        self.kernels = []
+        for obj in objects:
+            r = obj.open_px if open_px is None else open_px
+            self.kernels.append(cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1)) if r else None)
         self.ranges = []
         for obj in objects:
             bounds = []
@@ -66,12 +69,12 @@ class HsvMaskProvider:
         hsv = cv2.cvtColor(left, cv2.COLOR_RGB2HSV)
         labels = np.full(left.shape[:2], BACKGROUND, np.int32)
         free = np.ones(left.shape[:2], bool)
-        for obj, bounds in zip(self.objects, self.ranges):
+        for obj, bounds, kernel in zip(self.objects, self.ranges, self.kernels):
             mask = np.zeros(left.shape[:2], np.uint8)
             for lo, hi in bounds:
                 mask |= cv2.inRange(hsv, lo, hi)
-            if self.kernel is not None:
-                mask = cv2.morphologyEx(mask, cv2.MORPH_OPEN, self.kernel)
+            if kernel is not None:
+                mask = cv2.morphologyEx(mask, cv2.MORPH_OPEN, kernel)
             hit = (mask > 0) & free
             labels[hit] = obj.id
             free &= ~hit
