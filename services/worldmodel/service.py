@@ -151,6 +151,7 @@ class ModelServer:
             pending.reply_error(code, f"{type(error).__name__}: {error}")
             return
         try:
+            started = time.monotonic()
             states = costs = None
             if req.return_ == "trajectory":
                 states = trajectory.cpu().numpy()
@@ -160,8 +161,10 @@ class ModelServer:
                 costs = goal_costs(trajectory[:, -1], req.goal, req.cost_weights).cpu().numpy()
             if states is not None and not np.isfinite(states).all():
                 raise WireError("internal", "the model predicted non-finite particles")
+            # compute_s: the shared forward pass plus this request's own cost evaluation
+            compute_s = info.compute_s + (time.monotonic() - started)
             pending.reply(RolloutReply(model=self.name, states=states, costs=costs,
-                                       compute_s=info.compute_s, batch_requests=info.requests))
+                                       compute_s=compute_s, batch_requests=info.requests))
         except WireError as exc:
             pending.reply_error(exc.code, exc.message)
         except Exception as exc:
