@@ -86,3 +86,38 @@ def offset_from_camera(points: np.ndarray, camera: np.ndarray, distance: float) 
     ray = points - camera
     ray /= np.linalg.norm(ray, axis=1, keepdims=True)
     return (points + distance * ray).astype(np.float32)
+
+
+def collapse_to_axis(points: np.ndarray, radius: float, iterations: int = 2) -> np.ndarray:
+    """Move points of a thin tube (a rope) onto its centreline.
+
+    Each point is projected onto the principal line of its neighbours within `radius` (their
+    centroid and the covariance's main eigenvector): the spread across the tube vanishes while
+    the spacing along it is kept (plain neighbour averaging would also shorten the ends).
+
+    Args:
+        points: (N, 3) surface points (already offset towards the axis, see `offset_from_camera`).
+        radius: neighbourhood radius, about twice the tube's radius or more.
+        iterations: repetitions (each tightens the spread further).
+
+    Returns:
+        (N, 3) float32.
+    """
+    from scipy.sparse import csr_matrix
+    from scipy.spatial import cKDTree
+
+    p = points.astype(np.float64)
+    n = p.shape[0]
+    for _ in range(iterations):
+        pairs = cKDTree(p).query_pairs(radius, output_type="ndarray")  # (E, 2)
+        rows = np.concatenate([pairs[:, 0], pairs[:, 1], np.arange(n)])
+        cols = np.concatenate([pairs[:, 1], pairs[:, 0], np.arange(n)])
+        adj = csr_matrix((np.ones(rows.size), (rows, cols)), shape=(n, n))
+        count = np.asarray(adj.sum(axis=1)).ravel()[:, None]  # (N, 1), itself included
+        centre = adj @ p / count  # (N, 3)
+        outer = (p[:, :, None] * p[:, None, :]).reshape(n, 9)
+        cov = (adj @ outer / count).reshape(n, 3, 3) - centre[:, :, None] * centre[:, None, :]
+        _, vecs = np.linalg.eigh(cov)
+        axis = vecs[:, :, 2]  # (N, 3) main direction
+        p = centre + np.einsum("ni,ni->n", p - centre, axis)[:, None] * axis
+    return p.astype(np.float32)

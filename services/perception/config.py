@@ -37,8 +37,9 @@ class ObjectSpec:
         budget: particles per frame after farthest-point sampling.
         hsv: colour ranges [h_lo, s_lo, v_lo, h_hi, s_hi, v_hi] for the HSV mask provider.
         onnx_class: class index of this object in an ONNX segmentation model's output.
-        completion: "" (the visible surface as seen) or "box" (fit a box resting on the support
-            plane and sample all six faces; for rigid boxes).
+        completion: "" (the visible surface as seen), "box" (fit a box resting on the support
+            plane and sample all six faces; for rigid boxes) or "tube" (project onto the
+            centreline; for ropes, whose particles the simulator tracks along the axis).
         surface_offset: metres to push points away from the camera (a grain's or the rope's
             radius: the simulator's particles are sphere and tube centres).
         open_px: radius of the morphological opening that cleans the HSV mask (0 for objects
@@ -58,8 +59,8 @@ class ObjectSpec:
     def __post_init__(self) -> None:
         if not 0 <= self.open_px <= 10:
             raise ValueError(f"object {self.name!r} open_px must be in 0..10, got {self.open_px}")
-        if self.completion not in ("", "box"):
-            raise ValueError(f"object {self.name!r} completion must be '' or 'box', got {self.completion!r}")
+        if self.completion not in ("", "box", "tube"):
+            raise ValueError(f"object {self.name!r} completion must be '', 'box' or 'tube', got {self.completion!r}")
         if not 0 <= self.surface_offset < 0.1:
             raise ValueError(f"object {self.name!r} surface_offset must be in [0, 0.1) m, got {self.surface_offset}")
         if not 0 <= self.id < 65536:

@@ -19,7 +19,7 @@ import numpy as np
 
 from services.perception.backproject import backproject
 from services.perception.calibration import StereoCalibration
-from services.perception.completion import complete_box, offset_from_camera
+from services.perception.completion import collapse_to_axis, complete_box, offset_from_camera
 from services.perception.config import PerceptionConfig
 from services.perception.depth import DepthProvider, disparity_to_depth, make_depth_provider, roi_box
 from services.perception.masks import BACKGROUND, MaskProvider, make_mask_provider
@@ -226,5 +226,7 @@ class Pipeline:
             points = offset_from_camera(points, T_base_rect[:3, 3], spec.surface_offset)
         if spec.completion == "box":
             points = complete_box(points, self.config.support_z)
+        elif spec.completion == "tube":
+            points = collapse_to_axis(points, max(0.01, 3 * spec.surface_offset))
         # all filtered points for now; `__call__` samples every object's budget in one batch
         return ObjectCloud(spec.id, spec.name, spec.material, True, points, pixels, n_valid)

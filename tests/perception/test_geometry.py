@@ -102,3 +102,26 @@ def test_offset_from_camera_moves_along_the_ray():
     moved = out - pts
     assert np.linalg.norm(moved, axis=1) == pytest.approx([0.005, 0.005], abs=1e-6)
     assert (np.einsum("ij,ij->i", moved, pts - cam) > 0).all()  # away from the camera
+
+
+def test_collapse_to_axis_recovers_a_curved_centreline():
+    from services.perception.completion import collapse_to_axis
+
+    rng = np.random.default_rng(6)
+    s = rng.uniform(0, 0.3, 2000)
+    centre = np.c_[s, 0.05 * np.sin(s / 0.3 * np.pi), np.full_like(s, 0.005)]  # a bent rope
+    tangent = np.c_[np.ones_like(s), 0.05 * np.pi / 0.3 * np.cos(s / 0.3 * np.pi), np.zeros_like(s)]
+    tangent /= np.linalg.norm(tangent, axis=1, keepdims=True)
+    normal = np.c_[-tangent[:, 1], tangent[:, 0], np.zeros_like(s)]
+    angle = rng.uniform(-1.2, 1.2, s.size)  # the upper half of the tube, as a camera above sees it
+    surface = centre + 0.005 * (np.cos(angle)[:, None] * [0, 0, 1] + np.sin(angle)[:, None] * normal)
+    from scipy.spatial import cKDTree
+
+    from services.perception.completion import offset_from_camera
+
+    shifted = offset_from_camera(surface, np.array([0.15, 0.0, 1.0]), 0.005)  # as the pipeline does first
+    out = collapse_to_axis(shifted, 0.015)
+    before = cKDTree(centre).query(shifted)[0].mean()
+    after = cKDTree(centre).query(out)[0].mean()
+    assert before > 0.0025 and after < 0.4 * before  # the spread across the tube is gone
+    assert np.ptp(out[:, 0]) > 0.28  # the ends are not pulled in
