@@ -11,7 +11,11 @@ Measures in one run, with the same threads:
    sample-steps per second, the model's matmul FLOPs per step (counted analytically, attention
    included) as GFLOP/s and as a percentage of the measured peak;
 3. one training step (k-step rollout + hybrid loss + backward + AdamW) and its peak memory
-   (CUDA: ``max_memory_allocated``; CPU: growth of the process's resident high-water mark).
+   (CUDA: ``max_memory_allocated``; CPU: growth of the process's resident high-water mark);
+4. the planner's cost kernel ``geometry.chamfer_hausdorff`` for B clouds of N points against one
+   goal cloud of N points.
+
+``--only train,model,geometry`` picks sections.
 
 All figures are medians over ``--repeats`` runs after one warm-up.
 """
@@ -29,6 +33,7 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from services.common import geometry  # noqa: E402
 from services.worldmodel.losses import hybrid_loss  # noqa: E402
 from services.worldmodel.model import ParticleFormer, ParticleFormerConfig  # noqa: E402
 from services.worldmodel.registry import WorldModel  # noqa: E402
@@ -94,38 +99,12 @@ def bench_train(cfg, device, batch, n, m, k, repeats, sync) -> tuple[float, floa
     return t, mem
 
 
-def main(argv=None) -> int:
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--d-model", type=int, default=64)
-    p.add_argument("--n-heads", type=int, default=4)
-    p.add_argument("--activation", default="relu", help="MLP activation (default relu, as the cpu preset)")
-    p.add_argument("--tool", type=int, default=16, help="M tool points")
-    p.add_argument("--horizon", type=int, default=5)
-    p.add_argument("--repeats", type=int, default=5)
-    p.add_argument("--device", default="cpu")
-    p.add_argument("--train-batch", type=int, default=8)
-    p.add_argument("--train-n", type=int, default=150)
-    p.add_argument("--threads", type=int, default=0, help="torch threads (0 = torch's default)")
-    args = p.parse_args(argv)
-    if args.threads:
-        torch.set_num_threads(args.threads)
-    device = torch.device(args.device)
-    sync = torch.cuda.synchronize if device.type == "cuda" else (lambda: None)
-    cfg = ParticleFormerConfig(materials=(1, 2, 3, 4), action_dim=3, d_model=args.d_model, n_heads=args.n_heads,
-                              activation=args.activation)
-
-    # Training step first, so the RSS high-water mark is not raised by the big inference batches.
-    t_train, mem = bench_train(cfg, device, args.train_batch, args.train_n, args.tool, 5, args.repeats, sync)
-    peak = matmul_peak(device, args.repeats, sync)
+def bench_model(cfg, device, args, peak, sync) -> None:
     torch.manual_seed(0)
     net = ParticleFormer(cfg).to(device)
     torch.nn.init.normal_(net.f_pred[-1].weight, std=0.1)
     wm = WorldModel(net, name="bench", kind="particleformer", arch="particleformer")
     m = args.tool
-    print(f"# world-model benchmark: device {device}, torch {torch.__version__}, threads {torch.get_num_threads()}, "
-          f"d_model {cfg.d_model}, heads {cfg.n_heads}, layers {cfg.n_layers}, {cfg.activation}, M={m} tool points, "
-          f"H={args.horizon}")
-    print(f"# matmul peak (2048^3 float32): {peak:.1f} GFLOP/s")
     print()
     print("| B | N | step ms | rollout ms (H) | sample-steps/s | GFLOP/step | GFLOP/s | % of matmul peak |")
     print("|---|---|---|---|---|---|---|---|")
@@ -144,10 +123,55 @@ def main(argv=None) -> int:
             rate = gflop * args.horizon / tH
             print(f"| {b} | {n} | {t1 * 1e3:.2f} | {tH * 1e3:.1f} | {b * args.horizon / tH:.0f} | {gflop:.3f} | "
                   f"{rate:.1f} | {100 * rate / peak:.0f}% |")
-    print()
-    print(f"training step (B={args.train_batch}, N={args.train_n}, M={m}, k=5, hybrid loss, AdamW): "
-          f"{t_train * 1e3:.0f} ms, peak memory {mem:.0f} MiB "
-          f"({'CUDA max allocated' if device.type == 'cuda' else 'RSS high-water growth'})")
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--d-model", type=int, default=64)
+    p.add_argument("--n-heads", type=int, default=4)
+    p.add_argument("--activation", default="relu", help="MLP activation (default relu, as the cpu preset)")
+    p.add_argument("--tool", type=int, default=16, help="M tool points")
+    p.add_argument("--horizon", type=int, default=5)
+    p.add_argument("--repeats", type=int, default=5)
+    p.add_argument("--device", default="cpu")
+    p.add_argument("--train-batch", type=int, default=8)
+    p.add_argument("--train-n", type=int, default=150)
+    p.add_argument("--threads", type=int, default=0, help="torch threads (0 = torch's default)")
+    p.add_argument("--only", default="train,model,geometry", help="comma-separated sections to run")
+    args = p.parse_args(argv)
+    only = set(args.only.split(","))
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    device = torch.device(args.device)
+    sync = torch.cuda.synchronize if device.type == "cuda" else (lambda: None)
+    cfg = ParticleFormerConfig(materials=(1, 2, 3, 4), action_dim=3, d_model=args.d_model, n_heads=args.n_heads,
+                              activation=args.activation)
+
+    # Training step first, so the RSS high-water mark is not raised by the big inference batches.
+    if "train" in only:
+        t_train, mem = bench_train(cfg, device, args.train_batch, args.train_n, args.tool, 5, args.repeats, sync)
+    peak = matmul_peak(device, args.repeats, sync)
+    m = args.tool
+    print(f"# world-model benchmark: device {device}, torch {torch.__version__}, threads {torch.get_num_threads()}, "
+          f"d_model {cfg.d_model}, heads {cfg.n_heads}, layers {cfg.n_layers}, {cfg.activation}, M={m} tool points, "
+          f"H={args.horizon}")
+    print(f"# matmul peak (2048^3 float32): {peak:.1f} GFLOP/s")
+    if "model" in only:
+        bench_model(cfg, device, args, peak, sync)
+    if "train" in only:
+        print()
+        print(f"training step (B={args.train_batch}, N={args.train_n}, M={m}, k=5, hybrid loss, AdamW): "
+              f"{t_train * 1e3:.0f} ms, peak memory {mem:.0f} MiB "
+              f"({'CUDA max allocated' if device.type == 'cuda' else 'RSS high-water growth'})")
+    if "geometry" in only:
+        print()
+        print("| geometry.chamfer_hausdorff | B | N = K | ms |")
+        print("|---|---|---|---|")
+        for b in (64, 256):
+            a = torch.rand(b, 200, 3, device=device)
+            goal = torch.rand(1, 200, 3, device=device)
+            t = median_time(lambda: geometry.chamfer_hausdorff(a, goal), args.repeats, sync)
+            print(f"| CD + HD vs one goal | {b} | 200 | {t * 1e3:.1f} |")
     return 0
 
 

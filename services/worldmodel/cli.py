@@ -51,6 +51,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--lr", type=float, help="peak learning rate")
     p.add_argument("--alpha", type=float, help="Chamfer weight of the hybrid loss (default by model)")
     p.add_argument("--temperature", type=float, help="soft-Hausdorff temperature in metres (default 0.01)")
+    p.add_argument("--smooth", type=float, help="pseudo-Huber epsilon of the loss in metres (default 0.003; 0 = off)")
     p.add_argument("--d-model", type=int, help="network width")
     p.add_argument("--n-heads", type=int, help="attention heads")
     p.add_argument("--seed", type=int, help="seed (default 0)")
@@ -70,7 +71,8 @@ def build_config(args: argparse.Namespace):
     kw = dict(PRESETS[args.preset])
     kw["net"] = dict(kw["net"])
     flags = {"epochs": args.epochs, "steps_per_epoch": args.steps_per_epoch, "batch_size": args.batch_size,
-             "k": args.k, "lr": args.lr, "alpha": args.alpha, "temperature": args.temperature, "seed": args.seed,
+             "k": args.k, "lr": args.lr, "alpha": args.alpha, "temperature": args.temperature, "smooth": args.smooth,
+             "seed": args.seed,
              "device": args.device, "threads": args.threads, "max_minutes": args.max_minutes}
     kw.update({k: v for k, v in flags.items() if v is not None})
     for flag, field in ((args.d_model, "d_model"), (args.n_heads, "n_heads")):

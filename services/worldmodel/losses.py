@@ -5,6 +5,16 @@ over the k rollout steps and the batch. Neither term needs correspondences, so t
 perceived point clouds. ``HD_soft`` is ``services.common.geometry.soft_hausdorff`` (log-mean-exp
 of nearest-neighbour distances; see that module for why).
 
+Pseudo-Huber distances (``smooth`` > 0, the training default): each nearest-neighbour distance d
+becomes ``sqrt(d^2 + eps^2) - eps``, equal to ``d - eps`` for d >> eps and quadratic below eps.
+Why: CD and HD are L1-like, every particle pulls with unit force whatever its error. Most
+windows of real pushing data have a still object; once the model predicts a little motion there,
+those particles pull back at full strength and pin the model at "nothing moves" (the median
+trap of L1 regression). Measured on box_pushing (60 episodes, k=1, 100 AdamW steps, MSE on a
+fixed set of training windows, identity = 4.96e-5 m^2): plain hybrid loss 4.96e-5 (no change),
+MSE loss 4.27e-5, hybrid with eps = 3 mm 4.29e-5.
+Evaluation metrics stay the exact definitions.
+
 Legend: B windows, k steps, N predicted particles, P target points.
 """
 
@@ -25,7 +35,8 @@ def _flat(pred, target, pred_mask, target_mask):
 
 
 def hybrid_loss(pred: torch.Tensor, target: torch.Tensor, pred_mask: torch.Tensor | None,
-                target_mask: torch.Tensor | None, alpha: float, temperature: float) -> torch.Tensor:
+                target_mask: torch.Tensor | None, alpha: float, temperature: float,
+                smooth: float = 0.0) -> torch.Tensor:
     """Scalar hybrid loss of a batch of k-step rollouts.
 
     Args:
@@ -35,10 +46,16 @@ def hybrid_loss(pred: torch.Tensor, target: torch.Tensor, pred_mask: torch.Tenso
         target_mask: (B, k, P) bool, or None.
         alpha: weight of Chamfer, in [0, 1]; 1 = Chamfer only (the paper's "w/o Hybrid").
         temperature: soft-Hausdorff temperature (metres).
+        smooth: epsilon (metres) of the pseudo-Huber distance ``sqrt(d^2 + eps^2) - eps`` used in
+            place of each nearest-neighbour distance d; 0 = plain distances.
     """
     if not 0.0 <= alpha <= 1.0:
         raise ValueError(f"alpha must be in [0, 1], got {alpha}")
     d_ab, d_ba, ma, mb = geometry.nearest_distances(*_flat(pred, target, pred_mask, target_mask))
+    if smooth > 0:
+        # Padded entries stay 0: sqrt(0 + eps^2) - eps = 0.
+        d_ab = (d_ab.square() + smooth**2).sqrt() - smooth
+        d_ba = (d_ba.square() + smooth**2).sqrt() - smooth
     cd = geometry.masked_mean(d_ab, ma) + geometry.masked_mean(d_ba, mb)  # (B*k,)
     if alpha == 1.0:
         return cd.mean()

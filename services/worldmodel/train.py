@@ -48,6 +48,7 @@ class TrainConfig:
         kind: ``particleformer``, ``particleformer-cd`` or another key of ``registry.MODEL_KINDS``.
         alpha: Chamfer weight of the hybrid loss; None takes the kind's default (0.5 / 1.0).
         temperature: soft-Hausdorff temperature in metres.
+        smooth: pseudo-Huber epsilon (metres) of the loss's NN distances (see ``losses``); 0 = off.
         k: rollout steps per window (paper: 5).
         batch_size: windows per iteration.
         epochs: epochs of ``steps_per_epoch`` iterations each.
@@ -67,6 +68,7 @@ class TrainConfig:
     kind: str = "particleformer"
     alpha: float | None = None
     temperature: float = 0.01
+    smooth: float = 0.003
     k: int = 5
     batch_size: int = 16
     epochs: int = 40
@@ -98,7 +100,7 @@ class TrainConfig:
         for name in ("temperature", "lr"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
-        for name in ("weight_decay", "warmup_steps", "grad_clip", "threads", "max_minutes"):
+        for name in ("smooth", "weight_decay", "warmup_steps", "grad_clip", "threads", "max_minutes"):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
         if not 0.0 <= self.min_lr_ratio <= 1.0:
@@ -148,7 +150,7 @@ def make_optimizer(net: torch.nn.Module, cfg: TrainConfig) -> tuple[torch.optim.
 
 @torch.no_grad()
 def evaluate(net: torch.nn.Module, windows: EpisodeWindows, index: torch.Tensor, alpha: float, temperature: float,
-             batch_size: int = 64) -> dict[str, float]:
+             batch_size: int = 64, smooth: float = 0.0) -> dict[str, float]:
     """Mean loss, CD, HD (exact) and, with correspondence, MSE of k-step rollouts over ``index``."""
     was_training = net.training
     net.eval()
@@ -292,7 +294,7 @@ def train(data_dir: str | Path, out_dir: str | Path, cfg: TrainConfig, task: str
         for _ in bar:
             w = train_w.sample(cfg.batch_size, gen)
             pred = net.rollout(w.obj_x, w.material, w.tool_x, w.tool_arm, w.actions, w.obj_mask, w.tool_mask)
-            loss = hybrid_loss(pred, w.target, w.obj_mask, w.target_mask, cfg.alpha, cfg.temperature)
+            loss = hybrid_loss(pred, w.target, w.obj_mask, w.target_mask, cfg.alpha, cfg.temperature, cfg.smooth)
             opt.zero_grad(set_to_none=True)
             loss.backward()
             if cfg.grad_clip:
@@ -307,7 +309,7 @@ def train(data_dir: str | Path, out_dir: str | Path, cfg: TrainConfig, task: str
             running = value if running is None else 0.9 * running + 0.1 * value
             bar.set_postfix(loss=f"{running:.4g}")
         bar.close()
-        val = evaluate(net, val_w, val_index, cfg.alpha, cfg.temperature)
+        val = evaluate(net, val_w, val_index, cfg.alpha, cfg.temperature, smooth=cfg.smooth)
         entry = {"epoch": epoch + 1, "step": step, "train_loss": float(np.mean(losses)),
                  **{f"val_{k}": v for k, v in val.items()}, "lr": sched.get_last_lr()[0],
                  "elapsed_s": round(time.monotonic() - t0, 2), "time": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}

@@ -107,3 +107,20 @@ def test_hybrid_loss_cd_only_variant_ignores_hausdorff():
     hybrid = hybrid_loss(pred, target, None, None, alpha=0.5, temperature=0.01)
     assert float(cd_only) == pytest.approx(0.25 + 0.0)
     assert float(hybrid) > float(cd_only)
+
+
+def test_smoothed_loss_is_quadratic_near_zero_and_shifted_distance_far():
+    pred = torch.zeros(1, 1, 1, 3)
+    near = torch.zeros(1, 1, 1, 3)
+    near[..., 0] = 1e-4
+    far = torch.zeros(1, 1, 1, 3)
+    far[..., 0] = 1.0
+    eps = 0.003
+    # Chamfer of one point pair counts the distance twice (both directions).
+    assert float(hybrid_loss(pred, far, None, None, 1.0, 0.01, smooth=eps)) == pytest.approx(2 * (1.0 - eps), rel=1e-4)
+    assert float(hybrid_loss(pred, near, None, None, 1.0, 0.01, smooth=eps)) == pytest.approx(2 * 1e-8 / (2 * eps), rel=1e-2)
+    p = pred.clone().requires_grad_(True)
+    hybrid_loss(p, near, None, None, 0.5, 0.01, smooth=eps).backward()
+    plain = pred.clone().requires_grad_(True)
+    hybrid_loss(plain, near, None, None, 0.5, 0.01).backward()
+    assert float(p.grad.norm()) < 0.1 * float(plain.grad.norm())  # small errors pull gently
