@@ -190,11 +190,11 @@ def _push_policy(spec: SceneSpec, rng: np.random.Generator) -> PushPolicy:
 CLOTH_N = 12
 
 
-def _cloth_xml(rng: np.random.Generator, side: float) -> tuple[str, np.ndarray, float]:
+def _cloth_xml(rng: np.random.Generator, side: float, young=(3e5, 8e5)) -> tuple[str, np.ndarray, float]:
     centre = np.array([*_xy(rng, 0.02), 0.0012])
     yaw = rng.uniform(0, np.pi)
     frag = mjcf.cloth_flex("cloth", centre, yaw, CLOTH_N, side / (CLOTH_N - 1), rng.uniform(0.03, 0.08),
-                           rng.uniform(3e5, 8e5), rng.uniform(0.6, 1.0))
+                           rng.uniform(*young), rng.uniform(0.6, 1.0))
     return frag, centre, yaw
 
 
@@ -213,7 +213,7 @@ def build_cloth(rng: np.random.Generator) -> SceneSpec:
 
 def build_cloth_gathering(rng: np.random.Generator) -> SceneSpec:
     side = rng.uniform(0.24, 0.3)
-    frag, centre, yaw = _cloth_xml(rng, side)
+    frag, centre, yaw = _cloth_xml(rng, side, young=(5e5, 1e6))  # stiffer: it lifts the grains too
     n = CLOTH_N
     radius = rng.uniform(0.004, 0.005)
     # grains scattered over the cloth's middle (in the cloth's frame, then rotated by its yaw)
@@ -221,7 +221,7 @@ def build_cloth_gathering(rng: np.random.Generator) -> SceneSpec:
     c, s = np.cos(yaw), np.sin(yaw)
     grains = np.stack([centre[0] + c * local[:, 0] - s * local[:, 1], centre[1] + s * local[:, 0] + c * local[:, 1],
                        np.full(len(local), 0.0025 + radius + 0.0005)], 1)
-    xml = (mjcf.header("Newton", "discrete") + frag + mjcf.grain_bodies("g", grains, radius, 0.002, rng.uniform(0.4, 0.8))
+    xml = (mjcf.header("Newton", "discrete") + frag + mjcf.grain_bodies("g", grains, radius, 0.001, rng.uniform(0.4, 0.8))
            + mjcf.gripper("gripper") + mjcf.finish([mjcf.connect("grasp0", "gripper", "cloth_0")]))
     edge = tuple(int(i * n + j) for i in range(n) for j in range(n) if i in (0, n - 1) or j in (0, n - 1))
     return SceneSpec("cloth_gathering", xml,
