@@ -54,6 +54,8 @@ def _sim(args: argparse.Namespace) -> int:
     from services.common.runner import run_service
     from services.sim.settings import SimSettings
     os.environ.setdefault("MUJOCO_GL", "egl")  # headless rendering when --render (or PF_RENDER) asks
+    # Mesa's software rasteriser would take every core; one thread leaves the physics its 10 Hz.
+    os.environ.setdefault("LP_NUM_THREADS", "1")
     from services.sim.service import main
     return run_service("sim", SimSettings, main, args=args)
 

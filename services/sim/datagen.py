@@ -208,6 +208,7 @@ class EpisodeFailures(RuntimeError):
 def _worker_init(parent: int | None) -> None:
     # One simulation per core: keep numpy/BLAS from oversubscribing the cores we split across.
     os.environ.setdefault("OMP_NUM_THREADS", "1")
+    os.environ.setdefault("LP_NUM_THREADS", "1")  # Mesa's software rasteriser: one thread per worker
     # A parent killed with SIGKILL runs no clean-up; without this its workers would live on
     # (blocked on the task queue, or still writing an episode beside a resumed run).
     try:
