@@ -41,3 +41,23 @@ def grid_snapshot(n_side: int = 5, spacing: float = 0.012, material: int = 2, sc
         object_id=np.zeros(n, np.uint16), objects=[ObjectInfo(id=0, name="pile", material=material)],
         ee_points=np.asarray(ee, np.float32), ee_arm=np.zeros(len(ee), np.uint8), source="sim-truth",
     )
+
+
+def wait_served(client, model: str, timeout: float = 10.0) -> None:
+    """Block until ``model``'s info queryable answers on ``client`` (declarations propagate
+    asynchronously: a query sent before they arrive finds no queryable)."""
+    import time
+
+    from services.common import keys
+    from services.common.bus import BusError
+    from services.common.messages import ModelCard
+
+    deadline = time.monotonic() + timeout
+    while True:
+        try:
+            client.query(keys.worldmodel_info(model), None, ModelCard, timeout=1.0)
+            return
+        except BusError:
+            if time.monotonic() > deadline:
+                raise
+            time.sleep(0.05)

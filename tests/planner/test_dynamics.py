@@ -9,7 +9,7 @@ from services.planner.dynamics import LocalDynamics, ModelUnavailable, ZenohDyna
 from services.planner.state import PlanState
 from services.worldmodel.batcher import BatcherConfig
 from services.worldmodel.service import Limits, ModelServer, RolloutService
-from tests.planner.helpers import grid_snapshot, tiny_particleformer
+from tests.planner.helpers import grid_snapshot, tiny_particleformer, wait_served
 
 torch.set_num_threads(1)
 
@@ -18,6 +18,7 @@ def test_zenoh_and_local_dynamics_agree(bus_pair) -> None:
     server_bus, client = bus_pair
     model = tiny_particleformer()
     service = RolloutService(server_bus, {"tiny": ModelServer("tiny", model, Limits(64, 10, 500), BatcherConfig())})
+    wait_served(client, "tiny")
     try:
         state = PlanState.from_snapshot(grid_snapshot(4))
         actions = torch.randn(6, 3, 3, generator=torch.Generator().manual_seed(0)) * 0.01
@@ -44,6 +45,7 @@ def test_the_service_computes_the_same_task_cost_as_the_planner(bus_pair) -> Non
     server_bus, client = bus_pair
     model = tiny_particleformer()
     service = RolloutService(server_bus, {"tiny": ModelServer("tiny", model, Limits(64, 10, 500), BatcherConfig())})
+    wait_served(client, "tiny")
     try:
         state = PlanState.from_snapshot(grid_snapshot(4, material=1))
         actions = torch.randn(8, 3, 3, generator=torch.Generator().manual_seed(1)) * 0.02
@@ -88,5 +90,14 @@ def test_the_service_wires_an_in_process_model_from_a_checkpoint(bus_pair, tmp_p
     http = TestClient(app)
     ready = http.get("/readyz").json()
     assert ready["checks"]["model"]["ok"] and not ready["checks"]["snapshot"]["ok"]  # no particles yet
-    stats = client.query(keys.service_stats("planner", server_bus.instance), None, Stats, timeout=5.0)
-    assert stats.info["state"] == "idle"
+    from services.common.bus import BusError
+    from tests.conftest import wait_until
+
+    def idle() -> bool:  # the stats queryable's declaration reaches the client asynchronously
+        try:
+            stats = client.query(keys.service_stats("planner", server_bus.instance), None, Stats, timeout=1.0)
+        except BusError:
+            return False
+        return stats.info["state"] == "idle"
+
+    assert wait_until(idle, 10.0)

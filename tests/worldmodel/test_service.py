@@ -16,7 +16,7 @@ from services.common.messages import ModelCard, RolloutReply, RolloutRequest, St
 from services.planner.toys import PushModel
 from services.worldmodel.batcher import BatcherConfig
 from services.worldmodel.service import Limits, ModelServer, RolloutService, WorldModelSettings
-from tests.planner.helpers import grid_snapshot, tiny_particleformer
+from tests.planner.helpers import grid_snapshot, tiny_particleformer, wait_served
 
 torch.set_num_threads(1)
 
@@ -32,13 +32,19 @@ def serve(bus, name, model, max_batch=64, max_wait_s=0.002, max_queue=32, max_pa
     return RolloutService(bus, {name: server})
 
 
+def serve_and_wait(bus_pair, name, model, **kwargs):
+    service = serve(bus_pair[0], name, model, **kwargs)
+    wait_served(bus_pair[1], name)
+    return service
+
+
 def actions(b: int, h: int = 3, scale: float = 0.01, seed: int = 0) -> np.ndarray:
     return (np.random.default_rng(seed).standard_normal((b, h, 3)) * scale).astype(np.float32)
 
 
 def test_info_and_every_return_kind_match_the_model_in_process(bus_pair, model) -> None:
     server_bus, client = bus_pair
-    service = serve(server_bus, "tiny", model)
+    service = serve_and_wait(bus_pair, "tiny", model)
     try:
         card = client.query(keys.worldmodel_info("tiny"), None, ModelCard, timeout=5.0)
         assert card.kind == "particleformer" and card.materials == [1, 2] and card.action_dim == 3
@@ -66,7 +72,7 @@ def test_info_and_every_return_kind_match_the_model_in_process(bus_pair, model) 
 
 def test_bad_requests_get_bad_request_and_the_service_keeps_serving(bus_pair, model) -> None:
     server_bus, client = bus_pair
-    service = serve(server_bus, "tiny", model, max_batch=8, max_particles=30)
+    service = serve_and_wait(bus_pair, "tiny", model, max_batch=8, max_particles=30)
     key = keys.worldmodel_rollout("tiny")
     try:
         cases = {
@@ -99,7 +105,7 @@ def test_bad_requests_get_bad_request_and_the_service_keeps_serving(bus_pair, mo
 
 def test_concurrent_queries_are_coalesced_into_fewer_forward_passes(bus_pair, model) -> None:
     server_bus, client = bus_pair
-    service = serve(server_bus, "tiny", model, max_wait_s=0.05)
+    service = serve_and_wait(bus_pair, "tiny", model, max_wait_s=0.2)
     key = keys.worldmodel_rollout("tiny")
     snap = grid_snapshot(5)
     replies: list[RolloutReply] = []
@@ -128,13 +134,13 @@ def test_concurrent_queries_are_coalesced_into_fewer_forward_passes(bus_pair, mo
 
 class SlowModel(PushModel):
     def rollout(self, *args):
-        time.sleep(0.2)
+        time.sleep(1.0)  # long enough that all five queries arrive while the first is computing
         return super().rollout(*args)
 
 
 def test_a_full_queue_answers_overloaded(bus_pair) -> None:
     server_bus, client = bus_pair
-    service = serve(server_bus, "slow", SlowModel(), max_queue=1, max_wait_s=0.0)
+    service = serve_and_wait(bus_pair, "slow", SlowModel(), max_queue=1, max_wait_s=0.0)
     key = keys.worldmodel_rollout("slow")
     codes: list[str] = []
     lock = threading.Lock()
