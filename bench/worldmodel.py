@@ -128,7 +128,7 @@ def bench_model(cfg, device, args, peak, sync) -> None:
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--d-model", type=int, default=64)
-    p.add_argument("--n-heads", type=int, default=4)
+    p.add_argument("--n-heads", type=int, default=2)
     p.add_argument("--activation", default="relu", help="MLP activation (default relu, as the cpu preset)")
     p.add_argument("--tool", type=int, default=16, help="M tool points")
     p.add_argument("--horizon", type=int, default=5)

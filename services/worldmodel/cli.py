@@ -3,11 +3,13 @@
 Presets (flags given explicitly override them):
 
 - ``cpu`` (default): sized for a 2-core laptop CPU, about 15 minutes per task on an idle
-  machine; a 3-layer ParticleFormer of width 64 (4 heads, ReLU MLPs: cheaper than GELU on a
-  CPU), batch 8, 30 epochs of 40 steps, k = 5, and a
+  machine; a 3-layer ParticleFormer of width 64, batch 8, 30 epochs of 40 steps, k = 5, and a
   20-minute cap (``--max-minutes``) so a busy machine still finishes (with fewer steps). One torch
   thread: on a shared machine (several trainings, other services) a second OpenMP thread spins
   against the other jobs; measured here under load ~10: 1.5 s/step with 1 thread, ~20 s with 2.
+  2 heads and ReLU MLPs because both are cheaper on a CPU: the attention kernel's softmax costs
+  heads x S^2 exponentials (one B=64, N=300 step: 3.06 s with 4 heads, 2.59 s with 2, 1 thread),
+  and GELU's erf took ~10% of a step.
 - ``paper``: the larger GPU setting (width 256, 8 heads, batch 64, 100 epochs of 200 steps).
   The paper does not list widths or batch sizes; these are our GPU-scale choices with its
   L = 3 layers and k = 5 steps.
@@ -20,7 +22,7 @@ import logging
 
 PRESETS = {
     "cpu": {"epochs": 30, "steps_per_epoch": 40, "batch_size": 8, "lr": 1e-3, "warmup_steps": 50,
-            "val_windows": 128, "net": {"d_model": 64, "n_heads": 4, "activation": "relu"}, "max_minutes": 20.0,
+            "val_windows": 128, "net": {"d_model": 64, "n_heads": 2, "activation": "relu"}, "max_minutes": 20.0,
             "threads": 1},
     "paper": {"epochs": 100, "steps_per_epoch": 200, "batch_size": 64, "lr": 3e-4, "warmup_steps": 500,
               "net": {"d_model": 256, "n_heads": 8, "ffn_ratio": 4}, "max_minutes": 0.0},
