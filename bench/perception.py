@@ -24,6 +24,7 @@ Usage: python bench/perception.py [--frames 40] [--threads N] [--data DIR --obje
 from __future__ import annotations
 
 import argparse
+import os
 import time
 
 import cv2
@@ -54,8 +55,9 @@ class FullFrameSgbm(SgbmDepthProvider):
 
 
 def run_case(pipeline: Pipeline, left, right, calib, frames: int, encode: bool) -> dict[str, list[float]]:
-    times: dict[str, list[float]] = {s: [] for s in (*STAGES, "encode", "total")}
+    times: dict[str, list[float]] = {s: [] for s in (*STAGES, "encode", "total", "cpu")}
     for i in range(frames + 3):
+        c0 = time.process_time()
         t0 = time.perf_counter()
         result = pipeline(left, right, calib)
         enc = 0.0
@@ -69,12 +71,14 @@ def run_case(pipeline: Pipeline, left, right, calib, frames: int, encode: bool) 
             snap.encode()
             enc = time.perf_counter() - t1
         total = time.perf_counter() - t0
+        cpu = time.process_time() - c0
         if i < 3:
             continue  # warm-up
         for s in STAGES:
             times[s].append(result.timings[s])
         times["encode"].append(enc)
         times["total"].append(total)
+        times["cpu"].append(cpu)
     return times
 
 
@@ -153,10 +157,12 @@ def main() -> None:
         cases.append((f"sim {ep.task} no LR check", Pipeline(PerceptionConfig.from_dict(
             {**config_ep.to_dict(), "sgbm": {**config_ep.to_dict()["sgbm"], "lr_check": False}})),
             r.left[0], r.right[0], calib_ep, True))
-    cols = (*STAGES, "encode", "total")
+    cols = (*STAGES, "encode", "total", "cpu")
+    load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
     print(f"perception pipeline, {args.frames} frames per case, median ms per stage "
-          f"(cv2 threads {cv2.getNumThreads()})")
-    print(f"{'case':<28}" + "".join(f"{c:>11}" for c in cols) + f"{'Hz':>8}")
+          f"(cv2 threads {cv2.getNumThreads()}, {os.cpu_count()} CPUs, load average {load:.1f}); "
+          "cpu = process CPU time per frame, Hz = 1 / total (wall)")
+    print(f"{'case':<28}" + "".join(f"{c[:10]:>11}" for c in cols) + f"{'Hz':>8}")
     for name, pipeline, left, right, calib, encode in cases:
         times = run_case(pipeline, left, right, calib, args.frames, encode)
         med = {c: float(np.median(times[c])) * 1e3 for c in cols}

@@ -30,8 +30,8 @@ def register(sub: argparse._SubParsersAction) -> None:
         "--eval prints Chamfer per object (median over frames) and mask IoU against the ground truth.")
     perceive.add_argument("--data", required=True, metavar="DIR", help="dataset folder (manifest.json)")
     perceive.add_argument("--objects", metavar="FILE", default=None,
-                          help="perception config YAML (default: the episode's objects, sim masks, "
-                          "budgets = ground-truth particle counts)")
+                          help="perception config YAML or a shipped one's name (a sim task, e.g. rope); "
+                          "default: the episode's objects, sim masks, budgets = ground-truth particle counts")
     perceive.add_argument("--masks", choices=["hsv", "sim", "onnx"], default=None,
                           help="override the config's mask provider")
     perceive.add_argument("--eval", action="store_true", help="report accuracy against the ground truth")

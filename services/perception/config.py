@@ -237,9 +237,26 @@ class PerceptionConfig:
         return asdict(self)
 
 
+CONFIG_DIR = Path(__file__).with_name("configs")
+
+
+def shipped_configs() -> list[str]:
+    """Names of the configs shipped for the simulator's tasks (`configs/<task>.yaml`)."""
+    return sorted(p.stem for p in CONFIG_DIR.glob("*.yaml"))
+
+
 def load_config(path: str | Path) -> PerceptionConfig:
-    """Read a perception config YAML (a top-level `perception:` key is accepted too)."""
-    data = yaml.safe_load(Path(path).read_text())
+    """Read a perception config YAML (a top-level `perception:` key is accepted too).
+
+    Args:
+        path: a YAML file, or the name of a shipped config (a simulator task, e.g. "rope").
+    """
+    path = Path(path)
+    if not path.exists() and path.suffix == "" and (CONFIG_DIR / f"{path.name}.yaml").is_file():
+        path = CONFIG_DIR / f"{path.name}.yaml"
+    if not path.is_file():
+        raise ValueError(f"perception config {path} not found (shipped: {', '.join(shipped_configs())})")
+    data = yaml.safe_load(path.read_text())
     if isinstance(data, dict) and "perception" in data:
         data = data["perception"]
     if not isinstance(data, dict):

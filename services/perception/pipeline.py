@@ -29,7 +29,7 @@ from services.perception.sampling import farthest_point_sampling_many
 
 log = logging.getLogger(__name__)
 
-STAGES = ("rectify", "masks", "disparity", "backproject", "outliers", "sampling", "assemble")
+STAGES = ("rectify", "masks", "disparity", "backproject", "outliers", "complete", "sampling", "assemble")
 
 
 @dataclass
@@ -172,7 +172,7 @@ class Pipeline:
             obj.dense, obj.points = obj.points, obj.points[idx]
         t4 = time.perf_counter()
         timings["sampling"] = t4 - ts
-        timings["assemble"] = (t4 - t3) - timings["backproject"] - timings["outliers"] - timings["sampling"]
+        timings["assemble"] = (t4 - t3) - sum(timings[k] for k in ("backproject", "outliers", "complete", "sampling"))
         timings["total"] = t4 - t0
         return PerceptionResult(objects=objects, labels=labels, disparity=disparity, timings=timings)
 
@@ -228,5 +228,6 @@ class Pipeline:
             points = complete_box(points, self.config.support_z)
         elif spec.completion == "tube":
             points = collapse_to_axis(points, max(0.01, 3 * spec.surface_offset))
+        timings["complete"] += time.perf_counter() - t4
         # all filtered points for now; `__call__` samples every object's budget in one batch
         return ObjectCloud(spec.id, spec.name, spec.material, True, points, pixels, n_valid)

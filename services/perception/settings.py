@@ -15,7 +15,9 @@ class PerceptionSettings(ServiceSettings):
     scene: str = Field("default", description="scene name: snapshots go to pf/particles/<scene>")
     source: Literal["sim", "replay", "zed"] = Field("sim", description="where stereo frames come from")
     cam: str = Field("zed", description="camera name: sim frames are read from pf/camera/<cam>/stereo")
-    objects: str = Field("", description="perception config YAML (objects, colour ranges, budgets)")
+    objects: str = Field("", description="perception config YAML (objects, colour ranges, budgets) or the "
+                         "name of a shipped one: box_pushing, rope, granular, cloth, cloth_gathering, "
+                         "rope_maneuver, rope_sweeping")
     masks: str = Field("", description="override the config's mask provider: hsv, sim or onnx")
     replay: str = Field("", description="replay folder (PNG pairs + calibration) for --source replay")
     rate: float = Field(10.0, description="frames per second read from a replay folder (0: max)")

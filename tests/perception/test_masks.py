@@ -73,3 +73,15 @@ def test_config_validation_names_the_field():
     with pytest.raises(ValueError, match="num_disparities"):
         PerceptionConfig(objects=[dict(id=1, name="a", material=1, hsv=[[0, 0, 0, 1, 1, 1]])],
                          sgbm=dict(num_disparities=50))
+
+
+def test_shipped_sim_configs_load():
+    from services.perception.config import load_config, shipped_configs
+
+    names = shipped_configs()
+    assert {"box_pushing", "rope", "granular", "cloth", "cloth_gathering", "rope_maneuver", "rope_sweeping"} <= set(names)
+    for name in names:
+        config = load_config(name)
+        assert config.masks == "hsv" and config.sgbm.depth_range == (0.5, 1.0)
+    with pytest.raises(ValueError, match="shipped"):
+        load_config("no_such_task")

@@ -11,9 +11,8 @@ from services.perception.config import load_config
 from services.perception.service import PerceptionService
 from services.perception.settings import PerceptionSettings
 from tests.conftest import free_port, peer_settings, spawn, wait_until
-from tests.perception.conftest import REPO
 
-CONFIG = REPO / "services" / "perception" / "configs" / "box_pushing.yaml"
+CONFIG = "box_pushing"  # the shipped config of the simulator task
 
 
 def test_perceived_box_matches_the_simulator_truth():
