@@ -84,7 +84,9 @@ class Controller:
         self.robot = robot
         self.publish = publish
         self._lock = threading.RLock()
-        self._cost: PlanningCost | None = None
+        self._cost: PlanningCost | None = None  # built by the loop thread for self._cost_goal
+        self._cost_goal: Goal | None = None
+        self._step_cost: PlanningCost | None = None  # the cost MPPI uses during the current step
         self._mppi = MPPI(dynamics, self._cost_fn, mppi_config)
         self.state = "idle"
         self.reason = "no goal"
@@ -103,14 +105,14 @@ class Controller:
         self._plan_seq = 0
 
     def _cost_fn(self, state, actions, prediction):
-        return self._cost(state, actions, prediction)
+        return self._step_cost(state, actions, prediction)
 
     # ---- commands (any thread) --------------------------------------------------------------
     def set_goal(self, goal: Goal) -> None:
         """Take a new goal; a running plan continues towards it, otherwise the planner waits."""
         with self._lock:
             self.goal = goal
-            self._cost = None  # built against the next snapshot
+            self._cost = self._cost_goal = None  # built against the next snapshot
             self._mppi.reset()
             self.best_cost = math.nan
             self.cost_history.clear()
@@ -123,7 +125,7 @@ class Controller:
         with self._lock:
             if self.goal is None:
                 raise ValueError("no goal: set one first")
-            self._cost = None
+            self._cost = self._cost_goal = None
             self._mppi.reset()
             self._started = time.monotonic()
             self._set_state("planning", "started")
@@ -181,13 +183,19 @@ class Controller:
             return
         state = PlanState.from_snapshot(snap)
         try:
-            if self._cost is None:
-                self._cost = goal_cost(self.cost_config, goal, reference=state)
+            with self._lock:  # a goal set from another thread since `goal` was read resets this
+                cost = self._cost if self._cost_goal is goal else None
+            if cost is None:
+                cost = goal_cost(self.cost_config, goal, reference=state)
+                with self._lock:
+                    if self.goal is goal:
+                        self._cost, self._cost_goal = cost, goal
                 set_remote_task = getattr(self.dynamics, "set_remote_task", None)
                 if set_remote_task is not None:  # a rollout service that can compute the task cost
-                    set_remote_task(self._cost.remote_task())
-            reached, error = self._cost.reached(state, goal.tolerance, goal.yaw_tolerance)
-            current = float(self._cost.task(state, state.points[None])[0])
+                    set_remote_task(cost.remote_task())
+            self._step_cost = cost
+            reached, error = cost.reached(state, goal.tolerance, goal.yaw_tolerance)
+            current = float(cost.task(state, state.points[None])[0])
         except ValueError as exc:
             self._finish("failed", f"goal cannot be planned for: {exc}")
             return

@@ -176,3 +176,19 @@ def test_a_goal_for_a_missing_object_fails_cleanly() -> None:
     ctl.start()
     ctl.step()
     assert ctl.state == "failed" and "7" in ctl.reason and not world.sent
+
+
+def test_a_new_goal_while_planning_replaces_the_cost() -> None:
+    world = FakeWorld()
+    ctl, _, plans = make(world)
+    ctl.set_goal(reachable_goal(world, steps=6, tolerance=0.001))
+    ctl.start()
+    for _ in range(5):
+        ctl.step()
+    assert ctl.status()["cost"] < 0.95  # progress towards the first goal
+    ctl.set_goal(shifted_goal(world, -0.1, tolerance=0.001))  # somewhere else entirely
+    assert ctl.state == "planning"
+    ctl.step()
+    status = ctl.status()
+    assert status["cost"] == pytest.approx(1.0, abs=1e-5)  # normalised against the state it was set in
+    assert status["counters"]["goals"] == 2 and len(status["cost_history"]) == 1
