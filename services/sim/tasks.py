@@ -90,7 +90,7 @@ def _pile(rng: np.random.Generator, n: int, radius: float, centres: np.ndarray, 
     for _ in range(400 * n):
         c = centres[rng.integers(len(centres))]
         r, a = spread * np.sqrt(rng.random()), rng.uniform(0, 2 * np.pi)
-        p = np.array([c[0] + r * np.cos(a), c[1] + r * np.sin(a), radius + 0.001 + rng.uniform(0, 6 * radius)])
+        p = np.array([c[0] + r * np.cos(a), c[1] + r * np.sin(a), radius + 0.001 + rng.uniform(0, 14 * radius)])
         if not pts or np.linalg.norm(np.asarray(pts) - p, axis=1).min() > 2.05 * radius:
             pts.append(p)
             if len(pts) == n:
@@ -162,7 +162,7 @@ def build_granular(rng: np.random.Generator) -> SceneSpec:
     vr = np.random.default_rng(10_000 + variant)
     radius = vr.uniform(0.0035, 0.0045)
     centres = np.asarray([_xy(vr, 0.04) for _ in range(vr.integers(1, 4))])
-    grains = _pile(vr, 150, radius, centres, spread=0.045)
+    grains = _pile(vr, 150, radius, centres, spread=vr.uniform(0.03, 0.045) / np.sqrt(len(centres)))
     half_w = rng.uniform(0.035, 0.06)
     xml = (mjcf.header("Newton", "implicitfast")
            + mjcf.grain_bodies("g", grains, radius, 0.002, vr.uniform(0.4, 0.8))
