@@ -10,8 +10,7 @@ import argparse
 
 def register(sub: argparse._SubParsersAction) -> None:
     from services.common.runner import build_parser
-    from services.planner.settings import PlannerSettings
-    from services.worldmodel.service import WorldModelSettings
+    from services.planner.settings import PlannerSettings, WorldModelSettings  # torch-free
 
     if "worldmodel" not in sub.choices:  # the world-model package may register it one day
         wm = sub.add_parser(
