@@ -17,6 +17,10 @@ from services.perception.calibration import StereoCalibration
 log = logging.getLogger(__name__)
 
 
+class FrameSizeError(ValueError):
+    """Images whose size is not the calibration's."""
+
+
 @dataclass(frozen=True)
 class RectifiedCamera:
     """The rectified left camera that later stages see.
@@ -94,7 +98,7 @@ class Rectifier:
         expected = (self.calib.size[1], self.calib.size[0])
         for name, img in (("left", left), ("right", right)):
             if img.shape[:2] != expected:
-                raise ValueError(f"{name} image is {img.shape[1]}x{img.shape[0]}, "
+                raise FrameSizeError(f"{name} image is {img.shape[1]}x{img.shape[0]}, "
                                  f"calibration expects {expected[1]}x{expected[0]}")
         if self.identity and expected[::-1] == self.out_size:
             return left, right

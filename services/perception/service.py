@@ -22,6 +22,7 @@ from services.common.messages import ObjectInfo, ParticleSnapshot, StereoFrame, 
 from services.common.runner import wait_forever
 from services.perception.config import PerceptionConfig, load_config
 from services.perception.pipeline import STAGES, PerceptionResult, Pipeline
+from services.perception.rectify import FrameSizeError
 from services.perception.settings import PerceptionSettings
 from services.perception.sources import (BadFrame, Frame, ReplaySource, ZedUvcSource, frame_from_stereo,
                                          load_extrinsics)
@@ -118,9 +119,11 @@ class PerceptionService:
         """Perceive one frame and publish its snapshot; None when the frame is bad."""
         try:
             result = self.pipeline(frame.left, frame.right, frame.calib, frame.segmentation)
-        except ValueError as exc:  # images that disagree with the calibration, sim masks without labels
-            kind = "wrong_size" if "expects" in str(exc) or "differ" in str(exc) else "unusable"
-            self.bad_frame(BadFrame(kind, f"frame {frame.seq}: {exc}"))
+        except FrameSizeError as exc:
+            self.bad_frame(BadFrame("wrong_size", f"frame {frame.seq}: {exc}"))
+            return None
+        except ValueError as exc:  # e.g. sim masks asked of a source without segmentation
+            self.bad_frame(BadFrame("unusable", f"frame {frame.seq}: {exc}"))
             return None
         if result.all_absent:
             self.bad_frame(BadFrame("empty_masks", f"frame {frame.seq}: no configured object was seen"))

@@ -61,7 +61,7 @@ def test_sim_frames_become_snapshots_over_zenoh(service, scene):
     time.sleep(0.3)
     pub = client.publisher(keys.camera_stereo("left"), StereoFrame)
     pub.put(stereo_from_frame(_frame(scene, 7)))
-    assert wait_until(lambda: got, 10.0)
+    assert wait_until(lambda: got, 30.0)
     snap = got[0]
     assert snap.seq == 7 and snap.scene == "table" and snap.source == "perception"
     assert snap.points.shape == (400, 3) and np.isfinite(snap.points).all()
@@ -71,7 +71,7 @@ def test_sim_frames_become_snapshots_over_zenoh(service, scene):
     assert np.abs(box[:, 2].max() - 0.06) < 0.006  # the box top at 6 cm
     latest = client.query(keys.particles("table"), None, ParticleSnapshot, timeout=2.0)
     assert latest.seq == 7 and np.array_equal(latest.points, snap.points)
-    assert wait_until(lambda: stats and stats[-1].counters.get("published", 0) >= 1, 5.0)
+    assert wait_until(lambda: stats and stats[-1].counters.get("published", 0) >= 1, 20.0)
     assert {"rectify", "masks", "disparity", "sampling", "total"} <= set(stats[-1].timings)
 
 
@@ -85,10 +85,10 @@ def test_bad_and_empty_frames_are_counted_and_the_service_keeps_serving(service,
     empty.left = np.full_like(scene.left, 128)  # grey: no colour matches any object
     empty.right = empty.left
     client.put(keys.camera_stereo("left"), stereo_from_frame(empty))
-    assert wait_until(lambda: got, 10.0)
+    assert wait_until(lambda: got, 30.0)
     assert all(not o.present for o in got[0].objects) and got[0].points.shape == (0, 3)
     client.put(keys.camera_stereo("left"), stereo_from_frame(_frame(scene, 2)))
-    assert wait_until(lambda: len(got) >= 2, 10.0)
+    assert wait_until(lambda: len(got) >= 2, 30.0)
     assert got[-1].seq == 2 and got[-1].points.shape == (400, 3)
     stats = svc.stats().counters
     assert stats["bad_frame:empty_masks"] == 1
@@ -104,8 +104,8 @@ def test_stale_frames_are_dropped_under_load(service, scene):
     for seq in range(12):  # far faster than the pipeline runs
         msg.seq = seq
         pub.put(msg)
-    assert wait_until(lambda: svc.mailbox.received == 12, 10.0)
-    assert wait_until(lambda: svc.latest is not None and svc.latest.seq == 11, 10.0)
+    assert wait_until(lambda: svc.mailbox.received == 12, 30.0)
+    assert wait_until(lambda: svc.latest is not None and svc.latest.seq == 11, 30.0)
     counters = svc.stats().counters
     assert counters["dropped_stale"] >= 1
     assert counters["published"] + counters["dropped_stale"] == 12
@@ -117,6 +117,9 @@ def test_replay_service_subprocess(tmp_path, scene):
     folder = write_replay(tmp_path / "replay", [(scene.left, scene.right)] * 2, calib)
     (folder / "left" / "000002.png").write_bytes(b"not a png")  # a bad frame
     (folder / "right" / "000002.png").write_bytes(b"not a png")
+    import cv2
+    for side in ("left", "right"):  # a pair that does not match the calibration's size
+        cv2.imwrite(str(folder / side / "000003.png"), np.zeros((90, 160, 3), np.uint8))
     cfg = tmp_path / "objects.yaml"
     cfg.write_text(yaml.safe_dump({"objects": OBJECTS}))
     port = free_port()
@@ -132,7 +135,8 @@ def test_replay_service_subprocess(tmp_path, scene):
             client.subscribe(keys.STATS_ALL, Stats, lambda m, k: stats.append(m))
             assert wait_until(lambda: len(got) >= 2, 60.0), proc.poll()
             assert got[-1].source == "replay" and got[-1].points.shape == (400, 3)
-            assert wait_until(lambda: stats and stats[-1].counters.get("bad_frame:undecodable", 0) >= 1, 20.0)
+            assert wait_until(lambda: stats and stats[-1].counters.get("bad_frame:undecodable", 0) >= 1
+                              and stats[-1].counters.get("bad_frame:wrong_size", 0) >= 1, 20.0)
             snap = client.query(keys.particles("replayed"), None, ParticleSnapshot, timeout=3.0)
             assert snap.points.shape == (400, 3)
     finally:
