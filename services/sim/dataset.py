@@ -24,6 +24,8 @@ from typing import Any
 import h5py
 import numpy as np
 
+from services.common.messages import MATERIAL_CODES, MATERIALS
+
 log = logging.getLogger(__name__)
 
 GENERATOR_VERSION = "pf-sim-mujoco-1"
@@ -31,9 +33,10 @@ FRAME_PERIOD = 0.1
 MANIFEST = "manifest.json"
 SPLITS = ("train", "val", "test")
 
-# Shared material codes (uint8); never reuse a code.
-END_EFFECTOR, RIGID, GRANULAR, ROPE, CLOTH = 0, 1, 2, 3, 4
-MATERIAL_NAMES = {END_EFFECTOR: "end_effector", RIGID: "rigid", GRANULAR: "granular", ROPE: "rope", CLOTH: "cloth"}
+# Shared material codes (uint8) from the wire contract; never reuse a code.
+MATERIAL_NAMES = dict(MATERIALS)
+END_EFFECTOR, RIGID, GRANULAR, ROPE, CLOTH = (MATERIAL_CODES[n] for n in ("end_effector", "rigid", "granular",
+                                                                          "rope", "cloth"))
 
 
 def episode_filename(index: int) -> str:
