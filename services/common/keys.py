@@ -45,6 +45,12 @@ def particles(scene: str) -> str:
     return _key("particles", chunk(scene, "scene"))
 
 
+def particles_truth(scene: str) -> str:
+    """`pf/particles/<scene>_truth`: the simulator's ground truth (source "sim-truth"), always
+    published beside what perception publishes on `particles(scene)`; for evaluation only."""
+    return particles(f"{chunk(scene, 'scene')}_truth")
+
+
 PARTICLES_ALL = _key("particles", "**")
 
 

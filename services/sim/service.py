@@ -75,10 +75,16 @@ class SimService:
         self.step_s: collections.deque[float] = collections.deque(maxlen=100)
         self.render_s: collections.deque[float] = collections.deque(maxlen=20)
         scene = settings.scene
-        self.pub_particles = bus.publisher(keys.particles(scene), ParticleSnapshot)
+        # Ground truth always goes to <scene>_truth (evaluation, the demo's judge); it also goes
+        # to <scene> itself, and answers its latest-snapshot queries, only with publish_truth (else
+        # perception owns that key).
+        self.pub_particles = bus.publisher(keys.particles(scene), ParticleSnapshot) if settings.publish_truth else None
+        self.pub_truth = bus.publisher(keys.particles_truth(scene), ParticleSnapshot)
         self.pub_stereo = bus.publisher(keys.camera_stereo(settings.cam), StereoFrame) if self.render else None
         bus.queryable_deferred(keys.sim_control(scene), SimControl, self._on_control)
-        bus.queryable(keys.particles(scene), None, self._on_latest)
+        if settings.publish_truth:
+            bus.queryable(keys.particles(scene), None, self._on_latest)
+        bus.queryable(keys.particles_truth(scene), None, self._on_latest)
         bus.queryable(keys.service_stats("sim", bus.instance), None, lambda _req, _key: self.stats())
         self._arm_queryables: set[str] = set()
         self._declare_arms()
@@ -161,8 +167,9 @@ class SimService:
                 self._to_render = (self.seq, w.model, copy.copy(w.data), w.spec)
                 self._frame_ready.notify()
         self.latest = snap
-        if self.settings.publish_truth:
+        if self.pub_particles is not None:
             self.pub_particles.put(snap)
+        self.pub_truth.put(snap)
         self.seq += 1
 
     def render_loop(self, stop: threading.Event) -> None:

@@ -24,7 +24,7 @@ class SimSettings(ServiceSettings):
     cam: str = Field("zed", description="camera name (the <cam> key chunk)")
     width: int = Field(640, description="rendered image width")
     height: int = Field(360, description="rendered image height")
-    publish_truth: bool = Field(True, description="publish ground-truth particle snapshots")
+    publish_truth: bool = Field(True, description="also publish ground truth on pf/particles/<scene> (off: perception owns that key; truth always goes to <scene>_truth)")
     max_step: float = Field(0.05, description="longest tool displacement per control period (m)")
 
     @field_validator("task")
