@@ -103,21 +103,27 @@ def collapse_to_axis(points: np.ndarray, radius: float, iterations: int = 2) -> 
     Returns:
         (N, 3) float32.
     """
-    from scipy.sparse import csr_matrix
     from scipy.spatial import cKDTree
 
     p = points.astype(np.float64)
     n = p.shape[0]
     for _ in range(iterations):
         pairs = cKDTree(p).query_pairs(radius, output_type="ndarray")  # (E, 2)
-        rows = np.concatenate([pairs[:, 0], pairs[:, 1], np.arange(n)])
+        rows = np.concatenate([pairs[:, 0], pairs[:, 1], np.arange(n)])  # both directions + itself
         cols = np.concatenate([pairs[:, 1], pairs[:, 0], np.arange(n)])
-        adj = csr_matrix((np.ones(rows.size), (rows, cols)), shape=(n, n))
-        count = np.asarray(adj.sum(axis=1)).ravel()[:, None]  # (N, 1), itself included
-        centre = adj @ p / count  # (N, 3)
-        outer = (p[:, :, None] * p[:, None, :]).reshape(n, 9)
-        cov = (adj @ outer / count).reshape(n, 3, 3) - centre[:, :, None] * centre[:, None, :]
-        _, vecs = np.linalg.eigh(cov)
-        axis = vecs[:, :, 2]  # (N, 3) main direction
+        q = p[cols]  # (E', 3) neighbour coordinates
+        count = np.bincount(rows, minlength=n).astype(np.float64)  # (N,)
+        centre = np.stack([np.bincount(rows, q[:, i], n) for i in range(3)], 1) / count[:, None]
+        second = np.empty((n, 3, 3))
+        for i in range(3):
+            for j in range(i, 3):
+                second[:, i, j] = second[:, j, i] = np.bincount(rows, q[:, i] * q[:, j], n) / count
+        cov = second - centre[:, :, None] * centre[:, None, :]
+        # main direction by power iteration: a tube's axis dominates its cross-section, and
+        # batched 3x3 eigh costs more than the rest of this loop
+        axis = cov[np.arange(n), :, np.argmax(np.einsum("nii->ni", cov), axis=1)]  # (N, 3)
+        for _ in range(8):
+            axis = np.einsum("nij,nj->ni", cov, axis)
+            axis /= np.linalg.norm(axis, axis=1, keepdims=True) + 1e-30
         p = centre + np.einsum("ni,ni->n", p - centre, axis)[:, None] * axis
     return p.astype(np.float32)
