@@ -17,16 +17,17 @@ CONFIG = "box_pushing"  # the shipped config of the simulator task
 
 def test_perceived_box_matches_the_simulator_truth():
     port = free_port()
-    sim = spawn("sim", "--task", "box_pushing", "--render", "--scene", "truth", "--cam", "zed",
-                "--seed", "3", "--listen", f"tcp/127.0.0.1:{port}")
+    # perception owns pf/particles/table; the simulator keeps its truth on pf/particles/table_truth
+    sim = spawn("sim", "--task", "box_pushing", "--render", "--scene", "table", "--cam", "zed",
+                "--no-publish-truth", "--seed", "3", "--listen", f"tcp/127.0.0.1:{port}")
     try:
         with Bus.open(peer_settings(connect=f"tcp/127.0.0.1:{port}"), "perception", "test") as bus:
-            settings = PerceptionSettings(scene="seen", cam="zed", stats_period=0.5)
+            settings = PerceptionSettings(scene="table", cam="zed", stats_period=0.5)
             svc = PerceptionService(settings, load_config(CONFIG), bus)
             truth: dict[int, ParticleSnapshot] = {}
-            bus.subscribe(keys.particles("truth"), ParticleSnapshot, lambda m, k: truth.__setitem__(m.seq, m))
+            bus.subscribe(keys.particles_truth("table"), ParticleSnapshot, lambda m, k: truth.__setitem__(m.seq, m))
             seen: list[ParticleSnapshot] = []
-            bus.subscribe(keys.particles("seen"), ParticleSnapshot, lambda m, k: seen.append(m))
+            bus.subscribe(keys.particles("table"), ParticleSnapshot, lambda m, k: seen.append(m))
             bus.subscribe(keys.camera_stereo("zed"), StereoFrame, svc.on_stereo)
             svc.start()
             try:
@@ -35,7 +36,7 @@ def test_perceived_box_matches_the_simulator_truth():
                 svc.stop()
             snap = [m for m in seen if m.seq in truth][-1]
             gt = truth[snap.seq]  # the frame's own ground truth (same seq)
-            assert snap.source == "perception" and [o.name for o in snap.objects] == ["box"]
+            assert all(m.source == "perception" for m in seen) and [o.name for o in snap.objects] == ["box"]
             assert snap.objects[0].present and snap.points.shape == (150, 3)
             def centre(p):
                 return (p.min(0) + p.max(0)) / 2
