@@ -5,7 +5,9 @@
 
 Measures in one run, with the same threads:
 
-1. the float32 matmul peak (2048 x 2048 x 2048, median GFLOP/s);
+1. the float32 matmul peak (2048 x 2048 x 2048, median GFLOP/s), again after every table row: on
+   a shared machine the load drifts, so each row is compared with the mean of the peaks
+   measured just before and just after it;
 2. one forward step and an H-step rollout (``WorldModel.rollout``, no_grad) of a ParticleFormer
    for B in {1, 64, 256} and N in {100, 300} object particles (+ M tool points): milliseconds,
    sample-steps per second, the model's matmul FLOPs per step (counted analytically, attention
@@ -106,8 +108,9 @@ def bench_model(cfg, device, args, peak, sync) -> None:
     wm = WorldModel(net, name="bench", kind="particleformer", arch="particleformer")
     m = args.tool
     print()
-    print("| B | N | step ms | rollout ms (H) | sample-steps/s | GFLOP/step | GFLOP/s | % of matmul peak |")
-    print("|---|---|---|---|---|---|---|---|")
+    print("| B | N | step ms | rollout ms (H) | sample-steps/s | GFLOP/step | GFLOP/s | matmul peak GFLOP/s "
+          "| % of peak |")
+    print("|---|---|---|---|---|---|---|---|---|")
     for n in (100, 300):
         for b in (1, 64, 256):
             x = torch.rand(b, n, 3, device=device) * 0.2
@@ -119,10 +122,15 @@ def bench_model(cfg, device, args, peak, sync) -> None:
             actH = torch.randn(b, args.horizon, 3, device=device) * 0.01
             t1 = median_time(lambda: wm.rollout(x, mat, ee, arm, act1), reps, sync)
             tH = median_time(lambda: wm.rollout(x, mat, ee, arm, actH), reps, sync)
+            # The machine may be shared: measure the peak again right after each row and compare
+            # the row with the mean of the peaks around it, not with a figure from minutes ago.
+            after = matmul_peak(device, 2, sync)
+            row_peak = 0.5 * (peak + after)
+            peak = after
             gflop = step_flops(cfg, n, m) * b / 1e9
             rate = gflop * args.horizon / tH
             print(f"| {b} | {n} | {t1 * 1e3:.2f} | {tH * 1e3:.1f} | {b * args.horizon / tH:.0f} | {gflop:.3f} | "
-                  f"{rate:.1f} | {100 * rate / peak:.0f}% |")
+                  f"{rate:.1f} | {row_peak:.1f} | {100 * rate / row_peak:.0f}% |")
 
 
 def main(argv=None) -> int:
