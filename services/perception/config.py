@@ -177,6 +177,7 @@ class PerceptionConfig:
         onnx_masks, onnx_depth: model paths for the ONNX providers.
         onnx_input_size: (width, height) the ONNX models take.
         support_z: height of the table in `base` (box completion puts the bottom face there).
+        tools: the end-effector tool per arm; their points come from each arm's RobotState.
     """
 
     objects: tuple[ObjectSpec, ...]
@@ -189,8 +190,13 @@ class PerceptionConfig:
     onnx_depth: str | None = None
     onnx_input_size: tuple[int, int] = (640, 360)
     support_z: float = 0.0
+    tools: tuple = ()  # services.perception.tools.ToolSpec per arm, in arm-index order
 
     def __post_init__(self) -> None:
+        from services.perception.tools import ToolSpec
+
+        tools = tuple(t if isinstance(t, ToolSpec) else ToolSpec(**t) for t in self.tools)
+        object.__setattr__(self, "tools", tools)
         objects = tuple(o if isinstance(o, ObjectSpec) else ObjectSpec(**o) for o in self.objects)
         if not objects:
             raise ValueError("objects must list at least one object")

@@ -24,6 +24,7 @@ from services.perception.config import PerceptionConfig, load_config
 from services.perception.pipeline import STAGES, PerceptionResult, Pipeline
 from services.perception.rectify import FrameSizeError
 from services.perception.settings import PerceptionSettings
+from services.perception.tools import ToolTracker
 from services.perception.sources import (BadFrame, Frame, ReplaySource, ZedUvcSource, frame_from_stereo,
                                          load_extrinsics)
 
@@ -82,6 +83,7 @@ class PerceptionService:
         self.stats_key = keys.service_stats("perception", bus.instance)
         self.stats_pub = bus.publisher(self.stats_key, Stats)
         bus.queryable(self.key, None, self._on_query)
+        self.tools = ToolTracker(bus, config.tools) if config.tools else None
 
     # --- inputs ---------------------------------------------------------------------------
     def on_stereo(self, msg: StereoFrame, key: str) -> None:
@@ -144,8 +146,15 @@ class PerceptionService:
         points, material, object_id = result.concatenated()
         objects = [ObjectInfo(id=o.id, name=o.name, material=o.material, present=o.present)
                    for o in result.objects]
+        ee_points, ee_arm = np.zeros((0, 3), np.float32), None
+        if self.tools is not None:
+            ee_points, ee_arm, left_out = self.tools.points()
+            for arm in left_out:
+                with self._lock:
+                    self.counters[f"tool_pose_missing:{arm}"] += 1
+                self.bus.faults.count(f"tool_pose_missing:{arm}", f"no fresh RobotState for arm {arm}")
         return ParticleSnapshot(seq=frame.seq, scene=self.settings.scene, points=points, material=material,
-                                object_id=object_id, objects=objects, ee_points=np.zeros((0, 3), np.float32),
+                                object_id=object_id, objects=objects, ee_points=ee_points, ee_arm=ee_arm,
                                 source="replay" if self.settings.source == "replay" else "perception",
                                 stamp=frame.stamp)
 

@@ -4,3 +4,4 @@ objects:
   - {id: 2, name: box, material: 1, budget: 150, hsv: [[0, 165, 30, 32, 255, 255]], completion: box}
 masks: hsv
 sgbm: {depth_range: [0.5, 1.0]}  # the rig sees the workspace at 0.55-0.86 m
+tools: [{arm: left, shape: gripper, radius: 0.012, heights: [0.005, 0.025]}, {arm: right, shape: gripper, radius: 0.012, heights: [0.005, 0.025]}]
