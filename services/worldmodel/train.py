@@ -215,7 +215,8 @@ def train(data_dir: str | Path, out_dir: str | Path, cfg: TrainConfig, task: str
 
     Args:
         data_dir: dataset folder with ``manifest.json`` (``services.sim.dataset`` layout).
-        out_dir: output folder (see module doc); an existing ``last.pt`` there is resumed.
+        out_dir: output folder (see module doc); an existing ``last.pt`` there is resumed with the
+            configuration given now (pass the same one: the schedule depends on epochs and steps).
         cfg: training configuration.
         task: expected task name; a mismatch with the manifest raises ValueError.
         restart: ignore an existing ``last.pt`` and start over.
@@ -223,7 +224,10 @@ def train(data_dir: str | Path, out_dir: str | Path, cfg: TrainConfig, task: str
         stop_after_epochs: stop after this many epochs of this call (simulates an interruption).
 
     Returns:
-        TrainResult with the path of ``model.pt`` (None-free: the model is always written).
+        TrainResult; ``model.pt`` is written also when the time budget stops training early.
+
+    Raises:
+        ValueError: task mismatch, empty train split, or a ``last.pt`` of another kind or dataset.
     """
     data_dir, out_dir = Path(data_dir), Path(out_dir)
     manifest = ds.load_manifest(data_dir)
