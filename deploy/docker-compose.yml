@@ -44,7 +44,7 @@ services:
   perception:
     <<: *pf-service
     command: ["pf", "perception", "--scene", "demo", "--source", "sim", "--cam", "zed",
-              "--task", "box_pushing"]
+              "--objects", "services/perception/configs/box_pushing.yaml"]
 
   bridge-left:
     <<: *pf-service
@@ -52,18 +52,20 @@ services:
 
   worldmodel:
     <<: *pf-service
-    command: ["pf", "worldmodel", "--model", "particleformer=models/box_pushing/particleformer.pt"]
+    command: ["pf", "worldmodel", "--model", "particleformer=models/box_pushing/particleformer.pt",
+              "--torch-threads", "1"]
 
   planner:
     <<: *pf-service
     command: ["pf", "planner", "--scene", "demo", "--model", "particleformer", "--arm", "left",
-              "--api-port", "8700"]
+              "--http-port", "8700", "--samples", "32", "--iterations", "1", "--horizon", "5",
+              "--snapshot-max-age", "5.0", "--rollout-timeout", "10.0"]
     environment:
       PF_MODE: client
       PF_CONNECT: '["tcp/zenoh:7447"]'
       PF_LOG_LEVEL: INFO
       # the API listens beyond loopback inside the container, so it requires a token
-      PF_API_HOST: 0.0.0.0
+      PF_HTTP_HOST: 0.0.0.0
       PF_API_TOKEN: ${PF_API_TOKEN:?set PF_API_TOKEN to protect the planner API}
     ports:
       - "8700:8700"

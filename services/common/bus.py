@@ -361,6 +361,8 @@ class Bus:
         if reply.ok is not None:
             return reply_type.decode(reply.ok.payload.to_bytes())
         raw = reply.err.payload.to_bytes()
+        if raw == b"Timeout":  # Zenoh's own error reply when the replier did not finish in time
+            raise NoReply(f"{key}: the replier did not answer within the timeout")
         try:
             err = ErrorReply.decode(raw)
         except WireError:

@@ -23,18 +23,19 @@ import numpy as np
 
 from services.common import keys
 from services.common.bus import Bus, Latest
-from services.common.messages import ParticleSnapshot
+from services.common.messages import ParticleSnapshot, SimControl, SimStatus
 from services.launcher.system import SystemOptions
 from services.launcher.up import install_stop_signals, running_system
 
 log = logging.getLogger(__name__)
 
-#: named goals for the rigid task: (dx, dy, dyaw_deg) of the box relative to its start pose
+#: named goals for the rigid task: (distance m, direction deg, dyaw deg) of the box relative to its
+#: start pose; the direction is measured from the pusher-to-box direction (0 = straight ahead)
 NAMED_GOALS = {
-    "forward": (0.08, 0.0, 0.0),
-    "left": (0.0, 0.07, 0.0),
-    "diagonal": (0.06, 0.05, 10.0),
-    "turn": (0.05, 0.0, 20.0),
+    "straight": (0.07, 0.0, 0.0),
+    "left": (0.06, 25.0, 0.0),
+    "right": (0.06, -25.0, 0.0),
+    "turn": (0.06, 0.0, 12.0),
 }
 GOAL_SEED_OFFSET = 1_000_003  # goal draws never share a stream with dataset seeds
 
@@ -66,18 +67,24 @@ def rigid_pose(reference: np.ndarray, points: np.ndarray) -> tuple[np.ndarray, f
     return points[:, :2].mean(0), yaw
 
 
-def draw_goal(name: str, seed: int) -> tuple[str, tuple[float, float, float]]:
-    """(label, (dx, dy, dyaw_rad)) for a named goal or `random` (seeded, unseen)."""
+def draw_goal(name: str, seed: int, push_heading: float = 0.0) -> tuple[str, tuple[float, float, float]]:
+    """(label, (dx, dy, dyaw_rad)) for a named goal or `random` (seeded, unseen).
+
+    `push_heading` is the direction (rad) from the pusher to the box; goals lie ahead of it,
+    where a pusher can take the box. Random goals: 4-8 cm, within +-30 deg of straight ahead,
+    turned by up to +-10 deg; drawn from a stream no dataset seed uses.
+    """
     if name in NAMED_GOALS:
-        dx, dy, dyaw = NAMED_GOALS[name]
-        return name, (dx, dy, math.radians(dyaw))
-    if name != "random":
+        dist, direction, dyaw = NAMED_GOALS[name]
+        label = name
+    elif name == "random":
+        rng = np.random.default_rng(seed + GOAL_SEED_OFFSET)
+        dist, direction, dyaw = rng.uniform(0.04, 0.08), rng.uniform(-30, 30), rng.uniform(-10, 10)
+        label = f"random-{seed}"
+    else:
         raise ValueError(f"goal must be 'random' or one of {sorted(NAMED_GOALS)}, got {name!r}")
-    rng = np.random.default_rng(seed + GOAL_SEED_OFFSET)
-    dist = rng.uniform(0.05, 0.09)
-    direction = rng.uniform(-math.pi / 3, math.pi / 3)  # ahead of the pusher's side of the box
-    dyaw = math.radians(rng.uniform(-15, 15))
-    return f"random-{seed}", (dist * math.cos(direction), dist * math.sin(direction), dyaw)
+    heading = push_heading + math.radians(direction)
+    return label, (dist * math.cos(heading), dist * math.sin(heading), math.radians(dyaw))
 
 
 @dataclasses.dataclass
@@ -101,8 +108,15 @@ def run_demo(opts: DemoOptions) -> int:
         if not ready:
             print("demo: the system did not come up; see", opts.out / "services.log")
             return 1
-        truth: Latest[ParticleSnapshot] = bus.subscribe_latest(keys.particles(f"{sysopts.scene}_truth"),
+        truth: Latest[ParticleSnapshot] = bus.subscribe_latest(keys.particles_truth(sysopts.scene),
                                                                 ParticleSnapshot)
+        if sysopts.task == "box_pushing":
+            # the demo layout: box square to the robot at the table centre, pusher 8 cm beyond it
+            bus.query(keys.sim_control(sysopts.scene), SimControl(command="reset", seed=sysopts.seed, state="demo"),
+                      SimStatus, timeout=20.0)
+            time.sleep(0.5)
+            truth.updated.clear()
+            truth.updated.wait(5.0)
         first = truth.wait(20.0)
         if first is None:
             print("demo: no ground-truth snapshot from the simulator")
@@ -111,7 +125,9 @@ def run_demo(opts: DemoOptions) -> int:
         start_pts = np.array(first.points[first.object_id == rigid])
         start_xy, _ = rigid_pose(start_pts, start_pts)
         start = PlanarPose(float(start_xy[0]), float(start_xy[1]), 0.0)
-        label, (dx, dy, dyaw) = draw_goal(opts.goal, sysopts.seed)
+        tool_xy = np.asarray(first.ee_points)[:, :2].mean(0)
+        heading = math.atan2(start.y - tool_xy[1], start.x - tool_xy[0])
+        label, (dx, dy, dyaw) = draw_goal(opts.goal, sysopts.seed, heading)
         goal = start.compose(dx, dy, dyaw)
         print(f"demo: task {sysopts.task}, goal {label}: move the box by ({dx * 100:.1f}, {dy * 100:.1f}) cm, "
               f"turn {math.degrees(dyaw):.1f} deg")

@@ -28,6 +28,10 @@ TASK_ARMS = {
 }
 TASKS = tuple(TASK_ARMS)
 CAMERA = "zed"
+#: MPPI budget that replans within about a second on a 2-core CPU. The world stands still
+#: between pushes (quasi-static tasks), so a snapshot a few seconds old is still the state.
+PLANNER_CPU_FLAGS = ("--samples", "32", "--iterations", "1", "--horizon", "5", "--snapshot-max-age", "5.0",
+                     "--rollout-timeout", "10.0")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -90,13 +94,14 @@ def service_commands(opts: SystemOptions) -> dict[str, list[str]]:
     }
     if not opts.truth_particles:
         cmds["perception"] = ["perception", "--scene", opts.scene, "--source", "sim", "--cam", CAMERA,
-                              "--task", opts.task]
+                              "--objects", f"services/perception/configs/{opts.task}.yaml"]
     for arm in opts.arms:
         cmds[f"bridge-{arm}"] = ["robot-bridge", "--arm", arm, "--backend", "sim", "--scene", opts.scene]
     if opts.planner:
-        cmds["worldmodel"] = ["worldmodel", "--model", f"{opts.model_name}={opts.checkpoint_path()}"]
+        cmds["worldmodel"] = ["worldmodel", "--model", f"{opts.model_name}={opts.checkpoint_path()}",
+                              "--torch-threads", "1"]
         cmds["planner"] = ["planner", "--scene", opts.scene, "--model", opts.model_name,
-                           "--arm", *opts.arms, "--api-port", str(opts.api_port)]
+                           "--arm", *opts.arms, "--http-port", str(opts.api_port), *PLANNER_CPU_FLAGS]
     return cmds
 
 

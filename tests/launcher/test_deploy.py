@@ -1,0 +1,83 @@
+"""deploy/: the Compose file is valid against the Compose Specification schema and runs exactly
+the commands that `pf up` runs (and the end-to-end tests exercise)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import jsonschema
+import pytest
+import yaml
+
+from services.cli import build_parser
+from services.launcher.system import SystemOptions, service_commands
+
+REPO = Path(__file__).resolve().parents[2]
+SCHEMA = REPO.parent / "shared" / "compose-spec.schema.json"
+COMPOSE_FILES = ["docker-compose.yml", "docker-compose.cuda.yml", "docker-compose.rig.yml"]
+
+
+def load(name: str) -> dict:
+    return yaml.safe_load((REPO / "deploy" / name).read_text())
+
+
+@pytest.fixture(scope="module")
+def schema() -> dict:
+    if not SCHEMA.exists():
+        pytest.skip(f"Compose schema not found at {SCHEMA}")
+    return json.loads(SCHEMA.read_text())
+
+
+@pytest.mark.parametrize("name", COMPOSE_FILES)
+def test_compose_files_validate_against_the_spec(schema, name):
+    jsonschema.validate(load(name), schema)
+
+
+def test_schema_rejects_a_broken_file(schema):
+    broken = load("docker-compose.yml")
+    broken["services"]["sim"]["comand"] = ["pf", "sim"]  # a typo of a key
+    broken["services"]["planner"]["restart"] = 3
+    with pytest.raises(jsonschema.ValidationError):
+        jsonschema.validate(broken, schema)
+
+
+def test_every_service_runs_the_command_pf_up_runs():
+    compose = load("docker-compose.yml")
+    services = compose["services"]
+    expected = service_commands(SystemOptions(task="box_pushing", scene="demo"))
+    assert set(services) - {"zenoh"} == set(expected)
+    for name, args in expected.items():
+        assert services[name]["command"] == ["pf", *args], name
+
+
+def test_every_command_parses_with_the_real_cli():
+    parser = build_parser()
+    for doc in ("docker-compose.yml", "docker-compose.rig.yml"):
+        for name, svc in load(doc)["services"].items():
+            if name == "zenoh" or "command" not in svc:
+                continue
+            assert svc["command"][0] == "pf"
+            parser.parse_args(svc["command"][1:])  # SystemExit on an unknown flag
+
+
+def test_services_are_clients_of_the_router_with_init_and_volumes():
+    compose = load("docker-compose.yml")
+    router = compose["services"]["zenoh"]
+    assert router["image"].startswith("eclipse/zenoh")
+    assert "8000:8000" in router["ports"] and "7447:7447" in router["ports"]
+    conf = (REPO / "deploy" / "zenohd.json5").read_text()
+    assert "rest" in conf and "8000" in conf and "7447" in conf
+    for name, svc in compose["services"].items():
+        assert svc.get("init") is True, name
+        if name == "zenoh":
+            continue
+        env = svc["environment"]
+        assert env["PF_MODE"] == "client"
+        assert json.loads(env["PF_CONNECT"]) == ["tcp/zenoh:7447"]
+        mounts = " ".join(svc["volumes"])
+        assert "/app/models" in mounts and "/app/data" in mounts
+    planner = compose["services"]["planner"]
+    assert "healthz" in " ".join(planner["healthcheck"]["test"])
+    assert "8700:8700" in planner["ports"]
+    assert planner["environment"]["PF_API_TOKEN"].startswith("${PF_API_TOKEN")
