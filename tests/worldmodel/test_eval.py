@@ -15,7 +15,7 @@ from services.worldmodel import toy
 from services.worldmodel.data import load_split
 from services.worldmodel.evaluation.attention import attention_map, token_order
 from services.worldmodel.evaluation.metrics import window_starts
-from services.worldmodel.evaluation.table import parse_table
+from services.worldmodel.evaluation.table import REFERENCE_LABEL, parse_table
 from services.worldmodel.gbnd import GBND, GBNDConfig
 from services.worldmodel.model import ParticleFormer, ParticleFormerConfig
 
@@ -109,6 +109,11 @@ def test_table_numbers_equal_the_metric_functions_on_the_same_data(evaluated):
             assert cells_1[(key, label, "toy_box")] == pytest.approx(first, rel=1e-3)
             assert cells_k[(key, label, "toy_box")] == pytest.approx(mean, rel=1e-3)
         assert m["metrics"]["per_step"]["mse"][0] == pytest.approx(ref["mse"][0], rel=1e-5)
+    # The "nothing moves" reference row: x_{t+1} = x_t.
+    still = [float(geometry.mse(torch.from_numpy(e.points[t])[None], torch.from_numpy(e.points[t + 1])[None]))
+             for e in map(ds.read_episode, ds.episode_paths(data, "test")) for t in range(e.n_frames - K)]
+    assert r["reference"]["metrics"]["step1"]["mse"] == pytest.approx(np.mean(still), rel=1e-5)
+    assert cells_1[("mse", REFERENCE_LABEL, "toy_box")] == pytest.approx(np.mean(still), rel=1e-3)
 
 
 def test_several_result_folders_merge_into_one_table(evaluated):

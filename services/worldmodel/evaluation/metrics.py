@@ -52,6 +52,18 @@ class EvalConfig:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
 
 
+class NoMotion:
+    """The reference "world model" that predicts nothing moves (x_{t+1} = x_t): a floor for every table."""
+
+    name = "no-motion"
+    kind = "no-motion"
+
+    def rollout(self, points, material, ee_points, ee_arm, actions) -> torch.Tensor:
+        """(B, N, 3) points, (B, H, A) actions -> (B, H, N, 3) copies of the points."""
+        points = torch.as_tensor(points, dtype=torch.float32)
+        return points.unsqueeze(1).expand(-1, actions.shape[1], -1, -1).clone()
+
+
 def window_starts(frames: int, k: int, stride: int = 1) -> list[int]:
     """Start frames t of the k-step windows of a T-frame episode (t + k <= T - 1)."""
     return list(range(0, max(0, frames - k), stride))

@@ -104,8 +104,11 @@ def attention_plot(path: str | Path, title: str, amap) -> Path:
     plt = _plt()
     fig, (ax, axb) = plt.subplots(1, 2, figsize=(10, 4.6), dpi=100, gridspec_kw={"width_ratios": [1.4, 1]})
     w = amap.weights
-    vmax = float(np.quantile(w, 0.99)) or float(w.max()) or 1.0
-    im = ax.imshow(w, cmap="viridis", vmin=0.0, vmax=vmax, interpolation="nearest")
+    # Clip to the 1st..99th percentile: a few self-attention peaks would otherwise wash out the blocks.
+    vmin, vmax = float(np.quantile(w, 0.01)), float(np.quantile(w, 0.99))
+    if vmax <= vmin:
+        vmin, vmax = float(w.min()), float(w.max()) + 1e-12
+    im = ax.imshow(w, cmap="viridis", vmin=vmin, vmax=vmax, interpolation="nearest")
     for b in amap.bounds[1:-1]:
         ax.axhline(b - 0.5, color="w", lw=0.6)
         ax.axvline(b - 0.5, color="w", lw=0.6)

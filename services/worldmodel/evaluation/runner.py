@@ -3,7 +3,8 @@
 Output folder:
 
 - ``results.json``: task, dataset (path, manifest hash), windowing, and per model its name,
-  kind, checkpoint, training dataset hash, and ``metrics.summarize`` figures;
+  kind, checkpoint, training dataset hash, and ``metrics.summarize`` figures; ``reference``: the
+  same figures for "nothing moves" (``metrics.NoMotion``), the floor any model must beat;
 - ``table.md``: the paper-shaped tables (one-step, and mean over the k-step rollout);
 - ``rollout_error.png``: error vs rollout step per model;
 - ``overlay.png``: predicted vs true particles for a few steps of one test window;
@@ -28,7 +29,7 @@ import torch
 from services.sim import dataset as ds
 from services.worldmodel.evaluation import plots
 from services.worldmodel.evaluation.attention import attention_map
-from services.worldmodel.evaluation.metrics import EvalConfig, episode_rollouts, evaluate_episodes, summarize
+from services.worldmodel.evaluation.metrics import EvalConfig, NoMotion, episode_rollouts, evaluate_episodes, summarize
 from services.worldmodel.evaluation.table import method_labels, results_table
 
 log = logging.getLogger(__name__)
@@ -118,9 +119,11 @@ def run_eval(task: str, data: str | Path, checkpoints: list[str | Path], out: st
                        "trained_on_manifest_sha256": trained_sha, "config": wm.meta.get("config", {}),
                        "eval_s": round(time.perf_counter() - t0, 3), "metrics": summary})
         wms.append(wm)
+    reference = {"name": NoMotion.name, "kind": NoMotion.kind,
+                 "metrics": summarize(evaluate_episodes(NoMotion(), paths, cfg))}
     results = {"task": task, "split": "test", "data": str(data.resolve()), "manifest_sha256": sha,
                "generator_version": manifest["generator_version"], "episodes": len(paths), "k": cfg.k,
-               "stride": cfg.stride, "models": models,
+               "stride": cfg.stride, "models": models, "reference": reference,
                "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
     if figures:
         results["figures"] = make_figures(out, task, paths, wms, method_labels(models), models, cfg)

@@ -3,7 +3,8 @@
 Input is one or more ``results.json`` dicts (one per task, written by ``runner.run_eval``). A
 method is a row label: the paper's name for the model kind (``ParticleFormer``, ``ParticleFormer
 w/o Hybrid (CD only)``, ``GBND``), or the model name when one task holds two models of one kind.
-The best (lowest) value of each metric and task is bold. Values are printed with 4 significant
+The best (lowest) value of each metric and task is bold. A last row per metric, in italics, is
+the "nothing moves" reference (not ranked): a model above it has learned nothing useful. Values are printed with 4 significant
 digits in SI units (MSE in m^2, CD and CD+HD in m).
 """
 
@@ -18,6 +19,7 @@ KIND_LABELS = {
     "gbnd": "GBND",
 }
 KIND_ORDER = ("particleformer", "particleformer-cd", "gbnd")
+REFERENCE_LABEL = "_no motion (reference)_"
 TABLE_METRICS = (("mse", "MSE (m²) ↓"), ("cd", "CD (m) ↓"), ("cd_hd", "CD+HD (m) ↓"))
 TASK_ORDER = ("rope", "granular", "cloth", "box_pushing", "cloth_gathering", "rope_maneuver", "rope_sweeping")
 MULTI_MATERIAL = ("cloth_gathering", "rope_maneuver", "rope_sweeping")
@@ -74,6 +76,9 @@ def results_table(results: list[dict], summary: str = "step1", digits_note: bool
             if label not in labels:
                 labels.append(label)
     labels.sort(key=_sort_key)
+    ref = [t for t in tasks if "reference" in by_task[t]]
+    for t in ref:
+        cells[(REFERENCE_LABEL, t)] = by_task[t]["reference"]["metrics"][summary]
     heads = [t + (" *" if t in MULTI_MATERIAL else "") for t in tasks]
     lines = ["| Metric | Method | " + " | ".join(heads) + " |", "|---|---|" + "---|" * len(tasks)]
     for key, title in TABLE_METRICS:
@@ -85,11 +90,14 @@ def results_table(results: list[dict], summary: str = "step1", digits_note: bool
                 s = fmt(v)
                 row.append(f"**{s}**" if v is not None and v == best[t] and len(labels) > 1 else s)
             lines.append(f"| {title if j == 0 else ''} | {lb} | " + " | ".join(row) + " |")
+        if ref:
+            row = [fmt(cells.get((REFERENCE_LABEL, t), {}).get(key)) for t in tasks]
+            lines.append(f"|  | {REFERENCE_LABEL} | " + " | ".join(row) + " |")
     text = "\n".join(lines) + "\n"
     if digits_note:
         k = {r.get("k") for r in results}
         what = "one-step prediction" if summary == "step1" else f"mean over a {'/'.join(map(str, sorted(k)))}-step rollout"
-        text += (f"\n{what}; test split; * = multi-material task; best per task in bold; "
+        text += (f"\n{what}; test split; * = multi-material task; best per task in bold; no motion = x_t+1 = x_t; "
                  f"windows per task: {', '.join(str(by_task[t]['models'][0]['metrics']['windows']) for t in tasks)}.\n")
     return text
 
