@@ -4,8 +4,8 @@ Input is one or more ``results.json`` dicts (one per task, written by ``runner.r
 method is a row label: the paper's name for the model kind (``ParticleFormer``, ``ParticleFormer
 w/o Hybrid (CD only)``, ``GBND``), or the model name when one task holds two models of one kind.
 The best (lowest) value of each metric and task is bold. A last row per metric, in italics, is
-the "nothing moves" reference (not ranked): a model above it has learned nothing useful. Values are printed with 4 significant
-digits in SI units (MSE in m^2, CD and CD+HD in m).
+the "nothing moves" reference (not ranked): a model above it has learned nothing useful. Values
+are printed with 4 significant digits in SI units (MSE in m^2, CD and CD+HD in m).
 """
 
 from __future__ import annotations
@@ -95,10 +95,11 @@ def results_table(results: list[dict], summary: str = "step1", digits_note: bool
             lines.append(f"|  | {REFERENCE_LABEL} | " + " | ".join(row) + " |")
     text = "\n".join(lines) + "\n"
     if digits_note:
-        k = {r.get("k") for r in results}
-        what = "one-step prediction" if summary == "step1" else f"mean over a {'/'.join(map(str, sorted(k)))}-step rollout"
-        text += (f"\n{what}; test split; * = multi-material task; best per task in bold; no motion = x_t+1 = x_t; "
-                 f"windows per task: {', '.join(str(by_task[t]['models'][0]['metrics']['windows']) for t in tasks)}.\n")
+        ks = "/".join(str(k) for k in sorted({r.get("k") for r in results}))
+        what = "one-step prediction" if summary == "step1" else f"mean over a {ks}-step rollout"
+        windows = ", ".join(str(by_task[t]["models"][0]["metrics"]["windows"]) for t in tasks)
+        text += (f"\n{what}; test split; * = multi-material task; best per task in bold; "
+                 f"no motion = x_t+1 = x_t; windows per task: {windows}.\n")
     return text
 
 
