@@ -2,7 +2,7 @@
 
 The total cost of a sample is
 
-    c = task + w_ws * workspace + w_pen * penetration + w_act * action
+    c = task + w_ws * workspace + w_pen * penetration + w_act * action + w_con * contact
 
 Task terms (one, chosen at construction from the goal):
 
@@ -32,6 +32,40 @@ Penalties (both goal kinds), each a mean over samples' steps so they do not scal
   sampling of the object, so ``clearance`` should be about the particle spacing: a path may slip
   between particles further apart than that;
 - action: mean squared step length in units of ``action_scale``.
+
+Shaping (pose goals only), ``contact``: a pusher moves an object only while it touches it, so
+when no sample of the horizon reaches the object every sample has the same task cost and MPPI
+has nothing to choose by (the weights are uniform, the plan is the noise mean, the tool wanders).
+The contact term gives those samples an order: the distance, in units of ``pos_scale``, from
+the nearest arm's tool centre at the end of the horizon to the *push point* behind the object as
+seen from the goal,
+
+    d = (goal_xy - c_now) / |goal_xy - c_now|       (pushing direction, fixed for this step)
+    n = d rotated by 90 deg
+    lateral = (tool_final - c_now) . n              (off the line through the object, along d)
+    gap = (c_final - tool_final) . d - (extent_final + tool_radius + contact_margin)
+    contact = min_arm sqrt((g * lateral)^2 + gap^2) / pos_scale * min(1, |goal_xy - c_now| / pos_scale)
+
+where ``c`` is the object's centroid (now, and as predicted at the end of the horizon),
+``extent`` how far the object reaches behind its centroid along ``-d`` (max over its particles)
+and ``tool_radius`` the tool points' mean distance from their centre in xy. A tool that pushes
+the object straight along ``d`` keeps both at 0 while the task term falls; one that loses
+contact is drawn back behind the object. The lateral offset is measured from the *observed*
+object, not the predicted one: a learned model that wrongly has the object follow a tool
+sliding past its side (as an undertrained one does) cannot then make that slide look like a
+push, and the tool is kept where a push really goes along ``d``. The lateral offset weighs
+``g = contact_lateral_gain`` times more than the gap because a push whose line misses the
+centroid turns the object (in the box_pushing world a 1 cm offset turns the box by ~25 deg over
+a 10 cm push), which a model may not predict (the shipped-size CPU ParticleFormer predicts no
+rotation at all), so the planner keeps the push line through the centroid unless the task term
+(with a model that does predict turning) pays for leaving it. The last factor fades the term
+out as the object nears its goal position, where ``d`` loses its meaning (at the goal it points
+anywhere) and what is left to do, turning the object, needs off-centre pushes.
+The
+weight is small (``contact_weight`` 0.3: 1 cm of approach is worth 0.06, a 1 cm push 0.2 of task
+cost) so it orders samples that the task term cannot and otherwise gives way to the task (e.g.
+an off-centre push that turns the box). Cloud goals have no single push point (ropes, piles, grasped
+cloth) and get no shaping.
 
 Shape legend: B samples, H horizon (T = H with a trajectory, 1 with final states only),
 A action width, N object particles, M end-effector points, K goal points.
@@ -66,6 +100,9 @@ class CostConfig:
         task_materials: material codes compared with the goal cloud (None: all particles).
         pos_scale, yaw_scale: position (m) and yaw (rad) errors that cost 1 (pose goals).
         yaw_symmetry: yaw period of the object's shape (rad); pi for a box.
+        contact_weight: weight of the push-point shaping term (pose goals; 0: off).
+        contact_margin: gap between the tool and the object's back at the push point (m).
+        contact_lateral_gain: how much more an offset across the push line costs than one along it.
     """
 
     workspace_low: tuple[float, float, float] = (-1.0, -1.0, -0.05)
@@ -82,6 +119,9 @@ class CostConfig:
     pos_scale: float = 0.05
     yaw_scale: float = math.radians(30.0)
     yaw_symmetry: float = math.pi
+    contact_weight: float = 0.3
+    contact_margin: float = 0.003
+    contact_lateral_gain: float = 3.0
 
     def __post_init__(self) -> None:
         if len(self.workspace_low) != 3 or len(self.workspace_high) != 3:
@@ -92,7 +132,8 @@ class CostConfig:
             value = getattr(self, name)
             if not value > 0:
                 raise ValueError(f"CostConfig.{name} must be > 0, got {value!r}")
-        for name in ("workspace_weight", "penetration_weight", "action_weight"):
+        for name in ("workspace_weight", "penetration_weight", "action_weight", "contact_weight", "contact_margin",
+                     "contact_lateral_gain"):
             value = getattr(self, name)
             if not value >= 0:
                 raise ValueError(f"CostConfig.{name} must be >= 0, got {value!r}")
@@ -249,6 +290,33 @@ class PlanningCost:
         depth = torch.relu(self.config.clearance - dist) / self.config.clearance
         return depth.amax(dim=-1).mean(dim=(1, 2))
 
+    def _contact(self, state: PlanState, tool: torch.Tensor, final: torch.Tensor) -> torch.Tensor:
+        """Push-point shaping (module docstring). tool (B, H, M, 3), final (B, N, 3) -> (B,)"""
+        if self._task != self._pose_task:
+            return tool.new_zeros(tool.shape[0])
+        sel = state.object_id == self.goal_object
+        now = state.points[sel][:, :2]  # (n, 2)
+        to_goal = self.goal_xy.to(now.device) - now.mean(0)  # (2,)
+        d = to_goal / to_goal.norm().clamp(min=1e-6)
+        fade = float(torch.clamp(to_goal.norm() / self.config.pos_scale, max=1.0))
+        obj = final[:, sel][..., :2]  # (B, n, 2)
+        centre = obj.mean(1)  # (B, 2)
+        extent = ((centre[:, None] - obj) @ d).amax(1)  # (B,) how far the object reaches behind its centre
+        arm = state.ee_arm.long()
+        n_arms = int(arm.max()) + 1
+        ee = state.ee_points[:, :2]
+        onehot = torch.nn.functional.one_hot(arm, n_arms).to(ee.dtype)  # (M, K)
+        count = onehot.sum(0).clamp(min=1)
+        tool_centre_now = (onehot.T @ ee) / count[:, None]  # (K, 2)
+        radius = (((ee - tool_centre_now[arm]).norm(dim=-1)) @ onehot) / count  # (K,)
+        final_tool = tool[:, -1, :, :2]  # (B, M, 2)
+        tool_centre = torch.einsum("bmc,mk->bkc", final_tool, onehot) / count[:, None]  # (B, K, 2)
+        normal = torch.stack([-d[1], d[0]])  # (2,)
+        lateral = (tool_centre - now.mean(0)) @ normal  # (B, K)
+        gap = (centre[:, None] - tool_centre) @ d - (extent[:, None] + radius[None] + self.config.contact_margin)
+        lateral = self.config.contact_lateral_gain * lateral
+        return torch.sqrt(lateral**2 + gap**2).amin(1) * (fade / self.config.pos_scale)
+
     # ---- total -------------------------------------------------------------------------------
     def terms(self, state: PlanState, actions: torch.Tensor, trajectory: torch.Tensor) -> dict[str, torch.Tensor]:
         """Every cost term, each (B,), before weighting.
@@ -274,6 +342,7 @@ class PlanningCost:
             "workspace": workspace,
             "penetration": self._penetration(state, tool, trajectory),
             "action": ((actions / c.action_scale) ** 2).sum(-1).mean(-1),
+            "contact": self._contact(state, tool, trajectory[:, -1]),
         }
 
     def __call__(self, state: PlanState, actions: torch.Tensor, trajectory: torch.Tensor) -> torch.Tensor:
@@ -284,6 +353,7 @@ class PlanningCost:
             + c.workspace_weight * t["workspace"]
             + c.penetration_weight * t["penetration"]
             + c.action_weight * t["action"]
+            + c.contact_weight * t["contact"]
         )
 
     def remote_task(self) -> tuple[np.ndarray, dict[str, float]] | None:

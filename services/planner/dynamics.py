@@ -1,6 +1,16 @@
 """The planner's dynamics callables: the world model in process, or the rollout service over Zenoh.
 
-Both are ``dynamics(state: PlanState, actions (B, H, A)) -> (B, T, N, 3)`` predicted particles,
+``ContactGate`` wraps either with the one piece of physics every task here shares: objects move
+only when something touches them (quasi-static manipulation). A sample whose tool paths never
+come within ``radius`` of any object particle *as the objects are now* cannot start a contact
+during the horizon (the first contact has to be with the objects where they are, since nothing
+else moves them), so the gate replaces the model's prediction for that sample by "nothing moves".
+A learned model that has objects follow a tool passing several centimetres away (an undertrained
+one does) then cannot make such a pass look like a push, and all the no-contact samples get the
+same task cost, which leaves the planning cost's contact shaping to order them. Grasped objects
+(the gripper sits on a particle) and everything a tool comes near are left to the model.
+
+Every dynamics is ``dynamics(state: PlanState, actions (B, H, A)) -> (B, T, N, 3)`` predicted particles,
 T = H (trajectory) or 1 (final states only), or ``RemoteCosts`` when the service computes the
 task cost. Failures of the remote model surface as
 ``ModelUnavailable`` so the controller can hold and retry.
@@ -20,8 +30,8 @@ from services.common import keys
 from services.common.bus import Bus, NoReply, RemoteError
 from services.common.codec import WireError
 from services.common.messages import ObjectInfo, ParticleSnapshot, RolloutReply, RolloutRequest
-from services.planner.costs import RemoteCosts
-from services.planner.state import PlanState
+from services.planner.costs import RemoteCosts, point_segment_distance
+from services.planner.state import PlanState, tool_path
 
 log = logging.getLogger(__name__)
 
@@ -73,6 +83,49 @@ def snapshot_of(state: PlanState, scene: str = "planner") -> ParticleSnapshot:
         ee_points=state.ee_points.cpu().numpy().astype(np.float32),
         ee_arm=state.ee_arm.cpu().numpy().astype(np.uint8), source="replay",
     )
+
+
+class ContactGate:
+    """Objects stay put in samples whose tools never come within ``radius`` of them (see above).
+
+    Args:
+        dynamics: the wrapped dynamics (``ping`` and ``set_remote_task`` are passed through).
+        radius: tool-point-path to particle distance (m) below which contact is possible; at
+            least the particle spacing (particles sample the object's surface).
+
+    Attributes:
+        gated: samples whose prediction was replaced, over all calls.
+    """
+
+    def __init__(self, dynamics: Any, radius: float) -> None:
+        if not radius > 0:
+            raise ValueError(f"ContactGate.radius must be > 0, got {radius!r}")
+        self.dynamics = dynamics
+        self.radius = float(radius)
+        self.name = getattr(dynamics, "name", "gated")
+        self.gated = 0
+
+    def __getattr__(self, name: str) -> Any:  # ping, set_remote_task, last_compute_s...
+        return getattr(self.dynamics, name)
+
+    def reachable(self, state: PlanState, actions: torch.Tensor) -> torch.Tensor:
+        """(B,) bool: a tool path of the sample comes within ``radius`` of a particle now."""
+        tool = tool_path(state.ee_points, state.ee_arm, actions)  # (B, H, M, 3)
+        b = tool.shape[0]
+        start = torch.cat([state.ee_points.expand(b, 1, -1, -1), tool[:, :-1]], dim=1)  # (B, H, M, 3)
+        dist = point_segment_distance(state.points[None, None, None], start.unsqueeze(3),
+                                      tool.unsqueeze(3))  # (B, H, M, N)
+        return dist.flatten(1).amin(1) < self.radius
+
+    def __call__(self, state: PlanState, actions: torch.Tensor) -> Any:
+        out = self.dynamics(state, actions)
+        if isinstance(out, RemoteCosts):  # only costs came back: nothing to gate
+            return out
+        still = ~self.reachable(state, actions.to(out.device))  # (B,)
+        if bool(still.any()):
+            out = torch.where(still[:, None, None, None], state.points.to(out.device).expand_as(out), out)
+            self.gated += int(still.sum())
+        return out
 
 
 class ZenohDynamics:

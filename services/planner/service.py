@@ -21,7 +21,7 @@ from services.common.messages import Goal, ParticleSnapshot, Plan, Stats
 from services.planner.app import Readiness, create_app
 from services.planner.controller import Controller, ControllerConfig
 from services.planner.costs import CostConfig
-from services.planner.dynamics import LocalDynamics, ZenohDynamics
+from services.planner.dynamics import ContactGate, LocalDynamics, ZenohDynamics
 from services.planner.mppi import MPPIConfig
 from services.planner.robot import BridgeLink
 from services.planner.settings import PlannerSettings
@@ -40,13 +40,20 @@ def mppi_config(settings: PlannerSettings) -> MPPIConfig:
         smoothing=settings.smoothing, temperature=settings.temperature, iterations=settings.iterations,
         action_low=(-settings.max_step, -settings.max_step, -z) * n,
         action_high=(settings.max_step, settings.max_step, z) * n, seed=settings.seed,
+        shift_fill=settings.shift_fill,
     )
 
 
 def cost_config(settings: PlannerSettings) -> CostConfig:
     return CostConfig(workspace_low=tuple(settings.workspace_low), workspace_high=tuple(settings.workspace_high),
                       no_pass_materials=tuple(settings.no_pass_materials), clearance=settings.clearance,
-                      action_scale=settings.max_step)
+                      action_scale=settings.max_step, contact_weight=settings.contact_weight,
+                      contact_lateral_gain=settings.contact_lateral_gain)
+
+
+def gated(dynamics, settings: PlannerSettings):
+    """``dynamics`` behind the ``ContactGate`` of ``settings.contact_gate`` (unchanged when 0)."""
+    return ContactGate(dynamics, settings.contact_gate) if settings.contact_gate > 0 else dynamics
 
 
 class CachedCheck:
@@ -70,6 +77,7 @@ def build(settings: PlannerSettings, bus: Bus):
         dynamics = LocalDynamics(load_world_model(settings.checkpoint, device=settings.device), settings.device)
     else:
         dynamics = ZenohDynamics(bus, settings.model, settings.rollout_return, settings.rollout_timeout)
+    dynamics = gated(dynamics, settings)
     latest = bus.subscribe_latest(keys.particles(settings.scene), ParticleSnapshot)
     robot = BridgeLink(bus, settings.arm, settings.command_timeout, state_max_age=max(0.5, settings.snapshot_max_age))
     plans = bus.publisher(keys.planner_plan(settings.scene), Plan)

@@ -69,6 +69,14 @@ class PlannerSettings(ServiceSettings):
     temperature: float = Field(0.1, description="MPPI temperature (unitless, see mppi.py)")
     smoothing: float = Field(0.5, description="temporal correlation of MPPI noise in [0, 1)")
     max_step: float = Field(0.02, description="largest end-effector step per axis (m per period)")
+    shift_fill: Literal["zero", "last"] = Field(
+        "last", description="what enters the end of the warm-started plan: last (keep pushing) or zero")
+    contact_weight: float = Field(0.3, description="weight of the push-point shaping for pose goals (0: off; "
+                                  "see services/planner/costs.py)")
+    contact_lateral_gain: float = Field(3.0, description="how much more the shaping charges an offset across "
+                                        "the push line than along it (keeps pushes through the centroid)")
+    contact_gate: float = Field(0.015, description="objects stay put in samples whose tool paths never come this "
+                                "close to them (m; 0: trust the model everywhere; see services/planner/dynamics.py)")
     planar: bool = Field(True, description="plan in the xy plane only (z steps are 0)")
     seed: int = Field(0, description="MPPI sampling seed")
     workspace_low: list[float] = Field(default_factory=lambda: [-0.6, -0.6, -0.02], description="workspace box low corner (m)")
@@ -97,6 +105,9 @@ class PlannerSettings(ServiceSettings):
                      "noise_sigma", "temperature", "max_step", "clearance"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name} must be > 0, got {getattr(self, name)!r}")
+        for name in ("contact_weight", "contact_lateral_gain", "contact_gate"):
+            if not getattr(self, name) >= 0:
+                raise ValueError(f"{name} must be >= 0, got {getattr(self, name)!r}")
         if self.dynamics == "local" and not self.checkpoint:
             raise ValueError("dynamics 'local' needs --checkpoint")
         if len(self.workspace_low) != 3 or len(self.workspace_high) != 3:

@@ -153,3 +153,36 @@ def test_mppi_with_the_cloud_cost_pushes_particles_to_a_goal() -> None:
         new = dynamics(state, result.action[None, None])[0, 0]
         state = PlanState(new, state.material, state.object_id, state.ee_points + result.action, state.ee_arm)
     assert cost.reached(state, 0.01, 1.0)[1] < 0.5 * start
+
+
+def test_contact_shaping_draws_the_tool_behind_the_object_and_fades_at_the_goal() -> None:
+    # a 0.16 x 0.08 box at the origin, goal 0.1 m along +x: the push point is behind it on -x,
+    # 0.08 (extent) + 0 (one tool point: radius 0) + contact_margin from the centre
+    cfg = CostConfig()
+    state = make_state(box_cloud(), ee=((-0.3, 0.0, 0.02),))
+    cost = PlanningCost(cfg, goal_pose=(0, pose(0.1, 0.0, 0.0)))
+    push_x = -0.08 - cfg.contact_margin
+    steps = torch.zeros(4, 1, 3)
+    steps[:, 0, 0] = torch.tensor([push_x + 0.3, 0.1, push_x + 0.3 - 0.05, 0.0])  # to the point, short, beside it
+    steps[2, 0, 1] = 0.05
+    still = state.points.expand(4, 1, -1, -1)
+    contact = cost.terms(state, steps, still)["contact"]
+    assert float(contact[0]) == pytest.approx(0.0, abs=1e-4)
+    assert float(contact[1]) == pytest.approx((push_x + 0.2) / cfg.pos_scale, rel=1e-3)
+    assert float(contact[3]) > float(contact[1]) > float(contact[0])  # further away costs more
+    # pushing the box with the tool kept at its back costs nothing either
+    pushed = box_cloud(0.02, 0.0)[None, None]
+    assert float(cost.terms(state, torch.tensor([[[push_x + 0.3 + 0.02, 0.0, 0.0]]]), pushed)["contact"][0]) < 1e-4
+    # the lateral offset is measured from the observed box: a model that has the box follow a
+    # tool sliding past its side does not make that a push
+    beside = torch.tensor([[[push_x + 0.3 + 0.02, 0.06, 0.0]]])
+    lateral = float(cost.terms(state, beside, box_cloud(0.02, 0.06)[None, None])["contact"][0])
+    assert lateral == pytest.approx(cfg.contact_lateral_gain * 0.06 / cfg.pos_scale, rel=1e-3)
+    # at the goal the term fades out; cloud goals have none
+    near = PlanningCost(cfg, goal_pose=(0, pose(0.01, 0.0, 0.0)))
+    assert float(near.terms(state, steps, still)["contact"][3]) < 0.25 * float(contact[3])
+    cloud = PlanningCost(cfg, goal_points=box_cloud(0.1), reference=state)
+    assert float(cloud.terms(state, steps, still)["contact"].abs().max()) == 0.0
+    total = cost(state, steps, still) - PlanningCost(CostConfig(contact_weight=0.0), goal_pose=(0, pose(0.1, 0, 0)))(
+        state, steps, still)
+    assert torch.allclose(total, cfg.contact_weight * contact, atol=1e-5)

@@ -5,7 +5,8 @@ from __future__ import annotations
 import pytest
 import torch
 
-from services.planner.dynamics import LocalDynamics, ModelUnavailable, ZenohDynamics, snapshot_of
+from services.planner.costs import RemoteCosts
+from services.planner.dynamics import ContactGate, LocalDynamics, ModelUnavailable, ZenohDynamics, snapshot_of
 from services.planner.state import PlanState
 from services.worldmodel.batcher import BatcherConfig
 from services.worldmodel.service import Limits, ModelServer, RolloutService
@@ -86,7 +87,9 @@ def test_the_service_wires_an_in_process_model_from_a_checkpoint(bus_pair, tmp_p
     ckpt = save_tiny_checkpoint(tmp_path / "tiny.pt")
     settings = PlannerSettings(scene="wire", model="tiny", dynamics="local", checkpoint=str(ckpt), http_port=0)
     controller, app = build(settings, server_bus)
-    assert isinstance(controller.dynamics, LocalDynamics) and controller.dynamics.name == "pf-tiny"
+    gate = controller.dynamics  # the contact gate is on by default
+    assert isinstance(gate, ContactGate) and gate.radius == settings.contact_gate
+    assert isinstance(gate.dynamics, LocalDynamics) and gate.name == "pf-tiny"
     http = TestClient(app)
     ready = http.get("/readyz").json()
     assert ready["checks"]["model"]["ok"] and not ready["checks"]["snapshot"]["ok"]  # no particles yet
@@ -101,3 +104,36 @@ def test_the_service_wires_an_in_process_model_from_a_checkpoint(bus_pair, tmp_p
         return stats.info["state"] == "idle"
 
     assert wait_until(idle, 10.0)
+
+
+class Drifting:
+    """A 'model' that moves every particle by +1 cm per step whatever the tool does."""
+
+    name = "drift"
+
+    def __call__(self, state, actions):
+        b, h, _ = actions.shape
+        steps = torch.arange(1, h + 1, dtype=torch.float32)[None, :, None, None] * torch.tensor([0.01, 0.0, 0.0])
+        return state.points.expand(b, h, -1, -1) + steps
+
+    def ping(self) -> bool:
+        return True
+
+
+def test_contact_gate_keeps_objects_still_where_no_tool_path_comes_near() -> None:
+    state = PlanState.from_snapshot(grid_snapshot(5, ee=((-0.06, 0.0, 0.01),)))  # patch spans +-0.024 m
+    gate = ContactGate(Drifting(), radius=0.015)
+    actions = torch.zeros(3, 4, 3)
+    actions[0, :, 0] = 0.01  # towards the patch: within reach at the 3rd step
+    actions[1, :, 1] = 0.01  # sideways, away from the patch's edge
+    actions[2, :, 0] = -0.01  # away from it
+    out = gate(state, actions)
+    assert gate.reachable(state, actions).tolist() == [True, False, False] and gate.gated == 2
+    torch.testing.assert_close(out[0], Drifting()(state, actions)[0])
+    torch.testing.assert_close(out[1:], state.points.expand(2, 4, -1, -1))
+    assert gate.ping() and gate.name == "drift"  # the rest of the dynamics' API passes through
+    costs = RemoteCosts(torch.ones(3))
+    gate.dynamics = lambda s, a: costs
+    assert gate(state, actions) is costs
+    with pytest.raises(ValueError, match="radius"):
+        ContactGate(Drifting(), radius=0.0)

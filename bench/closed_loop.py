@@ -1,0 +1,130 @@
+"""Closed-loop benchmark: box_pushing goals reached per planner model (the paper's Fig. 5 in numbers).
+
+    python bench/closed_loop.py [--goals 10] [--models particleformer,gbnd,particleformer-cd,oracle]
+                                [--checkpoint-dir models/box_pushing] [--fallback PF.pt]
+                                [--max-steps 30] [--settle 2] [--per-goal]
+                                [--planner-flags "--samples 32 --iterations 1 --horizon 5"]
+
+Each goal is an episode of the in-process closed loop (``services/planner/closed_loop.py``): the
+`pf planner` controller on the real MuJoCo box_pushing world, world seed = goal seed, the demo
+layout (box at the table centre, pusher 8 cm beyond it), a random unseen goal drawn as `pf demo`
+draws it (4-8 cm ahead within +-30 deg, turned by up to +-10 deg), success = ground-truth position
+within 2 cm and yaw within 10 deg, at most ``--max-steps`` commands. The planner runs with the
+launcher's CPU budget (``services.launcher.system.PLANNER_CPU_FLAGS``) unless ``--planner-flags``
+says otherwise. Learned models come from ``<checkpoint-dir>/<model>.pt`` (missing ones are
+skipped with a note; ``--fallback`` stands in for a missing ParticleFormer); ``oracle`` plans with
+the simulator itself (``services/sim/oracle.py``). One torch thread.
+
+Prints one Markdown table: success rate, median final position / yaw error, median steps of the
+successful episodes, median planning time per step.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import shlex
+import shutil
+import statistics
+import sys
+from pathlib import Path
+
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from services.launcher.system import PLANNER_CPU_FLAGS  # noqa: E402
+from services.planner.closed_loop import EpisodeResult, run_box_episode  # noqa: E402
+from services.planner.dynamics import LocalDynamics  # noqa: E402
+from services.planner.settings import PlannerSettings  # noqa: E402
+from services.sim.oracle import SimOracle  # noqa: E402
+
+MODELS = ("particleformer", "gbnd", "particleformer-cd", "oracle")
+
+
+def planner_settings(flags: list[str], model: str) -> PlannerSettings:
+    """PlannerSettings from `pf planner` flags (``--name value`` pairs) with no HTTP API."""
+    if len(flags) % 2:
+        raise SystemExit(f"--planner-flags takes --name value pairs, got {flags}")
+    kwargs = {flags[i].lstrip("-").replace("-", "_"): flags[i + 1] for i in range(0, len(flags), 2)}
+    return PlannerSettings(model=model, http_port=0, **kwargs)
+
+
+def dynamics_factory(model: str, args: argparse.Namespace):
+    """(factory ``sim -> dynamics``, checkpoint note) or (None, why skipped)."""
+    if model == "oracle":
+        return (lambda sim: LocalDynamics(SimOracle(sim.world, max_step=sim.max_step))), "MuJoCo itself"
+    path = Path(args.checkpoint_dir) / f"{model}.pt"
+    if not path.is_file() and model == "particleformer" and args.fallback:
+        copy = Path(args.work) / "particleformer.pt"  # the fallback may be rewritten by a training run
+        copy.parent.mkdir(parents=True, exist_ok=True)
+        shutil.copyfile(args.fallback, copy)
+        path = copy
+    if not path.is_file():
+        return None, f"no checkpoint at {path}"
+    from services.worldmodel.checkpoint import load_world_model
+
+    wm = load_world_model(path)
+    return (lambda sim: LocalDynamics(wm)), str(path)
+
+
+def summary_row(model: str, note: str, results: list[EpisodeResult]) -> str:
+    ok = [r for r in results if r.reached]
+    med = statistics.median
+    steps = f"{med([r.steps for r in ok]):.0f}" if ok else "-"
+    return (f"| {model} | {len(ok)}/{len(results)} ({100 * len(ok) / len(results):.0f}%) "
+            f"| {med([r.position_error_m for r in results]) * 100:.1f} | {med([r.yaw_error_deg for r in results]):.1f} "
+            f"| {steps} | {med([r.plan_s for r in results]):.2f} | {note} |")
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--goals", type=int, default=10, help="goals (seeds 0..N-1) per model")
+    parser.add_argument("--first-seed", type=int, default=0)
+    parser.add_argument("--models", default=",".join(MODELS), help=f"comma-separated, of {', '.join(MODELS)}")
+    parser.add_argument("--checkpoint-dir", default="models/box_pushing")
+    parser.add_argument("--fallback", default="", help="ParticleFormer checkpoint used when the shipped one is missing")
+    parser.add_argument("--work", default="/tmp/closedloop", help="where the fallback is copied")
+    parser.add_argument("--max-steps", type=int, default=30)
+    parser.add_argument("--settle", type=int, default=2, help="idle control periods after each command")
+    parser.add_argument("--planner-flags", default=" ".join(PLANNER_CPU_FLAGS), help="`pf planner` flags")
+    parser.add_argument("--per-goal", action="store_true", help="also print one row per goal")
+    args = parser.parse_args()
+    torch.set_num_threads(1)
+    logging.basicConfig(level=logging.WARNING)
+    flags = shlex.split(args.planner_flags)
+    seeds = range(args.first_seed, args.first_seed + args.goals)
+    rows, per_goal, notes = [], [], []
+    for model in [m.strip() for m in args.models.split(",") if m.strip()]:
+        if model not in MODELS:
+            raise SystemExit(f"unknown model {model!r}; known: {', '.join(MODELS)}")
+        factory, note = dynamics_factory(model, args)
+        if factory is None:
+            notes.append(f"{model}: skipped ({note})")
+            continue
+        settings = planner_settings(flags, model)
+        results = []
+        for seed in seeds:
+            r = run_box_episode(settings, factory, seed, max_steps=args.max_steps, settle_periods=args.settle)
+            results.append(r)
+            per_goal.append(f"| {model} | {r.goal} | {'yes' if r.reached else 'no'} | {r.start_error_m * 100:.1f} "
+                            f"| {r.position_error_m * 100:.1f} | {r.yaw_error_deg:.1f} | {r.steps} | {r.plan_s:.2f} |")
+            print(per_goal[-1], file=sys.stderr, flush=True)
+        rows.append(summary_row(model, note, results))
+    print(f"\nbox_pushing closed loop: {args.goals} random unseen goals (seeds {seeds.start}..{seeds.stop - 1}), "
+          f"`pf planner {args.planner_flags}`, at most {args.max_steps} steps, success = within 2 cm and 10 deg\n")
+    print("| model | success | final pos. err. cm (median) | final yaw err. deg (median) | steps (median, successes) "
+          "| plan s/step (median) | checkpoint |")
+    print("|---|---|---|---|---|---|---|")
+    print("\n".join(rows))
+    for n in notes:
+        print(f"\n- {n}")
+    if args.per_goal:
+        print("\n| model | goal | reached | start err. cm | final pos. err. cm | final yaw err. deg | steps | plan s |")
+        print("|---|---|---|---|---|---|---|---|")
+        print("\n".join(per_goal))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

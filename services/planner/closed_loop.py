@@ -1,0 +1,181 @@
+"""The closed loop in one process: the `pf planner` controller driving the MuJoCo world directly.
+
+No Zenoh, no subprocesses: ``SimLink`` stands in for both the particle stream (ground-truth
+snapshots read from the world) and the robot bridge (an ``ee_delta`` per arm, then one control
+period of simulation), and the planning is the ``Controller`` that `pf planner` runs, built from
+the same ``PlannerSettings`` by the same ``mppi_config`` / ``cost_config`` functions. What this
+loop leaves out is only transport and wall-clock pacing; what the real system adds in between
+(the world idles while the planner thinks: ~1-2 s on a CPU) is ``settle_periods`` of standing
+still after each command.
+
+The goals are the demo's (``services.launcher.demo.draw_goal``): the box at the table centre,
+the pusher 8 cm beyond it, the box to be moved 4-8 cm ahead within +-30 deg and turned by up to
++-10 deg; success is judged on the world's ground truth (position within ``tolerance``, yaw
+within ``yaw_tolerance_deg``) exactly as `pf demo` judges it.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import math
+import statistics
+import time
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+import torch
+
+from services.common.messages import CommandAck, Goal, ObjectInfo, ParticleSnapshot, RobotCommand
+from services.launcher.demo import PlanarPose, draw_goal, rigid_pose, wrap
+from services.planner.controller import Controller, ControllerConfig
+from services.planner.costs import planar_yaw
+from services.planner.service import cost_config, gated, mppi_config
+from services.planner.settings import PlannerSettings
+from services.sim.simulator import Simulator
+
+log = logging.getLogger(__name__)
+
+
+class SimLink:
+    """The world as the controller sees it: newest snapshot, robot bridge, stop.
+
+    Args:
+        sim: the simulator (its current world is used at each call).
+        settle_periods: control periods the world stands still after each commanded one.
+    """
+
+    def __init__(self, sim: Simulator, settle_periods: int = 0) -> None:
+        self.sim = sim
+        self.settle_periods = settle_periods
+        self.commands = 0
+
+    def snapshot(self) -> ParticleSnapshot:
+        w = self.sim.world
+        return ParticleSnapshot(seq=self.sim.frame, scene="closed-loop", points=w.particles(), material=w.material,
+                                object_id=w.object_id, objects=[ObjectInfo(**o) for o in w.spec.objects],
+                                ee_points=w.tool_points(), ee_arm=w.tool_arm, source="sim-truth")
+
+    def snapshots(self) -> tuple[ParticleSnapshot, float]:
+        return self.snapshot(), 0.0
+
+    def present(self) -> tuple[bool, str]:
+        return True, ""
+
+    def send(self, action: np.ndarray) -> list[CommandAck]:
+        acks = []
+        for i, arm in enumerate(self.sim.arms):
+            value = np.asarray(action[3 * i:3 * i + 3], dtype=np.float64)
+            self.sim.command(arm, "ee_delta", value)
+            acks.append(CommandAck(accepted=True, applied=RobotCommand(kind="ee_delta", value=value)))
+        self.sim.step()
+        for _ in range(self.settle_periods):
+            self.sim.step()
+        self.commands += 1
+        return acks
+
+    def stop(self) -> None:
+        for arm in self.sim.arms:
+            self.sim.command(arm, "stop", np.zeros(0))
+
+
+@dataclasses.dataclass
+class EpisodeResult:
+    """One goal's outcome (errors from the simulator's ground truth)."""
+
+    seed: int
+    goal: str
+    reached: bool
+    position_error_m: float
+    yaw_error_deg: float
+    start_error_m: float
+    steps: int
+    planner_state: str
+    plan_s: float  # median planning time per step
+    wall_s: float
+
+
+def box_goal(sim: Simulator, name: str | tuple[float, float, float], seed: int, tolerance: float,
+             yaw_tolerance: float) -> tuple[Goal, PlanarPose]:
+    """The demo's goal for the box in ``sim``'s current world (as `pf demo` draws and sends it).
+
+    ``name`` is a `pf demo` goal name (``random``, ``straight``...) or an explicit
+    ``(distance m, direction deg, turn deg)`` relative to the pusher-to-box direction.
+    """
+    w = sim.world
+    rigid = next(o["id"] for o in w.spec.objects if o["material"] == 1)
+    pts = w.particles()[w.object_id == rigid]
+    xy = pts[:, :2].mean(0)
+    tool_xy = w.tool_points()[:, :2].mean(0)
+    heading = math.atan2(xy[1] - tool_xy[1], xy[0] - tool_xy[0])
+    if isinstance(name, str):
+        label, (dx, dy, dyaw) = draw_goal(name, seed, heading)
+    else:
+        dist, direction, turn = name
+        label, dx, dy, dyaw = (f"{dist * 100:.0f}cm@{direction:.0f}deg", dist * math.cos(heading + math.radians(direction)),
+                               dist * math.sin(heading + math.radians(direction)), math.radians(turn))
+    target = PlanarPose(float(xy[0]), float(xy[1]), 0.0).compose(dx, dy, dyaw)
+    yaw_abs = wrap(float(planar_yaw(torch.from_numpy(pts))) + dyaw)
+    pose = np.eye(4)
+    pose[:2, :2] = [[math.cos(yaw_abs), -math.sin(yaw_abs)], [math.sin(yaw_abs), math.cos(yaw_abs)]]
+    pose[:2, 3] = target.x, target.y
+    goal = Goal(object_ids=np.array([rigid], np.uint16), object_pose=pose[None], name=label, tolerance=tolerance,
+                yaw_tolerance=yaw_tolerance)
+    return goal, target
+
+
+def run_box_episode(settings: PlannerSettings, dynamics_for: Callable[[Simulator], Any], seed: int,
+                    goal: str | tuple[float, float, float] = "random", max_steps: int = 40, settle_periods: int = 0, tolerance: float = 0.02,
+                    yaw_tolerance_deg: float = 10.0, state: str = "demo") -> EpisodeResult:
+    """Run the planner on box_pushing (world ``seed``, the demo layout) until reached or ``max_steps``.
+
+    Args:
+        settings: the planner's settings (as `pf planner` takes them).
+        dynamics_for: ``dynamics_for(sim) -> dynamics`` (e.g. ``LocalDynamics(model)``, or the
+            oracle of ``sim``'s world), called once the world is laid out.
+        seed: world and goal seed (as `pf demo --seed`).
+        goal: ``random``, a named demo goal, or ``(distance m, direction deg, turn deg)``.
+        max_steps: most commands sent.
+        settle_periods: idle periods after each command (the real planner's thinking time).
+        tolerance, yaw_tolerance_deg: success thresholds (m, degrees).
+        state: the simulator's named start state.
+    """
+    t0 = time.perf_counter()
+    sim = Simulator("box_pushing", seed)
+    sim.reset(state=state)
+    link = SimLink(sim, settle_periods)
+    goal_msg, target = box_goal(sim, goal, seed, tolerance, math.radians(yaw_tolerance_deg))
+    rigid = int(goal_msg.object_ids[0])
+    start_pts = sim.world.particles()[sim.world.object_id == rigid]
+
+    def errors() -> tuple[float, float]:
+        pts = sim.world.particles()[sim.world.object_id == rigid]
+        xy, yaw = rigid_pose(start_pts, pts)
+        return float(np.hypot(xy[0] - target.x, xy[1] - target.y)), math.degrees(abs(wrap(yaw - target.yaw)))
+
+    start_error, _ = errors()
+    # the world stands still while the planner thinks here, so no snapshot goes stale: no wall-clock bounds
+    config = ControllerConfig(scene="closed-loop", model=settings.model, arms=tuple(sim.arms), timeout=1e9,
+                              snapshot_max_age=1e9)
+    ctl = Controller(config, mppi_config(settings), cost_config(settings), gated(dynamics_for(sim), settings),
+                     link.snapshots, link)
+    ctl.set_goal(goal_msg)
+    ctl.start()
+    plan_times = []
+    while ctl.state == "planning" and link.commands < max_steps:
+        before = link.commands
+        ctl.step()
+        if link.commands > before and ctl.last_plan is not None:
+            plan_times.append(ctl.last_plan["compute_s"])
+        elif ctl.state == "planning":  # a step that sent nothing and did not finish: a bug, not a plan
+            raise RuntimeError(f"controller sent nothing: {ctl.reason}")
+    pos_err, yaw_err = errors()
+    result = EpisodeResult(seed=seed, goal=goal_msg.name, reached=pos_err <= tolerance and yaw_err <= yaw_tolerance_deg,
+                           position_error_m=pos_err, yaw_error_deg=yaw_err, start_error_m=start_error,
+                           steps=link.commands, planner_state=ctl.state,
+                           plan_s=statistics.median(plan_times) if plan_times else 0.0,
+                           wall_s=time.perf_counter() - t0)
+    log.info("seed %d %s: %s, %.1f cm / %.1f deg after %d steps", seed, result.goal,
+             "reached" if result.reached else "not reached", pos_err * 100, yaw_err, result.steps)
+    return result
