@@ -52,7 +52,7 @@ services:
 
   worldmodel:
     <<: *pf-service
-    command: ["pf", "worldmodel", "--model", "particleformer=models/box_pushing/particleformer.pt",
+    command: ["pf", "worldmodel", "--model", "particleformer=models/box_pushing/particleformer/model.pt",
               "--torch-threads", "1"]
 
   planner:

@@ -14,7 +14,7 @@ def _system_arguments(p: argparse.ArgumentParser, default_goal: str) -> None:
                    help="'random' (an unseen goal drawn from --seed) or a named goal: straight, left, right, turn")
     p.add_argument("--model", default="particleformer",
                    help="shipped model kind to plan with: particleformer, particleformer-cd, gbnd")
-    p.add_argument("--checkpoint", default=None, help="checkpoint file (default models/<task>/<model>.pt)")
+    p.add_argument("--checkpoint", default=None, help="checkpoint file (default models/<task>/<model>/model.pt)")
     p.add_argument("--truth-particles", action="store_true",
                    help="skip perception and plan on the simulator's ground-truth particles")
     p.add_argument("--scene", default="demo", help="scene name used in every key (default demo)")

@@ -77,11 +77,12 @@ class SystemOptions:
 
     def checkpoint_path(self) -> str:
         """Relative to the repository root (the working directory of every service)."""
-        return self.checkpoint or f"models/{self.task}/{self.model}.pt"
+        return self.checkpoint or f"models/{self.task}/{self.model}/model.pt"
 
 
 def shipped_checkpoint(task: str, model: str = "particleformer") -> Path:
-    return MODELS_DIR / task / f"{model}.pt"
+    """`models/<task>/<kind>/model.pt`, the layout `pf eval all` trains into (with card.json)."""
+    return MODELS_DIR / task / model / "model.pt"
 
 
 def service_commands(opts: SystemOptions) -> dict[str, list[str]]:
