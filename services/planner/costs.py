@@ -57,15 +57,15 @@ push, and the tool is kept where a push really goes along ``d``. The lateral off
 ``g = contact_lateral_gain`` times more than the gap because a push whose line misses the
 centroid turns the object (in the box_pushing world a 1 cm offset turns the box by ~25 deg over
 a 10 cm push), which a model may not predict (the shipped-size CPU ParticleFormer predicts no
-rotation at all), so the planner keeps the push line through the centroid unless the task term
+rotation at all; ``g`` = 6 reached 5 of 10 bench goals with it, ``g`` = 3 two), so the planner keeps the push line through the centroid unless the task term
 (with a model that does predict turning) pays for leaving it. The last factor fades the term
 out as the object nears its goal position, where ``d`` loses its meaning (at the goal it points
 anywhere) and what is left to do, turning the object, needs off-centre pushes.
-The
-weight is small (``contact_weight`` 0.3: 1 cm of approach is worth 0.06, a 1 cm push 0.2 of task
-cost) so it orders samples that the task term cannot and otherwise gives way to the task (e.g.
-an off-centre push that turns the box). Cloud goals have no single push point (ropes, piles, grasped
-cloth) and get no shaping.
+The weight is small (``contact_weight`` 0.3: 1 cm of approach is worth 0.06, a 1 cm push 0.2 of
+task cost) so it orders samples that the task term cannot and otherwise gives way to the task.
+Cloud goals have no single push point (ropes, piles, grasped cloth) and get no shaping. The
+planner's ``ContactGate`` (``dynamics.py``) is the other half: it makes the no-contact samples
+really equal in task cost, whatever the model says about them.
 
 Shape legend: B samples, H horizon (T = H with a trajectory, 1 with final states only),
 A action width, N object particles, M end-effector points, K goal points.
@@ -121,7 +121,7 @@ class CostConfig:
     yaw_symmetry: float = math.pi
     contact_weight: float = 0.3
     contact_margin: float = 0.003
-    contact_lateral_gain: float = 3.0
+    contact_lateral_gain: float = 6.0
 
     def __post_init__(self) -> None:
         if len(self.workspace_low) != 3 or len(self.workspace_high) != 3:

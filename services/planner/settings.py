@@ -73,7 +73,7 @@ class PlannerSettings(ServiceSettings):
         "last", description="what enters the end of the warm-started plan: last (keep pushing) or zero")
     contact_weight: float = Field(0.3, description="weight of the push-point shaping for pose goals (0: off; "
                                   "see services/planner/costs.py)")
-    contact_lateral_gain: float = Field(3.0, description="how much more the shaping charges an offset across "
+    contact_lateral_gain: float = Field(6.0, description="how much more the shaping charges an offset across "
                                         "the push line than along it (keeps pushes through the centroid)")
     contact_gate: float = Field(0.015, description="objects stay put in samples whose tool paths never come this "
                                 "close to them (m; 0: trust the model everywhere; see services/planner/dynamics.py)")
