@@ -11,7 +11,8 @@ layout (box at the table centre, pusher 8 cm beyond it), a random unseen goal dr
 draws it (4-8 cm ahead within +-30 deg, turned by up to +-10 deg), success = ground-truth position
 within 2 cm and yaw within 10 deg, at most ``--max-steps`` commands. The planner runs with the
 launcher's CPU budget (``services.launcher.system.PLANNER_CPU_FLAGS``) unless ``--planner-flags``
-says otherwise. Learned models come from ``<checkpoint-dir>/<model>.pt`` (missing ones are
+says otherwise. Learned models come from ``<checkpoint-dir>/<model>/model.pt`` (the `pf eval
+all` layout; ``<checkpoint-dir>/<model>.pt`` also works) (missing ones are
 skipped with a note; ``--fallback`` stands in for a missing ParticleFormer); ``oracle`` plans with
 the simulator itself (``services/sim/oracle.py``). One torch thread.
 
@@ -54,7 +55,8 @@ def dynamics_factory(model: str, args: argparse.Namespace):
     """(factory ``sim -> dynamics``, checkpoint note) or (None, why skipped)."""
     if model == "oracle":
         return (lambda sim: LocalDynamics(SimOracle(sim.world, max_step=sim.max_step))), "MuJoCo itself"
-    path = Path(args.checkpoint_dir) / f"{model}.pt"
+    base = Path(args.checkpoint_dir)
+    path = next((p for p in (base / model / "model.pt", base / f"{model}.pt") if p.is_file()), base / model / "model.pt")
     if not path.is_file() and model == "particleformer" and args.fallback:
         copy = Path(args.work) / "particleformer.pt"  # the fallback may be rewritten by a training run
         copy.parent.mkdir(parents=True, exist_ok=True)
