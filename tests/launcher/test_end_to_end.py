@@ -1,0 +1,43 @@
+"""End to end: `pf demo` runs the whole system as real processes (router, sim, [perception],
+world model, planner, robot bridge) on loopback Zenoh and pushes the box to an unseen goal
+pose with the shipped ParticleFormer checkpoint. CI-sized: a short push straight ahead."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+
+import pytest
+
+from services.launcher.system import shipped_checkpoint
+from tests.conftest import REPO, free_port, pf_command
+
+CHECKPOINT = shipped_checkpoint("box_pushing", "particleformer")
+pytestmark = pytest.mark.skipif(not CHECKPOINT.exists(), reason=f"no shipped checkpoint at {CHECKPOINT}")
+
+
+def run_demo(tmp_path, *extra: str) -> tuple[dict, str]:
+    out = tmp_path / "report"
+    cmd = pf_command("demo", "--goal", "straight", "--budget", "150", "--out", str(out),
+                     "--api-port", str(free_port()), *extra)
+    proc = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True, timeout=420)
+    log = proc.stdout + proc.stderr
+    assert (out / "result.json").exists(), log
+    result = json.loads((out / "result.json").read_text())
+    assert (out / "report.png").stat().st_size > 10_000
+    return result, log
+
+
+def test_demo_reaches_the_goal_on_ground_truth_particles(tmp_path):
+    result, log = run_demo(tmp_path, "--truth-particles")
+    assert result["reached"], log[-3000:]
+    assert result["final_position_error_m"] <= 0.02 and result["final_yaw_error_deg"] <= 10
+    assert result["steps"] >= 1 and not result["perception"]
+    assert "step " in log and "distance to goal" in log and "planner status at http://127.0.0.1:" in log
+
+
+def test_demo_reaches_the_goal_with_perception_on(tmp_path):
+    result, log = run_demo(tmp_path)
+    assert result["perception"]
+    assert result["reached"], log[-3000:]
+    assert result["final_position_error_m"] <= 0.02
