@@ -38,7 +38,7 @@ import math
 import torch
 from torch import nn
 
-from services.worldmodel.model import Normalizer
+from services.worldmodel.model import MaterialOneHot, Normalizer
 from services.worldmodel.registry import register_arch
 
 log = logging.getLogger(__name__)
@@ -194,24 +194,14 @@ class GBND(nn.Module):
         self.part_prop_enc = nn.Linear(D, D)
         self.part_prop_agg = nn.Linear(D, D, bias=False)
         self.predictor = _mlp(D, D, 3, relu_out=False)
-        lut = torch.zeros(256, len(cfg.materials))
-        for i, m in enumerate(cfg.materials):
-            lut[m, i] = 1.0
-        self.register_buffer("material_lut", lut, persistent=False)
-        known = torch.zeros(256, dtype=torch.bool)
-        known[list(cfg.materials)] = True
-        self.register_buffer("material_known", known, persistent=False)
+        self.onehot = MaterialOneHot(cfg.materials)
         # Start as the identity dynamics (dx = 0), as ParticleFormer does: same training treatment.
         nn.init.zeros_(self.predictor[-1].weight)
         nn.init.zeros_(self.predictor[-1].bias)
 
     def material_onehot(self, material: torch.Tensor) -> torch.Tensor:
         """(..., N) integer codes -> (..., N, C) float one-hot. Raises ValueError on unknown codes."""
-        material = material.long()
-        if not bool(self.material_known[material].all()):
-            bad = sorted(set(material.flatten().tolist()) - set(self.cfg.materials))
-            raise ValueError(f"material codes {bad} unknown to this model (knows {list(self.cfg.materials)})")
-        return self.material_lut[material]
+        return self.onehot(material)
 
     def graph(self, obj_x, tool_x, obj_mask=None, tool_mask=None) -> Graph:
         """This model's interaction graph of a state (see ``build_graph``)."""

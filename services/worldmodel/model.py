@@ -166,6 +166,34 @@ class EncoderBlock(nn.Module):
         return z, w
 
 
+class MaterialOneHot(nn.Module):
+    """Material code -> one-hot row over a model's materials (shared by every architecture).
+
+    Code 0 (end effector) is not among the materials and maps to the zero row (paper: m = 0 for
+    tool particles); any other unknown code is an error. The lookup tables are non-persistent
+    buffers, rebuilt from the config, so checkpoints hold none of this.
+    """
+
+    def __init__(self, materials: tuple[int, ...]):
+        super().__init__()
+        self.materials = tuple(materials)
+        lut = torch.zeros(256, len(self.materials))
+        for i, m in enumerate(self.materials):
+            lut[m, i] = 1.0
+        self.register_buffer("lut", lut, persistent=False)
+        known = torch.zeros(256, dtype=torch.bool)
+        known[list(self.materials)] = True
+        self.register_buffer("known", known, persistent=False)
+
+    def forward(self, material: torch.Tensor) -> torch.Tensor:
+        """(..., N) integer codes -> (..., N, C) float one-hot."""
+        material = material.long()
+        if not bool(self.known[material].all()):
+            bad = sorted(set(material.flatten().tolist()) - set(self.materials))
+            raise ValueError(f"material codes {bad} unknown to this model (knows {list(self.materials)})")
+        return self.lut[material]
+
+
 class ParticleFormer(nn.Module):
     """The network ``x_{t+1} = f(x_t, u_t, M)`` (paper Eq. 1-5), batched with padding masks."""
 
@@ -181,14 +209,7 @@ class ParticleFormer(nn.Module):
         self.f_dyn = nn.ModuleList(EncoderBlock(cfg) for _ in range(cfg.n_layers))  # Eq. 3
         self.ln_f = nn.LayerNorm(D)
         self.f_pred = nn.Sequential(nn.Linear(D, D), act(), nn.Linear(D, 3))  # Eq. 4
-        # Material code -> one-hot row; code 0 (end effector) and unknown codes map to the zero row.
-        lut = torch.zeros(256, len(cfg.materials))
-        for i, m in enumerate(cfg.materials):
-            lut[m, i] = 1.0
-        self.register_buffer("material_lut", lut, persistent=False)
-        known = torch.zeros(256, dtype=torch.bool)
-        known[list(cfg.materials)] = True
-        self.register_buffer("material_known", known, persistent=False)
+        self.onehot = MaterialOneHot(cfg.materials)
         # PyTorch's default (fan-in) init everywhere: at these widths it trains several times
         # faster than GPT-style N(0, 0.02). The last layer starts at zero, i.e. the identity
         # dynamics (dx = 0): training moves away from "nothing moves".
@@ -197,11 +218,7 @@ class ParticleFormer(nn.Module):
 
     def material_onehot(self, material: torch.Tensor) -> torch.Tensor:
         """(..., N) integer codes -> (..., N, C) float one-hot. Raises ValueError on unknown codes."""
-        material = material.long()
-        if not bool(self.material_known[material].all()):
-            bad = sorted(set(material.flatten().tolist()) - set(self.cfg.materials))
-            raise ValueError(f"material codes {bad} unknown to this model (knows {list(self.cfg.materials)})")
-        return self.material_lut[material]
+        return self.onehot(material)
 
     def step(
         self,
