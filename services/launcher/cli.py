@@ -11,7 +11,7 @@ from services.launcher.system import TASKS
 def _system_arguments(p: argparse.ArgumentParser, default_goal: str) -> None:
     p.add_argument("--task", default="box_pushing", choices=TASKS, help="task (default box_pushing)")
     p.add_argument("--goal", default=default_goal,
-                   help="'random' (an unseen goal drawn from --seed) or a named goal: straight, left, right, turn")
+                   help="'random' (an unseen goal drawn from --seed) or a named goal: short, straight, left, right, turn")
     p.add_argument("--model", default="particleformer",
                    help="shipped model kind to plan with: particleformer, particleformer-cd, gbnd")
     p.add_argument("--checkpoint", default=None, help="checkpoint file (default models/<task>/<model>/model.pt)")

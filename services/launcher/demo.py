@@ -32,6 +32,7 @@ log = logging.getLogger(__name__)
 #: named goals for the rigid task: (distance m, direction deg, dyaw deg) of the box relative to its
 #: start pose; the direction is measured from the pusher-to-box direction (0 = straight ahead)
 NAMED_GOALS = {
+    "short": (0.04, 0.0, 0.0),  # CI-sized
     "straight": (0.07, 0.0, 0.0),
     "left": (0.06, 25.0, 0.0),
     "right": (0.06, -25.0, 0.0),

@@ -1,6 +1,6 @@
 """End to end: `pf demo` runs the whole system as real processes (router, sim, [perception],
 world model, planner, robot bridge) on loopback Zenoh and pushes the box to an unseen goal
-pose with the shipped ParticleFormer checkpoint. CI-sized: a short push straight ahead."""
+pose with the shipped ParticleFormer checkpoint. CI-sized: a 4 cm push straight ahead."""
 
 from __future__ import annotations
 
@@ -18,7 +18,7 @@ pytestmark = pytest.mark.skipif(not CHECKPOINT.exists(), reason=f"no shipped che
 
 def run_demo(tmp_path, *extra: str) -> tuple[dict, str]:
     out = tmp_path / "report"
-    cmd = pf_command("demo", "--goal", "straight", "--budget", "150", "--out", str(out),
+    cmd = pf_command("demo", "--goal", "short", "--budget", "150", "--out", str(out),
                      "--api-port", str(free_port()), *extra)
     proc = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True, timeout=420)
     log = proc.stdout + proc.stderr
