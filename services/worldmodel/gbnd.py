@@ -38,7 +38,7 @@ import math
 import torch
 from torch import nn
 
-from services.worldmodel.model import MaterialOneHot, Normalizer
+from services.worldmodel.model import MaterialOneHot, Normalizer, tool_motion, unroll
 from services.worldmodel.registry import register_arch
 
 log = logging.getLogger(__name__)
@@ -271,18 +271,7 @@ class GBND(nn.Module):
         if A != self.cfg.action_dim:
             raise ValueError(f"actions have width {A}, model expects action_dim={self.cfg.action_dim}")
         onehot = self.material_onehot(material)
-        arm = tool_arm.long()
-        if arm.dim() == 1:
-            arm = arm.expand(B, -1)  # (B, M)
-        cols = (3 * arm.unsqueeze(-1) + torch.arange(3, device=arm.device)).unsqueeze(1).expand(B, H, -1, 3)
-        tool_u = actions.unsqueeze(2).expand(B, H, arm.shape[1], A).gather(3, cols)  # (B, H, M, 3)
-        out = []
-        x, tx = obj_x, tool_x
-        for t in range(H):
-            x = self.step(x, onehot, tx, tool_u[:, t], obj_mask, tool_mask)
-            tx = tx + tool_u[:, t]
-            out.append(x)
-        return torch.stack(out, dim=1)  # (B, H, N, 3)
+        return unroll(self.step, obj_x, onehot, tool_x, tool_motion(actions, tool_arm), obj_mask, tool_mask)
 
 
 register_arch(KIND, GBNDConfig, GBND)

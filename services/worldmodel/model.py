@@ -166,6 +166,42 @@ class EncoderBlock(nn.Module):
         return z, w
 
 
+def tool_motion(actions: torch.Tensor, tool_arm: torch.Tensor) -> torch.Tensor:
+    """Per tool point and step, its arm's displacement: columns 3a..3a+3 of the action.
+
+    Args:
+        actions: (B, H, A) end-effector displacements, A = 3 per arm.
+        tool_arm: (M,) or (B, M) arm index of each tool point.
+    Returns:
+        (B, H, M, 3)
+    """
+    B, H, A = actions.shape
+    arm = tool_arm.long()
+    if arm.dim() == 1:
+        arm = arm.expand(B, -1)  # (B, M)
+    cols = (3 * arm.unsqueeze(-1) + torch.arange(3, device=arm.device)).unsqueeze(1).expand(B, H, -1, 3)
+    return actions.unsqueeze(2).expand(B, H, arm.shape[1], A).gather(3, cols)
+
+
+def unroll(step, obj_x, onehot, tool_x, tool_u, obj_mask=None, tool_mask=None) -> torch.Tensor:
+    """Autoregressive rollout shared by every architecture: the model is fed its own predictions
+    and the tool points move by their commanded motion (inputs, not predictions).
+
+    Args:
+        step: `(x (B,N,3), onehot, tool_x (B,M,3), tool_u (B,M,3), obj_mask, tool_mask) -> (B,N,3)`.
+        tool_u: (B, H, M, 3) from `tool_motion`.
+    Returns:
+        (B, H, N, 3) object particles after each step.
+    """
+    out = []
+    x, tx = obj_x, tool_x
+    for t in range(tool_u.shape[1]):
+        x = step(x, onehot, tx, tool_u[:, t], obj_mask, tool_mask)
+        tx = tx + tool_u[:, t]
+        out.append(x)
+    return torch.stack(out, dim=1)
+
+
 class MaterialOneHot(nn.Module):
     """Material code -> one-hot row over a model's materials (shared by every architecture).
 
@@ -294,19 +330,7 @@ class ParticleFormer(nn.Module):
         if A != self.cfg.action_dim:
             raise ValueError(f"actions have width {A}, model expects action_dim={self.cfg.action_dim}")
         onehot = self.material_onehot(material)  # (N, C) or (B, N, C)
-        arm = tool_arm.long()
-        if arm.dim() == 1:
-            arm = arm.expand(B, -1)  # (B, M)
-        # Tool motion per point: columns 3a..3a+3 of its arm's action, for all steps at once.
-        cols = (3 * arm.unsqueeze(-1) + torch.arange(3, device=arm.device)).unsqueeze(1).expand(B, H, -1, 3)
-        tool_u = actions.unsqueeze(2).expand(B, H, arm.shape[1], A).gather(3, cols)  # (B, H, M, 3)
-        out = []
-        x, tx = obj_x, tool_x
-        for t in range(H):
-            x = self.step(x, onehot, tx, tool_u[:, t], obj_mask, tool_mask)
-            tx = tx + tool_u[:, t]
-            out.append(x)
-        return torch.stack(out, dim=1)  # (B, H, N, 3)
+        return unroll(self.step, obj_x, onehot, tool_x, tool_motion(actions, tool_arm), obj_mask, tool_mask)
 
 
 register_arch(KIND, ParticleFormerConfig, ParticleFormer)
