@@ -7,7 +7,7 @@ DEBIAN_PACKAGES := libusb-1.0-0 libgomp1 libegl1 libegl-mesa0 libgl1 libgl1-mesa
 TORCH := torch==2.13.0
 PYTEST_ARGS ?=
 
-.PHONY: setup system-deps test demo results clean
+.PHONY: setup system-deps test test-e2e demo results clean
 
 $(VENV)/.done: pyproject.toml
 	$(MAKE) system-deps
@@ -32,6 +32,10 @@ system-deps:
 # pytest exits 5 when it collects no test; that is not a failure of the suite.
 test: $(VENV)/.done
 	MUJOCO_GL=egl $(PY) -m pytest $(PYTEST_ARGS); rc=$$?; if [ $$rc -eq 5 ]; then rc=0; fi; exit $$rc
+
+# the end-to-end closed-loop runs of `pf demo` (real processes; a few minutes)
+test-e2e: $(VENV)/.done
+	MUJOCO_GL=egl $(PY) -m pytest -m e2e tests/launcher/test_end_to_end.py $(PYTEST_ARGS)
 
 demo: $(VENV)/.done
 	MUJOCO_GL=egl $(VENV)/bin/pf demo
