@@ -56,6 +56,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--smooth", type=float, help="pseudo-Huber epsilon of the loss in metres (default 0.003; 0 = off)")
     p.add_argument("--d-model", type=int, help="network width")
     p.add_argument("--n-heads", type=int, help="attention heads")
+    p.add_argument("--net", action="append", default=[], metavar="KEY=VALUE",
+                   help="architecture setting, repeatable (e.g. --net top_k=10 --net max_dist=0.05 for GBND, "
+                   "--net n_layers=4 for ParticleFormer); applied last")
     p.add_argument("--seed", type=int, help="seed (default 0)")
     p.add_argument("--device", help="auto (default), cpu, cuda, cuda:N")
     p.add_argument("--threads", type=int, help="torch CPU threads (cpu preset: 1; 0 = torch's choice)")
@@ -82,7 +85,37 @@ def build_config(args: argparse.Namespace):
             kw["net"][field] = flag
     if args.model == "gbnd":
         kw["net"] = {}  # the ParticleFormer widths do not apply; GBND keeps its own defaults
+    kw["net"].update(parse_net_flags(args.model, args.net))
     return TrainConfig(kind=args.model, source=args.source, **kw)
+
+
+def parse_net_flags(kind: str, items: list[str]) -> dict:
+    """``["top_k=10", "max_dist=0.05"]`` -> ``{"top_k": 10, "max_dist": 0.05}``, checked against the
+    architecture's config fields; values are read as JSON (numbers, true/false, lists) or else kept as text.
+
+    Raises:
+        ValueError: no ``=``, an unknown key, or a key set by the dataset (materials, action_dim).
+    """
+    import dataclasses
+    import json
+
+    from services.worldmodel.registry import get_arch, model_kind
+
+    arch = model_kind(kind).arch
+    fields = {f.name for f in dataclasses.fields(get_arch(arch).config_cls)} - {"materials", "action_dim"}
+    out = {}
+    for item in items:
+        key, sep, raw = item.partition("=")
+        key = key.strip().replace("-", "_")
+        if not sep or not key:
+            raise ValueError(f"--net takes KEY=VALUE, got {item!r}")
+        if key not in fields:
+            raise ValueError(f"--net {key}: not a setting of {arch}; settings: {', '.join(sorted(fields))}")
+        try:
+            out[key] = json.loads(raw)
+        except json.JSONDecodeError:
+            out[key] = raw
+    return out
 
 
 def _train(args: argparse.Namespace) -> int:

@@ -66,3 +66,32 @@ def test_pf_train_help():
     run = subprocess.run([sys.executable, "-m", "services.cli", "train", "--help"], cwd=REPO, env=_env(),
                          capture_output=True, text=True, timeout=60)
     assert run.returncode == 0 and "--preset" in run.stdout and "particleformer-cd" in run.stdout
+
+
+def test_pf_train_net_flags_reach_the_checkpoint(tmp_path):
+    from services.worldmodel.checkpoint import read_checkpoint
+
+    data = toy.write_dataset(tmp_path / "data", episodes=3, frames=6, per_side=2, tool_points=3)
+    cmd = _cmd(data, tmp_path / "gbnd", "--epochs", "1", "--steps-per-epoch", "2", "--net", "top_k=3",
+               "--net", "max_dist=0.5")
+    cmd[cmd.index("--model") + 1] = "gbnd"
+    run = subprocess.run(cmd, cwd=REPO, env=_env(), capture_output=True, text=True, timeout=120)
+    assert run.returncode == 0, run.stderr[-2000:]
+    config = read_checkpoint(tmp_path / "gbnd" / "model.pt")["config"]
+    assert config["top_k"] == 3 and config["max_dist"] == 0.5
+
+
+def test_pf_train_refuses_an_unknown_net_setting(tmp_path):
+    data = toy.write_dataset(tmp_path / "data", episodes=3, frames=6, per_side=2, tool_points=3)
+    run = subprocess.run(_cmd(data, tmp_path / "out", "--net", "top_k=3"), cwd=REPO, env=_env(),
+                         capture_output=True, text=True, timeout=60)
+    assert run.returncode == 2 and "--net top_k: not a setting of particleformer" in run.stderr
+    assert not (tmp_path / "out" / "model.pt").exists()
+
+
+def test_eval_all_episodes_default_per_task():
+    from services.worldmodel.evaluation.pipeline import DEFAULT_EPISODES, episodes_for
+
+    assert episodes_for("box_pushing", None) == 300
+    assert episodes_for("rope", None) == DEFAULT_EPISODES == 100
+    assert episodes_for("box_pushing", 7) == episodes_for("rope", 7) == 7

@@ -150,7 +150,8 @@ def _register_all(ev_sub: argparse._SubParsersAction) -> None:
     al.add_argument("--models-dir", default="models", help="checkpoint root, <task>/<kind>/ (default models)")
     al.add_argument("--tasks", nargs="+", default=list(ALL_TASKS), choices=ALL_TASKS, help="tasks (default all 7)")
     al.add_argument("--kinds", nargs="+", default=list(ALL_KINDS), choices=ALL_KINDS, help="models (default all 3)")
-    al.add_argument("--episodes", type=int, default=100, help="episodes per task (default 100)")
+    al.add_argument("--episodes", type=int, default=None,
+                    help="episodes per task (default 100; box_pushing 300, the data of the model pf demo uses)")
     al.add_argument("--frames", type=int, default=30, help="frames per episode (default 30)")
     al.add_argument("--seed", type=int, default=0, help="datagen base seed (default 0)")
     al.add_argument("--workers", type=int, default=1, help="datagen worker processes (default 1)")

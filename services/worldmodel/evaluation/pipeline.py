@@ -29,6 +29,14 @@ log = logging.getLogger(__name__)
 
 ALL_TASKS = ("rope", "granular", "cloth", "box_pushing", "cloth_gathering", "rope_maneuver", "rope_sweeping")
 ALL_KINDS = ("particleformer", "particleformer-cd", "gbnd")
+DEFAULT_EPISODES = 100
+# box_pushing keeps the 300 episodes its shipped models (the ones `pf demo` plans with) were trained on.
+TASK_EPISODES = {"box_pushing": 300}
+
+
+def episodes_for(task: str, episodes: int | None) -> int:
+    """Episodes generated for ``task``: ``episodes`` when given, else the task's documented default."""
+    return episodes if episodes is not None else TASK_EPISODES.get(task, DEFAULT_EPISODES)
 
 
 @dataclasses.dataclass
@@ -41,7 +49,8 @@ class PipelineConfig:
         models_dir: checkpoint root (``<models_dir>/<task>/<kind>/model.pt`` + ``card.json``).
         tasks: tasks to run.
         kinds: model kinds to train per task.
-        episodes, frames, seed, workers: ``pf datagen`` settings.
+        episodes: episodes per task; None = ``TASK_EPISODES`` or ``DEFAULT_EPISODES``.
+        frames, seed, workers: ``pf datagen`` settings.
         train_args: extra ``pf train`` flags shared by every model (e.g. ``["--epochs", "2"]``).
         eval_k: rollout steps of ``pf eval``.
         retrain: train again even when ``model.pt`` exists (``--restart``).
@@ -53,7 +62,7 @@ class PipelineConfig:
     models_dir: str = "models"
     tasks: tuple[str, ...] = ALL_TASKS
     kinds: tuple[str, ...] = ALL_KINDS
-    episodes: int = 100
+    episodes: int | None = None
     frames: int = 30
     seed: int = 0
     workers: int = 1
@@ -71,7 +80,7 @@ class PipelineConfig:
         if bad or not self.kinds:
             raise ValueError(f"kinds must be among {ALL_KINDS}, got {list(self.kinds)}")
         for name in ("episodes", "frames", "workers", "eval_k"):
-            if getattr(self, name) < 1:
+            if getattr(self, name) is not None and getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
         if self.frames <= self.eval_k:
             raise ValueError(f"frames ({self.frames}) must exceed eval_k ({self.eval_k})")
@@ -135,7 +144,7 @@ def _run_tasks(cfg: PipelineConfig, out: Path, data_root: Path, models_root: Pat
     eval_dirs = []
     for task in cfg.tasks:
         data = data_root / task
-        _pf(["datagen", "--task", task, "--episodes", str(cfg.episodes), "--frames", str(cfg.frames), "--seed",
+        _pf(["datagen", "--task", task, "--episodes", str(episodes_for(task, cfg.episodes)), "--frames", str(cfg.frames), "--seed",
              str(cfg.seed), "--workers", str(cfg.workers), "--out", str(data), "--no-progress"], cmds)
         _pf(["data", "check", str(data)], cmds)
         ckpts, train_cmds = [], {}
