@@ -64,7 +64,7 @@ def disparity_from_depth(depth: np.ndarray, focal_baseline: float) -> np.ndarray
     return out
 
 
-METRICS = ("chamfer", "oracle", "surface", "iou", "depth_err", "depth_valid")
+METRICS = ("chamfer", "oracle", "surface", "dense", "dense_oracle", "iou", "depth_err", "depth_valid")
 
 
 @dataclass
@@ -74,7 +74,14 @@ class EpisodeAccuracy:
     particle budget, visibility and ground-truth sampling leave), the mean distance from each
     perceived particle to the oracle's dense surface (`surface`: stereo + mask error alone), mask IoU, median |depth error| on the
     object's pixels and the fraction of its pixels with a valid disparity. Metres, except IoU and
-    fractions. `absent` counts frames where the object was not perceived."""
+    fractions. `absent` counts frames where the object was not perceived.
+
+    Where the episode carries the simulator's dense ground truth (``render.surface``), `dense` is
+    the Chamfer distance between the pipeline's full-resolution cloud (every filtered, completed
+    masked pixel, before farthest-point sampling) and that dense truth, and `dense_oracle` the
+    same for the oracle: accuracy at a density where neither side's sampling is the limit. The
+    sparse `chamfer` is bounded below by sampling: two perfect, independent draws of 150 points
+    on the same box are 8-18 mm apart by this measure."""
 
     values: dict[str, dict[str, list[float]]] = field(default_factory=dict)
     absent: dict[str, int] = field(default_factory=dict)
@@ -102,6 +109,7 @@ class EpisodeAccuracy:
             rows.append({"object": name, "chamfer_mm": med("chamfer", 1e3),
                          "chamfer_p90_mm": float(np.percentile(cd, 90) * 1e3) if cd else float("nan"),
                          "oracle_mm": med("oracle", 1e3), "surface_mm": med("surface", 1e3),
+                         "dense_mm": med("dense", 1e3), "dense_oracle_mm": med("dense_oracle", 1e3),
                          "iou": med("iou"), "iou_min": float(np.min(iou)) if iou else float("nan"),
                          "depth_err_mm": med("depth_err", 1e3), "depth_valid": med("depth_valid"),
                          "frames": len(cd), "absent": self.absent.get(name, 0)})
@@ -134,6 +142,8 @@ def perceive_episode(ep, pipeline: Pipeline, evaluate: bool = False, progress: b
         truth_depth = TruthDepth()
         # no thinning: the oracle's dense cloud is the whole true visible surface
         oracle = Pipeline(replace(config, masks="sim", filters=replace(config.filters, thin=1e6)), depth=truth_depth)
+        # the same pipeline at full resolution (no thinning), judged against the dense truth
+        full = Pipeline(replace(config, filters=replace(config.filters, thin=1e6))) if r.surface is not None else None
     for t in tqdm(range(T), desc="frames", leave=False, disable=not progress):
         seg = r.segmentation[t]
         result = pipeline(r.left[t], r.right[t], calib, seg if config.masks == "sim" else None)
@@ -142,6 +152,7 @@ def perceive_episode(ep, pipeline: Pipeline, evaluate: bool = False, progress: b
             continue
         truth_depth.depth = r.depth[t]
         best = oracle(r.left[t], r.right[t], calib, seg)
+        dense = full(r.left[t], r.right[t], calib, seg if config.masks == "sim" else None) if full else None
         shape = result.labels.shape
         gt_seg = seg if seg.shape == shape else cv2.resize(seg, shape[::-1], interpolation=cv2.INTER_NEAREST)
         gt_depth = r.depth[t] if seg.shape == shape else cv2.resize(r.depth[t], shape[::-1],
@@ -165,7 +176,19 @@ def perceive_episode(ep, pipeline: Pipeline, evaluate: bool = False, progress: b
             acc.add("chamfer", obj.name, _chamfer(obj.points, truth))
             if ref.present:
                 acc.add("surface", obj.name, float(cKDTree(ref.dense).query(obj.points)[0].mean()))
+        if dense is not None:
+            for obj, ref in zip(dense.objects, best.objects):
+                surface = r.surface[t][r.surface_object_id == obj.id]
+                if obj.present and len(surface):
+                    acc.add("dense", obj.name, _chamfer_kd(obj.dense, surface))
+                if ref.present and len(surface):
+                    acc.add("dense_oracle", obj.name, _chamfer_kd(ref.dense, surface))
     return points, valid, material, acc
+
+
+def _chamfer_kd(a: np.ndarray, b: np.ndarray) -> float:
+    """`chamfer` (mean NN distance both ways, summed) by k-d trees, for clouds of many thousand points."""
+    return float(cKDTree(b).query(a)[0].mean() + cKDTree(a).query(b)[0].mean())
 
 
 def perceive_dataset(folder: str | Path, config: PerceptionConfig | None = None, evaluate: bool = False,

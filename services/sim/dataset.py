@@ -66,6 +66,10 @@ class Render:
         K: (3, 3) float32 intrinsics shared by both cameras.
         baseline: metres between the two optical centres (right camera at +x of the left).
         T_base_cam: (4, 4) float32 pose of the left camera in the base frame (OpenCV axes).
+        surface: optional (T, D, 3) float32 dense ground-truth points of every object per frame
+            (`World.surface_points`), for judging perception at a density where the sampling of
+            the tracked particles is not the limit; None in files written before it existed.
+        surface_object_id: (D,) uint16 object id of each surface point (with ``surface``).
     """
 
     left: np.ndarray
@@ -75,6 +79,8 @@ class Render:
     K: np.ndarray
     baseline: float
     T_base_cam: np.ndarray
+    surface: np.ndarray | None = None
+    surface_object_id: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         self.left = _check("render.left", self.left, np.uint8, 4)
@@ -92,6 +98,15 @@ class Render:
         if not self.baseline > 0:
             raise ValueError(f"render.baseline must be > 0, got {self.baseline}")
         self.baseline = float(self.baseline)
+        if (self.surface is None) != (self.surface_object_id is None):
+            raise ValueError("render.surface and render.surface_object_id come together")
+        if self.surface is not None:
+            self.surface = _check("render.surface", self.surface, np.float32, 3)
+            self.surface_object_id = _check("render.surface_object_id", self.surface_object_id, np.uint16, 1)
+            T, D, C = self.surface.shape
+            if T != self.left.shape[0] or C != 3 or self.surface_object_id.shape != (D,):
+                raise ValueError(f"render.surface must be ({self.left.shape[0]}, D, 3) with (D,) ids, got "
+                                 f"{self.surface.shape} and {self.surface_object_id.shape}")
 
 
 @dataclasses.dataclass
@@ -263,6 +278,9 @@ def write_episode(path: str | os.PathLike, ep: Episode) -> Path:
                                  compression_opts=1, chunks=(1, *r.depth.shape[1:]))
                 f.create_dataset("render/K", data=r.K)
                 f.create_dataset("render/T_base_cam", data=r.T_base_cam)
+                if r.surface is not None:
+                    f.create_dataset("render/surface", data=r.surface, compression="gzip", compression_opts=1)
+                    f.create_dataset("render/surface_object_id", data=r.surface_object_id)
                 f["render"].attrs["baseline"] = r.baseline
             if ep.perceived is not None:
                 f.create_dataset("perceived/points", data=ep.perceived.points)
@@ -293,7 +311,9 @@ def read_episode(path: str | os.PathLike, render: bool = True) -> Episode:
                 g = f["render"]
                 rend = Render(left=g["left"][()], right=g["right"][()], depth=g["depth"][()],
                               segmentation=g["segmentation"][()], K=g["K"][()],
-                              baseline=float(g.attrs["baseline"]), T_base_cam=g["T_base_cam"][()])
+                              baseline=float(g.attrs["baseline"]), T_base_cam=g["T_base_cam"][()],
+                              surface=g["surface"][()] if "surface" in g else None,
+                              surface_object_id=g["surface_object_id"][()] if "surface_object_id" in g else None)
             perc = None
             if "perceived" in f:
                 g = f["perceived"]

@@ -102,7 +102,8 @@ class StereoRenderer:
         return {int(mujoco.mjtObj.mjOBJ_GEOM): geoms, int(mujoco.mjtObj.mjOBJ_FLEX): flexes}
 
     def render(self, world) -> dict[str, np.ndarray]:
-        """One frame: left/right (H, W, 3) uint8, depth (H, W) f4 metres, segmentation (H, W) i4."""
+        """One frame: left/right (H, W, 3) uint8, depth (H, W) f4 metres, segmentation (H, W) i4,
+        and the dense ground-truth surface (`World.surface_points`) at the same instant."""
         self._bind(world)
         r, d = self._renderer, world.data
         out = {}
@@ -121,15 +122,20 @@ class StereoRenderer:
             hit = seg[..., 1] == typ
             ids[hit] = table[np.clip(seg[..., 0][hit], 0, len(table) - 1)]
         out["segmentation"] = ids
+        if hasattr(world, "surface_points"):
+            out["surface"], out["surface_object_id"] = world.surface_points()
         return out
 
     def stack(self, frames: list[dict]):
         """A `services.sim.dataset.Render` from per-frame renders."""
         from services.sim.dataset import Render
+        dense = all("surface" in f for f in frames)
         return Render(left=np.stack([f["left"] for f in frames]), right=np.stack([f["right"] for f in frames]),
                       depth=np.stack([f["depth"] for f in frames]),
                       segmentation=np.stack([f["segmentation"] for f in frames]), K=self.K, baseline=BASELINE,
-                      T_base_cam=camera_pose(0).astype(np.float32))
+                      T_base_cam=camera_pose(0).astype(np.float32),
+                      surface=np.stack([f["surface"] for f in frames]) if dense else None,
+                      surface_object_id=frames[0]["surface_object_id"] if dense else None)
 
     def close(self) -> None:
         if self._renderer is not None:

@@ -67,6 +67,44 @@ class Tracker:
 
 
 @dataclasses.dataclass
+class _DenseTracker:
+    """How `World.surface_points` reads one object: box geoms with local face grids, flex weights, or bodies."""
+
+    kind: str
+    geoms: list = dataclasses.field(default_factory=list)
+    index: np.ndarray | None = None
+    weight: np.ndarray | None = None
+
+
+SURFACE_SPACING = 0.003  # m between dense ground-truth points on a rigid box face
+CLOTH_GRID = 64  # dense ground-truth points per side of a cloth
+ROPE_POINTS = 400  # dense ground-truth points along a rope
+
+
+def box_face_grid(half, spacing: float) -> np.ndarray:
+    """(P, 3) points on a regular grid (about ``spacing`` apart) on all six faces of a box, box frame.
+
+    Each face gets ``ceil(side / spacing)`` cells per side, one point per cell centre, so the
+    points tile the surface evenly and reach within half a cell of every edge.
+    """
+    half = np.asarray(half, float)
+    pts = []
+    for axis in range(3):
+        a, b = [k for k in range(3) if k != axis]
+        na, nb = (max(1, int(np.ceil(2 * half[k] / spacing))) for k in (a, b))
+        ga = (np.arange(na) + 0.5) / na * 2 - 1
+        gb = (np.arange(nb) + 0.5) / nb * 2 - 1
+        grid = np.stack(np.meshgrid(ga, gb, indexing="ij"), -1).reshape(-1, 2)
+        for sign in (1.0, -1.0):
+            face = np.empty((len(grid), 3))
+            face[:, axis] = sign * half[axis]
+            face[:, a] = grid[:, 0] * half[a]
+            face[:, b] = grid[:, 1] * half[b]
+            pts.append(face)
+    return np.concatenate(pts)
+
+
+@dataclasses.dataclass
 class SceneSpec:
     """Everything a World needs; produced by a task builder from a seed.
 
@@ -126,6 +164,7 @@ class World:
         self.tool_arm = np.concatenate([np.full(len(t.points), t.arm, np.uint8) for t in spec.tools])
         mujoco.mj_forward(self.model, self.data)
         self.time_steps = 0
+        self._surface: list[_DenseTracker] | None = None
 
     @staticmethod
     def _count(tr: Tracker) -> int:
@@ -226,6 +265,72 @@ class World:
             else:
                 out.append(d.xpos[self._body_ids[tr.object_id]])
         return np.concatenate(out).astype(np.float32)
+
+    def surface_points(self) -> tuple[np.ndarray, np.ndarray]:
+        """Dense ground truth for judging perception: many more points than the tracked particles.
+
+        Per object, by tracker kind: a rigid body's box geoms, a regular grid of spacing
+        ``SURFACE_SPACING`` on every face (world frame, from the geoms' poses); a cloth (a flex
+        read with 4-vertex weights), a ``CLOTH_GRID`` x ``CLOTH_GRID`` bilinear grid over the whole
+        sheet; a rope (2-vertex weights), ``ROPE_POINTS`` points along its centreline; grains, one
+        point per grain centre (the particles already are the whole object).
+
+        Returns:
+            ``(points (D, 3) f4, object_id (D,) u2)``; the layout is fixed for a world.
+        """
+        if self._surface is None:
+            self._surface = [self._dense_tracker(tr) for tr in self.spec.trackers]
+        d = self.data
+        out = []
+        for tr, dense in zip(self.spec.trackers, self._surface):
+            if dense.kind == "geoms":
+                for gid, local in dense.geoms:
+                    out.append(local @ d.geom_xmat[gid].reshape(3, 3).T + d.geom_xpos[gid])
+            elif dense.kind == "flex":
+                verts = d.flexvert_xpos[self._flex_adr[tr.name]:]
+                out.append(np.einsum("pk,pkc->pc", dense.weight, verts[dense.index]))
+            else:
+                out.append(d.xpos[self._body_ids[tr.object_id]])
+        ids = np.concatenate([np.full(len(o), tr.object_id, np.uint16) for o, tr in zip(out, self._surface_owner())])
+        return np.concatenate(out).astype(np.float32), ids
+
+    def _surface_owner(self) -> list[Tracker]:
+        """The tracker each block of `surface_points` belongs to, in output order."""
+        owners = []
+        for tr, dense in zip(self.spec.trackers, self._surface):
+            owners.extend([tr] * (len(dense.geoms) if dense.kind == "geoms" else 1))
+        return owners
+
+    def _dense_tracker(self, tr: Tracker) -> _DenseTracker:
+        m = self.model
+        if tr.kind == "body":
+            bid = m.body(tr.name).id
+            geoms = [(g, box_face_grid(m.geom_size[g], SURFACE_SPACING))
+                     for g in range(m.body_geomadr[bid], m.body_geomadr[bid] + m.body_geomnum[bid])
+                     if m.geom_type[g] == mujoco.mjtGeom.mjGEOM_BOX]
+            if not geoms:
+                raise ValueError(f"body {tr.name!r} has no box geom to sample a dense surface from")
+            return _DenseTracker("geoms", geoms=geoms)
+        if tr.kind == "flex":
+            fid = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_FLEX, tr.name)
+            nvert = int(m.flex_vertnum[fid])
+            if tr.index.shape[1] == 4:  # cloth: vertex index = i * n + j on an n x n grid
+                n = int(round(np.sqrt(nvert)))
+                g = np.linspace(0, n - 1, CLOTH_GRID)
+                uv = np.stack(np.meshgrid(g, g, indexing="ij"), -1).reshape(-1, 2)
+                ij = np.minimum(np.floor(uv).astype(int), n - 2)
+                f = uv - ij
+                i, j = ij[:, 0], ij[:, 1]
+                index = np.stack([i * n + j, (i + 1) * n + j, i * n + j + 1, (i + 1) * n + j + 1], 1)
+                weight = np.stack([(1 - f[:, 0]) * (1 - f[:, 1]), f[:, 0] * (1 - f[:, 1]), (1 - f[:, 0]) * f[:, 1],
+                                   f[:, 0] * f[:, 1]], 1)
+            else:  # rope: along the centreline through consecutive vertices
+                s = np.linspace(0, nvert - 1, ROPE_POINTS)
+                i0 = np.minimum(np.floor(s).astype(int), nvert - 2)
+                w1 = s - i0
+                index, weight = np.stack([i0, i0 + 1], 1), np.stack([1 - w1, w1], 1)
+            return _DenseTracker("flex", index=index, weight=weight)
+        return _DenseTracker("bodies")
 
     def penetration(self) -> float:
         """Deepest contact penetration now (m, >= 0)."""

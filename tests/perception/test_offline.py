@@ -14,18 +14,29 @@ from tests.conftest import pf_command
 from tests.perception.conftest import BLUE_BOX, RED_CLOTH, REPO
 
 
-def _dataset(folder, scene):
-    box = box_surface_points(BLUE_BOX, 0.005)
+def _seen_faces(spacing):
+    box = box_surface_points(BLUE_BOX, spacing)
     lo_y = BLUE_BOX.center[1] - BLUE_BOX.size[1] / 2
     box = box[(box[:, 2] > BLUE_BOX.size[2] - 1e-6) | (box[:, 1] < lo_y + 1e-6)]  # the faces the camera sees
-    cloth = box_surface_points(RED_CLOTH, 0.005)
+    cloth = box_surface_points(RED_CLOTH, spacing)
     cloth = cloth[cloth[:, 2] > RED_CLOTH.center[2]]  # its top face
+    return box, cloth
+
+
+def _dataset(folder, scene, dense_truth=False):
+    box, cloth = _seen_faces(0.005)
     pts = np.concatenate([box, cloth])
     T = 2
     cam = scene.camera
+    surface = ids = None
+    if dense_truth:  # the same faces on a 1.5 mm grid, as `World.surface_points` gives for sim episodes
+        dbox, dcloth = _seen_faces(0.0015)
+        surface = np.stack([np.concatenate([dbox, dcloth])] * T).astype(np.float32)
+        ids = np.array([0] * len(dbox) + [1] * len(dcloth), np.uint16)
     render = Render(left=np.stack([scene.left] * T), right=np.stack([scene.right] * T),
                     depth=np.stack([scene.depth] * T), segmentation=np.stack([scene.segmentation] * T),
-                    K=cam.K.astype(np.float32), baseline=cam.baseline, T_base_cam=cam.T_base_cam.astype(np.float32))
+                    K=cam.K.astype(np.float32), baseline=cam.baseline, T_base_cam=cam.T_base_cam.astype(np.float32),
+                    surface=surface, surface_object_id=ids)
     ep = Episode(task="box_pushing", seed=0, points=np.stack([pts] * T).astype(np.float32),
                  material=np.array([1] * len(box) + [4] * len(cloth), np.uint8),
                  object_id=np.array([0] * len(box) + [1] * len(cloth), np.uint16),
@@ -56,6 +67,19 @@ def test_pf_perceive_stores_perceived_clouds_and_reports_accuracy(tmp_path, scen
     # Chamfer of a ~400-point sample against a 5 mm grid: sampling alone contributes ~4 mm
     assert rows["box"]["frames"] == 2 and rows["box"]["chamfer_mm"] < 8
     assert rows["cloth"]["chamfer_mm"] < 8 and rows["cloth"]["iou"] == 1.0  # sim masks
+    assert np.isnan(rows["box"]["dense_mm"])  # no dense truth in this dataset
+
+
+def test_pf_perceive_judges_the_full_resolution_cloud_against_a_dense_truth(tmp_path, scene):
+    _dataset(tmp_path / "data", scene, dense_truth=True)
+    out = subprocess.run(pf_command("perceive", "--data", str(tmp_path / "data"), "--eval", "--json",
+                                    str(tmp_path / "acc.json")), cwd=REPO, capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    rows = {r["object"]: r for r in json.loads((tmp_path / "acc.json").read_text())}
+    for name in ("box", "cloth"):
+        # without the sparse sampling's floor the same clouds score lower, and true depth lower still
+        assert rows[name]["dense_oracle_mm"] < rows[name]["dense_mm"] < rows[name]["chamfer_mm"], rows[name]
+        assert rows[name]["dense_oracle_mm"] < 4.0
 
 
 def test_pf_perceive_bad_folder(tmp_path, capsys):
