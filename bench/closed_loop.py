@@ -1,7 +1,8 @@
-"""Closed-loop benchmark: box_pushing goals reached per planner model (the paper's Fig. 5 in numbers).
+"""Closed-loop benchmark: goals reached per planner model (the paper's Fig. 5 in numbers).
 
-    python bench/closed_loop.py [--goals 10] [--models particleformer,gbnd,particleformer-cd,oracle]
-                                [--checkpoint-dir models/box_pushing] [--fallback PF.pt]
+    python bench/closed_loop.py [--task box_pushing|rope_sweeping] [--goals 10]
+                                [--models particleformer,gbnd,particleformer-cd,oracle]
+                                [--checkpoint-dir models/<task>] [--fallback PF.pt]
                                 [--max-steps 30] [--settle 2] [--per-goal]
                                 [--planner-flags "--samples 32 --iterations 1 --horizon 5"]
 
@@ -16,8 +17,13 @@ all` layout; ``<checkpoint-dir>/<model>.pt`` also works) (missing ones are
 skipped with a note; ``--fallback`` stands in for a missing ParticleFormer); ``oracle`` plans with
 the simulator itself (``services/sim/oracle.py``). One torch thread.
 
-Prints one Markdown table: success rate, median final position / yaw error, median steps of the
-successful episodes, median planning time per step.
+``--task rope_sweeping`` is the multi-material case (a rope held by two grippers, 100 grains):
+world seed = goal seed, the task's own random layout, the goal the grain pile moved 4-7 cm away
+from the grippers within +-25 deg (``services.planner.closed_loop.sweep_goal``; the planner
+compares only the grains with it), success = the grains' centroid within 2 cm of the goal's.
+
+Prints one Markdown table: success rate, median final errors, median steps of the successful
+episodes, median planning time per step.
 """
 
 from __future__ import annotations
@@ -35,7 +41,7 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from services.launcher.system import PLANNER_CPU_FLAGS  # noqa: E402
-from services.planner.closed_loop import EpisodeResult, run_box_episode  # noqa: E402
+from services.planner.closed_loop import EpisodeResult, SweepResult, run_box_episode, run_sweep_episode  # noqa: E402
 from services.planner.dynamics import LocalDynamics  # noqa: E402
 from services.planner.settings import PlannerSettings  # noqa: E402
 from services.sim.oracle import SimOracle  # noqa: E402
@@ -70,21 +76,35 @@ def dynamics_factory(model: str, args: argparse.Namespace):
     return (lambda sim: LocalDynamics(wm)), str(path)
 
 
-def summary_row(model: str, note: str, results: list[EpisodeResult]) -> str:
+def summary_row(model: str, note: str, results: list[EpisodeResult] | list[SweepResult]) -> str:
     ok = [r for r in results if r.reached]
     med = statistics.median
     steps = f"{med([r.steps for r in ok]):.0f}" if ok else "-"
-    return (f"| {model} | {len(ok)}/{len(results)} ({100 * len(ok) / len(results):.0f}%) "
-            f"| {med([r.position_error_m for r in results]) * 100:.1f} | {med([r.yaw_error_deg for r in results]):.1f} "
+    if isinstance(results[0], SweepResult):
+        errors = (f"{med([r.centroid_error_m for r in results]) * 100:.1f} "
+                  f"| {med([r.chamfer_m for r in results]) * 100:.1f}")
+    else:
+        errors = f"{med([r.position_error_m for r in results]) * 100:.1f} | {med([r.yaw_error_deg for r in results]):.1f}"
+    return (f"| {model} | {len(ok)}/{len(results)} ({100 * len(ok) / len(results):.0f}%) | {errors} "
             f"| {steps} | {med([r.plan_s for r in results]):.2f} | {note} |")
+
+
+def goal_row(model: str, r: EpisodeResult | SweepResult) -> str:
+    if isinstance(r, SweepResult):
+        errors = (f"{r.start_centroid_error_m * 100:.1f} | {r.centroid_error_m * 100:.1f} "
+                  f"| {r.start_chamfer_m * 100:.1f} | {r.chamfer_m * 100:.1f}")
+    else:
+        errors = f"{r.start_error_m * 100:.1f} | {r.position_error_m * 100:.1f} | {r.yaw_error_deg:.1f}"
+    return f"| {model} | {r.goal} | {'yes' if r.reached else 'no'} | {errors} | {r.steps} | {r.plan_s:.2f} |"
 
 
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--task", default="box_pushing", choices=("box_pushing", "rope_sweeping"))
     parser.add_argument("--goals", type=int, default=10, help="goals (seeds 0..N-1) per model")
     parser.add_argument("--first-seed", type=int, default=0)
     parser.add_argument("--models", default=",".join(MODELS), help=f"comma-separated, of {', '.join(MODELS)}")
-    parser.add_argument("--checkpoint-dir", default="models/box_pushing")
+    parser.add_argument("--checkpoint-dir", default="", help="default models/<task>")
     parser.add_argument("--fallback", default="", help="ParticleFormer checkpoint used when the shipped one is missing")
     parser.add_argument("--work", default="/tmp/closedloop", help="where the fallback is copied")
     parser.add_argument("--max-steps", type=int, default=30)
@@ -92,6 +112,7 @@ def main() -> int:
     parser.add_argument("--planner-flags", default=" ".join(PLANNER_CPU_FLAGS), help="`pf planner` flags")
     parser.add_argument("--per-goal", action="store_true", help="also print one row per goal")
     args = parser.parse_args()
+    args.checkpoint_dir = args.checkpoint_dir or f"models/{args.task}"
     torch.set_num_threads(1)
     logging.basicConfig(level=logging.WARNING)
     flags = shlex.split(args.planner_flags)
@@ -107,23 +128,31 @@ def main() -> int:
         settings = planner_settings(flags, model)
         results = []
         for seed in seeds:
-            r = run_box_episode(settings, factory, seed, max_steps=args.max_steps, settle_periods=args.settle)
+            run = run_sweep_episode if args.task == "rope_sweeping" else run_box_episode
+            r = run(settings, factory, seed, max_steps=args.max_steps, settle_periods=args.settle)
             results.append(r)
-            per_goal.append(f"| {model} | {r.goal} | {'yes' if r.reached else 'no'} | {r.start_error_m * 100:.1f} "
-                            f"| {r.position_error_m * 100:.1f} | {r.yaw_error_deg:.1f} | {r.steps} | {r.plan_s:.2f} |")
+            per_goal.append(goal_row(model, r))
             print(per_goal[-1], file=sys.stderr, flush=True)
         rows.append(summary_row(model, note, results))
-    print(f"\nbox_pushing closed loop: {args.goals} random unseen goals (seeds {seeds.start}..{seeds.stop - 1}), "
-          f"`pf planner {args.planner_flags}`, at most {args.max_steps} steps, success = within 2 cm and 10 deg\n")
-    print("| model | success | final pos. err. cm (median) | final yaw err. deg (median) | steps (median, successes) "
-          "| plan s/step (median) | checkpoint |")
+    sweep = args.task == "rope_sweeping"
+    success = "grains' centroid within 2 cm of the goal's" if sweep else "within 2 cm and 10 deg"
+    print(f"\n{args.task} closed loop: {args.goals} random unseen goals (seeds {seeds.start}..{seeds.stop - 1}), "
+          f"`pf planner {args.planner_flags}`, at most {args.max_steps} steps, success = {success}\n")
+    errors = ("final centroid err. cm (median) | final grains Chamfer cm (median)" if sweep
+              else "final pos. err. cm (median) | final yaw err. deg (median)")
+    print(f"| model | success | {errors} | steps (median, successes) | plan s/step (median) | checkpoint |")
     print("|---|---|---|---|---|---|---|")
     print("\n".join(rows))
     for n in notes:
         print(f"\n- {n}")
     if args.per_goal:
-        print("\n| model | goal | reached | start err. cm | final pos. err. cm | final yaw err. deg | steps | plan s |")
-        print("|---|---|---|---|---|---|---|---|")
+        if sweep:
+            print("\n| model | goal | reached | start centroid err. cm | final centroid err. cm | start Chamfer cm "
+                  "| final Chamfer cm | steps | plan s |")
+            print("|---|---|---|---|---|---|---|---|---|")
+        else:
+            print("\n| model | goal | reached | start err. cm | final pos. err. cm | final yaw err. deg | steps | plan s |")
+            print("|---|---|---|---|---|---|---|---|")
         print("\n".join(per_goal))
     return 0
 

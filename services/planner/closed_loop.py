@@ -27,12 +27,14 @@ from typing import Any
 import numpy as np
 import torch
 
+from services.common.geometry import chamfer
 from services.common.messages import CommandAck, Goal, ObjectInfo, ParticleSnapshot, RobotCommand
 from services.launcher.demo import PlanarPose, draw_goal, rigid_pose, wrap
 from services.planner.controller import Controller, ControllerConfig
 from services.planner.costs import planar_yaw
 from services.planner.service import cost_config, gated, mppi_config
 from services.planner.settings import PlannerSettings
+from services.sim.dataset import GRANULAR
 from services.sim.simulator import Simulator
 
 log = logging.getLogger(__name__)
@@ -160,7 +162,24 @@ def run_box_episode(settings: PlannerSettings, dynamics_for: Callable[[Simulator
                               snapshot_max_age=1e9)
     ctl = Controller(config, mppi_config(settings), cost_config(settings), gated(dynamics_for(sim), settings),
                      link.snapshots, link)
-    ctl.set_goal(goal_msg)
+    plan_times = _drive(ctl, link, goal_msg, max_steps)
+    pos_err, yaw_err = errors()
+    result = EpisodeResult(seed=seed, goal=goal_msg.name, reached=pos_err <= tolerance and yaw_err <= yaw_tolerance_deg,
+                           position_error_m=pos_err, yaw_error_deg=yaw_err, start_error_m=start_error,
+                           steps=link.commands, planner_state=ctl.state,
+                           plan_s=statistics.median(plan_times) if plan_times else 0.0,
+                           wall_s=time.perf_counter() - t0)
+    log.info("seed %d %s: %s, %.1f cm / %.1f deg after %d steps", seed, result.goal,
+             "reached" if result.reached else "not reached", pos_err * 100, yaw_err, result.steps)
+    return result
+
+
+def _drive(ctl: Controller, link: SimLink, goal: Goal, max_steps: int) -> list[float]:
+    """Set the goal, start, and step the controller until it stops or ``max_steps`` commands went out.
+
+    Returns the planning time of each step that sent a command.
+    """
+    ctl.set_goal(goal)
     ctl.start()
     plan_times = []
     while ctl.state == "planning" and link.commands < max_steps:
@@ -170,12 +189,86 @@ def run_box_episode(settings: PlannerSettings, dynamics_for: Callable[[Simulator
             plan_times.append(ctl.last_plan["compute_s"])
         elif ctl.state == "planning":  # a step that sent nothing and did not finish: a bug, not a plan
             raise RuntimeError(f"controller sent nothing: {ctl.reason}")
-    pos_err, yaw_err = errors()
-    result = EpisodeResult(seed=seed, goal=goal_msg.name, reached=pos_err <= tolerance and yaw_err <= yaw_tolerance_deg,
-                           position_error_m=pos_err, yaw_error_deg=yaw_err, start_error_m=start_error,
-                           steps=link.commands, planner_state=ctl.state,
-                           plan_s=statistics.median(plan_times) if plan_times else 0.0,
-                           wall_s=time.perf_counter() - t0)
-    log.info("seed %d %s: %s, %.1f cm / %.1f deg after %d steps", seed, result.goal,
-             "reached" if result.reached else "not reached", pos_err * 100, yaw_err, result.steps)
+    return plan_times
+
+
+#: the rope_sweeping goal: the grains' pile moved this far (m) from where it lies, in a direction
+#: within ``SWEEP_SPREAD_DEG`` of the one from the grippers' midpoint to the pile
+SWEEP_DISTANCE = (0.04, 0.07)
+SWEEP_SPREAD_DEG = 25.0
+SWEEP_SEED_STREAM = 2_000_003  # goal draws use SeedSequence([seed, this]): no dataset draws from it
+
+
+def sweep_goal(sim: Simulator, seed: int, tolerance: float) -> tuple[Goal, np.ndarray]:
+    """A rope_sweeping goal for ``sim``'s current world: the grain cloud translated.
+
+    Returns:
+        (the Goal, as the planner gets it: the grains' target cloud; the (2,) target centroid).
+    """
+    w = sim.world
+    grains = w.particles()[w.material == GRANULAR]
+    mid = w.tool_points()[:, :2].mean(0)
+    centre = grains[:, :2].mean(0)
+    heading = math.atan2(centre[1] - mid[1], centre[0] - mid[0])
+    rng = np.random.default_rng([seed, SWEEP_SEED_STREAM])
+    angle = heading + math.radians(rng.uniform(-SWEEP_SPREAD_DEG, SWEEP_SPREAD_DEG))
+    dist = rng.uniform(*SWEEP_DISTANCE)
+    shift = np.array([dist * math.cos(angle), dist * math.sin(angle), 0.0], np.float32)
+    goal = Goal(points=(grains + shift).astype(np.float32),
+                name=f"grains {dist * 100:.0f}cm@{math.degrees(angle - heading):+.0f}deg", tolerance=tolerance)
+    return goal, centre + shift[:2]
+
+
+@dataclasses.dataclass
+class SweepResult:
+    """One rope_sweeping goal's outcome (from the simulator's ground truth)."""
+
+    seed: int
+    goal: str
+    reached: bool
+    centroid_error_m: float  # grains' centroid to the goal's, at the end
+    start_centroid_error_m: float
+    chamfer_m: float  # grains to the goal cloud, at the end
+    start_chamfer_m: float
+    steps: int
+    planner_state: str
+    plan_s: float
+    wall_s: float
+
+
+def run_sweep_episode(settings: PlannerSettings, dynamics_for: Callable[[Simulator], Any], seed: int,
+                      max_steps: int = 30, settle_periods: int = 0, tolerance: float = 0.02,
+                      planner_tolerance: float = 0.005) -> SweepResult:
+    """Run the planner on rope_sweeping (world ``seed``, the rope held by both grippers) towards
+    a translated grain pile (`sweep_goal`), planning on the grains' cloud only (``goal_materials``).
+
+    Success: the grains' centroid ends within ``tolerance`` of the goal's. The planner itself
+    stops early only if the grains' Chamfer distance to the goal drops under ``planner_tolerance``.
+    """
+    t0 = time.perf_counter()
+    sim = Simulator("rope_sweeping", seed)
+    link = SimLink(sim, settle_periods)
+    goal_msg, target = sweep_goal(sim, seed, planner_tolerance)
+    goal_pts = torch.from_numpy(goal_msg.points)
+
+    def errors() -> tuple[float, float]:
+        g = sim.world.particles()[sim.world.material == GRANULAR]
+        cd = float(chamfer(torch.from_numpy(g)[None], goal_pts[None])[0])
+        return float(np.linalg.norm(g[:, :2].mean(0) - target)), cd
+
+    start_err, start_cd = errors()
+    settings = settings.model_copy(update={"goal_materials": [GRANULAR], "arm": list(sim.arms)})
+    config = ControllerConfig(scene="closed-loop", model=settings.model, arms=tuple(sim.arms), timeout=1e9,
+                              snapshot_max_age=1e9)
+    ctl = Controller(config, mppi_config(settings), cost_config(settings), gated(dynamics_for(sim), settings),
+                     link.snapshots, link)
+    plan_times = _drive(ctl, link, goal_msg, max_steps)
+    err, cd = errors()
+    result = SweepResult(seed=seed, goal=goal_msg.name, reached=err <= tolerance, centroid_error_m=err,
+                         start_centroid_error_m=start_err, chamfer_m=cd, start_chamfer_m=start_cd,
+                         steps=link.commands, planner_state=ctl.state,
+                         plan_s=statistics.median(plan_times) if plan_times else 0.0, wall_s=time.perf_counter() - t0)
+    log.info("seed %d %s: %s, centroid %.1f cm (from %.1f), Chamfer %.1f cm (from %.1f) after %d steps", seed,
+             result.goal, "reached" if result.reached else "not reached", err * 100, start_err * 100, cd * 100,
+             start_cd * 100, result.steps)
     return result

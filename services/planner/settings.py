@@ -83,6 +83,8 @@ class PlannerSettings(ServiceSettings):
     workspace_high: list[float] = Field(default_factory=lambda: [0.6, 0.6, 0.6], description="workspace box high corner (m)")
     no_pass_materials: list[int] = Field(default_factory=lambda: [1], description="materials the tool must not pass through")
     clearance: float = Field(0.01, description="penetration clearance (m), about the particle spacing")
+    goal_materials: list[int] = Field(default_factory=list,
+                                      description="materials a goal cloud is compared with (empty: every particle)")
     http_host: str = Field("127.0.0.1", description="HTTP API bind address (non-loopback needs --api-token)")
     http_port: int = Field(8700, description="HTTP API port (0: no HTTP API)")
     api_token: str = Field("", description="HTTP API token required on mutating routes (required off loopback)")

@@ -56,3 +56,55 @@ def test_sim_link_steps_the_world_by_the_command() -> None:
 def test_negative_contact_weight_is_refused(field: str) -> None:
     with pytest.raises(ValueError, match=field):
         settings(**{field: -1.0})
+
+
+class StayPut:
+    """A model that predicts nothing moves (the planner then has no reason to prefer any action)."""
+
+    def __call__(self, state, actions):
+        return state.points[None, None].expand(actions.shape[0], actions.shape[1], -1, -1).clone()
+
+    def ping(self) -> bool:
+        return True
+
+
+def test_sweep_goal_moves_the_grain_pile_away_from_the_grippers() -> None:
+    import math
+
+    from services.planner.closed_loop import SWEEP_DISTANCE, SWEEP_SPREAD_DEG, sweep_goal
+    from services.sim.dataset import GRANULAR
+
+    shifts = []
+    for seed in (0, 1, 2):
+        sim = Simulator("rope_sweeping", seed=seed)
+        w = sim.world
+        grains = w.particles()[w.material == GRANULAR]
+        goal, target = sweep_goal(sim, seed, tolerance=0.005)
+        shift = goal.points - grains
+        assert np.ptp(shift, axis=0).max() < 1e-6  # a pure translation of the pile, in the table plane
+        d = shift[0]
+        assert d[2] == 0 and SWEEP_DISTANCE[0] <= np.hypot(d[0], d[1]) <= SWEEP_DISTANCE[1]
+        away = grains[:, :2].mean(0) - w.tool_points()[:, :2].mean(0)
+        between = math.degrees(math.acos(np.dot(away, d[:2]) / np.linalg.norm(away) / np.linalg.norm(d[:2])))
+        assert between <= SWEEP_SPREAD_DEG + 1e-3
+        np.testing.assert_allclose(target, grains[:, :2].mean(0) + d[:2], atol=1e-6)
+        again, _ = sweep_goal(Simulator("rope_sweeping", seed=seed), seed, tolerance=0.005)
+        np.testing.assert_array_equal(again.points, goal.points)  # the same seed, the same goal
+        shifts.append(d)
+    assert not np.allclose(shifts[0], shifts[1])
+
+
+def test_sweep_episode_with_a_model_that_predicts_nothing_does_not_reach() -> None:
+    from services.planner.closed_loop import run_sweep_episode
+
+    r = run_sweep_episode(settings(), lambda sim: StayPut(), seed=3, max_steps=3)
+    assert r.steps == 3 and r.planner_state == "planning" and not r.reached
+    assert 0.035 < r.start_centroid_error_m < 0.075  # the goal's 4-7 cm shift (grains settle a little)
+    assert r.centroid_error_m > r.start_centroid_error_m - 0.01 and r.chamfer_m > 0.02
+
+
+def test_goal_materials_reach_the_cost() -> None:
+    from services.planner.service import cost_config
+
+    assert cost_config(settings()).task_materials is None
+    assert cost_config(settings(goal_materials=[2])).task_materials == (2,)
