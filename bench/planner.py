@@ -1,10 +1,10 @@
 """Planner benchmark: MPPI step latency with the world model over Zenoh vs in process, and this
 MPPI against pytorch-mppi on the same toy problem with the same sample budget.
 
-    python bench/planner.py [--device cpu] [--threads 2] [--steps 3] [--skip-zenoh] [--skip-toy]
+    python bench/planner.py [--device cpu] [--threads 2] [--steps 3] [--iterations 2] [--skip-zenoh] [--skip-toy]
                             [--rollout-return trajectory|final|cost] [--settings 64x5x200 ...]
 
-Part 1 serves a ParticleFormer (default size: d_model 64, 4 heads, 3 layers; untrained weights,
+Part 1 serves a ParticleFormer (the shipped models' size: d_model 64, 2 heads, 3 layers, ReLU; untrained weights,
 which do not change the cost of a forward pass) with `pf worldmodel` in a subprocess and plans
 with it over Zenoh (`return="trajectory"` by default, what `pf planner` uses by default), then with the same network
 in this process, alternating the two. One planning step = one `MPPI.command` with `iterations` refinement rounds of B
@@ -59,7 +59,10 @@ def make_checkpoint(path: Path) -> Path:
     from services.worldmodel.registry import build_network
 
     torch.manual_seed(0)
-    net = build_network("particleformer", {"materials": (1, 2), "action_dim": 3})
+    from services.worldmodel.cli import PRESETS
+
+    # the architecture of the shipped models (`pf train` preset cpu: width 64, 2 heads, 3 layers, ReLU)
+    net = build_network("particleformer", {"materials": (1, 2), "action_dim": 3, **PRESETS["cpu"]["net"]})
     net.norm.set(pos_center=[0.0, 0.0, 0.0], pos_scale=0.2, motion_scale=0.01, delta_scale=0.005)
     return save_checkpoint(path, make(net, name="bench", kind="particleformer", arch="particleformer"))
 
@@ -148,7 +151,7 @@ def bench_zenoh(args) -> None:
     finally:
         proc.terminate()
         proc.wait(10)
-    print(f"\nPlanning step latency, ParticleFormer d64x3, {ITERATIONS} iterations + plan evaluation, "
+    print(f"\nPlanning step latency, ParticleFormer d64x3 (2 heads, ReLU), {ITERATIONS} iterations + plan evaluation, "
           f"return={args.rollout_return}, device {args.device}, {args.threads} torch thread(s), median of {args.steps}")
     print("(overhead A/B = (Zenoh - in process) / Zenoh; transport = query wall time minus the service's own "
           "compute time, summed over the step's queries, as a share of the Zenoh step)")
@@ -218,10 +221,12 @@ def bench_toy(args) -> None:
 
 
 def main() -> None:
+    global ITERATIONS
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--steps", type=int, default=3)
+    parser.add_argument("--iterations", type=int, default=ITERATIONS, help=f"MPPI refinement rounds (default {ITERATIONS})")
     parser.add_argument("--skip-zenoh", action="store_true")
     parser.add_argument("--rollout-return", default="trajectory", choices=["trajectory", "final", "cost"],
                         help="what the rollout service returns over Zenoh")
@@ -229,6 +234,7 @@ def main() -> None:
                         type=lambda v: tuple(int(x) for x in v.split("x")), help="(B, H, N) settings, e.g. 64x5x200")
     parser.add_argument("--skip-toy", action="store_true")
     args = parser.parse_args()
+    ITERATIONS = args.iterations
     torch.set_num_threads(args.threads)
     if not args.skip_toy:
         bench_toy(args)
