@@ -157,12 +157,7 @@ def run_box_episode(settings: PlannerSettings, dynamics_for: Callable[[Simulator
         return float(np.hypot(xy[0] - target.x, xy[1] - target.y)), math.degrees(abs(wrap(yaw - target.yaw)))
 
     start_error, _ = errors()
-    # the world stands still while the planner thinks here, so no snapshot goes stale: no wall-clock bounds
-    config = ControllerConfig(scene="closed-loop", model=settings.model, arms=tuple(sim.arms), timeout=1e9,
-                              snapshot_max_age=1e9)
-    ctl = Controller(config, mppi_config(settings), cost_config(settings), gated(dynamics_for(sim), settings),
-                     link.snapshots, link)
-    plan_times = _drive(ctl, link, goal_msg, max_steps)
+    ctl, plan_times = _drive(settings, sim, link, dynamics_for, goal_msg, max_steps)
     pos_err, yaw_err = errors()
     result = EpisodeResult(seed=seed, goal=goal_msg.name, reached=pos_err <= tolerance and yaw_err <= yaw_tolerance_deg,
                            position_error_m=pos_err, yaw_error_deg=yaw_err, start_error_m=start_error,
@@ -174,11 +169,19 @@ def run_box_episode(settings: PlannerSettings, dynamics_for: Callable[[Simulator
     return result
 
 
-def _drive(ctl: Controller, link: SimLink, goal: Goal, max_steps: int) -> list[float]:
-    """Set the goal, start, and step the controller until it stops or ``max_steps`` commands went out.
+def _drive(settings: PlannerSettings, sim: Simulator, link: SimLink, dynamics_for: Callable[[Simulator], Any],
+           goal: Goal, max_steps: int) -> tuple[Controller, list[float]]:
+    """Build the `pf planner` controller on ``sim``, set the goal, start, and step it until it stops
+    or ``max_steps`` commands went out.
 
-    Returns the planning time of each step that sent a command.
+    Returns:
+        (the controller, the planning time of each step that sent a command).
     """
+    # the world stands still while the planner thinks here, so no snapshot goes stale: no wall-clock bounds
+    config = ControllerConfig(scene="closed-loop", model=settings.model, arms=tuple(sim.arms), timeout=1e9,
+                              snapshot_max_age=1e9)
+    ctl = Controller(config, mppi_config(settings), cost_config(settings), gated(dynamics_for(sim), settings),
+                     link.snapshots, link)
     ctl.set_goal(goal)
     ctl.start()
     plan_times = []
@@ -189,7 +192,7 @@ def _drive(ctl: Controller, link: SimLink, goal: Goal, max_steps: int) -> list[f
             plan_times.append(ctl.last_plan["compute_s"])
         elif ctl.state == "planning":  # a step that sent nothing and did not finish: a bug, not a plan
             raise RuntimeError(f"controller sent nothing: {ctl.reason}")
-    return plan_times
+    return ctl, plan_times
 
 
 #: the rope_sweeping goal: the grains' pile moved this far (m) from where it lies, in a direction
@@ -258,11 +261,7 @@ def run_sweep_episode(settings: PlannerSettings, dynamics_for: Callable[[Simulat
 
     start_err, start_cd = errors()
     settings = settings.model_copy(update={"goal_materials": [GRANULAR], "arm": list(sim.arms)})
-    config = ControllerConfig(scene="closed-loop", model=settings.model, arms=tuple(sim.arms), timeout=1e9,
-                              snapshot_max_age=1e9)
-    ctl = Controller(config, mppi_config(settings), cost_config(settings), gated(dynamics_for(sim), settings),
-                     link.snapshots, link)
-    plan_times = _drive(ctl, link, goal_msg, max_steps)
+    ctl, plan_times = _drive(settings, sim, link, dynamics_for, goal_msg, max_steps)
     err, cd = errors()
     result = SweepResult(seed=seed, goal=goal_msg.name, reached=err <= tolerance, centroid_error_m=err,
                          start_centroid_error_m=start_err, chamfer_m=cd, start_chamfer_m=start_cd,

@@ -20,7 +20,7 @@ import numpy as np
 from services.sim import mjcf
 from services.sim.dataset import CLOTH, GRANULAR, RIGID, ROPE
 from services.sim.policies import BimanualRopePolicy, GraspMovePolicy, PushPolicy
-from services.sim.world import SceneSpec, ToolSpec, Tracker, World
+from services.sim.world import SceneSpec, ToolSpec, Tracker, World, chain_linear, grid_bilinear
 
 PILE_VARIANTS = 16
 ROPE_SPACING = 0.015        # m between rope vertices (must exceed twice the radius)
@@ -51,22 +51,13 @@ class Task:
 
 def _rope_trackers(object_id: int, n_vert: int, n_points: int) -> Tracker:
     """Points evenly spaced along the rope centreline, interpolated between neighbouring vertices."""
-    s = np.linspace(0, n_vert - 1, n_points)
-    i0 = np.minimum(np.floor(s).astype(int), n_vert - 2)
-    w1 = s - i0
-    return Tracker(object_id, ROPE, "flex", name="rope", index=np.stack([i0, i0 + 1], 1),
-                   weight=np.stack([1 - w1, w1], 1))
+    index, weight = chain_linear(n_vert, n_points)
+    return Tracker(object_id, ROPE, "flex", name="rope", index=index, weight=weight)
 
 
 def _cloth_tracker(object_id: int, n: int, n_points: int, rng: np.random.Generator) -> Tracker:
     """Points at random places of the cloth, bilinear in their grid cell (vertex index = i * n + j)."""
-    uv = rng.uniform(0, n - 1, (n_points, 2))
-    ij = np.minimum(np.floor(uv).astype(int), n - 2)
-    f = uv - ij
-    i, j = ij[:, 0], ij[:, 1]
-    index = np.stack([i * n + j, (i + 1) * n + j, i * n + j + 1, (i + 1) * n + j + 1], 1)
-    weight = np.stack([(1 - f[:, 0]) * (1 - f[:, 1]), f[:, 0] * (1 - f[:, 1]), (1 - f[:, 0]) * f[:, 1],
-                       f[:, 0] * f[:, 1]], 1)
+    index, weight = grid_bilinear(rng.uniform(0, n - 1, (n_points, 2)), n)
     return Tracker(object_id, CLOTH, "flex", name="cloth", index=index, weight=weight)
 
 

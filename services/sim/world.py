@@ -81,6 +81,27 @@ CLOTH_GRID = 64  # dense ground-truth points per side of a cloth
 ROPE_POINTS = 400  # dense ground-truth points along a rope
 
 
+def grid_bilinear(uv: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
+    """Points at grid coordinates ``uv`` (P, 2) in [0, n - 1] of an n x n vertex grid (vertex
+    index = i * n + j) as (P, 4) vertex indices and (P, 4) bilinear weights of their cell."""
+    ij = np.minimum(np.floor(uv).astype(int), n - 2)
+    f = uv - ij
+    i, j = ij[:, 0], ij[:, 1]
+    index = np.stack([i * n + j, (i + 1) * n + j, i * n + j + 1, (i + 1) * n + j + 1], 1)
+    weight = np.stack([(1 - f[:, 0]) * (1 - f[:, 1]), f[:, 0] * (1 - f[:, 1]), (1 - f[:, 0]) * f[:, 1],
+                       f[:, 0] * f[:, 1]], 1)
+    return index, weight
+
+
+def chain_linear(n_vert: int, n_points: int) -> tuple[np.ndarray, np.ndarray]:
+    """``n_points`` evenly spaced along a chain of ``n_vert`` vertices (a rope's centreline), as
+    (P, 2) indices of neighbouring vertices and (P, 2) linear weights."""
+    s = np.linspace(0, n_vert - 1, n_points)
+    i0 = np.minimum(np.floor(s).astype(int), n_vert - 2)
+    w1 = s - i0
+    return np.stack([i0, i0 + 1], 1), np.stack([1 - w1, w1], 1)
+
+
 def box_face_grid(half, spacing: float) -> np.ndarray:
     """(P, 3) points on a regular grid (about ``spacing`` apart) on all six faces of a box, box frame.
 
@@ -317,18 +338,9 @@ class World:
             if tr.index.shape[1] == 4:  # cloth: vertex index = i * n + j on an n x n grid
                 n = int(round(np.sqrt(nvert)))
                 g = np.linspace(0, n - 1, CLOTH_GRID)
-                uv = np.stack(np.meshgrid(g, g, indexing="ij"), -1).reshape(-1, 2)
-                ij = np.minimum(np.floor(uv).astype(int), n - 2)
-                f = uv - ij
-                i, j = ij[:, 0], ij[:, 1]
-                index = np.stack([i * n + j, (i + 1) * n + j, i * n + j + 1, (i + 1) * n + j + 1], 1)
-                weight = np.stack([(1 - f[:, 0]) * (1 - f[:, 1]), f[:, 0] * (1 - f[:, 1]), (1 - f[:, 0]) * f[:, 1],
-                                   f[:, 0] * f[:, 1]], 1)
+                index, weight = grid_bilinear(np.stack(np.meshgrid(g, g, indexing="ij"), -1).reshape(-1, 2), n)
             else:  # rope: along the centreline through consecutive vertices
-                s = np.linspace(0, nvert - 1, ROPE_POINTS)
-                i0 = np.minimum(np.floor(s).astype(int), nvert - 2)
-                w1 = s - i0
-                index, weight = np.stack([i0, i0 + 1], 1), np.stack([1 - w1, w1], 1)
+                index, weight = chain_linear(nvert, ROPE_POINTS)
             return _DenseTracker("flex", index=index, weight=weight)
         return _DenseTracker("bodies")
 

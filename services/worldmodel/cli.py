@@ -97,24 +97,31 @@ def parse_net_flags(kind: str, items: list[str]) -> dict:
         ValueError: no ``=``, an unknown key, or a key set by the dataset (materials, action_dim).
     """
     import dataclasses
-    import json
 
     from services.worldmodel.registry import get_arch, model_kind
 
     arch = model_kind(kind).arch
     fields = {f.name for f in dataclasses.fields(get_arch(arch).config_cls)} - {"materials", "action_dim"}
-    out = {}
-    for item in items:
-        key, sep, raw = item.partition("=")
-        key = key.strip().replace("-", "_")
-        if not sep or not key:
-            raise ValueError(f"--net takes KEY=VALUE, got {item!r}")
+    out = {key.strip().replace("-", "_"): value for key, value in key_values(items, "--net").items()}
+    for key in out:
         if key not in fields:
             raise ValueError(f"--net {key}: not a setting of {arch}; settings: {', '.join(sorted(fields))}")
+    return out
+
+
+def key_values(items: list[str] | None, flag: str) -> dict:
+    """``["d_effect=32", "tool_edges=all"]`` -> dict, values read as JSON where they parse, else text."""
+    import json
+
+    out = {}
+    for item in items or []:
+        key, sep, value = item.partition("=")
+        if not sep or not key:
+            raise ValueError(f"{flag} takes KEY=VALUE, got {item!r}")
         try:
-            out[key] = json.loads(raw)
+            out[key] = json.loads(value)
         except json.JSONDecodeError:
-            out[key] = raw
+            out[key] = value
     return out
 
 

@@ -72,18 +72,9 @@ def _eval(args: argparse.Namespace) -> int:
 
 def _overrides(items: list[str] | None, flag: str) -> dict:
     """``["d_effect=32", "tool_edges=all"]`` -> dict, values read as JSON where they parse."""
-    import json
+    from services.worldmodel.cli import key_values
 
-    out = {}
-    for item in items or []:
-        key, sep, value = item.partition("=")
-        if not sep or not key:
-            raise ValueError(f"{flag} takes KEY=VALUE, got {item!r}")
-        try:
-            out[key] = json.loads(value)
-        except json.JSONDecodeError:
-            out[key] = value
-    return out
+    return key_values(items, flag)
 
 
 def _register_sweep(ev_sub: argparse._SubParsersAction) -> None:
