@@ -75,13 +75,14 @@ def _perceive(args: argparse.Namespace) -> int:
         rows = acc.table()
         print("median over frames; chamfer: to the ground-truth particles; oracle: the same for rendered depth + "
               "sim masks through the same stages; surface: mean distance of the particles to the oracle's surface; "
-              "dense: the full-resolution cloud (before sampling) to the simulator's dense surface, and the oracle's")
-        print(f"{'object':<12}{'chamfer mm':>11}{'p90':>7}{'oracle':>8}{'surface':>10}{'dense':>8}{'d.orcl':>8}"
+              "dense: the full-resolution cloud (before sampling) to the simulator's dense surface, and the oracle's; "
+              "seen: fraction of that surface the camera sees")
+        print(f"{'object':<12}{'chamfer mm':>11}{'p90':>7}{'oracle':>8}{'surface':>10}{'dense':>8}{'d.orcl':>8}{'seen':>6}"
               f"{'IoU':>7}{'IoU min':>8}"
               f"{'|dz| mm':>8}{'valid':>7}{'frames':>7}{'absent':>7}")
         for r in rows:
             print(f"{r['object']:<12}{r['chamfer_mm']:>11.2f}{r['chamfer_p90_mm']:>7.2f}{r['oracle_mm']:>8.2f}"
-                  f"{r['surface_mm']:>10.2f}{r['dense_mm']:>8.2f}{r['dense_oracle_mm']:>8.2f}{r['iou']:>7.3f}{r['iou_min']:>8.3f}{r['depth_err_mm']:>8.2f}"
+                  f"{r['surface_mm']:>10.2f}{r['dense_mm']:>8.2f}{r['dense_oracle_mm']:>8.2f}{r['visible']:>6.2f}{r['iou']:>7.3f}{r['iou_min']:>8.3f}{r['depth_err_mm']:>8.2f}"
                   f"{r['depth_valid']:>7.2f}{r['frames']:>7d}{r['absent']:>7d}")
         if args.json:
             with open(args.json, "w") as f:

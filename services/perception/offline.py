@@ -64,7 +64,8 @@ def disparity_from_depth(depth: np.ndarray, focal_baseline: float) -> np.ndarray
     return out
 
 
-METRICS = ("chamfer", "oracle", "surface", "dense", "dense_oracle", "iou", "depth_err", "depth_valid")
+METRICS = ("chamfer", "oracle", "surface", "dense", "dense_oracle", "visible", "iou", "depth_err", "depth_valid")
+VISIBLE_DEPTH_TOLERANCE = 0.008  # m: a dense truth point is seen where its pixel shows its object this close
 
 
 @dataclass
@@ -79,7 +80,8 @@ class EpisodeAccuracy:
     Where the episode carries the simulator's dense ground truth (``render.surface``), `dense` is
     the Chamfer distance between the pipeline's full-resolution cloud (every filtered, completed
     masked pixel, before farthest-point sampling) and that dense truth, and `dense_oracle` the
-    same for the oracle: accuracy at a density where neither side's sampling is the limit. The
+    same for the oracle: accuracy at a density where neither side's sampling is the limit;
+    `visible` is the fraction of the dense truth the left camera sees (`visible_fraction`). The
     sparse `chamfer` is bounded below by sampling: two perfect, independent draws of 150 points
     on the same box are 8-18 mm apart by this measure."""
 
@@ -110,6 +112,7 @@ class EpisodeAccuracy:
                          "chamfer_p90_mm": float(np.percentile(cd, 90) * 1e3) if cd else float("nan"),
                          "oracle_mm": med("oracle", 1e3), "surface_mm": med("surface", 1e3),
                          "dense_mm": med("dense", 1e3), "dense_oracle_mm": med("dense_oracle", 1e3),
+                         "visible": med("visible"),
                          "iou": med("iou"), "iou_min": float(np.min(iou)) if iou else float("nan"),
                          "depth_err_mm": med("depth_err", 1e3), "depth_valid": med("depth_valid"),
                          "frames": len(cd), "absent": self.absent.get(name, 0)})
@@ -179,11 +182,32 @@ def perceive_episode(ep, pipeline: Pipeline, evaluate: bool = False, progress: b
         if dense is not None:
             for obj, ref in zip(dense.objects, best.objects):
                 surface = r.surface[t][r.surface_object_id == obj.id]
+                if len(surface):
+                    acc.add("visible", obj.name, visible_fraction(surface, obj.id, r.depth[t], r.segmentation[t],
+                                                                  r.K, r.T_base_cam))
                 if obj.present and len(surface):
                     acc.add("dense", obj.name, _chamfer_kd(obj.dense, surface))
                 if ref.present and len(surface):
                     acc.add("dense_oracle", obj.name, _chamfer_kd(ref.dense, surface))
     return points, valid, material, acc
+
+
+def visible_fraction(points: np.ndarray, object_id: int, depth: np.ndarray, segmentation: np.ndarray,
+                     K: np.ndarray, T_base_cam: np.ndarray, tolerance: float = VISIBLE_DEPTH_TOLERANCE) -> float:
+    """Fraction of an object's base-frame ``points`` the camera sees: each projects inside the image
+    onto a pixel of the same object whose rendered depth is within ``tolerance`` of its own.
+    Approximate for centreline points (a rope's): they lie a radius behind the surface seen."""
+    T = T_base_cam.astype(np.float64)
+    pc = (points.astype(np.float64) - T[:3, 3]) @ T[:3, :3]  # (P, 3) camera frame
+    front = pc[:, 2] > 1e-6
+    uv = pc[:, :2] / np.where(front, pc[:, 2], 1.0)[:, None] * [K[0, 0], K[1, 1]] + K[:2, 2]
+    u, v = np.round(uv).astype(np.int64).T
+    h, w = depth.shape
+    inside = front & (u >= 0) & (u < w) & (v >= 0) & (v < h)
+    seen = np.zeros(len(points), bool)
+    ui, vi = u[inside], v[inside]
+    seen[inside] = (segmentation[vi, ui] == object_id) & (np.abs(depth[vi, ui] - pc[inside, 2]) < tolerance)
+    return float(seen.mean())
 
 
 def _chamfer_kd(a: np.ndarray, b: np.ndarray) -> float:

@@ -88,3 +88,20 @@ def test_pf_perceive_bad_folder(tmp_path, capsys):
     assert main(["perceive", "--data", str(tmp_path)]) == 1
     assert "pf perceive" in capsys.readouterr().err
     assert main(["perceive", "--data", str(tmp_path), "--masks", "hsv"]) == 2
+
+
+def test_visible_fraction_sees_the_faces_towards_the_camera_only(scene):
+    from services.perception.offline import visible_fraction
+
+    cam = scene.camera
+    all_faces = box_surface_points(BLUE_BOX, 0.003)
+    seen, _ = _seen_faces(0.003)
+    c, size = np.asarray(BLUE_BOX.center), np.asarray(BLUE_BOX.size)
+    back = all_faces[:, 1] > c[1] + size[1] / 2 - 1e-6  # the face away from the camera
+    inner = (np.abs(all_faces[:, 0] - c[0]) < size[0] / 2 - 0.01) & (np.abs(all_faces[:, 2] - c[2]) < size[2] / 2 - 0.01)
+    hidden = all_faces[back & inner]
+    assert len(hidden) > 20
+    args = (0, scene.depth, scene.segmentation, cam.K, cam.T_base_cam)
+    assert visible_fraction(seen, *args) > 0.9
+    assert visible_fraction(hidden, *args) == 0.0
+    assert visible_fraction(seen, 1, *args[1:]) == 0.0  # another object's pixels do not count
