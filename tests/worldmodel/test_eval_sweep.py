@@ -68,7 +68,9 @@ def test_pf_eval_all_regenerates_trains_evaluates_and_reuses_finished_models(tmp
     card = json.loads((tmp_path / "models" / "box_pushing" / "gbnd" / "card.json").read_text())
     assert card["data_manifest_sha256"] == card["trained_on_manifest_sha256"] == record["tasks"]["box_pushing"][
         "manifest_sha256"]
-    assert card["command"].startswith("pf train --task box_pushing") and card["test_metrics"]["windows"] > 0
+    assert card["datagen_command"] == f"pf datagen --task box_pushing --episodes 3 --frames 8 --seed 0 --out {tmp_path / 'data' / 'box_pushing'}"
+    assert card["command"].startswith(card["datagen_command"] + " && pf train --task box_pushing")
+    assert card["test_metrics"]["windows"] > 0
     proc = subprocess.run(argv, capture_output=True, text=True, timeout=600)
     assert proc.returncode == 0, proc.stderr[-3000:]
     again = json.loads((tmp_path / "res" / "all.json").read_text())

@@ -101,14 +101,16 @@ def _pf(argv: list[str], record: list[dict]) -> None:
         raise CommandFailed(f"`{shown}` exited {proc.returncode}:\n{proc.stdout[-3000:]}")
 
 
-def write_card(model_dir: Path, task: str, kind: str, data: Path, train_cmd: str, test: dict | None) -> Path:
-    """``card.json`` beside a ``model.pt``: data hash, command, validation and test metrics."""
+def write_card(model_dir: Path, task: str, kind: str, data: Path, train_cmd: str, test: dict | None,
+               datagen_cmd: str = "") -> Path:
+    """``card.json`` beside a ``model.pt``: data hash, the commands that made the data and the
+    model, validation and test metrics."""
     from services.worldmodel.checkpoint import manifest_sha256, read_checkpoint
 
     ck = read_checkpoint(model_dir / "model.pt")
     card = {"name": ck["name"], "kind": kind, "task": task, "arch": ck["arch"], "config": ck["config"],
-            "data": str(data), "data_manifest_sha256": manifest_sha256(data),
-            "trained_on_manifest_sha256": ck["dataset"].get("manifest_sha256"), "command": train_cmd,
+            "data": str(data), "datagen_command": datagen_cmd, "data_manifest_sha256": manifest_sha256(data),
+            "trained_on_manifest_sha256": ck["dataset"].get("manifest_sha256"), "command": f"{datagen_cmd} && {train_cmd}" if datagen_cmd else train_cmd,
             "train_config": ck.get("train_config"), "git_revision": ck.get("git_revision"),
             "val_metrics": ck.get("metrics"), "test_metrics": test}
     path = model_dir / "card.json"
@@ -144,8 +146,9 @@ def _run_tasks(cfg: PipelineConfig, out: Path, data_root: Path, models_root: Pat
     eval_dirs = []
     for task in cfg.tasks:
         data = data_root / task
-        _pf(["datagen", "--task", task, "--episodes", str(episodes_for(task, cfg.episodes)), "--frames", str(cfg.frames), "--seed",
-             str(cfg.seed), "--workers", str(cfg.workers), "--out", str(data), "--no-progress"], cmds)
+        gen = ["datagen", "--task", task, "--episodes", str(episodes_for(task, cfg.episodes)), "--frames",
+               str(cfg.frames), "--seed", str(cfg.seed), "--out", str(data)]
+        _pf(gen + ["--workers", str(cfg.workers), "--no-progress"], cmds)
         _pf(["data", "check", str(data)], cmds)
         ckpts, train_cmds = [], {}
         for kind in cfg.kinds:
@@ -166,9 +169,10 @@ def _run_tasks(cfg: PipelineConfig, out: Path, data_root: Path, models_root: Pat
              "--k", str(cfg.eval_k), "--device", cfg.device, "--no-progress"], cmds)
         results = json.loads((edir / "results.json").read_text())
         for kind, m in zip(cfg.kinds, results["models"]):
-            write_card(models_root / task / kind, task, kind, data, train_cmds[kind],
-                       {"step1": m["metrics"]["step1"], "rollout": m["metrics"]["rollout"],
-                        "windows": m["metrics"]["windows"], "k": results["k"]})
+            test = {"step1": m["metrics"]["step1"], "rollout": m["metrics"]["rollout"],
+                    "windows": m["metrics"]["windows"], "k": results["k"]}
+            write_card(models_root / task / kind, task, kind, data, train_cmds[kind], test,
+                       datagen_cmd="pf " + " ".join(gen))
         record["tasks"][task] = {"data": str(data), "manifest_sha256": results["manifest_sha256"],
                                  "eval": str(edir), "checkpoints": [str(c) for c in ckpts]}
         eval_dirs.append(edir)
