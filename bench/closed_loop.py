@@ -18,9 +18,12 @@ skipped with a note; ``--fallback`` stands in for a missing ParticleFormer); ``o
 the simulator itself (``services/sim/oracle.py``). One torch thread.
 
 ``--task rope_sweeping`` is the multi-material case (a rope held by two grippers, 100 grains):
-world seed = goal seed, the task's own random layout, the goal the grain pile moved 4-7 cm away
-from the grippers within +-25 deg (``services.planner.closed_loop.sweep_goal``; the planner
-compares only the grains with it), success = the grains' centroid within 2 cm of the goal's.
+world seed = goal seed, the task's own random layout, the goal where a scripted sweep the planner
+never sees leaves the grains (both grippers 18 cm in a straight line within +-20 deg of the
+direction to the pile; draws that move the pile's centroid less than 3 cm are redrawn;
+``services.planner.closed_loop.sweep_goal``; a world where no draw does is skipped, with a note,
+and the next seed taken); the planner compares only the grains with it; success = the grains'
+centroid within 2 cm of the goal's.
 
 Prints one Markdown table: success rate, median final errors, median steps of the successful
 episodes, median planning time per step.
@@ -41,7 +44,8 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from services.launcher.system import PLANNER_CPU_FLAGS  # noqa: E402
-from services.planner.closed_loop import EpisodeResult, SweepResult, run_box_episode, run_sweep_episode  # noqa: E402
+from services.planner.closed_loop import (EpisodeResult, SweepResult, run_box_episode, run_sweep_episode,  # noqa: E402
+                                         sweep_goal)
 from services.planner.dynamics import LocalDynamics  # noqa: E402
 from services.planner.settings import PlannerSettings  # noqa: E402
 from services.sim.oracle import SimOracle  # noqa: E402
@@ -98,6 +102,21 @@ def goal_row(model: str, r: EpisodeResult | SweepResult) -> str:
     return f"| {model} | {r.goal} | {'yes' if r.reached else 'no'} | {errors} | {r.steps} | {r.plan_s:.2f} |"
 
 
+def goal_seeds(task: str, first: int, count: int, notes: list[str]) -> list[int]:
+    """``count`` world seeds from ``first`` on; for rope_sweeping, those with a valid goal (noted)."""
+    if task != "rope_sweeping":
+        return list(range(first, first + count))
+    seeds, seed = [], first
+    while len(seeds) < count:
+        try:
+            sweep_goal(seed, 0.005)
+            seeds.append(seed)
+        except RuntimeError as exc:
+            notes.append(f"skipped: {exc}")
+        seed += 1
+    return seeds
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--task", default="box_pushing", choices=("box_pushing", "rope_sweeping"))
@@ -116,8 +135,9 @@ def main() -> int:
     torch.set_num_threads(1)
     logging.basicConfig(level=logging.WARNING)
     flags = shlex.split(args.planner_flags)
-    seeds = range(args.first_seed, args.first_seed + args.goals)
-    rows, per_goal, notes = [], [], []
+    notes: list[str] = []
+    seeds = goal_seeds(args.task, args.first_seed, args.goals, notes)
+    rows, per_goal = [], []
     for model in [m.strip() for m in args.models.split(",") if m.strip()]:
         if model not in MODELS:
             raise SystemExit(f"unknown model {model!r}; known: {', '.join(MODELS)}")
@@ -136,7 +156,7 @@ def main() -> int:
         rows.append(summary_row(model, note, results))
     sweep = args.task == "rope_sweeping"
     success = "grains' centroid within 2 cm of the goal's" if sweep else "within 2 cm and 10 deg"
-    print(f"\n{args.task} closed loop: {args.goals} random unseen goals (seeds {seeds.start}..{seeds.stop - 1}), "
+    print(f"\n{args.task} closed loop: {args.goals} random unseen goals (seeds {', '.join(map(str, seeds))}), "
           f"`pf planner {args.planner_flags}`, at most {args.max_steps} steps, success = {success}\n")
     errors = ("final centroid err. cm (median) | final grains Chamfer cm (median)" if sweep
               else "final pos. err. cm (median) | final yaw err. deg (median)")

@@ -195,31 +195,48 @@ def _drive(settings: PlannerSettings, sim: Simulator, link: SimLink, dynamics_fo
     return ctl, plan_times
 
 
-#: the rope_sweeping goal: the grains' pile moved this far (m) from where it lies, in a direction
-#: within ``SWEEP_SPREAD_DEG`` of the one from the grippers' midpoint to the pile
-SWEEP_DISTANCE = (0.04, 0.07)
-SWEEP_SPREAD_DEG = 25.0
+#: the rope_sweeping goal: where the grains end up after a scripted sweep the planner never sees,
+#: both grippers moving together ``SWEEP_STEPS`` x ``SWEEP_STEP`` m in a straight line within
+#: ``SWEEP_SPREAD_DEG`` of the direction from the grippers' midpoint to the pile (so the goal is
+#: reachable by construction); a draw that moves the pile's centroid less than ``SWEEP_MIN_SHIFT``
+#: is replaced by the next draw (a goal the start already meets tests nothing)
+SWEEP_STEPS = 12
+SWEEP_STEP = 0.015
+SWEEP_SPREAD_DEG = 20.0
+SWEEP_MIN_SHIFT = 0.03
+SWEEP_DRAWS = 8
 SWEEP_SEED_STREAM = 2_000_003  # goal draws use SeedSequence([seed, this]): no dataset draws from it
 
 
-def sweep_goal(sim: Simulator, seed: int, tolerance: float) -> tuple[Goal, np.ndarray]:
-    """A rope_sweeping goal for ``sim``'s current world: the grain cloud translated.
+def sweep_goal(seed: int, tolerance: float) -> tuple[Goal, np.ndarray]:
+    """The rope_sweeping goal for world ``seed`` (see ``SWEEP_STEPS``), made in a private simulator.
 
     Returns:
-        (the Goal, as the planner gets it: the grains' target cloud; the (2,) target centroid).
+        (the Goal as the planner gets it: the grains' target cloud; the (2,) target centroid).
+
+    Raises:
+        RuntimeError: no draw moved the pile by ``SWEEP_MIN_SHIFT``.
     """
-    w = sim.world
-    grains = w.particles()[w.material == GRANULAR]
-    mid = w.tool_points()[:, :2].mean(0)
-    centre = grains[:, :2].mean(0)
-    heading = math.atan2(centre[1] - mid[1], centre[0] - mid[0])
     rng = np.random.default_rng([seed, SWEEP_SEED_STREAM])
-    angle = heading + math.radians(rng.uniform(-SWEEP_SPREAD_DEG, SWEEP_SPREAD_DEG))
-    dist = rng.uniform(*SWEEP_DISTANCE)
-    shift = np.array([dist * math.cos(angle), dist * math.sin(angle), 0.0], np.float32)
-    goal = Goal(points=(grains + shift).astype(np.float32),
-                name=f"grains {dist * 100:.0f}cm@{math.degrees(angle - heading):+.0f}deg", tolerance=tolerance)
-    return goal, centre + shift[:2]
+    for _ in range(SWEEP_DRAWS):
+        sim = Simulator("rope_sweeping", seed)
+        w = sim.world
+        start = w.particles()[w.material == GRANULAR]
+        mid, centre = w.tool_points()[:, :2].mean(0), start[:, :2].mean(0)
+        turn = rng.uniform(-SWEEP_SPREAD_DEG, SWEEP_SPREAD_DEG)
+        angle = math.atan2(centre[1] - mid[1], centre[0] - mid[0]) + math.radians(turn)
+        step = SWEEP_STEP * np.array([math.cos(angle), math.sin(angle), 0.0])
+        for _ in range(SWEEP_STEPS):
+            for arm in sim.arms:
+                sim.command(arm, "ee_delta", step)
+            sim.step()
+        goal = w.particles()[w.material == GRANULAR]
+        shift = float(np.linalg.norm(goal[:, :2].mean(0) - centre))
+        if shift >= SWEEP_MIN_SHIFT:
+            name = f"sweep {SWEEP_STEPS * SWEEP_STEP * 100:.0f}cm@{turn:+.0f}deg (pile {shift * 100:.1f} cm)"
+            return Goal(points=goal.astype(np.float32), name=name, tolerance=tolerance), goal[:, :2].mean(0)
+    raise RuntimeError(f"rope_sweeping seed {seed}: no sweep of {SWEEP_DRAWS} draws moved the pile "
+                       f"{SWEEP_MIN_SHIFT * 100:.0f} cm")
 
 
 @dataclasses.dataclass
@@ -243,7 +260,8 @@ def run_sweep_episode(settings: PlannerSettings, dynamics_for: Callable[[Simulat
                       max_steps: int = 30, settle_periods: int = 0, tolerance: float = 0.02,
                       planner_tolerance: float = 0.005) -> SweepResult:
     """Run the planner on rope_sweeping (world ``seed``, the rope held by both grippers) towards
-    a translated grain pile (`sweep_goal`), planning on the grains' cloud only (``goal_materials``).
+    where an unseen sweep left the grains (`sweep_goal`), planning on the grains' cloud only
+    (``goal_materials``).
 
     Success: the grains' centroid ends within ``tolerance`` of the goal's. The planner itself
     stops early only if the grains' Chamfer distance to the goal drops under ``planner_tolerance``.
@@ -251,7 +269,7 @@ def run_sweep_episode(settings: PlannerSettings, dynamics_for: Callable[[Simulat
     t0 = time.perf_counter()
     sim = Simulator("rope_sweeping", seed)
     link = SimLink(sim, settle_periods)
-    goal_msg, target = sweep_goal(sim, seed, planner_tolerance)
+    goal_msg, target = sweep_goal(seed, planner_tolerance)
     goal_pts = torch.from_numpy(goal_msg.points)
 
     def errors() -> tuple[float, float]:

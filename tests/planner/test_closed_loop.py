@@ -68,30 +68,26 @@ class StayPut:
         return True
 
 
-def test_sweep_goal_moves_the_grain_pile_away_from_the_grippers() -> None:
-    import math
-
-    from services.planner.closed_loop import SWEEP_DISTANCE, SWEEP_SPREAD_DEG, sweep_goal
+def test_sweep_goal_is_where_a_scripted_sweep_leaves_the_grains() -> None:
+    from services.planner.closed_loop import SWEEP_MIN_SHIFT, sweep_goal
     from services.sim.dataset import GRANULAR
 
-    shifts = []
-    for seed in (0, 1, 2):
-        sim = Simulator("rope_sweeping", seed=seed)
-        w = sim.world
+    targets = []
+    for seed in (0, 2):
+        w = Simulator("rope_sweeping", seed=seed).world
         grains = w.particles()[w.material == GRANULAR]
-        goal, target = sweep_goal(sim, seed, tolerance=0.005)
-        shift = goal.points - grains
-        assert np.ptp(shift, axis=0).max() < 1e-6  # a pure translation of the pile, in the table plane
-        d = shift[0]
-        assert d[2] == 0 and SWEEP_DISTANCE[0] <= np.hypot(d[0], d[1]) <= SWEEP_DISTANCE[1]
-        away = grains[:, :2].mean(0) - w.tool_points()[:, :2].mean(0)
-        between = math.degrees(math.acos(np.dot(away, d[:2]) / np.linalg.norm(away) / np.linalg.norm(d[:2])))
-        assert between <= SWEEP_SPREAD_DEG + 1e-3
-        np.testing.assert_allclose(target, grains[:, :2].mean(0) + d[:2], atol=1e-6)
-        again, _ = sweep_goal(Simulator("rope_sweeping", seed=seed), seed, tolerance=0.005)
+        goal, target = sweep_goal(seed, tolerance=0.005)
+        assert goal.points.shape == grains.shape and goal.tolerance == 0.005
+        np.testing.assert_allclose(target, goal.points[:, :2].mean(0), atol=1e-6)
+        assert np.linalg.norm(target - grains[:, :2].mean(0)) >= SWEEP_MIN_SHIFT  # the pile moved
+        moved = np.linalg.norm(goal.points - grains, axis=1)
+        assert moved.std() > 0.005  # swept, not carried: grains moved by different amounts
+        again, _ = sweep_goal(seed, tolerance=0.005)
         np.testing.assert_array_equal(again.points, goal.points)  # the same seed, the same goal
-        shifts.append(d)
-    assert not np.allclose(shifts[0], shifts[1])
+        targets.append(target)
+    assert not np.allclose(targets[0], targets[1])
+    with pytest.raises(RuntimeError, match="no sweep"):  # this world's rope cannot move its pile 3 cm
+        sweep_goal(1, tolerance=0.005)
 
 
 def test_sweep_episode_with_a_model_that_predicts_nothing_does_not_reach() -> None:
@@ -99,7 +95,7 @@ def test_sweep_episode_with_a_model_that_predicts_nothing_does_not_reach() -> No
 
     r = run_sweep_episode(settings(), lambda sim: StayPut(), seed=3, max_steps=3)
     assert r.steps == 3 and r.planner_state == "planning" and not r.reached
-    assert 0.035 < r.start_centroid_error_m < 0.075  # the goal's 4-7 cm shift (grains settle a little)
+    assert r.start_centroid_error_m >= 0.03  # the goal's pile is at least 3 cm away
     assert r.centroid_error_m > r.start_centroid_error_m - 0.01 and r.chamfer_m > 0.02
 
 
