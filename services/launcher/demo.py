@@ -18,8 +18,11 @@ import math
 import time
 from pathlib import Path
 
+from collections.abc import Callable
+
 import httpx
 import numpy as np
+import torch
 
 from services.common import keys
 from services.common.bus import Bus, Latest
@@ -99,10 +102,109 @@ class DemoOptions:
     yaw_tolerance_deg: float = 10.0
 
 
+@dataclasses.dataclass
+class DemoGoal:
+    """What one task's demo asks of the planner and how it judges the result on the ground truth.
+
+    Attributes:
+        label: the goal's name.
+        body: the JSON of ``POST /goal``.
+        describe: one line that says what is asked.
+        errors: ``errors(snapshot) -> {name: value}`` (metres, degrees), shown per step and stored.
+        reached: ``reached(errors) -> bool``, the demo's verdict.
+        select: ``select(snapshot) -> (P, 3)`` the points drawn in the report (start / final).
+        goal_points: (K, 3) the goal drawn in the report.
+        series: ``(error name, plot label, scale)`` curves of the report.
+        extra: more fields for result.json.
+    """
+
+    label: str
+    body: dict
+    describe: str
+    errors: Callable[[ParticleSnapshot], dict]
+    reached: Callable[[dict], bool]
+    select: Callable[[ParticleSnapshot], np.ndarray]
+    goal_points: np.ndarray
+    series: tuple[tuple[str, str, float], ...]
+    extra: dict = dataclasses.field(default_factory=dict)
+
+
+def box_demo_goal(opts: DemoOptions, first: ParticleSnapshot) -> DemoGoal:
+    """box_pushing: a pose goal for the box, drawn by `draw_goal` from the pusher-to-box direction."""
+    rigid = _rigid_object(first)
+    start_pts = np.array(first.points[first.object_id == rigid])
+    start_xy, _ = rigid_pose(start_pts, start_pts)
+    start = PlanarPose(float(start_xy[0]), float(start_xy[1]), 0.0)
+    tool_xy = np.asarray(first.ee_points)[:, :2].mean(0)
+    heading = math.atan2(start.y - tool_xy[1], start.x - tool_xy[0])
+    label, (dx, dy, dyaw) = draw_goal(opts.goal, opts.system.seed, heading)
+    goal = start.compose(dx, dy, dyaw)
+
+    def errors(snap: ParticleSnapshot) -> dict:
+        pos, yaw = _pose_error(start_pts, snap, rigid, goal)
+        return {"pos_err": pos, "yaw_err_deg": abs(math.degrees(yaw))}
+
+    return DemoGoal(
+        label=label,
+        body={"object_id": int(rigid), "pose": [goal.x, goal.y, _absolute_yaw(first, rigid, goal.yaw)],
+              "tolerance": opts.tolerance, "yaw_tolerance": math.radians(opts.yaw_tolerance_deg), "name": label},
+        describe=f"move the box by ({dx * 100:.1f}, {dy * 100:.1f}) cm, turn {math.degrees(dyaw):.1f} deg",
+        errors=errors,
+        reached=lambda e: e["pos_err"] <= opts.tolerance and e["yaw_err_deg"] <= opts.yaw_tolerance_deg,
+        select=lambda snap: np.array(snap.points[snap.object_id == rigid]),
+        goal_points=_goal_cloud(start_pts, start, goal),
+        series=(("pos_err", "position error (cm)", 100.0), ("yaw_err_deg", "yaw error (deg)", 1.0)),
+        extra={"goal_offset": {"dx": dx, "dy": dy, "dyaw_deg": math.degrees(dyaw)}})
+
+
+def sweep_demo_goal(opts: DemoOptions, first: ParticleSnapshot) -> DemoGoal:
+    """rope_sweeping: where an unseen scripted sweep leaves the grains (`sweep_goal` of the closed
+    loop benchmark, for world ``--seed``); judged on the grains' centroid."""
+    from services.common.geometry import chamfer
+    from services.planner.closed_loop import sweep_goal
+    from services.sim.dataset import GRANULAR
+
+    goal, target = sweep_goal(opts.system.seed, SWEEP_PLANNER_TOLERANCE)
+    goal_t = torch.from_numpy(goal.points)[None]
+
+    def grains(snap: ParticleSnapshot) -> np.ndarray:
+        return np.array(snap.points[snap.material == GRANULAR])
+
+    def errors(snap: ParticleSnapshot) -> dict:
+        g = grains(snap)
+        return {"centroid_err": float(np.linalg.norm(g[:, :2].mean(0) - target)),
+                "chamfer": float(chamfer(torch.from_numpy(g)[None], goal_t)[0])}
+
+    return DemoGoal(
+        label=goal.name,
+        body={"points": goal.points.tolist(), "tolerance": SWEEP_PLANNER_TOLERANCE, "name": goal.name},
+        describe="sweep the grains to where the goal cloud lies (the planner compares the grains only)",
+        errors=errors,
+        reached=lambda e: e["centroid_err"] <= opts.tolerance,
+        select=grains,
+        goal_points=goal.points,
+        series=(("centroid_err", "grains' centroid error (cm)", 100.0), ("chamfer", "grains' Chamfer (cm)", 100.0)),
+        extra={"goal_centroid": [float(v) for v in target]})
+
+
+#: per task: how the demo lays out the world (a named sim state or None) and draws its goal
+DEMO_TASKS: dict[str, tuple[str | None, Callable[[DemoOptions, ParticleSnapshot], DemoGoal]]] = {
+    "box_pushing": ("demo", box_demo_goal),  # box square to the robot at the table centre, pusher 8 cm beyond it
+    "rope_sweeping": (None, sweep_demo_goal),  # the task's own layout for --seed, the rope held by both grippers
+}
+#: the planner's own stop rule for a cloud goal (grains' Chamfer, m): tight, so the demo's verdict decides
+SWEEP_PLANNER_TOLERANCE = 0.005
+SWEEP_MAX_STEPS = 30
+
+
 def run_demo(opts: DemoOptions) -> int:
+    sysopts = opts.system
+    if sysopts.task not in DEMO_TASKS:
+        print(f"demo: no demo for task {sysopts.task!r} yet; tasks with one: {', '.join(DEMO_TASKS)}")
+        return 2
+    state, make_goal = DEMO_TASKS[sysopts.task]
     stop = install_stop_signals()
     opts.out.mkdir(parents=True, exist_ok=True)
-    sysopts = opts.system
     base = f"http://127.0.0.1:{sysopts.api_port}"
     t_start = time.monotonic()
     with running_system(sysopts, opts.ready_timeout, out=_LogFile(opts.out / "services.log")) as (sup, bus, ready):
@@ -111,38 +213,27 @@ def run_demo(opts: DemoOptions) -> int:
             return 1
         truth: Latest[ParticleSnapshot] = bus.subscribe_latest(keys.particles_truth(sysopts.scene),
                                                                 ParticleSnapshot)
-        if sysopts.task == "box_pushing":
-            # the demo layout: box square to the robot at the table centre, pusher 8 cm beyond it
-            bus.query(keys.sim_control(sysopts.scene), SimControl(command="reset", seed=sysopts.seed, state="demo"),
-                      SimStatus, timeout=20.0)
-            time.sleep(0.5)
-            truth.updated.clear()
-            truth.updated.wait(5.0)
+        # start from a known layout: the task's named state, or the world of --seed as built
+        bus.query(keys.sim_control(sysopts.scene), SimControl(command="reset", seed=sysopts.seed, state=state),
+                  SimStatus, timeout=20.0)
+        time.sleep(0.5)
+        truth.updated.clear()
+        truth.updated.wait(5.0)
         first = truth.wait(20.0)
         if first is None:
             print("demo: no ground-truth snapshot from the simulator")
             return 1
-        rigid = _rigid_object(first)
-        start_pts = np.array(first.points[first.object_id == rigid])
-        start_xy, _ = rigid_pose(start_pts, start_pts)
-        start = PlanarPose(float(start_xy[0]), float(start_xy[1]), 0.0)
-        tool_xy = np.asarray(first.ee_points)[:, :2].mean(0)
-        heading = math.atan2(start.y - tool_xy[1], start.x - tool_xy[0])
-        label, (dx, dy, dyaw) = draw_goal(opts.goal, sysopts.seed, heading)
-        goal = start.compose(dx, dy, dyaw)
-        print(f"demo: task {sysopts.task}, goal {label}: move the box by ({dx * 100:.1f}, {dy * 100:.1f}) cm, "
-              f"turn {math.degrees(dyaw):.1f} deg")
+        goal = make_goal(opts, first)
+        print(f"demo: task {sysopts.task}, goal {goal.label}: {goal.describe}")
         print(f"demo: planner status at {base}/  (JSON: {base}/status)")
         client = httpx.Client(base_url=base, timeout=5.0)
-        goal_pose_abs = [goal.x, goal.y, _absolute_yaw(first, rigid, goal.yaw)]
-        resp = client.post("/goal", json={"object_id": int(rigid), "pose": goal_pose_abs,
-                                          "tolerance": opts.tolerance,
-                                          "yaw_tolerance": math.radians(opts.yaw_tolerance_deg),
-                                          "name": label, "start": True})
+        resp = client.post("/goal", json={**goal.body, "start": True})
         if resp.status_code >= 400:
             print(f"demo: the planner refused the goal: {resp.status_code} {resp.text}")
             return 1
-        history, state, last_step = [], "planning", -1
+        max_steps = SWEEP_MAX_STEPS if sysopts.task == "rope_sweeping" else None
+        history, status_state, last_step = [], "planning", -1
+        errors = goal.errors(first)
         deadline = time.monotonic() + opts.budget_s
         while time.monotonic() < deadline and not stop.is_set():
             time.sleep(sysopts_period(sysopts))
@@ -151,37 +242,46 @@ def run_demo(opts: DemoOptions) -> int:
             except httpx.HTTPError as exc:
                 print(f"demo: planner API unreachable ({exc}); waiting")
                 continue
-            state = status.get("state", "?")
-            snap = truth.get()
-            pos_err, yaw_err = _pose_error(start_pts, snap, rigid, goal)
+            status_state = status.get("state", "?")
+            errors = goal.errors(truth.get())
             step = int(status.get("iteration") or 0)
             if step != last_step:
                 last_step = step
                 cost = status.get("cost")
-                history.append({"t": round(time.monotonic() - t_start, 2), "step": step,
-                                "cost": cost, "pos_err": pos_err, "yaw_err_deg": math.degrees(yaw_err)})
-                print(f"step {step:4d}  state {state:<9} cost {_fmt(cost)}  "
-                      f"distance to goal {pos_err * 100:5.2f} cm, yaw error {math.degrees(yaw_err):5.1f} deg")
-            if state in ("reached", "failed", "stopped"):
+                history.append({"t": round(time.monotonic() - t_start, 2), "step": step, "cost": cost, **errors})
+                print(f"step {step:4d}  state {status_state:<9} cost {_fmt(cost)}  {_describe(errors)}")
+            if status_state in ("reached", "failed", "stopped"):
+                break
+            if max_steps is not None and (goal.reached(errors) or step >= max_steps):
+                client.post("/stop")  # a cloud goal: the demo's verdict on the ground truth ends it
+                status_state = "reached" if goal.reached(errors) else "stopped"
                 break
         final = truth.get()
-        pos_err, yaw_err = _pose_error(start_pts, final, rigid, goal)
-        reached = pos_err <= opts.tolerance and abs(math.degrees(yaw_err)) <= opts.yaw_tolerance_deg
-        result = {
-            "task": sysopts.task, "model": sysopts.model, "goal": label,
-            "goal_offset": {"dx": dx, "dy": dy, "dyaw_deg": math.degrees(dyaw)},
-            "reached": bool(reached), "planner_state": state,
-            "final_position_error_m": pos_err, "final_yaw_error_deg": abs(math.degrees(yaw_err)),
-            "steps": last_step, "wall_time_s": round(time.monotonic() - t_start, 2),
-            "perception": not sysopts.truth_particles, "history": history,
-            "restarts": sup.restarts(),
-        }
+        errors = goal.errors(final)
+        reached = goal.reached(errors)
+        result = {"task": sysopts.task, "model": sysopts.model, "goal": goal.label, **goal.extra,
+                  "reached": bool(reached), "planner_state": status_state,
+                  **{f"final_{_RESULT_NAMES.get(k, k)}": v for k, v in errors.items()},
+                  "steps": last_step, "wall_time_s": round(time.monotonic() - t_start, 2),
+                  "perception": not sysopts.truth_particles, "history": history, "restarts": sup.restarts()}
         (opts.out / "result.json").write_text(json.dumps(result, indent=2))
-        _plot(opts.out / "report.png", start_pts, _goal_cloud(start_pts, start, goal),
-              np.array(final.points[final.object_id == rigid]), first, final, history, label)
-    print(f"demo: {'REACHED' if reached else 'NOT reached'}: position error {pos_err * 100:.2f} cm, "
-          f"yaw error {abs(math.degrees(yaw_err)):.1f} deg after {last_step} steps; report in {opts.out}")
+        _plot(opts.out / "report.png", goal.select(first), goal.goal_points, goal.select(final), final, history,
+              goal.label, goal.series)
+    print(f"demo: {'REACHED' if reached else 'NOT reached'}: {_describe(errors)} after {last_step} steps; "
+          f"report in {opts.out}")
     return 0 if reached else 1
+
+
+#: result.json names of the errors (kept from the first demo's format)
+_RESULT_NAMES = {"pos_err": "position_error_m", "yaw_err_deg": "yaw_error_deg", "centroid_err": "centroid_error_m",
+                 "chamfer": "chamfer_m"}
+
+
+def _describe(errors: dict) -> str:
+    if "pos_err" in errors:
+        return f"distance to goal {errors['pos_err'] * 100:5.2f} cm, yaw error {errors['yaw_err_deg']:5.1f} deg"
+    return (f"grains' centroid {errors['centroid_err'] * 100:5.2f} cm from the goal's, "
+            f"Chamfer {errors['chamfer'] * 100:5.2f} cm")
 
 
 def sysopts_period(opts: SystemOptions) -> float:
@@ -222,7 +322,7 @@ def _fmt(x) -> str:
     return f"{x:8.4f}" if isinstance(x, int | float) else f"{'-':>8}"
 
 
-def _plot(path: Path, start, goal, final, first: ParticleSnapshot, last: ParticleSnapshot, history, label) -> None:
+def _plot(path: Path, start, goal, final, last: ParticleSnapshot, history, label, series) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -234,15 +334,15 @@ def _plot(path: Path, start, goal, final, first: ParticleSnapshot, last: Particl
     ax.scatter(final[:, 0], final[:, 1], s=4, c="tab:blue", label="final")
     ee = np.asarray(last.ee_points)
     if len(ee):
-        ax.scatter(ee[:, 0], ee[:, 1], s=6, c="tab:red", label="pusher (final)")
+        ax.scatter(ee[:, 0], ee[:, 1], s=6, c="tab:red", label="tool (final)")
     ax.set_aspect("equal")
     ax.set_title(f"top view, goal {label}")
     ax.set_xlabel("x (m)")
     ax.set_ylabel("y (m)")
     ax.legend(loc="best", fontsize=8)
     steps = [h["step"] for h in history]
-    bx.plot(steps, [h["pos_err"] * 100 for h in history], label="position error (cm)")
-    bx.plot(steps, [h["yaw_err_deg"] for h in history], label="yaw error (deg)")
+    for key, name, scale in series:
+        bx.plot(steps, [h[key] * scale for h in history], label=name)
     costs = [h["cost"] for h in history]
     if any(isinstance(c, int | float) for c in costs):
         bx2 = bx.twinx()

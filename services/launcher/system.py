@@ -27,6 +27,8 @@ TASK_ARMS = {
     "rope_sweeping": ("left", "right"),
 }
 TASKS = tuple(TASK_ARMS)
+#: tasks whose goal clouds concern some materials only (`pf planner --goal-materials`): the grains
+TASK_GOAL_MATERIALS = {"rope_sweeping": (2,), "cloth_gathering": (2,)}
 CAMERA = "zed"
 #: MPPI budget that replans within about a second on a 2-core CPU. The world stands still
 #: between pushes (quasi-static tasks), so a snapshot a few seconds old is still the state.
@@ -103,6 +105,8 @@ def service_commands(opts: SystemOptions) -> dict[str, list[str]]:
                               "--torch-threads", "1"]
         cmds["planner"] = ["planner", "--scene", opts.scene, "--model", opts.model_name,
                            "--arm", *opts.arms, "--http-port", str(opts.api_port), *PLANNER_CPU_FLAGS]
+        if opts.task in TASK_GOAL_MATERIALS:
+            cmds["planner"] += ["--goal-materials", *map(str, TASK_GOAL_MATERIALS[opts.task])]
     return cmds
 
 

@@ -45,3 +45,19 @@ def test_demo_reaches_the_goal_with_perception_on(tmp_path):
     assert result["perception"]
     assert result["reached"], log[-3000:]
     assert result["final_position_error_m"] <= 0.02
+
+
+def test_demo_sweeps_on_rope_sweeping_and_writes_its_report(tmp_path):
+    if not shipped_checkpoint("rope_sweeping", "particleformer").exists():
+        pytest.skip("no shipped rope_sweeping checkpoint")
+    out = tmp_path / "report"
+    cmd = pf_command("demo", "--task", "rope_sweeping", "--truth-particles", "--budget", "150", "--out", str(out),
+                     "--api-port", str(free_port()))
+    proc = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True, timeout=420)
+    log = proc.stdout + proc.stderr
+    result = json.loads((out / "result.json").read_text())
+    assert (out / "report.png").stat().st_size > 10_000
+    assert result["goal"].startswith("sweep") and len(result["goal_centroid"]) == 2
+    assert result["final_centroid_error_m"] > 0 and result["final_chamfer_m"] > 0 and result["steps"] >= 1
+    assert proc.returncode == (0 if result["reached"] else 1), log[-3000:]
+    assert "grains' centroid" in log
