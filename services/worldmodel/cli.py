@@ -22,7 +22,7 @@ import logging
 
 PRESETS = {
     "cpu": {"epochs": 30, "steps_per_epoch": 40, "batch_size": 8, "lr": 1e-3, "warmup_steps": 50,
-            "val_windows": 128, "net": {"d_model": 64, "n_heads": 2, "activation": "relu"}, "max_minutes": 20.0,
+            "val_windows": 128, "net": {"d_model": 64, "n_heads": 2, "activation": "relu"}, "max_minutes": 0.0,
             "threads": 1},
     "paper": {"epochs": 100, "steps_per_epoch": 200, "batch_size": 64, "lr": 3e-4, "warmup_steps": 500,
               "net": {"d_model": 256, "n_heads": 8, "ffn_ratio": 4}, "max_minutes": 0.0},

@@ -75,3 +75,19 @@ def test_pf_eval_all_regenerates_trains_evaluates_and_reuses_finished_models(tmp
     assert proc.returncode == 0, proc.stderr[-3000:]
     again = json.loads((tmp_path / "res" / "all.json").read_text())
     assert [c["command"].split()[1] for c in again["commands"]] == ["datagen", "data", "eval", "eval"]
+
+
+def test_a_model_stopped_by_its_time_budget_counts_as_unfinished_until_continued(tmp_path):
+    from services.worldmodel import toy
+    from services.worldmodel.evaluation.pipeline import _unfinished
+    from services.worldmodel.train import TrainConfig, train
+
+    data = toy.write_dataset(tmp_path / "toy", episodes=4, frames=6, mode="push", per_side=3, tool_points=4)
+    cfg = dict(kind="particleformer", epochs=3, steps_per_epoch=2, batch_size=2, k=2, val_windows=4, threads=1,
+               net={"d_model": 16, "n_heads": 2})
+    out = tmp_path / "m"
+    train(data, out, TrainConfig(**cfg, max_minutes=1e-6), progress=False)  # stops after its first epoch
+    assert (out / "model.pt").exists() and _unfinished(out)
+    train(data, out, TrainConfig(**cfg), progress=False)  # the same schedule, no budget: continues to the end
+    assert not _unfinished(out)
+    assert not _unfinished(tmp_path / "nothing-here")

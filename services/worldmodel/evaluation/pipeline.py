@@ -133,6 +133,18 @@ def run_all(cfg: PipelineConfig) -> dict:
     return record
 
 
+def _unfinished(model_dir: Path) -> bool:
+    """A ``model.pt`` whose training stopped before its schedule's last epoch (a time budget, a
+    kill) and that ``last.pt`` beside it can continue."""
+    from services.worldmodel.checkpoint import read_checkpoint
+
+    last = model_dir / "last.pt"
+    if not last.exists():
+        return False
+    ck = read_checkpoint(last)
+    return int((ck.get("training_state") or {}).get("epoch", 0)) < int(ck["train_config"]["epochs"])
+
+
 def _trained_on(model: Path) -> str | None:
     from services.worldmodel.checkpoint import read_checkpoint
 
@@ -159,7 +171,10 @@ def _run_tasks(cfg: PipelineConfig, out: Path, data_root: Path, models_root: Pat
             stale = (mdir / "model.pt").exists() and _trained_on(mdir / "model.pt") != manifest_sha256(data)
             if stale:
                 log.warning("%s was trained on another version of %s: training again", mdir / "model.pt", data)
-            if cfg.retrain or stale or not (mdir / "model.pt").exists():
+            unfinished = not stale and _unfinished(mdir)
+            if unfinished:
+                log.info("%s stopped before its last epoch: continuing it from last.pt", mdir / "model.pt")
+            if cfg.retrain or stale or unfinished or not (mdir / "model.pt").exists():
                 _pf(argv + (["--restart"] if cfg.retrain or stale else []), cmds)
             else:
                 log.info("reusing %s", mdir / "model.pt")
