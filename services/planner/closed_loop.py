@@ -170,9 +170,9 @@ def run_box_episode(settings: PlannerSettings, dynamics_for: Callable[[Simulator
 
 
 def _drive(settings: PlannerSettings, sim: Simulator, link: SimLink, dynamics_for: Callable[[Simulator], Any],
-           goal: Goal, max_steps: int) -> tuple[Controller, list[float]]:
-    """Build the `pf planner` controller on ``sim``, set the goal, start, and step it until it stops
-    or ``max_steps`` commands went out.
+           goal: Goal, max_steps: int, done: Callable[[], bool] | None = None) -> tuple[Controller, list[float]]:
+    """Build the `pf planner` controller on ``sim``, set the goal, start, and step it until it stops,
+    ``max_steps`` commands went out, or ``done()`` (the judge's verdict on the ground truth) holds.
 
     Returns:
         (the controller, the planning time of each step that sent a command).
@@ -185,7 +185,7 @@ def _drive(settings: PlannerSettings, sim: Simulator, link: SimLink, dynamics_fo
     ctl.set_goal(goal)
     ctl.start()
     plan_times = []
-    while ctl.state == "planning" and link.commands < max_steps:
+    while ctl.state == "planning" and link.commands < max_steps and not (done is not None and done()):
         before = link.commands
         ctl.step()
         if link.commands > before and ctl.last_plan is not None:
@@ -263,8 +263,9 @@ def run_sweep_episode(settings: PlannerSettings, dynamics_for: Callable[[Simulat
     where an unseen sweep left the grains (`sweep_goal`), planning on the grains' cloud only
     (``goal_materials``).
 
-    Success: the grains' centroid ends within ``tolerance`` of the goal's. The planner itself
-    stops early only if the grains' Chamfer distance to the goal drops under ``planner_tolerance``.
+    Success: the grains' centroid within ``tolerance`` of the goal's; the episode ends there (as a
+    box episode ends when the planner reaches its pose tolerance), after ``max_steps`` commands, or
+    if the planner stops itself (the grains' Chamfer distance to the goal under ``planner_tolerance``).
     """
     t0 = time.perf_counter()
     sim = Simulator("rope_sweeping", seed)
@@ -279,7 +280,8 @@ def run_sweep_episode(settings: PlannerSettings, dynamics_for: Callable[[Simulat
 
     start_err, start_cd = errors()
     settings = settings.model_copy(update={"goal_materials": [GRANULAR], "arm": list(sim.arms)})
-    ctl, plan_times = _drive(settings, sim, link, dynamics_for, goal_msg, max_steps)
+    ctl, plan_times = _drive(settings, sim, link, dynamics_for, goal_msg, max_steps,
+                             done=lambda: errors()[0] <= tolerance)
     err, cd = errors()
     result = SweepResult(seed=seed, goal=goal_msg.name, reached=err <= tolerance, centroid_error_m=err,
                          start_centroid_error_m=start_err, chamfer_m=cd, start_chamfer_m=start_cd,
