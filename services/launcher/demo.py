@@ -16,9 +16,8 @@ import json
 import logging
 import math
 import time
-from pathlib import Path
-
 from collections.abc import Callable
+from pathlib import Path
 
 import httpx
 import numpy as np
@@ -116,6 +115,9 @@ class DemoGoal:
         goal_points: (K, 3) the goal drawn in the report.
         series: ``(error name, plot label, scale)`` curves of the report.
         extra: more fields for result.json.
+        max_steps: for goals the planner cannot judge itself (a cloud goal judged on a centroid): the
+            demo stops the planner once ``reached`` holds or after this many steps; None: the planner
+            decides (its pose tolerance is the demo's).
     """
 
     label: str
@@ -127,6 +129,7 @@ class DemoGoal:
     goal_points: np.ndarray
     series: tuple[tuple[str, str, float], ...]
     extra: dict = dataclasses.field(default_factory=dict)
+    max_steps: int | None = None
 
 
 def box_demo_goal(opts: DemoOptions, first: ParticleSnapshot) -> DemoGoal:
@@ -160,20 +163,18 @@ def box_demo_goal(opts: DemoOptions, first: ParticleSnapshot) -> DemoGoal:
 def sweep_demo_goal(opts: DemoOptions, first: ParticleSnapshot) -> DemoGoal:
     """rope_sweeping: where an unseen scripted sweep leaves the grains (`sweep_goal` of the closed
     loop benchmark, for world ``--seed``); judged on the grains' centroid."""
-    from services.common.geometry import chamfer
-    from services.planner.closed_loop import sweep_goal
+    from services.planner.closed_loop import grain_errors, sweep_goal
     from services.sim.dataset import GRANULAR
 
     goal, target = sweep_goal(opts.system.seed, SWEEP_PLANNER_TOLERANCE)
-    goal_t = torch.from_numpy(goal.points)[None]
+    goal_pts = torch.from_numpy(goal.points)
 
     def grains(snap: ParticleSnapshot) -> np.ndarray:
         return np.array(snap.points[snap.material == GRANULAR])
 
     def errors(snap: ParticleSnapshot) -> dict:
-        g = grains(snap)
-        return {"centroid_err": float(np.linalg.norm(g[:, :2].mean(0) - target)),
-                "chamfer": float(chamfer(torch.from_numpy(g)[None], goal_t)[0])}
+        centroid, cd = grain_errors(grains(snap), goal_pts, target)
+        return {"centroid_err": centroid, "chamfer": cd}
 
     return DemoGoal(
         label=goal.name,
@@ -184,7 +185,8 @@ def sweep_demo_goal(opts: DemoOptions, first: ParticleSnapshot) -> DemoGoal:
         select=grains,
         goal_points=goal.points,
         series=(("centroid_err", "grains' centroid error (cm)", 100.0), ("chamfer", "grains' Chamfer (cm)", 100.0)),
-        extra={"goal_centroid": [float(v) for v in target]})
+        extra={"goal_centroid": [float(v) for v in target]},
+        max_steps=SWEEP_MAX_STEPS)
 
 
 #: per task: how the demo lays out the world (a named sim state or None) and draws its goal
@@ -231,7 +233,6 @@ def run_demo(opts: DemoOptions) -> int:
         if resp.status_code >= 400:
             print(f"demo: the planner refused the goal: {resp.status_code} {resp.text}")
             return 1
-        max_steps = SWEEP_MAX_STEPS if sysopts.task == "rope_sweeping" else None
         history, status_state, last_step = [], "planning", -1
         errors = goal.errors(first)
         deadline = time.monotonic() + opts.budget_s
@@ -252,7 +253,7 @@ def run_demo(opts: DemoOptions) -> int:
                 print(f"step {step:4d}  state {status_state:<9} cost {_fmt(cost)}  {_describe(errors)}")
             if status_state in ("reached", "failed", "stopped"):
                 break
-            if max_steps is not None and (goal.reached(errors) or step >= max_steps):
+            if goal.max_steps is not None and (goal.reached(errors) or step >= goal.max_steps):
                 client.post("/stop")  # a cloud goal: the demo's verdict on the ground truth ends it
                 status_state = "reached" if goal.reached(errors) else "stopped"
                 break

@@ -239,6 +239,13 @@ def sweep_goal(seed: int, tolerance: float) -> tuple[Goal, np.ndarray]:
                        f"{SWEEP_MIN_SHIFT * 100:.0f} cm")
 
 
+def grain_errors(grains: np.ndarray, goal: torch.Tensor, target: np.ndarray) -> tuple[float, float]:
+    """How far grains (P, 3) are from a sweep goal: (centroid distance in xy to ``target`` (2,), Chamfer
+    distance to the goal cloud (K, 3)), metres."""
+    cd = float(chamfer(torch.from_numpy(np.ascontiguousarray(grains, np.float32))[None], goal[None])[0])
+    return float(np.linalg.norm(grains[:, :2].mean(0) - target)), cd
+
+
 @dataclasses.dataclass
 class SweepResult:
     """One rope_sweeping goal's outcome (from the simulator's ground truth)."""
@@ -271,12 +278,10 @@ def run_sweep_episode(settings: PlannerSettings, dynamics_for: Callable[[Simulat
     sim = Simulator("rope_sweeping", seed)
     link = SimLink(sim, settle_periods)
     goal_msg, target = sweep_goal(seed, planner_tolerance)
-    goal_pts = torch.from_numpy(goal_msg.points)
+    goal_pts = torch.from_numpy(goal_msg.points)  # (K, 3)
 
     def errors() -> tuple[float, float]:
-        g = sim.world.particles()[sim.world.material == GRANULAR]
-        cd = float(chamfer(torch.from_numpy(g)[None], goal_pts[None])[0])
-        return float(np.linalg.norm(g[:, :2].mean(0) - target)), cd
+        return grain_errors(sim.world.particles()[sim.world.material == GRANULAR], goal_pts, target)
 
     start_err, start_cd = errors()
     settings = settings.model_copy(update={"goal_materials": [GRANULAR], "arm": list(sim.arms)})
