@@ -162,3 +162,21 @@ def test_attention_tokens_are_grouped_by_material_then_arm_and_rows_sum_to_one()
     gb = WorldModel(GBND(GBNDConfig(materials=(2, 3), action_dim=6)), "g", "gbnd", "gbnd")
     with pytest.raises(ValueError, match="no attention"):
         attention_map(gb, g.random((5, 3)), mat, g.random((3, 3)), arm, g.random(6))
+
+
+def test_two_seeds_of_one_model_get_two_rows_not_one():
+    from services.worldmodel.evaluation.table import method_labels, results_table
+
+    def entry(ckpt, value):
+        m = {"mse": value, "cd": value, "cd_hd": value}
+        return {"name": "particleformer-rope", "kind": "particleformer", "checkpoint": ckpt,
+                "metrics": {"step1": m, "rollout": m, "windows": 3}}
+
+    models = [entry("/m/seed0/particleformer/best.pt", 1.0), entry("/m/seed1/particleformer/best.pt", 2.0),
+              {**entry("/m/seed0/gbnd/best.pt", 3.0), "kind": "gbnd", "name": "gbnd-rope"}]
+    labels = method_labels(models)
+    assert labels == ["particleformer-rope (seed0/particleformer/best.pt)",
+                      "particleformer-rope (seed1/particleformer/best.pt)", "GBND"]
+    cells = parse_table(results_table([{"task": "rope", "k": 5, "models": models}]))
+    assert cells[("mse", labels[0], "rope")] == 1.0
+    assert cells[("mse", labels[1], "rope")] == 2.0

@@ -2,7 +2,8 @@
 
 Input is one or more ``results.json`` dicts (one per task, written by ``runner.run_eval``). A
 method is a row label: the paper's name for the model kind (``ParticleFormer``, ``ParticleFormer
-w/o Hybrid (CD only)``, ``GBND``), or the model name when one task holds two models of one kind.
+w/o Hybrid (CD only)``, ``GBND``), or the model name when one task holds two models of one kind
+(and, when two share that name too, the tail of the checkpoint path that tells them apart).
 The best (lowest) value of each metric and task is bold. A last row per metric, in italics, is
 the "nothing moves" reference (not ranked): a model above it has learned nothing useful. Values
 are printed with 4 significant digits in SI units (MSE in m^2, CD and CD+HD in m).
@@ -43,9 +44,25 @@ def load_results(folders: list[str | Path]) -> list[dict]:
 
 
 def method_labels(models: list[dict]) -> list[str]:
-    """Row label of each model entry of one task's results."""
+    """Row label of each model entry of one task's results; never the same label twice.
+
+    Models that still share a label (two seeds of one model: same kind, same name) get the
+    shortest tail of their checkpoint path that tells them apart, e.g. ``name (seed1/best.pt)``.
+    """
     kinds = [m["kind"] for m in models]
-    return [KIND_LABELS.get(m["kind"], m["kind"]) if kinds.count(m["kind"]) == 1 else m["name"] for m in models]
+    labels = [KIND_LABELS.get(m["kind"], m["kind"]) if kinds.count(m["kind"]) == 1 else m["name"] for m in models]
+    for label in {lb for lb in labels if labels.count(lb) > 1}:
+        same = [i for i, lb in enumerate(labels) if lb == label]
+        parts = [Path(models[i].get("checkpoint") or f"#{i}").parts for i in same]
+        for depth in range(1, max(len(p) for p in parts) + 1):
+            tails = ["/".join(p[-depth:]) for p in parts]
+            if len(set(tails)) == len(tails):
+                break
+        else:
+            tails = [f"#{n + 1}" for n in range(len(same))]
+        for i, tail in zip(same, tails):
+            labels[i] = f"{label} ({tail})"
+    return labels
 
 
 def _sort_key(label: str) -> tuple[int, str]:
