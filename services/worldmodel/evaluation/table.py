@@ -53,12 +53,12 @@ def method_labels(models: list[dict]) -> list[str]:
     labels = [KIND_LABELS.get(m["kind"], m["kind"]) if kinds.count(m["kind"]) == 1 else m["name"] for m in models]
     for label in {lb for lb in labels if labels.count(lb) > 1}:
         same = [i for i, lb in enumerate(labels) if lb == label]
-        parts = [Path(models[i].get("checkpoint") or f"#{i}").parts for i in same]
-        for depth in range(1, max(len(p) for p in parts) + 1):
+        parts = [Path(models[i].get("checkpoint", "")).parts for i in same]
+        for depth in range(1, max(map(len, parts)) + 1):
             tails = ["/".join(p[-depth:]) for p in parts]
             if len(set(tails)) == len(tails):
                 break
-        else:
+        else:  # the same checkpoint twice, or none recorded
             tails = [f"#{n + 1}" for n in range(len(same))]
         for i, tail in zip(same, tails):
             labels[i] = f"{label} ({tail})"
