@@ -91,6 +91,12 @@ class Publisher(Generic[M]):
         self.key = key
         self.sent = 0
 
+    @property
+    def matched(self) -> bool:
+        """Whether a subscriber for this key is known here yet (a declaration takes a moment to
+        travel; what is put before then reaches no one)."""
+        return self._pub.matching_status.matching
+
     def put(self, msg: M) -> None:
         if not isinstance(msg, self.msg_type):
             raise TypeError(f"{self.key} carries {self.msg_type.NAME}, got {type(msg).__name__}")
@@ -212,8 +218,16 @@ class Bus:
         return self.faults.snapshot()
 
     # --- pub/sub --------------------------------------------------------------------------
-    def publisher(self, key: str, msg_type: type[M]) -> Publisher[M]:
-        pub = self.session.declare_publisher(key, encoding=msg_type.encoding())
+    def publisher(self, key: str, msg_type: type[M], block: bool = False) -> Publisher[M]:
+        """A typed publisher on `key`.
+
+        Zenoh drops a sample when the outgoing queue is full (the default, right for camera frames
+        and clouds where only the newest matters); `block=True` waits for room instead, for senders
+        that must not lose a sample.
+        """
+        congestion = zenoh.CongestionControl.BLOCK if block else zenoh.CongestionControl.DROP
+        pub = self.session.declare_publisher(key, encoding=msg_type.encoding(),
+                                             congestion_control=congestion)
         self._declared.append(pub)
         return Publisher(pub, msg_type, key)
 

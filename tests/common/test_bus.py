@@ -150,6 +150,17 @@ def test_latest_keeps_the_newest(bus_pair):
     assert latest.get().joints[0] == 4 and latest.age() < 2.0
 
 
+def test_a_publisher_knows_when_a_subscriber_matches_it(bus_pair):
+    server, client = bus_pair
+    pub = client.publisher(keys.particles("m"), m.ParticleSnapshot)
+    time.sleep(0.2)
+    assert not pub.matched
+    sub = server.subscribe(keys.particles("m"), m.ParticleSnapshot, lambda msg, k: None)
+    assert wait_until(lambda: pub.matched, 5.0)
+    sub.undeclare()
+    assert wait_until(lambda: not pub.matched, 5.0)
+
+
 def test_liveliness_token_lists_the_service(bus_pair):
     server, client = bus_pair
     assert "pf/alive/test/server" in client.alive()

@@ -58,8 +58,8 @@ def test_sim_frames_become_snapshots_over_zenoh(service, scene):
     stats: list[Stats] = []
     client.subscribe(keys.particles("table"), ParticleSnapshot, lambda m, k: got.append(m))
     client.subscribe(keys.service_stats("perception", svc.bus.instance), Stats, lambda m, k: stats.append(m))
-    time.sleep(0.3)
     pub = client.publisher(keys.camera_stereo("left"), StereoFrame)
+    assert wait_until(lambda: pub.matched, 10.0)
     pub.put(stereo_from_frame(_frame(scene, 7)))
     assert wait_until(lambda: got, 30.0)
     snap = got[0]
@@ -79,15 +79,16 @@ def test_bad_and_empty_frames_are_counted_and_the_service_keeps_serving(service,
     svc, client = service
     got: list[ParticleSnapshot] = []
     client.subscribe(keys.particles("table"), ParticleSnapshot, lambda m, k: got.append(m))
-    time.sleep(0.3)
+    pub = client.publisher(keys.camera_stereo("left"), StereoFrame)
+    assert wait_until(lambda: pub.matched, 10.0)
     client.put_raw(keys.camera_stereo("left"), b"\x93garbage")
     empty = _frame(scene, 1)
     empty.left = np.full_like(scene.left, 128)  # grey: no colour matches any object
     empty.right = empty.left
-    client.put(keys.camera_stereo("left"), stereo_from_frame(empty))
+    pub.put(stereo_from_frame(empty))
     assert wait_until(lambda: got, 30.0)
     assert all(not o.present for o in got[0].objects) and got[0].points.shape == (0, 3)
-    client.put(keys.camera_stereo("left"), stereo_from_frame(_frame(scene, 2)))
+    pub.put(stereo_from_frame(_frame(scene, 2)))
     assert wait_until(lambda: len(got) >= 2, 30.0)
     assert got[-1].seq == 2 and got[-1].points.shape == (400, 3)
     stats = svc.stats().counters
@@ -98,8 +99,9 @@ def test_bad_and_empty_frames_are_counted_and_the_service_keeps_serving(service,
 
 def test_stale_frames_are_dropped_under_load(service, scene):
     svc, client = service
-    pub = client.publisher(keys.camera_stereo("left"), StereoFrame)
-    time.sleep(0.3)
+    # block: the burst must reach the service whole; Zenoh's default drops samples when its queue fills
+    pub = client.publisher(keys.camera_stereo("left"), StereoFrame, block=True)
+    assert wait_until(lambda: pub.matched, 10.0)
     msg = stereo_from_frame(_frame(scene, 0))
     for seq in range(12):  # far faster than the pipeline runs
         msg.seq = seq
