@@ -57,6 +57,17 @@ def wait_until(predicate, timeout: float, poll: float = 0.02) -> bool:
     return bool(predicate())
 
 
+def wait_routed(bus: Bus, key: str, query: bool = False, timeout: float = 10.0) -> bool:
+    """Until `bus` knows a subscriber (or, `query=True`, a queryable) for `key`: a declaration
+    takes a moment to travel, and what is put or asked before then reaches no one."""
+    session = bus.session
+    entity = session.declare_querier(key) if query else session.declare_publisher(key)
+    try:
+        return wait_until(lambda: entity.matching_status.matching, timeout)
+    finally:
+        entity.undeclare()
+
+
 def pf_command(*args: str) -> list[str]:
     """The argv that runs `pf ARGS...` with this interpreter."""
     return [sys.executable, "-m", "services.cli", *args]

@@ -16,7 +16,7 @@ from services.common import messages as m
 from services.common.bus import Bus, NoReply, RemoteError
 from services.common.buscheck import CHECK_ROOT, same
 from services.common.codec import WireError
-from tests.conftest import peer_settings, spawn, wait_until
+from tests.conftest import peer_settings, spawn, wait_routed, wait_until
 from tests.common.test_messages import MALFORMED
 
 
@@ -27,7 +27,7 @@ def test_pub_sub_and_query_in_process(bus_pair):
     server.queryable(keys.sim_control("s"), m.SimControl,
                      lambda req, k: m.SimStatus(scene="s", task=req.task or "box", frame=7, sim_time=0.7,
                                                 paused=False, real_time_factor=1.0))
-    time.sleep(0.1)
+    assert wait_routed(client, keys.particles("lab")) and wait_routed(client, keys.sim_control("s"), query=True)
     snap = samples.snapshot(scene="lab")
     client.publisher(keys.particles("lab"), m.ParticleSnapshot).put(snap)
     key, back = got.get(timeout=2)
@@ -43,7 +43,7 @@ def test_no_replier_and_error_reply_are_distinct(bus_pair):
         raise WireError("unsafe", "outside the fence")
 
     server.queryable(keys.robot_command("left"), m.RobotCommand, refuse)
-    time.sleep(0.1)
+    assert wait_routed(client, keys.robot_command("left"), query=True)
     cmd = m.RobotCommand(kind="ee_delta", value=np.array([5.0, 0, 0]))
     with pytest.raises(RemoteError) as err:
         client.query(keys.robot_command("left"), cmd, m.CommandAck)
@@ -73,7 +73,7 @@ def test_handler_exceptions_are_counted_and_service_keeps_serving(bus_pair):
         seen.put(msg.seq)
 
     server.subscribe(keys.planner_plan("s"), m.Plan, sub_handler)
-    time.sleep(0.1)
+    assert wait_routed(client, keys.planner_plan("s")) and wait_routed(client, keys.robot_command("a"), query=True)
     for seq in range(6):
         cmd = m.RobotCommand(kind="stop", value=np.zeros(0), seq=seq)
         if seq % 2:
@@ -95,7 +95,7 @@ def test_bad_samples_are_counted_not_delivered(bus_pair):
     server, client = bus_pair
     got = queue.Queue()
     server.subscribe(keys.particles("x"), m.ParticleSnapshot, lambda msg, k: got.put(msg))
-    time.sleep(0.1)
+    assert wait_routed(client, keys.particles("x"))
     for kind in ("garbage", "nan", "mismatched_rows"):
         client.put_raw(keys.particles("x"), MALFORMED[kind])
     client.put(keys.particles("x"), samples.snapshot(scene="x"))
@@ -128,7 +128,7 @@ def test_deferred_queryable_replies_from_a_worker_thread(bus_pair):
     t = threading.Thread(target=worker, daemon=True)
     t.start()
     server.queryable_deferred(keys.worldmodel_rollout("toy"), m.RolloutRequest, enqueue)
-    time.sleep(0.1)
+    assert wait_routed(client, keys.worldmodel_rollout("toy"), query=True)
     snap = samples.snapshot(n=20)
     req = m.RolloutRequest(state=snap, actions=np.ones((3, 2, 3), np.float32))
     reply = client.query(keys.worldmodel_rollout("toy"), req, m.RolloutReply)
@@ -143,7 +143,7 @@ def test_latest_keeps_the_newest(bus_pair):
     server, client = bus_pair
     latest = server.subscribe_latest(keys.robot_state("a"), m.RobotState)
     assert latest.get() is None and latest.age() == float("inf")
-    time.sleep(0.1)
+    assert wait_routed(client, keys.robot_state("a"))
     for i in range(5):
         client.put(keys.robot_state("a"), m.RobotState(joints=np.full(6, i, np.float32), ee_pose=np.zeros(7, np.float32)))
     assert wait_until(lambda: latest.received == 5, 2.0)
@@ -184,7 +184,7 @@ def test_pub_sub_and_query_across_processes(echo_process):
     snap = samples.snapshot(n=300, scene="lab")
     back = queue.Queue()
     client.subscribe(f"{CHECK_ROOT}/ParticleSnapshot/back", m.ParticleSnapshot, lambda msg, k: back.put(msg))
-    time.sleep(0.2)
+    assert wait_routed(client, f"{CHECK_ROOT}/ParticleSnapshot")
     client.put(f"{CHECK_ROOT}/ParticleSnapshot", snap)
     assert same(snap, back.get(timeout=3))
     echo = client.query(f"{CHECK_ROOT}/ParticleSnapshot/echo", snap, m.ParticleSnapshot)
