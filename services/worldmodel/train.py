@@ -169,6 +169,28 @@ def evaluate(net: torch.nn.Module, windows: EpisodeWindows, index: torch.Tensor,
     return {key: v / count for key, v in sums.items()}
 
 
+@torch.no_grad()
+def evaluate_no_motion(windows: EpisodeWindows, index: torch.Tensor, alpha: float, temperature: float,
+                       batch_size: int = 64) -> dict[str, float]:
+    """``evaluate``'s figures for the prediction "nothing moves" (every particle stays put).
+
+    The floor a model must get under to have learned anything: a run whose validation loss stays
+    at this value is on the no-motion plateau (its output is the same small vector everywhere).
+    """
+    sums: dict[str, float] = {}
+    count = 0
+    for chunk in index.split(batch_size):
+        w = windows.batch(chunk)
+        pred = w.obj_x.unsqueeze(1).expand(-1, w.actions.shape[1], -1, -1)
+        n = chunk.numel()
+        sums["loss"] = sums.get("loss", 0.0) + float(hybrid_loss(pred, w.target, w.obj_mask, w.target_mask, alpha,
+                                                                 temperature)) * n
+        for key, v in rollout_metrics(pred, w.target, w.obj_mask, w.target_mask, w.corresponds).items():
+            sums[key] = sums.get(key, 0.0) + float(v.sum())
+        count += n
+    return {key: v / count for key, v in sums.items()}
+
+
 def _rng_state(gen: torch.Generator) -> dict:
     # All training randomness comes from these two: the sampling stream and torch's global RNG
     # (dropout). Nothing here draws from numpy or Python's random.
@@ -285,6 +307,8 @@ def train(data_dir: str | Path, out_dir: str | Path, cfg: TrainConfig, task: str
         start_epoch, step, best_val, history = st["epoch"], st["step"], st["best_val"], list(st["history"])
         log.info("resuming %s from epoch %d (step %d) of %s", cfg.kind, start_epoch, step, last_path)
     val_index = torch.randperm(len(val_w), generator=torch.Generator().manual_seed(cfg.seed + 1))[: cfg.val_windows]
+    no_motion = evaluate_no_motion(val_w, val_index, cfg.alpha, cfg.temperature)["loss"]
+    log.info("validation loss of \"nothing moves\" on the same windows: %.5f", no_motion)
     name = f"{cfg.kind}-{task}"
     meta = dict(name=name, kind=cfg.kind, arch=kind.arch, task=task, dataset=dataset_info,
                 train_config=dataclasses.asdict(cfg))
@@ -339,7 +363,7 @@ def train(data_dir: str | Path, out_dir: str | Path, cfg: TrainConfig, task: str
     plot_losses(out_dir / "loss.png", history, name)
     best = ckpt_io.read_checkpoint(out_dir / "best.pt")
     final = dict(best["metrics"], epochs_run=len(history), train_loss_last=history[-1]["train_loss"],
-                 elapsed_s=history[-1]["elapsed_s"])
+                 elapsed_s=history[-1]["elapsed_s"], val_no_motion_loss=no_motion)
     best["metrics"] = final
     best["training_state"] = None
     model_path = ckpt_io.save_checkpoint(out_dir / "model.pt", best)

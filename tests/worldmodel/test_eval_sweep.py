@@ -57,7 +57,9 @@ def test_saved_memory_grows_with_top_k_at_fixed_scene(tmp_path):
 def test_pf_eval_all_regenerates_trains_evaluates_and_reuses_finished_models(tmp_path):
     argv = [sys.executable, "-m", "services.cli", "eval", "all", "--out", str(tmp_path / "res"), "--data-dir",
             str(tmp_path / "data"), "--models-dir", str(tmp_path / "models"), "--tasks", "box_pushing", "--kinds",
-            "gbnd", "particleformer", "--episodes", "3", "--frames", "8", "--k", "2", "--train-args", "--epochs",
+            "gbnd", "particleformer", "--episodes", "3", "--frames", "8", "--k", "2",
+            "--seeds", "1",  # two training steps learn nothing: the plateau rule (test_plateau.py) is off here
+            "--train-args", "--epochs",
             "1", "--steps-per-epoch", "2", "--batch-size", "2", "--k", "2", "--threads", "1"]
     proc = subprocess.run(argv, capture_output=True, text=True, timeout=600)
     assert proc.returncode == 0, proc.stderr[-3000:]

@@ -149,6 +149,12 @@ def _register_all(ev_sub: argparse._SubParsersAction) -> None:
     al.add_argument("--k", type=int, default=5, help="rollout steps of pf eval (default 5)")
     al.add_argument("--device", default="cpu", help="pf train / pf eval device (default cpu)")
     al.add_argument("--retrain", action="store_true", help="train again even where model.pt exists")
+    al.add_argument("--seeds", type=int, default=3,
+                    help="training runs per model while its runs stay on the no-motion plateau, seeds 0, 1, ... "
+                    "(judged on validation only; default 3; 1 = off)")
+    al.add_argument("--plateau-margin", type=float, default=0.02,
+                    help="a run left the plateau when its best validation loss is this fraction below that of "
+                    "'nothing moves' (default 0.02)")
     al.add_argument("--train-args", nargs=argparse.REMAINDER, default=[],
                     help="the rest of the line is passed to every pf train (e.g. --epochs 2 --steps-per-epoch 5)")
     al.set_defaults(func=_all)
@@ -162,7 +168,8 @@ def _all(args: argparse.Namespace) -> int:
         cfg = PipelineConfig(out=args.out, data_dir=args.data_dir, models_dir=args.models_dir, tasks=args.tasks,
                              kinds=args.kinds, episodes=args.episodes, frames=args.frames, seed=args.seed,
                              workers=args.workers, train_args=args.train_args, eval_k=args.k,
-                             retrain=args.retrain, device=args.device)
+                             retrain=args.retrain, device=args.device, seeds=args.seeds,
+                             plateau_margin=args.plateau_margin)
         run_all(cfg)
     except (ValueError, CommandFailed) as exc:
         print(f"pf eval all: {exc}", file=sys.stderr)

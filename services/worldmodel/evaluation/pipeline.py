@@ -11,6 +11,12 @@ Per task, with the project's own commands (run as subprocesses, each logged with
 4. a model card ``MODELS/T/KIND/card.json`` per model: the data manifest hash, the train command,
    the validation metrics chosen on, and the test metrics;
 
+The no-motion plateau rule (validation only): a run whose best validation loss is not at least
+``plateau_margin`` below that of "nothing moves" on the same validation windows has learned
+nothing (its output is one small vector for every particle). It is moved to
+``MODELS/T/KIND/plateau/seed<S>/`` and the model is trained again with the next ``--seed``, up to
+``seeds`` runs; the card lists every run's check. The test split plays no part in it.
+
 then ``pf eval --results OUT/eval/* --out OUT`` merges every task into ``OUT/table.md``.
 ``OUT/all.json`` records every command, its exit code and wall time.
 """
@@ -20,6 +26,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import logging
+import shutil
 import subprocess
 import sys
 import time
@@ -32,6 +39,8 @@ ALL_KINDS = ("particleformer", "particleformer-cd", "gbnd")
 DEFAULT_EPISODES = 100
 # box_pushing keeps the 300 episodes its shipped models (the ones `pf demo` plans with) were trained on.
 TASK_EPISODES = {"box_pushing": 300}
+# The files of one training run, moved together when the run is set aside as stuck on the plateau.
+RUN_FILES = ("model.pt", "best.pt", "last.pt", "log.jsonl", "loss.png", "card.json")
 
 
 def episodes_for(task: str, episodes: int | None) -> int:
@@ -55,6 +64,10 @@ class PipelineConfig:
         eval_k: rollout steps of ``pf eval``.
         retrain: train again even when ``model.pt`` exists (``--restart``).
         device: ``pf train`` / ``pf eval`` device.
+        seeds: training runs allowed per model while they stay on the no-motion plateau (seeds
+            ``S, S+1, ...`` from ``--seed`` in ``train_args``, default 0); 1 turns the rule off.
+        plateau_margin: how far (a fraction) a run's best validation loss must be below that of
+            "nothing moves" to count as having left the plateau.
     """
 
     out: str
@@ -70,6 +83,8 @@ class PipelineConfig:
     eval_k: int = 5
     retrain: bool = False
     device: str = "cpu"
+    seeds: int = 3
+    plateau_margin: float = 0.02
 
     def __post_init__(self) -> None:
         self.tasks, self.kinds, self.train_args = tuple(self.tasks), tuple(self.kinds), tuple(self.train_args)
@@ -79,7 +94,9 @@ class PipelineConfig:
         bad = [k for k in self.kinds if k not in ALL_KINDS]
         if bad or not self.kinds:
             raise ValueError(f"kinds must be among {ALL_KINDS}, got {list(self.kinds)}")
-        for name in ("episodes", "frames", "workers", "eval_k"):
+        if not 0.0 <= self.plateau_margin < 1.0:
+            raise ValueError(f"plateau_margin must be in [0, 1), got {self.plateau_margin}")
+        for name in ("episodes", "frames", "workers", "eval_k", "seeds"):
             if getattr(self, name) is not None and getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
         if self.frames <= self.eval_k:
@@ -102,7 +119,7 @@ def _pf(argv: list[str], record: list[dict]) -> None:
 
 
 def write_card(model_dir: Path, task: str, kind: str, data: Path, train_cmd: str, test: dict | None,
-               datagen_cmd: str = "") -> Path:
+               datagen_cmd: str = "", plateau: dict | None = None) -> Path:
     """``card.json`` beside a ``model.pt``: data hash, the commands that made the data and the
     model, validation and test metrics."""
     from services.worldmodel.checkpoint import manifest_sha256, read_checkpoint
@@ -113,6 +130,8 @@ def write_card(model_dir: Path, task: str, kind: str, data: Path, train_cmd: str
             "trained_on_manifest_sha256": ck["dataset"].get("manifest_sha256"), "command": f"{datagen_cmd} && {train_cmd}" if datagen_cmd else train_cmd,
             "train_config": ck.get("train_config"), "git_revision": ck.get("git_revision"),
             "val_metrics": ck.get("metrics"), "test_metrics": test}
+    if plateau is not None:
+        card["plateau_check"] = plateau
     path = model_dir / "card.json"
     path.write_text(json.dumps(card, indent=1) + "\n")
     return path
@@ -151,9 +170,101 @@ def _trained_on(model: Path) -> str | None:
     return read_checkpoint(model)["dataset"].get("manifest_sha256")
 
 
-def _run_tasks(cfg: PipelineConfig, out: Path, data_root: Path, models_root: Path, record: dict) -> None:
-    from services.worldmodel.checkpoint import manifest_sha256
+def plateau_check(model: Path, data: Path, margin: float) -> dict:
+    """A run's best validation loss against "nothing moves" on its own validation windows.
 
+    Checkpoints from before ``pf train`` recorded ``val_no_motion_loss`` get it computed here,
+    on the windows their training validated on (same split, seed and count).
+    """
+    import torch
+
+    from services.worldmodel.checkpoint import read_checkpoint
+    from services.worldmodel.data import load_split
+    from services.worldmodel.train import TrainConfig, evaluate_no_motion
+
+    ck = read_checkpoint(model)
+    metrics = ck["metrics"]
+    tc = {**dataclasses.asdict(TrainConfig(kind=ck["kind"])), **(ck.get("train_config") or {})}
+    no_motion = metrics.get("val_no_motion_loss")
+    if no_motion is None:
+        windows = load_split(data, "val", tc["k"], tc["source"], torch.device("cpu"))
+        if windows is None:
+            windows = load_split(data, "train", tc["k"], tc["source"], torch.device("cpu"))
+        index = torch.randperm(len(windows), generator=torch.Generator().manual_seed(tc["seed"] + 1))[: tc["val_windows"]]
+        no_motion = evaluate_no_motion(windows, index, tc["alpha"], tc["temperature"])["loss"]
+    val = float(metrics["val_loss"])
+    return {"seed": int(tc["seed"]), "val_loss": val, "no_motion_val_loss": float(no_motion),
+            "gain": 1.0 - val / float(no_motion), "stuck": val > (1.0 - margin) * float(no_motion)}
+
+
+def _split_seed(train_args: tuple[str, ...]) -> tuple[int, list[str]]:
+    """``--seed S`` out of the shared pf train flags: (S or 0, the other flags)."""
+    args, seed = list(train_args), 0
+    for i, a in enumerate(args):
+        if a == "--seed" and i + 1 < len(args):
+            seed = int(args[i + 1])
+            return seed, args[:i] + args[i + 2:]
+        if a.startswith("--seed="):
+            return int(a.split("=", 1)[1]), args[:i] + args[i + 1:]
+    return seed, args
+
+
+def _set_aside(mdir: Path, seed: int) -> Path:
+    """Move one run's files to ``mdir/plateau/seed<seed>/`` (replacing an older copy)."""
+    dest = mdir / "plateau" / f"seed{seed}"
+    if dest.exists():
+        shutil.rmtree(dest)
+    dest.mkdir(parents=True)
+    for name in RUN_FILES:
+        if (mdir / name).exists():
+            (mdir / name).replace(dest / name)
+    return dest
+
+
+def _train_kind(cfg: PipelineConfig, task: str, kind: str, data: Path, mdir: Path, cmds: list[dict]) -> tuple[str, dict]:
+    """Train (or reuse, or continue) one model with the plateau rule; returns (train command, plateau record)."""
+    from services.worldmodel.checkpoint import manifest_sha256, read_checkpoint
+
+    first_seed, shared = _split_seed(cfg.train_args)
+    base = ["train", "--task", task, "--data", str(data), "--model", kind, "--out", str(mdir),
+            "--device", cfg.device, "--no-progress", *shared]
+    model = mdir / "model.pt"
+    stale = model.exists() and _trained_on(model) != manifest_sha256(data)
+    if stale:
+        log.warning("%s was trained on another version of %s: training again", model, data)
+    fresh = cfg.retrain or stale
+    if fresh and (mdir / "plateau").exists():
+        shutil.rmtree(mdir / "plateau")
+    seed = first_seed
+    if model.exists() and not fresh:
+        seed = int(read_checkpoint(model)["train_config"]["seed"])  # a later seed kept by an earlier run
+    while True:
+        argv = base + (["--seed", str(seed)] if seed != 0 else [])
+        unfinished = not fresh and _unfinished(mdir)
+        if unfinished:
+            log.info("%s stopped before its last epoch: continuing it from last.pt", model)
+        if fresh or unfinished or not model.exists():
+            _pf(argv + (["--restart"] if fresh else []), cmds)
+        else:
+            log.info("reusing %s", model)
+        check = plateau_check(model, data, cfg.plateau_margin)
+        if not check["stuck"] or seed + 1 >= first_seed + cfg.seeds:
+            break
+        dest = _set_aside(mdir, seed)
+        log.warning("%s %s seed %d stayed on the no-motion plateau (validation loss %.5f, nothing moves %.5f): "
+                    "set aside in %s, training seed %d", task, kind, seed, check["val_loss"],
+                    check["no_motion_val_loss"], dest, seed + 1)
+        seed, fresh = seed + 1, True
+    if check["stuck"]:
+        log.warning("%s %s: every one of %d seeds stayed on the no-motion plateau; keeping seed %d",
+                    task, kind, cfg.seeds, seed)
+    earlier = sorted((mdir / "plateau").glob("seed*/model.pt"), key=lambda p: int(p.parent.name[4:]))
+    runs = [dict(plateau_check(p, data, cfg.plateau_margin), dir=str(p.parent.relative_to(mdir))) for p in earlier]
+    record = {"margin": cfg.plateau_margin, "kept_seed": seed, "runs": runs + [dict(check, dir=".")]}
+    return "pf " + " ".join(argv), record
+
+
+def _run_tasks(cfg: PipelineConfig, out: Path, data_root: Path, models_root: Path, record: dict) -> None:
     cmds = record["commands"]
     eval_dirs = []
     for task in cfg.tasks:
@@ -162,22 +273,10 @@ def _run_tasks(cfg: PipelineConfig, out: Path, data_root: Path, models_root: Pat
                str(cfg.frames), "--seed", str(cfg.seed), "--out", str(data)]
         _pf(gen + ["--workers", str(cfg.workers), "--no-progress"], cmds)
         _pf(["data", "check", str(data)], cmds)
-        ckpts, train_cmds = [], {}
+        ckpts, train_cmds, plateaus = [], {}, {}
         for kind in cfg.kinds:
             mdir = models_root / task / kind
-            argv = ["train", "--task", task, "--data", str(data), "--model", kind, "--out", str(mdir),
-                    "--device", cfg.device, "--no-progress", *cfg.train_args]
-            train_cmds[kind] = "pf " + " ".join(argv)
-            stale = (mdir / "model.pt").exists() and _trained_on(mdir / "model.pt") != manifest_sha256(data)
-            if stale:
-                log.warning("%s was trained on another version of %s: training again", mdir / "model.pt", data)
-            unfinished = not stale and _unfinished(mdir)
-            if unfinished:
-                log.info("%s stopped before its last epoch: continuing it from last.pt", mdir / "model.pt")
-            if cfg.retrain or stale or unfinished or not (mdir / "model.pt").exists():
-                _pf(argv + (["--restart"] if cfg.retrain or stale else []), cmds)
-            else:
-                log.info("reusing %s", mdir / "model.pt")
+            train_cmds[kind], plateaus[kind] = _train_kind(cfg, task, kind, data, mdir, cmds)
             ckpts.append(mdir / "model.pt")
         edir = out / "eval" / task
         _pf(["eval", "--task", task, "--data", str(data), "--checkpoints", *map(str, ckpts), "--out", str(edir),
@@ -187,7 +286,7 @@ def _run_tasks(cfg: PipelineConfig, out: Path, data_root: Path, models_root: Pat
             test = {"step1": m["metrics"]["step1"], "rollout": m["metrics"]["rollout"],
                     "windows": m["metrics"]["windows"], "k": results["k"]}
             write_card(models_root / task / kind, task, kind, data, train_cmds[kind], test,
-                       datagen_cmd="pf " + " ".join(gen))
+                       datagen_cmd="pf " + " ".join(gen), plateau=plateaus[kind])
         record["tasks"][task] = {"data": str(data), "manifest_sha256": results["manifest_sha256"],
                                  "eval": str(edir), "checkpoints": [str(c) for c in ckpts]}
         eval_dirs.append(edir)
