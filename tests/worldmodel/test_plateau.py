@@ -16,12 +16,6 @@ from services.worldmodel.train import TrainConfig, evaluate, evaluate_no_motion,
 SMALL = {"d_model": 32, "n_heads": 2}
 
 
-@pytest.fixture(scope="module")
-def toy_dir(tmp_path_factory):
-    return toy.write_dataset(tmp_path_factory.mktemp("toy"), episodes=10, frames=16, mode="attached",
-                             per_side=3, tool_points=6)
-
-
 def test_an_untrained_model_scores_exactly_nothing_moves(toy_dir):
     val = load_split(toy_dir, "val", k=3)
     idx = torch.arange(len(val))

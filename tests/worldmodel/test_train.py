@@ -17,12 +17,6 @@ from services.worldmodel.train import TrainConfig, evaluate, lr_factor, train
 SMALL = {"d_model": 32, "n_heads": 2}
 
 
-@pytest.fixture(scope="module")
-def toy_dir(tmp_path_factory):
-    return toy.write_dataset(tmp_path_factory.mktemp("toy"), episodes=10, frames=16, mode="attached",
-                             per_side=3, tool_points=6)
-
-
 def test_windows_line_up_states_actions_and_targets(toy_dir):
     w = load_split(toy_dir, "train", k=3)
     ep = ds.read_episode(ds.episode_paths(toy_dir, "train")[0])
