@@ -29,6 +29,19 @@ class _JsonFormatter(logging.Formatter):
         return json.dumps(out)
 
 
+class _StderrHandler(logging.StreamHandler):
+    """Writes to whatever `sys.stderr` is at emit time, not the one set when logging was configured
+    (a harness that swaps stderr, such as pytest's capture, would otherwise leave a closed stream)."""
+
+    @property
+    def stream(self):  # type: ignore[override]
+        return sys.stderr
+
+    @stream.setter
+    def stream(self, _value) -> None:
+        pass
+
+
 def setup_logging(level: str = "INFO", json_lines: bool = False, service: str = "") -> None:
     """Configure the root logger once per process (later calls only change the level)."""
     global _configured
@@ -36,7 +49,7 @@ def setup_logging(level: str = "INFO", json_lines: bool = False, service: str = 
     root.setLevel(level)
     if _configured:
         return
-    handler = logging.StreamHandler(sys.stderr)
+    handler = _StderrHandler()
     if json_lines:
         handler.setFormatter(_JsonFormatter())
     else:
