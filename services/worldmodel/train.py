@@ -148,25 +148,34 @@ def make_optimizer(net: torch.nn.Module, cfg: TrainConfig) -> tuple[torch.optim.
     return opt, sched
 
 
-@torch.no_grad()
-def evaluate(net: torch.nn.Module, windows: EpisodeWindows, index: torch.Tensor, alpha: float, temperature: float,
-             batch_size: int = 64, smooth: float = 0.0) -> dict[str, float]:
-    """Mean loss, CD, HD (exact) and, with correspondence, MSE of k-step rollouts over ``index``."""
-    was_training = net.training
-    net.eval()
+def _mean_figures(predict, windows: EpisodeWindows, index: torch.Tensor, alpha: float, temperature: float,
+                  batch_size: int) -> dict[str, float]:
+    """Mean loss, CD, HD (exact) and, with correspondence, MSE over ``index`` of ``predict(batch)``'s
+    k-step rollouts."""
     sums: dict[str, float] = {}
     count = 0
     for chunk in index.split(batch_size):
         w = windows.batch(chunk)
-        pred = net.rollout(w.obj_x, w.material, w.tool_x, w.tool_arm, w.actions, w.obj_mask, w.tool_mask)
+        pred = predict(w)
         n = chunk.numel()
         loss = hybrid_loss(pred, w.target, w.obj_mask, w.target_mask, alpha, temperature)
         sums["loss"] = sums.get("loss", 0.0) + float(loss) * n
         for key, v in rollout_metrics(pred, w.target, w.obj_mask, w.target_mask, w.corresponds).items():
             sums[key] = sums.get(key, 0.0) + float(v.sum())
         count += n
-    net.train(was_training)
     return {key: v / count for key, v in sums.items()}
+
+
+@torch.no_grad()
+def evaluate(net: torch.nn.Module, windows: EpisodeWindows, index: torch.Tensor, alpha: float, temperature: float,
+             batch_size: int = 64, smooth: float = 0.0) -> dict[str, float]:
+    """Mean loss, CD, HD (exact) and, with correspondence, MSE of k-step rollouts over ``index``."""
+    was_training = net.training
+    net.eval()
+    out = _mean_figures(lambda w: net.rollout(w.obj_x, w.material, w.tool_x, w.tool_arm, w.actions, w.obj_mask,
+                                              w.tool_mask), windows, index, alpha, temperature, batch_size)
+    net.train(was_training)
+    return out
 
 
 @torch.no_grad()
@@ -177,18 +186,13 @@ def evaluate_no_motion(windows: EpisodeWindows, index: torch.Tensor, alpha: floa
     The floor a model must get under to have learned anything: a run whose validation loss stays
     at this value is on the no-motion plateau (its output is the same small vector everywhere).
     """
-    sums: dict[str, float] = {}
-    count = 0
-    for chunk in index.split(batch_size):
-        w = windows.batch(chunk)
-        pred = w.obj_x.unsqueeze(1).expand(-1, w.actions.shape[1], -1, -1)
-        n = chunk.numel()
-        sums["loss"] = sums.get("loss", 0.0) + float(hybrid_loss(pred, w.target, w.obj_mask, w.target_mask, alpha,
-                                                                 temperature)) * n
-        for key, v in rollout_metrics(pred, w.target, w.obj_mask, w.target_mask, w.corresponds).items():
-            sums[key] = sums.get(key, 0.0) + float(v.sum())
-        count += n
-    return {key: v / count for key, v in sums.items()}
+    return _mean_figures(lambda w: w.obj_x.unsqueeze(1).expand(-1, w.actions.shape[1], -1, -1),
+                         windows, index, alpha, temperature, batch_size)
+
+
+def validation_index(n_windows: int, seed: int, val_windows: int) -> torch.Tensor:
+    """The fixed validation windows of a run with ``seed`` (evaluated after every epoch)."""
+    return torch.randperm(n_windows, generator=torch.Generator().manual_seed(seed + 1))[:val_windows]
 
 
 def _rng_state(gen: torch.Generator) -> dict:
@@ -306,7 +310,7 @@ def train(data_dir: str | Path, out_dir: str | Path, cfg: TrainConfig, task: str
         _set_rng_state(gen, st["rng"])
         start_epoch, step, best_val, history = st["epoch"], st["step"], st["best_val"], list(st["history"])
         log.info("resuming %s from epoch %d (step %d) of %s", cfg.kind, start_epoch, step, last_path)
-    val_index = torch.randperm(len(val_w), generator=torch.Generator().manual_seed(cfg.seed + 1))[: cfg.val_windows]
+    val_index = validation_index(len(val_w), cfg.seed, cfg.val_windows)
     no_motion = evaluate_no_motion(val_w, val_index, cfg.alpha, cfg.temperature)["loss"]
     log.info("validation loss of \"nothing moves\" on the same windows: %.5f", no_motion)
     name = f"{cfg.kind}-{task}"

@@ -180,7 +180,7 @@ def plateau_check(model: Path, data: Path, margin: float) -> dict:
 
     from services.worldmodel.checkpoint import read_checkpoint
     from services.worldmodel.data import load_split
-    from services.worldmodel.train import TrainConfig, evaluate_no_motion
+    from services.worldmodel.train import TrainConfig, evaluate_no_motion, validation_index
 
     ck = read_checkpoint(model)
     metrics = ck["metrics"]
@@ -190,7 +190,7 @@ def plateau_check(model: Path, data: Path, margin: float) -> dict:
         windows = load_split(data, "val", tc["k"], tc["source"], torch.device("cpu"))
         if windows is None:
             windows = load_split(data, "train", tc["k"], tc["source"], torch.device("cpu"))
-        index = torch.randperm(len(windows), generator=torch.Generator().manual_seed(tc["seed"] + 1))[: tc["val_windows"]]
+        index = validation_index(len(windows), tc["seed"], tc["val_windows"])
         no_motion = evaluate_no_motion(windows, index, tc["alpha"], tc["temperature"])["loss"]
     val = float(metrics["val_loss"])
     return {"seed": int(tc["seed"]), "val_loss": val, "no_motion_val_loss": float(no_motion),
