@@ -5,9 +5,25 @@ States (``messages.PLANNER_STATES``): ``idle`` (no goal or not started), ``plann
 stale: nothing is sent; it resumes by itself), ``reached`` (within the goal tolerance),
 ``failed`` (timeout, or a goal that cannot be planned for), ``stopped`` (by request).
 
-Never acts on a stale snapshot: the snapshot's age (since it arrived here) must be under
-``snapshot_max_age`` both before planning and when the command is about to be sent; a command is
-only ever computed from a snapshot newer than the one behind the previous command.
+The timing rules of the loop (each a counter in ``status()["counters"]`` when it acts):
+
+1. **One command per control period**: a command is an end-effector step the bridge executes
+   over one ``control_period``; ``run`` calls ``step`` on that schedule and a step that overruns
+   starts the next at once (``overruns``), never two commands to catch up.
+2. **Settled world**: a command is only computed from a snapshot that arrived at least
+   ``settle_time`` after the previous command was sent (the step's period plus the simulator's
+   or camera's and perception's latency), so the world it was planned for is the world the arm
+   stands in when it is sent: the arm is idle while the planner thinks, however long that takes
+   on a loaded machine (``unsettled_snapshot``: a step that waited for such a snapshot).
+3. **Fresh snapshot**: its age (since it arrived here) must be under ``snapshot_max_age`` both
+   before planning (else ``holding``, ``hold_stale_snapshot``) and when the command is about to
+   be sent (else the plan is dropped, ``stale_plan_dropped``); a command is only ever computed
+   from a snapshot newer than the one behind the previous command (``no_new_snapshot``).
+4. **Whole steps only**: with several arms, a step some arm refused or did not acknowledge is
+   not left half-applied: every arm is told to stop (``partial_command_stopped``).
+5. The bridge's watchdog (``pf robot-bridge --watchdog-period``) holds an arm that got no command
+   for longer than its period; an end-effector step is over within one control period, so a slow
+   planning step makes the watchdog hold an arm that already stands still, never cut a step.
 
 Everything the loop touches is injected (snapshot source, dynamics, robot link, plan publisher),
 so it runs the same with Zenoh or in-memory fakes.
@@ -48,6 +64,7 @@ class ControllerConfig:
     arms: tuple[str, ...] = ("arm0",)
     control_period: float = 0.1
     snapshot_max_age: float = 0.5
+    settle_time: float = 0.0
     timeout: float = 120.0
     history: int = 600
 
@@ -55,6 +72,11 @@ class ControllerConfig:
         for name in ("control_period", "snapshot_max_age", "timeout"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"ControllerConfig.{name} must be > 0, got {getattr(self, name)!r}")
+        if not (math.isfinite(self.settle_time) and self.settle_time >= 0):
+            raise ValueError(f"ControllerConfig.settle_time must be >= 0, got {self.settle_time!r}")
+        if self.settle_time >= self.snapshot_max_age:
+            raise ValueError(f"ControllerConfig.settle_time ({self.settle_time}) must be below snapshot_max_age "
+                             f"({self.snapshot_max_age}): no snapshot could be both settled and fresh")
         if not self.arms:
             raise ValueError("ControllerConfig.arms must name at least one arm")
 
@@ -98,6 +120,7 @@ class Controller:
         self.error_m = math.nan
         self.last_plan: dict | None = None
         self._last_seq = -1
+        self._last_send: float | None = None  # monotonic time the previous command went out
         self._started = 0.0
         self._latency: deque[float] = deque(maxlen=50)
         self._step_times: deque[float] = deque(maxlen=50)
@@ -128,6 +151,7 @@ class Controller:
             self._cost = self._cost_goal = None
             self._mppi.reset()
             self._started = time.monotonic()
+            self._last_send = None
             self._set_state("planning", "started")
 
     def stop(self) -> None:
@@ -173,6 +197,9 @@ class Controller:
         snap, age = self.snapshots()
         if snap is None or age > self.config.snapshot_max_age:
             self._hold(f"snapshot stale ({age:.2f} s old)" if snap else "no snapshot", "stale_snapshot")
+            return
+        if self._last_send is not None and t0 - age < self._last_send + self.config.settle_time:
+            self.counters["unsettled_snapshot"] += 1  # arrived before the last step's outcome could show
             return
         if snap.seq == self._last_seq:
             self.counters["no_new_snapshot"] += 1
@@ -222,9 +249,17 @@ class Controller:
         try:
             acks = self.robot.send(action)
         except RobotUnavailable as exc:
+            self._last_send = time.monotonic()  # some arm may have taken its part before the failure
+            if len(self.config.arms) > 1:
+                self.counters["partial_command_stopped"] += 1
+                self.robot.stop()
             self._hold(f"robot bridge: {exc}", "robot")
             return
+        self._last_send = time.monotonic()
         rejected = [a.reason for a in acks if not a.accepted]
+        if rejected and len(rejected) < len(acks):  # some arms took their step, others did not
+            self.counters["partial_command_stopped"] += 1
+            self.robot.stop()
         with self._lock:
             self._last_seq = snap.seq
             self.iteration += 1

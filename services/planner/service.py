@@ -84,6 +84,7 @@ def build(settings: PlannerSettings, bus: Bus):
     plans = bus.publisher(keys.planner_plan(settings.scene), Plan)
     config = ControllerConfig(scene=settings.scene, model=settings.model, arms=tuple(settings.arm),
                               control_period=settings.control_period, snapshot_max_age=settings.snapshot_max_age,
+                              settle_time=settings.settle_time,
                               timeout=settings.timeout)
     controller = Controller(config, mppi_config(settings), cost_config(settings), dynamics,
                             lambda: (latest.get(), latest.age()), robot, plans.put)

@@ -61,6 +61,9 @@ class PlannerSettings(ServiceSettings):
     command_timeout: float = Field(0.5, description="seconds to wait for the robot bridge's ack")
     control_period: float = Field(0.1, description="control period (s); one world-model step")
     snapshot_max_age: float = Field(0.5, description="never act on a snapshot older than this (s)")
+    settle_time: float = Field(0.25, description="plan only from a snapshot that arrived this long after the last "
+                               "command (s): its step's period plus the camera's and perception's latency, so "
+                               "the world a command was planned for is the one it is sent into")
     timeout: float = Field(120.0, description="give up (state failed) after this long planning (s)")
     horizon: int = Field(5, description="MPPI horizon H (steps)")
     samples: int = Field(64, description="MPPI samples B per iteration")
@@ -107,6 +110,9 @@ class PlannerSettings(ServiceSettings):
                      "noise_sigma", "temperature", "max_step", "clearance"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name} must be > 0, got {getattr(self, name)!r}")
+        if not 0 <= self.settle_time < self.snapshot_max_age:
+            raise ValueError(f"settle_time must be >= 0 and below snapshot_max_age ({self.snapshot_max_age}), "
+                             f"got {self.settle_time!r}")
         for name in ("contact_weight", "contact_lateral_gain", "contact_gate"):
             if not getattr(self, name) >= 0:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)!r}")

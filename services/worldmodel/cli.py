@@ -2,11 +2,15 @@
 
 Presets (flags given explicitly override them):
 
-- ``cpu`` (default): sized for a 2-core laptop CPU, about 15 minutes per task on an idle
-  machine; a 3-layer ParticleFormer of width 64, batch 8, 30 epochs of 40 steps, k = 5, and a
-  20-minute cap (``--max-minutes``) so a busy machine still finishes (with fewer steps). One torch
-  thread: on a shared machine (several trainings, other services) a second OpenMP thread spins
-  against the other jobs; measured here under load ~10: 1.5 s/step with 1 thread, ~20 s with 2.
+- ``cpu`` (default): the 2-core CPU preset that spends an hour per model on learning: a 3-layer
+  ParticleFormer of width 64, batch 32, 60 epochs of 100 steps (192,000 five-step windows, 20x
+  ``cpu-small``), k = 5, warm-up 200 steps then cosine decay to 2 % of the peak rate. About an
+  hour per model on one core (``bench/train.py`` measures the rate); two models train side by
+  side, one per core. One torch thread: a step of this small network is too short for a second
+  OpenMP thread to pay (and on a shared machine it spins against the other jobs; measured here
+  under load ~10: 1.5 s/step with 1 thread, ~20 s with 2).
+- ``cpu-small``: the earlier schedule the first shipped models used (batch 8, 30 epochs of 40
+  steps: 9,600 windows, 12-20 minutes), kept to reproduce their cards and for quick checks.
   2 heads and ReLU MLPs because both are cheaper on a CPU: the attention kernel's softmax costs
   heads x S^2 exponentials (one B=64, N=300 step: 3.06 s with 4 heads, 2.59 s with 2, 1 thread),
   and GELU's erf took ~10% of a step.
@@ -20,10 +24,13 @@ from __future__ import annotations
 import argparse
 import logging
 
+_CPU_NET = {"d_model": 64, "n_heads": 2, "activation": "relu"}
+
 PRESETS = {
-    "cpu": {"epochs": 30, "steps_per_epoch": 40, "batch_size": 8, "lr": 1e-3, "warmup_steps": 50,
-            "val_windows": 128, "net": {"d_model": 64, "n_heads": 2, "activation": "relu"}, "max_minutes": 0.0,
-            "threads": 1},
+    "cpu": {"epochs": 60, "steps_per_epoch": 100, "batch_size": 32, "lr": 1e-3, "warmup_steps": 200,
+            "min_lr_ratio": 0.02, "val_windows": 256, "net": dict(_CPU_NET), "max_minutes": 0.0, "threads": 1},
+    "cpu-small": {"epochs": 30, "steps_per_epoch": 40, "batch_size": 8, "lr": 1e-3, "warmup_steps": 50,
+                  "val_windows": 128, "net": dict(_CPU_NET), "max_minutes": 0.0, "threads": 1},
     "paper": {"epochs": 100, "steps_per_epoch": 200, "batch_size": 64, "lr": 3e-4, "warmup_steps": 500,
               "net": {"d_model": 256, "n_heads": 8, "ffn_ratio": 4}, "max_minutes": 0.0},
 }

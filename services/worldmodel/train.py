@@ -190,6 +190,22 @@ def evaluate_no_motion(windows: EpisodeWindows, index: torch.Tensor, alpha: floa
                          windows, index, alpha, temperature, batch_size)
 
 
+def train_step(net: torch.nn.Module, opt: torch.optim.Optimizer, sched, windows: EpisodeWindows, cfg: TrainConfig,
+               gen: torch.Generator) -> float:
+    """One optimizer step of ``train``: sample ``cfg.batch_size`` windows with ``gen``, k-step
+    rollout, hybrid loss, backward, gradient clipping, AdamW and schedule step. Returns the loss."""
+    w = windows.sample(cfg.batch_size, gen)
+    pred = net.rollout(w.obj_x, w.material, w.tool_x, w.tool_arm, w.actions, w.obj_mask, w.tool_mask)
+    loss = hybrid_loss(pred, w.target, w.obj_mask, w.target_mask, cfg.alpha, cfg.temperature, cfg.smooth)
+    opt.zero_grad(set_to_none=True)
+    loss.backward()
+    if cfg.grad_clip:
+        torch.nn.utils.clip_grad_norm_(net.parameters(), cfg.grad_clip, foreach=True)
+    opt.step()
+    sched.step()
+    return loss.detach().item()
+
+
 def validation_index(n_windows: int, seed: int, val_windows: int) -> torch.Tensor:
     """The fixed validation windows of a run with ``seed`` (evaluated after every epoch)."""
     return torch.randperm(n_windows, generator=torch.Generator().manual_seed(seed + 1))[:val_windows]
@@ -324,17 +340,8 @@ def train(data_dir: str | Path, out_dir: str | Path, cfg: TrainConfig, task: str
                    leave=False, dynamic_ncols=True)
         running, losses = None, []
         for _ in bar:
-            w = train_w.sample(cfg.batch_size, gen)
-            pred = net.rollout(w.obj_x, w.material, w.tool_x, w.tool_arm, w.actions, w.obj_mask, w.tool_mask)
-            loss = hybrid_loss(pred, w.target, w.obj_mask, w.target_mask, cfg.alpha, cfg.temperature, cfg.smooth)
-            opt.zero_grad(set_to_none=True)
-            loss.backward()
-            if cfg.grad_clip:
-                torch.nn.utils.clip_grad_norm_(net.parameters(), cfg.grad_clip)
-            opt.step()
-            sched.step()
+            value = train_step(net, opt, sched, train_w, cfg, gen)
             step += 1
-            value = loss.detach().item()
             if not math.isfinite(value):
                 raise FloatingPointError(f"loss became {value} at step {step}; lower lr or check the data")
             losses.append(value)

@@ -1,0 +1,209 @@
+"""Training throughput of ParticleFormer and GBND on a task's real windows, against the matmul peak.
+
+    python bench/train.py [--task box_pushing] [--data DIR] [--batches 8,32,64] [--threads 1,2]
+                          [--models particleformer,gbnd] [--preset cpu] [--repeats 5]
+    pf bench train ...
+
+For each model and thread count, in a fresh child process (so its peak memory is its own):
+
+1. the k = 5 training windows of the dataset's train split, loaded once as `pf train` loads them;
+2. per batch size B: the median wall time of a full optimizer step as `pf train` runs it
+   (`services.worldmodel.train.train_step`: sample a batch, k-step rollout, hybrid loss,
+   backward, gradient clipping, AdamW), as windows per second;
+3. the FLOPs per window of that step, counted from the architecture by
+   ``torch.utils.flop_counter.FlopCounterMode`` on one real step (forward and backward of every
+   matmul; the fused attention kernel, which the counter does not know on the CPU, is counted
+   with its own formula: 4 S^2 D forward and 8 S^2 D backward per head-dimension D);
+4. the float32 matmul peak (2048^3) at the same thread count, measured just before and just after
+   the row (the machine may be shared: the row is compared with the mean of the two);
+5. the peak memory: growth of the child's resident high-water mark over what it held after
+   loading the data (B rises, so each row's figure is its own).
+
+Missing data is generated first (``--episodes``, `pf datagen`'s own code). The last line is the
+configuration of ``--preset`` (its model settings, batch size and threads):
+
+    train: <W> windows/s, <P>% of matmul peak (particleformer, <task>, B=<b>, threads=<t>)
+
+and the line above it compares it with the batch-8, one-thread step of the old ``cpu-small``
+preset measured in the same run.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import resource
+import statistics
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+
+def _median_time(fn, repeats: int) -> float:
+    fn()
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t0)
+    return statistics.median(times)
+
+
+def _matmul_peak(repeats: int = 3) -> float:
+    import torch
+
+    n = 2048
+    a, b = torch.randn(n, n), torch.randn(n, n)
+    return 2 * n**3 / _median_time(lambda: a @ b, repeats) / 1e9
+
+
+def _rss_mib() -> float:
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024  # Linux: KiB
+
+
+def step_flops(step, net) -> float:
+    """FLOPs of one call of ``step()`` (forward and backward), attention included."""
+    import torch
+    from torch.utils.flop_counter import FlopCounterMode, register_flop_formula  # noqa: F401
+
+    aten = torch.ops.aten
+
+    def sdpa_fwd(query_shape, key_shape, value_shape, *args, out_shape=None, **kwargs) -> int:
+        b, h, s_q, d = query_shape
+        s_k = key_shape[2]
+        return 4 * b * h * s_q * s_k * d  # q k^T and (softmax) v
+
+    def sdpa_bwd(grad_out_shape, query_shape, key_shape, value_shape, *args, out_shape=None, **kwargs) -> int:
+        b, h, s_q, d = query_shape
+        s_k = key_shape[2]
+        return 8 * b * h * s_q * s_k * d  # dV, dP, dQ, dK
+
+    mapping = {}
+    if hasattr(aten, "_scaled_dot_product_flash_attention_for_cpu"):
+        mapping[aten._scaled_dot_product_flash_attention_for_cpu] = sdpa_fwd
+    if hasattr(aten, "_scaled_dot_product_flash_attention_for_cpu_backward"):
+        mapping[aten._scaled_dot_product_flash_attention_for_cpu_backward] = sdpa_bwd
+    counter = FlopCounterMode(display=False, custom_mapping=mapping)
+    with counter:
+        step()
+    return float(counter.get_total_flops())
+
+
+def child(args: argparse.Namespace) -> int:
+    """One (model, threads) configuration: prints one JSON line per batch size."""
+    import torch
+
+    from services.worldmodel.cli import PRESETS
+    from services.worldmodel.data import load_split
+    from services.worldmodel.registry import get_arch, model_kind
+    from services.worldmodel.train import TrainConfig, make_optimizer, train_step
+
+    torch.set_num_threads(args.child_threads)
+    windows = load_split(args.data, "train", 5)
+    base_rss = _rss_mib()
+    kind = model_kind(args.child_model)
+    preset = PRESETS[args.preset]
+    net_over = {} if args.child_model == "gbnd" else dict(preset["net"])
+    arch = get_arch(kind.arch)
+    for batch in sorted(int(b) for b in args.batches.split(",")):
+        torch.manual_seed(0)
+        cfg = TrainConfig(kind=args.child_model, batch_size=batch, net=net_over, threads=args.child_threads)
+        net = arch.net_cls(arch.config_cls(**net_over, materials=tuple(windows.materials),
+                                           action_dim=windows.action_dim))
+        net.norm.set(**windows.normalization())
+        net.train()
+        opt, sched = make_optimizer(net, cfg)
+        gen = torch.Generator().manual_seed(0)
+
+        def step():
+            train_step(net, opt, sched, windows, cfg, gen)
+
+        flops = step_flops(step, net) / batch
+        peak_before = _matmul_peak()
+        t = _median_time(step, args.repeats)
+        peak_after = _matmul_peak()
+        peak = 0.5 * (peak_before + peak_after)
+        rate = batch / t
+        print(json.dumps({"model": args.child_model, "threads": args.child_threads, "batch": batch,
+                          "step_ms": t * 1e3, "windows_s": rate, "gflop_window": flops / 1e9,
+                          "gflops": rate * flops / 1e9, "peak_gflops": peak,
+                          "peak_pct": 100 * rate * flops / 1e9 / peak, "mem_mib": _rss_mib() - base_rss,
+                          "n": int(windows.points.shape[2]), "m": int(windows.tool.shape[2])}), flush=True)
+    return 0
+
+
+def ensure_data(task: str, data: Path, episodes: int) -> None:
+    if (data / "manifest.json").is_file():
+        return
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    from services.sim.datagen import DatagenConfig, generate
+
+    print(f"# generating {episodes} {task} episodes in {data}", file=sys.stderr)
+    generate(DatagenConfig(task=task, episodes=episodes, out=str(data), workers=1), progress=False)
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--task", default="box_pushing")
+    p.add_argument("--data", default="", help="dataset folder (default data/<task>; generated when missing)")
+    p.add_argument("--episodes", type=int, default=40, help="episodes to generate when --data is missing")
+    p.add_argument("--models", default="particleformer,gbnd")
+    p.add_argument("--batches", default="8,32,64")
+    p.add_argument("--threads", default="1,2")
+    p.add_argument("--preset", default="cpu", help="preset whose configuration the last line reports")
+    p.add_argument("--repeats", type=int, default=5)
+    p.add_argument("--child-model", help=argparse.SUPPRESS)
+    p.add_argument("--child-threads", type=int, help=argparse.SUPPRESS)
+    args = p.parse_args(argv)
+    args.data = args.data or str(ROOT / "data" / args.task)
+    if args.child_model:
+        return child(args)
+
+    from services.worldmodel.cli import PRESETS
+
+    preset = PRESETS[args.preset]
+    ensure_data(args.task, Path(args.data), args.episodes)
+    batches = sorted({int(b) for b in args.batches.split(",")} | {8, preset["batch_size"]})
+    threads = sorted({int(t) for t in args.threads.split(",")} | {1, preset["threads"]})
+    rows = []
+    for model in args.models.split(","):
+        for t in threads:
+            cmd = [sys.executable, __file__, "--task", args.task, "--data", args.data, "--preset", args.preset,
+                   "--batches", ",".join(map(str, batches)), "--repeats", str(args.repeats),
+                   "--child-model", model, "--child-threads", str(t)]
+            out = subprocess.run(cmd, check=True, capture_output=True, text=True,
+                                 env={**os.environ, "OMP_NUM_THREADS": str(t)}).stdout
+            rows += [json.loads(line) for line in out.splitlines() if line.startswith("{")]
+    load = os.getloadavg()[0]
+    first = rows[0]
+    print(f"# training throughput: {args.task} train windows (N={first['n']} object particles, M={first['m']} tool "
+          f"points, k=5), load average {load:.1f} on {os.cpu_count()} cores, preset {args.preset}")
+    print()
+    print("| model | threads | B | step ms | windows/s | GFLOP/window | GFLOP/s | matmul peak GFLOP/s | % of peak "
+          "| peak memory MiB |")
+    print("|---|---|---|---|---|---|---|---|---|---|")
+    for r in rows:
+        print(f"| {r['model']} | {r['threads']} | {r['batch']} | {r['step_ms']:.0f} | {r['windows_s']:.1f} "
+              f"| {r['gflop_window']:.3f} | {r['gflops']:.1f} | {r['peak_gflops']:.0f} | {r['peak_pct']:.0f}% "
+              f"| {r['mem_mib']:.0f} |")
+
+    def row(model: str, b: int, t: int) -> dict:
+        return next(r for r in rows if r["model"] == model and r["batch"] == b and r["threads"] == t)
+
+    chosen = row("particleformer", preset["batch_size"], preset["threads"])
+    old = row("particleformer", 8, 1)
+    print()
+    print(f"preset {args.preset} vs the old cpu-small step (B=8, threads=1): "
+          f"{chosen['windows_s'] / old['windows_s']:.2f}x the windows/s")
+    print(f"train: {chosen['windows_s']:.0f} windows/s, {chosen['peak_pct']:.0f}% of matmul peak "
+          f"(particleformer, {args.task}, B={chosen['batch']}, threads={chosen['threads']})")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
