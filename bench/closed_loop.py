@@ -1,6 +1,6 @@
 """Closed-loop benchmark: goals reached per planner model (the paper's Fig. 5 in numbers).
 
-    python bench/closed_loop.py [--task box_pushing|rope_sweeping] [--goals 10]
+    python bench/closed_loop.py [--task box_pushing|rope_sweeping|cloth_gathering] [--goals 10]
                                 [--models particleformer,gbnd,particleformer-cd,oracle]
                                 [--checkpoint-dir models/<task>] [--fallback PF.pt]
                                 [--max-steps 30] [--settle 2] [--per-goal]
@@ -25,6 +25,12 @@ direction to the pile; draws that move the pile's centroid less than 3 cm are re
 and the next seed taken); the planner compares only the grains with it; success = the grains'
 centroid within 2 cm of the goal's.
 
+``--task cloth_gathering`` is the paper's third control task: the gripper holds the cloth's edge
+(where world seed's episode grasped it) with 80 grains on the cloth; the goal is where a scripted
+lift the planner never sees leaves the grains (up 7-13 cm, then 0-5 cm level within +-45 deg of
+the direction to the grains; ``services.planner.closed_loop.gather_goal``); the planner plans in
+3-D on the grains' cloud; success = the grains' centroid within 2 cm of the goal's.
+
 Prints one Markdown table: success rate, median final errors, median steps of the successful
 episodes, median planning time per step.
 """
@@ -44,8 +50,8 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from services.launcher.system import PLANNER_CPU_FLAGS  # noqa: E402
-from services.planner.closed_loop import (EpisodeResult, SweepResult, run_box_episode, run_sweep_episode,  # noqa: E402
-                                         sweep_goal)
+from services.planner.closed_loop import (GRAIN_GOALS, EpisodeResult, SweepResult, run_box_episode,  # noqa: E402
+                                         run_grains_episode)
 from services.planner.dynamics import LocalDynamics  # noqa: E402
 from services.planner.settings import PlannerSettings  # noqa: E402
 from services.sim.oracle import SimOracle  # noqa: E402
@@ -103,13 +109,13 @@ def goal_row(model: str, r: EpisodeResult | SweepResult) -> str:
 
 
 def goal_seeds(task: str, first: int, count: int, notes: list[str]) -> list[int]:
-    """``count`` world seeds from ``first`` on; for rope_sweeping, those with a valid goal (noted)."""
-    if task != "rope_sweeping":
+    """``count`` world seeds from ``first`` on; for the grains tasks, those with a valid goal (noted)."""
+    if task not in GRAIN_GOALS:
         return list(range(first, first + count))
     seeds, seed = [], first
     while len(seeds) < count:
         try:
-            sweep_goal(seed, 0.005)
+            GRAIN_GOALS[task](seed, 0.005)
             seeds.append(seed)
         except RuntimeError as exc:
             notes.append(f"skipped: {exc}")
@@ -119,7 +125,7 @@ def goal_seeds(task: str, first: int, count: int, notes: list[str]) -> list[int]
 
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--task", default="box_pushing", choices=("box_pushing", "rope_sweeping"))
+    parser.add_argument("--task", default="box_pushing", choices=("box_pushing", "rope_sweeping", "cloth_gathering"))
     parser.add_argument("--goals", type=int, default=10, help="goals (seeds 0..N-1) per model")
     parser.add_argument("--first-seed", type=int, default=0)
     parser.add_argument("--models", default=",".join(MODELS), help=f"comma-separated, of {', '.join(MODELS)}")
@@ -148,13 +154,16 @@ def main() -> int:
         settings = planner_settings(flags, model)
         results = []
         for seed in seeds:
-            run = run_sweep_episode if args.task == "rope_sweeping" else run_box_episode
-            r = run(settings, factory, seed, max_steps=args.max_steps, settle_periods=args.settle)
+            if args.task in GRAIN_GOALS:
+                r = run_grains_episode(args.task, settings, factory, seed, max_steps=args.max_steps,
+                                       settle_periods=args.settle)
+            else:
+                r = run_box_episode(settings, factory, seed, max_steps=args.max_steps, settle_periods=args.settle)
             results.append(r)
             per_goal.append(goal_row(model, r))
             print(per_goal[-1], file=sys.stderr, flush=True)
         rows.append(summary_row(model, note, results))
-    sweep = args.task == "rope_sweeping"
+    sweep = args.task in GRAIN_GOALS
     success = "grains' centroid within 2 cm of the goal's" if sweep else "within 2 cm and 10 deg"
     print(f"\n{args.task} closed loop: {args.goals} random unseen goals (seeds {', '.join(map(str, seeds))}), "
           f"`pf planner {args.planner_flags}`, at most {args.max_steps} steps, success = {success}\n")

@@ -129,7 +129,8 @@ def box_goal(sim: Simulator, name: str | tuple[float, float, float], seed: int, 
 
 def run_box_episode(settings: PlannerSettings, dynamics_for: Callable[[Simulator], Any], seed: int,
                     goal: str | tuple[float, float, float] = "random", max_steps: int = 40, settle_periods: int = 0, tolerance: float = 0.02,
-                    yaw_tolerance_deg: float = 10.0, state: str = "demo") -> EpisodeResult:
+                    yaw_tolerance_deg: float = 10.0, state: str = "demo",
+                    prepare: Callable[[Simulator], None] | None = None) -> EpisodeResult:
     """Run the planner on box_pushing (world ``seed``, the demo layout) until reached or ``max_steps``.
 
     Args:
@@ -142,6 +143,8 @@ def run_box_episode(settings: PlannerSettings, dynamics_for: Callable[[Simulator
         settle_periods: idle periods after each command (the real planner's thinking time).
         tolerance, yaw_tolerance_deg: success thresholds (m, degrees).
         state: the simulator's named start state.
+        prepare: ``prepare(sim)`` changes the world after the goal was drawn (e.g. puts the pusher
+            somewhere else), before the planner starts.
     """
     t0 = time.perf_counter()
     sim = Simulator("box_pushing", seed)
@@ -150,6 +153,8 @@ def run_box_episode(settings: PlannerSettings, dynamics_for: Callable[[Simulator
     goal_msg, target = box_goal(sim, goal, seed, tolerance, math.radians(yaw_tolerance_deg))
     rigid = int(goal_msg.object_ids[0])
     start_pts = sim.world.particles()[sim.world.object_id == rigid]
+    if prepare is not None:
+        prepare(sim)
 
     def errors() -> tuple[float, float]:
         pts = sim.world.particles()[sim.world.object_id == rigid]
@@ -248,7 +253,7 @@ def grain_errors(grains: np.ndarray, goal: torch.Tensor, target: np.ndarray) -> 
 
 @dataclasses.dataclass
 class SweepResult:
-    """One rope_sweeping goal's outcome (from the simulator's ground truth)."""
+    """One grains goal's outcome (rope_sweeping, cloth_gathering; from the simulator's ground truth)."""
 
     seed: int
     goal: str
@@ -263,28 +268,92 @@ class SweepResult:
     wall_s: float
 
 
-def run_sweep_episode(settings: PlannerSettings, dynamics_for: Callable[[Simulator], Any], seed: int,
-                      max_steps: int = 30, settle_periods: int = 0, tolerance: float = 0.02,
-                      planner_tolerance: float = 0.005) -> SweepResult:
-    """Run the planner on rope_sweeping (world ``seed``, the rope held by both grippers) towards
-    where an unseen sweep left the grains (`sweep_goal`), planning on the grains' cloud only
-    (``goal_materials``).
+#: the cloth_gathering goal: where the grains end up after a scripted lift the planner never sees:
+#: the gripper (holding the cloth's edge where the world's seed grasped it) rises ``GATHER_LIFT``
+#: (a draw, m) in steps of ``GATHER_STEP``, then moves ``GATHER_MOVE`` (a draw, m) level in a
+#: direction drawn within ``GATHER_SPREAD_DEG`` of the one towards the grains' centroid, so the
+#: grains slide and gather on the lifted cloth; a draw that moves their centroid less than
+#: ``GATHER_MIN_SHIFT`` is replaced by the next draw
+GATHER_LIFT = (0.07, 0.13)
+GATHER_MOVE = (0.0, 0.05)
+GATHER_STEP = 0.012
+GATHER_SPREAD_DEG = 45.0
+GATHER_MIN_SHIFT = 0.025
+GATHER_DRAWS = 8
+GATHER_SEED_STREAM = 2_000_011
+
+
+def _straight(sim: Simulator, delta: np.ndarray, step: float) -> None:
+    """Move every arm of ``sim`` by ``delta`` (3,) in equal steps of at most ``step`` per axis."""
+    n = max(1, math.ceil(float(np.abs(delta).max()) / step - 1e-9))
+    for _ in range(n):
+        for arm in sim.arms:
+            sim.command(arm, "ee_delta", delta / n)
+        sim.step()
+
+
+def gather_goal(seed: int, tolerance: float) -> tuple[Goal, np.ndarray]:
+    """The cloth_gathering goal for world ``seed`` (see ``GATHER_LIFT``), made in a private simulator.
+
+    Returns:
+        (the Goal: the grains' target cloud; the (2,) target centroid).
+
+    Raises:
+        RuntimeError: no draw moved the grains' centroid by ``GATHER_MIN_SHIFT``.
+    """
+    rng = np.random.default_rng([seed, GATHER_SEED_STREAM])
+    for _ in range(GATHER_DRAWS):
+        sim = Simulator("cloth_gathering", seed)
+        w = sim.world
+        start = w.particles()[w.material == GRANULAR]
+        centre, tool = start[:, :2].mean(0), w.tool_points()[:, :2].mean(0)
+        lift, move = rng.uniform(*GATHER_LIFT), rng.uniform(*GATHER_MOVE)
+        turn = rng.uniform(-GATHER_SPREAD_DEG, GATHER_SPREAD_DEG)
+        angle = math.atan2(centre[1] - tool[1], centre[0] - tool[0]) + math.radians(turn)
+        _straight(sim, np.array([0.0, 0.0, lift]), GATHER_STEP)
+        _straight(sim, np.array([move * math.cos(angle), move * math.sin(angle), 0.0]), GATHER_STEP)
+        goal = w.particles()[w.material == GRANULAR]
+        shift = float(np.linalg.norm(goal[:, :2].mean(0) - centre))
+        if shift >= GATHER_MIN_SHIFT:
+            name = f"lift {lift * 100:.0f}cm, move {move * 100:.0f}cm@{turn:+.0f}deg (grains {shift * 100:.1f} cm)"
+            return Goal(points=goal.astype(np.float32), name=name, tolerance=tolerance), goal[:, :2].mean(0)
+    raise RuntimeError(f"cloth_gathering seed {seed}: no lift of {GATHER_DRAWS} draws moved the grains "
+                       f"{GATHER_MIN_SHIFT * 100:.1f} cm")
+
+
+#: the multi-material control tasks whose goal is a cloud of grains: the goal each world seed gets
+GRAIN_GOALS: dict[str, Callable[[int, float], tuple[Goal, np.ndarray]]] = {
+    "rope_sweeping": sweep_goal, "cloth_gathering": gather_goal}
+
+
+def run_grains_episode(task: str, settings: PlannerSettings, dynamics_for: Callable[[Simulator], Any], seed: int,
+                       max_steps: int = 30, settle_periods: int = 0, tolerance: float = 0.02,
+                       planner_tolerance: float = 0.005) -> SweepResult:
+    """Run the planner on a grains task (``GRAIN_GOALS``: rope_sweeping with the rope held by both
+    grippers, cloth_gathering with the cloth's edge held) for world ``seed`` towards where the
+    task's unseen scripted motion left the grains, planning on the grains' cloud only
+    (``goal_materials``); cloth_gathering plans in 3-D (the lift is the point).
 
     Success: the grains' centroid within ``tolerance`` of the goal's; the episode ends there (as a
     box episode ends when the planner reaches its pose tolerance), after ``max_steps`` commands, or
     if the planner stops itself (the grains' Chamfer distance to the goal under ``planner_tolerance``).
     """
+    if task not in GRAIN_GOALS:
+        raise ValueError(f"no grains goal for task {task!r}; known: {', '.join(GRAIN_GOALS)}")
     t0 = time.perf_counter()
-    sim = Simulator("rope_sweeping", seed)
+    sim = Simulator(task, seed)
     link = SimLink(sim, settle_periods)
-    goal_msg, target = sweep_goal(seed, planner_tolerance)
+    goal_msg, target = GRAIN_GOALS[task](seed, planner_tolerance)
     goal_pts = torch.from_numpy(goal_msg.points)  # (K, 3)
 
     def errors() -> tuple[float, float]:
         return grain_errors(sim.world.particles()[sim.world.material == GRANULAR], goal_pts, target)
 
     start_err, start_cd = errors()
-    settings = settings.model_copy(update={"goal_materials": [GRANULAR], "arm": list(sim.arms)})
+    update = {"goal_materials": [GRANULAR], "arm": list(sim.arms)}
+    if task == "cloth_gathering":
+        update["planar"] = False
+    settings = settings.model_copy(update=update)
     ctl, plan_times = _drive(settings, sim, link, dynamics_for, goal_msg, max_steps,
                              done=lambda: errors()[0] <= tolerance)
     err, cd = errors()
@@ -292,7 +361,15 @@ def run_sweep_episode(settings: PlannerSettings, dynamics_for: Callable[[Simulat
                          start_centroid_error_m=start_err, chamfer_m=cd, start_chamfer_m=start_cd,
                          steps=link.commands, planner_state=ctl.state,
                          plan_s=statistics.median(plan_times) if plan_times else 0.0, wall_s=time.perf_counter() - t0)
-    log.info("seed %d %s: %s, centroid %.1f cm (from %.1f), Chamfer %.1f cm (from %.1f) after %d steps", seed,
-             result.goal, "reached" if result.reached else "not reached", err * 100, start_err * 100, cd * 100,
+    log.info("%s seed %d %s: %s, centroid %.1f cm (from %.1f), Chamfer %.1f cm (from %.1f) after %d steps", task,
+             seed, result.goal, "reached" if result.reached else "not reached", err * 100, start_err * 100, cd * 100,
              start_cd * 100, result.steps)
     return result
+
+
+def run_sweep_episode(settings: PlannerSettings, dynamics_for: Callable[[Simulator], Any], seed: int,
+                      max_steps: int = 30, settle_periods: int = 0, tolerance: float = 0.02,
+                      planner_tolerance: float = 0.005) -> SweepResult:
+    """``run_grains_episode`` on rope_sweeping."""
+    return run_grains_episode("rope_sweeping", settings, dynamics_for, seed, max_steps, settle_periods, tolerance,
+                              planner_tolerance)

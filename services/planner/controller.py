@@ -109,7 +109,10 @@ class Controller:
         self._cost: PlanningCost | None = None  # built by the loop thread for self._cost_goal
         self._cost_goal: Goal | None = None
         self._step_cost: PlanningCost | None = None  # the cost MPPI uses during the current step
-        self._mppi = MPPI(dynamics, self._cost_fn, mppi_config)
+        self._mppi = MPPI(dynamics, self._cost_fn, mppi_config,
+                          proposals=self._proposals if cost_config.reapproach else None)
+        self._max_step = float(max(abs(v) for v in np.atleast_1d(mppi_config.action_high)))
+        self._horizon = mppi_config.horizon
         self.state = "idle"
         self.reason = "no goal"
         self.goal: Goal | None = None
@@ -129,6 +132,12 @@ class Controller:
 
     def _cost_fn(self, state, actions, prediction):
         return self._step_cost(state, actions, prediction)
+
+    def _proposals(self, state):
+        extra = self._step_cost.proposals(state, self._horizon, self._max_step, self.cost_config.reapproach_clearance)
+        if extra is not None:
+            self.counters["reapproach_proposed"] += 1
+        return extra
 
     # ---- commands (any thread) --------------------------------------------------------------
     def set_goal(self, goal: Goal) -> None:

@@ -61,6 +61,11 @@ rotation at all; ``g`` = 6 reached 5 of 10 bench goals with it, ``g`` = 3 two), 
 (with a model that does predict turning) pays for leaving it. The last factor fades the term
 out as the object nears its goal position, where ``d`` loses its meaning (at the goal it points
 anywhere) and what is left to do, turning the object, needs off-centre pushes.
+With ``contact_turn`` > 0 the push point is not on the line through the centroid but offset across
+it, by ``contact_turn`` x the object's half-width x ``clamp(dyaw / yaw_scale, -1, 1)`` to the side
+whose push turns the object towards its goal yaw (a push along ``d`` at offset ``l`` across it
+has torque ``-l`` about z), so a push that brings the object to its position also turns it there
+instead of leaving the turning for the end, where ``d`` has lost its meaning.
 The weight is small (``contact_weight`` 0.3: 1 cm of approach is worth 0.06, a 1 cm push 0.2 of
 task cost) so it orders samples that the task term cannot and otherwise gives way to the task.
 Cloud goals have no single push point (ropes, piles, grasped cloth) and get no shaping. The
@@ -103,6 +108,12 @@ class CostConfig:
         contact_weight: weight of the push-point shaping term (pose goals; 0: off).
         contact_margin: gap between the tool and the object's back at the push point (m).
         contact_lateral_gain: how much more an offset across the push line costs than one along it.
+        contact_turn: how far off the centroid the push point moves to turn the object towards
+            its goal yaw, as a fraction of the object's half-width across the push line at a yaw
+            error of ``yaw_scale`` or more (0: always through the centroid).
+        reapproach: give MPPI the ways back behind the object (``PlanningCost.proposals``) to
+            weigh beside its samples (pose goals, one arm).
+        reapproach_clearance: how far those ways pass beside and behind the object (m).
     """
 
     workspace_low: tuple[float, float, float] = (-1.0, -1.0, -0.05)
@@ -122,18 +133,22 @@ class CostConfig:
     contact_weight: float = 0.3
     contact_margin: float = 0.003
     contact_lateral_gain: float = 6.0
+    contact_turn: float = 0.0
+    reapproach: bool = False
+    reapproach_clearance: float = 0.02
 
     def __post_init__(self) -> None:
         if len(self.workspace_low) != 3 or len(self.workspace_high) != 3:
             raise ValueError(f"CostConfig.workspace_low/high need 3 values, got {self.workspace_low!r}, {self.workspace_high!r}")
         if any(lo >= hi for lo, hi in zip(self.workspace_low, self.workspace_high)):
             raise ValueError(f"CostConfig.workspace_low must be below workspace_high, got {self.workspace_low!r}")
-        for name in ("workspace_margin", "clearance", "action_scale", "pos_scale", "yaw_scale", "yaw_symmetry"):
+        for name in ("workspace_margin", "clearance", "action_scale", "pos_scale", "yaw_scale", "yaw_symmetry",
+                     "reapproach_clearance"):
             value = getattr(self, name)
             if not value > 0:
                 raise ValueError(f"CostConfig.{name} must be > 0, got {value!r}")
         for name in ("workspace_weight", "penetration_weight", "action_weight", "contact_weight", "contact_margin",
-                     "contact_lateral_gain"):
+                     "contact_lateral_gain", "contact_turn"):
             value = getattr(self, name)
             if not value >= 0:
                 raise ValueError(f"CostConfig.{name} must be >= 0, got {value!r}")
@@ -313,9 +328,122 @@ class PlanningCost:
         tool_centre = torch.einsum("bmc,mk->bkc", final_tool, onehot) / count[:, None]  # (B, K, 2)
         normal = torch.stack([-d[1], d[0]])  # (2,)
         lateral = (tool_centre - now.mean(0)) @ normal  # (B, K)
+        if self.config.contact_turn > 0:
+            # A push along d at offset l across it turns the object by torque -l (z up): to turn by
+            # +dyaw the push point moves to -l, in proportion to the yaw still to go.
+            ref = state.points[sel]
+            dyaw = wrap_angle(self.goal_yaw.to(ref.device) - planar_yaw(ref), self.config.yaw_symmetry)
+            half_width = ((now - now.mean(0)) @ normal).abs().amax()
+            turn = torch.clamp(dyaw / self.config.yaw_scale, -1.0, 1.0)
+            lateral = lateral + self.config.contact_turn * turn * half_width
         gap = (centre[:, None] - tool_centre) @ d - (extent[:, None] + radius[None] + self.config.contact_margin)
         lateral = self.config.contact_lateral_gain * lateral
-        return torch.sqrt(lateral**2 + gap**2).amin(1) * (fade / self.config.pos_scale)
+        dist = torch.sqrt(lateral**2 + gap**2)  # (B, K)
+        if self.config.reapproach:
+            dist = torch.where(*self._way_around(now, centre, d, normal, tool_centre, radius, dist))
+        return dist.amin(1) * (fade / self.config.pos_scale)
+
+    def _way_around(self, now, centre, d, normal, tool_centre, radius, dist):
+        """Where a tool ends in front of the object's back (it overshot, or went past its side), the
+        straight distance to the push point would go through the object: such samples are charged
+        ``contact_lateral_gain`` x the length of the way around instead (beside the object at
+        ``reapproach_clearance``, behind it, across to the push point), so a sample that makes
+        progress along that way costs less than one that stands still.
+
+        Returns:
+            (where (B, K) the tool is in front of the back, the way around's cost, ``dist``): the
+            arguments of ``torch.where``.
+        """
+        c = self.config
+        rel = now - now.mean(0)
+        extent_now = float((-(rel @ d)).amax())
+        side = float((rel @ normal).abs().amax()) + radius[None] + c.reapproach_clearance  # (1, K)
+        back = extent_now + radius[None] + c.reapproach_clearance  # (1, K)
+        t = tool_centre - centre[:, None]  # (B, K, 2) relative to the object as predicted
+        u, v = t @ d, t @ normal  # (B, K)
+        s = torch.where(v >= 0, 1.0, -1.0)
+        inside = v.abs() < side  # in the band the object occupies across d: go out sideways first
+        out_then_back = (side - v.abs()) + (u + back)
+        to_corner = torch.sqrt((u + back) ** 2 + (v - s * side) ** 2)
+        length = torch.where(inside, out_then_back, to_corner) + side  # then across, behind the object
+        ahead = u > -extent_now
+        return ahead, c.contact_lateral_gain * length, dist
+
+    # ---- re-approach proposals ---------------------------------------------------------------
+    def push_point(self, state: PlanState) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, float, float]:
+        """Where the tool should stand to push the goal object now (pose goals).
+
+        Returns:
+            (push point (2,), push direction d (2,), object centroid (2,), its reach behind the
+            centroid along -d, its half-width across d), all from the observed particles.
+        """
+        sel = state.object_id == self.goal_object
+        now = state.points[sel][:, :2]
+        centre = now.mean(0)
+        to_goal = self.goal_xy.to(now.device) - centre
+        d = to_goal / to_goal.norm().clamp(min=1e-6)
+        normal = torch.stack([-d[1], d[0]])
+        rel = now - centre
+        extent = float((-(rel @ d)).amax())
+        half_width = float((rel @ normal).abs().amax())
+        ee = state.ee_points[:, :2]
+        radius = float((ee - ee.mean(0)).norm(dim=-1).mean())
+        offset = 0.0
+        if self.config.contact_turn > 0:
+            dyaw = wrap_angle(self.goal_yaw.to(now.device) - planar_yaw(state.points[sel]), self.config.yaw_symmetry)
+            offset = -self.config.contact_turn * float(torch.clamp(dyaw / self.config.yaw_scale, -1, 1)) * half_width
+        point = centre - d * (extent + radius + self.config.contact_margin) + normal * offset
+        return point, d, centre, extent, half_width
+
+    def proposals(self, state: PlanState, horizon: int, max_step: float, clearance: float) -> torch.Tensor | None:
+        """Re-approach paths for MPPI to weigh beside its random samples (pose goals, one arm).
+
+        A tool that has lost contact (pushed past the object, or beside it) cannot find its way
+        back behind the object by random steps over a short horizon: every sample there has the
+        same task cost, and the straight way goes through the object. These are the ways around:
+        from the tool, sideways to ``clearance`` beyond the object's side (left, right), then back
+        behind it, then to the push point, and the straight line to the push point; each at up to
+        ``max_step`` per axis and period, cut to ``horizon`` steps. The cost decides between them
+        and the samples (the penetration term rules out a way through the object).
+
+        Returns:
+            (3, H, 3) planar action sequences, or None (cloud goals, several arms, or the tool
+            already at the push point).
+        """
+        if self._task != self._pose_task or int(state.ee_arm.max()) > 0:
+            return None
+        point, d, centre, extent, half_width = self.push_point(state)
+        tool = state.ee_points[:, :2].mean(0)
+        if float((tool - point).norm()) < max_step:
+            return None
+        normal = torch.stack([-d[1], d[0]])
+        radius = float((state.ee_points[:, :2] - tool).norm(dim=-1).mean())
+        side = half_width + radius + clearance
+        back = extent + radius + clearance
+        depth = float((tool - centre) @ d)
+        paths = []
+        for sign in (1.0, -1.0):
+            out = centre + d * depth + normal * sign * side  # beside the object, at the tool's depth
+            behind = centre - d * back + normal * sign * side
+            paths.append([tool, out, behind, point])
+        paths.append([tool, point])
+        seqs = [self._steps(waypoints, horizon, max_step) for waypoints in paths]
+        return torch.stack(seqs)
+
+    @staticmethod
+    def _steps(waypoints: list[torch.Tensor], horizon: int, max_step: float) -> torch.Tensor:
+        """The first ``horizon`` steps (H, 3) along a planar polyline, each at most ``max_step`` per axis."""
+        steps: list[torch.Tensor] = []
+        for a, b in zip(waypoints[:-1], waypoints[1:]):
+            delta = b - a
+            n = max(1, math.ceil(float(delta.abs().max()) / max_step - 1e-9))
+            steps += [delta / n] * n
+            if len(steps) >= horizon:
+                break
+        steps = (steps + [torch.zeros(2)] * horizon)[:horizon]
+        out = torch.zeros(horizon, 3)
+        out[:, :2] = torch.stack(steps)
+        return out
 
     # ---- total -------------------------------------------------------------------------------
     def terms(self, state: PlanState, actions: torch.Tensor, trajectory: torch.Tensor) -> dict[str, torch.Tensor]:

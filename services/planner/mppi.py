@@ -114,7 +114,8 @@ class PlanResult:
         actions: (H, A) the whole plan.
         costs: (B,) costs of the last iteration's samples (inf where the cost was not finite).
         weights: (B,) their path-integral weights (sum 1).
-        samples: (B, H, A) the last iteration's samples (index 0 zero, index 1 previous plan).
+        samples: (B, H, A) the last iteration's samples (index 0 zero, index 1 previous plan,
+            then the proposals, if any).
         predicted: the dynamics' prediction for the plan (batch of one), e.g. (1, H, N, 3).
         plan_cost: cost of the plan itself.
         best_cost: lowest sample cost seen over all iterations.
@@ -143,12 +144,17 @@ class MPPI:
         dynamics: ``dynamics(state, actions (B, H, A)) -> prediction``.
         cost: ``cost(state, actions (B, H, A), prediction) -> (B,)`` tensor.
         config: an ``MPPIConfig``.
+        proposals: ``proposals(state) -> (E, H, A) | None``, action sequences evaluated beside the
+            samples in every iteration (in place of samples 2..E+1), e.g. planned ways around an
+            obstacle that random samples over a short horizon do not find.
     """
 
-    def __init__(self, dynamics: Dynamics, cost: Cost, config: MPPIConfig) -> None:
+    def __init__(self, dynamics: Dynamics, cost: Cost, config: MPPIConfig,
+                 proposals: Callable[[Any], torch.Tensor | None] | None = None) -> None:
         self.dynamics = dynamics
         self.cost = cost
         self.config = config
+        self.proposals = proposals
         c = config
         self._device = torch.device(c.device)
         kw = {"device": self._device, "dtype": torch.float32}
@@ -218,10 +224,14 @@ class MPPI:
         sigma = self._sigma
         iteration_costs: list[float] = []
         nonfinite = 0
+        extra = self.proposals(state) if self.proposals is not None else None
         for _ in range(c.iterations):
             samples = self._plan.unsqueeze(0) + self._noise(sigma)  # (B, H, A)
             samples[0] = 0.0  # doing nothing is always a candidate
             samples[1] = self._plan  # so is the current plan (warm start)
+            if extra is not None:  # and the caller's proposals (e.g. ways back to the object)
+                e = min(int(extra.shape[0]), c.num_samples - 2)
+                samples[2:2 + e] = extra[:e].to(samples)
             samples = torch.maximum(torch.minimum(samples, self._high), self._low)
             costs, _ = self._evaluate(state, samples)  # (B,)
             nonfinite += int((~torch.isfinite(costs)).sum())

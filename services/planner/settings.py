@@ -78,6 +78,11 @@ class PlannerSettings(ServiceSettings):
                                   "see services/planner/costs.py)")
     contact_lateral_gain: float = Field(6.0, description="how much more the shaping charges an offset across "
                                         "the push line than along it (keeps pushes through the centroid)")
+    contact_turn: float = Field(0.0, description="offset of the push point across the push line that turns the "
+                                "object towards its goal yaw, as a fraction of its half-width (0: through the "
+                                "centroid; see services/planner/costs.py)")
+    reapproach: bool = Field(False, description="give MPPI ways back behind the object when the tool has lost "
+                             "contact (pose goals, one arm; see PlanningCost.proposals)")
     contact_gate: float = Field(0.015, description="objects stay put in samples whose tool paths never come this "
                                 "close to them (m; 0: trust the model everywhere; see services/planner/dynamics.py)")
     planar: bool = Field(True, description="plan in the xy plane only (z steps are 0)")
@@ -113,7 +118,7 @@ class PlannerSettings(ServiceSettings):
         if not 0 <= self.settle_time < self.snapshot_max_age:
             raise ValueError(f"settle_time must be >= 0 and below snapshot_max_age ({self.snapshot_max_age}), "
                              f"got {self.settle_time!r}")
-        for name in ("contact_weight", "contact_lateral_gain", "contact_gate"):
+        for name in ("contact_weight", "contact_lateral_gain", "contact_turn", "contact_gate"):
             if not getattr(self, name) >= 0:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)!r}")
         if self.dynamics == "local" and not self.checkpoint:

@@ -170,8 +170,13 @@ class SafetyGuard:
                 return False
             self._armed = False
             self.watchdog_stops += 1
-        log.warning("watchdog: no command for arm %s in %.2f s, holding still", self.robot.arm,
-                    now - self._last_motion)
+            n = self.watchdog_stops
+        # Routine, not a fault: an end-effector step is over within one control period, so a
+        # planner that thinks longer than the watchdog period leaves a still arm to hold. Logged
+        # the first time and at powers of ten, each one at debug level.
+        level = logging.INFO if n == 1 or _power_of_ten(n) else logging.DEBUG
+        log.log(level, "watchdog: no command for arm %s in %.2f s, holding still (%d holds so far)", self.robot.arm,
+                now - self._last_motion, n)
         try:
             self.robot.hold()
         except (RobotConnectionError, RobotCommandError) as exc:
@@ -341,3 +346,9 @@ class SafetyGuard:
             raise Refused("not_connected", str(exc)) from None
         except RobotCommandError as exc:
             raise Refused(exc.reason, str(exc)) from None
+
+
+def _power_of_ten(n: int) -> bool:
+    while n >= 10 and n % 10 == 0:
+        n //= 10
+    return n == 1

@@ -104,3 +104,51 @@ def test_goal_materials_reach_the_cost() -> None:
 
     assert cost_config(settings()).task_materials is None
     assert cost_config(settings(goal_materials=[2])).task_materials == (2,)
+
+
+def test_gather_goal_is_where_a_scripted_lift_leaves_the_grains() -> None:
+    from services.planner.closed_loop import GATHER_MIN_SHIFT, gather_goal
+    from services.sim.dataset import GRANULAR
+
+    w = Simulator("cloth_gathering", seed=0).world
+    grains = w.particles()[w.material == GRANULAR]
+    goal, target = gather_goal(0, tolerance=0.005)
+    assert goal.points.shape == grains.shape and "lift" in goal.name
+    np.testing.assert_allclose(target, goal.points[:, :2].mean(0), atol=1e-6)
+    assert np.linalg.norm(target - grains[:, :2].mean(0)) >= GATHER_MIN_SHIFT  # the grains slid
+    assert goal.points[:, :2].std(0).mean() < grains[:, :2].std(0).mean()  # and gathered: less spread
+    again, _ = gather_goal(0, tolerance=0.005)
+    np.testing.assert_array_equal(again.points, goal.points)
+
+
+def test_oracle_planner_gathers_the_grains_by_lifting_the_cloth() -> None:
+    from services.planner.closed_loop import run_grains_episode
+
+    lift = PlannerSettings(samples=16, iterations=1, horizon=4, http_port=0, snapshot_max_age=5.0)
+    r = run_grains_episode("cloth_gathering", lift, oracle, seed=0, max_steps=14)
+    assert r.start_centroid_error_m >= 0.025
+    assert r.reached and r.centroid_error_m <= 0.02, r
+    still = run_grains_episode("cloth_gathering", settings(), lambda sim: StayPut(), seed=0, max_steps=3)
+    assert not still.reached  # a model that predicts nothing does not get there
+
+
+def test_reapproach_brings_a_pusher_that_overshot_back_behind_the_box() -> None:
+    # The pusher starts *past* the box (between it and the goal): the push point is on the box's
+    # other side. Without the ways around, 2-cm random steps over a 3-step horizon do not find it.
+    def overshot(sim: Simulator) -> None:
+        w = sim.world
+        box = w.particles()[w.object_id == 1][:, :2].mean(0)
+        tool = w.tool_points()[:, :2].mean(0)
+        z = float(w.tool_pos()[0][2])
+        far = box + (box - tool) / np.linalg.norm(box - tool) * 0.09  # 9 cm beyond the box's centre
+        for target in ([*tool, z + 0.1], [*far, z + 0.1], [*far, z]):  # lift, carry over, set down
+            for _ in range(25):  # the simulated arm moves at most a few cm per period
+                sim.command(sim.arms[0], "ee_target", np.array(target))
+                sim.step()
+
+    goal = (0.03, 0.0, 0.0)
+    common = dict(goal=goal, max_steps=30, tolerance=0.015, prepare=overshot)
+    without = run_box_episode(settings(), oracle, seed=0, **common)
+    with_ways = run_box_episode(settings(reapproach=True), oracle, seed=0, **common)
+    assert not without.reached, without
+    assert with_ways.reached, with_ways

@@ -186,3 +186,52 @@ def test_contact_shaping_draws_the_tool_behind_the_object_and_fades_at_the_goal(
     total = cost(state, steps, still) - PlanningCost(CostConfig(contact_weight=0.0), goal_pose=(0, pose(0.1, 0, 0)))(
         state, steps, still)
     assert torch.allclose(total, cfg.contact_weight * contact, atol=1e-5)
+
+
+def _min_clearance(path_xy: torch.Tensor, obj_xy: torch.Tensor) -> float:
+    """Smallest distance of a polyline (P, 2) to any point of (N, 2)."""
+    a, b = path_xy[:-1], path_xy[1:]
+    ab = b - a
+    t = (((obj_xy[None] - a[:, None]) * ab[:, None]).sum(-1) / (ab * ab).sum(-1).clamp(min=1e-12)[:, None]).clamp(0, 1)
+    closest = a[:, None] + t[..., None] * ab[:, None]
+    return float((obj_xy[None] - closest).norm(dim=-1).min())
+
+
+def test_reapproach_proposals_go_around_the_object_to_the_push_point() -> None:
+    # The tool ended up past the box (goal behind the tool, on the box's far side): the push point
+    # is on the other side; the ways around must not pass through the box and must end closer to it.
+    box = box_cloud(0.0, 0.0)
+    state = make_state(box, ee=((0.12, 0.0, 0.02), (0.12, 0.01, 0.02), (0.12, -0.01, 0.02)))
+    cfg = CostConfig(reapproach=True)
+    cost = PlanningCost(cfg, goal_pose=(0, pose(0.08, 0.0, 0.0)), reference=state)
+    point = cost.push_point(state)[0]
+    assert float(point[0]) < -0.08  # behind the box as seen from the goal (+x): on the -x side
+    horizon, step = 12, 0.02
+    seqs = cost.proposals(state, horizon, step, clearance=0.02)
+    assert seqs is not None and seqs.shape == (3, horizon, 3)
+    assert float(seqs.abs().amax()) <= step + 1e-6 and float(seqs[..., 2].abs().amax()) == 0.0
+    start = state.ee_points[:, :2].mean(0)
+    around = []
+    for seq in seqs[:2]:  # left and right of the box
+        path = torch.cat([start[None], start + torch.cumsum(seq[:, :2], 0)])
+        assert _min_clearance(path, box[:, :2]) > 0.015
+        around.append(float((path[-1] - point).norm()))
+    assert min(around) < float((start - point).norm()) - 0.1
+    # with the tool already at the push point there is nothing to propose
+    at = make_state(box, ee=((float(point[0]), float(point[1]), 0.02),))
+    assert cost.proposals(at, horizon, step, clearance=0.02) is None
+
+
+def test_mppi_evaluates_the_proposals_beside_its_samples() -> None:
+    seen = []
+
+    def dynamics(state, actions):
+        seen.append(actions.clone())
+        return torch.zeros(actions.shape[0])
+
+    proposal = torch.full((1, 4, 3), 0.005)
+    mppi = MPPI(dynamics, lambda s, a, p: (a - 0.005).abs().sum((1, 2)), MPPIConfig(horizon=4, num_samples=8,
+                iterations=1, noise_sigma=1e-4), proposals=lambda state: proposal)
+    result = mppi.command(None)
+    assert torch.equal(seen[0][2], proposal[0])
+    assert torch.allclose(result.actions, proposal[0], atol=1e-3)  # the proposal is by far the best sample
