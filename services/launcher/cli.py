@@ -36,11 +36,12 @@ def register(sub: argparse._SubParsersAction) -> None:
     up.add_argument("--no-planner", action="store_true", help="run the world only (sim, perception, bridges)")
     up.set_defaults(func=_up)
     demo = sub.add_parser(
-        "demo", help="closed-loop demo: push the box (or sweep the grains) to an unseen goal, write a report",
+        "demo", help="closed-loop demo: push the box (or sweep or gather the grains) to an unseen goal, write a report",
         description="Run `pf up`, give the planner a goal the models never saw, print a line per "
         "control step, and write result.json and report.png into --out. box_pushing: a pose goal for the box "
         "(--goal). rope_sweeping: where an unseen scripted sweep leaves the grains for world --seed, judged on "
-        "the grains' centroid.")
+        "the grains' centroid. cloth_gathering: where an unseen scripted lift of the held cloth leaves the "
+        "grains, judged the same way (planned in 3-D).")
     _system_arguments(demo, default_goal="random")
     demo.add_argument("--out", default="reports/demo", help="report folder (default reports/demo)")
     demo.add_argument("--budget", type=float, default=240.0, help="seconds before giving up (default 240)")

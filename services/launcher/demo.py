@@ -160,13 +160,14 @@ def box_demo_goal(opts: DemoOptions, first: ParticleSnapshot) -> DemoGoal:
         extra={"goal_offset": {"dx": dx, "dy": dy, "dyaw_deg": math.degrees(dyaw)}})
 
 
-def sweep_demo_goal(opts: DemoOptions, first: ParticleSnapshot) -> DemoGoal:
-    """rope_sweeping: where an unseen scripted sweep leaves the grains (`sweep_goal` of the closed
-    loop benchmark, for world ``--seed``); judged on the grains' centroid."""
-    from services.planner.closed_loop import grain_errors, sweep_goal
+def grains_demo_goal(opts: DemoOptions, first: ParticleSnapshot) -> DemoGoal:
+    """rope_sweeping and cloth_gathering: where the task's unseen scripted motion leaves the grains
+    (``GRAIN_GOALS`` of the closed loop benchmark: a sweep with the held rope, a lift of the held
+    cloth, for world ``--seed``); judged on the grains' centroid."""
+    from services.planner.closed_loop import GRAIN_GOALS, grain_errors
     from services.sim.dataset import GRANULAR
 
-    goal, target = sweep_goal(opts.system.seed, SWEEP_PLANNER_TOLERANCE)
+    goal, target = GRAIN_GOALS[opts.system.task](opts.system.seed, SWEEP_PLANNER_TOLERANCE)
     goal_pts = torch.from_numpy(goal.points)
 
     def grains(snap: ParticleSnapshot) -> np.ndarray:
@@ -176,10 +177,11 @@ def sweep_demo_goal(opts: DemoOptions, first: ParticleSnapshot) -> DemoGoal:
         centroid, cd = grain_errors(grains(snap), goal_pts, target)
         return {"centroid_err": centroid, "chamfer": cd}
 
+    verb = "sweep the grains with the rope" if opts.system.task == "rope_sweeping" else "lift the cloth so the grains gather"
     return DemoGoal(
         label=goal.name,
         body={"points": goal.points.tolist(), "tolerance": SWEEP_PLANNER_TOLERANCE, "name": goal.name},
-        describe="sweep the grains to where the goal cloud lies (the planner compares the grains only)",
+        describe=f"{verb} to where the goal cloud lies (the planner compares the grains only)",
         errors=errors,
         reached=lambda e: e["centroid_err"] <= opts.tolerance,
         select=grains,
@@ -192,7 +194,8 @@ def sweep_demo_goal(opts: DemoOptions, first: ParticleSnapshot) -> DemoGoal:
 #: per task: how the demo lays out the world (a named sim state or None) and draws its goal
 DEMO_TASKS: dict[str, tuple[str | None, Callable[[DemoOptions, ParticleSnapshot], DemoGoal]]] = {
     "box_pushing": ("demo", box_demo_goal),  # box square to the robot at the table centre, pusher 8 cm beyond it
-    "rope_sweeping": (None, sweep_demo_goal),  # the task's own layout for --seed, the rope held by both grippers
+    "rope_sweeping": (None, grains_demo_goal),  # the task's own layout for --seed, the rope held by both grippers
+    "cloth_gathering": (None, grains_demo_goal),  # the task's own layout for --seed, the cloth's edge held
 }
 #: the planner's own stop rule for a cloud goal (grains' Chamfer, m): tight, so the demo's verdict decides
 SWEEP_PLANNER_TOLERANCE = 0.005

@@ -29,6 +29,8 @@ TASK_ARMS = {
 TASKS = tuple(TASK_ARMS)
 #: tasks whose goal clouds concern some materials only (`pf planner --goal-materials`): the grains
 TASK_GOAL_MATERIALS = {"rope_sweeping": (2,), "cloth_gathering": (2,)}
+#: tasks planned in 3-D (the others push in the table's plane): lifting is the point of cloth_gathering
+TASKS_3D = ("cloth_gathering",)
 CAMERA = "zed"
 #: MPPI budget that replans within about a second on a 2-core CPU. The world stands still
 #: between pushes (quasi-static tasks), so a snapshot a few seconds old is still the state.
@@ -107,6 +109,8 @@ def service_commands(opts: SystemOptions) -> dict[str, list[str]]:
                            "--arm", *opts.arms, "--http-port", str(opts.api_port), *PLANNER_CPU_FLAGS]
         if opts.task in TASK_GOAL_MATERIALS:
             cmds["planner"] += ["--goal-materials", *map(str, TASK_GOAL_MATERIALS[opts.task])]
+        if opts.task in TASKS_3D:
+            cmds["planner"] += ["--no-planar"]
     return cmds
 
 

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from services.common.messages import ObjectInfo, ParticleSnapshot
-from services.launcher.demo import DEMO_TASKS, DemoOptions, box_demo_goal, run_demo, sweep_demo_goal
+from services.launcher.demo import DEMO_TASKS, DemoOptions, box_demo_goal, grains_demo_goal, run_demo
 from services.launcher.system import SystemOptions
 
 
@@ -47,10 +47,25 @@ def test_sweep_goal_is_the_benchmark_goal_and_is_judged_on_the_grains_centroid()
 
     world = Simulator("rope_sweeping", 0).world
     first = _snapshot(world)
-    goal = sweep_demo_goal(DemoOptions(system=SystemOptions(task="rope_sweeping", seed=0)), first)
+    goal = grains_demo_goal(DemoOptions(system=SystemOptions(task="rope_sweeping", seed=0)), first)
     bench, target = sweep_goal(0, 0.005)
     np.testing.assert_array_equal(np.asarray(goal.body["points"], np.float32), bench.points)
     e = goal.errors(first)
     start = first.points[first.material == GRANULAR][:, :2].mean(0)
     assert e["centroid_err"] == pytest.approx(float(np.linalg.norm(start - target)), abs=1e-6)
     assert not goal.reached(e) and math.isfinite(e["chamfer"]) and e["chamfer"] > 0.01
+
+
+def test_gather_goal_is_the_benchmark_goal_and_the_planner_plans_in_3d():
+    from services.launcher.system import SystemOptions as Opts
+    from services.launcher.system import service_commands as commands
+    from services.planner.closed_loop import gather_goal
+    from services.sim.simulator import Simulator
+
+    first = _snapshot(Simulator("cloth_gathering", 0).world)
+    goal = grains_demo_goal(DemoOptions(system=SystemOptions(task="cloth_gathering", seed=0)), first)
+    bench, target = gather_goal(0, 0.005)
+    np.testing.assert_array_equal(np.asarray(goal.body["points"], np.float32), bench.points)
+    assert not goal.reached(goal.errors(first)) and "lift" in goal.describe
+    planner = commands(Opts(task="cloth_gathering"))["planner"]
+    assert "--no-planar" in planner and planner[planner.index("--goal-materials") + 1] == "2"
