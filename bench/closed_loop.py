@@ -56,7 +56,7 @@ from services.planner.dynamics import LocalDynamics  # noqa: E402
 from services.planner.settings import PlannerSettings  # noqa: E402
 from services.sim.oracle import SimOracle  # noqa: E402
 
-MODELS = ("particleformer", "gbnd", "particleformer-cd", "oracle")
+MODELS = ("particleformer", "gbnd", "particleformer-cd", "oracle")  # the default rows; any folder of --checkpoint-dir works
 
 
 def planner_settings(flags: list[str], model: str) -> PlannerSettings:
@@ -145,8 +145,6 @@ def main() -> int:
     seeds = goal_seeds(args.task, args.first_seed, args.goals, notes)
     rows, per_goal = [], []
     for model in [m.strip() for m in args.models.split(",") if m.strip()]:
-        if model not in MODELS:
-            raise SystemExit(f"unknown model {model!r}; known: {', '.join(MODELS)}")
         factory, note = dynamics_factory(model, args)
         if factory is None:
             notes.append(f"{model}: skipped ({note})")

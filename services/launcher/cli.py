@@ -12,8 +12,10 @@ def _system_arguments(p: argparse.ArgumentParser, default_goal: str) -> None:
     p.add_argument("--task", default="box_pushing", choices=TASKS, help="task (default box_pushing)")
     p.add_argument("--goal", default=default_goal,
                    help="'random' (an unseen goal drawn from --seed) or a named goal: short, straight, left, right, turn")
-    p.add_argument("--model", default="particleformer",
-                   help="shipped model kind to plan with: particleformer, particleformer-cd, gbnd")
+    p.add_argument("--model", default=None,
+                   help="shipped model to plan with (a folder of models/<task>/): particleformer-cpu (the long cpu "
+                   "preset on 1,000 episodes, where shipped), particleformer, particleformer-cd, gbnd; default: the "
+                   "first of particleformer-cpu and particleformer the task ships")
     p.add_argument("--checkpoint", default=None, help="checkpoint file (default models/<task>/<model>/model.pt)")
     p.add_argument("--truth-particles", action="store_true",
                    help="skip perception and plan on the simulator's ground-truth particles")
@@ -51,7 +53,10 @@ def register(sub: argparse._SubParsersAction) -> None:
 def _options(args: argparse.Namespace, planner: bool = True):
     from services.launcher.system import SystemOptions
 
-    return SystemOptions(task=args.task, scene=args.scene, model=args.model, checkpoint=args.checkpoint,
+    from services.launcher.system import default_model
+
+    model = args.model or default_model(args.task)
+    return SystemOptions(task=args.task, scene=args.scene, model=model, checkpoint=args.checkpoint,
                          truth_particles=args.truth_particles, planner=planner, api_port=args.api_port,
                          seed=args.seed, real_time_factor=args.real_time_factor)
 

@@ -84,6 +84,17 @@ class SystemOptions:
         return self.checkpoint or f"models/{self.task}/{self.model}/model.pt"
 
 
+#: the ParticleFormers a task may ship, best first: the long `cpu` preset on 1,000 episodes, then
+#: the `cpu-small` one of the results table
+PLANNING_MODELS = ("particleformer-cpu", "particleformer")
+
+
+def default_model(task: str) -> str:
+    """The model `pf up` and `pf demo` plan with when none is named: the first of
+    ``PLANNING_MODELS`` the task ships."""
+    return next((m for m in PLANNING_MODELS if shipped_checkpoint(task, m).is_file()), PLANNING_MODELS[-1])
+
+
 def shipped_checkpoint(task: str, model: str = "particleformer") -> Path:
     """`models/<task>/<kind>/model.pt`, the layout `pf eval all` trains into (with card.json)."""
     return MODELS_DIR / task / model / "model.pt"
