@@ -5,8 +5,10 @@ dtypes, shapes (named dimensions agree across fields), finiteness and a size lim
 `WireError("bad_request", ...)` on any fault. Arrays are little-endian, C order. Decoded arrays
 are read-only views of the payload.
 
+Positions (points, poses, translations) are bounded by `MAX_COORD_M` on decode.
+
 Dimension legend: N object particles, M end-effector points, B samples, H horizon, A action
-width, K goal points, H x W image size.
+width, K goal points, P goal objects, H x W image size.
 """
 
 from __future__ import annotations
@@ -19,6 +21,9 @@ from services.common.schema import Message, array, message, nested, registry, sc
 MATERIALS = {0: "end_effector", 1: "rigid", 2: "granular", 3: "rope", 4: "cloth"}
 MATERIAL_CODES = {name: code for code, name in MATERIALS.items()}
 SOURCES = {"perception", "sim-truth", "replay"}
+# Positions beyond this (metres) are refused on decode. Generous on purpose (the round-trip tests
+# draw coordinates up to 1e6); what it stops is float32 overflow in squared distances (|x| ~ 1e19+).
+MAX_COORD_M = 1e6
 
 
 @message(envelope=False)
@@ -47,13 +52,13 @@ class StereoFrame(Message):
     right: np.ndarray = array("|u1", ("H", "W", 3))
     K: np.ndarray = array("<f8", (3, 3))
     baseline: float = scalar(float)  # metres
-    T_base_cam: np.ndarray = array("<f8", (4, 4))
+    T_base_cam: np.ndarray = array("<f8", (4, 4), bound=MAX_COORD_M)
     rectified: bool = scalar(bool, True)
     D: np.ndarray | None = array("<f8", (None,), optional=True)
     K_right: np.ndarray | None = array("<f8", (3, 3), optional=True)
     D_right: np.ndarray | None = array("<f8", (None,), optional=True)
     R: np.ndarray | None = array("<f8", (3, 3), optional=True)  # right camera w.r.t. left
-    T: np.ndarray | None = array("<f8", (3,), optional=True)
+    T: np.ndarray | None = array("<f8", (3,), optional=True, bound=MAX_COORD_M)
     depth: np.ndarray | None = array("<f4", ("H", "W"), optional=True, finite=False)  # sim truth
     segmentation: np.ndarray | None = array("<i4", ("H", "W"), optional=True)  # sim truth, -1 bg
 
@@ -70,11 +75,11 @@ class ParticleSnapshot(Message):
 
     seq: int = scalar(int)
     scene: str = scalar(str)
-    points: np.ndarray = array("<f4", ("N", 3))
+    points: np.ndarray = array("<f4", ("N", 3), bound=MAX_COORD_M)
     material: np.ndarray = array("|u1", ("N",))
     object_id: np.ndarray = array("<u2", ("N",))
     objects: list[ObjectInfo] = nested(ObjectInfo, many=True)
-    ee_points: np.ndarray = array("<f4", ("M", 3))
+    ee_points: np.ndarray = array("<f4", ("M", 3), bound=MAX_COORD_M)
     ee_arm: np.ndarray | None = array("|u1", ("M",), optional=True)  # arm index per tool point
     source: str = scalar(str, choices=SOURCES)
 
@@ -108,12 +113,14 @@ class RolloutRequest(Message):
     state: ParticleSnapshot = nested(ParticleSnapshot)
     actions: np.ndarray = array("<f4", ("B", "H", "A"))  # per-step end-effector displacement
     return_: str = scalar(str, "final", choices=RETURN_KINDS, wire="return")
-    goal: np.ndarray | None = array("<f4", ("K", 3), optional=True)
+    goal: np.ndarray | None = array("<f4", ("K", 3), optional=True, bound=MAX_COORD_M)
     cost_weights: dict | None = scalar(dict, optional=True)  # {"chamfer": w, "hausdorff": w}
 
     def _validate(self) -> None:
         if self.return_ == "cost" and self.goal is None:
             raise ValueError("return='cost' needs a goal")
+        if self.goal is not None and len(self.goal) == 0:
+            raise ValueError(f"goal: needs K >= 1 points, got shape {np.shape(self.goal)}")
         b, h, a = np.shape(self.actions)
         if b == 0 or h == 0:
             raise ValueError(f"actions must have B >= 1 and H >= 1, got shape {np.shape(self.actions)}")
@@ -124,7 +131,8 @@ class RolloutReply(Message):
     """Predicted object particles (final or per step) or costs, for each of B samples."""
 
     model: str = scalar(str)
-    states: np.ndarray | None = array("<f4", None, optional=True)  # (B, N, 3) or (B, H, N, 3)
+    # (B, N, 3) or (B, H, N, 3)
+    states: np.ndarray | None = array("<f4", None, optional=True, bound=MAX_COORD_M)
     costs: np.ndarray | None = array("<f4", ("B",), optional=True)
     compute_s: float = scalar(float)
     batch_requests: int = scalar(int, 1)  # how many requests shared the forward pass
@@ -160,9 +168,9 @@ class Goal(Message):
 
     scene: str = scalar(str, "")
     name: str = scalar(str, "")
-    points: np.ndarray | None = array("<f4", ("K", 3), optional=True)
+    points: np.ndarray | None = array("<f4", ("K", 3), optional=True, bound=MAX_COORD_M)
     object_ids: np.ndarray | None = array("<u2", ("P",), optional=True)
-    object_pose: np.ndarray | None = array("<f8", ("P", 4, 4), optional=True)
+    object_pose: np.ndarray | None = array("<f8", ("P", 4, 4), optional=True, bound=MAX_COORD_M)
     tolerance: float = scalar(float, 0.02)  # metres (position) or cost units (cloud)
     yaw_tolerance: float = scalar(float, np.deg2rad(10.0))  # radians
 
@@ -171,6 +179,10 @@ class Goal(Message):
             raise ValueError("a goal needs points or object_pose")
         if (self.object_pose is None) != (self.object_ids is None):
             raise ValueError("object_pose and object_ids come together")
+        if self.points is not None and len(self.points) == 0:
+            raise ValueError(f"points: needs K >= 1 points, got shape {np.shape(self.points)}")
+        if self.object_pose is not None and len(self.object_pose) == 0:
+            raise ValueError(f"object_pose: needs P >= 1 poses, got shape {np.shape(self.object_pose)}")
         if not self.tolerance > 0:
             raise ValueError(f"tolerance must be positive, got {self.tolerance}")
 
@@ -190,7 +202,7 @@ class Plan(Message):
     cost: float = scalar(float)
     iteration: int = scalar(int, 0)
     snapshot_seq: int = scalar(int, -1)
-    predicted: np.ndarray | None = array("<f4", ("N", 3), optional=True)
+    predicted: np.ndarray | None = array("<f4", ("N", 3), optional=True, bound=MAX_COORD_M)
 
 
 @message()
@@ -199,7 +211,7 @@ class RobotState(Message):
 
     arm: str = scalar(str, "")
     joints: np.ndarray = array("<f4", (6,))
-    ee_pose: np.ndarray = array("<f4", (7,))  # xyz + quat(w, x, y, z)
+    ee_pose: np.ndarray = array("<f4", (7,), bound=MAX_COORD_M)  # xyz + quat(w, x, y, z)
     gripper: float = scalar(float, 0.0)  # 0 open .. 1 closed
     mode: str = scalar(str, "")
     error: int = scalar(int, 0)  # vendor code, 0 = none
@@ -215,7 +227,7 @@ class RobotCommand(Message):
     """A motion command for one arm. `value` length depends on `kind` (see COMMAND_KINDS)."""
 
     kind: str = scalar(str, choices=set(COMMAND_KINDS))
-    value: np.ndarray = array("<f8", (None,))
+    value: np.ndarray = array("<f8", (None,), bound=MAX_COORD_M)
     speed: float | None = scalar(float, optional=True)  # m/s (ee) or rad/s (joints)
     seq: int = scalar(int, 0)
 
@@ -312,6 +324,7 @@ def message_types() -> dict[str, type[Message]]:
 __all__ = [
     "MATERIALS",
     "MATERIAL_CODES",
+    "MAX_COORD_M",
     "CommandAck",
     "ErrorReply",
     "Goal",

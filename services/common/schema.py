@@ -4,7 +4,8 @@ A message class is a `@message` dataclass whose fields are declared with `array(
 `scalar(...)`, `nested(...)`; `Message.encode()` and `Message.decode()` walk those declarations.
 Array shapes name their dimensions (`("N", 3)`); a name binds to one size across the arrays of one
 message, which is how "`material` has as many rows as `points`" is checked without hand-written
-code. Classes add cross-field rules in `_validate()`.
+code. An array may declare a `bound` (coordinates in metres): decoding refuses larger magnitudes.
+Classes add cross-field rules in `_validate()`.
 """
 
 from __future__ import annotations
@@ -30,6 +31,7 @@ class ArraySpec:
     shape: tuple[int | str | None, ...] | None  # None: any shape; str: a named dimension
     finite: bool
     optional: bool
+    bound: float | None = None  # decode refuses |x| > bound
 
 
 @dataclass(frozen=True)
@@ -54,9 +56,13 @@ def array(
     optional: bool = False,
     finite: bool = True,
     wire: str | None = None,
+    bound: float | None = None,
 ):
-    """An ndarray field; `finite=True` rejects NaN/inf on decode for float dtypes."""
-    spec = ArraySpec(np.dtype(dtype), shape, finite, optional)
+    """An ndarray field; `finite=True` rejects NaN/inf on decode for float dtypes.
+
+    `bound` (for positions: metres) makes decode refuse any element with `|x| > bound`.
+    """
+    spec = ArraySpec(np.dtype(dtype), shape, finite, optional, bound)
     return field(default=None if optional else _REQUIRED, metadata={"spec": spec, "wire": wire})
 
 
@@ -164,6 +170,11 @@ class Message:
                 _check_shape(where, f.wire, arr.shape, spec.shape, dims)
                 if spec.finite and arr.dtype.kind == "f" and not np.isfinite(arr).all():
                     raise bad_request(f"{name}: contains NaN or infinite values")
+                if spec.bound is not None and arr.size and not np.abs(arr).max() <= spec.bound:
+                    raise bad_request(
+                        f"{name}: values must lie within +-{spec.bound:g}, got magnitude "
+                        f"{float(np.abs(arr).max()):g}"
+                    )
                 kwargs[f.name] = arr
             elif isinstance(spec, NestedSpec):
                 if spec.many:
@@ -235,9 +246,16 @@ def _check_scalar(name: str, raw: Any, spec: ScalarSpec) -> Any:
         raise bad_request(f"{name}: expected {_type_names(spec)}, got {type(raw).__name__}")
     if isinstance(raw, float) and spec.finite and not math.isfinite(raw):
         raise bad_request(f"{name}: must be finite, got {raw}")
-    if spec.choices is not None and raw not in spec.choices:
-        raise bad_request(f"{name}: must be one of {sorted(spec.choices)}, got {raw!r}")
+    if spec.choices is not None and not _is_choice(raw, spec.choices):
+        raise bad_request(f"{name}: must be one of {sorted(spec.choices)}, got {codec.short_repr(raw)}")
     return raw
+
+
+def _is_choice(raw: Any, choices: frozenset) -> bool:
+    try:
+        return raw in choices
+    except TypeError:  # an unhashable value (a list or map) is no choice
+        return False
 
 
 def _type_names(spec: ScalarSpec) -> str:
