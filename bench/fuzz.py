@@ -98,12 +98,20 @@ def copy_tree(x: Tree) -> Tree:
 
 
 def slots(tree: Tree) -> list[tuple[dict | list, Any]]:
-    """Every (container, key) of the tree: where a value can be replaced."""
+    """Every (container, key) of the tree where a value can be replaced (the ends of long lists)."""
     out: list[tuple[dict | list, Any]] = []
     stack = [tree]
+    seen: set[int] = set()
     while stack:
         node = stack.pop()
-        items = node.items() if type(node) is dict else enumerate(node)
+        if id(node) in seen:  # a list repeated by reference is walked once
+            continue
+        seen.add(id(node))
+        if type(node) is dict:
+            items = list(node.items())
+        else:
+            items = list(enumerate(node)) if len(node) <= 64 else [
+                *enumerate(node[:32]), *((len(node) - 32 + i, v) for i, v in enumerate(node[-32:]))]
         for k, v in items:
             out.append((node, k))
             if type(v) in (dict, list):
@@ -164,13 +172,16 @@ def wrong_value(rng: random.Random, case: Case) -> Tree:
     if pick == 13:
         return {"dtype": rng.choice(["<f4", "|u1", "<f8"]), "shape": [], "data": rng.randbytes(8)}
     if pick == 14:
-        return rng.choice([{"dtype": "<f4"}, {"shape": [1]}, {"data": b""}, {"dtype": 1, "shape": 2, "data": 3}])
+        return rng.choice([{"dtype": "<f4"}, {"shape": [1]}, {"data": b""},
+                           {"dtype": 1, "shape": 2, "data": 3}])
     if pick == 15:
         return [[rng.random() for _ in range(3)] for _ in range(rng.randrange(1, 5))]
     if pick == 16:
         return {f"k{i}": i for i in range(rng.choice([10, 1000]))}
     if pick == 17:
-        return case.placeholder(msgpack.packb(msgpack.ExtType(rng.randrange(-128, 128), rng.randbytes(rng.randrange(3)))))
+        code = rng.randrange(256).to_bytes(1, "big")  # any ext type, the reserved negative ones too
+        return case.placeholder(rng.choice([b"\xd4" + code + b"\x00", b"\xc7\x00" + code,
+                                            b"\xc7\x02" + code + b"ab"]))
     if pick == 18:
         return case.placeholder(b"\xd6\xff" + rng.randbytes(4))  # timestamp ext
     if pick == 19:
@@ -178,7 +189,7 @@ def wrong_value(rng: random.Random, case: Case) -> Tree:
     if pick == 20:
         return rng.choice([-1, -2, -1000, -(2**40)])
     if pick == 21:
-        return [[[]] * 64] * rng.choice([4, 64])
+        return [[[] for _ in range(64)] for _ in range(rng.choice([4, 64]))]
     if pick == 22:
         return rng.choice(["perception", "stop", "reset", "bad_request", "ee_target", "joints"])
     return rng.random() * rng.choice([1, 10, 100, 1000])
@@ -200,11 +211,19 @@ DTYPES = [
 
 def mutate_shape(rng: random.Random, arr: dict, case: Case) -> str:
     shape = arr["shape"]
-    pick = rng.randrange(5)
+    pick = rng.randrange(6)
+    if pick == 5:  # an element count whose byte count wraps to 0 in int64, with empty data
+        arr["shape"] = rng.choice([[2**62, 4], [2**61, 8], [4, 2**62], [2**63, 2], [2**32, 2**32],
+                                   [2**64 - 1, 0]])
+        arr["data"] = b""
+        return f"shape={arr['shape']}, data empty"
     if pick == 0 and type(shape) is list and shape:
         i = rng.randrange(len(shape))
         new = list(shape)
-        new[i] = rng.choice([new[i] + 1, new[i] - 1, new[i] * 2, 0, -new[i] - 1, True, float(new[i])])
+        d = new[i] if type(new[i]) is int else 1
+        new[i] = rng.choice([d + 1, d - 1, d * 2, 0, -d - 1, True, float(d)])
+        if type(new[i]) is int:  # stay within what msgpack can carry
+            new[i] = max(-(2**63), min(new[i], 2**64 - 1))
         arr["shape"] = new
     elif pick == 1 and type(shape) is list:
         arr["shape"] = list(reversed(shape)) if rng.random() < 0.5 else shape + [1]
@@ -241,7 +260,8 @@ def mutate_data(rng: random.Random, arr: dict, case: Case) -> str:
         arr["data"] = data[: rng.randrange(n + 1)] if isinstance(data, bytes) else b""
         return "data truncated"
     if pick == 1:
-        arr["data"] = (data if isinstance(data, bytes) else b"") + rng.randbytes(rng.choice([1, 3, 4, 8, 12, 100]))
+        extra = rng.randbytes(rng.choice([1, 3, 4, 8, 12, 100]))
+        arr["data"] = (data if isinstance(data, bytes) else b"") + extra
         return "data extended"
     if pick in (2, 3):  # one special value in place, or all of it
         if rng.random() < 0.5 and n >= 8:
@@ -371,7 +391,8 @@ def mutate_bytes(rng: random.Random, case: Case, others: list[bytes]) -> str:
         buf = bytearray(rng.choice(others))
         what = "another type's payload"
     else:
-        buf = bytearray(b"\x81\xa1v\x01" + deep_bytes(rng)) if rng.random() < 0.5 else bytearray(deep_bytes(rng))
+        head = b"\x81\xa1v\x01" if rng.random() < 0.5 else b""  # inside a map with "v": 1, or bare
+        buf = bytearray(head + deep_bytes(rng))
         what = "deep payload"
     case.raw = bytes(buf)
     return what
@@ -432,10 +453,12 @@ def decode_once(cls: type[m.Message], payload: bytes) -> tuple[str, float, str]:
 
 
 def main() -> int:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = argparse.ArgumentParser(description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--inputs", type=int, default=100_000, help="mutated payloads to decode in all")
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--max-seconds", type=float, default=0.0, help="stop early after this long (0: no limit)")
+    parser.add_argument("--max-seconds", type=float, default=0.0,
+                        help="stop early after this many seconds (0: no limit)")
     args = parser.parse_args()
 
     def on_alarm(signum, frame):
@@ -454,6 +477,7 @@ def main() -> int:
     trees = {name: msgpack.unpackb(payloads[name], raw=False) for name in names}
     for name in names:  # the starting points must themselves decode
         types[name].decode(payloads[name])
+    setup_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024  # KiB on Linux
 
     counts: dict[str, Counter] = {name: Counter() for name in names}
     slowest: dict[str, float] = defaultdict(float)
@@ -461,16 +485,16 @@ def main() -> int:
     mutator_errors = 0
     t_start = time.perf_counter()
     done = 0
-    for i in range(args.inputs):
+    while done < args.inputs:
         if args.max_seconds and time.perf_counter() - t_start > args.max_seconds:
             break
-        name = names[i % len(names)]
+        name = names[done % len(names)]
         cls = types[name]
         try:
             case = build_case(rng, payloads[name], trees[name], cls.MAX_BYTES,
                               list(trees.values()), list(payloads.values()))
             payload = case.payload()
-        except Exception as exc:  # the fuzzer's own fault (a mutation msgpack cannot pack)
+        except Exception as exc:  # the fuzzer's own fault (a mutation msgpack cannot pack): redraw
             mutator_errors += 1
             examples.setdefault("mutator", f"{type(exc).__name__}: {exc}")
             continue
@@ -485,7 +509,8 @@ def main() -> int:
     others = sorted({o for c in counts.values() for o in c} - set(FIXED))
     print(f"\ndecoder fuzz: {done} inputs, seed {args.seed}, {elapsed:.1f} s "
           f"({done / max(elapsed, 1e-9):.0f} decodes/s)")
-    header = f"{'message':<18} {'inputs':>7} {'ok':>7} {'WireError':>10} {'other':>6} {'hang':>5} {'slowest':>9}"
+    header = (f"{'message':<18} {'inputs':>7} {'ok':>7} {'WireError':>10} {'other':>6} {'hang':>5} "
+              f"{'slowest':>9}")
     print(header)
     print("-" * len(header))
     total: Counter = Counter()
@@ -504,9 +529,9 @@ def main() -> int:
     for outcome, text in examples.items():
         print(f"first {outcome}: {text}")
     if mutator_errors:
-        print(f"mutations that could not be packed (skipped): {mutator_errors}")
+        print(f"mutations that could not be packed (redrawn): {mutator_errors}")
     peak_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024  # KiB on Linux
-    print(f"peak RSS {peak_mb:.0f} MiB")
+    print(f"peak RSS {peak_mb:.0f} MiB ({setup_mb:.0f} MiB after setup)")
     return 1 if n_other or total["hang"] else 0
 
 

@@ -155,6 +155,8 @@ def unpack(payload: bytes | bytearray | memoryview, max_bytes: int, versioned: b
         )
     except WireError:
         raise
+    except msgpack.StackError:  # deeper than msgpack's own stack (1024)
+        raise bad_request(f"payload nests maps and lists more than {MAX_DEPTH} deep") from None
     except Exception as exc:  # msgpack raises many types on garbage (ExtraData, ValueError, ...)
         raise bad_request(f"payload is not one msgpack map ({type(exc).__name__}: {exc})") from None
     if not isinstance(obj, dict):

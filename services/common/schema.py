@@ -31,7 +31,7 @@ class ArraySpec:
     shape: tuple[int | str | None, ...] | None  # None: any shape; str: a named dimension
     finite: bool
     optional: bool
-    bound: float | None = None  # decode refuses |x| > bound
+    bound: float | None = None  # decode refuses |x| > bound (float arrays)
 
 
 @dataclass(frozen=True)
@@ -60,7 +60,8 @@ def array(
 ):
     """An ndarray field; `finite=True` rejects NaN/inf on decode for float dtypes.
 
-    `bound` (for positions: metres) makes decode refuse any element with `|x| > bound`.
+    `bound` (for positions: metres) makes decode refuse any element of a float array with
+    `|x| > bound`.
     """
     spec = ArraySpec(np.dtype(dtype), shape, finite, optional, bound)
     return field(default=None if optional else _REQUIRED, metadata={"spec": spec, "wire": wire})
@@ -168,13 +169,7 @@ class Message:
             if isinstance(spec, ArraySpec):
                 arr = codec.decode_array(raw, name, spec.dtype)
                 _check_shape(where, f.wire, arr.shape, spec.shape, dims)
-                if spec.finite and arr.dtype.kind == "f" and not np.isfinite(arr).all():
-                    raise bad_request(f"{name}: contains NaN or infinite values")
-                if spec.bound is not None and arr.size and not np.abs(arr).max() <= spec.bound:
-                    raise bad_request(
-                        f"{name}: values must lie within +-{spec.bound:g}, got magnitude "
-                        f"{float(np.abs(arr).max()):g}"
-                    )
+                _check_values(name, arr, spec)
                 kwargs[f.name] = arr
             elif isinstance(spec, NestedSpec):
                 if spec.many:
@@ -235,6 +230,17 @@ def _check_shape(where: str, name: str, shape: tuple[int, ...], spec_shape, dims
                 f"{where}.{name}: dimension {want}={size} disagrees with {want}={dims[want]} "
                 f"of an earlier field (shape {shape})"
             )
+
+
+def _check_values(name: str, arr: np.ndarray, spec: ArraySpec) -> None:
+    """Refuse NaN / inf (when `spec.finite`) and values beyond `spec.bound` in a float array."""
+    if arr.dtype.kind != "f" or not arr.size or not (spec.finite or spec.bound is not None):
+        return
+    lo, hi = float(arr.min()), float(arr.max())  # NaN propagates; cheaper than np.isfinite(arr)
+    if spec.finite and not (math.isfinite(lo) and math.isfinite(hi)):
+        raise bad_request(f"{name}: contains NaN or infinite values")
+    if spec.bound is not None and not (-spec.bound <= lo and hi <= spec.bound):
+        raise bad_request(f"{name}: values must lie within +-{spec.bound:g}, got [{lo:g}, {hi:g}]")
 
 
 def _check_scalar(name: str, raw: Any, spec: ScalarSpec) -> Any:

@@ -1,4 +1,4 @@
-"""`pf worldmodel`, `pf planner`, `pf goal`, `pf status`.
+"""`pf planner`, `pf goal`, `pf status`.
 
 Registration stays light: torch, FastAPI and the services are imported inside the handlers.
 """
@@ -10,15 +10,7 @@ import argparse
 
 def register(sub: argparse._SubParsersAction) -> None:
     from services.common.runner import build_parser
-    from services.planner.settings import PlannerSettings, WorldModelSettings  # torch-free
-
-    if "worldmodel" not in sub.choices:  # the world-model package may register it one day
-        wm = sub.add_parser(
-            "worldmodel", help="serve world-model rollouts over Zenoh (batched)",
-            description="Serve pf/worldmodel/<model>/rollout and /info for each --model NAME=CHECKPOINT; "
-            "concurrent queries are coalesced into batched forward passes on a worker thread.")
-        build_parser("worldmodel", WorldModelSettings, parser=wm)
-        wm.set_defaults(func=_worldmodel)
+    from services.planner.settings import PlannerSettings  # torch-free
 
     planner = sub.add_parser(
         "planner", help="closed-loop MPPI planner with its HTTP status API",
@@ -47,13 +39,6 @@ def register(sub: argparse._SubParsersAction) -> None:
     status.add_argument("--url", default="http://127.0.0.1:8700", help="planner API base URL")
     status.add_argument("--watch", type=float, default=0.0, metavar="S", help="repeat every S seconds")
     status.set_defaults(func=_status)
-
-
-def _worldmodel(args: argparse.Namespace) -> int:
-    from services.common.runner import run_service
-    from services.worldmodel.service import WorldModelSettings, main
-
-    return run_service("worldmodel", WorldModelSettings, main, args=args)
 
 
 def _planner(args: argparse.Namespace) -> int:

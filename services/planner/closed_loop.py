@@ -8,7 +8,7 @@ loop leaves out is only transport and wall-clock pacing; what the real system ad
 (the world idles while the planner thinks: ~1-2 s on a CPU) is ``settle_periods`` of standing
 still after each command.
 
-The goals are the demo's (``services.launcher.demo.draw_goal``): the box at the table centre,
+The goals are the demo's (``services.planner.goals.draw_goal``): the box at the table centre,
 the pusher 8 cm beyond it, the box to be moved 4-8 cm ahead within +-30 deg and turned by up to
 +-10 deg; success is judged on the world's ground truth (position within ``tolerance``, yaw
 within ``yaw_tolerance_deg``) exactly as `pf demo` judges it.
@@ -29,9 +29,9 @@ import torch
 
 from services.common.geometry import chamfer
 from services.common.messages import CommandAck, Goal, ObjectInfo, ParticleSnapshot, RobotCommand
-from services.launcher.demo import PlanarPose, draw_goal, rigid_pose, wrap
 from services.planner.controller import Controller, ControllerConfig
 from services.planner.costs import planar_yaw
+from services.planner.goals import PlanarPose, draw_goal, rigid_pose, wrap
 from services.planner.service import cost_config, gated, mppi_config
 from services.planner.settings import PlannerSettings
 from services.sim.dataset import GRANULAR

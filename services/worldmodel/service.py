@@ -36,7 +36,7 @@ from services.common.bus import Bus, PendingQuery
 from services.common.codec import WireError
 from services.common.geometry import chamfer_hausdorff
 from services.common.messages import ModelCard, RolloutReply, RolloutRequest, Stats
-from services.planner.settings import WorldModelSettings  # torch-free, for `pf --help`
+from services.worldmodel.settings import WorldModelSettings  # torch-free, for `pf --help`
 from services.worldmodel.batcher import BatchInfo, BatcherConfig, Job, RolloutBatcher
 
 log = logging.getLogger(__name__)

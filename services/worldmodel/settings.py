@@ -1,0 +1,32 @@
+"""Settings of `pf worldmodel` (torch-free, so `pf --help` stays instant)."""
+
+from __future__ import annotations
+
+from pydantic import Field, field_validator
+
+from services.common import keys
+from services.common.settings import ServiceSettings
+
+
+class WorldModelSettings(ServiceSettings):
+    """Settings of `pf worldmodel` (the rollout service)."""
+
+    model: list[str] = Field(default_factory=list, description="models to serve, each NAME=CHECKPOINT")
+    device: str = Field("cpu", description="torch device: cpu, cuda, cuda:1")
+    max_batch: int = Field(256, description="most samples in one forward pass (and per request)")
+    max_wait_ms: float = Field(2.0, description="longest a request waits to share a forward pass (ms)")
+    max_queue: int = Field(32, description="most queued requests per model; more get 'overloaded'")
+    max_horizon: int = Field(50, description="longest horizon H accepted")
+    max_particles: int = Field(4096, description="most object particles N accepted")
+    torch_threads: int = Field(0, description="torch intra-op threads (0: torch's default)")
+    stats_period: float = Field(1.0, description="seconds between Stats publications (0: never)")
+
+    @field_validator("model")
+    @classmethod
+    def _models(cls, value: list[str]) -> list[str]:
+        for spec in value:
+            name, sep, path = spec.partition("=")
+            if not sep or not path:
+                raise ValueError(f"--model takes NAME=CHECKPOINT, got {spec!r}")
+            keys.chunk(name, "model name")
+        return value
