@@ -224,8 +224,13 @@ COMMAND_KINDS = {"ee_delta": (3, 6), "ee_target": (3, 7), "joints": (6,), "gripp
 
 @message()
 class RobotCommand(Message):
-    """A motion command for one arm. `value` length depends on `kind` (see COMMAND_KINDS)."""
+    """A motion command for one arm. `value` length depends on `kind` (see COMMAND_KINDS).
 
+    The sender's `stamp` is required on the wire and, with `seq`, must rise from one accepted
+    command to the next (the bridge refuses stale, unstamped and replayed commands, `unsafe`).
+    """
+
+    STAMP_REQUIRED = True
     kind: str = scalar(str, choices=set(COMMAND_KINDS))
     value: np.ndarray = array("<f8", (None,), bound=MAX_COORD_M)
     speed: float | None = scalar(float, optional=True)  # m/s (ee) or rad/s (joints)

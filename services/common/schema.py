@@ -19,7 +19,7 @@ from typing import Any, ClassVar, TypeVar
 import numpy as np
 
 from services.common import codec
-from services.common.codec import bad_request
+from services.common.codec import WireError, bad_request
 
 _REQUIRED = dataclasses.MISSING
 M = TypeVar("M", bound="Message")
@@ -107,6 +107,9 @@ class Message:
     NAME: ClassVar[str]
     MAX_BYTES: ClassVar[int] = 16 << 20
     ENVELOPE: ClassVar[bool] = True  # carries "v" and "stamp"
+    #: a decoded message without a stamp is refused (``unsafe``) instead of stamped on arrival:
+    #: a receiver that checks staleness must see the sender's clock, never its own
+    STAMP_REQUIRED: ClassVar[bool] = False
     _fields: ClassVar[tuple[_Field, ...]]
 
     # --- encoding -------------------------------------------------------------------------
@@ -182,6 +185,8 @@ class Message:
                     kwargs[f.name] = spec.cls.from_wire(raw, name)
             else:
                 kwargs[f.name] = _check_scalar(name, raw, spec)
+        if cls.STAMP_REQUIRED and "stamp" not in obj:
+            raise WireError("unsafe", f"{where}: a {cls.NAME} needs the sender's stamp")
         if cls.ENVELOPE and "stamp" in obj:
             kwargs["stamp"] = _check_scalar(
                 f"{where}.stamp", obj["stamp"], ScalarSpec((float,), None, False, True)

@@ -129,6 +129,7 @@ class SafetyGuard:
         self.refusals: Counter[str] = Counter()
         self.accepted = 0
         self.watchdog_stops = 0
+        self._last_order: tuple[float, int] | None = None  # (stamp, seq) of the last accepted command
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
 
@@ -241,6 +242,10 @@ class SafetyGuard:
         age = self._clock() - command.stamp
         if abs(age) > cfg.max_command_age:
             raise Refused("stale", f"stamp is {age:+.3f} s old (limit {cfg.max_command_age} s)")
+        order = (float(command.stamp), int(command.seq))
+        if self._last_order is not None and order <= self._last_order:
+            raise Refused("unsafe", f"stamp {order[0]:.6f} seq {order[1]} is not after the last accepted command's "
+                                    f"({self._last_order[0]:.6f}, {self._last_order[1]}): replayed or out of order")
         now = time.monotonic()
         if kind in MOTION_KINDS or kind == "gripper":
             if now - self._last_rate < cfg.min_command_interval:
@@ -251,11 +256,14 @@ class SafetyGuard:
             raise Refused("not_connected", f"{self.robot.backend} arm is not connected")
         if kind == "gripper":
             g = float(np.clip(value[0], 0.0, 1.0))
-            return self._send(RobotCommand(kind="gripper", value=np.array([g]), seq=command.seq,
-                                           stamp=command.stamp))
+            applied = self._send(RobotCommand(kind="gripper", value=np.array([g]), seq=command.seq,
+                                              stamp=command.stamp))
+            self._last_order = order
+            return applied
         checked = {"ee_delta": self._check_ee_delta, "ee_target": self._check_ee_target,
                    "joints": self._check_joints}[kind](command, value)
         applied = self._send(checked)
+        self._last_order = order
         self._last_motion = time.monotonic()
         self._armed = True
         return applied

@@ -230,7 +230,34 @@ def test_concurrent_commands_are_serialised():
         t.start()
     for t in threads:
         t.join()
-    assert all(a.accepted for a in acks) and len(robot.sent) == 15
+    # one at a time: every command either reached the arm or was refused as out of order (stamped
+    # before one that was handled first), and what reached the arm is in stamp order, each once
+    assert len(acks) == 15 and all(a.accepted or a.reason.startswith("unsafe") for a in acks)
+    accepted = [a.applied.stamp for a in acks if a.accepted]
+    assert len(robot.sent) == len(accepted) >= 3 and [c.stamp for c in robot.sent] == sorted(accepted)
+
+
+def test_replayed_and_unstamped_commands_are_refused():
+    from services.common.codec import WireError
+
+    g, robot = guard()
+    first = ee(0.002, seq=1)
+    assert g.handle(first).accepted
+    replay = RobotCommand.decode(first.encode())  # the same bytes again, within the staleness bound
+    ack = g.handle(replay)
+    assert not ack.accepted and ack.reason.startswith("unsafe")
+    older = ee(0.002, seq=5, stamp=first.stamp - 0.01)  # a higher seq cannot make an older stamp newer
+    assert not g.handle(older).accepted
+    time.sleep(0.05)
+    assert g.handle(ee(0.002, seq=2)).accepted and len(robot.sent) == 2
+    # a command without the sender's stamp is never stamped on arrival
+    import msgpack
+
+    raw = msgpack.unpackb(ee(0.001).encode())
+    del raw["stamp"]
+    with pytest.raises(WireError) as err:
+        RobotCommand.decode(msgpack.packb(raw))
+    assert err.value.code == "unsafe"
 
 
 def test_config_validation():
