@@ -23,6 +23,14 @@ from services.sim.world import CONTROL_PERIOD, WORKSPACE_HI, WORKSPACE_LO
 log = logging.getLogger(__name__)
 
 ARM_NAMES = ("left", "right")   # arm index 0, 1 (the launcher's names)
+#: the simulated arm's own safety boundary (base frame, m), as an xArm-6 controller in reduced mode
+#: enforces one whatever it is sent: the robot bridge's default fence. Commands from the bus move
+#: the tool only inside it and inside the world's workspace, at most ``max_step`` per period, so
+#: a peer that bypasses the bridge still cannot take the arm past it.
+ARM_LIMIT_LO = np.array([0.15, -0.40, 0.0])
+ARM_LIMIT_HI = np.array([0.75, 0.40, 0.45])
+COMMAND_LO = np.maximum(ARM_LIMIT_LO, WORKSPACE_LO)
+COMMAND_HI = np.minimum(ARM_LIMIT_HI, WORKSPACE_HI)
 NAMED_STATES = {
     "initial": "the start of the current seed's episode (tools placed, grasps made)",
     "demo": "box_pushing only: the box at the table centre, square to the robot, pusher 8 cm in front",
@@ -95,7 +103,7 @@ class Simulator:
             motion.delta = motion.delta + value[:3]
             motion.target = None
         elif kind == "ee_target":
-            motion.target = np.clip(value[:3], WORKSPACE_LO, WORKSPACE_HI)
+            motion.target = np.clip(value[:3], COMMAND_LO, COMMAND_HI)
             motion.delta = np.zeros(3)
             motion.speed = float(speed) if speed else 0.1
         elif kind == "stop":
@@ -150,7 +158,10 @@ class Simulator:
             n = np.linalg.norm(out[i])
             if n > self.max_step:
                 out[i] *= self.max_step / n
-            out[i] = np.clip(pos[i] + out[i], WORKSPACE_LO, WORKSPACE_HI) - pos[i]
+            # inside the arm's boundary; a tool already outside it (placed there by a scene) may only move back in
+            lo = np.minimum(COMMAND_LO, pos[i])
+            hi = np.maximum(COMMAND_HI, pos[i])
+            out[i] = np.clip(pos[i] + out[i], lo, hi) - pos[i]
         return out.reshape(-1)
 
     def step(self) -> np.ndarray:
