@@ -57,12 +57,23 @@ class RemoteError(BusError):
         self.key = key
 
 
+#: where a peer or router listens when no ``--listen`` is given: loopback on a free port, never
+#: every interface (Zenoh's own default); a client listens nowhere
+DEFAULT_LISTEN = ("tcp/127.0.0.1:0",)
+
+
+def effective_listen(settings: ServiceSettings) -> list[str]:
+    """The endpoints a session of ``settings`` listens on."""
+    if settings.listen:
+        return list(settings.listen)
+    return [] if settings.mode == "client" else list(DEFAULT_LISTEN)
+
+
 def zenoh_config(settings: ServiceSettings) -> zenoh.Config:
     """A Zenoh config from the shared transport settings."""
     conf = zenoh.Config()
     conf.insert_json5("mode", f'"{settings.mode}"')
-    if settings.listen:
-        conf.insert_json5("listen/endpoints", _json_list(settings.listen))
+    conf.insert_json5("listen/endpoints", _json_list(effective_listen(settings)))
     if settings.connect:
         conf.insert_json5("connect/endpoints", _json_list(settings.connect))
     conf.insert_json5("scouting/multicast/enabled", "true" if settings.multicast_scouting else "false")

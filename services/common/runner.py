@@ -20,7 +20,7 @@ import time
 from collections.abc import Callable
 from typing import TypeVar
 
-from services.common.bus import Bus
+from services.common.bus import Bus, effective_listen
 from services.common.logs import setup_logging
 from services.common.settings import ServiceSettings, add_settings_arguments, settings_from_args
 
@@ -82,7 +82,7 @@ def run_service(name: str, settings_cls: type[S], main: Callable[[S, Bus], None]
     try:
         with Bus.open(settings, service=name) as bus:
             log.info("%s up as %s (mode %s, listen %s, connect %s)", name, bus.instance,
-                     settings.mode, settings.listen or "-", settings.connect or "-")
+                     settings.mode, effective_listen(settings) or "-", settings.connect or "-")
             main(settings, bus)
     except ServiceExit as exc:
         log.info("%s stopping on %s", name, signal.Signals(exc.signum).name)
