@@ -13,6 +13,8 @@ width, K goal points, P goal objects, H x W image size.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from services.common.codec import ERROR_CODES, WireError, bad_request  # noqa: F401 (re-exported)
@@ -115,8 +117,11 @@ class RolloutRequest(Message):
     return_: str = scalar(str, "final", choices=RETURN_KINDS, wire="return")
     goal: np.ndarray | None = array("<f4", ("K", 3), optional=True, bound=MAX_COORD_M)
     cost_weights: dict | None = scalar(dict, optional=True)  # {"chamfer": w, "hausdorff": w}
+    timeout: float | None = scalar(float, optional=True)  # s the caller waits; later the work is dropped
 
     def _validate(self) -> None:
+        if self.timeout is not None and not (math.isfinite(self.timeout) and self.timeout > 0):
+            raise ValueError(f"timeout must be a positive number of seconds, got {self.timeout}")
         if self.return_ == "cost" and self.goal is None:
             raise ValueError("return='cost' needs a goal")
         if self.goal is not None and len(self.goal) == 0:

@@ -165,7 +165,7 @@ class ZenohDynamics:
             if self._task is not None and actions.shape[0] > 1:
                 kind, (goal, weights) = "cost", self._task
         req = RolloutRequest(state=snapshot_of(state), actions=actions.detach().cpu().numpy().astype(np.float32),
-                             return_=kind, goal=goal, cost_weights=weights)
+                             return_=kind, goal=goal, cost_weights=weights, timeout=self.timeout)
         try:
             reply = self.bus.query(self.key, req, RolloutReply, timeout=self.timeout)
         except NoReply as exc:

@@ -86,6 +86,7 @@ class Job:
     actions: torch.Tensor
     done: Callable[[torch.Tensor | None, Exception | None, BatchInfo], None]
     enqueued: float = field(default_factory=time.monotonic)
+    expires: float = float("inf")  # monotonic time the caller stops waiting
     group: tuple = ()
 
     def __post_init__(self) -> None:
@@ -117,7 +118,7 @@ class RolloutBatcher:
         self._cond = threading.Condition()
         self._stop = False
         self._counts = {"requests": 0, "samples": 0, "batches": 0, "coalesced_requests": 0,
-                        "max_batch_requests": 0, "overloaded": 0, "errors": 0}
+                        "max_batch_requests": 0, "overloaded": 0, "errors": 0, "expired": 0}
         self._queue_s: deque[float] = deque(maxlen=config.window)
         self._compute_s: deque[float] = deque(maxlen=config.window)
         self._batch_requests: deque[int] = deque(maxlen=config.window)
@@ -169,6 +170,9 @@ class RolloutBatcher:
                 self._cond.wait(0.5)
             if self._stop:
                 return None
+            self._drop_expired()
+            if not self._pending:
+                return []
             first = self._pending[0]
             deadline = first.enqueued + cfg.max_wait_s
             while True:
@@ -185,12 +189,28 @@ class RolloutBatcher:
                 self._pending.remove(job)
             return batch
 
+    def _drop_expired(self) -> None:
+        """Answer and forget queued jobs whose caller has given up (under ``_cond``): a request that
+        waited out its caller's timeout would only delay the ones behind it."""
+        now = time.monotonic()
+        expired = [job for job in self._pending if job.expires <= now]
+        for job in expired:
+            self._pending.remove(job)
+            self._counts["expired"] += 1
+            info = BatchInfo(0, 0, now - job.enqueued, 0.0)
+            try:
+                job.done(None, WireError("overloaded", f"model {self.name}: dropped after the caller's timeout "
+                                                       f"({now - job.enqueued:.2f} s in the queue)"), info)
+            except Exception:
+                log.exception("rollout reply callback failed")
+
     def _run(self) -> None:
         while True:
             batch = self._take_batch()
             if batch is None:
                 return
-            self._serve(batch)
+            if batch:
+                self._serve(batch)
 
     def _serve(self, batch: list[Job]) -> None:
         started = time.monotonic()

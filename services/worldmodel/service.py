@@ -60,6 +60,7 @@ class Limits:
     max_batch: int
     max_horizon: int
     max_particles: int
+    max_work: int = 0  # most B x H x N (sample-steps x particles) one request may ask for; 0: no bound
 
 
 class ModelServer:
@@ -122,6 +123,9 @@ class ModelServer:
             raise self._reject("horizon", f"horizon {h} exceeds max_horizon {lim.max_horizon}")
         if b > lim.max_batch:
             raise self._reject("batch_too_large", f"batch of {b} samples exceeds max_batch {lim.max_batch}")
+        if lim.max_work and b * h * n > lim.max_work:
+            raise self._reject("too_much_work", f"B x H x N = {b} x {h} x {n} = {b * h * n:,} exceeds this model's "
+                               f"budget of {lim.max_work:,} per request (it could not answer in time); split it")
         for field_name, arr in (("points", s.points), ("ee_points", s.ee_points), ("actions", req.actions),
                                 ("goal", req.goal)):
             if arr is not None and not np.isfinite(np.asarray(arr)).all():
@@ -141,6 +145,8 @@ class ModelServer:
             actions=torch.tensor(np.asarray(req.actions), device=dev),
             done=lambda traj, err, info: self._finish(pending, req, traj, err, info),
         )
+        if req.timeout is not None:
+            job.expires = job.enqueued + float(req.timeout)
         self.batcher.submit(job)
 
     def _finish(self, pending: PendingQuery, req: RolloutRequest, trajectory: torch.Tensor | None,
@@ -227,7 +233,7 @@ def build_servers(settings: WorldModelSettings, loader=None) -> dict[str, ModelS
     """Load every ``--model NAME=CHECKPOINT`` on ``settings.device``."""
     if loader is None:
         from services.worldmodel.checkpoint import load_world_model as loader
-    limits = Limits(settings.max_batch, settings.max_horizon, settings.max_particles)
+    limits = Limits(settings.max_batch, settings.max_horizon, settings.max_particles, settings.max_work)
     batcher = BatcherConfig(max_batch=settings.max_batch, max_wait_s=settings.max_wait_ms / 1000.0,
                             max_queue=settings.max_queue)
     servers = {}

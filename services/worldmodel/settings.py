@@ -18,6 +18,9 @@ class WorldModelSettings(ServiceSettings):
     max_queue: int = Field(32, description="most queued requests per model; more get 'overloaded'")
     max_horizon: int = Field(50, description="longest horizon H accepted")
     max_particles: int = Field(4096, description="most object particles N accepted")
+    max_work: int = Field(200_000, description="most B x H x N one request may ask for (0: no bound); about 2 s of "
+                          "a 3-layer width-64 ParticleFormer on one core of a 2-core CPU, so a request inside it is "
+                          "answered within the planner's rollout timeout and a larger one is refused at once")
     torch_threads: int = Field(0, description="torch intra-op threads (0: torch's default)")
     stats_period: float = Field(1.0, description="seconds between Stats publications (0: never)")
 

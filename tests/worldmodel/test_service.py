@@ -26,8 +26,8 @@ def model():
     return tiny_particleformer("pf-tiny")
 
 
-def serve(bus, name, model, max_batch=64, max_wait_s=0.002, max_queue=32, max_particles=500):
-    server = ModelServer(name, model, Limits(max_batch, 10, max_particles),
+def serve(bus, name, model, max_batch=64, max_wait_s=0.002, max_queue=32, max_particles=500, max_work=0):
+    server = ModelServer(name, model, Limits(max_batch, 10, max_particles, max_work),
                          BatcherConfig(max_batch=max_batch, max_wait_s=max_wait_s, max_queue=max_queue))
     return RolloutService(bus, {name: server})
 
@@ -72,7 +72,7 @@ def test_info_and_every_return_kind_match_the_model_in_process(bus_pair, model) 
 
 def test_bad_requests_get_bad_request_and_the_service_keeps_serving(bus_pair, model) -> None:
     server_bus, client = bus_pair
-    service = serve_and_wait(bus_pair, "tiny", model, max_batch=8, max_particles=30)
+    service = serve_and_wait(bus_pair, "tiny", model, max_batch=8, max_particles=30, max_work=8 * 10 * 25 - 1)
     key = keys.worldmodel_rollout("tiny")
     try:
         cases = {
@@ -81,6 +81,7 @@ def test_bad_requests_get_bad_request_and_the_service_keeps_serving(bus_pair, mo
             "batch_too_large": RolloutRequest(state=grid_snapshot(5), actions=actions(9)),
             "action_dim": RolloutRequest(state=grid_snapshot(5), actions=np.zeros((2, 3, 6), np.float32)),
             "horizon": RolloutRequest(state=grid_snapshot(5), actions=actions(2, h=11)),
+            "too_much_work": RolloutRequest(state=grid_snapshot(5), actions=actions(8, h=10)),  # 2,000 > 1,999
         }
         for kind, req in cases.items():
             with pytest.raises(RemoteError) as exc:

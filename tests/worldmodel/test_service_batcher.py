@@ -154,3 +154,28 @@ def test_config_validation() -> None:
         BatcherConfig(max_queue=0)
     with pytest.raises(ValueError, match="max_wait_s"):
         BatcherConfig(max_wait_s=-1.0)
+
+
+def test_requests_whose_caller_gave_up_are_dropped_not_computed() -> None:
+    import time
+
+    model, results = GatedModel(), Results()
+    batcher = RolloutBatcher(model.rollout, BatcherConfig(max_batch=64, max_wait_s=0.0))
+    try:
+        batcher.submit(job(0, results))
+        assert model.entered.wait(5.0)  # the worker is busy with job 0
+        for i in (1, 2):
+            gone = job(i, results)
+            gone.expires = time.monotonic() + 0.05  # callers that wait 50 ms
+            batcher.submit(gone)
+        batcher.submit(job(3, results))  # a caller that waits
+        time.sleep(0.2)
+        model.gate.set()
+        results.wait(4)
+        assert model.calls == [2, 2]  # job 0, then job 3 alone: the expired ones never reached the model
+        for i in (1, 2):
+            traj, err, _ = results.items[i]
+            assert traj is None and isinstance(err, WireError) and err.code == "overloaded"
+        assert results.items[3][1] is None and batcher.stats()[0]["expired"] == 2
+    finally:
+        batcher.close()
