@@ -54,10 +54,10 @@ class PlannerSettings(ServiceSettings):
                                   "see services/planner/costs.py)")
     contact_lateral_gain: float = Field(6.0, description="how much more the shaping charges an offset across "
                                         "the push line than along it (keeps pushes through the centroid)")
-    contact_turn: float = Field(0.0, description="offset of the push point across the push line that turns the "
+    contact_turn: float = Field(0.5, description="offset of the push point across the push line that turns the "
                                 "object towards its goal yaw, as a fraction of its half-width (0: through the "
                                 "centroid; see services/planner/costs.py)")
-    reapproach: bool = Field(False, description="give MPPI ways back behind the object when the tool has lost "
+    reapproach: bool = Field(True, description="give MPPI ways back behind the object when the tool has lost "
                              "contact (pose goals, one arm; see PlanningCost.proposals)")
     contact_gate: float = Field(0.015, description="objects stay put in samples whose tool paths never come this "
                                 "close to them (m; 0: trust the model everywhere; see services/planner/dynamics.py)")

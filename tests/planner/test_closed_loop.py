@@ -36,7 +36,8 @@ def test_oracle_planner_pushes_the_box_to_a_short_goal() -> None:
 
 
 def test_without_contact_shaping_nothing_in_reach_and_the_box_stays() -> None:
-    r = run_box_episode(settings(contact_weight=0.0), oracle, seed=0, goal=GOAL, max_steps=10, tolerance=0.01)
+    r = run_box_episode(settings(contact_weight=0.0, reapproach=False), oracle, seed=0, goal=GOAL, max_steps=10,
+                        tolerance=0.01)
     assert not r.reached and r.planner_state == "planning", r
     assert r.position_error_m > r.start_error_m - 0.005  # the box did not get closer
 
@@ -148,7 +149,7 @@ def test_reapproach_brings_a_pusher_that_overshot_back_behind_the_box() -> None:
 
     goal = (0.03, 0.0, 0.0)
     common = dict(goal=goal, max_steps=30, tolerance=0.015, prepare=overshot)
-    without = run_box_episode(settings(), oracle, seed=0, **common)
-    with_ways = run_box_episode(settings(reapproach=True), oracle, seed=0, **common)
+    without = run_box_episode(settings(reapproach=False), oracle, seed=0, **common)
+    with_ways = run_box_episode(settings(), oracle, seed=0, **common)  # the default: reapproach on
     assert not without.reached, without
     assert with_ways.reached, with_ways
