@@ -14,13 +14,15 @@ import math
 from collections.abc import Callable
 from dataclasses import dataclass
 from importlib import resources
-from typing import Any
+from typing import Annotated, Any
 
 import numpy as np
 from fastapi import APIRouter, Depends, FastAPI, Header, HTTPException
+from fastapi.exceptions import RequestValidationError
 from fastapi.responses import HTMLResponse, JSONResponse, PlainTextResponse
 from pydantic import BaseModel, Field
 
+from services.common.codec import WireError
 from services.common.messages import Goal
 from services.planner.settings import PlannerSettings, is_loopback
 
@@ -46,21 +48,41 @@ class Readiness:
         return out
 
 
-class GoalBody(BaseModel):
-    """A goal: a cloud (``points``), the current cloud shifted (``shift``), or an object pose."""
+#: the largest request body the API reads (a 65,536-point goal cloud as JSON fits); larger: 413
+MAX_BODY_BYTES = 4 << 20
+#: how far from the robot's base a goal coordinate may lie (m); the reachable workspace is well inside
+MAX_GOAL_M = 5.0
+MAX_GOAL_POINTS = 65_536
+Coordinate = Annotated[float, Field(ge=-MAX_GOAL_M, le=MAX_GOAL_M, allow_inf_nan=False)]
 
-    points: list[list[float]] | None = Field(None, description="(K, 3) goal cloud, metres, base frame")
-    shift: list[float] | None = Field(None, min_length=3, max_length=3, description="goal = current cloud + shift")
-    object_id: int | None = Field(None, description="object whose pose is the goal")
-    pose: list[float] | None = Field(None, min_length=3, max_length=3, description="x, y (m), yaw (rad)")
-    tolerance: float | None = Field(None, gt=0, description="metres (Chamfer distance or position error)")
-    yaw_tolerance: float | None = Field(None, gt=0, description="radians (pose goals)")
+
+class GoalBody(BaseModel):
+    """A goal: a cloud (``points``), the current cloud shifted (``shift``), or an object pose.
+
+    Every number must be finite and every coordinate within ``MAX_GOAL_M`` of the base (422).
+    """
+
+    points: list[Annotated[list[Coordinate], Field(min_length=3, max_length=3)]] | None = Field(
+        None, min_length=1, max_length=MAX_GOAL_POINTS, description="(K, 3) goal cloud, metres, base frame")
+    shift: list[Coordinate] | None = Field(None, min_length=3, max_length=3, description="goal = current cloud + shift")
+    object_id: int | None = Field(None, ge=0, le=65535, description="object whose pose is the goal (an id of the "
+                                  "current snapshot)")
+    pose: list[Annotated[float, Field(ge=-MAX_GOAL_M, le=MAX_GOAL_M, allow_inf_nan=False)]] | None = Field(
+        None, min_length=3, max_length=3, description="x, y (m), yaw (rad)")
+    tolerance: float | None = Field(None, gt=0, le=1.0, allow_inf_nan=False,
+                                    description="metres (Chamfer distance or position error)")
+    yaw_tolerance: float | None = Field(None, gt=0, le=math.pi, allow_inf_nan=False, description="radians (pose goals)")
     name: str = ""
     start: bool = Field(False, description="start planning at once")
 
 
-def goal_from_body(body: GoalBody, current_points: np.ndarray | None) -> Goal:
-    """Build a Goal message from the request body; raises ValueError for a bad one."""
+def goal_from_body(body: GoalBody, current_points: np.ndarray | None,
+                   object_ids: list[int] | None = None) -> Goal:
+    """Build a Goal message from the request body; raises ValueError for a bad one.
+
+    ``object_ids``: the ids in the current snapshot; a pose goal for another id is refused with
+    the list of those there are (None: no snapshot to check against yet).
+    """
     given = [x is not None for x in (body.points, body.shift, body.pose)]
     if sum(given) != 1:
         raise ValueError("give exactly one of points, shift, pose")
@@ -77,6 +99,8 @@ def goal_from_body(body: GoalBody, current_points: np.ndarray | None) -> Goal:
                     name=body.name, **extra)
     if body.object_id is None:
         raise ValueError("a pose goal needs object_id")
+    if object_ids is not None and body.object_id not in object_ids:
+        raise ValueError(f"object {body.object_id} is not in the current snapshot; objects there: {sorted(object_ids)}")
     x, y, yaw = body.pose
     pose = np.eye(4)
     pose[:2, :2] = [[math.cos(yaw), -math.sin(yaw)], [math.sin(yaw), math.cos(yaw)]]
@@ -111,7 +135,8 @@ def metrics_text(status: dict) -> str:
 
 def create_app(settings: PlannerSettings, controller: Any, readiness: Readiness,
                on_goal: Callable[[Goal], None] | None = None,
-               current_points: Callable[[], np.ndarray | None] = lambda: None) -> FastAPI:
+               current_points: Callable[[], np.ndarray | None] = lambda: None,
+               current_object_ids: Callable[[], list[int] | None] = lambda: None) -> FastAPI:
     """Build the planner's FastAPI app.
 
     Args:
@@ -138,7 +163,20 @@ def create_app(settings: PlannerSettings, controller: Any, readiness: Readiness,
 
     app = FastAPI(title="ParticleFormer planner", version="1",
                   description="Closed-loop MPPI planner over a learned particle world model.")
+    app.add_middleware(GuardMiddleware, token=token)
     mutate = [Depends(require_token)]
+
+    @app.exception_handler(RequestValidationError)
+    async def invalid(_request, exc: RequestValidationError) -> JSONResponse:
+        # the reasons without the offending input: NaN or 1e300 in it would not even encode as JSON
+        errors = [{"loc": [str(x) for x in e.get("loc", ())], "msg": str(e.get("msg", "")), "type": str(e.get("type", ""))}
+                  for e in exc.errors()]
+        return JSONResponse({"detail": errors}, status_code=422)
+
+    @app.exception_handler(Exception)
+    async def unexpected(_request, exc: Exception) -> JSONResponse:  # a bug answers 500 once, cleanly, and is logged
+        log.exception("HTTP handler failed")
+        return JSONResponse({"detail": f"internal error: {type(exc).__name__}"}, status_code=500)
 
     health = APIRouter(tags=["health"])
 
@@ -167,9 +205,9 @@ def create_app(settings: PlannerSettings, controller: Any, readiness: Readiness,
     @goal.post("", dependencies=mutate, summary="set the goal (cloud, shift of the current cloud, or pose)")
     def post_goal(body: GoalBody) -> dict:
         try:
-            msg = goal_from_body(body, current_points())
-        except ValueError as exc:
-            raise HTTPException(status_code=400, detail=str(exc)) from None
+            msg = goal_from_body(body, current_points(), current_object_ids())
+        except (ValueError, WireError) as exc:
+            raise HTTPException(status_code=422, detail=str(exc)) from None
         on_goal(msg)
         if body.start:
             controller.start()
@@ -209,3 +247,59 @@ def create_app(settings: PlannerSettings, controller: Any, readiness: Readiness,
     for router in (health, status, goal, control, plan, page):
         app.include_router(router)
     return app
+
+
+class GuardMiddleware:
+    """ASGI middleware in front of every route, before any body is read: a mutating request
+    (POST) without the right token gets 401, and a body over ``MAX_BODY_BYTES`` gets 413 (by its
+    Content-Length, or as it streams in when there is none). So an unauthenticated or oversized
+    request costs the planner neither parsing nor memory."""
+
+    def __init__(self, app, token: str = "") -> None:
+        self.app = app
+        self.token = token
+
+    async def __call__(self, scope, receive, send) -> None:
+        if scope["type"] != "http":
+            await self.app(scope, receive, send)
+            return
+        headers = {k.decode("latin-1").lower(): v.decode("latin-1") for k, v in scope.get("headers", [])}
+        if scope["method"] == "POST" and self.token:
+            auth = headers.get("authorization", "")
+            given = headers.get("x-pf-token") or (auth[7:] if auth.startswith("Bearer ") else "")
+            if not hmac.compare_digest(given.encode(), self.token.encode()):
+                await _reply(send, 401, "missing or wrong token")
+                return
+        length = headers.get("content-length")
+        if length is not None and (not length.isdigit() or int(length) > MAX_BODY_BYTES):
+            await _reply(send, 413, f"body over {MAX_BODY_BYTES} bytes")
+            return
+        seen = 0
+
+        async def limited():
+            nonlocal seen
+            message = await receive()
+            if message["type"] == "http.request":
+                seen += len(message.get("body", b""))
+                if seen > MAX_BODY_BYTES:
+                    raise _TooLarge()
+            return message
+
+        try:
+            await self.app(scope, limited, send)
+        except _TooLarge:
+            await _reply(send, 413, f"body over {MAX_BODY_BYTES} bytes")
+
+
+class _TooLarge(Exception):
+    pass
+
+
+async def _reply(send, status: int, detail: str) -> None:
+    import json
+
+    body = json.dumps({"detail": detail}).encode()
+    await send({"type": "http.response.start", "status": status,
+                "headers": [(b"content-type", b"application/json"), (b"content-length", str(len(body)).encode()),
+                            (b"connection", b"close")]})
+    await send({"type": "http.response.body", "body": body})

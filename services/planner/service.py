@@ -126,7 +126,12 @@ def build(settings: PlannerSettings, bus: Bus):
     bus.queryable(stats_key, None, lambda _req, _key: planner_stats(controller, bus))
 
     readiness = Readiness(session=session_check, model=CachedCheck(model_check), snapshot=snapshot_check)
-    app = create_app(settings, controller, readiness, on_goal=on_http_goal, current_points=current_points)
+    def current_object_ids():
+        snap = latest.get()
+        return None if snap is None else sorted({int(i) for i in np.unique(np.asarray(snap.object_id))})
+
+    app = create_app(settings, controller, readiness, on_goal=on_http_goal, current_points=current_points,
+                     current_object_ids=current_object_ids)
     return controller, app
 
 

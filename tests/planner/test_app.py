@@ -32,7 +32,8 @@ def build(token: str = "", host: str = "127.0.0.1"):
     ctl, _, _ = make(world)
     checks = Checks()
     settings = PlannerSettings(scene="test", model="push", http_host=host, api_token=token, http_port=8700)
-    app = create_app(settings, ctl, checks.readiness(world), current_points=lambda: world.snap.points)
+    app = create_app(settings, ctl, checks.readiness(world), current_points=lambda: world.snap.points,
+                     current_object_ids=lambda: sorted({int(i) for i in world.snap.object_id}))
     return TestClient(app), ctl, world, checks
 
 
@@ -56,8 +57,8 @@ def test_goal_start_plan_stop_and_metrics() -> None:
     assert client.post("/start").status_code == 409  # no goal yet
     r = client.post("/goal", json={"shift": [0.03, 0.0, 0.0], "tolerance": 0.004})
     assert r.status_code == 200 and r.json()["goal"]["kind"] == "cloud" and r.json()["state"] == "idle"
-    assert client.post("/goal", json={"shift": [0.1, 0, 0], "points": [[0, 0, 0]]}).status_code == 400
-    assert client.post("/goal", json={"points": [[0, 0]]}).status_code == 400
+    assert client.post("/goal", json={"shift": [0.1, 0, 0], "points": [[0, 0, 0]]}).status_code == 422
+    assert client.post("/goal", json={"points": [[0, 0]]}).status_code == 422
     assert client.post("/start").json()["state"] == "planning"
     ctl.step()
     plan = client.get("/plan").json()
@@ -124,3 +125,37 @@ def test_real_uvicorn_server_with_the_cli_clients(capsys) -> None:
     finally:
         server.should_exit = True
     assert show_status(argparse.Namespace(url="http://127.0.0.1:1", watch=0.0)) == 1
+
+
+def test_bad_goals_get_422_with_a_reason_and_never_500() -> None:
+    client, ctl, _, _ = build()
+    bad = [
+        {"object_id": 0, "pose": [float("nan"), 0.0, 0.0]},
+        {"object_id": 0, "pose": [0.1, float("inf"), 0.0]},
+        {"shift": [float("nan"), 0.0, 0.0]},
+        {"object_id": -1, "pose": [0.4, 0.0, 0.0]},
+        {"object_id": 1e20, "pose": [0.4, 0.0, 0.0]},
+        {"points": [[50.0, 0.0, 0.0]]},  # 50 m from the robot
+        {"points": []},
+        {"shift": [0.01, 0, 0], "tolerance": float("inf")},
+    ]
+    for body in bad:
+        r = client.post("/goal", content=json.dumps(body), headers={"content-type": "application/json"})
+        assert r.status_code == 422, (body, r.status_code, r.text)
+    r = client.post("/goal", json={"object_id": 7, "pose": [0.4, 0.0, 0.0]})
+    assert r.status_code == 422 and "objects there: [0]" in r.json()["detail"]
+    assert ctl.goal is None  # nothing bad was taken
+    assert client.post("/goal", json={"object_id": 0, "pose": [0.4, 0.0, 0.1]}).status_code == 200
+
+
+def test_token_is_checked_before_the_body_and_bodies_are_bounded() -> None:
+    from services.planner.app import MAX_BODY_BYTES
+
+    client, ctl, _, _ = build(token="s3cret")
+    huge = b"{" + b" " * (MAX_BODY_BYTES + 10) + b"}"
+    r = client.post("/goal", content=huge, headers={"content-type": "application/json"})
+    assert r.status_code == 401  # refused on its headers: the body was never parsed
+    auth = {"Authorization": "Bearer s3cret", "content-type": "application/json"}
+    assert client.post("/goal", content=huge, headers=auth).status_code == 413
+    assert client.get("/healthz").status_code == 200  # the next request on the client is served
+    assert client.post("/goal", json={"shift": [0.01, 0, 0]}, headers={"Authorization": "Bearer s3cret"}).status_code == 200
