@@ -243,12 +243,10 @@ def _rigid_object(snap: ParticleSnapshot) -> int:
 
 def _absolute_yaw(first: ParticleSnapshot, rigid: int, rel_yaw: float) -> float:
     # the planner's pose goal is in the base frame: the box's current yaw plus the turn
+    from services.planner.costs import footprint_yaw  # the yaw the planner measures pose goals by
+
     pts = np.asarray(first.points[first.object_id == rigid])
-    centred = pts[:, :2] - pts[:, :2].mean(0)
-    cov = centred.T @ centred
-    w, v = np.linalg.eigh(cov)
-    yaw0 = math.atan2(v[1, -1], v[0, -1])
-    return wrap(yaw0 + rel_yaw)
+    return wrap(float(footprint_yaw(torch.from_numpy(pts))) + rel_yaw)
 
 
 def _pose_error(start_pts: np.ndarray, snap: ParticleSnapshot, rigid: int, goal: PlanarPose) -> tuple[float, float]:

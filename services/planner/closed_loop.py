@@ -30,7 +30,7 @@ import torch
 from services.common.geometry import chamfer
 from services.common.messages import CommandAck, Goal, ObjectInfo, ParticleSnapshot, RobotCommand
 from services.planner.controller import Controller, ControllerConfig
-from services.planner.costs import planar_yaw
+from services.planner.costs import footprint_yaw
 from services.planner.goals import PlanarPose, draw_goal, rigid_pose, wrap
 from services.planner.service import cost_config, gated, mppi_config
 from services.planner.settings import PlannerSettings
@@ -118,7 +118,7 @@ def box_goal(sim: Simulator, name: str | tuple[float, float, float], seed: int, 
         label, dx, dy, dyaw = (f"{dist * 100:.0f}cm@{direction:.0f}deg", dist * math.cos(heading + math.radians(direction)),
                                dist * math.sin(heading + math.radians(direction)), math.radians(turn))
     target = PlanarPose(float(xy[0]), float(xy[1]), 0.0).compose(dx, dy, dyaw)
-    yaw_abs = wrap(float(planar_yaw(torch.from_numpy(pts))) + dyaw)
+    yaw_abs = wrap(float(footprint_yaw(torch.from_numpy(pts))) + dyaw)
     pose = np.eye(4)
     pose[:2, :2] = [[math.cos(yaw_abs), -math.sin(yaw_abs)], [math.sin(yaw_abs), math.cos(yaw_abs)]]
     pose[:2, 3] = target.x, target.y

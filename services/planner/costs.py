@@ -13,7 +13,8 @@ Task terms (one, chosen at construction from the goal):
   1.0 means "no better than when we started", 0 means "on the goal", and CD and HD weigh the same
   whatever the scene's scale. The reach test uses the raw Chamfer distance in metres.
 - **Pose goal** (rigid task): the object's planar pose (centroid x, y and yaw) is read from its
-  particles. The yaw of the current cloud is its principal axis in the xy plane; the predicted
+  particles. The yaw of the current cloud is that of its footprint (the smallest rectangle around it
+  in the xy plane, ``footprint_yaw``); the predicted
   yaw is that plus the rotation (2-D Kabsch, particles keep their correspondence through a
   rollout) from the current to the predicted particles. Box yaw is compared modulo
   ``yaw_symmetry`` (pi for a rectangular box). ``task = |dp| / pos_scale + |dyaw| / yaw_scale``.
@@ -181,6 +182,24 @@ def planar_yaw(points: torch.Tensor) -> torch.Tensor:
     return 0.5 * torch.atan2(2 * sxy, sxx - syy)
 
 
+def footprint_yaw(points: torch.Tensor) -> torch.Tensor:
+    """Yaw of the long side of the smallest rectangle around (N, 3) points in the xy plane, in
+    (-pi/2, pi/2]. ()
+
+    The yaw a pose goal is measured by. Unlike the principal axis (``planar_yaw``) it depends only
+    on the cloud's outline, not on how its points are spread inside it: a perceived box is the
+    part of its surface the camera sees (the top, one or two sides), whose principal axis leans
+    towards the visible sides by several degrees where the footprint does not.
+    """
+    import cv2
+
+    xy = np.ascontiguousarray(points[..., :2].detach().cpu().numpy(), dtype=np.float32)
+    (_, _), (w, h), angle = cv2.minAreaRect(xy)
+    yaw = math.radians(angle if w >= h else angle + 90.0)
+    yaw = (yaw + math.pi / 2) % math.pi - math.pi / 2
+    return torch.tensor(yaw if yaw != -math.pi / 2 else math.pi / 2, dtype=points.dtype)
+
+
 def planar_rotation(ref: torch.Tensor, moved: torch.Tensor) -> torch.Tensor:
     """Yaw of the best 2-D rotation taking (N, 3) ``ref`` to (..., N, 3) ``moved`` (Kabsch). (...,)"""
     a = ref[..., :2] - ref[..., :2].mean(dim=-2, keepdim=True)  # (N, 2)
@@ -267,7 +286,7 @@ class PlanningCost:
             raise ValueError(f"goal object {self.goal_object} has no particles in the snapshot")
         ref = state.points[sel]  # (n, 3)
         moved = clouds[:, sel]  # (B, n, 3)
-        yaw = planar_yaw(ref) + planar_rotation(ref, moved)
+        yaw = footprint_yaw(ref).to(ref.device) + planar_rotation(ref, moved)
         return moved[..., :2].mean(dim=1), yaw
 
     def _pose_task(self, state: PlanState, final: torch.Tensor) -> torch.Tensor:
@@ -332,7 +351,7 @@ class PlanningCost:
             # A push along d at offset l across it turns the object by torque -l (z up): to turn by
             # +dyaw the push point moves to -l, in proportion to the yaw still to go.
             ref = state.points[sel]
-            dyaw = wrap_angle(self.goal_yaw.to(ref.device) - planar_yaw(ref), self.config.yaw_symmetry)
+            dyaw = wrap_angle(self.goal_yaw.to(ref.device) - footprint_yaw(ref), self.config.yaw_symmetry)
             half_width = ((now - now.mean(0)) @ normal).abs().amax()
             turn = torch.clamp(dyaw / self.config.yaw_scale, -1.0, 1.0)
             lateral = lateral + self.config.contact_turn * turn * half_width
@@ -390,7 +409,8 @@ class PlanningCost:
         radius = float((ee - ee.mean(0)).norm(dim=-1).mean())
         offset = 0.0
         if self.config.contact_turn > 0:
-            dyaw = wrap_angle(self.goal_yaw.to(now.device) - planar_yaw(state.points[sel]), self.config.yaw_symmetry)
+            dyaw = wrap_angle(self.goal_yaw.to(now.device) - footprint_yaw(state.points[sel]),
+                              self.config.yaw_symmetry)
             offset = -self.config.contact_turn * float(torch.clamp(dyaw / self.config.yaw_scale, -1, 1)) * half_width
         point = centre - d * (extent + radius + self.config.contact_margin) + normal * offset
         return point, d, centre, extent, half_width

@@ -235,3 +235,22 @@ def test_mppi_evaluates_the_proposals_beside_its_samples() -> None:
     result = mppi.command(None)
     assert torch.equal(seen[0][2], proposal[0])
     assert torch.allclose(result.actions, proposal[0], atol=1e-3)  # the proposal is by far the best sample
+
+
+def test_footprint_yaw_follows_the_outline_not_where_the_points_are() -> None:
+    from services.planner.costs import footprint_yaw
+
+    for yaw in (-1.2, -0.3, 0.0, 0.4, 1.1):
+        assert float(wrap_angle(footprint_yaw(box_cloud(0.1, -0.05, yaw)) - yaw, math.pi)) == pytest.approx(0.0, abs=1e-3)
+    # a box seen from one side: its top plus many points along one long side (a camera's view). The
+    # principal axis leans towards the denser side; the footprint does not.
+    top = box_cloud(0.0, 0.0, 0.3, n=(9, 7))
+    c, s_ = math.cos(0.3), math.sin(0.3)
+    edge = torch.stack([torch.linspace(-0.08, 0.08, 40), torch.full((40,), -0.04)], 1)
+    side = edge @ torch.tensor([[c, s_], [-s_, c]])
+    side = torch.cat([side, torch.full((40, 1), 0.01)], 1)
+    seen = torch.cat([top, side])
+    seen = seen[seen[:, 0] < 0.06]  # and a corner hidden
+    err_footprint = abs(float(wrap_angle(footprint_yaw(seen) - 0.3, math.pi)))
+    err_pca = abs(float(wrap_angle(planar_yaw(seen) - 0.3, math.pi)))
+    assert err_footprint < 0.01 < err_pca
