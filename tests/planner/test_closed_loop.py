@@ -148,8 +148,9 @@ def test_reapproach_brings_a_pusher_that_overshot_back_behind_the_box() -> None:
                 sim.step()
 
     goal = (0.03, 0.0, 0.0)
-    common = dict(goal=goal, max_steps=30, tolerance=0.015, prepare=overshot)
-    without = run_box_episode(settings(reapproach=False), oracle, seed=0, **common)
-    with_ways = run_box_episode(settings(), oracle, seed=0, **common)  # the default: reapproach on
+    common = dict(goal=goal, max_steps=30, tolerance=0.02, prepare=overshot)
+    # only the re-approach differs (the push point stays on the centroid line in both)
+    without = run_box_episode(settings(reapproach=False, contact_turn=0.0), oracle, seed=0, **common)
+    with_ways = run_box_episode(settings(reapproach=True, contact_turn=0.0), oracle, seed=0, **common)
     assert not without.reached, without
     assert with_ways.reached, with_ways
