@@ -213,6 +213,18 @@ SWEEP_DRAWS = 8
 SWEEP_SEED_STREAM = 2_000_003  # goal draws use SeedSequence([seed, this]): no dataset draws from it
 
 
+def _grains_goal(world, centre: np.ndarray, min_shift: float, tolerance: float,
+                 label: str) -> tuple[Goal, np.ndarray] | None:
+    """The grains of ``world`` as a goal (the Goal named ``label`` and their shift, and their (2,)
+    centroid) when their centroid lies at least ``min_shift`` from ``centre``; else None."""
+    goal = world.particles()[world.material == GRANULAR]
+    target = goal[:, :2].mean(0)
+    shift = float(np.linalg.norm(target - centre))
+    if shift < min_shift:
+        return None
+    return Goal(points=goal.astype(np.float32), name=f"{label} {shift * 100:.1f} cm)", tolerance=tolerance), target
+
+
 def sweep_goal(seed: int, tolerance: float) -> tuple[Goal, np.ndarray]:
     """The rope_sweeping goal for world ``seed`` (see ``SWEEP_STEPS``), made in a private simulator.
 
@@ -235,11 +247,10 @@ def sweep_goal(seed: int, tolerance: float) -> tuple[Goal, np.ndarray]:
             for arm in sim.arms:
                 sim.command(arm, "ee_delta", step)
             sim.step()
-        goal = w.particles()[w.material == GRANULAR]
-        shift = float(np.linalg.norm(goal[:, :2].mean(0) - centre))
-        if shift >= SWEEP_MIN_SHIFT:
-            name = f"sweep {SWEEP_STEPS * SWEEP_STEP * 100:.0f}cm@{turn:+.0f}deg (pile {shift * 100:.1f} cm)"
-            return Goal(points=goal.astype(np.float32), name=name, tolerance=tolerance), goal[:, :2].mean(0)
+        found = _grains_goal(w, centre, SWEEP_MIN_SHIFT, tolerance,
+                             f"sweep {SWEEP_STEPS * SWEEP_STEP * 100:.0f}cm@{turn:+.0f}deg (pile")
+        if found is not None:
+            return found
     raise RuntimeError(f"rope_sweeping seed {seed}: no sweep of {SWEEP_DRAWS} draws moved the pile "
                        f"{SWEEP_MIN_SHIFT * 100:.0f} cm")
 
@@ -312,11 +323,10 @@ def gather_goal(seed: int, tolerance: float) -> tuple[Goal, np.ndarray]:
         angle = math.atan2(centre[1] - tool[1], centre[0] - tool[0]) + math.radians(turn)
         _straight(sim, np.array([0.0, 0.0, lift]), GATHER_STEP)
         _straight(sim, np.array([move * math.cos(angle), move * math.sin(angle), 0.0]), GATHER_STEP)
-        goal = w.particles()[w.material == GRANULAR]
-        shift = float(np.linalg.norm(goal[:, :2].mean(0) - centre))
-        if shift >= GATHER_MIN_SHIFT:
-            name = f"lift {lift * 100:.0f}cm, move {move * 100:.0f}cm@{turn:+.0f}deg (grains {shift * 100:.1f} cm)"
-            return Goal(points=goal.astype(np.float32), name=name, tolerance=tolerance), goal[:, :2].mean(0)
+        found = _grains_goal(w, centre, GATHER_MIN_SHIFT, tolerance,
+                             f"lift {lift * 100:.0f}cm, move {move * 100:.0f}cm@{turn:+.0f}deg (grains")
+        if found is not None:
+            return found
     raise RuntimeError(f"cloth_gathering seed {seed}: no lift of {GATHER_DRAWS} draws moved the grains "
                        f"{GATHER_MIN_SHIFT * 100:.1f} cm")
 

@@ -114,10 +114,12 @@ class SlowRecordingDynamics(LocalDynamics):
         return super().__call__(state, actions[..., :3])
 
 
-def run_loop(world: AsyncWorld, config: ControllerConfig, delay: float, seconds: float,
-             arms: int = 1) -> tuple[Controller, list[int]]:
-    """Run the controller's own loop for ``seconds``; returns it and, per command sent, how many
-    commands the world had applied when the snapshot behind that command was taken."""
+def run_loop(world: AsyncWorld, config: ControllerConfig, delay: float, until, arms: int = 1,
+             timeout: float = 20.0) -> tuple[Controller, list[int]]:
+    """Run the controller's own loop until ``until(ctl, world)`` holds (at most ``timeout`` s);
+    returns it and, per command sent, how many commands the world had applied when the snapshot
+    behind that command was taken, minus the commands sent before it (0: planned on the world
+    after every previous step)."""
     dynamics = SlowRecordingDynamics(delay)
     a = 3 * arms
     mppi = MPPIConfig(horizon=3, num_samples=16, action_dim=a, noise_sigma=0.01, action_low=-0.01,
@@ -145,7 +147,9 @@ def run_loop(world: AsyncWorld, config: ControllerConfig, delay: float, seconds:
     stop = threading.Event()
     loop = threading.Thread(target=ctl.run, args=(stop,), daemon=True)
     loop.start()
-    time.sleep(seconds)
+    deadline = time.monotonic() + timeout
+    while not until(ctl, world) and time.monotonic() < deadline:
+        stop.wait(0.01)
     stop.set()
     loop.join(5)
     world.done.set()
@@ -159,7 +163,7 @@ def test_without_the_settle_rule_commands_are_planned_on_a_world_that_has_moved_
     # before the previous step was executed.
     world = AsyncWorld()
     config = ControllerConfig(scene="t", model="push", control_period=PERIOD, snapshot_max_age=1.0, settle_time=0.0)
-    ctl, lag = run_loop(world, config, delay=0.005, seconds=1.0)
+    ctl, lag = run_loop(world, config, delay=0.005, until=lambda c, w: w.sent >= 10)
     assert len(lag) >= 5
     assert min(lag) < 0, lag  # some command was computed for a world missing the previous steps
 
@@ -171,7 +175,7 @@ def test_every_command_is_planned_on_the_world_after_the_previous_step_with_a_sl
                               settle_time=settle)
     for delay in (0.005, 0.08):  # a fast model, and one far slower than the control period
         world = AsyncWorld()
-        ctl, lag = run_loop(world, config, delay=delay, seconds=1.5)
+        ctl, lag = run_loop(world, config, delay=delay, until=lambda c, w: w.sent >= 4)
         assert len(lag) >= 3, (delay, ctl.status()["counters"])
         assert all(x == 0 for x in lag), (delay, lag)  # exactly the world after every previous step
         assert ctl.status()["counters"].get("unsettled_snapshot", 0) > 0
@@ -180,7 +184,8 @@ def test_every_command_is_planned_on_the_world_after_the_previous_step_with_a_sl
 def test_a_plan_slower_than_the_snapshot_bound_sends_nothing() -> None:
     world = AsyncWorld()
     config = ControllerConfig(scene="t", model="push", control_period=PERIOD, snapshot_max_age=0.1, settle_time=0.06)
-    ctl, lag = run_loop(world, config, delay=0.12, seconds=1.0)
+    ctl, lag = run_loop(world, config, delay=0.12,
+                        until=lambda c, w: c.counters["stale_plan_dropped"] >= 3)
     counters = ctl.status()["counters"]
     assert lag == [] and world.sent == 0, counters
     assert counters["stale_plan_dropped"] >= 2 and ctl.state == "holding"
@@ -190,7 +195,7 @@ def test_a_step_one_arm_refused_is_stopped_on_every_arm() -> None:
     world = AsyncWorld(arms=2, refuse_arm=1)
     config = ControllerConfig(scene="t", model="push", arms=("left", "right"), control_period=PERIOD,
                               snapshot_max_age=1.0, settle_time=PERIOD + LATENCY + PERIOD)
-    ctl, lag = run_loop(world, config, delay=0.005, seconds=0.6, arms=2)
+    ctl, lag = run_loop(world, config, delay=0.005, until=lambda c, w: w.sent >= 3, arms=2)
     counters = ctl.status()["counters"]
     assert world.sent >= 1 and counters["partial_command_stopped"] == world.sent == world.stops, counters
 

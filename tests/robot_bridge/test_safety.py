@@ -248,7 +248,6 @@ def test_replayed_and_unstamped_commands_are_refused():
     assert not ack.accepted and ack.reason.startswith("unsafe")
     older = ee(0.002, seq=5, stamp=first.stamp - 0.01)  # a higher seq cannot make an older stamp newer
     assert not g.handle(older).accepted
-    time.sleep(0.05)
     assert g.handle(ee(0.002, seq=2)).accepted and len(robot.sent) == 2
     # a command without the sender's stamp is never stamped on arrival
     import msgpack

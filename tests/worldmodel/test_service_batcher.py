@@ -166,10 +166,9 @@ def test_requests_whose_caller_gave_up_are_dropped_not_computed() -> None:
         assert model.entered.wait(5.0)  # the worker is busy with job 0
         for i in (1, 2):
             gone = job(i, results)
-            gone.expires = time.monotonic() + 0.05  # callers that wait 50 ms
+            gone.expires = time.monotonic()  # callers whose timeout is over by the time the worker is free
             batcher.submit(gone)
         batcher.submit(job(3, results))  # a caller that waits
-        time.sleep(0.2)
         model.gate.set()
         results.wait(4)
         assert model.calls == [2, 2]  # job 0, then job 3 alone: the expired ones never reached the model
