@@ -79,6 +79,12 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--device", help="auto (default), cpu, cuda, cuda:N")
     p.add_argument("--threads", type=int, help="torch CPU threads (cpu preset: 1; 0 = torch's choice)")
     p.add_argument("--max-minutes", type=float, help="stop after this long (0 = no limit)")
+    p.add_argument("--loss-groups", choices=("cloud", "material"),
+                   help="match the hybrid loss over the whole cloud (the paper, default) or per material "
+                   "(multi-material tasks: the grains a rope pushes supervise the grains)")
+    p.add_argument("--init", metavar="CHECKPOINT",
+                   help="start from this checkpoint's weights (fine-tuning: same architecture and materials; "
+                   "fresh optimizer and schedule)")
     p.add_argument("--restart", action="store_true", help="ignore --out/last.pt and start over")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("--log-level", default="INFO", help="logging level (default INFO)")
@@ -101,7 +107,8 @@ def build_config(args: argparse.Namespace):
     flags = {"epochs": args.epochs, "steps_per_epoch": args.steps_per_epoch, "batch_size": args.batch_size,
              "k": args.k, "lr": args.lr, "alpha": args.alpha, "temperature": args.temperature, "smooth": args.smooth,
              "seed": args.seed,
-             "device": args.device, "threads": args.threads, "max_minutes": args.max_minutes}
+             "device": args.device, "threads": args.threads, "max_minutes": args.max_minutes,
+             "loss_groups": args.loss_groups, "init": args.init}
     kw.update({k: v for k, v in flags.items() if v is not None})
     for flag, field in ((args.d_model, "d_model"), (args.n_heads, "n_heads")):
         if flag is not None:

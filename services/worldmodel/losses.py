@@ -15,6 +15,15 @@ fixed set of training windows, identity = 4.96e-5 m^2): plain hybrid loss 4.96e-
 MSE loss 4.27e-5, hybrid with eps = 3 mm 4.29e-5.
 Evaluation metrics stay the exact definitions.
 
+Per-material matching (``groups``, ``--loss-groups material``): Eq. 6 is then taken per material,
+each material's predicted particles against that material's target points, and averaged over the
+materials present. Why: in a multi-material scene the whole-cloud nearest neighbour of a target
+grain pushed ahead of a rope is often a predicted rope particle, so the grains the rope moves give
+no gradient to the grains, and the rope's larger errors set the soft-Hausdorff term. Measured on
+rope_sweeping (1,000 episodes, the shipped whole-cloud model): on test windows where a grain
+moves over 1 cm the grains' mean predicted displacement is 0.03 cm against 0.27 cm true, and a
+straight sweep that carries the pile 3-4 cm is predicted to move it 0.05 cm.
+
 Legend: B windows, k steps, N predicted particles, P target points.
 """
 
@@ -36,7 +45,7 @@ def _flat(pred, target, pred_mask, target_mask):
 
 def hybrid_loss(pred: torch.Tensor, target: torch.Tensor, pred_mask: torch.Tensor | None,
                 target_mask: torch.Tensor | None, alpha: float, temperature: float,
-                smooth: float = 0.0) -> torch.Tensor:
+                smooth: float = 0.0, groups: torch.Tensor | None = None) -> torch.Tensor:
     """Scalar hybrid loss of a batch of k-step rollouts.
 
     Args:
@@ -48,19 +57,47 @@ def hybrid_loss(pred: torch.Tensor, target: torch.Tensor, pred_mask: torch.Tenso
         temperature: soft-Hausdorff temperature (metres).
         smooth: epsilon (metres) of the pseudo-Huber distance ``sqrt(d^2 + eps^2) - eps`` used in
             place of each nearest-neighbour distance d; 0 = plain distances.
+        groups: optional (B, N) codes (materials) shared by prediction slot i and target slot i
+            (so P = N): the loss is taken per code and averaged over the codes present in each
+            window and step (see the module doc). None: the whole cloud at once.
     """
     if not 0.0 <= alpha <= 1.0:
         raise ValueError(f"alpha must be in [0, 1], got {alpha}")
-    d_ab, d_ba, ma, mb = geometry.nearest_distances(*_flat(pred, target, pred_mask, target_mask))
+    if groups is None:
+        return _hybrid(*_flat(pred, target, pred_mask, target_mask), alpha, temperature, smooth).mean()
+    B, k, N, _ = pred.shape
+    if groups.shape != (B, N) or target.shape[2] != N:
+        raise ValueError(f"groups must be (B, N) = {(B, N)} with targets of N points, got groups "
+                         f"{tuple(groups.shape)} and targets of {target.shape[2]}")
+    pm = torch.ones(B, N, dtype=torch.bool, device=pred.device) if pred_mask is None else pred_mask
+    tm = torch.ones(B, k, N, dtype=torch.bool, device=pred.device) if target_mask is None else target_mask
+    total = pred.new_zeros(B * k)
+    count = pred.new_zeros(B * k)
+    for code in torch.unique(groups).tolist():
+        member = groups == code  # (B, N)
+        a, b, ma, mb = _flat(pred, target, pm & member, tm & member.unsqueeze(1))
+        present = ma.any(1) & mb.any(1)  # (B*k,) rows where this group has points on both sides
+        # rows without the group get every point (any finite value) and weight 0
+        ma, mb = ma | ~present[:, None], mb | ~present[:, None]
+        value = _hybrid(a, b, ma, mb, alpha, temperature, smooth)
+        total = total + torch.where(present, value, torch.zeros_like(value))
+        count = count + present.to(total.dtype)
+    return (total / count.clamp_min(1.0)).mean()
+
+
+def _hybrid(a: torch.Tensor, b: torch.Tensor, ma: torch.Tensor | None, mb: torch.Tensor | None, alpha: float,
+            temperature: float, smooth: float) -> torch.Tensor:
+    """(B,) hybrid loss of clouds a (B, N, 3) against b (B, P, 3) with their masks."""
+    d_ab, d_ba, ma, mb = geometry.nearest_distances(a, b, ma, mb)
     if smooth > 0:
         # Padded entries stay 0: sqrt(0 + eps^2) - eps = 0.
         d_ab = (d_ab.square() + smooth**2).sqrt() - smooth
         d_ba = (d_ba.square() + smooth**2).sqrt() - smooth
-    cd = geometry.masked_mean(d_ab, ma) + geometry.masked_mean(d_ba, mb)  # (B*k,)
+    cd = geometry.masked_mean(d_ab, ma) + geometry.masked_mean(d_ba, mb)  # (B,)
     if alpha == 1.0:
-        return cd.mean()
+        return cd
     hd = geometry.log_mean_exp(d_ab, ma, temperature) + geometry.log_mean_exp(d_ba, mb, temperature)
-    return (alpha * cd + (1.0 - alpha) * hd).mean()
+    return alpha * cd + (1.0 - alpha) * hd
 
 
 @torch.no_grad()

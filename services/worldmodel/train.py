@@ -39,6 +39,9 @@ from services.worldmodel.registry import build_network, get_arch, model_kind
 
 log = logging.getLogger(__name__)
 
+#: what the hybrid loss matches: the whole cloud (paper Eq. 6) or each material's particles apart
+LOSS_GROUPS = ("cloud", "material")
+
 
 @dataclasses.dataclass
 class TrainConfig:
@@ -63,6 +66,10 @@ class TrainConfig:
         net: overrides of the architecture config (e.g. ``{"d_model": 128}``).
         threads: torch CPU threads (0 = leave torch's default).
         max_minutes: stop cleanly after this long (0 = no limit); ``model.pt`` is still written.
+        loss_groups: ``cloud`` (Eq. 6 over the whole cloud, as the paper) or ``material`` (Eq. 6
+            per material, averaged; see ``losses``). Validation uses the same loss.
+        init: a checkpoint whose weights and normalisation a new run starts from (fine-tuning:
+            same architecture and materials; optimizer and schedule start fresh); None = random init.
     """
 
     kind: str = "particleformer"
@@ -85,9 +92,13 @@ class TrainConfig:
     net: dict = dataclasses.field(default_factory=dict)
     threads: int = 0
     max_minutes: float = 0.0
+    loss_groups: str = "cloud"
+    init: str | None = None
 
     def __post_init__(self) -> None:
         model_kind(self.kind)
+        if self.loss_groups not in LOSS_GROUPS:
+            raise ValueError(f"loss_groups must be one of {LOSS_GROUPS}, got {self.loss_groups!r}")
         if self.alpha is None:
             self.alpha = model_kind(self.kind).alpha
         if not 0.0 <= self.alpha <= 1.0:
@@ -149,16 +160,17 @@ def make_optimizer(net: torch.nn.Module, cfg: TrainConfig) -> tuple[torch.optim.
 
 
 def _mean_figures(predict, windows: EpisodeWindows, index: torch.Tensor, alpha: float, temperature: float,
-                  batch_size: int) -> dict[str, float]:
-    """Mean loss, CD, HD (exact) and, with correspondence, MSE over ``index`` of ``predict(batch)``'s
-    k-step rollouts."""
+                  batch_size: int, loss_groups: str = "cloud") -> dict[str, float]:
+    """Mean loss (matched as ``loss_groups`` says), CD, HD (exact) and, with correspondence, MSE
+    over ``index`` of ``predict(batch)``'s k-step rollouts."""
     sums: dict[str, float] = {}
     count = 0
     for chunk in index.split(batch_size):
         w = windows.batch(chunk)
         pred = predict(w)
         n = chunk.numel()
-        loss = hybrid_loss(pred, w.target, w.obj_mask, w.target_mask, alpha, temperature)
+        loss = hybrid_loss(pred, w.target, w.obj_mask, w.target_mask, alpha, temperature,
+                           groups=w.material if loss_groups == "material" else None)
         sums["loss"] = sums.get("loss", 0.0) + float(loss) * n
         for key, v in rollout_metrics(pred, w.target, w.obj_mask, w.target_mask, w.corresponds).items():
             sums[key] = sums.get(key, 0.0) + float(v.sum())
@@ -168,26 +180,27 @@ def _mean_figures(predict, windows: EpisodeWindows, index: torch.Tensor, alpha: 
 
 @torch.no_grad()
 def evaluate(net: torch.nn.Module, windows: EpisodeWindows, index: torch.Tensor, alpha: float, temperature: float,
-             batch_size: int = 64, smooth: float = 0.0) -> dict[str, float]:
+             batch_size: int = 64, smooth: float = 0.0, loss_groups: str = "cloud") -> dict[str, float]:
     """Mean loss, CD, HD (exact) and, with correspondence, MSE of k-step rollouts over ``index``."""
     was_training = net.training
     net.eval()
     out = _mean_figures(lambda w: net.rollout(w.obj_x, w.material, w.tool_x, w.tool_arm, w.actions, w.obj_mask,
-                                              w.tool_mask), windows, index, alpha, temperature, batch_size)
+                                              w.tool_mask), windows, index, alpha, temperature, batch_size,
+                        loss_groups)
     net.train(was_training)
     return out
 
 
 @torch.no_grad()
 def evaluate_no_motion(windows: EpisodeWindows, index: torch.Tensor, alpha: float, temperature: float,
-                       batch_size: int = 64) -> dict[str, float]:
+                       batch_size: int = 64, loss_groups: str = "cloud") -> dict[str, float]:
     """``evaluate``'s figures for the prediction "nothing moves" (every particle stays put).
 
     The floor a model must get under to have learned anything: a run whose validation loss stays
     at this value is on the no-motion plateau (its output is the same small vector everywhere).
     """
     return _mean_figures(lambda w: w.obj_x.unsqueeze(1).expand(-1, w.actions.shape[1], -1, -1),
-                         windows, index, alpha, temperature, batch_size)
+                         windows, index, alpha, temperature, batch_size, loss_groups)
 
 
 def train_step(net: torch.nn.Module, opt: torch.optim.Optimizer, sched, windows: EpisodeWindows, cfg: TrainConfig,
@@ -196,7 +209,8 @@ def train_step(net: torch.nn.Module, opt: torch.optim.Optimizer, sched, windows:
     rollout, hybrid loss, backward, gradient clipping, AdamW and schedule step. Returns the loss."""
     w = windows.sample(cfg.batch_size, gen)
     pred = net.rollout(w.obj_x, w.material, w.tool_x, w.tool_arm, w.actions, w.obj_mask, w.tool_mask)
-    loss = hybrid_loss(pred, w.target, w.obj_mask, w.target_mask, cfg.alpha, cfg.temperature, cfg.smooth)
+    loss = hybrid_loss(pred, w.target, w.obj_mask, w.target_mask, cfg.alpha, cfg.temperature, cfg.smooth,
+                       groups=w.material if cfg.loss_groups == "material" else None)
     opt.zero_grad(set_to_none=True)
     loss.backward()
     if cfg.grad_clip:
@@ -249,6 +263,24 @@ def plot_losses(path: Path, history: list[dict], title: str) -> None:
     fig.tight_layout()
     fig.savefig(path)
     plt.close(fig)
+
+
+def _initial_network(cfg: TrainConfig, arch: str, materials: list[int], action_dim: int,
+                     device: torch.device) -> torch.nn.Module:
+    """The network of checkpoint ``cfg.init`` (weights and normalisation), checked against this run."""
+    start = ckpt_io.read_checkpoint(cfg.init)
+    if start["arch"] != arch:
+        raise ValueError(f"--init {cfg.init} is a {start['arch']!r} network, this run trains {arch!r}")
+    net = ckpt_io.network_from_checkpoint(start, device)
+    have = tuple(int(m) for m in net.cfg.materials)
+    if have != tuple(materials) or net.cfg.action_dim != action_dim:
+        raise ValueError(f"--init {cfg.init} has materials {have} and action width {net.cfg.action_dim}; "
+                         f"this dataset has {tuple(materials)} and {action_dim}")
+    for key, value in cfg.net.items():
+        if getattr(net.cfg, key, value) != value:
+            raise ValueError(f"--init {cfg.init} has {key}={getattr(net.cfg, key)!r}; --net asks for {value!r}")
+    log.info("starting from the weights of %s", cfg.init)
+    return net
 
 
 def train(data_dir: str | Path, out_dir: str | Path, cfg: TrainConfig, task: str | None = None,
@@ -311,6 +343,8 @@ def train(data_dir: str | Path, out_dir: str | Path, cfg: TrainConfig, task: str
             raise ValueError(f"{last_path} was trained on another dataset (manifest hash differs); "
                              "use a new --out or restart")
         net = ckpt_io.network_from_checkpoint(resumed, device)
+    elif cfg.init:
+        net = _initial_network(cfg, kind.arch, materials, train_w.action_dim, device)
     else:
         net_cfg = arch.config_cls(**{**cfg.net, "materials": tuple(materials), "action_dim": train_w.action_dim})
         net = arch.net_cls(net_cfg).to(device)
@@ -327,7 +361,7 @@ def train(data_dir: str | Path, out_dir: str | Path, cfg: TrainConfig, task: str
         start_epoch, step, best_val, history = st["epoch"], st["step"], st["best_val"], list(st["history"])
         log.info("resuming %s from epoch %d (step %d) of %s", cfg.kind, start_epoch, step, last_path)
     val_index = validation_index(len(val_w), cfg.seed, cfg.val_windows)
-    no_motion = evaluate_no_motion(val_w, val_index, cfg.alpha, cfg.temperature)["loss"]
+    no_motion = evaluate_no_motion(val_w, val_index, cfg.alpha, cfg.temperature, loss_groups=cfg.loss_groups)["loss"]
     log.info("validation loss of \"nothing moves\" on the same windows: %.5f", no_motion)
     name = f"{cfg.kind}-{task}"
     meta = dict(name=name, kind=cfg.kind, arch=kind.arch, task=task, dataset=dataset_info,
@@ -348,7 +382,8 @@ def train(data_dir: str | Path, out_dir: str | Path, cfg: TrainConfig, task: str
             running = value if running is None else 0.9 * running + 0.1 * value
             bar.set_postfix(loss=f"{running:.4g}")
         bar.close()
-        val = evaluate(net, val_w, val_index, cfg.alpha, cfg.temperature, smooth=cfg.smooth)
+        val = evaluate(net, val_w, val_index, cfg.alpha, cfg.temperature, smooth=cfg.smooth,
+                       loss_groups=cfg.loss_groups)
         entry = {"epoch": epoch + 1, "step": step, "train_loss": float(np.mean(losses)),
                  **{f"val_{k}": v for k, v in val.items()}, "lr": sched.get_last_lr()[0],
                  "elapsed_s": round(time.monotonic() - t0, 2), "time": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}

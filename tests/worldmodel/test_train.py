@@ -118,3 +118,59 @@ def test_smoothed_loss_is_quadratic_near_zero_and_shifted_distance_far():
     plain = pred.clone().requires_grad_(True)
     hybrid_loss(plain, near, None, None, 0.5, 0.01).backward()
     assert float(p.grad.norm()) < 0.1 * float(plain.grad.norm())  # small errors pull gently
+
+
+def test_per_material_loss_averages_each_materials_own_loss():
+    torch.manual_seed(0)
+    pred, target = torch.randn(2, 3, 10, 3), torch.randn(2, 3, 10, 3)
+    groups = torch.zeros(2, 10, dtype=torch.long)
+    groups[:, 6:] = 3
+    per = hybrid_loss(pred, target, None, None, 0.5, 0.01, groups=groups)
+    first = hybrid_loss(pred[:, :, :6], target[:, :, :6], None, None, 0.5, 0.01)
+    second = hybrid_loss(pred[:, :, 6:], target[:, :, 6:], None, None, 0.5, 0.01)
+    assert float(per) == pytest.approx(float(first + second) / 2, rel=1e-5)
+    assert float(per) != pytest.approx(float(hybrid_loss(pred, target, None, None, 0.5, 0.01)), rel=1e-3)
+    # a window without the second material averages over the one it has
+    one = torch.zeros_like(groups)
+    one[1, 6:] = 3
+    mixed = hybrid_loss(pred, target, None, None, 0.5, 0.01, groups=one)
+    alone = hybrid_loss(pred[:1], target[:1], None, None, 0.5, 0.01)
+    assert float(mixed) == pytest.approx(float(alone + hybrid_loss(pred[1:], target[1:], None, None, 0.5, 0.01,
+                                                                     groups=one[1:])) / 2, rel=1e-5)
+    with pytest.raises(ValueError, match="groups"):
+        hybrid_loss(pred, target[:, :, :8], None, None, 0.5, 0.01, groups=groups)
+
+
+def test_per_material_loss_pulls_a_pushed_grain_that_the_whole_cloud_matches_to_the_rope():
+    # the rope (x = 0 and 0.1 m) moved 3 cm in y; a grain beside its end was pushed to x = 5 cm.
+    # Predicted: nothing moves. Over the whole cloud the pushed grain's nearest prediction is a rope
+    # particle and the still grain's nearest target a rope particle: the grain is pulled after the rope.
+    pred = torch.tensor([[[[0.0, 0.0, 0.0], [0.10, 0.0, 0.0], [0.102, 0.0, 0.0]]]], requires_grad=True)
+    target = torch.tensor([[[[0.0, 0.03, 0.0], [0.10, 0.03, 0.0], [0.05, 0.0, 0.0]]]])
+    groups = torch.tensor([[3, 3, 2]])  # rope, rope, grain
+    hybrid_loss(pred, target, None, None, 0.5, 0.01, smooth=0.003).backward()
+    whole = pred.grad[0, 0, 2].clone()
+    pred.grad = None
+    hybrid_loss(pred, target, None, None, 0.5, 0.01, smooth=0.003, groups=groups).backward()
+    per = pred.grad[0, 0, 2]
+    # a gradient step moves the grain towards where it was pushed (smaller x), and only that way
+    assert per[0] > 0.9 * per.norm()
+    assert whole[0] < 0.2 * per[0] and abs(whole[1]) > abs(whole[0]), (whole, per)
+
+
+def test_training_from_a_checkpoint_starts_at_its_weights(toy_dir, tmp_path):
+    torch.set_num_threads(1)
+    cfg = TrainConfig(k=2, epochs=2, steps_per_epoch=20, batch_size=8, warmup_steps=2, val_windows=16, lr=3e-3,
+                      net=SMALL)
+    base = train(toy_dir, tmp_path / "base", cfg, progress=False)
+    tuned_cfg = TrainConfig(k=2, epochs=1, steps_per_epoch=1, batch_size=8, warmup_steps=0, val_windows=16, lr=1e-9,
+                            net=SMALL, init=str(base.model_path), loss_groups="material")
+    tuned = train(toy_dir, tmp_path / "tuned", tuned_cfg, progress=False)
+    # one step at a vanishing learning rate: the checkpoint's validation figures, not a fresh network's
+    assert tuned.metrics["val_cd"] == pytest.approx(base.metrics["val_cd"], rel=1e-3)
+    fresh = train(toy_dir, tmp_path / "fresh", TrainConfig(**{**tuned_cfg.__dict__, "init": None}), progress=False)
+    assert fresh.metrics["val_cd"] > 1.5 * base.metrics["val_cd"]
+    assert read_checkpoint(tuned.model_path)["train_config"]["init"] == str(base.model_path)
+    with pytest.raises(ValueError, match="d_model"):
+        train(toy_dir, tmp_path / "wide", TrainConfig(**{**tuned_cfg.__dict__, "net": {"d_model": 48}}),
+              progress=False)
