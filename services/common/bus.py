@@ -17,17 +17,19 @@ Typical use inside a service's `main(settings, bus)`::
 from __future__ import annotations
 
 import contextlib
+import json
 import logging
 import os
 import socket
 import threading
 import time
 from collections.abc import Callable, Iterator
+from pathlib import Path
 from typing import Any, Generic, TypeVar
 
 import zenoh
 
-from services.common import keys
+from services.common import keys, security
 from services.common.codec import WireError
 from services.common.logs import FaultCounter
 from services.common.messages import ErrorReply
@@ -69,18 +71,50 @@ def effective_listen(settings: ServiceSettings) -> list[str]:
     return [] if settings.mode == "client" else list(DEFAULT_LISTEN)
 
 
-def zenoh_config(settings: ServiceSettings) -> zenoh.Config:
-    """A Zenoh config from the shared transport settings."""
+def zenoh_config(settings: ServiceSettings, service: str = "tool") -> zenoh.Config:
+    """A Zenoh config from the shared transport settings (``service`` picks the default login).
+
+    With ``settings.credentials`` a router checks every login against the folder's password
+    dictionary and applies its access control; anything else logs in as its identity and must
+    be a client (a peer would take connections from peers that never logged in).
+
+    Raises:
+        ValueError: credentials in peer mode, an unknown identity, an unreadable secret or ACL file.
+    """
     conf = zenoh.Config()
+    if settings.credentials:
+        _login(conf, settings, service)
     conf.insert_json5("mode", f'"{settings.mode}"')
     conf.insert_json5("listen/endpoints", _json_list(effective_listen(settings)))
     if settings.connect:
         conf.insert_json5("connect/endpoints", _json_list(settings.connect))
+        if settings.mode == "client":  # started beside its router: wait for it, then fail clearly
+            conf.insert_json5("connect/timeout_ms", str(int(settings.router_timeout * 1000)))
+            conf.insert_json5("connect/exit_on_failure", "true")
     conf.insert_json5("scouting/multicast/enabled", "true" if settings.multicast_scouting else "false")
     if settings.namespace:
         keys.chunk(settings.namespace.replace("/", "_"), "namespace")  # reject wildcards
         conf.insert_json5("namespace", f'"{settings.namespace}"')
     return conf
+
+
+def _login(conf: zenoh.Config, settings: ServiceSettings, service: str) -> None:
+    if settings.mode == "router":
+        passwords, default_acl = security.router_files(settings.credentials)
+        acl = Path(settings.acl) if settings.acl else default_acl
+        for path in (passwords, acl):
+            if not path.is_file():
+                raise ValueError(f"router credentials: {path} is missing; make the folder with "
+                                 f"`pf credentials --out {settings.credentials}`")
+        conf.insert_json5("transport/auth/usrpwd", json.dumps({"dictionary_file": str(passwords.resolve())}))
+        conf.insert_json5("access_control", acl.read_text())
+        return
+    if settings.mode != "client":
+        raise ValueError(f"--credentials needs --mode client (got {settings.mode!r}): a peer accepts peers "
+                         "that never logged in")
+    identity = security.identity_for(service, settings.identity, getattr(settings, "arm", ""))
+    user, password = security.read_secret(settings.credentials, identity)
+    conf.insert_json5("transport/auth/usrpwd", json.dumps({"user": user, "password": password}))
 
 
 def _json_list(values: list[str]) -> str:
@@ -207,8 +241,15 @@ class Bus:
     def open(cls, settings: ServiceSettings, service: str = "tool",
              instance: str | None = None) -> Iterator[Bus]:
         """Open a session from settings; closes it (and every declaration) on exit."""
-        conf = zenoh_config(settings)
-        with zenoh.open(conf) as session:
+        conf = zenoh_config(settings, service)
+        try:
+            session = zenoh.open(conf)
+        except zenoh.ZError as exc:
+            hint = (f"; the router refuses a login that is not in its dictionary: is {settings.credentials} the "
+                    "folder the router was started with?" if settings.credentials else "")
+            raise ConnectionError(f"cannot open a Zenoh session ({settings.mode}, connect "
+                                  f"{settings.connect or '-'}): {exc}{hint}") from exc
+        with session:
             bus = cls(session, service, instance or settings.instance)
             try:
                 yield bus

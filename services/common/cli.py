@@ -38,6 +38,28 @@ def register(sub: argparse._SubParsersAction) -> None:
         "one on loopback. In a deployment the official zenohd image plays this part.")
     build_parser("router", ServiceSettings, parser=router)
     router.set_defaults(func=_bus_router, mode="router")
+    cred = sub.add_parser(
+        "credentials", help="make the logins and access control of a secured bus",
+        description="Write a credentials folder: one <identity>.secret per login (sim, perception, worldmodel, "
+        "planner, bridge, operator, viewer), and router/ with the password dictionary, the deny-by-default "
+        "access control and a zenohd configuration. Services take it with --credentials DIR (PF_CREDENTIALS) "
+        "and --identity NAME; `pf up` makes .pf/credentials on first use. Existing passwords are kept.")
+    cred.add_argument("--out", default=".pf/credentials", help="folder to write (default .pf/credentials)")
+    cred.add_argument("--rotate", action="store_true", help="new passwords for every identity")
+    cred.add_argument("--sim-publishes-particles", action="store_true",
+                      help="let the simulator publish pf/particles/* (a system without perception)")
+    cred.add_argument("--router-listen", default="tcp/0.0.0.0:7447",
+                      help="endpoint of the zenohd configuration, inside its container (default tcp/0.0.0.0:7447)")
+    cred.set_defaults(func=_credentials)
+
+
+def _credentials(args: argparse.Namespace) -> int:
+    from services.common import security
+
+    made = security.write_credentials(args.out, args.sim_publishes_particles, args.rotate, args.router_listen)
+    print(f"credentials in {args.out}: new passwords for {', '.join(made) or 'nobody (all kept)'}")
+    print(f"  a tool logs in with: --mode client --credentials {args.out} --identity viewer")
+    return 0
 
 
 def _bench(args: argparse.Namespace) -> int:

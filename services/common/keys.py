@@ -95,6 +95,12 @@ def robot_estop(arm: str) -> str:
     return _key("robot", chunk(arm, "arm"), "estop")
 
 
+def robot_release(arm: str) -> str:
+    """`pf/robot/<arm>/release`: empty -> CommandAck, queryable; the bridge lifts a latched e-stop
+    (the access control lets only an operator ask)."""
+    return _key("robot", chunk(arm, "arm"), "release")
+
+
 ROBOT_STATE_ALL = _key("robot", "*", "state")
 ROBOT_ESTOP_ALL = _key("robot", "*", "estop")
 

@@ -50,11 +50,19 @@ class ServiceSettings(BaseSettings):
     )
     listen: list[str] = Field(default_factory=list, description="Zenoh endpoints to listen on, e.g. tcp/127.0.0.1:7447")
     connect: list[str] = Field(default_factory=list, description="Zenoh endpoints to connect to, e.g. tcp/zenoh:7447")
+    router_timeout: float = Field(30.0, ge=0, description="seconds a client waits for its router at start "
+                                   "(it reconnects by itself later)")
     multicast_scouting: bool = Field(False, description="Zenoh multicast scouting (off: use explicit endpoints)")
     namespace: str = Field("", description="Zenoh namespace prefixed to every key (empty: none)")
     instance: str = Field("", description="instance name for the liveliness token (default: host-pid)")
     log_level: str = Field("INFO", description="logging level: DEBUG, INFO, WARNING, ERROR")
     log_json: bool = Field(False, description="log one JSON object per line instead of text")
+    credentials: str = Field("", description="folder made by `pf credentials`: log in to the router with this "
+                             "identity's password (a router: check logins and apply the access control); "
+                             "empty: no authentication")
+    identity: str = Field("", description="login name in --credentials (default: the service's own; operator "
+                          "for tools)")
+    acl: str = Field("", description="a router's access-control file (default: <credentials>/router/acl.json5)")
 
     @classmethod
     def settings_customise_sources(

@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from services.launcher.system import TASKS
+from services.launcher.system import DEFAULT_CREDENTIALS, TASKS
 
 
 def _system_arguments(p: argparse.ArgumentParser, default_goal: str) -> None:
@@ -25,6 +25,8 @@ def _system_arguments(p: argparse.ArgumentParser, default_goal: str) -> None:
     p.add_argument("--real-time-factor", type=float, default=1.0, help="simulator speed (default 1.0)")
     p.add_argument("--ready-timeout", type=float, default=180.0, help="seconds to wait for all services")
     p.add_argument("--log-level", default="INFO", help="log level of the services")
+    p.add_argument("--credentials", default=DEFAULT_CREDENTIALS,
+                   help=f"logins of every process (`pf credentials`; made on first use; default {DEFAULT_CREDENTIALS})")
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -58,7 +60,7 @@ def _options(args: argparse.Namespace, planner: bool = True):
     model = args.model or default_model(args.task)
     return SystemOptions(task=args.task, scene=args.scene, model=model, checkpoint=args.checkpoint,
                          truth_particles=args.truth_particles, planner=planner, api_port=args.api_port,
-                         seed=args.seed, real_time_factor=args.real_time_factor)
+                         seed=args.seed, real_time_factor=args.real_time_factor, credentials=args.credentials)
 
 
 def _up(args: argparse.Namespace) -> int:

@@ -32,6 +32,8 @@ TASK_GOAL_MATERIALS = {"rope_sweeping": (2,), "cloth_gathering": (2,)}
 #: tasks planned in 3-D (the others push in the table's plane): lifting is the point of cloth_gathering
 TASKS_3D = ("cloth_gathering",)
 CAMERA = "zed"
+#: where `pf up` keeps its logins (gitignored; `pf credentials --out` makes others)
+DEFAULT_CREDENTIALS = ".pf/credentials"
 #: MPPI budget that replans within about a second on a 2-core CPU. The world stands still
 #: between pushes (quasi-static tasks), so a snapshot a few seconds old is still the state.
 PLANNER_CPU_FLAGS = ("--samples", "32", "--iterations", "1", "--horizon", "5", "--snapshot-max-age", "5.0",
@@ -52,6 +54,8 @@ class SystemOptions:
         api_port: the planner's HTTP port.
         seed: the simulator's episode seed.
         real_time_factor: simulator speed (1.0 = real time).
+        credentials: the credentials folder every process logs in with (`pf credentials`; made
+            on first use), relative to the repository root or absolute.
     """
 
     task: str = "box_pushing"
@@ -63,6 +67,7 @@ class SystemOptions:
     api_port: int = 8700
     seed: int = 0
     real_time_factor: float = 1.0
+    credentials: str = DEFAULT_CREDENTIALS
 
     def __post_init__(self) -> None:
         if self.task not in TASK_ARMS:

@@ -1,8 +1,11 @@
 """`pf up`: the whole system as supervised local processes on loopback Zenoh.
 
-A Zenoh router (`pf bus router`) listens on a free `tcp/127.0.0.1` port; every service is a peer
-that connects to it (multicast scouting off). The launcher waits until each service's liveliness
-token shows up, then runs until Ctrl-C / SIGTERM and stops every process it started.
+A Zenoh router (`pf bus router`) listens on a free `tcp/127.0.0.1` port and is the only
+listener; every service is a client of it (multicast scouting off) that logs in as its own
+identity from the credentials folder (``services.common.security``: made on first use, the
+access control written for this run). The launcher, itself logged in as the operator, waits
+until each service's liveliness token shows up, then runs until Ctrl-C / SIGTERM and stops every
+process it started.
 """
 
 from __future__ import annotations
@@ -11,10 +14,13 @@ import contextlib
 import logging
 import signal
 import socket
+import tempfile
 import threading
 import time
 from collections.abc import Callable, Iterator
+from pathlib import Path
 
+from services.common import security
 from services.common.bus import Bus
 from services.common.settings import ServiceSettings
 from services.launcher.supervisor import ProcessSpec, Supervisor
@@ -29,11 +35,28 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
-def system_specs(opts: SystemOptions, endpoint: str, log_level: str = "INFO") -> list[ProcessSpec]:
-    """The router plus every service of `opts`, wired to `endpoint`."""
-    specs = [ProcessSpec("router", pf_argv(["bus", "router", "--listen", endpoint, "--log-level", "WARNING"]))]
+def credentials_folder(opts: SystemOptions) -> Path:
+    """The absolute credentials folder of ``opts``, made (or completed) if anything is missing."""
+    folder = Path(opts.credentials)
+    folder = folder if folder.is_absolute() else REPO / folder
+    secrets_made = all((folder / f"{i}.secret").is_file() for i in security.IDENTITIES)
+    if not (secrets_made and all(p.is_file() for p in security.router_files(folder))):
+        made = security.write_credentials(folder)
+        log.info("credentials in %s (new passwords for %s)", folder, ", ".join(made) or "nobody")
+    return folder
+
+
+def system_specs(opts: SystemOptions, endpoint: str, log_level: str = "INFO", credentials: Path | None = None,
+                 acl: Path | None = None) -> list[ProcessSpec]:
+    """The router plus every service of `opts`, wired to `endpoint` as clients; with ``credentials``
+    each logs in (the router checks logins and applies ``acl``)."""
+    login = ["--credentials", str(credentials)] if credentials else []
+    router = ["bus", "router", "--listen", endpoint, "--log-level", "WARNING", *login]
+    if credentials and acl:
+        router += ["--acl", str(acl)]
+    specs = [ProcessSpec("router", pf_argv(router))]
     for name, args in service_commands(opts).items():
-        argv = pf_argv([*args, "--connect", endpoint, "--log-level", log_level])
+        argv = pf_argv([*args, "--mode", "client", "--connect", endpoint, *login, "--log-level", log_level])
         specs.append(ProcessSpec(name, argv, ready=alive_pattern(args)))
     return specs
 
@@ -62,16 +85,22 @@ def running_system(opts: SystemOptions, ready_timeout: float = 120.0, log_level:
                    out=None, progress: Callable[[str], None] = print) -> Iterator[tuple[Supervisor, Bus, bool]]:
     """Start the system, yield (supervisor, a bus connected to it, ready?), stop it on exit."""
     endpoint = f"tcp/127.0.0.1:{free_port()}"
-    specs = system_specs(opts, endpoint, log_level)
-    sup = Supervisor(specs, out=out, cwd=str(REPO))
-    sup.start()
-    try:
-        with Bus.open(ServiceSettings(connect=[endpoint]), "launcher") as bus:
-            ready = wait_ready(bus, specs, ready_timeout, progress)
-            yield sup, bus, ready
-    finally:
-        progress("stopping all services")
-        sup.stop()
+    credentials = credentials_folder(opts)
+    with tempfile.TemporaryDirectory(prefix="pf-up-") as run_dir:
+        # this run's access control: the simulator may publish pf/particles/* only without perception
+        acl = security.write_acl(Path(run_dir) / "acl.json5", sim_publishes_particles=opts.truth_particles)
+        specs = system_specs(opts, endpoint, log_level, credentials, acl)
+        sup = Supervisor(specs, out=out, cwd=str(REPO))
+        sup.start()
+        try:
+            settings = ServiceSettings(mode="client", connect=[endpoint], credentials=str(credentials),
+                                       identity="operator")
+            with Bus.open(settings, "launcher") as bus:
+                ready = wait_ready(bus, specs, ready_timeout, progress)
+                yield sup, bus, ready
+        finally:
+            progress("stopping all services")
+            sup.stop()
 
 
 class _Stop(Exception):

@@ -149,6 +149,23 @@ class SafetyGuard:
         self._estopped = True
         self._armed = False
 
+    def release_estop(self, source: str = "") -> bool:
+        """Lift a latched e-stop: reconnect the backend (which re-enables an arm after an e-stop)
+        and accept motion again. Returns False, changing nothing, when no e-stop is latched.
+
+        Raises:
+            RobotConnectionError: the arm could not be re-enabled (the e-stop stays latched).
+        """
+        with self._lock:
+            if not self._estopped:
+                return False
+            self.robot.connect()
+            self._armed = False
+            self._estopped = False
+        log.warning("e-stop on arm %s released%s; motion accepted again", self.robot.arm,
+                    f" ({source})" if source else "")
+        return True
+
     def emergency_stop(self, source: str = "") -> None:
         """Stop the arm at once and refuse every motion command from now on (latched)."""
         self.latch_estop()
@@ -156,7 +173,7 @@ class SafetyGuard:
             self.robot.emergency_stop()
         except Exception as exc:
             log.error("emergency stop on %s raised %r", self.robot.arm, exc)
-        log.error("EMERGENCY STOP on arm %s%s; motion refused until restart", self.robot.arm,
+        log.error("EMERGENCY STOP on arm %s%s; motion refused until an operator releases it", self.robot.arm,
                   f" ({source})" if source else "")
 
     def check_watchdog(self, now: float | None = None) -> bool:

@@ -5,7 +5,9 @@ One instance per arm. It connects the backend (sim or xarm), then:
 - serves `pf/robot/<arm>/command` (RobotCommand -> CommandAck) through the SafetyGuard, on one
   worker thread (Zenoh's callback threads only enqueue; commands run in arrival order);
 - latches an e-stop on any sample on `pf/robot/<arm>/estop` (the latch is set in the Zenoh
-  callback itself, the arm is stopped by a dedicated thread at once);
+  callback itself, the arm is stopped by a dedicated thread at once); a query on
+  `pf/robot/<arm>/release` lifts it (re-enabling the arm; the router's access control lets only
+  an operator ask);
 - runs the command watchdog, and publishes Stats (accepted, refusals by reason, watchdog stops)
   once a second on `pf/stats/robot_bridge/<instance>`.
 """
@@ -20,7 +22,7 @@ import time
 from services.common import keys
 from services.common.bus import Bus, PendingQuery
 from services.common.codec import WireError
-from services.common.messages import RobotCommand, RobotState, Stats
+from services.common.messages import CommandAck, RobotCommand, RobotState, Stats
 from services.robot_bridge.kinematics import KinematicsConfig, XArm6Kinematics
 from services.robot_bridge.robot import Robot, RobotConnectionError
 from services.robot_bridge.safety import SafetyGuard
@@ -87,6 +89,7 @@ class Bridge:
         arm = self.settings.arm
         self.bus.subscribe(keys.robot_estop(arm), None, self._on_estop)
         self.bus.queryable_deferred(keys.robot_command(arm), RobotCommand, self._on_command)
+        self.bus.queryable(keys.robot_release(arm), None, self._on_release)
         self.guard.start_watchdog()
         for target, name in ((self._command_loop, "commands"), (self._estop_loop, "estop")):
             t = threading.Thread(target=target, name=f"{name}-{arm}", daemon=True)
@@ -111,9 +114,20 @@ class Bridge:
         self._estop.set()
 
     def _estop_loop(self) -> None:
-        self._estop.wait()
-        if not self._stopping.is_set():
+        while True:
+            self._estop.wait()
+            if self._stopping.is_set():
+                return
+            self._estop.clear()
             self.guard.emergency_stop(source=keys.robot_estop(self.settings.arm))
+
+    def _on_release(self, _request: None, key: str) -> CommandAck:
+        try:
+            released = self.guard.release_estop(source=key)
+        except RobotConnectionError as exc:
+            return CommandAck(accepted=False, reason=f"not_ready: {exc}")
+        return CommandAck(accepted=True) if released else CommandAck(accepted=False,
+                                                                     reason="not_estopped: no e-stop is latched")
 
     def _on_command(self, pending: PendingQuery[RobotCommand]) -> None:
         try:

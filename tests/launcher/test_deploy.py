@@ -61,13 +61,22 @@ def test_every_command_parses_with_the_real_cli():
             parser.parse_args(svc["command"][1:])  # SystemExit on an unknown flag
 
 
-def test_services_are_clients_of_the_router_with_init_and_volumes():
+def test_services_are_logged_in_clients_of_a_secured_router(tmp_path):
+    from services.common import security
+    from services.launcher.system import SERVICE_OF_COMMAND
+
     compose = load("docker-compose.yml")
     router = compose["services"]["zenoh"]
     assert router["image"].startswith("eclipse/zenoh")
-    assert "8000:8000" in router["ports"] and "7447:7447" in router["ports"]
-    conf = (REPO / "deploy" / "zenohd.json5").read_text()
-    assert "rest" in conf and "8000" in conf and "7447" in conf
+    assert router["ports"] == ["127.0.0.1:7447:7447"]  # loopback only, and no REST plugin
+    (mount,) = router["volumes"]
+    source, target = mount.split(":")[:2]
+    assert source == "../.pf/credentials/router" and router["command"] == ["-c", f"{target}/zenohd.json5"]
+    # the configuration `pf credentials` writes there checks logins against the mounted dictionary
+    security.write_credentials(tmp_path)
+    conf = json.loads((tmp_path / "router" / "zenohd.json5").read_text().split("\n", 2)[2])
+    assert conf["transport"]["auth"]["usrpwd"]["dictionary_file"] == f"{target}/passwords.txt"
+    assert conf["access_control"]["default_permission"] == "deny" and "plugins" not in conf
     for name, svc in compose["services"].items():
         assert svc.get("init") is True, name
         if name == "zenoh":
@@ -75,9 +84,15 @@ def test_services_are_clients_of_the_router_with_init_and_volumes():
         env = svc["environment"]
         assert env["PF_MODE"] == "client"
         assert json.loads(env["PF_CONNECT"]) == ["tcp/zenoh:7447"]
+        cmd = svc["command"]
+        arm = cmd[cmd.index("--arm") + 1] if "--arm" in cmd else ""
+        identity = security.identity_for(SERVICE_OF_COMMAND[cmd[1]], arm=arm if cmd[1] == "robot-bridge" else "")
+        secrets = [v for v in svc["volumes"] if ".secret" in v]
+        assert secrets == [f"../.pf/credentials/{identity}.secret:{env['PF_CREDENTIALS']}/{identity}.secret:ro"], name
         mounts = " ".join(svc["volumes"])
         assert "/app/models" in mounts and "/app/data" in mounts
+        assert all(p.startswith("127.0.0.1:") for p in svc.get("ports", [])), name
     planner = compose["services"]["planner"]
     assert "healthz" in " ".join(planner["healthcheck"]["test"])
-    assert "8700:8700" in planner["ports"]
+    assert "127.0.0.1:8700:8700" in planner["ports"]
     assert planner["environment"]["PF_API_TOKEN"].startswith("${PF_API_TOKEN")

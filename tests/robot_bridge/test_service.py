@@ -134,6 +134,17 @@ def test_state_commands_refusals_watchdog_and_estop(world):
         assert wait_until(lambda: (s := latest.get()) is not None and s.mode == "estop", 2.0)
         assert len(sim.motions()) == n_motion
 
+        # an operator's release re-enables the arm; a second release has nothing to lift
+        ack = bus.query(keys.robot_release("left"), None, CommandAck, timeout=3.0)
+        assert ack.accepted, ack.reason
+        assert wait_until(lambda: send(bus, "left", ee(0.001)).accepted, 2.0)
+        assert len(sim.motions()) == n_motion + 1
+        again = bus.query(keys.robot_release("left"), None, CommandAck, timeout=3.0)
+        assert not again.accepted and again.reason.startswith("not_estopped")
+        # and a new e-stop latches again
+        bus.put_raw(keys.robot_estop("left"))
+        assert wait_until(lambda: not send(bus, "left", ee(0.001)).accepted, 2.0)
+
 
 def test_two_arms_are_two_instances(world):
     endpoint, bus = world

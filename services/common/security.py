@@ -1,0 +1,229 @@
+"""Who may do what on the bus: login identities, their credentials and the router's access control.
+
+Every shipped configuration (`pf up`, `deploy/docker-compose.yml`) runs one Zenoh router that
+is the only listener; every service is a client of it, logs in with Zenoh's user/password
+authentication (a challenge over a nonce: the password does not cross the wire) and the router
+filters each message by the sender's and the receiver's login name. Nothing is allowed unless a
+rule below allows it (``default_permission: deny``).
+
+Identities (SPEC section 7) and what each may do (``capabilities``; scene and model chunks are ``*``):
+
+=============  ==============================================================================
+sim            publish camera frames and ground truth (``pf/particles/*_truth``), serve the
+               simulator's control and its arms (``pf/sim/*/robot/*``); with
+               ``sim_publishes_particles`` also publish and serve ``pf/particles/*``
+perception     receive camera frames, publish and serve ``pf/particles/*``
+worldmodel     serve rollouts and model cards
+planner        receive particles, goals and robot state; publish plans and goals; query the
+               world model and ``pf/robot/*/command``
+bridge-<arm>   serve ``pf/robot/<arm>/command`` and ``pf/robot/<arm>/release``, publish its
+               state, receive its e-stops, query ``pf/sim/*/robot/<arm>`` (the simulated arm);
+               one login per arm of ``ARMS``
+operator       what a viewer may, plus send goals, query commands, release an e-stop,
+               control the simulator, query the world model (`pf demo`, the launcher, a person)
+viewer         read-only tools: receive particles, camera frames, robot state, plans, goals,
+               stats; query particles, model cards and stats
+=============  ==============================================================================
+
+Every identity may publish an e-stop (``pf/robot/*/estop``, like a physical button), declare a
+liveliness token and ask which services are alive; each service publishes and serves its own
+``pf/stats/<service>/*``.
+
+The credentials folder (``write_credentials``, `pf credentials`):
+
+- ``<identity>.secret``: the line ``identity:password`` (mode 0600), all a service needs;
+- ``router/passwords.txt``: every identity's line (the router's dictionary, mode 0600);
+- ``router/acl.json5``: the ``access_control`` block of ``access_control()``;
+- ``router/zenohd.json5``: a complete zenohd configuration using both (for Docker).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import secrets
+from pathlib import Path
+
+from services.common import keys
+
+#: the arms a credentials folder has a bridge login for (``bridge-<arm>``): every task's arms
+ARMS = ("left", "right")
+#: login names, in the order `pf credentials` lists them
+IDENTITIES = ("sim", "perception", "worldmodel", "planner", *(f"bridge-{arm}" for arm in ARMS), "operator", "viewer")
+
+#: the identity each service logs in as when its settings name none (the bridge: ``bridge-<arm>``;
+#: any other program: operator)
+SERVICE_IDENTITY = {"sim": "sim", "perception": "perception", "worldmodel": "worldmodel", "planner": "planner"}
+
+#: the stats key chunk each identity publishes under (``pf/stats/<service>/<instance>``)
+_STATS_SERVICE = {"sim": "sim", "perception": "perception", "worldmodel": "worldmodel", "planner": "planner",
+                  **{f"bridge-{arm}": "robot_bridge" for arm in ARMS}}
+
+R = keys.ROOT
+PARTICLES = f"{R}/particles/*"
+#: what readers may subscribe to: also the wildcard a tool uses (``pf/particles/**``)
+PARTICLES_READ = f"{R}/particles/**"
+TRUTH = f"{R}/particles/$*_truth"
+CAMERA = f"{R}/camera/*/stereo"
+ROBOT_COMMAND = f"{R}/robot/*/command"
+ROBOT_RELEASE = f"{R}/robot/*/release"
+ROBOT_STATE = f"{R}/robot/*/state"
+ROBOT_ESTOP = f"{R}/robot/*/estop"
+SIM_CONTROL = f"{R}/sim/*/control"
+SIM_ROBOT = f"{R}/sim/*/robot/*"
+ROLLOUT = f"{R}/worldmodel/*/rollout"
+MODEL_INFO = f"{R}/worldmodel/*/info"
+GOAL = f"{R}/planner/*/goal"
+PLAN = f"{R}/planner/*/plan"
+STATS = f"{R}/stats/**"
+ALIVE = f"{R}/alive/**"
+
+#: how each verb of ``CAPABILITIES`` maps to Zenoh messages the router lets in from the identity
+#: (ingress) and out to it (egress). Declarations of interest (subscribers, queryables) go out to
+#: everyone on ``pf/**``: without them a publisher or querier sees no match and sends nothing,
+#: and a declaration carries no data.
+_VERBS = {
+    "pub": (("put", "delete"), ("declare_subscriber",)),
+    "sub": (("declare_subscriber",), ("put", "delete")),
+    "query": (("query",), ("reply", "declare_queryable")),
+    "serve": (("declare_queryable", "reply"), ("query",)),
+}
+
+
+def capabilities(sim_publishes_particles: bool = False) -> dict[str, dict[str, tuple[str, ...]]]:
+    """identity -> verb (pub, sub, query, serve) -> key expressions (see the module doc)."""
+    viewer_reads = (PARTICLES_READ, CAMERA, ROBOT_STATE, PLAN, GOAL, STATS, ROBOT_ESTOP)
+    sim_particles = (TRUTH, PARTICLES) if sim_publishes_particles else (TRUTH,)
+    caps = {
+        "sim": {"pub": (CAMERA, *sim_particles), "serve": (SIM_CONTROL, SIM_ROBOT, *sim_particles)},
+        "perception": {"sub": (CAMERA,), "pub": (PARTICLES,), "serve": (PARTICLES,)},
+        "worldmodel": {"serve": (ROLLOUT, MODEL_INFO)},
+        "planner": {"sub": (PARTICLES_READ, GOAL, ROBOT_STATE), "pub": (PLAN, GOAL),
+                    "query": (ROLLOUT, MODEL_INFO, ROBOT_COMMAND)},
+        **{f"bridge-{arm}": {"serve": (f"{R}/robot/{arm}/command", f"{R}/robot/{arm}/release"),
+                             "pub": (f"{R}/robot/{arm}/state",), "sub": (f"{R}/robot/{arm}/estop",),
+                             "query": (f"{R}/sim/*/robot/{arm}",)} for arm in ARMS},
+        "operator": {"sub": viewer_reads, "pub": (GOAL,),
+                     "query": (ROBOT_COMMAND, ROBOT_RELEASE, SIM_CONTROL, ROLLOUT, MODEL_INFO, PARTICLES, STATS)},
+        "viewer": {"sub": viewer_reads, "query": (PARTICLES, MODEL_INFO, STATS)},
+    }
+    for identity, verbs in caps.items():
+        verbs["pub"] = (*verbs.get("pub", ()), ROBOT_ESTOP)
+        if identity in _STATS_SERVICE:
+            own = f"{R}/stats/{_STATS_SERVICE[identity]}/*"
+            verbs["pub"] = (*verbs["pub"], own)
+            verbs["serve"] = (*verbs.get("serve", ()), own)
+    return caps
+
+
+def access_control(sim_publishes_particles: bool = False) -> dict:
+    """The router's ``access_control`` configuration block (Zenoh 1.x): deny by default, one
+    subject per identity (its login name), one rule per identity, verb and direction."""
+    rules: list[dict] = [
+        {"id": "liveliness", "permission": "allow", "flows": ["ingress", "egress"], "key_exprs": [ALIVE],
+         "messages": ["liveliness_token", "declare_liveliness_subscriber", "liveliness_query", "reply"]},
+        {"id": "declarations", "permission": "allow", "flows": ["egress"], "key_exprs": [f"{R}/**"],
+         "messages": ["declare_subscriber", "declare_queryable"]},
+    ]
+    policies: list[dict] = []
+    for identity, verbs in capabilities(sim_publishes_particles).items():
+        ids = ["liveliness", "declarations"]
+        for verb, exprs in verbs.items():
+            inbound, outbound = _VERBS[verb]
+            for flow, messages in (("ingress", inbound), ("egress", outbound)):
+                rule_id = f"{identity}-{verb}-{flow}"
+                rules.append({"id": rule_id, "permission": "allow", "flows": [flow], "messages": list(messages),
+                              "key_exprs": sorted(set(exprs))})
+                ids.append(rule_id)
+        policies.append({"id": identity, "rules": ids, "subjects": [identity]})
+    subjects = [{"id": identity, "usernames": [identity]} for identity in IDENTITIES]
+    return {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": subjects,
+            "policies": policies}
+
+
+def identity_for(service: str, identity: str = "", arm: str = "") -> str:
+    """The login name of ``service`` (an explicit ``identity`` wins; a bridge's depends on its
+    ``arm``); ValueError if unknown."""
+    name = identity or (f"bridge-{arm}" if service == "robot_bridge" else SERVICE_IDENTITY.get(service, "operator"))
+    if name not in IDENTITIES:
+        raise ValueError(f"identity must be one of {', '.join(IDENTITIES)}, got {name!r}")
+    return name
+
+
+def read_secret(folder: str | os.PathLike, identity: str) -> tuple[str, str]:
+    """(user, password) of ``identity`` from ``folder/<identity>.secret``.
+
+    Raises:
+        FileNotFoundError: with how to make the folder.
+        ValueError: the file is not one ``identity:password`` line.
+    """
+    path = Path(folder) / f"{identity}.secret"
+    if not path.is_file():
+        raise FileNotFoundError(f"no credentials for {identity!r} at {path}; make them with "
+                                f"`pf credentials --out {folder}`")
+    user, sep, password = path.read_text().strip().partition(":")
+    if not sep or user != identity or not password:
+        raise ValueError(f"{path} must hold one line '{identity}:<password>'")
+    return user, password
+
+
+def router_files(folder: str | os.PathLike) -> tuple[Path, Path]:
+    """(the router's password dictionary, its ACL file) inside a credentials folder."""
+    base = Path(folder) / "router"
+    return base / "passwords.txt", base / "acl.json5"
+
+
+def _write_private(path: Path, text: str) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True, mode=0o700)
+    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
+    with os.fdopen(fd, "w") as f:
+        f.write(text)
+    os.chmod(path, 0o600)
+
+
+def write_acl(path: str | os.PathLike, sim_publishes_particles: bool = False) -> Path:
+    """Write ``access_control()`` as JSON5 (plain JSON) to ``path``; returns it."""
+    path = Path(path)
+    _write_private(path, json.dumps(access_control(sim_publishes_particles), indent=1) + "\n")
+    return path
+
+
+def write_credentials(folder: str | os.PathLike, sim_publishes_particles: bool = False,
+                      rotate: bool = False, router_listen: str = "tcp/0.0.0.0:7447") -> list[str]:
+    """Make (or complete) a credentials folder (see the module doc).
+
+    Existing passwords are kept unless ``rotate``; the router's dictionary, ACL and zenohd
+    configuration are rewritten from them every time.
+
+    Args:
+        folder: where to write (created with mode 0700).
+        sim_publishes_particles: the ACL lets the simulator publish ``pf/particles/*`` (a system
+            run with ``--truth-particles``, no perception).
+        rotate: new passwords for every identity.
+        router_listen: the endpoint of the zenohd configuration (inside its container).
+
+    Returns:
+        the identities whose password was made now.
+    """
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True, mode=0o700)
+    os.chmod(folder, 0o700)
+    made, lines = [], []
+    for identity in IDENTITIES:
+        path = folder / f"{identity}.secret"
+        if rotate or not path.is_file():
+            _write_private(path, f"{identity}:{secrets.token_urlsafe(24)}\n")
+            made.append(identity)
+        lines.append(":".join(read_secret(folder, identity)))
+    passwords, acl = router_files(folder)
+    _write_private(passwords, "\n".join(lines) + "\n")
+    write_acl(acl, sim_publishes_particles)
+    zenohd = {"mode": "router", "listen": {"endpoints": [router_listen]},
+              "scouting": {"multicast": {"enabled": False}},
+              "transport": {"auth": {"usrpwd": {"dictionary_file": "/zenoh/credentials/passwords.txt"}}},
+              "access_control": access_control(sim_publishes_particles)}
+    _write_private(passwords.parent / "zenohd.json5",
+                   "// zenohd with user/password logins and deny-by-default access control; written by\n"
+                   "// `pf credentials` (services/common/security.py). Mount this folder at /zenoh/credentials.\n"
+                   + json.dumps(zenohd, indent=1) + "\n")
+    return made
