@@ -91,6 +91,8 @@ def running_system(opts: SystemOptions, ready_timeout: float = 120.0, log_level:
         acl = security.write_acl(Path(run_dir) / "acl.json5", sim_publishes_particles=opts.truth_particles)
         specs = system_specs(opts, endpoint, log_level, credentials, acl)
         sup = Supervisor(specs, out=out, cwd=str(REPO))
+        progress(f"bus: {endpoint} (a tool logs in with --mode client --connect {endpoint} "
+                 f"--credentials {credentials} --identity viewer)")
         sup.start()
         try:
             settings = ServiceSettings(mode="client", connect=[endpoint], credentials=str(credentials),
