@@ -82,6 +82,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--loss-groups", choices=("cloud", "material"),
                    help="match the hybrid loss over the whole cloud (the paper, default) or per material "
                    "(multi-material tasks: the grains a rope pushes supervise the grains)")
+    p.add_argument("--match-weight", type=float,
+                   help="add this weight x each particle's distance to its own target (simulator truth only; "
+                   "not the paper's loss; default 0)")
     p.add_argument("--init", metavar="CHECKPOINT",
                    help="start from this checkpoint's weights (fine-tuning: same architecture and materials; "
                    "fresh optimizer and schedule)")
@@ -108,7 +111,7 @@ def build_config(args: argparse.Namespace):
              "k": args.k, "lr": args.lr, "alpha": args.alpha, "temperature": args.temperature, "smooth": args.smooth,
              "seed": args.seed,
              "device": args.device, "threads": args.threads, "max_minutes": args.max_minutes,
-             "loss_groups": args.loss_groups, "init": args.init}
+             "loss_groups": args.loss_groups, "match_weight": args.match_weight, "init": args.init}
     kw.update({k: v for k, v in flags.items() if v is not None})
     for flag, field in ((args.d_model, "d_model"), (args.n_heads, "n_heads")):
         if flag is not None:

@@ -85,6 +85,43 @@ def hybrid_loss(pred: torch.Tensor, target: torch.Tensor, pred_mask: torch.Tenso
     return (total / count.clamp_min(1.0)).mean()
 
 
+def correspondence_loss(pred: torch.Tensor, target: torch.Tensor, pred_mask: torch.Tensor | None,
+                        target_mask: torch.Tensor | None, smooth: float = 0.0,
+                        groups: torch.Tensor | None = None) -> torch.Tensor:
+    """Scalar mean distance of each predicted particle to its own target particle (metres).
+
+    Only for targets that correspond slot by slot (simulator ground truth, ``Window.corresponds``);
+    an auxiliary term beside Eq. 6 (``TrainConfig.match_weight``), not the paper's loss. With
+    ``groups`` the mean is taken per code and averaged over the codes present, as in ``hybrid_loss``.
+
+    Args:
+        pred: (B, k, N, 3); target: (B, k, N, 3); pred_mask: (B, N) or None; target_mask: (B, k, N) or None.
+        smooth: pseudo-Huber epsilon (metres) of each distance; 0 = plain distances.
+        groups: optional (B, N) codes.
+    """
+    B, k, N, _ = pred.shape
+    if target.shape != pred.shape:
+        raise ValueError(f"correspondence needs targets shaped like the prediction {tuple(pred.shape)}, "
+                         f"got {tuple(target.shape)}")
+    d = (pred - target).square().sum(-1)  # (B, k, N)
+    d = (d + smooth**2).sqrt() - smooth if smooth > 0 else (d + 1e-12).sqrt()
+    valid = torch.ones(B, k, N, dtype=torch.bool, device=pred.device)
+    if pred_mask is not None:
+        valid = valid & pred_mask.unsqueeze(1)
+    if target_mask is not None:
+        valid = valid & target_mask
+    codes = [None] if groups is None else torch.unique(groups).tolist()
+    total = pred.new_zeros(B, k)
+    count = pred.new_zeros(B, k)
+    for code in codes:
+        member = valid if code is None else valid & (groups == code).unsqueeze(1)
+        n = member.sum(-1)  # (B, k)
+        mean = torch.where(member, d, torch.zeros_like(d)).sum(-1) / n.clamp(min=1)
+        total = total + torch.where(n > 0, mean, torch.zeros_like(mean))
+        count = count + (n > 0).to(total.dtype)
+    return (total / count.clamp(min=1.0)).mean()
+
+
 def _hybrid(a: torch.Tensor, b: torch.Tensor, ma: torch.Tensor | None, mb: torch.Tensor | None, alpha: float,
             temperature: float, smooth: float) -> torch.Tensor:
     """(B,) hybrid loss of clouds a (B, N, 3) against b (B, P, 3) with their masks."""

@@ -34,7 +34,7 @@ from tqdm import tqdm
 from services.sim import dataset as ds
 from services.worldmodel import checkpoint as ckpt_io
 from services.worldmodel.data import SOURCES, EpisodeWindows, load_split
-from services.worldmodel.losses import hybrid_loss, rollout_metrics
+from services.worldmodel.losses import correspondence_loss, hybrid_loss, rollout_metrics
 from services.worldmodel.registry import build_network, get_arch, model_kind
 
 log = logging.getLogger(__name__)
@@ -68,6 +68,8 @@ class TrainConfig:
         max_minutes: stop cleanly after this long (0 = no limit); ``model.pt`` is still written.
         loss_groups: ``cloud`` (Eq. 6 over the whole cloud, as the paper) or ``material`` (Eq. 6
             per material, averaged; see ``losses``). Validation uses the same loss.
+        match_weight: weight of ``losses.correspondence_loss`` added to Eq. 6 (each particle
+            against its own target; needs ``source="truth"``); 0 = the paper's loss alone.
         init: a checkpoint whose weights and normalisation a new run starts from (fine-tuning:
             same architecture and materials; optimizer and schedule start fresh); None = random init.
     """
@@ -93,6 +95,7 @@ class TrainConfig:
     threads: int = 0
     max_minutes: float = 0.0
     loss_groups: str = "cloud"
+    match_weight: float = 0.0
     init: str | None = None
 
     def __post_init__(self) -> None:
@@ -111,7 +114,9 @@ class TrainConfig:
         for name in ("temperature", "lr"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
-        for name in ("smooth", "weight_decay", "warmup_steps", "grad_clip", "threads", "max_minutes"):
+        if self.match_weight and self.source != "truth":
+            raise ValueError("match_weight needs source='truth' (perceived clouds have no correspondence)")
+        for name in ("smooth", "weight_decay", "warmup_steps", "grad_clip", "threads", "max_minutes", "match_weight"):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
         if not 0.0 <= self.min_lr_ratio <= 1.0:
@@ -209,8 +214,11 @@ def train_step(net: torch.nn.Module, opt: torch.optim.Optimizer, sched, windows:
     rollout, hybrid loss, backward, gradient clipping, AdamW and schedule step. Returns the loss."""
     w = windows.sample(cfg.batch_size, gen)
     pred = net.rollout(w.obj_x, w.material, w.tool_x, w.tool_arm, w.actions, w.obj_mask, w.tool_mask)
-    loss = hybrid_loss(pred, w.target, w.obj_mask, w.target_mask, cfg.alpha, cfg.temperature, cfg.smooth,
-                       groups=w.material if cfg.loss_groups == "material" else None)
+    groups = w.material if cfg.loss_groups == "material" else None
+    loss = hybrid_loss(pred, w.target, w.obj_mask, w.target_mask, cfg.alpha, cfg.temperature, cfg.smooth, groups=groups)
+    if cfg.match_weight:
+        loss = loss + cfg.match_weight * correspondence_loss(pred, w.target, w.obj_mask, w.target_mask, cfg.smooth,
+                                                             groups=groups)
     opt.zero_grad(set_to_none=True)
     loss.backward()
     if cfg.grad_clip:

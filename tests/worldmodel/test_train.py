@@ -174,3 +174,19 @@ def test_training_from_a_checkpoint_starts_at_its_weights(toy_dir, tmp_path):
     with pytest.raises(ValueError, match="d_model"):
         train(toy_dir, tmp_path / "wide", TrainConfig(**{**tuned_cfg.__dict__, "net": {"d_model": 48}}),
               progress=False)
+
+
+def test_correspondence_term_pulls_each_particle_to_its_own_target_and_needs_truth():
+    from services.worldmodel.losses import correspondence_loss
+
+    # two grains swapped: the clouds are the same (Chamfer 0), each particle is 4 cm from its own target
+    pred = torch.tensor([[[[0.0, 0.0, 0.0], [0.04, 0.0, 0.0]]]], requires_grad=True)
+    target = torch.tensor([[[[0.04, 0.0, 0.0], [0.0, 0.0, 0.0]]]])
+    assert float(hybrid_loss(pred, target, None, None, 1.0, 0.01)) == pytest.approx(0.0, abs=1e-6)
+    assert float(correspondence_loss(pred, target, None, None)) == pytest.approx(0.04, rel=1e-4)
+    correspondence_loss(pred, target, None, None).backward()
+    assert pred.grad[0, 0, 0, 0] < 0 < pred.grad[0, 0, 1, 0]  # each moves towards its own target
+    masked = torch.tensor([[[True, False]]])
+    assert float(correspondence_loss(pred, target, None, masked)) == pytest.approx(0.04, rel=1e-4)
+    with pytest.raises(ValueError, match="truth"):
+        TrainConfig(match_weight=1.0, source="perceived")
