@@ -16,14 +16,21 @@ The timing rules of the loop (each a counter in ``status()["counters"]`` when it
    stands in when it is sent: the arm is idle while the planner thinks, however long that takes
    on a loaded machine (``unsettled_snapshot``: a step that waited for such a snapshot).
 3. **Fresh snapshot**: its age (since it arrived here) must be under ``snapshot_max_age`` both
-   before planning (else ``holding``, ``hold_stale_snapshot``) and when the command is about to
-   be sent (else the plan is dropped, ``stale_plan_dropped``); a command is only ever computed
-   from a snapshot newer than the one behind the previous command (``no_new_snapshot``).
+   before planning (else ``holding``, ``hold_stale_snapshot``) and right before the command is
+   sent, planning time included (else the plan is dropped, ``stale_plan_dropped``); a command is
+   only ever computed from a snapshot newer than the one behind the previous command
+   (``no_new_snapshot``), and from one that has tool points for every arm (a snapshot without
+   them, as perception publishes while the bridge's state is missing, holds: ``hold_no_tool``).
 4. **Whole steps only**: with several arms, a step some arm refused or did not acknowledge is
    not left half-applied: every arm is told to stop (``partial_command_stopped``).
 5. The bridge's watchdog (``pf robot-bridge --watchdog-period``) holds an arm that got no command
    for longer than its period; an end-effector step is over within one control period, so a slow
    planning step makes the watchdog hold an arm that already stands still, never cut a step.
+
+Logging: state changes are logged at INFO, except between ``planning`` and ``holding``; every
+period spent holding, and every step that raised, is a fault counted by kind and logged once,
+then at 10, 100, ... (``FaultCounter``; an exception's traceback only the first time of its type),
+so a peer that stays away costs two log lines in ten periods, not one per period.
 
 Everything the loop touches is injected (snapshot source, dynamics, robot link, plan publisher),
 so it runs the same with Zenoh or in-memory fakes.
@@ -36,6 +43,7 @@ import math
 import statistics
 import threading
 import time
+import traceback
 from collections import Counter, deque
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -43,6 +51,7 @@ from typing import Any
 
 import numpy as np
 
+from services.common.logs import FaultCounter
 from services.common.messages import Goal, ParticleSnapshot, Plan
 from services.planner.costs import CostConfig, PlanningCost, goal_cost
 from services.planner.dynamics import ModelUnavailable
@@ -53,6 +62,12 @@ from services.planner.state import PlanState
 log = logging.getLogger(__name__)
 
 ACTIVE = ("planning", "holding")
+
+
+def arms_without_tool(snap: ParticleSnapshot, n_arms: int) -> list[int]:
+    """Indices of the arms ``0..n_arms-1`` that have no tool point in ``snap``."""
+    present = set(np.unique(snap.ee_arm_or_zero).tolist()) if len(snap.ee_points) else set()
+    return [i for i in range(n_arms) if i not in present]
 
 
 @dataclass
@@ -117,6 +132,8 @@ class Controller:
         self.reason = "no goal"
         self.goal: Goal | None = None
         self.counters: Counter[str] = Counter()
+        self.faults = FaultCounter(log)  # failed steps by kind: what the log says about them
+        self._model_fault: tuple[float, str, str] | None = None  # (monotonic time, code, detail)
         self.iteration = 0
         self.current_cost = math.nan
         self.best_cost = math.nan
@@ -173,7 +190,9 @@ class Controller:
 
     def _set_state(self, state: str, reason: str) -> None:
         if state != self.state:
-            log.info("planner %s -> %s (%s)", self.state, state, reason)
+            # a hold is logged by the fault counter; its flapping with planning would flood the log
+            level = logging.DEBUG if {state, self.state} == set(ACTIVE) else logging.INFO
+            log.log(level, "planner %s -> %s (%s)", self.state, state, reason)
             self.counters[f"entered_{state}"] += 1
         self.state, self.reason = state, reason
 
@@ -185,6 +204,28 @@ class Controller:
                 self.counters["held_periods"] += 1
                 self._set_state("holding", reason)
                 self._mppi.reset()  # the warm start is stale after a hold
+                self.faults.count(f"hold_{kind}", reason)
+
+    def model_fault(self, within: float) -> tuple[str, str, float] | None:
+        """The newest failure of planning with the world model, if no plan has come back in time since.
+
+        Args:
+            within: only a failure at most this many seconds old counts.
+
+        Returns:
+            ``(code, detail, age_s)``: code is the rollout's (``no_reply``, ``overloaded``,
+            ``not_ready``, ...) or ``too_slow`` (a plan that came back after its snapshot passed
+            ``snapshot_max_age``); None when there is none.
+        """
+        with self._lock:
+            fault = self._model_fault
+        if fault is None or time.monotonic() - fault[0] > within:
+            return None
+        return fault[1], fault[2], time.monotonic() - fault[0]
+
+    def _model_outcome(self, code: str = "", detail: str = "") -> None:
+        with self._lock:
+            self._model_fault = (time.monotonic(), code, detail) if code else None
 
     def _finish(self, state: str, reason: str) -> None:
         with self._lock:
@@ -204,8 +245,11 @@ class Controller:
             self._finish("failed", f"timeout after {self.config.timeout:.0f} s")
             return
         snap, age = self.snapshots()
-        if snap is None or age > self.config.snapshot_max_age:
-            self._hold(f"snapshot stale ({age:.2f} s old)" if snap else "no snapshot", "stale_snapshot")
+        arrived = time.monotonic() - age  # when the snapshot reached us: its age at any later time
+        bound = self.config.snapshot_max_age
+        if snap is None or age > bound:
+            self._hold(f"snapshot stale ({age:.2f} s old, bound {bound:g} s)" if snap else "no snapshot",
+                       "stale_snapshot")
             return
         if self._last_send is not None and t0 - age < self._last_send + self.config.settle_time:
             self.counters["unsettled_snapshot"] += 1  # arrived before the last step's outcome could show
@@ -216,6 +260,12 @@ class Controller:
         present, why = self.robot.present()
         if not present:
             self._hold(f"robot bridge: {why}", "robot")
+            return
+        missing = arms_without_tool(snap, len(self.config.arms))
+        if missing:  # nothing to push with: the snapshot's source has no pose for these arms
+            arms = ", ".join(self.config.arms[i] for i in missing)
+            self._hold(f"snapshot {snap.seq} has no tool points for arm {arms} (is the bridge's state reaching "
+                       "perception?)", "no_tool")
             return
         state = PlanState.from_snapshot(snap)
         try:
@@ -245,16 +295,22 @@ class Controller:
         try:
             result = self._mppi.command(state)
         except ModelUnavailable as exc:
+            self._model_outcome(exc.code, str(exc))
             self._hold(f"world model {self.config.model}: {exc}", "model")
             return
         except ValueError as exc:  # the model refuses this scene (e.g. unknown material)
             self._finish("failed", f"world model refused the scene: {exc}")
             return
-        if time.monotonic() - t0 + age > self.config.snapshot_max_age:
-            self.counters["stale_plan_dropped"] += 1
-            self._hold("plan finished after the snapshot went stale", "stale_plan")
-            return
         action = result.action.cpu().numpy()
+        age_now = time.monotonic() - arrived  # planning took time: the last check before sending
+        if age_now > bound:
+            why = (f"plan dropped: its snapshot {snap.seq} is {age_now:.2f} s old (bound {bound:g} s) after "
+                   f"{time.monotonic() - t0:.2f} s of planning")
+            self.counters["stale_plan_dropped"] += 1
+            self._model_outcome("too_slow", why)
+            self._hold(why, "stale_plan")
+            return
+        self._model_outcome()
         try:
             acks = self.robot.send(action)
         except RobotUnavailable as exc:
@@ -318,9 +374,14 @@ class Controller:
         while not stop.is_set():
             try:
                 self.step()
-            except Exception:  # a bug in one step must not end the loop
+            except Exception as exc:  # a bug in one step must not end the loop
                 self.counters["step_error"] += 1
-                log.exception("control step failed")
+                kind = f"step_error:{type(exc).__name__}"
+                first = self.faults[kind] == 0  # only this loop thread counts step errors
+                detail = "".join(traceback.format_exception(exc)).rstrip() if first else repr(exc)
+                self.faults.count(kind, f"control step failed: {detail}")
+                with self._lock:
+                    self.reason = f"control step failed: {type(exc).__name__}: {exc}"
             next_t += period
             delay = next_t - time.monotonic()
             if delay < 0:  # overran: start the next period now, do not try to catch up
@@ -353,6 +414,7 @@ class Controller:
                 "snapshot_age_s": _finite(age), "snapshot_seq": None if snap is None else int(snap.seq),
                 "elapsed_s": time.monotonic() - self._started if self._started else 0.0,
                 "counters": dict(self.counters),
+                "faults": self.faults.snapshot(),
                 "cost_history": [[t, c] for t, c in self.cost_history],
             }
 

@@ -192,3 +192,35 @@ def test_a_new_goal_while_planning_replaces_the_cost() -> None:
     status = ctl.status()
     assert status["cost"] == pytest.approx(1.0, abs=1e-5)  # normalised against the state it was set in
     assert status["counters"]["goals"] == 2 and len(status["cost_history"]) == 1
+
+
+class SlowDynamics(LocalDynamics):
+    """The push model, ``delay`` seconds per rollout (a world model on a loaded machine)."""
+
+    def __init__(self, delay: float) -> None:
+        super().__init__(PushModel(radius=0.02))
+        self.delay = delay
+
+    def __call__(self, state, actions):
+        import time
+
+        time.sleep(self.delay)
+        return super().__call__(state, actions)
+
+
+def test_a_snapshot_that_ages_past_the_bound_while_planning_is_not_acted_on() -> None:
+    world = FakeWorld()
+    mppi = MPPIConfig(horizon=3, num_samples=16, action_dim=3, noise_sigma=0.01, action_low=-0.01, action_high=0.01,
+                      iterations=2)  # two rollouts and the plan's evaluation: >= 0.18 s of planning
+    ctl = Controller(ControllerConfig(scene="test", model="push", snapshot_max_age=0.5), mppi,
+                     CostConfig(no_pass_materials=()), SlowDynamics(0.06), world.snapshots, world)
+    ctl.set_goal(shifted_goal(world, 0.05, tolerance=0.001))
+    ctl.start()
+    world.age = 0.4  # fresh when planning starts, 0.58 s or older when the plan is ready
+    ctl.step()
+    assert not world.sent and ctl.state == "holding" and "plan dropped" in ctl.reason, ctl.reason
+    assert ctl.counters["stale_plan_dropped"] == 1 and ctl.model_fault(10.0)[0] == "too_slow"
+    world.age = 0.0  # the same planning time from a fresh snapshot is in time
+    world.snap = type(world.snap)(**{**world.snap.__dict__, "seq": world.snap.seq + 1})
+    ctl.step()
+    assert len(world.sent) == 1 and ctl.state == "planning" and ctl.model_fault(10.0) is None

@@ -26,6 +26,7 @@ torch.set_num_threads(1)
 PERIOD = 0.02  # the world's period and the controller's control period (s)
 LATENCY = 0.03  # from a snapshot being taken to it arriving at the planner (s)
 PUSHER = [(-0.06, y, 0.01) for y in np.linspace(-0.036, 0.036, 7)]
+FAR_TOOL = (0.3, 0.3, 0.01)  # a second arm's tool, well away from the pile
 
 
 class AsyncWorld:
@@ -37,7 +38,9 @@ class AsyncWorld:
 
     def __init__(self, arms: int = 1, refuse_arm: int | None = None) -> None:
         self.model = PushModel(radius=0.02)
-        self.snap = grid_snapshot(5, ee=PUSHER)
+        snap = grid_snapshot(5, ee=PUSHER + [FAR_TOOL] * (arms - 1))
+        ee_arm = np.array([0] * len(PUSHER) + list(range(1, arms)), np.uint8)  # every arm has a tool
+        self.snap = type(snap)(**{**snap.__dict__, "ee_arm": ee_arm})
         self.arms, self.refuse_arm = arms, refuse_arm
         self.lock = threading.Lock()
         self.pending: list[np.ndarray] = []
@@ -57,11 +60,10 @@ class AsyncWorld:
             with self.lock:
                 for action in self.pending:  # the steps queued during this period are executed
                     s = self.snap
-                    a = action[:3]
                     new = self.model.rollout(s.points[None], s.material, s.ee_points[None], s.ee_arm,
-                                             a[None, None])[0, 0]
-                    self.snap = type(s)(**{**s.__dict__, "points": new.numpy(),
-                                           "ee_points": (s.ee_points + a).astype(np.float32)})
+                                             action[None, None])[0, 0]
+                    moved = s.ee_points + action.reshape(-1, 3)[s.ee_arm]  # each tool by its arm's step
+                    self.snap = type(s)(**{**s.__dict__, "points": new.numpy(), "ee_points": moved.astype(np.float32)})
                     self.applied += 1
                 self.pending.clear()
                 self.frame += 1
@@ -111,7 +113,7 @@ class SlowRecordingDynamics(LocalDynamics):
 
     def __call__(self, state, actions):
         time.sleep(self.delay)
-        return super().__call__(state, actions[..., :3])
+        return super().__call__(state, actions)
 
 
 def run_loop(world: AsyncWorld, config: ControllerConfig, delay: float, until, arms: int = 1,
