@@ -11,6 +11,7 @@ from __future__ import annotations
 import hmac
 import logging
 import math
+import traceback
 from collections.abc import Callable
 from dataclasses import dataclass
 from importlib import resources
@@ -23,28 +24,40 @@ from fastapi.responses import HTMLResponse, JSONResponse, PlainTextResponse
 from pydantic import BaseModel, Field
 
 from services.common.codec import WireError
+from services.common.logs import FaultCounter
 from services.common.messages import Goal
 from services.planner.settings import PlannerSettings, is_loopback
 
 log = logging.getLogger(__name__)
 
 
+#: a readiness check: ``() -> [(code, detail), ...]``, the reasons for not being ready (empty: fine)
+Check = Callable[[], list[tuple[str, str]]]
+
+
 @dataclass
 class Readiness:
-    """The real checks behind /readyz, each ``() -> (ok, detail)``."""
+    """The real checks behind /readyz; each returns its reasons for not being ready.
 
-    session: Callable[[], tuple[bool, str]]
-    model: Callable[[], tuple[bool, str]]
-    snapshot: Callable[[], tuple[bool, str]]
+    A reason is a short snake_case ``code`` and a ``detail`` for people, e.g.
+    ``("snapshot_stale", "newest snapshot 7.2 s old (bound 2 s)")``; the codes are listed in
+    ``services/planner/service.py``, where the checks are made.
+    """
 
-    def run(self) -> dict[str, dict[str, Any]]:
-        out = {}
-        for name in ("session", "model", "snapshot"):
+    session: Check
+    model: Check
+    robot: Check
+    snapshot: Check
+
+    def reasons(self) -> list[dict[str, str]]:
+        """Every check's reasons, in order: session, model, robot, snapshot."""
+        out = []
+        for name in ("session", "model", "robot", "snapshot"):
             try:
-                ok, detail = getattr(self, name)()
+                found = list(getattr(self, name)())
             except Exception as exc:  # a check that raises is a failed check
-                ok, detail = False, f"{type(exc).__name__}: {exc}"
-            out[name] = {"ok": bool(ok), "detail": detail}
+                found = [(f"{name}_check_failed", f"{type(exc).__name__}: {exc}")]
+            out += [{"code": str(code), "detail": str(detail)} for code, detail in found]
         return out
 
 
@@ -153,6 +166,7 @@ def create_app(settings: PlannerSettings, controller: Any, readiness: Readiness,
         raise ValueError(f"refusing to serve on {settings.http_host!r} without a token")
     on_goal = on_goal or controller.set_goal
     token = settings.api_token
+    faults = FaultCounter(log)  # handler bugs by exception type: logged once (with the traceback), then at 10, 100, ...
 
     def require_token(authorization: str | None = Header(None), x_pf_token: str | None = Header(None)) -> None:
         if not token:
@@ -174,8 +188,11 @@ def create_app(settings: PlannerSettings, controller: Any, readiness: Readiness,
         return JSONResponse({"detail": errors}, status_code=422)
 
     @app.exception_handler(Exception)
-    async def unexpected(_request, exc: Exception) -> JSONResponse:  # a bug answers 500 once, cleanly, and is logged
-        log.exception("HTTP handler failed")
+    async def unexpected(request, exc: Exception) -> JSONResponse:  # a bug answers 500 cleanly, and is counted
+        kind = f"http_error:{type(exc).__name__}"
+        first = faults[kind] == 0
+        faults.count(kind, f"{request.method} {request.url.path}: "
+                           + ("".join(traceback.format_exception(exc)).rstrip() if first else repr(exc)))
         return JSONResponse({"detail": f"internal error: {type(exc).__name__}"}, status_code=500)
 
     health = APIRouter(tags=["health"])
@@ -184,11 +201,11 @@ def create_app(settings: PlannerSettings, controller: Any, readiness: Readiness,
     def healthz() -> dict:
         return {"status": "ok"}
 
-    @health.get("/readyz", summary="readiness: Zenoh session, world model, fresh snapshot")
+    @health.get("/readyz", summary="readiness: Zenoh session, world model answering in time, fresh robot "
+                "state, fresh snapshot; 503 with the reasons when not ready")
     def readyz() -> JSONResponse:
-        checks = readiness.run()
-        ready = all(c["ok"] for c in checks.values())
-        return JSONResponse({"ready": ready, "checks": checks}, status_code=200 if ready else 503)
+        reasons = readiness.reasons()
+        return JSONResponse({"ready": not reasons, "reasons": reasons}, status_code=503 if reasons else 200)
 
     status = APIRouter(tags=["status"])
 

@@ -1,7 +1,8 @@
 """The planner's link to the robot bridge: ee_delta commands and the bridge's liveness.
 
 The bridge is present while its RobotState (published at >= 10 Hz) is fresh; a command that
-gets no ack also counts as "bridge gone". Either way the controller holds.
+gets no ack also counts as "bridge gone". Either way the controller holds, and /readyz lists
+``problems()`` as its reasons.
 """
 
 from __future__ import annotations
@@ -40,16 +41,28 @@ class BridgeLink:
         self._states = {arm: bus.subscribe_latest(keys.robot_state(arm), RobotState) for arm in self.arms}
         self._seq = 0
 
-    def present(self) -> tuple[bool, str]:
-        """(every arm's state is fresh and connected, reason if not)."""
+    def problems(self) -> list[tuple[str, str]]:
+        """``(code, detail)`` for every arm whose state is missing, stale or disconnected (empty: all fine).
+
+        Codes: ``robot_state_missing`` (no RobotState yet), ``robot_state_stale`` (older than
+        ``state_max_age``), ``robot_disconnected`` (the bridge reports its arm disconnected).
+        """
+        out = []
         for arm, latest in self._states.items():
-            age = latest.age()
-            if age > self.state_max_age:
-                return False, f"no fresh state from arm {arm} ({age:.1f} s)"
-            msg = latest.get()
-            if msg is not None and not msg.connected:
-                return False, f"arm {arm} reports disconnected"
-        return True, ""
+            msg, age = latest.get(), latest.age()
+            if msg is None:
+                out.append(("robot_state_missing", f"no RobotState from arm {arm} yet"))
+            elif age > self.state_max_age:
+                out.append(("robot_state_stale", f"arm {arm}'s newest RobotState is {age:.1f} s old "
+                                                  f"(bound {self.state_max_age:.1f} s)"))
+            elif not msg.connected:
+                out.append(("robot_disconnected", f"arm {arm} reports disconnected"))
+        return out
+
+    def present(self) -> tuple[bool, str]:
+        """(every arm's state is fresh and connected, the first problem if not)."""
+        problems = self.problems()
+        return (False, problems[0][1]) if problems else (True, "")
 
     def send(self, action: np.ndarray) -> list[CommandAck]:
         """Send the (A,) action, 3 columns per arm, as ee_delta commands; returns the acks.

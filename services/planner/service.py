@@ -19,7 +19,7 @@ from services.common import keys
 from services.common.bus import Bus
 from services.common.messages import Goal, ParticleSnapshot, Plan, Stats
 from services.planner.app import Readiness, create_app
-from services.planner.controller import Controller, ControllerConfig
+from services.planner.controller import Controller, ControllerConfig, arms_without_tool
 from services.planner.costs import CostConfig
 from services.planner.dynamics import ContactGate, LocalDynamics, ZenohDynamics
 from services.planner.mppi import MPPIConfig
@@ -63,7 +63,7 @@ class CachedCheck:
 
     def __init__(self, check, period: float = 1.0) -> None:
         self.check, self.period = check, period
-        self._t, self._value = -1e9, (False, "not checked")
+        self._t, self._value = -1e9, [("not_checked", "not checked yet")]
 
     def __call__(self):
         if time.monotonic() - self._t > self.period:
@@ -106,18 +106,6 @@ def build(settings: PlannerSettings, bus: Bus):
 
     bus.subscribe(goal_key, Goal, on_bus_goal)
 
-    def snapshot_check():
-        age = latest.age()
-        return age <= settings.snapshot_max_age, f"snapshot age {age:.2f} s (bound {settings.snapshot_max_age} s)"
-
-    def model_check():
-        ok = dynamics.ping()
-        return ok, f"world model {settings.model} {'answers' if ok else 'does not answer'}"
-
-    def session_check():
-        closed = bus.session.is_closed()
-        return not closed, "session open" if not closed else "session closed"
-
     def current_points():
         snap = latest.get()
         return None if snap is None else np.asarray(snap.points)
@@ -125,7 +113,8 @@ def build(settings: PlannerSettings, bus: Bus):
     stats_key = keys.service_stats("planner", bus.instance)
     bus.queryable(stats_key, None, lambda _req, _key: planner_stats(controller, bus))
 
-    readiness = Readiness(session=session_check, model=CachedCheck(model_check), snapshot=snapshot_check)
+    readiness = readiness_checks(settings, bus, controller, dynamics, robot, latest)
+
     def current_object_ids():
         snap = latest.get()
         return None if snap is None else sorted({int(i) for i in np.unique(np.asarray(snap.object_id))})
@@ -135,12 +124,72 @@ def build(settings: PlannerSettings, bus: Bus):
     return controller, app
 
 
+#: a world-model failure stays a readiness reason this long (s) without a newer rollout, or three
+#: rollout timeouts when that is longer (a planner that holds retries each period, each retry
+#: waiting up to one timeout, so the reason does not flicker off between retries)
+MODEL_FAULT_WINDOW_S = 10.0
+#: readiness code for each code a failed rollout (``Controller.model_fault``) carries; others: model_error
+MODEL_FAULT_CODES = {"no_reply": "model_timeout", "overloaded": "model_overloaded", "too_slow": "planning_too_slow"}
+
+
+def readiness_checks(settings: PlannerSettings, bus: Bus, controller: Controller, dynamics, robot: BridgeLink,
+                     latest) -> Readiness:
+    """The checks behind /readyz, with these reason codes:
+
+    - ``session_closed``: the Zenoh session is closed.
+    - ``model_unreachable``: the world model does not answer its info query (checked at most once
+      a second).
+    - ``model_timeout``, ``model_overloaded``, ``model_error``: the newest rollout got no reply in
+      ``rollout_timeout``, was refused as overloaded, or failed otherwise; ``planning_too_slow``:
+      the newest plan came back after its snapshot passed ``snapshot_max_age``, so it was not
+      sent. Each holds until a plan comes back in time, or for ``MODEL_FAULT_WINDOW_S`` (at least
+      three rollout timeouts) without a newer rollout.
+    - ``robot_state_missing``, ``robot_state_stale``, ``robot_disconnected``: an arm's RobotState
+      (``BridgeLink.problems``).
+    - ``no_snapshot``, ``snapshot_stale`` (older than ``snapshot_max_age``), ``snapshot_no_tool``
+      (no tool points for an arm: perception has no pose for it).
+    """
+    bound = settings.snapshot_max_age
+    window = max(MODEL_FAULT_WINDOW_S, 3 * settings.rollout_timeout)
+
+    def session():
+        return [("session_closed", "the Zenoh session is closed")] if bus.session.is_closed() else []
+
+    def answers():
+        return [] if dynamics.ping() else [("model_unreachable", f"world model {settings.model} does not answer "
+                                                                  "its info query")]
+    answers_cached = CachedCheck(answers)
+
+    def model():
+        reasons = list(answers_cached())
+        fault = controller.model_fault(window)
+        if fault is not None:
+            code, detail, age = fault
+            reasons.append((MODEL_FAULT_CODES.get(code, "model_error"), f"{age:.1f} s ago: {detail}"))
+        return reasons
+
+    def snapshot():
+        snap, age = latest.get(), latest.age()
+        if snap is None:
+            return [("no_snapshot", f"no particle snapshot on scene {settings.scene} yet")]
+        if age > bound:
+            return [("snapshot_stale", f"newest snapshot {age:.1f} s old (bound {bound:g} s)")]
+        missing = arms_without_tool(snap, len(settings.arm))
+        if missing:
+            return [("snapshot_no_tool", f"snapshot {snap.seq} has no tool points for arm "
+                                         f"{', '.join(settings.arm[i] for i in missing)}")]
+        return []
+
+    return Readiness(session=session, model=model, robot=robot.problems, snapshot=snapshot)
+
+
 def planner_stats(controller: Controller, bus: Bus) -> Stats:
     """The controller's counters and timings as a Stats message."""
     status = controller.status()
     timings = {k: status[k] for k in ("step_latency_s", "snapshot_age_s") if status[k] is not None}
     return Stats(service="planner", instance=bus.instance,
-                 counters={**status["counters"], **{f"bus.{k}": v for k, v in bus.counters.items()}},
+                 counters={**status["counters"], **{f"faults.{k}": v for k, v in status["faults"].items()},
+                           **{f"bus.{k}": v for k, v in bus.counters.items()}},
                  timings=timings, info={"state": status["state"], "reason": status["reason"],
                                         "iteration": status["iteration"], "model": status["model"]})
 

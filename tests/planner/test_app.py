@@ -21,10 +21,18 @@ from tests.planner.test_controller import FakeWorld, make
 class Checks:
     def __init__(self) -> None:
         self.model_ok = True
+        self.session_broken = False
 
     def readiness(self, world: FakeWorld) -> Readiness:
-        return Readiness(session=lambda: (True, "open"), model=lambda: (self.model_ok, "model"),
-                         snapshot=lambda: (world.age < 0.5, f"age {world.age}"))
+        def session():
+            if self.session_broken:
+                raise RuntimeError("no session object")
+            return []
+
+        return Readiness(session=session,
+                         model=lambda: [] if self.model_ok else [("model_overloaded", "refused")],
+                         robot=lambda: [] if world.bridge_up else [("robot_state_stale", "2.0 s old")],
+                         snapshot=lambda: [] if world.age < 0.5 else [("snapshot_stale", f"{world.age} s old")])
 
 
 def build(token: str = "", host: str = "127.0.0.1"):
@@ -41,13 +49,18 @@ def test_health_and_readiness_are_separate_and_real() -> None:
     client, _, world, checks = build()
     assert client.get("/healthz").json() == {"status": "ok"}
     r = client.get("/readyz")
-    assert r.status_code == 200 and r.json()["ready"] is True
-    checks.model_ok = False
+    assert r.status_code == 200 and r.json() == {"ready": True, "reasons": []}
+    checks.model_ok, world.bridge_up, world.age = False, False, 2.0  # every reason at once, in order
     r = client.get("/readyz")
-    assert r.status_code == 503 and r.json()["checks"]["model"]["ok"] is False
-    checks.model_ok, world.age = True, 2.0
+    assert r.status_code == 503 and r.json() == {"ready": False, "reasons": [
+        {"code": "model_overloaded", "detail": "refused"}, {"code": "robot_state_stale", "detail": "2.0 s old"},
+        {"code": "snapshot_stale", "detail": "2.0 s old"}]}
+    checks.model_ok, world.bridge_up = True, True
+    assert client.get("/readyz").json()["reasons"] == [{"code": "snapshot_stale", "detail": "2.0 s old"}]
+    checks.session_broken, world.age = True, 0.0  # a check that raises is a reason too
     r = client.get("/readyz")
-    assert r.status_code == 503 and r.json()["checks"]["snapshot"]["ok"] is False
+    assert r.status_code == 503 and r.json()["reasons"] == [
+        {"code": "session_check_failed", "detail": "RuntimeError: no session object"}]
     assert client.get("/healthz").status_code == 200  # alive while not ready
 
 
@@ -159,3 +172,24 @@ def test_token_is_checked_before_the_body_and_bodies_are_bounded() -> None:
     assert client.post("/goal", content=huge, headers=auth).status_code == 413
     assert client.get("/healthz").status_code == 200  # the next request on the client is served
     assert client.post("/goal", json={"shift": [0.01, 0, 0]}, headers={"Authorization": "Bearer s3cret"}).status_code == 200
+
+
+def test_a_handler_bug_answers_500_and_logs_its_traceback_once(caplog) -> None:
+    import logging
+
+    client, ctl, _, _ = build()
+    client = TestClient(client.app, raise_server_exceptions=False)  # as a real client sees it: a 500 answer
+
+    def broken() -> dict:
+        return {}["state"]  # KeyError: a bug in a handler
+
+    ctl.status = broken
+    caplog.set_level(logging.INFO, logger="services.planner")
+    for _ in range(12):
+        r = client.get("/status")
+        assert r.status_code == 500 and r.json() == {"detail": "internal error: KeyError"}
+    lines = [rec.getMessage() for rec in caplog.records if rec.name == "services.planner.app"]
+    assert len(lines) == 2, lines
+    assert "GET /status" in lines[0] and "Traceback" in lines[0] and 'return {}["state"]' in lines[0]
+    assert "10 so far" in lines[1] and "Traceback" not in lines[1]
+    assert client.get("/healthz").status_code == 200

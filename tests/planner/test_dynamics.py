@@ -91,8 +91,8 @@ def test_the_service_wires_an_in_process_model_from_a_checkpoint(bus_pair, tmp_p
     assert isinstance(gate, ContactGate) and gate.radius == settings.contact_gate
     assert isinstance(gate.dynamics, LocalDynamics) and gate.name == "pf-tiny"
     http = TestClient(app)
-    ready = http.get("/readyz").json()
-    assert ready["checks"]["model"]["ok"] and not ready["checks"]["snapshot"]["ok"]  # no particles yet
+    ready = http.get("/readyz").json()  # the model is in process; no particles, no arm yet
+    assert [r["code"] for r in ready["reasons"]] == ["robot_state_missing", "no_snapshot"], ready
     from services.common.bus import BusError
     from tests.conftest import wait_until
 
