@@ -34,9 +34,10 @@ TASKS_3D = ("cloth_gathering",)
 CAMERA = "zed"
 #: where `pf up` keeps its logins (gitignored; `pf credentials --out` makes others)
 DEFAULT_CREDENTIALS = ".pf/credentials"
-#: MPPI budget that replans within about a second on a 2-core CPU. The world stands still
-#: between pushes (quasi-static tasks), so a snapshot a few seconds old is still the state.
-PLANNER_CPU_FLAGS = ("--samples", "32", "--iterations", "1", "--horizon", "5", "--snapshot-max-age", "5.0",
+#: MPPI budget that replans within about a second on a 2-core CPU (0.45-0.7 s measured at N = 150-250
+#: with two trainings running), and a snapshot bound of about one such step plus one control period,
+#: with room for load: no command leaves from a snapshot older than 2 s.
+PLANNER_CPU_FLAGS = ("--samples", "32", "--iterations", "1", "--horizon", "5", "--snapshot-max-age", "2.0",
                      "--rollout-timeout", "10.0")
 
 

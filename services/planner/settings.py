@@ -36,7 +36,9 @@ class PlannerSettings(ServiceSettings):
     rollout_timeout: float = Field(2.0, description="seconds to wait for one rollout reply")
     command_timeout: float = Field(0.5, description="seconds to wait for the robot bridge's ack")
     control_period: float = Field(0.1, description="control period (s); one world-model step")
-    snapshot_max_age: float = Field(0.5, description="never act on a snapshot older than this (s)")
+    snapshot_max_age: float = Field(2.0, description="never plan from, nor send a command computed from, a snapshot "
+                                    "older than this (s), checked again right before sending: about one planning "
+                                    "step plus one control period (see /readyz planning_too_slow when it is not)")
     settle_time: float = Field(0.25, description="plan only from a snapshot that arrived this long after the last "
                                "command (s): its step's period plus the camera's and perception's latency, so "
                                "the world a command was planned for is the one it is sent into")
