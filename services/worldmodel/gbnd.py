@@ -38,7 +38,7 @@ import math
 import torch
 from torch import nn
 
-from services.worldmodel.model import MaterialOneHot, Normalizer, tool_motion, unroll
+from services.worldmodel.layers import MaterialOneHot, Normalizer, StepModel, check_io
 from services.worldmodel.registry import register_arch
 
 log = logging.getLogger(__name__)
@@ -73,13 +73,7 @@ class GBNDConfig:
     n_prop: int = 3
 
     def __post_init__(self) -> None:
-        self.materials = tuple(int(m) for m in self.materials)
-        if not self.materials or any(not 1 <= m <= 255 for m in self.materials):
-            raise ValueError(f"materials must be non-empty codes in 1..255, got {self.materials}")
-        if len(set(self.materials)) != len(self.materials):
-            raise ValueError(f"materials must be distinct, got {self.materials}")
-        if self.action_dim < 3 or self.action_dim % 3:
-            raise ValueError(f"action_dim must be a positive multiple of 3, got {self.action_dim}")
+        self.materials = check_io(self.materials, self.action_dim)
         for name in ("top_k", "d_effect", "d_hidden", "n_prop"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
@@ -174,7 +168,7 @@ def _gather_nodes(h: torch.Tensor, senders: torch.Tensor) -> torch.Tensor:
     return h.gather(1, senders.reshape(B, S * E, 1).expand(-1, -1, D)).view(B, S, E, D)
 
 
-class GBND(nn.Module):
+class GBND(StepModel):
     """The network ``x_{t+1} = f(x_t, u_t, M)`` on a distance/top-k graph, batched with padding masks."""
 
     kind = KIND
@@ -250,28 +244,6 @@ class GBND(nn.Module):
             h = torch.relu(enc_base + self.part_prop_agg(agg) + h)  # residual update
         dx = self.predictor(h[:, :N]) * nm.delta_scale  # (B, N, 3)
         return obj_x + dx
-
-    def rollout(self, obj_x: torch.Tensor, material: torch.Tensor, tool_x: torch.Tensor, tool_arm: torch.Tensor,
-                actions: torch.Tensor, obj_mask: torch.Tensor | None = None,
-                tool_mask: torch.Tensor | None = None) -> torch.Tensor:
-        """Autoregressive H-step rollout, the graph rebuilt before every step (differentiable).
-
-        Args:
-            obj_x: (B, N, 3) object particles at the start.
-            material: (N,) or (B, N) material codes.
-            tool_x: (B, M, 3) tool points at the start.
-            tool_arm: (M,) or (B, M) arm index of each tool point.
-            actions: (B, H, A) commanded displacement per arm and step.
-            obj_mask, tool_mask: optional padding masks (B, N) / (B, M).
-
-        Returns:
-            (B, H, N, 3) object particles after each step.
-        """
-        B, H, A = actions.shape
-        if A != self.cfg.action_dim:
-            raise ValueError(f"actions have width {A}, model expects action_dim={self.cfg.action_dim}")
-        onehot = self.material_onehot(material)
-        return unroll(self.step, obj_x, onehot, tool_x, tool_motion(actions, tool_arm), obj_mask, tool_mask)
 
 
 register_arch(KIND, GBNDConfig, GBND)

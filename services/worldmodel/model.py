@@ -28,6 +28,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from services.worldmodel.layers import MaterialOneHot, Normalizer, StepModel, check_io
 from services.worldmodel.registry import register_arch
 
 log = logging.getLogger(__name__)
@@ -62,13 +63,7 @@ class ParticleFormerConfig:
     activation: str = "gelu"
 
     def __post_init__(self) -> None:
-        self.materials = tuple(int(m) for m in self.materials)
-        if not self.materials or any(not 1 <= m <= 255 for m in self.materials):
-            raise ValueError(f"materials must be non-empty codes in 1..255, got {self.materials}")
-        if len(set(self.materials)) != len(self.materials):
-            raise ValueError(f"materials must be distinct, got {self.materials}")
-        if self.action_dim < 3 or self.action_dim % 3:
-            raise ValueError(f"action_dim must be a positive multiple of 3, got {self.action_dim}")
+        self.materials = check_io(self.materials, self.action_dim)
         for name in ("d_model", "n_heads", "n_layers", "ffn_ratio"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
@@ -86,35 +81,6 @@ class ParticleFormerConfig:
     @property
     def in_features(self) -> int:
         return 3 + len(self.materials) + 3
-
-
-class Normalizer(nn.Module):
-    """Input/output scaling saved with the model.
-
-    Buffers: ``pos_center`` (3,), ``pos_scale`` (), ``motion_scale`` (), ``delta_scale`` () in metres.
-    """
-
-    def __init__(self) -> None:
-        super().__init__()
-        self.register_buffer("pos_center", torch.zeros(3))
-        self.register_buffer("pos_scale", torch.ones(()))
-        self.register_buffer("motion_scale", torch.ones(()))
-        self.register_buffer("delta_scale", torch.ones(()))
-
-    def set(self, pos_center, pos_scale, motion_scale, delta_scale) -> None:
-        """Set all four statistics (scales must be > 0)."""
-        for name, v in (("pos_scale", pos_scale), ("motion_scale", motion_scale), ("delta_scale", delta_scale)):
-            if not float(v) > 0:
-                raise ValueError(f"{name} must be > 0, got {float(v)}")
-        with torch.no_grad():
-            self.pos_center.copy_(torch.as_tensor(pos_center, dtype=torch.float32))
-            self.pos_scale.fill_(float(pos_scale))
-            self.motion_scale.fill_(float(motion_scale))
-            self.delta_scale.fill_(float(delta_scale))
-
-    def as_dict(self) -> dict:
-        return {"pos_center": [float(v) for v in self.pos_center], "pos_scale": float(self.pos_scale),
-                "motion_scale": float(self.motion_scale), "delta_scale": float(self.delta_scale)}
 
 
 class SelfAttention(nn.Module):
@@ -166,71 +132,7 @@ class EncoderBlock(nn.Module):
         return z, w
 
 
-def tool_motion(actions: torch.Tensor, tool_arm: torch.Tensor) -> torch.Tensor:
-    """Per tool point and step, its arm's displacement: columns 3a..3a+3 of the action.
-
-    Args:
-        actions: (B, H, A) end-effector displacements, A = 3 per arm.
-        tool_arm: (M,) or (B, M) arm index of each tool point.
-    Returns:
-        (B, H, M, 3)
-    """
-    B, H, A = actions.shape
-    arm = tool_arm.long()
-    if arm.dim() == 1:
-        arm = arm.expand(B, -1)  # (B, M)
-    cols = (3 * arm.unsqueeze(-1) + torch.arange(3, device=arm.device)).unsqueeze(1).expand(B, H, -1, 3)
-    return actions.unsqueeze(2).expand(B, H, arm.shape[1], A).gather(3, cols)
-
-
-def unroll(step, obj_x, onehot, tool_x, tool_u, obj_mask=None, tool_mask=None) -> torch.Tensor:
-    """Autoregressive rollout shared by every architecture: the model is fed its own predictions
-    and the tool points move by their commanded motion (inputs, not predictions).
-
-    Args:
-        step: `(x (B,N,3), onehot, tool_x (B,M,3), tool_u (B,M,3), obj_mask, tool_mask) -> (B,N,3)`.
-        tool_u: (B, H, M, 3) from `tool_motion`.
-    Returns:
-        (B, H, N, 3) object particles after each step.
-    """
-    out = []
-    x, tx = obj_x, tool_x
-    for t in range(tool_u.shape[1]):
-        x = step(x, onehot, tx, tool_u[:, t], obj_mask, tool_mask)
-        tx = tx + tool_u[:, t]
-        out.append(x)
-    return torch.stack(out, dim=1)
-
-
-class MaterialOneHot(nn.Module):
-    """Material code -> one-hot row over a model's materials (shared by every architecture).
-
-    Code 0 (end effector) is not among the materials and maps to the zero row (paper: m = 0 for
-    tool particles); any other unknown code is an error. The lookup tables are non-persistent
-    buffers, rebuilt from the config, so checkpoints hold none of this.
-    """
-
-    def __init__(self, materials: tuple[int, ...]):
-        super().__init__()
-        self.materials = tuple(materials)
-        lut = torch.zeros(256, len(self.materials))
-        for i, m in enumerate(self.materials):
-            lut[m, i] = 1.0
-        self.register_buffer("lut", lut, persistent=False)
-        known = torch.zeros(256, dtype=torch.bool)
-        known[list(self.materials)] = True
-        self.register_buffer("known", known, persistent=False)
-
-    def forward(self, material: torch.Tensor) -> torch.Tensor:
-        """(..., N) integer codes -> (..., N, C) float one-hot."""
-        material = material.long()
-        if not bool(self.known[material].all()):
-            bad = sorted(set(material.flatten().tolist()) - set(self.materials))
-            raise ValueError(f"material codes {bad} unknown to this model (knows {list(self.materials)})")
-        return self.lut[material]
-
-
-class ParticleFormer(nn.Module):
+class ParticleFormer(StepModel):
     """The network ``x_{t+1} = f(x_t, u_t, M)`` (paper Eq. 1-5), batched with padding masks."""
 
     kind = KIND
@@ -302,35 +204,6 @@ class ParticleFormer(nn.Module):
         dx = self.f_pred(self.ln_f(z[:, :N])) * nm.delta_scale  # (B, N, 3), Eq. 4
         x_next = obj_x + dx  # Eq. 5
         return (x_next, weights) if need_weights else x_next
-
-    def rollout(
-        self,
-        obj_x: torch.Tensor,
-        material: torch.Tensor,
-        tool_x: torch.Tensor,
-        tool_arm: torch.Tensor,
-        actions: torch.Tensor,
-        obj_mask: torch.Tensor | None = None,
-        tool_mask: torch.Tensor | None = None,
-    ) -> torch.Tensor:
-        """Autoregressive H-step rollout, fed its own predictions (differentiable).
-
-        Args:
-            obj_x: (B, N, 3) object particles at the start.
-            material: (N,) or (B, N) material codes.
-            tool_x: (B, M, 3) tool points at the start.
-            tool_arm: (M,) or (B, M) arm index of each tool point.
-            actions: (B, H, A) commanded displacement per arm and step.
-            obj_mask, tool_mask: optional padding masks (B, N) / (B, M).
-
-        Returns:
-            (B, H, N, 3) object particles after each step.
-        """
-        B, H, A = actions.shape
-        if A != self.cfg.action_dim:
-            raise ValueError(f"actions have width {A}, model expects action_dim={self.cfg.action_dim}")
-        onehot = self.material_onehot(material)  # (N, C) or (B, N, C)
-        return unroll(self.step, obj_x, onehot, tool_x, tool_motion(actions, tool_arm), obj_mask, tool_mask)
 
 
 register_arch(KIND, ParticleFormerConfig, ParticleFormer)

@@ -16,7 +16,7 @@ Adding an architecture (the GBND baseline in ``services/worldmodel/gbnd.py`` plu
    JSON-like data (it is stored in the checkpoint) and ``Config(**asdict(cfg))`` must rebuild it.
 2. An ``nn.Module`` built as ``Net(cfg)`` with:
    - ``cfg``: the config;
-   - ``norm``: a ``services.worldmodel.model.Normalizer`` (buffers pos_center, pos_scale,
+   - ``norm``: a ``services.worldmodel.layers.Normalizer`` (buffers pos_center, pos_scale,
      motion_scale, delta_scale; the trainer calls ``net.norm.set(...)`` from dataset statistics
      before training; the net must apply them itself);
    - ``rollout(obj_x (B,N,3), material (N,)|(B,N), tool_x (B,M,3), tool_arm (M,)|(B,M),
