@@ -77,7 +77,7 @@ services:
     <<: *pf-service
     command: ["pf", "planner", "--scene", "demo", "--model", "particleformer", "--arm", "left",
               "--http-port", "8700", "--samples", "32", "--iterations", "1", "--horizon", "5",
-              "--snapshot-max-age", "5.0", "--rollout-timeout", "10.0"]
+              "--snapshot-max-age", "2.0", "--rollout-timeout", "10.0"]
     volumes:
       - ../models:/app/models:ro
       - ../data:/app/data
