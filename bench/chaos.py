@@ -1,0 +1,259 @@
+"""Chaos benchmark: the closed loop under `pf up` while services are killed with SIGKILL.
+
+    python bench/chaos.py [--kills 30] [--seed 0] [--truth-particles] [--gap 3 8] [--recover-timeout 90]
+
+Runs the whole system (`running_system`, the processes `pf up` runs, logged in and behind the
+access control), gives the planner box goals one after the other, and every ``--gap`` seconds
+(uniform) kills one process, drawn at random from the router, sim, perception (unless
+``--truth-particles``), world model, planner and bridge, with SIGKILL (no clean-up runs). The
+launcher's supervisor restarts it. Meanwhile the benchmark, logged in as the operator, watches:
+
+- **recovered**: the killed process runs again (a new pid), its liveliness token is back, and the
+  planner's `/readyz` answers 200 (world model answering, bridge state and snapshot fresh); the
+  time from the kill to then is the recovery time. Not within ``--recover-timeout``: not recovered.
+- **commands from a stale snapshot**: every Plan the planner publishes after sending a command names
+  the snapshot it was computed from (``snapshot_seq``); its age is the time from that snapshot's
+  arrival here to the plan's arrival here. Over the planner's bound (``--snapshot-max-age`` of
+  `pf up`) plus ``--slack`` (transport), it counts.
+- **fence breaches**: robot states whose tool position is outside the bridge's fence by more than
+  1 mm.
+- **data lost**: goals the planner no longer holds after a kill (its goal lives in memory: a killed
+  planner loses it, and the benchmark sends it again), worlds the simulator rebuilt (a killed
+  simulator starts its world over: the goal is drawn again), and kills after which no plan followed.
+
+Prints a line per kill, then a table of recovery times per service (median, max) and the totals.
+Exits 1 when a kill was not recovered, a command came from a stale snapshot or the arm left the
+fence.
+"""
+
+from __future__ import annotations
+
+import argparse
+import collections
+import dataclasses
+import math
+import os
+import random
+import signal
+import statistics
+import sys
+import threading
+import time
+from pathlib import Path
+
+import httpx
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from services.common import keys  # noqa: E402
+from services.common.messages import ParticleSnapshot, Plan, RobotState, SimControl, SimStatus  # noqa: E402
+from services.launcher.demo import DemoOptions, box_demo_goal  # noqa: E402
+from services.launcher.system import PLANNER_CPU_FLAGS, SERVICE_OF_COMMAND, SystemOptions  # noqa: E402
+from services.launcher.up import free_port, running_system  # noqa: E402
+from services.robot_bridge.settings import BridgeSettings  # noqa: E402
+
+ARM = "left"
+
+
+class Watch:
+    """What the benchmark sees on the bus: snapshot arrivals, plans and their snapshot's age,
+    robot states outside the fence."""
+
+    def __init__(self, bound: float, slack: float, fence_lo: np.ndarray, fence_hi: np.ndarray) -> None:
+        self.bound, self.slack = bound, slack
+        self.lo, self.hi = fence_lo - 1e-3, fence_hi + 1e-3
+        self.lock = threading.Lock()
+        self.arrived: collections.OrderedDict[int, float] = collections.OrderedDict()
+        self.plans = 0
+        self.stale: list[float] = []
+        self.unknown_snapshot = 0
+        self.ages: list[float] = []
+        self.states = 0
+        self.breaches = 0
+        self.max_x = -math.inf
+
+    def on_snapshot(self, snap: ParticleSnapshot, key: str) -> None:
+        with self.lock:
+            self.arrived[int(snap.seq)] = time.monotonic()
+            while len(self.arrived) > 5000:
+                self.arrived.popitem(last=False)
+
+    def on_plan(self, plan: Plan, key: str) -> None:
+        now = time.monotonic()
+        with self.lock:
+            self.plans += 1
+            t = self.arrived.get(int(plan.snapshot_seq))
+            if t is None:
+                self.unknown_snapshot += 1
+                return
+            age = now - t
+            self.ages.append(age)
+            if age > self.bound + self.slack:
+                self.stale.append(age)
+
+    def on_state(self, state: RobotState, key: str) -> None:
+        p = np.asarray(state.ee_pose[:3], dtype=np.float64)
+        with self.lock:
+            self.states += 1
+            self.max_x = max(self.max_x, float(p[0]))
+            if bool(np.any(p < self.lo) or np.any(p > self.hi)):
+                self.breaches += 1
+
+
+def bound_of_planner() -> float:
+    flags = list(PLANNER_CPU_FLAGS)
+    return float(flags[flags.index("--snapshot-max-age") + 1])
+
+
+def service_name(spec_argv: list[str]) -> str:
+    """The liveliness service of a supervisor spec ("router" for the router)."""
+    cmd = spec_argv[spec_argv.index("services.cli") + 1]
+    return "router" if cmd == "bus" else SERVICE_OF_COMMAND[cmd]
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--kills", type=int, default=30, help="processes to kill (default 30)")
+    ap.add_argument("--seed", type=int, default=0, help="seed of the kill schedule and the goals")
+    ap.add_argument("--gap", type=float, nargs=2, default=(3.0, 8.0), metavar=("LO", "HI"),
+                    help="seconds between a recovery and the next kill, uniform (default 3 8)")
+    ap.add_argument("--recover-timeout", type=float, default=90.0, help="seconds a recovery may take (default 90)")
+    ap.add_argument("--slack", type=float, default=0.3,
+                    help="transport allowance on the snapshot bound, seconds (default 0.3)")
+    ap.add_argument("--truth-particles", action="store_true", help="no perception: the simulator publishes particles")
+    ap.add_argument("--log", default="reports/chaos/services.log", help="the services' log (default reports/chaos/)")
+    args = ap.parse_args()
+    rng = random.Random(args.seed)
+    opts = SystemOptions(task="box_pushing", truth_particles=args.truth_particles, api_port=free_port(),
+                         seed=args.seed)
+    fence = BridgeSettings(arm=ARM)
+    watch = Watch(bound_of_planner(), args.slack, np.array(fence.fence_min), np.array(fence.fence_max))
+    Path(args.log).parent.mkdir(parents=True, exist_ok=True)
+    rows: list[dict] = []
+    goals_sent = goals_lost = worlds_reset = no_plan_after = 0
+    with open(args.log, "w") as log_file, running_system(opts, 180.0, out=log_file,
+                                                         progress=lambda s: print(s, flush=True)) as (sup, bus, ready):
+        if not ready:
+            print(f"chaos: the system did not come up; see {args.log}")
+            return 1
+        bus.subscribe(keys.particles(opts.scene), ParticleSnapshot, watch.on_snapshot)
+        bus.subscribe(keys.planner_plan(opts.scene), Plan, watch.on_plan)
+        bus.subscribe(keys.robot_state(ARM), RobotState, watch.on_state)
+        truth = bus.subscribe_latest(keys.particles_truth(opts.scene), ParticleSnapshot)
+        api = httpx.Client(base_url=f"http://127.0.0.1:{opts.api_port}", timeout=3.0)
+        names = {spec.name: service_name(spec.argv) for spec in sup.specs()}
+        goal_n = 0
+
+        def send_goal(reset: bool) -> bool:
+            nonlocal goal_n, goals_sent
+            try:
+                if reset:
+                    bus.query(keys.sim_control(opts.scene), SimControl(command="reset", seed=args.seed + goal_n),
+                              SimStatus, timeout=20.0)
+                    time.sleep(0.5)
+                snap = truth.wait(10.0)
+                if snap is None:
+                    return False
+                goal = box_demo_goal(DemoOptions(system=dataclasses.replace(opts, seed=args.seed + goal_n),
+                                                 goal="random"), snap)
+                goal_n += 1
+                resp = api.post("/goal", json={**goal.body, "start": True})
+                goals_sent += 1
+                return resp.status_code < 400
+            except Exception as exc:  # the planner or the sim may be the one just killed
+                print(f"chaos: sending a goal failed: {exc!r}")
+                return False
+
+        def planner_state() -> str:
+            try:
+                return api.get("/status").json().get("state", "?")
+            except (httpx.HTTPError, ValueError):
+                return "unreachable"
+
+        def ready_now() -> bool:
+            try:
+                return api.get("/readyz").status_code == 200
+            except httpx.HTTPError:
+                return False
+
+        send_goal(reset=True)
+        for i in range(args.kills):
+            t_gap = time.monotonic() + rng.uniform(*args.gap)
+            while time.monotonic() < t_gap:
+                if planner_state() in ("reached", "failed", "idle", "stopped"):
+                    send_goal(reset=True)
+                time.sleep(0.5)
+            pids = sup.pids()
+            candidates = [n for n, pid in pids.items() if pid]
+            name = rng.choice(candidates)
+            old = pids[name]
+            plans_before = watch.plans
+            os.kill(old, signal.SIGKILL)
+            t_kill = time.monotonic()
+            recovered = None
+            while time.monotonic() - t_kill < args.recover_timeout:
+                pid = sup.pids().get(name)
+                if pid and pid != old:
+                    token = names[name] == "router" or any(f"/alive/{names[name]}/" in t for t in bus.alive())
+                    if token and ready_now():
+                        recovered = time.monotonic() - t_kill
+                        break
+                time.sleep(0.2)
+            lost = ""
+            if recovered is not None:
+                state = planner_state()
+                if name == "sim":
+                    worlds_reset += 1
+                    lost = "world rebuilt: new goal"
+                    send_goal(reset=True)
+                elif state in ("idle", "unreachable") or name == "planner":
+                    goals_lost += 1
+                    lost = "goal lost: sent again"
+                    send_goal(reset=False)
+                t_plan = time.monotonic() + 15.0
+                while watch.plans == plans_before and time.monotonic() < t_plan:
+                    if planner_state() in ("reached", "failed", "idle", "stopped"):
+                        send_goal(reset=True)
+                    time.sleep(0.3)
+                if watch.plans == plans_before:
+                    no_plan_after += 1
+                    lost = (lost + "; " if lost else "") + "no plan within 15 s"
+            rows.append({"name": name, "recovered": recovered, "lost": lost})
+            print(f"kill {i + 1:3d}/{args.kills}: {name:<12} " + (f"recovered in {recovered:5.1f} s" if recovered
+                  is not None else f"NOT recovered within {args.recover_timeout:.0f} s") + (f"  ({lost})" if lost
+                  else ""), flush=True)
+        restarts = sup.restarts()
+    ok = [r for r in rows if r["recovered"] is not None]
+    print()
+    print(f"chaos: {len(rows)} kills over {len({r['name'] for r in rows})} services, box_pushing, "
+          f"{'truth particles' if args.truth_particles else 'perception on'}, seed {args.seed}")
+    print("| service | kills | recovered | recovery s (median) | recovery s (max) |")
+    print("|---|---|---|---|---|")
+    for name in sorted({r["name"] for r in rows}):
+        mine = [r for r in rows if r["name"] == name]
+        times = [r["recovered"] for r in mine if r["recovered"] is not None]
+        med = f"{statistics.median(times):.1f}" if times else "-"
+        mx = f"{max(times):.1f}" if times else "-"
+        print(f"| {name} | {len(mine)} | {len(times)}/{len(mine)} | {med} | {mx} |")
+    with watch.lock:
+        ages = sorted(watch.ages)
+        print(f"recovered: {len(ok)}/{len(rows)} ({100 * len(ok) / max(1, len(rows)):.0f} %)")
+        print(f"plans seen: {watch.plans}; snapshot age at the plan: median {statistics.median(ages):.2f} s, "
+              f"max {ages[-1]:.2f} s (bound {watch.bound:g} s + {watch.slack:g} s slack)" if ages else
+              f"plans seen: {watch.plans}")
+        print(f"commands from a stale snapshot: {len(watch.stale)}"
+              + (f" (ages {', '.join(f'{a:.2f}' for a in watch.stale[:10])} s)" if watch.stale else ""))
+        print(f"plans naming a snapshot not seen here: {watch.unknown_snapshot}")
+        print(f"robot states: {watch.states}; fence breaches: {watch.breaches} (max x {watch.max_x:.3f} m, "
+              f"fence x <= {fence.fence_max[0]:.2f} m)")
+    print(f"data lost: goals the planner lost {goals_lost} (sent again), worlds the simulator rebuilt "
+          f"{worlds_reset}, kills with no plan after recovery {no_plan_after}; goals sent {goals_sent}")
+    print(f"supervisor restarts: {restarts}")
+    bad = len(ok) < len(rows) or watch.stale or watch.breaches
+    return 1 if bad else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
