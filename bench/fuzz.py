@@ -1,6 +1,6 @@
 """Decoder fuzzer: mutated payloads of every message type must decode or raise `WireError`.
 
-    python bench/fuzz.py [--inputs 100000] [--seed 0] [--max-seconds 0]
+    python bench/fuzz.py [--inputs 100000] [--seed 0] [--max-seconds 0] [--http 20000]
 
 Starts from one valid encoded instance per registered message type (`samples.all_messages`),
 mutates it and decodes the result as that type. Mutations are byte-level (flips, truncation,
@@ -15,6 +15,9 @@ Outcomes: `ok` (decoded), `WireError`, any other exception (by type name) and `h
 over 1 s; a decode still running after 10 s is interrupted). Prints a table per message type, a
 total line, the first example of every other outcome, the time and the peak RSS. Exits 1 when any
 outcome other than ok / WireError happened.
+
+Then ``--http`` requests to every route of the planner's HTTP API (``bench/fuzz_http.py``), counted
+by status class per route; only 2xx, 4xx and /readyz's 503 are acceptable.
 """
 
 from __future__ import annotations
@@ -459,6 +462,8 @@ def main() -> int:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--max-seconds", type=float, default=0.0,
                         help="stop early after this many seconds (0: no limit)")
+    parser.add_argument("--http", type=int, default=20_000,
+                        help="mutated requests to the planner's HTTP routes after the decoder (0: none)")
     args = parser.parse_args()
 
     def on_alarm(signum, frame):
@@ -532,7 +537,34 @@ def main() -> int:
         print(f"mutations that could not be packed (redrawn): {mutator_errors}")
     peak_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024  # KiB on Linux
     print(f"peak RSS {peak_mb:.0f} MiB ({setup_mb:.0f} MiB after setup)")
-    return 1 if n_other or total["hang"] else 0
+    bad = n_other + total["hang"]
+    if args.http:
+        bad += http_fuzz(args.http, args.seed)
+    return 1 if bad else 0
+
+
+def http_fuzz(n: int, seed: int) -> int:
+    """Run ``fuzz_http`` and print its table; returns the count of outcomes other than 2xx / 4xx."""
+    import logging
+
+    import fuzz_http
+
+    logging.disable(logging.WARNING)  # the app logs every refused request once per kind; the table says it all
+    t0 = time.perf_counter()
+    outcomes, by_route, slowest, examples = fuzz_http.run(n, seed)
+    elapsed = time.perf_counter() - t0
+    print(f"\nHTTP fuzz: {sum(outcomes.values())} requests to the planner API, seed {seed}, {elapsed:.1f} s, "
+          f"slowest {slowest * 1e3:.1f} ms")
+    kinds = sorted(set(outcomes), key=lambda k: (k not in fuzz_http.ACCEPTED, k))
+    print(f"{'method route':<22} " + " ".join(f"{k:>8}" for k in kinds))
+    for route in sorted(by_route):
+        print(f"{route:<22} " + " ".join(f"{by_route[route][k]:>8}" for k in kinds))
+    print(f"{'total':<22} " + " ".join(f"{outcomes[k]:>8}" for k in kinds))
+    for outcome, text in examples.items():
+        print(f"first {outcome}: {text}")
+    peak_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    print(f"peak RSS {peak_mb:.0f} MiB")
+    return sum(v for k, v in outcomes.items() if k not in fuzz_http.ACCEPTED)
 
 
 if __name__ == "__main__":

@@ -12,7 +12,8 @@ Identities (SPEC section 7) and what each may do (``capabilities``; scene and mo
 sim            publish camera frames and ground truth (``pf/particles/*_truth``), serve the
                simulator's control and its arms (``pf/sim/*/robot/*``); with
                ``sim_publishes_particles`` also publish and serve ``pf/particles/*``
-perception     receive camera frames, publish and serve ``pf/particles/*``
+perception     receive camera frames and robot state (the tool points), publish and serve
+               ``pf/particles/*``
 worldmodel     serve rollouts and model cards
 planner        receive particles, goals and robot state; publish plans and goals; query the
                world model and ``pf/robot/*/command``
@@ -96,7 +97,8 @@ def capabilities(sim_publishes_particles: bool = False) -> dict[str, dict[str, t
     sim_particles = (TRUTH, PARTICLES) if sim_publishes_particles else (TRUTH,)
     caps = {
         "sim": {"pub": (CAMERA, *sim_particles), "serve": (SIM_CONTROL, SIM_ROBOT, *sim_particles)},
-        "perception": {"sub": (CAMERA,), "pub": (PARTICLES,), "serve": (PARTICLES,)},
+        # robot state: perception places each arm's tool points from it
+        "perception": {"sub": (CAMERA, ROBOT_STATE), "pub": (PARTICLES,), "serve": (PARTICLES,)},
         "worldmodel": {"serve": (ROLLOUT, MODEL_INFO)},
         "planner": {"sub": (PARTICLES_READ, GOAL, ROBOT_STATE), "pub": (PLAN, GOAL),
                     "query": (ROLLOUT, MODEL_INFO, ROBOT_COMMAND)},

@@ -1,5 +1,5 @@
-"""`pf up` as an attacker on the same machine meets it: real processes (router, sim, bridge) with
-the logins and access control of ``services.common.security``.
+"""`pf up` as an attacker on the same machine meets it: real processes (router, sim, perception,
+bridge) with the logins and access control of ``services.common.security``.
 
 What is tried: connecting without a login; an viewer (logged in, not authorised) driving the
 simulated arm past the bridge's fence or sending commands; the operator sending a command past
@@ -19,7 +19,7 @@ import pytest
 
 from services.common import keys
 from services.common.bus import Bus, NoReply
-from services.common.messages import CommandAck, RobotCommand, RobotState
+from services.common.messages import CommandAck, ParticleSnapshot, RobotCommand, RobotState
 from services.common.settings import ServiceSettings
 from tests.conftest import REPO, free_port, pf_command, wait_until
 
@@ -29,7 +29,7 @@ FENCE_X = 0.75  # BridgeSettings.fence_max[0]
 @pytest.fixture(scope="module")
 def system(tmp_path_factory):
     creds = tmp_path_factory.mktemp("up") / "credentials"
-    proc = subprocess.Popen(pf_command("up", "--task", "box_pushing", "--truth-particles", "--no-planner",
+    proc = subprocess.Popen(pf_command("up", "--task", "box_pushing", "--no-planner",
                                        "--credentials", str(creds), "--api-port", str(free_port()),
                                        "--ready-timeout", "120"),
                             cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
@@ -87,6 +87,17 @@ def test_only_the_router_listens_and_only_on_loopback(system):
     assert len(found) == 1, found  # sim and bridge are clients: they listen nowhere
     (addrs,) = found.values()
     assert all(ip == "127.0.0.1" for ip, _ in addrs), addrs
+
+
+def test_every_service_gets_what_it_needs_through_the_access_control(system):
+    proc, creds = system
+    with Bus.open(login(proc, creds, "viewer"), "tool") as viewer:
+        snaps = viewer.subscribe_latest(keys.particles("demo"), ParticleSnapshot)
+        # perception sees the camera (from sim) and the arm's state (from the bridge): its snapshots
+        # carry the tool's points, and the box's
+        assert wait_until(lambda: (s := snaps.get()) is not None and len(s.ee_points) > 0, 30.0)
+        snap = snaps.get()
+        assert snap.source == "perception" and len(snap.points) > 0
 
 
 def test_no_login_no_session(system):

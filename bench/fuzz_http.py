@@ -1,0 +1,164 @@
+"""HTTP half of `bench/fuzz.py`: mutated requests to every route of the planner's API.
+
+The app is the one `pf planner` serves (`services.planner.service.build`, its own Zenoh session
+on loopback, a token required on mutating routes), with one particle snapshot published so that
+goal checks have objects to check against; requests go through Starlette's in-process client
+(the ASGI app itself, middleware included, no socket). Each request draws a method (GET, POST,
+PUT, DELETE, PATCH, HEAD), a path (every route, a route with a suffix or a query string, a random
+path), the token (right, wrong, missing, in either header) and a body: a valid goal of each kind
+mutated (a field replaced by a value of the wrong type, NaN / Infinity / huge numbers, huge or
+negative ids, a missing or unknown field, deep nesting, long lists, long strings), raw bytes,
+broken JSON, a wrong content type, or an oversized body (over the 4 MiB limit).
+
+Outcomes: the status class (2xx, 4xx), 5xx, an exception out of the client, and `hang` (one
+request over 1 s). Only 2xx, 4xx and `/readyz`'s 503 (not ready: this planner has no world model
+or robot behind it) are acceptable.
+"""
+
+from __future__ import annotations
+
+import json
+import random
+import time
+from collections import Counter
+
+import numpy as np
+
+TOKEN = "fuzz-token"
+ROUTES = ("/", "/healthz", "/readyz", "/status", "/metrics", "/plan", "/goal", "/start", "/stop", "/openapi.json",
+          "/docs")
+METHODS = ("GET", "POST", "POST", "POST", "PUT", "DELETE", "PATCH", "HEAD")
+HANG_S = 1.0
+#: the outcomes that are answers: success, a refusal, and /readyz's "not ready"
+ACCEPTED = ("2xx", "4xx", "503 ready")
+
+
+def valid_bodies() -> list[dict]:
+    return [
+        {"points": [[0.4, 0.0, 0.05], [0.41, 0.01, 0.05]], "tolerance": 0.01, "name": "cloud"},
+        {"shift": [0.03, 0.0, 0.0], "tolerance": 0.01},
+        {"object_id": 1, "pose": [0.45, 0.05, 0.2], "tolerance": 0.02, "yaw_tolerance": 0.2, "start": False},
+    ]
+
+
+def wrong(rng: random.Random):
+    return rng.choice([
+        None, True, -1, 0, 2**63, -(2**63), 1e308, -1e308, 1e-320, "NaN", "Infinity", "-Infinity", "", "x" * 10_000,
+        [], [[]], [None] * 3, [1, 2], [1, 2, 3, 4], [[1, 2, 3]] * 70_000, {}, {"a": 1}, ["a", "b", "c"],
+        [float("inf")] * 3, 3.5, -0.0, [0.1, 0.2, float("nan")], [1e20, 0, 0], [[0.1, 0.2, 0.3]] * 3,
+    ])
+
+
+def body_bytes(rng: random.Random) -> tuple[bytes | None, str]:
+    """(body, content type) of one request."""
+    kind = rng.random()
+    if kind < 0.1:
+        return None, "application/json"
+    if kind < 0.15:
+        return rng.randbytes(rng.randint(1, 4096)), rng.choice(["application/json", "text/plain",
+                                                                 "application/octet-stream"])
+    if kind < 0.2:
+        return b'{"points": [[0.1, 0.2, ' + b"[" * rng.randint(1, 5000), "application/json"
+    if kind < 0.22:
+        return b'{"points": ' + b" " * (4 << 20) + b"[]}", "application/json"  # over the size limit
+    if kind < 0.25:
+        depth = rng.randint(10, 3000)  # written as text: json.dumps itself cannot nest this deep
+        return b'{"points": ' + b"[" * depth + b"1" + b"]" * depth + b"}", "application/json"
+    body = dict(rng.choice(valid_bodies()))
+    for _ in range(rng.randint(0, 3)):
+        op = rng.random()
+        keys = list(body) or ["points"]
+        if op < 0.5:
+            body[rng.choice(keys + ["object_id", "pose", "shift", "points", "tolerance"])] = wrong(rng)
+        elif op < 0.7:
+            body.pop(rng.choice(keys), None)
+        elif op < 0.85:
+            body[rng.choice(["extra", "__proto__", "start", "name", "yaw_tolerance"])] = wrong(rng)
+        else:
+            body["object_id"] = rng.choice([-1, 10**20, 65536, 2, 1, 0, 99, 1.5, "1"])
+    text = json.dumps(body, allow_nan=True)
+    return text.encode(), rng.choice(["application/json"] * 8 + ["text/plain", "application/x-www-form-urlencoded"])
+
+
+def path(rng: random.Random) -> str:
+    r = rng.random()
+    base = rng.choice(ROUTES)
+    if r < 0.8:
+        return base
+    if r < 0.9:
+        return base + rng.choice(["/", "/x", "?a=1", "?" + "b" * 5000, "%00", "/../status", "//"])
+    return "/" + "".join(rng.choice("abc/%.-_") for _ in range(rng.randint(1, 40)))
+
+
+def headers(rng: random.Random, content_type: str) -> dict:
+    h = {"content-type": content_type}
+    r = rng.random()
+    if r < 0.5:
+        h["authorization"] = f"Bearer {TOKEN}"
+    elif r < 0.6:
+        h["x-pf-token"] = TOKEN
+    elif r < 0.8:
+        h["authorization"] = rng.choice(["Bearer wrong", "Basic abc", "Bearer", "", "Bearer " + "t" * 10_000])
+    return h
+
+
+def snapshot():
+    from services.common.messages import ObjectInfo, ParticleSnapshot
+
+    pts = np.random.default_rng(0).uniform([0.35, -0.05, 0.0], [0.45, 0.05, 0.05], (60, 3)).astype(np.float32)
+    return ParticleSnapshot(seq=1, scene="fuzz", points=pts, material=np.ones(60, np.uint8),
+                            object_id=np.ones(60, np.uint16), objects=[ObjectInfo(id=1, name="box", material=1)],
+                            ee_points=np.array([[0.3, 0.0, 0.05]], np.float32), source="sim-truth")
+
+
+def run(n: int, seed: int) -> tuple[Counter, dict[str, Counter], float, dict[str, str]]:
+    """Send ``n`` requests. Returns (outcomes, outcomes by route, slowest request s, first example of
+    each bad outcome)."""
+    from fastapi.testclient import TestClient
+
+    from services.common import keys
+    from services.common.bus import Bus
+    from services.common.settings import ServiceSettings
+    from services.launcher.up import free_port
+    from services.planner.service import build
+    from services.planner.settings import PlannerSettings
+
+    rng = random.Random(seed)
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    outcomes: Counter = Counter()
+    by_route: dict[str, Counter] = {}
+    examples: dict[str, str] = {}
+    slowest = 0.0
+    settings = PlannerSettings(scene="fuzz", listen=[endpoint], http_port=free_port(), api_token=TOKEN,
+                               multicast_scouting=False)
+    with Bus.open(settings, "planner") as bus, \
+            Bus.open(ServiceSettings(connect=[endpoint], multicast_scouting=False), "fuzz") as world:
+        _controller, app = build(settings, bus)
+        publisher = world.publisher(keys.particles("fuzz"), type(snapshot()))
+        snap = snapshot()
+        for _ in range(50):  # until the planner has it
+            publisher.put(snap)
+            time.sleep(0.05)
+        with TestClient(app, raise_server_exceptions=False) as client:
+            for i in range(n):
+                method, url = rng.choice(METHODS), path(rng)
+                body, ctype = body_bytes(rng)
+                t0 = time.perf_counter()
+                try:
+                    resp = client.request(method, url, content=body, headers=headers(rng, ctype))
+                    code = resp.status_code
+                    outcome = f"{code // 100}xx"
+                except Exception as exc:  # the app let an exception out
+                    outcome, code = f"exception {type(exc).__name__}", 0
+                dt = time.perf_counter() - t0
+                slowest = max(slowest, dt)
+                if dt > HANG_S:
+                    outcome = "hang"
+                route = url.split("?")[0] if url.split("?")[0] in ROUTES else "other"
+                if code == 503 and route == "/readyz":
+                    outcome = "503 ready"  # "not ready, because ..." is /readyz's answer, not a failure
+                outcomes[outcome] += 1
+                by_route.setdefault(f"{method} {route}", Counter())[outcome] += 1
+                if outcome not in ACCEPTED and outcome not in examples:
+                    examples[outcome] = f"{method} {url[:80]} body {(body or b'')[:120]!r}: {code}"
+    return outcomes, by_route, slowest, examples
