@@ -54,7 +54,7 @@ import numpy as np
 from services.common.logs import FaultCounter
 from services.common.messages import Goal, ParticleSnapshot, Plan
 from services.planner.costs import CostConfig, PlanningCost, goal_cost
-from services.planner.dynamics import ModelUnavailable
+from services.planner.dynamics import Dynamics, ModelUnavailable
 from services.planner.mppi import MPPI, MPPIConfig, PlanResult
 from services.planner.robot import RobotUnavailable
 from services.planner.state import PlanState
@@ -103,14 +103,14 @@ class Controller:
         config: a ``ControllerConfig``.
         mppi_config: MPPI settings (action_dim = 3 per arm).
         cost_config: cost settings.
-        dynamics: ``dynamics(PlanState, actions (B, H, A)) -> (B, T, N, 3)``, with ``ping()``.
+        dynamics: the world model (``Dynamics``: ``dynamics(PlanState, actions (B, H, A)) -> (B, T, N, 3)``).
         snapshots: ``() -> (ParticleSnapshot | None, age_s)``, the newest snapshot.
         robot: ``send(action (A,)) -> acks``, ``present() -> (bool, reason)``, ``stop()``.
         publish: ``publish(Plan)``.
     """
 
     def __init__(self, config: ControllerConfig, mppi_config: MPPIConfig, cost_config: CostConfig,
-                 dynamics: Any, snapshots: Callable[[], tuple[ParticleSnapshot | None, float]],
+                 dynamics: Dynamics, snapshots: Callable[[], tuple[ParticleSnapshot | None, float]],
                  robot: Any, publish: Callable[[Plan], None] = lambda plan: None) -> None:
         if mppi_config.action_dim != 3 * len(config.arms):
             raise ValueError(f"MPPIConfig.action_dim {mppi_config.action_dim} != 3 x {len(config.arms)} arms")
@@ -276,9 +276,8 @@ class Controller:
                 with self._lock:
                     if self.goal is goal:
                         self._cost, self._cost_goal = cost, goal
-                set_remote_task = getattr(self.dynamics, "set_remote_task", None)
-                if set_remote_task is not None:  # a rollout service that can compute the task cost
-                    set_remote_task(cost.remote_task())
+                if self.dynamics.remote_costs:  # a rollout service that computes the task cost
+                    self.dynamics.set_remote_task(cost.remote_task())
             self._step_cost = cost
             reached, error = cost.reached(state, goal.tolerance, goal.yaw_tolerance)
             current = float(cost.task(state, state.points[None])[0])

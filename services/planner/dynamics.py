@@ -10,18 +10,18 @@ one does) then cannot make such a pass look like a push, and all the no-contact 
 same task cost, which leaves the planning cost's contact shaping to order them. Grasped objects
 (the gripper sits on a particle) and everything a tool comes near are left to the model.
 
-Every dynamics is ``dynamics(state: PlanState, actions (B, H, A)) -> (B, T, N, 3)`` predicted particles,
-T = H (trajectory) or 1 (final states only), or ``RemoteCosts`` when the service computes the
-task cost. Failures of the remote model surface as
-``ModelUnavailable`` so the controller can hold and retry.
+What the controller and MPPI need of a dynamics object is the ``Dynamics`` protocol:
+``dynamics(state: PlanState, actions (B, H, A)) -> (B, T, N, 3)`` predicted particles, T = H
+(trajectory) or 1 (final states only), or ``RemoteCosts`` when the service computes the task
+cost (``remote_costs``, against the goal given to ``set_remote_task``); a ``name`` and ``ping``.
+Failures of the remote model surface as ``ModelUnavailable`` so the controller can hold and retry.
 
 Legend: B samples, H horizon, A action width, N particles, M tool points.
 """
 
 from __future__ import annotations
 
-import logging
-from typing import Any
+from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 import torch
@@ -29,11 +29,41 @@ import torch
 from services.common import keys
 from services.common.bus import Bus, NoReply, RemoteError
 from services.common.codec import WireError
-from services.common.messages import ObjectInfo, ParticleSnapshot, RolloutReply, RolloutRequest
+from services.common.messages import ModelCard, ObjectInfo, ParticleSnapshot, RolloutReply, RolloutRequest
 from services.planner.costs import RemoteCosts, point_segment_distance
 from services.planner.state import PlanState, tool_path
 
-log = logging.getLogger(__name__)
+#: what a rollout service needs to compute the task cost itself: goal cloud (K, 3) and cost
+#: weights (``PlanningCost.remote_task()``)
+RemoteTask = tuple[np.ndarray, dict[str, float]]
+
+
+@runtime_checkable
+class Dynamics(Protocol):
+    """What the controller and MPPI need of a world model.
+
+    Subclass it to inherit the defaults (``ping`` answers True, no remote costs); any object with
+    these members satisfies it.
+
+    Attributes:
+        name: the model's name, for logs and readiness reasons.
+        remote_costs: whether a call may return ``RemoteCosts`` (the task cost computed by the
+            rollout service against the goal given to ``set_remote_task``) instead of clouds.
+    """
+
+    name: str
+    remote_costs: bool = False
+
+    def __call__(self, state: PlanState, actions: torch.Tensor) -> torch.Tensor | RemoteCosts:
+        """(B, T, N, 3) predicted particles for actions (B, H, A), T = H or 1; or ``RemoteCosts``."""
+        ...
+
+    def ping(self) -> bool:
+        """Whether the model answers now."""
+        return True
+
+    def set_remote_task(self, task: RemoteTask | None) -> None:
+        """The goal and weights for remote costs (None: none); only called when ``remote_costs``."""
 
 
 class ModelUnavailable(RuntimeError):
@@ -44,7 +74,7 @@ class ModelUnavailable(RuntimeError):
         self.code = code
 
 
-class LocalDynamics:
+class LocalDynamics(Dynamics):
     """A WorldModel (``rollout`` API of the BRIEF) called in this process.
 
     Args:
@@ -65,9 +95,6 @@ class LocalDynamics:
         )  # (B, H, N, 3)
         return out.to(actions.device)
 
-    def ping(self) -> bool:
-        return True
-
 
 def snapshot_of(state: PlanState, scene: str = "planner") -> ParticleSnapshot:
     """The state as a ParticleSnapshot to put in a RolloutRequest (reuses the original if any)."""
@@ -85,11 +112,12 @@ def snapshot_of(state: PlanState, scene: str = "planner") -> ParticleSnapshot:
     )
 
 
-class ContactGate:
+class ContactGate(Dynamics):
     """Objects stay put in samples whose tools never come within ``radius`` of them (see above).
 
     Args:
-        dynamics: the wrapped dynamics (``ping`` and ``set_remote_task`` are passed through).
+        dynamics: the wrapped dynamics; the rest of the ``Dynamics`` protocol (``name``,
+            ``remote_costs``, ``ping``, ``set_remote_task``) is its.
         radius: tool-point-path to particle distance (m) below which contact is possible; at
             least the particle spacing (particles sample the object's surface).
 
@@ -97,16 +125,26 @@ class ContactGate:
         gated: samples whose prediction was replaced, over all calls.
     """
 
-    def __init__(self, dynamics: Any, radius: float) -> None:
+    def __init__(self, dynamics: Dynamics, radius: float) -> None:
         if not radius > 0:
             raise ValueError(f"ContactGate.radius must be > 0, got {radius!r}")
         self.dynamics = dynamics
         self.radius = float(radius)
-        self.name = getattr(dynamics, "name", "gated")
         self.gated = 0
 
-    def __getattr__(self, name: str) -> Any:  # ping, set_remote_task, last_compute_s...
-        return getattr(self.dynamics, name)
+    @property
+    def name(self) -> str:
+        return self.dynamics.name
+
+    @property
+    def remote_costs(self) -> bool:
+        return self.dynamics.remote_costs
+
+    def ping(self) -> bool:
+        return self.dynamics.ping()
+
+    def set_remote_task(self, task: RemoteTask | None) -> None:
+        self.dynamics.set_remote_task(task)
 
     def reachable(self, state: PlanState, actions: torch.Tensor) -> torch.Tensor:
         """(B,) bool: a tool path of the sample comes within ``radius`` of a particle now."""
@@ -117,7 +155,7 @@ class ContactGate:
                                       tool.unsqueeze(3))  # (B, H, M, N)
         return dist.flatten(1).amin(1) < self.radius
 
-    def __call__(self, state: PlanState, actions: torch.Tensor) -> Any:
+    def __call__(self, state: PlanState, actions: torch.Tensor) -> torch.Tensor | RemoteCosts:
         out = self.dynamics(state, actions)
         if isinstance(out, RemoteCosts):  # only costs came back: nothing to gate
             return out
@@ -128,7 +166,7 @@ class ContactGate:
         return out
 
 
-class ZenohDynamics:
+class ZenohDynamics(Dynamics):
     """A client of ``pf/worldmodel/<model>/rollout``.
 
     Args:
@@ -149,18 +187,18 @@ class ZenohDynamics:
         self.key = keys.worldmodel_rollout(model)
         self.info_key = keys.worldmodel_info(model)
         self.return_ = return_
+        self.remote_costs = return_ == "cost"
         self.timeout = timeout
-        self.last_compute_s = 0.0
-        self._task: tuple[np.ndarray, dict[str, float]] | None = None
+        self._task: RemoteTask | None = None
 
-    def set_remote_task(self, task: tuple[np.ndarray, dict[str, float]] | None) -> None:
+    def set_remote_task(self, task: RemoteTask | None) -> None:
         """Goal cloud (K, 3) and cost weights for ``return_="cost"`` (None: final states)."""
         self._task = task
 
     def __call__(self, state: PlanState, actions: torch.Tensor) -> torch.Tensor | RemoteCosts:
         kind = "final" if self.return_ == "final" else "trajectory"
         goal = weights = None
-        if self.return_ == "cost":
+        if self.remote_costs:
             kind = "final"
             if self._task is not None and actions.shape[0] > 1:
                 kind, (goal, weights) = "cost", self._task
@@ -176,7 +214,6 @@ class ZenohDynamics:
             raise ModelUnavailable(exc.code, exc.message) from None
         except WireError as exc:
             raise ModelUnavailable("bad_reply", exc.message) from None
-        self.last_compute_s = reply.compute_s
         if kind == "cost":
             return RemoteCosts(torch.from_numpy(np.array(reply.costs, dtype=np.float32)).to(actions.device))
         states = torch.from_numpy(np.array(reply.states, dtype=np.float32)).to(actions.device)
@@ -184,8 +221,6 @@ class ZenohDynamics:
 
     def ping(self) -> bool:
         """Whether the model answers its info query now."""
-        from services.common.messages import ModelCard
-
         try:
             self.bus.query(self.info_key, None, ModelCard, timeout=min(self.timeout, 1.0))
             return True

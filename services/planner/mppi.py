@@ -25,8 +25,9 @@ import torch
 
 log = logging.getLogger(__name__)
 
-# dynamics(state, actions (B, H, A)) -> prediction (B, ...), opaque to MPPI
-Dynamics = Callable[[Any, torch.Tensor], Any]
+# dynamics(state, actions (B, H, A)) -> prediction (B, ...), opaque to MPPI (the planner's are
+# ``services.planner.dynamics.Dynamics``; the toys' are plain functions)
+Rollout = Callable[[Any, torch.Tensor], Any]
 # cost(state, actions (B, H, A), prediction) -> (B,)
 Cost = Callable[[Any, torch.Tensor, Any], torch.Tensor]
 
@@ -149,7 +150,7 @@ class MPPI:
             obstacle that random samples over a short horizon do not find.
     """
 
-    def __init__(self, dynamics: Dynamics, cost: Cost, config: MPPIConfig,
+    def __init__(self, dynamics: Rollout, cost: Cost, config: MPPIConfig,
                  proposals: Callable[[Any], torch.Tensor | None] | None = None) -> None:
         self.dynamics = dynamics
         self.cost = cost

@@ -1,4 +1,5 @@
-"""The two dynamics callables agree, and a missing or refusing model surfaces as the right error."""
+"""The two dynamics callables agree, and a missing or refusing model surfaces as the right error;
+each is a ``Dynamics``, and the contact gate passes the protocol through."""
 
 from __future__ import annotations
 
@@ -6,7 +7,8 @@ import pytest
 import torch
 
 from services.planner.costs import RemoteCosts
-from services.planner.dynamics import ContactGate, LocalDynamics, ModelUnavailable, ZenohDynamics, snapshot_of
+from services.planner.dynamics import (ContactGate, Dynamics, LocalDynamics, ModelUnavailable, ZenohDynamics,
+                                       snapshot_of)
 from services.planner.state import PlanState
 from services.worldmodel.batcher import BatcherConfig
 from services.worldmodel.service import Limits, ModelServer, RolloutService
@@ -106,7 +108,7 @@ def test_the_service_wires_an_in_process_model_from_a_checkpoint(bus_pair, tmp_p
     assert wait_until(idle, 10.0)
 
 
-class Drifting:
+class Drifting(Dynamics):
     """A 'model' that moves every particle by +1 cm per step whatever the tool does."""
 
     name = "drift"
@@ -115,9 +117,6 @@ class Drifting:
         b, h, _ = actions.shape
         steps = torch.arange(1, h + 1, dtype=torch.float32)[None, :, None, None] * torch.tensor([0.01, 0.0, 0.0])
         return state.points.expand(b, h, -1, -1) + steps
-
-    def ping(self) -> bool:
-        return True
 
 
 def test_contact_gate_keeps_objects_still_where_no_tool_path_comes_near() -> None:
@@ -137,3 +136,68 @@ def test_contact_gate_keeps_objects_still_where_no_tool_path_comes_near() -> Non
     assert gate(state, actions) is costs
     with pytest.raises(ValueError, match="radius"):
         ContactGate(Drifting(), radius=0.0)
+
+
+class TaskRecorder(LocalDynamics):
+    """The push model, claiming to compute task costs remotely: records the tasks it is given."""
+
+    def __init__(self, remote_costs: bool) -> None:
+        from services.planner.toys import PushModel
+
+        super().__init__(PushModel(radius=0.02))
+        self.remote_costs = remote_costs
+        self.tasks: list = []
+
+    def set_remote_task(self, task) -> None:
+        self.tasks.append(task)
+
+
+def test_every_dynamics_is_a_dynamics_and_the_gate_passes_the_protocol_through(bus_pair) -> None:
+    _, client = bus_pair
+    local = LocalDynamics(tiny_particleformer())
+    assert local.ping() and not local.remote_costs and local.name == "pf-tiny"
+    for return_, remote in (("trajectory", False), ("final", False), ("cost", True)):
+        assert ZenohDynamics(client, "tiny", return_).remote_costs is remote
+    for dynamics in (local, ZenohDynamics(client, "tiny"), ContactGate(local, 0.01), Drifting()):
+        assert isinstance(dynamics, Dynamics)
+
+    class Duck:  # no remote_costs, no set_remote_task: not a Dynamics
+        name = "duck"
+
+        def __call__(self, state, actions):
+            return state.points
+
+        def ping(self) -> bool:
+            return True
+
+    assert not isinstance(Duck(), Dynamics)
+    inner = TaskRecorder(remote_costs=True)
+    gate = ContactGate(inner, 0.01)
+    assert gate.remote_costs and gate.name == inner.name and gate.ping()
+    gate.set_remote_task(None)
+    assert inner.tasks == [None]
+
+
+@pytest.mark.parametrize("remote_costs", [True, False])
+def test_the_controller_gives_the_task_only_to_a_dynamics_that_computes_costs(remote_costs) -> None:
+    from services.planner.controller import Controller, ControllerConfig
+    from services.planner.costs import CostConfig
+    from services.planner.mppi import MPPIConfig
+    from tests.planner.test_controller import FakeWorld, shifted_goal
+
+    world = FakeWorld()
+    recorder = TaskRecorder(remote_costs)
+    mppi = MPPIConfig(horizon=3, num_samples=16, action_dim=3, noise_sigma=0.01, action_low=-0.01, action_high=0.01,
+                      iterations=1)
+    ctl = Controller(ControllerConfig(scene="test", model="push"), mppi, CostConfig(no_pass_materials=()),
+                     ContactGate(recorder, radius=0.015), world.snapshots, world)
+    ctl.set_goal(shifted_goal(world, 0.03, tolerance=0.001))
+    ctl.start()
+    ctl.step()
+    ctl.step()
+    assert ctl.iteration == 2
+    if not remote_costs:
+        assert recorder.tasks == []
+        return
+    (goal, weights), = recorder.tasks  # once per goal, when its cost is built
+    assert goal.shape == (25, 3) and set(weights) == {"chamfer", "hausdorff"}
