@@ -1,7 +1,9 @@
 """The planner's HTTP API (FastAPI), served by uvicorn inside the planner process.
 
 One router per resource: health (liveness, readiness), status (+ Prometheus metrics), goal,
-control (start/stop), plan, and the live page at ``/``. Mutating routes need the token when one
+control (start/stop), plan, and the live page at ``/``. ``/status`` (and the control routes,
+which answer with it) and ``/plan`` are typed (``PlannerStatus``, ``PlanView`` in ``schemas.py``),
+so ``/openapi.json`` describes their fields. Mutating routes need the token when one
 is configured (``Authorization: Bearer <token>`` or ``X-PF-Token``); binding to anything but
 loopback without a token is refused when the app is created.
 """
@@ -9,13 +11,14 @@ loopback without a token is refused when the app is created.
 from __future__ import annotations
 
 import hmac
+import json
 import logging
 import math
 import traceback
 from collections.abc import Callable
 from dataclasses import dataclass
 from importlib import resources
-from typing import Annotated, Any
+from typing import TYPE_CHECKING, Annotated
 
 import numpy as np
 from fastapi import APIRouter, Depends, FastAPI, Header, HTTPException
@@ -26,7 +29,11 @@ from pydantic import BaseModel, Field
 from services.common.codec import WireError
 from services.common.logs import FaultCounter
 from services.common.messages import Goal
+from services.planner.schemas import PlannerStatus, PlanView
 from services.planner.settings import PlannerSettings, is_loopback
+
+if TYPE_CHECKING:
+    from services.planner.controller import Controller
 
 log = logging.getLogger(__name__)
 
@@ -121,8 +128,8 @@ def goal_from_body(body: GoalBody, current_points: np.ndarray | None,
     return Goal(object_ids=np.array([body.object_id], np.uint16), object_pose=pose[None], name=body.name, **extra)
 
 
-def metrics_text(status: dict) -> str:
-    """Prometheus text exposition of a status dict."""
+def metrics_text(status: PlannerStatus) -> str:
+    """Prometheus text exposition of the planner's status."""
     lines: list[str] = []
 
     def metric(name: str, kind: str, help_text: str, samples: list[tuple[str, float | None]]) -> None:
@@ -133,20 +140,20 @@ def metrics_text(status: dict) -> str:
             lines.append(f"pf_planner_{name}{labels} {v}")
 
     states = ("idle", "planning", "holding", "reached", "failed", "stopped")
-    metric("state", "gauge", "1 for the current state", [(f'{{state="{s}"}}', float(status["state"] == s)) for s in states])
-    metric("cost", "gauge", "normalised task cost of the newest snapshot", [("", status["cost"])])
-    metric("best_cost", "gauge", "lowest task cost so far for this goal", [("", status["best_cost"])])
-    metric("error_meters", "gauge", "goal error (Chamfer or position, m)", [("", status["error_m"])])
-    metric("step_latency_seconds", "gauge", "median control step latency", [("", status["step_latency_s"])])
-    metric("control_rate_hertz", "gauge", "commands per second recently", [("", status["control_rate_hz"])])
-    metric("snapshot_age_seconds", "gauge", "age of the newest snapshot", [("", status["snapshot_age_s"])])
-    metric("iterations_total", "counter", "control steps that sent a command", [("", status["iteration"])])
-    events = sorted(status["counters"].items())
+    metric("state", "gauge", "1 for the current state", [(f'{{state="{s}"}}', float(status.state == s)) for s in states])
+    metric("cost", "gauge", "normalised task cost of the newest snapshot", [("", status.cost)])
+    metric("best_cost", "gauge", "lowest task cost so far for this goal", [("", status.best_cost)])
+    metric("error_meters", "gauge", "goal error (Chamfer or position, m)", [("", status.error_m)])
+    metric("step_latency_seconds", "gauge", "median control step latency", [("", status.step_latency_s)])
+    metric("control_rate_hertz", "gauge", "commands per second recently", [("", status.control_rate_hz)])
+    metric("snapshot_age_seconds", "gauge", "age of the newest snapshot", [("", status.snapshot_age_s)])
+    metric("iterations_total", "counter", "control steps that sent a command", [("", status.iteration)])
+    events = sorted(status.counters.items())
     metric("events_total", "counter", "planner events by kind", [(f'{{event="{k}"}}', v) for k, v in events])
     return "\n".join(lines) + "\n"
 
 
-def create_app(settings: PlannerSettings, controller: Any, readiness: Readiness,
+def create_app(settings: PlannerSettings, controller: Controller, readiness: Readiness,
                on_goal: Callable[[Goal], None] | None = None,
                current_points: Callable[[], np.ndarray | None] = lambda: None,
                current_object_ids: Callable[[], list[int] | None] = lambda: None) -> FastAPI:
@@ -154,7 +161,7 @@ def create_app(settings: PlannerSettings, controller: Any, readiness: Readiness,
 
     Args:
         settings: the planner's settings (bind address, token, names).
-        controller: a ``Controller`` (status, plan_json, set_goal, start, stop).
+        controller: a ``Controller`` (status, plan_view, set_goal, start, stop).
         readiness: the checks behind /readyz.
         on_goal: called with each accepted Goal (default: ``controller.set_goal``).
         current_points: the newest snapshot's (N, 3) points, for shift goals.
@@ -210,7 +217,7 @@ def create_app(settings: PlannerSettings, controller: Any, readiness: Readiness,
     status = APIRouter(tags=["status"])
 
     @status.get("/status", summary="state, goal, costs, iteration, latency, rate, model, arms")
-    def get_status() -> dict:
+    def get_status() -> PlannerStatus:
         return controller.status()
 
     @status.get("/metrics", response_class=PlainTextResponse, summary="Prometheus metrics")
@@ -220,7 +227,7 @@ def create_app(settings: PlannerSettings, controller: Any, readiness: Readiness,
     goal = APIRouter(prefix="/goal", tags=["goal"])
 
     @goal.post("", dependencies=mutate, summary="set the goal (cloud, shift of the current cloud, or pose)")
-    def post_goal(body: GoalBody) -> dict:
+    def post_goal(body: GoalBody) -> PlannerStatus:
         try:
             msg = goal_from_body(body, current_points(), current_object_ids())
         except (ValueError, WireError) as exc:
@@ -233,7 +240,7 @@ def create_app(settings: PlannerSettings, controller: Any, readiness: Readiness,
     control = APIRouter(tags=["control"])
 
     @control.post("/start", dependencies=mutate, summary="start planning towards the goal")
-    def start() -> dict:
+    def start() -> PlannerStatus:
         try:
             controller.start()
         except ValueError as exc:
@@ -241,15 +248,16 @@ def create_app(settings: PlannerSettings, controller: Any, readiness: Readiness,
         return controller.status()
 
     @control.post("/stop", dependencies=mutate, summary="stop planning and stop the arm")
-    def stop() -> dict:
+    def stop() -> PlannerStatus:
         controller.stop()
         return controller.status()
 
     plan = APIRouter(prefix="/plan", tags=["plan"])
 
-    @plan.get("", summary="the latest plan with current, predicted and goal clouds")
-    def get_plan() -> dict:
-        out = controller.plan_json()
+    @plan.get("", summary="the latest plan with current, predicted and goal clouds",
+              responses={404: {"description": "no plan yet"}})
+    def get_plan() -> PlanView:
+        out = controller.plan_view()
         if out is None:
             raise HTTPException(status_code=404, detail="no plan yet")
         return out
@@ -313,8 +321,6 @@ class _TooLarge(Exception):
 
 
 async def _reply(send, status: int, detail: str) -> None:
-    import json
-
     body = json.dumps({"detail": detail}).encode()
     await send({"type": "http.response.start", "status": status,
                 "headers": [(b"content-type", b"application/json"), (b"content-length", str(len(body)).encode()),

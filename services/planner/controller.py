@@ -33,7 +33,11 @@ then at 10, 100, ... (``FaultCounter``; an exception's traceback only the first 
 so a peer that stays away costs two log lines in ten periods, not one per period.
 
 Everything the loop touches is injected (snapshot source, dynamics, robot link, plan publisher),
-so it runs the same with Zenoh or in-memory fakes.
+so it runs the same with Zenoh or in-memory fakes. What it reports is typed: ``status()`` is a
+``PlannerStatus`` and ``plan_view()`` a ``PlanView`` (``schemas.py``), the bodies of ``/status``
+and ``/plan``; the latest plan is kept as a ``PlanRecord``.
+
+Shape legend: H horizon, A action width (3 per arm), N object particles.
 """
 
 from __future__ import annotations
@@ -57,6 +61,7 @@ from services.planner.costs import CostConfig, PlanningCost, goal_cost
 from services.planner.dynamics import Dynamics, ModelUnavailable
 from services.planner.mppi import MPPI, MPPIConfig, PlanResult
 from services.planner.robot import RobotUnavailable
+from services.planner.schemas import GoalSummary, PlannerStatus, PlanView
 from services.planner.state import PlanState
 
 log = logging.getLogger(__name__)
@@ -94,6 +99,40 @@ class ControllerConfig:
                              f"({self.snapshot_max_age}): no snapshot could be both settled and fresh")
         if not self.arms:
             raise ValueError("ControllerConfig.arms must name at least one arm")
+
+
+@dataclass(frozen=True)
+class PlanRecord:
+    """The latest plan that was sent, as the controller keeps it.
+
+    Attributes:
+        actions: (H, A) the plan.
+        cost: its planning cost.
+        iteration_costs: best sample cost per MPPI refinement iteration.
+        compute_s: wall time MPPI took for it.
+        snapshot_seq: the snapshot it was planned from.
+        current: (N, 3) that snapshot's particles.
+        predicted: (N, 3) the particles predicted at the end of the plan (None: the dynamics
+            returned costs only).
+    """
+
+    actions: np.ndarray
+    cost: float
+    iteration_costs: list[float]
+    compute_s: float
+    snapshot_seq: int
+    current: np.ndarray
+    predicted: np.ndarray | None
+
+    @classmethod
+    def of(cls, result: PlanResult, snap: ParticleSnapshot) -> PlanRecord:
+        predicted = result.predicted[0, -1].cpu().numpy() if result.predicted is not None else None
+        return cls(actions=result.actions.cpu().numpy(), cost=result.plan_cost,
+                   iteration_costs=result.iteration_costs, compute_s=result.compute_s,
+                   snapshot_seq=int(snap.seq), current=np.asarray(snap.points), predicted=predicted)
+
+    def __getitem__(self, name: str) -> Any:  # the dict it replaced: closed_loop.py reads plan["compute_s"]
+        return getattr(self, name)
 
 
 class Controller:
@@ -138,7 +177,7 @@ class Controller:
         self.current_cost = math.nan
         self.best_cost = math.nan
         self.error_m = math.nan
-        self.last_plan: dict | None = None
+        self.last_plan: PlanRecord | None = None
         self._last_seq = -1
         self._last_send: float | None = None  # monotonic time the previous command went out
         self._started = 0.0
@@ -337,17 +376,8 @@ class Controller:
                 self.reason = "planning"
             self._latency.append(time.monotonic() - t0)
             self._step_times.append(time.monotonic())
-            self.last_plan = self._plan_dict(result, snap)
+            self.last_plan = PlanRecord.of(result, snap)
         self._publish_plan()
-
-    def _plan_dict(self, result: PlanResult, snap: ParticleSnapshot) -> dict:
-        predicted = result.predicted[0, -1].cpu().numpy() if result.predicted is not None else None
-        return {
-            "actions": result.actions.cpu().numpy(), "cost": result.plan_cost, "best_sample_cost": result.best_cost,
-            "iteration_costs": result.iteration_costs, "compute_s": result.compute_s,
-            "snapshot_seq": int(snap.seq), "predicted": predicted, "current": np.asarray(snap.points),
-            "nonfinite": result.nonfinite,
-        }
 
     def _publish_plan(self) -> None:
         with self._lock:
@@ -356,9 +386,9 @@ class Controller:
                 return
             self._plan_seq += 1
             msg = Plan(seq=self._plan_seq, scene=self.config.scene, model=self.config.model, state=self.state,
-                       actions=plan["actions"].astype(np.float32), cost=float(plan["cost"]),
-                       iteration=self.iteration, snapshot_seq=plan["snapshot_seq"],
-                       predicted=None if plan["predicted"] is None else plan["predicted"].astype(np.float32))
+                       actions=plan.actions.astype(np.float32), cost=float(plan.cost),
+                       iteration=self.iteration, snapshot_seq=plan.snapshot_seq,
+                       predicted=None if plan.predicted is None else plan.predicted.astype(np.float32))
         try:
             self.publish(msg)
             self.counters["plans_published"] += 1
@@ -390,47 +420,45 @@ class Controller:
             stop.wait(delay)
 
     # ---- read side (HTTP) ----------------------------------------------------------------------
-    def status(self) -> dict:
+    def status(self) -> PlannerStatus:
         """Everything /status reports."""
         with self._lock:
             times = list(self._step_times)
             rate = (len(times) - 1) / (times[-1] - times[0]) if len(times) > 2 and times[-1] > times[0] else 0.0
             snap, age = self.snapshots()
             goal = self.goal
-            return {
-                "state": self.state, "reason": self.reason, "scene": self.config.scene, "model": self.config.model,
-                "arms": list(self.config.arms),
-                "goal": None if goal is None else {
-                    "kind": "cloud" if goal.points is not None else "pose", "name": goal.name,
-                    "tolerance": goal.tolerance, "yaw_tolerance": goal.yaw_tolerance,
-                    "points": None if goal.points is None else len(goal.points)},
-                "cost": _finite(self.current_cost), "best_cost": _finite(self.best_cost),
-                "error_m": _finite(self.error_m),
-                "plan_cost": None if self.last_plan is None else _finite(self.last_plan["cost"]),
-                "iteration": self.iteration,
-                "step_latency_s": statistics.median(self._latency) if self._latency else None,
-                "control_rate_hz": rate,
-                "snapshot_age_s": _finite(age), "snapshot_seq": None if snap is None else int(snap.seq),
-                "elapsed_s": time.monotonic() - self._started if self._started else 0.0,
-                "counters": dict(self.counters),
-                "faults": self.faults.snapshot(),
-                "cost_history": [[t, c] for t, c in self.cost_history],
-            }
+            return PlannerStatus(
+                state=self.state, reason=self.reason, scene=self.config.scene, model=self.config.model,
+                arms=list(self.config.arms),
+                goal=None if goal is None else GoalSummary(
+                    kind="cloud" if goal.points is not None else "pose", name=goal.name,
+                    tolerance=goal.tolerance, yaw_tolerance=goal.yaw_tolerance,
+                    points=None if goal.points is None else len(goal.points)),
+                cost=_finite(self.current_cost), best_cost=_finite(self.best_cost), error_m=_finite(self.error_m),
+                plan_cost=None if self.last_plan is None else _finite(self.last_plan.cost),
+                iteration=self.iteration,
+                step_latency_s=statistics.median(self._latency) if self._latency else None,
+                control_rate_hz=rate,
+                snapshot_age_s=_finite(age), snapshot_seq=None if snap is None else int(snap.seq),
+                elapsed_s=time.monotonic() - self._started if self._started else 0.0,
+                counters=dict(self.counters),
+                faults=self.faults.snapshot(),
+                cost_history=list(self.cost_history),
+            )
 
-    def plan_json(self) -> dict | None:
-        """The latest plan with the current, predicted and goal clouds, as JSON-ready lists."""
+    def plan_view(self) -> PlanView | None:
+        """The latest plan with the current, predicted and goal clouds (None before the first)."""
         with self._lock:
             plan, goal = self.last_plan, self.goal
             if plan is None:
                 return None
-            return {
-                "state": self.state, "iteration": self.iteration, "cost": _finite(plan["cost"]),
-                "compute_s": plan["compute_s"], "snapshot_seq": plan["snapshot_seq"],
-                "actions": plan["actions"].tolist(), "iteration_costs": plan["iteration_costs"],
-                "current": np.asarray(plan["current"]).tolist(),
-                "predicted": None if plan["predicted"] is None else plan["predicted"].tolist(),
-                "goal": None if goal is None or goal.points is None else np.asarray(goal.points).tolist(),
-            }
+            return PlanView(
+                state=self.state, iteration=self.iteration, cost=_finite(plan.cost), compute_s=plan.compute_s,
+                snapshot_seq=plan.snapshot_seq, actions=plan.actions.tolist(), iteration_costs=plan.iteration_costs,
+                current=plan.current.tolist(),
+                predicted=None if plan.predicted is None else plan.predicted.tolist(),
+                goal=None if goal is None or goal.points is None else np.asarray(goal.points).tolist(),
+            )
 
 
 def _finite(x: float) -> float | None:

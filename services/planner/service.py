@@ -21,7 +21,7 @@ from services.common.messages import Goal, ParticleSnapshot, Plan, Stats
 from services.planner.app import Readiness, create_app
 from services.planner.controller import Controller, ControllerConfig, arms_without_tool
 from services.planner.costs import CostConfig
-from services.planner.dynamics import ContactGate, LocalDynamics, ZenohDynamics
+from services.planner.dynamics import ContactGate, Dynamics, LocalDynamics, ZenohDynamics
 from services.planner.mppi import MPPIConfig
 from services.planner.robot import BridgeLink
 from services.planner.settings import PlannerSettings
@@ -53,7 +53,7 @@ def cost_config(settings: PlannerSettings) -> CostConfig:
                       task_materials=tuple(settings.goal_materials) or None)
 
 
-def gated(dynamics, settings: PlannerSettings):
+def gated(dynamics: Dynamics, settings: PlannerSettings) -> Dynamics:
     """``dynamics`` behind the ``ContactGate`` of ``settings.contact_gate`` (unchanged when 0)."""
     return ContactGate(dynamics, settings.contact_gate) if settings.contact_gate > 0 else dynamics
 
@@ -132,7 +132,7 @@ MODEL_FAULT_WINDOW_S = 10.0
 MODEL_FAULT_CODES = {"no_reply": "model_timeout", "overloaded": "model_overloaded", "too_slow": "planning_too_slow"}
 
 
-def readiness_checks(settings: PlannerSettings, bus: Bus, controller: Controller, dynamics, robot: BridgeLink,
+def readiness_checks(settings: PlannerSettings, bus: Bus, controller: Controller, dynamics: Dynamics, robot: BridgeLink,
                      latest) -> Readiness:
     """The checks behind /readyz, with these reason codes:
 
@@ -186,12 +186,13 @@ def readiness_checks(settings: PlannerSettings, bus: Bus, controller: Controller
 def planner_stats(controller: Controller, bus: Bus) -> Stats:
     """The controller's counters and timings as a Stats message."""
     status = controller.status()
-    timings = {k: status[k] for k in ("step_latency_s", "snapshot_age_s") if status[k] is not None}
+    timings = {k: v for k, v in (("step_latency_s", status.step_latency_s), ("snapshot_age_s", status.snapshot_age_s))
+               if v is not None}
     return Stats(service="planner", instance=bus.instance,
-                 counters={**status["counters"], **{f"faults.{k}": v for k, v in status["faults"].items()},
+                 counters={**status.counters, **{f"faults.{k}": v for k, v in status.faults.items()},
                            **{f"bus.{k}": v for k, v in bus.counters.items()}},
-                 timings=timings, info={"state": status["state"], "reason": status["reason"],
-                                        "iteration": status["iteration"], "model": status["model"]})
+                 timings=timings, info={"state": status.state, "reason": status.reason,
+                                        "iteration": status.iteration, "model": status.model})
 
 
 def serve_http(app, host: str, port: int):

@@ -12,6 +12,7 @@ from pydantic import ValidationError
 
 from services.planner.app import Readiness, create_app
 from services.planner.client import send_goal, show_status
+from services.planner.schemas import PlannerStatus, PlanView
 from services.planner.service import serve_http
 from services.planner.settings import PlannerSettings
 from tests.conftest import free_port
@@ -95,6 +96,54 @@ def test_openapi_and_the_live_page() -> None:
     paths = client.get("/openapi.json").json()["paths"]
     for path in ("/healthz", "/readyz", "/status", "/goal", "/start", "/stop", "/plan", "/metrics"):
         assert path in paths
+
+
+def _response_schema(spec: dict, path: str, method: str = "get") -> dict:
+    ref = spec["paths"][path][method]["responses"]["200"]["content"]["application/json"]["schema"]["$ref"]
+    return spec["components"]["schemas"][ref.rsplit("/", 1)[-1]]
+
+
+def test_openapi_describes_the_status_and_the_plan_field_by_field() -> None:
+    world = FakeWorld()
+    ctl, _, _ = make(world)
+    port = free_port()
+    settings = PlannerSettings(scene="test", model="push", http_port=port)
+    server = serve_http(create_app(settings, ctl, Checks().readiness(world)), "127.0.0.1", port)
+    try:
+        spec = httpx.get(f"http://127.0.0.1:{port}/openapi.json").json()
+    finally:
+        server.should_exit = True
+    status = _response_schema(spec, "/status")
+    # what the live page, `pf status` and `pf demo` read, among the rest
+    for field in ("state", "reason", "cost", "best_cost", "error_m", "iteration", "step_latency_s",
+                  "control_rate_hz", "cost_history", "goal", "counters", "faults", "snapshot_age_s"):
+        assert field in status["properties"], field
+    assert set(status["properties"]) == set(PlannerStatus.model_fields)
+    assert set(status["properties"]["state"]["enum"]) == {"idle", "planning", "holding", "reached", "failed",
+                                                           "stopped"}
+    for path, method in (("/goal", "post"), ("/start", "post"), ("/stop", "post")):  # they answer the status
+        assert _response_schema(spec, path, method) == status
+    plan = _response_schema(spec, "/plan")
+    assert set(plan["properties"]) == {"state", "iteration", "cost", "compute_s", "snapshot_seq", "actions",
+                                       "iteration_costs", "current", "predicted", "goal"}
+    assert "(N, 3)" in plan["properties"]["current"]["description"]
+    assert "404" in spec["paths"]["/plan"]["get"]["responses"]
+
+
+def test_the_routes_answer_what_their_schemas_say() -> None:
+    client, ctl, _, _ = build()
+    idle = client.get("/status").json()
+    assert PlannerStatus.model_validate(idle).model_dump(mode="json") == idle
+    assert idle["goal"] is None and idle["cost"] is None and idle["plan_cost"] is None  # nothing yet: null
+    client.post("/goal", json={"shift": [0.03, 0.0, 0.0], "tolerance": 0.004, "start": True})
+    ctl.step()
+    status = client.get("/status").json()
+    assert PlannerStatus.model_validate(status).model_dump(mode="json") == status
+    assert status["goal"]["kind"] == "cloud" and status["goal"]["points"] == 25 and status["goal"]["tolerance"] == 0.004
+    assert status["iteration"] == 1 and len(status["cost_history"]) == 1 and len(status["cost_history"][0]) == 2
+    plan = client.get("/plan").json()
+    assert PlanView.model_validate(plan).model_dump(mode="json") == plan
+    assert plan["snapshot_seq"] == ctl.last_plan.snapshot_seq and plan["actions"] == ctl.last_plan.actions.tolist()
     html = client.get("/").text
     assert "<canvas" in html and "planner test / push" in html and "fetch(\"status\")" in html
 
@@ -135,6 +184,7 @@ def test_real_uvicorn_server_with_the_cli_clients(capsys) -> None:
         assert show_status(argparse.Namespace(url=url, watch=0.0)) == 0
         status = json.loads(capsys.readouterr().out)
         assert status["iteration"] == 1 and status["goal"]["tolerance"] == 0.01
+        assert "cost_history" not in status and "counters" in status
     finally:
         server.should_exit = True
     assert show_status(argparse.Namespace(url="http://127.0.0.1:1", watch=0.0)) == 1

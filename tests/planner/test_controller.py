@@ -98,11 +98,13 @@ def test_loop_pushes_the_pile_to_the_goal_and_reports_reached() -> None:
         if ctl.state == "reached":
             break
     status = ctl.status()
-    assert status["state"] == "reached", status["reason"]
-    assert status["error_m"] <= 0.006 and status["iteration"] == len(world.sent) > 0
-    assert status["cost"] < 0.5 and status["best_cost"] <= status["cost"]
+    assert status.state == "reached", status.reason
+    assert status.error_m <= 0.006 and status.iteration == len(world.sent) > 0
+    assert status.cost < 0.5 and status.best_cost <= status.cost
     assert plans and plans[-1].state == "reached" and plans[-1].predicted.shape == (25, 3)
-    assert ctl.plan_json()["goal"] is not None and len(ctl.plan_json()["current"]) == 25
+    plan = ctl.plan_view()
+    assert plan.goal is not None and len(plan.current) == 25 and len(plan.predicted) == 25
+    assert plan.snapshot_seq == ctl.last_plan.snapshot_seq and plan.compute_s == ctl.last_plan["compute_s"] > 0
 
 
 def test_never_acts_twice_on_one_snapshot_nor_on_a_stale_one() -> None:
@@ -185,13 +187,13 @@ def test_a_new_goal_while_planning_replaces_the_cost() -> None:
     ctl.start()
     for _ in range(5):
         ctl.step()
-    assert ctl.status()["cost"] < 0.95  # progress towards the first goal
+    assert ctl.status().cost < 0.95  # progress towards the first goal
     ctl.set_goal(shifted_goal(world, -0.1, tolerance=0.001))  # somewhere else entirely
     assert ctl.state == "planning"
     ctl.step()
     status = ctl.status()
-    assert status["cost"] == pytest.approx(1.0, abs=1e-5)  # normalised against the state it was set in
-    assert status["counters"]["goals"] == 2 and len(status["cost_history"]) == 1
+    assert status.cost == pytest.approx(1.0, abs=1e-5)  # normalised against the state it was set in
+    assert status.counters["goals"] == 2 and len(status.cost_history) == 1
 
 
 class SlowDynamics(LocalDynamics):

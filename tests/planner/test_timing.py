@@ -178,9 +178,9 @@ def test_every_command_is_planned_on_the_world_after_the_previous_step_with_a_sl
     for delay in (0.005, 0.08):  # a fast model, and one far slower than the control period
         world = AsyncWorld()
         ctl, lag = run_loop(world, config, delay=delay, until=lambda c, w: w.sent >= 4)
-        assert len(lag) >= 3, (delay, ctl.status()["counters"])
+        assert len(lag) >= 3, (delay, ctl.status().counters)
         assert all(x == 0 for x in lag), (delay, lag)  # exactly the world after every previous step
-        assert ctl.status()["counters"].get("unsettled_snapshot", 0) > 0
+        assert ctl.status().counters.get("unsettled_snapshot", 0) > 0
 
 
 def test_a_plan_slower_than_the_snapshot_bound_sends_nothing() -> None:
@@ -188,7 +188,7 @@ def test_a_plan_slower_than_the_snapshot_bound_sends_nothing() -> None:
     config = ControllerConfig(scene="t", model="push", control_period=PERIOD, snapshot_max_age=0.1, settle_time=0.06)
     ctl, lag = run_loop(world, config, delay=0.12,
                         until=lambda c, w: c.counters["stale_plan_dropped"] >= 3)
-    counters = ctl.status()["counters"]
+    counters = ctl.status().counters
     assert lag == [] and world.sent == 0, counters
     assert counters["stale_plan_dropped"] >= 2 and ctl.state == "holding"
 
@@ -198,7 +198,7 @@ def test_a_step_one_arm_refused_is_stopped_on_every_arm() -> None:
     config = ControllerConfig(scene="t", model="push", arms=("left", "right"), control_period=PERIOD,
                               snapshot_max_age=1.0, settle_time=PERIOD + LATENCY + PERIOD)
     ctl, lag = run_loop(world, config, delay=0.005, until=lambda c, w: w.sent >= 3, arms=2)
-    counters = ctl.status()["counters"]
+    counters = ctl.status().counters
     assert world.sent >= 1 and counters["partial_command_stopped"] == world.sent == world.stops, counters
 
 
