@@ -6,7 +6,6 @@ M end-effector points.
 
 from __future__ import annotations
 
-import time
 from dataclasses import dataclass
 
 import numpy as np
@@ -26,7 +25,6 @@ class PlanState:
         ee_points: (M, 3) end-effector points.
         ee_arm: (M,) arm index per end-effector point.
         seq: the snapshot's sequence number (-1 when not from a snapshot).
-        stamp: the snapshot's stamp (sender clock, seconds).
         snapshot: the snapshot itself, when the state came from one (to forward over Zenoh).
     """
 
@@ -36,7 +34,6 @@ class PlanState:
     ee_points: torch.Tensor
     ee_arm: torch.Tensor
     seq: int = -1
-    stamp: float = 0.0
     snapshot: ParticleSnapshot | None = None
 
     @classmethod
@@ -49,13 +46,8 @@ class PlanState:
             ee_points=torch.tensor(np.asarray(snap.ee_points), dtype=torch.float32, device=device),
             ee_arm=torch.tensor(snap.ee_arm_or_zero.astype(np.int64), device=device),
             seq=int(snap.seq),
-            stamp=float(getattr(snap, "stamp", 0.0) or time.time()),
             snapshot=snap,
         )
-
-    @property
-    def n_arms(self) -> int:
-        return int(self.ee_arm.max()) + 1 if self.ee_arm.numel() else 1
 
 
 def tool_path(ee_points: torch.Tensor, ee_arm: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
