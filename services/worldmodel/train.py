@@ -166,8 +166,13 @@ def make_optimizer(net: torch.nn.Module, cfg: TrainConfig) -> tuple[torch.optim.
 
 def _mean_figures(predict, windows: EpisodeWindows, index: torch.Tensor, alpha: float, temperature: float,
                   batch_size: int, loss_groups: str = "cloud") -> dict[str, float]:
-    """Mean loss (matched as ``loss_groups`` says), CD, HD (exact) and, with correspondence, MSE
-    over ``index`` of ``predict(batch)``'s k-step rollouts."""
+    """Mean loss, CD, HD and, with correspondence, MSE over ``index`` of ``predict(batch)``'s
+    k-step rollouts.
+
+    The loss is the exact hybrid loss (matched as ``loss_groups`` says), never the pseudo-Huber
+    one training minimises (``TrainConfig.smooth``), nor with the correspondence term: so
+    validation figures compare across runs whatever their training loss.
+    """
     sums: dict[str, float] = {}
     count = 0
     for chunk in index.split(batch_size):
@@ -185,8 +190,9 @@ def _mean_figures(predict, windows: EpisodeWindows, index: torch.Tensor, alpha: 
 
 @torch.no_grad()
 def evaluate(net: torch.nn.Module, windows: EpisodeWindows, index: torch.Tensor, alpha: float, temperature: float,
-             batch_size: int = 64, smooth: float = 0.0, loss_groups: str = "cloud") -> dict[str, float]:
-    """Mean loss, CD, HD (exact) and, with correspondence, MSE of k-step rollouts over ``index``."""
+             batch_size: int = 64, loss_groups: str = "cloud") -> dict[str, float]:
+    """Mean exact hybrid loss, CD, HD and, with correspondence, MSE of k-step rollouts over
+    ``index`` (see ``_mean_figures``)."""
     was_training = net.training
     net.eval()
     out = _mean_figures(lambda w: net.rollout(w.obj_x, w.material, w.tool_x, w.tool_arm, w.actions, w.obj_mask,
@@ -250,8 +256,12 @@ def write_log(path: Path, history: list[dict]) -> None:
     tmp.replace(path)
 
 
-def plot_losses(path: Path, history: list[dict], title: str) -> None:
-    """Train and validation loss per epoch, log scale."""
+def plot_losses(path: Path, history: list[dict], title: str, cfg: TrainConfig | None = None) -> None:
+    """Train and validation loss per epoch, log scale, each labelled with what it is.
+
+    Not the same quantity: training minimises the pseudo-Huber hybrid loss (``cfg.smooth`` > 0),
+    plus the correspondence term with ``cfg.match_weight``; validation is the exact hybrid loss.
+    """
     import matplotlib
 
     matplotlib.use("Agg")
@@ -259,9 +269,9 @@ def plot_losses(path: Path, history: list[dict], title: str) -> None:
 
     fig, ax = plt.subplots(figsize=(6, 4), dpi=100)
     ep = [h["epoch"] for h in history]
-    ax.plot(ep, [h["train_loss"] for h in history], label="train")
+    ax.plot(ep, [h["train_loss"] for h in history], label=_train_loss_label(cfg))
     if any("val_loss" in h for h in history):
-        ax.plot(ep, [h.get("val_loss", float("nan")) for h in history], label="val")
+        ax.plot(ep, [h.get("val_loss", float("nan")) for h in history], label="validation (exact hybrid)")
     ax.set_yscale("log")
     ax.set_xlabel("epoch")
     ax.set_ylabel("hybrid loss (m)")
@@ -271,6 +281,15 @@ def plot_losses(path: Path, history: list[dict], title: str) -> None:
     fig.tight_layout()
     fig.savefig(path)
     plt.close(fig)
+
+
+def _train_loss_label(cfg: TrainConfig | None) -> str:
+    if cfg is None:
+        return "train"
+    terms = f"pseudo-Huber hybrid, eps {cfg.smooth * 1000:g} mm" if cfg.smooth > 0 else "exact hybrid"
+    if cfg.match_weight:
+        terms += f" + {cfg.match_weight:g} x correspondence"
+    return f"train ({terms})"
 
 
 def _initial_network(cfg: TrainConfig, arch: str, materials: list[int], action_dim: int,
@@ -390,8 +409,7 @@ def train(data_dir: str | Path, out_dir: str | Path, cfg: TrainConfig, task: str
             running = value if running is None else 0.9 * running + 0.1 * value
             bar.set_postfix(loss=f"{running:.4g}")
         bar.close()
-        val = evaluate(net, val_w, val_index, cfg.alpha, cfg.temperature, smooth=cfg.smooth,
-                       loss_groups=cfg.loss_groups)
+        val = evaluate(net, val_w, val_index, cfg.alpha, cfg.temperature, loss_groups=cfg.loss_groups)
         entry = {"epoch": epoch + 1, "step": step, "train_loss": float(np.mean(losses)),
                  **{f"val_{k}": v for k, v in val.items()}, "lr": sched.get_last_lr()[0],
                  "elapsed_s": round(time.monotonic() - t0, 2), "time": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
@@ -414,7 +432,7 @@ def train(data_dir: str | Path, out_dir: str | Path, cfg: TrainConfig, task: str
             log.warning("time budget of %.1f min used up after epoch %d", cfg.max_minutes, epoch + 1)
             break
     write_log(out_dir / "log.jsonl", history)
-    plot_losses(out_dir / "loss.png", history, name)
+    plot_losses(out_dir / "loss.png", history, name, cfg)
     best = ckpt_io.read_checkpoint(out_dir / "best.pt")
     final = dict(best["metrics"], epochs_run=len(history), train_loss_last=history[-1]["train_loss"],
                  elapsed_s=history[-1]["elapsed_s"], val_no_motion_loss=no_motion)
