@@ -5,7 +5,7 @@ States (``messages.PLANNER_STATES``): ``idle`` (no goal or not started), ``plann
 stale: nothing is sent; it resumes by itself), ``reached`` (within the goal tolerance),
 ``failed`` (timeout, or a goal that cannot be planned for), ``stopped`` (by request).
 
-The timing rules of the loop (each a counter in ``status()["counters"]`` when it acts):
+The timing rules of the loop (each a counter in ``status().counters`` when it acts):
 
 1. **One command per control period**: a command is an end-effector step the bridge executes
    over one ``control_period``; ``run`` calls ``step`` on that schedule and a step that overruns

@@ -75,7 +75,7 @@ class ModelUnavailable(RuntimeError):
 
 
 class LocalDynamics(Dynamics):
-    """A WorldModel (``rollout`` API of the BRIEF) called in this process.
+    """A WorldModel (``services.worldmodel.registry.WorldModel.rollout``) called in this process.
 
     Args:
         model: the WorldModel.
