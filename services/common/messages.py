@@ -20,8 +20,11 @@ import numpy as np
 from services.common.codec import ERROR_CODES, WireError, bad_request  # noqa: F401 (re-exported)
 from services.common.schema import Message, array, message, nested, registry, scalar
 
+#: the material codes (uint8) of the wire contract, the one table every service reads; never reuse a code
 MATERIALS = {0: "end_effector", 1: "rigid", 2: "granular", 3: "rope", 4: "cloth"}
 MATERIAL_CODES = {name: code for code, name in MATERIALS.items()}
+END_EFFECTOR, RIGID, GRANULAR, ROPE, CLOTH = (MATERIAL_CODES[n] for n in ("end_effector", "rigid", "granular",
+                                                                          "rope", "cloth"))
 SOURCES = {"perception", "sim-truth", "replay"}
 # Positions beyond this (metres) are refused on decode. Generous on purpose (the round-trip tests
 # draw coordinates up to 1e6); what it stops is float32 overflow in squared distances (|x| ~ 1e19+).

@@ -25,7 +25,7 @@ import torch
 
 from services.common import keys
 from services.common.bus import Bus, Latest
-from services.common.messages import ParticleSnapshot, SimControl, SimStatus
+from services.common.messages import GRANULAR, RIGID, ParticleSnapshot, SimControl, SimStatus
 from services.launcher.system import SystemOptions
 from services.launcher.up import install_stop_signals, running_system
 from services.planner.goals import PlanarPose, draw_goal, rigid_pose, wrap
@@ -107,7 +107,6 @@ def grains_demo_goal(opts: DemoOptions, first: ParticleSnapshot) -> DemoGoal:
     (``GRAIN_GOALS`` of the closed loop benchmark: a sweep with the held rope, a lift of the held
     cloth, for world ``--seed``); judged on the grains' centroid."""
     from services.planner.closed_loop import GRAIN_GOALS, grain_errors
-    from services.sim.dataset import GRANULAR
 
     goal, target = GRAIN_GOALS[opts.system.task](opts.system.seed, SWEEP_PLANNER_TOLERANCE)
     goal_pts = torch.from_numpy(goal.points)
@@ -236,7 +235,7 @@ def sysopts_period(opts: SystemOptions) -> float:
 
 def _rigid_object(snap: ParticleSnapshot) -> int:
     for obj in snap.objects:
-        if obj.material == 1:
+        if obj.material == RIGID:
             return obj.id
     raise ValueError("the scene has no rigid object to bring to a pose")
 

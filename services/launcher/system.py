@@ -12,6 +12,7 @@ import sys
 from pathlib import Path
 
 from services.common import keys
+from services.common.messages import GRANULAR
 
 REPO = Path(__file__).resolve().parents[2]
 MODELS_DIR = REPO / "models"
@@ -28,7 +29,7 @@ TASK_ARMS = {
 }
 TASKS = tuple(TASK_ARMS)
 #: tasks whose goal clouds concern some materials only (`pf planner --goal-materials`): the grains
-TASK_GOAL_MATERIALS = {"rope_sweeping": (2,), "cloth_gathering": (2,)}
+TASK_GOAL_MATERIALS = {"rope_sweeping": (GRANULAR,), "cloth_gathering": (GRANULAR,)}
 #: tasks planned in 3-D (the others push in the table's plane): lifting is the point of cloth_gathering
 TASKS_3D = ("cloth_gathering",)
 CAMERA = "zed"

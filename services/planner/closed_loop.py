@@ -28,13 +28,12 @@ import numpy as np
 import torch
 
 from services.common.geometry import chamfer
-from services.common.messages import CommandAck, Goal, ObjectInfo, ParticleSnapshot, RobotCommand
+from services.common.messages import GRANULAR, CommandAck, Goal, ObjectInfo, ParticleSnapshot, RobotCommand
 from services.planner.controller import Controller, ControllerConfig
 from services.planner.costs import footprint_yaw
 from services.planner.goals import PlanarPose, draw_goal, rigid_pose, wrap
 from services.planner.service import cost_config, gated, mppi_config
 from services.planner.settings import PlannerSettings
-from services.sim.dataset import GRANULAR
 from services.sim.simulator import Simulator
 
 log = logging.getLogger(__name__)

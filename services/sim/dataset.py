@@ -24,7 +24,7 @@ from typing import Any
 import h5py
 import numpy as np
 
-from services.common.messages import MATERIAL_CODES, MATERIALS
+from services.common.messages import CLOTH, END_EFFECTOR, GRANULAR, MATERIALS, RIGID, ROPE  # noqa: F401 (re-exported)
 
 log = logging.getLogger(__name__)
 
@@ -35,8 +35,6 @@ SPLITS = ("train", "val", "test")
 
 # Shared material codes (uint8) from the wire contract; never reuse a code.
 MATERIAL_NAMES = dict(MATERIALS)
-END_EFFECTOR, RIGID, GRANULAR, ROPE, CLOTH = (MATERIAL_CODES[n] for n in ("end_effector", "rigid", "granular",
-                                                                          "rope", "cloth"))
 
 
 def episode_filename(index: int) -> str:

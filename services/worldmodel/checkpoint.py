@@ -34,12 +34,13 @@ from typing import Any
 import torch
 from torch import nn
 
+from services.common.messages import MATERIALS
 from services.worldmodel.registry import WorldModel, build_network, get_arch
 
 log = logging.getLogger(__name__)
 
 FORMAT = "pf-worldmodel-1"
-MATERIAL_NAMES = {0: "end_effector", 1: "rigid", 2: "granular", 3: "rope", 4: "cloth"}
+MATERIAL_NAMES = MATERIALS
 _REQUIRED = ("format", "name", "kind", "arch", "config", "state_dict")
 
 
