@@ -28,7 +28,7 @@ import numpy as np
 import torch
 
 from services.common.geometry import chamfer
-from services.common.messages import GRANULAR, CommandAck, Goal, ObjectInfo, ParticleSnapshot, RobotCommand
+from services.common.messages import GRANULAR, CommandAck, Goal, ParticleSnapshot, RobotCommand
 from services.planner.controller import Controller, ControllerConfig
 from services.planner.costs import footprint_yaw
 from services.planner.goals import PlanarPose, draw_goal, rigid_pose, wrap
@@ -53,10 +53,7 @@ class SimLink:
         self.commands = 0
 
     def snapshot(self) -> ParticleSnapshot:
-        w = self.sim.world
-        return ParticleSnapshot(seq=self.sim.frame, scene="closed-loop", points=w.particles(), material=w.material,
-                                object_id=w.object_id, objects=[ObjectInfo(**o) for o in w.spec.objects],
-                                ee_points=w.tool_points(), ee_arm=w.tool_arm, source="sim-truth")
+        return self.sim.snapshot("closed-loop")
 
     def snapshots(self) -> tuple[ParticleSnapshot, float]:
         return self.snapshot(), 0.0

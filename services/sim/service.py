@@ -33,7 +33,6 @@ from services.common import keys
 from services.common.bus import Bus, PendingQuery
 from services.common.codec import WireError
 from services.common.messages import (
-    ObjectInfo,
     ParticleSnapshot,
     RobotCommand,
     RobotState,
@@ -153,10 +152,7 @@ class SimService:
                          stamp=time.time())
 
     def _snapshot(self) -> ParticleSnapshot:
-        w = self.sim.world
-        return ParticleSnapshot(seq=self.seq, scene=self.settings.scene, points=w.particles(), material=w.material,
-                                object_id=w.object_id, objects=[ObjectInfo(**o) for o in w.spec.objects],
-                                ee_points=w.tool_points(), ee_arm=w.tool_arm, source="sim-truth", stamp=time.time())
+        return self.sim.snapshot(self.settings.scene, seq=self.seq, stamp=time.time())
 
     def publish(self) -> None:
         """Publish the current state; with rendering on, hand a copy of it to the render thread."""

@@ -16,6 +16,7 @@ import logging
 import mujoco
 import numpy as np
 
+from services.common.messages import ObjectInfo, ParticleSnapshot
 from services.sim.episode import make_world
 from services.sim.tasks import TASKS
 from services.sim.world import CONTROL_PERIOD, WORKSPACE_HI, WORKSPACE_LO
@@ -182,6 +183,15 @@ class Simulator:
     @property
     def sim_time(self) -> float:
         return self.frame * CONTROL_PERIOD
+
+    def snapshot(self, scene: str, seq: int | None = None, stamp: float = 0.0) -> ParticleSnapshot:
+        """The current world as the ground-truth ParticleSnapshot (source ``sim-truth``) the sim
+        service publishes and the in-process closed loop plans on; ``seq`` defaults to the frame."""
+        w = self.world
+        return ParticleSnapshot(seq=self.frame if seq is None else seq, scene=scene, points=w.particles(),
+                                material=w.material, object_id=w.object_id,
+                                objects=[ObjectInfo(**o) for o in w.spec.objects], ee_points=w.tool_points(),
+                                ee_arm=w.tool_arm, source="sim-truth", stamp=stamp)
 
 
 def _demo_layout(world) -> None:
