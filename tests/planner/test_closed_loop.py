@@ -11,7 +11,7 @@ import pytest
 import torch
 
 from services.planner.closed_loop import SimLink, run_box_episode
-from services.planner.dynamics import LocalDynamics
+from services.planner.dynamics import Dynamics, LocalDynamics
 from services.planner.settings import PlannerSettings
 from services.sim.oracle import SimOracle
 from services.sim.simulator import Simulator
@@ -59,14 +59,13 @@ def test_negative_contact_weight_is_refused(field: str) -> None:
         settings(**{field: -1.0})
 
 
-class StayPut:
+class StayPut(Dynamics):
     """A model that predicts nothing moves (the planner then has no reason to prefer any action)."""
+
+    name = "stay-put"
 
     def __call__(self, state, actions):
         return state.points[None, None].expand(actions.shape[0], actions.shape[1], -1, -1).clone()
-
-    def ping(self) -> bool:
-        return True
 
 
 def test_sweep_goal_is_where_a_scripted_sweep_leaves_the_grains() -> None:
