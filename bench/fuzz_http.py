@@ -12,7 +12,8 @@ broken JSON, a wrong content type, or an oversized body (over the 4 MiB limit).
 
 Outcomes: the status class (2xx, 4xx), 5xx, an exception out of the client, and `hang` (one
 request over 1 s). Only 2xx, 4xx and `/readyz`'s 503 (not ready: this planner has no world model
-or robot behind it) are acceptable.
+or robot behind it) are acceptable; a URL the client itself refuses to send (`unsendable`) never
+reached the app and is only counted.
 """
 
 from __future__ import annotations
@@ -22,6 +23,7 @@ import random
 import time
 from collections import Counter
 
+import httpx
 import numpy as np
 
 TOKEN = "fuzz-token"
@@ -30,7 +32,7 @@ ROUTES = ("/", "/healthz", "/readyz", "/status", "/metrics", "/plan", "/goal", "
 METHODS = ("GET", "POST", "POST", "POST", "PUT", "DELETE", "PATCH", "HEAD")
 HANG_S = 1.0
 #: the outcomes that are answers: success, a refusal, and /readyz's "not ready"
-ACCEPTED = ("2xx", "4xx", "503 ready")
+ACCEPTED = ("2xx", "4xx", "503 ready", "unsendable")
 
 
 def valid_bodies() -> list[dict]:
@@ -144,10 +146,13 @@ def run(n: int, seed: int) -> tuple[Counter, dict[str, Counter], float, dict[str
                 method, url = rng.choice(METHODS), path(rng)
                 body, ctype = body_bytes(rng)
                 t0 = time.perf_counter()
+                resp = None
                 try:
                     resp = client.request(method, url, content=body, headers=headers(rng, ctype))
                     code = resp.status_code
                     outcome = f"{code // 100}xx"
+                except httpx.InvalidURL:  # the client itself will not send this URL: nothing reached the app
+                    outcome, code = "unsendable", 0
                 except Exception as exc:  # the app let an exception out
                     outcome, code = f"exception {type(exc).__name__}", 0
                 dt = time.perf_counter() - t0
@@ -155,8 +160,8 @@ def run(n: int, seed: int) -> tuple[Counter, dict[str, Counter], float, dict[str
                 if dt > HANG_S:
                     outcome = "hang"
                 route = url.split("?")[0] if url.split("?")[0] in ROUTES else "other"
-                if code == 503 and route == "/readyz":
-                    outcome = "503 ready"  # "not ready, because ..." is /readyz's answer, not a failure
+                if code == 503 and resp is not None and "reasons" in resp.text:
+                    outcome = "503 ready"  # /readyz's "not ready, because ...": an answer, not a failure
                 outcomes[outcome] += 1
                 by_route.setdefault(f"{method} {route}", Counter())[outcome] += 1
                 if outcome not in ACCEPTED and outcome not in examples:
