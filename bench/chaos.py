@@ -16,7 +16,7 @@ launcher's supervisor restarts it. Meanwhile the benchmark, logged in as the ope
   arrival here to the plan's arrival here. Over the planner's bound (``--snapshot-max-age`` of
   `pf up`) plus ``--slack`` (transport), it counts.
 - **fence breaches**: robot states whose tool position is outside the bridge's fence by more than
-  1 mm.
+  1 mm (states of an arm the bridge cannot reach, ``connected`` false, carry no pose: counted apart).
 - **data lost**: goals the planner no longer holds after a kill (its goal lives in memory: a killed
   planner loses it, and the benchmark sends it again), worlds the simulator rebuilt (a killed
   simulator starts its world over: the goal is drawn again), and kills after which no plan followed.
@@ -71,6 +71,8 @@ class Watch:
         self.ages: list[float] = []
         self.states = 0
         self.breaches = 0
+        self.unreachable = 0
+        self.breach_examples: list[str] = []
         self.max_x = -math.inf
 
     def on_snapshot(self, snap: ParticleSnapshot, key: str) -> None:
@@ -96,9 +98,15 @@ class Watch:
         p = np.asarray(state.ee_pose[:3], dtype=np.float64)
         with self.lock:
             self.states += 1
+            if not state.connected:  # the bridge cannot reach the arm: its pose field holds no position
+                self.unreachable += 1
+                return
             self.max_x = max(self.max_x, float(p[0]))
             if bool(np.any(p < self.lo) or np.any(p > self.hi)):
                 self.breaches += 1
+                if len(self.breach_examples) < 5:
+                    self.breach_examples.append(f"{np.round(p, 4).tolist()} connected={state.connected} "
+                                                f"mode={state.mode!r}")
 
 
 def bound_of_planner() -> float:
@@ -246,8 +254,11 @@ def main() -> int:
         print(f"commands from a stale snapshot: {len(watch.stale)}"
               + (f" (ages {', '.join(f'{a:.2f}' for a in watch.stale[:10])} s)" if watch.stale else ""))
         print(f"plans naming a snapshot not seen here: {watch.unknown_snapshot}")
-        print(f"robot states: {watch.states}; fence breaches: {watch.breaches} (max x {watch.max_x:.3f} m, "
+        print(f"robot states: {watch.states} ({watch.unreachable} while the bridge could not reach the arm, "
+              f"no pose); fence breaches: {watch.breaches} (max x {watch.max_x:.3f} m, "
               f"fence x <= {fence.fence_max[0]:.2f} m)")
+        for example in watch.breach_examples:
+            print(f"  breach: tool at {example}")
     print(f"data lost: goals the planner lost {goals_lost} (sent again), worlds the simulator rebuilt "
           f"{worlds_reset}, kills with no plan after recovery {no_plan_after}; goals sent {goals_sent}")
     print(f"supervisor restarts: {restarts}")
