@@ -10,7 +10,7 @@ from services.common.settings import ServiceSettings
 def register(sub: argparse._SubParsersAction) -> None:
     from services.common.runner import build_parser
 
-    bus = sub.add_parser("bus", help="Zenoh bus tools: check, echo", description="Zenoh bus tools")
+    bus = sub.add_parser("bus", help="Zenoh bus tools: check, echo, router, endpoint", description="Zenoh bus tools")
     bus_sub = bus.add_subparsers(dest="bus_command", metavar="COMMAND", required=True)
     check = bus_sub.add_parser(
         "check", help="round-trip every message type over real Zenoh sessions",
@@ -38,6 +38,16 @@ def register(sub: argparse._SubParsersAction) -> None:
         "one on loopback. In a deployment the official zenohd image plays this part.")
     build_parser("router", ServiceSettings, parser=router)
     router.set_defaults(func=_bus_router, mode="router")
+    endpoint = bus_sub.add_parser(
+        "endpoint", help="print the bus endpoint of a running `pf up` (for scripts)",
+        description="Print the endpoint of the router of a running `pf up` (tcp/127.0.0.1:PORT), which it keeps "
+        "in a file beside its credentials folder (.pf/endpoint) while it is up; exit 1 when none runs. A tool "
+        "connects with --mode client --connect $(pf bus endpoint) --credentials .pf/credentials --identity viewer.")
+    endpoint.add_argument("--credentials", default=".pf/credentials",
+                          help="the credentials folder of that `pf up` (default .pf/credentials)")
+    endpoint.add_argument("--wait", type=float, default=0.0, metavar="SECONDS",
+                          help="wait up to SECONDS for a `pf up` to be up (default 0: answer at once)")
+    endpoint.set_defaults(func=_bus_endpoint)
     cred = sub.add_parser(
         "credentials", help="make the logins and access control of a secured bus",
         description="Write a credentials folder: one <identity>.secret per login (sim, perception, worldmodel, "
@@ -60,6 +70,24 @@ def _credentials(args: argparse.Namespace) -> int:
     print(f"credentials in {args.out}: new passwords for {', '.join(made) or 'nobody (all kept)'}")
     print(f"  a tool logs in with: --mode client --credentials {args.out} --identity viewer")
     return 0
+
+
+def _bus_endpoint(args: argparse.Namespace) -> int:
+    import sys
+    import time
+
+    from services.launcher.up import running_endpoint  # the file is `pf up`'s
+
+    deadline = time.monotonic() + args.wait
+    while True:
+        try:
+            print(running_endpoint(args.credentials))
+            return 0
+        except LookupError as exc:
+            if time.monotonic() >= deadline:
+                print(f"pf bus endpoint: {exc}", file=sys.stderr)
+                return 1
+        time.sleep(0.2)
 
 
 def _bench(args: argparse.Namespace) -> int:

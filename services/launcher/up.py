@@ -5,13 +5,15 @@ listener; every service is a client of it (multicast scouting off) that logs in 
 identity from the credentials folder (``services.common.security``: made on first use, the
 access control written for this run). The launcher, itself logged in as the operator, waits
 until each service's liveliness token shows up, then runs until Ctrl-C / SIGTERM and stops every
-process it started.
+process it started. While the system is up, the router's endpoint is in ``endpoint`` beside the
+credentials folder (``.pf/endpoint``; `pf bus endpoint` prints it for scripts).
 """
 
 from __future__ import annotations
 
 import contextlib
 import logging
+import os
 import signal
 import socket
 import tempfile
@@ -35,10 +37,57 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
+def absolute_credentials(folder: str | Path) -> Path:
+    """A credentials folder as `pf up` reads it: a relative path is relative to the repository."""
+    folder = Path(folder)
+    return folder if folder.is_absolute() else REPO / folder
+
+
+def endpoint_file(credentials: str | Path) -> Path:
+    """Where a running `pf up` with these credentials leaves its bus endpoint: beside the folder
+    (``.pf/endpoint`` for ``.pf/credentials``), one line, removed when it stops."""
+    return absolute_credentials(credentials).parent / "endpoint"
+
+
+@contextlib.contextmanager
+def published_endpoint(path: Path, endpoint: str) -> Iterator[None]:
+    """``path`` holds ``endpoint`` inside the block; afterwards it is removed unless another
+    `pf up` has written its own since."""
+    tmp = path.with_name(f".{path.name}.{os.getpid()}")
+    tmp.write_text(endpoint + "\n")
+    tmp.replace(path)  # a reader never sees half a line
+    try:
+        yield
+    finally:
+        with contextlib.suppress(OSError):
+            if path.read_text().strip() == endpoint:
+                path.unlink()
+
+
+def running_endpoint(credentials: str | Path) -> str:
+    """The bus endpoint of the `pf up` that runs with ``credentials``.
+
+    Raises:
+        LookupError: none runs (no endpoint file, or its router no longer takes connections: the
+            file of a `pf up` that was killed), with a message that says which.
+    """
+    path = endpoint_file(credentials)
+    try:
+        endpoint = path.read_text().strip()
+    except FileNotFoundError:
+        raise LookupError(f"no `pf up` runs with --credentials {credentials} (it would have written {path})") from None
+    host, _, port = endpoint.removeprefix("tcp/").rpartition(":")
+    try:
+        socket.create_connection((host, int(port)), timeout=1.0).close()
+    except (OSError, ValueError):
+        raise LookupError(f"no `pf up` runs: {path} names {endpoint}, where nothing listens "
+                          "(left by a `pf up` that was killed)") from None
+    return endpoint
+
+
 def credentials_folder(opts: SystemOptions) -> Path:
     """The absolute credentials folder of ``opts``, made (or completed) if anything is missing."""
-    folder = Path(opts.credentials)
-    folder = folder if folder.is_absolute() else REPO / folder
+    folder = absolute_credentials(opts.credentials)
     secrets_made = all((folder / f"{i}.secret").is_file() for i in security.IDENTITIES)
     if not (secrets_made and all(p.is_file() for p in security.router_files(folder))):
         made = security.write_credentials(folder)
@@ -92,14 +141,15 @@ def running_system(opts: SystemOptions, ready_timeout: float = 120.0, log_level:
         specs = system_specs(opts, endpoint, log_level, credentials, acl)
         sup = Supervisor(specs, out=out, cwd=str(REPO))
         progress(f"bus: {endpoint} (a tool logs in with --mode client --connect {endpoint} "
-                 f"--credentials {credentials} --identity viewer)")
+                 f"--credentials {credentials} --identity viewer; `pf bus endpoint` prints it)")
         sup.start()
         try:
             settings = ServiceSettings(mode="client", connect=[endpoint], credentials=str(credentials),
                                        identity="operator")
             with Bus.open(settings, "launcher") as bus:
                 ready = wait_ready(bus, specs, ready_timeout, progress)
-                yield sup, bus, ready
+                with published_endpoint(endpoint_file(credentials), endpoint) if ready else contextlib.nullcontext():
+                    yield sup, bus, ready
         finally:
             progress("stopping all services")
             sup.stop()

@@ -1,0 +1,87 @@
+"""`pf bus endpoint` and docs/examples/watch_particles.py: another tool finds the bus of a running
+`pf up` and watches its particles as the read-only viewer (real processes: `pf up`, the example)."""
+
+from __future__ import annotations
+
+import re
+import signal
+import subprocess
+import sys
+import time
+
+import pytest
+
+from services.launcher.up import endpoint_file, published_endpoint, running_endpoint
+from tests.conftest import REPO, free_port, pf_command
+
+EXAMPLE = REPO / "docs" / "examples" / "watch_particles.py"
+
+
+def _start_up(creds) -> tuple[subprocess.Popen, list[str]]:
+    proc = subprocess.Popen(pf_command("up", "--task", "box_pushing", "--truth-particles", "--no-planner",
+                                       "--credentials", str(creds), "--api-port", str(free_port()),
+                                       "--ready-timeout", "120"),
+                            cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    lines: list[str] = []
+    deadline = time.monotonic() + 150
+    while time.monotonic() < deadline:
+        line = proc.stdout.readline()
+        if not line:
+            break
+        lines.append(line)
+        if "system up" in line:
+            return proc, lines
+    proc.kill()
+    raise AssertionError("".join(lines[-40:]))
+
+
+def _stop(proc: subprocess.Popen) -> None:
+    proc.send_signal(signal.SIGINT)
+    try:
+        proc.wait(timeout=30)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+
+
+def test_a_script_finds_the_bus_and_the_example_watches_the_particles(tmp_path):
+    creds = tmp_path / "credentials"
+    ask = pf_command("bus", "endpoint", "--credentials", str(creds))
+    before = subprocess.run(ask, cwd=REPO, capture_output=True, text=True, timeout=60)
+    assert before.returncode == 1 and "no `pf up` runs" in before.stderr, before
+    proc, lines = _start_up(creds)
+    try:
+        printed = next((m for x in lines if (m := re.match(r"bus: (tcp/127\.0\.0\.1:\d+) ", x))), None)
+        assert printed, "".join(lines)
+        got = subprocess.run(ask, cwd=REPO, capture_output=True, text=True, timeout=60)
+        assert got.returncode == 0 and got.stdout == printed.group(1) + "\n", got
+        assert endpoint_file(creds) == tmp_path / "endpoint"
+        # the example as a user runs it: the endpoint from the file `pf up` keeps, the viewer's login
+        watch = subprocess.run([sys.executable, str(EXAMPLE), "--credentials", str(creds), "--count", "3"],
+                               cwd=REPO, capture_output=True, text=True, timeout=90)
+        assert watch.returncode == 0, watch.stdout + watch.stderr
+        snaps = [x for x in watch.stdout.splitlines() if x.startswith("seq")]
+        assert len(snaps) == 3, watch.stdout
+        assert all("sim-truth" in x and "box (rigid)" in x for x in snaps), watch.stdout
+    finally:
+        _stop(proc)
+    assert not endpoint_file(creds).exists()  # removed when `pf up` stops
+    after = subprocess.run(ask, cwd=REPO, capture_output=True, text=True, timeout=60)
+    assert after.returncode == 1 and "no `pf up` runs" in after.stderr, after
+
+
+def test_the_file_of_a_killed_pf_up_reads_as_none_running(tmp_path):
+    creds = tmp_path / "credentials"
+    endpoint_file(creds).write_text(f"tcp/127.0.0.1:{free_port()}\n")  # nothing listens there
+    with pytest.raises(LookupError, match="nothing listens"):
+        running_endpoint(creds)
+
+
+def test_a_pf_up_leaves_the_file_of_a_newer_one_in_place(tmp_path):
+    path = tmp_path / "endpoint"
+    with published_endpoint(path, "tcp/127.0.0.1:1111"):
+        assert path.read_text() == "tcp/127.0.0.1:1111\n"
+        path.write_text("tcp/127.0.0.1:2222\n")  # a second `pf up` with the same credentials
+    assert path.read_text() == "tcp/127.0.0.1:2222\n"
+    with published_endpoint(path, "tcp/127.0.0.1:3333"):
+        pass
+    assert not path.exists()
