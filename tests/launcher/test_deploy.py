@@ -14,7 +14,7 @@ from services.cli import build_parser
 from services.launcher.system import SystemOptions, service_commands
 
 REPO = Path(__file__).resolve().parents[2]
-SCHEMA = REPO.parent / "shared" / "compose-spec.schema.json"
+SCHEMA = REPO / "tests" / "data" / "compose-spec.schema.json"  # compose-spec/compose-spec (see its README)
 COMPOSE_FILES = ["docker-compose.yml", "docker-compose.cuda.yml", "docker-compose.rig.yml"]
 
 
@@ -23,15 +23,15 @@ def load(name: str) -> dict:
 
 
 @pytest.fixture(scope="module")
-def schema() -> dict:
-    if not SCHEMA.exists():
-        pytest.skip(f"Compose schema not found at {SCHEMA}")
-    return json.loads(SCHEMA.read_text())
+def schema() -> jsonschema.Draft7Validator:
+    # the file names draft-07 as "https://json-schema.org/draft-07/schema" (no "#"), which jsonschema
+    # does not recognise: say which draft rather than let it guess the newest
+    return jsonschema.Draft7Validator(json.loads(SCHEMA.read_text()))
 
 
 @pytest.mark.parametrize("name", COMPOSE_FILES)
 def test_compose_files_validate_against_the_spec(schema, name):
-    jsonschema.validate(load(name), schema)
+    schema.validate(load(name))
 
 
 def test_schema_rejects_a_broken_file(schema):
@@ -39,7 +39,7 @@ def test_schema_rejects_a_broken_file(schema):
     broken["services"]["sim"]["comand"] = ["pf", "sim"]  # a typo of a key
     broken["services"]["planner"]["restart"] = 3
     with pytest.raises(jsonschema.ValidationError):
-        jsonschema.validate(broken, schema)
+        schema.validate(broken)
 
 
 def test_every_service_runs_the_command_pf_up_runs():
