@@ -190,7 +190,7 @@ def _drive(settings: PlannerSettings, sim: Simulator, link: SimLink, dynamics_fo
         before = link.commands
         ctl.step()
         if link.commands > before and ctl.last_plan is not None:
-            plan_times.append(ctl.last_plan["compute_s"])
+            plan_times.append(ctl.last_plan.compute_s)
         elif ctl.state == "planning":  # a step that sent nothing and did not finish: a bug, not a plan
             raise RuntimeError(f"controller sent nothing: {ctl.reason}")
     return ctl, plan_times

@@ -131,9 +131,6 @@ class PlanRecord:
                    iteration_costs=result.iteration_costs, compute_s=result.compute_s,
                    snapshot_seq=int(snap.seq), current=np.asarray(snap.points), predicted=predicted)
 
-    def __getitem__(self, name: str) -> Any:  # the dict it replaced: closed_loop.py reads plan["compute_s"]
-        return getattr(self, name)
-
 
 class Controller:
     """The planner's state machine and control step.

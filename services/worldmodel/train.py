@@ -35,7 +35,7 @@ from services.sim import dataset as ds
 from services.worldmodel import checkpoint as ckpt_io
 from services.worldmodel.data import SOURCES, EpisodeWindows, load_split
 from services.worldmodel.losses import correspondence_loss, hybrid_loss, rollout_metrics
-from services.worldmodel.registry import build_network, get_arch, model_kind
+from services.worldmodel.registry import get_arch, model_kind
 
 log = logging.getLogger(__name__)
 
