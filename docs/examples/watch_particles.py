@@ -25,7 +25,7 @@ from services.common import keys
 from services.common.bus import Bus
 from services.common.messages import MATERIALS, ParticleSnapshot
 from services.common.settings import ServiceSettings
-from services.launcher.up import absolute_credentials, running_endpoint
+from services.common.endpoint import credentials_path, running_endpoint
 
 
 def describe(snap: ParticleSnapshot) -> str:
@@ -69,7 +69,7 @@ def main(argv: list[str] | None = None) -> int:
         print(exc, file=sys.stderr)
         return 1
     settings = ServiceSettings(mode="client", connect=[endpoint], router_timeout=5.0,
-                               credentials=str(absolute_credentials(args.credentials)), identity="viewer")
+                               credentials=str(credentials_path(args.credentials)), identity="viewer")
     return watch(settings, args.scene, args.count, args.timeout)
 
 

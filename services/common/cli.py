@@ -76,7 +76,7 @@ def _bus_endpoint(args: argparse.Namespace) -> int:
     import sys
     import time
 
-    from services.launcher.up import running_endpoint  # the file is `pf up`'s
+    from services.common.endpoint import running_endpoint
 
     deadline = time.monotonic() + args.wait
     while True:

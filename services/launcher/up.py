@@ -5,15 +5,14 @@ listener; every service is a client of it (multicast scouting off) that logs in 
 identity from the credentials folder (``services.common.security``: made on first use, the
 access control written for this run). The launcher, itself logged in as the operator, waits
 until each service's liveliness token shows up, then runs until Ctrl-C / SIGTERM and stops every
-process it started. While the system is up, the router's endpoint is in ``endpoint`` beside the
-credentials folder (``.pf/endpoint``; `pf bus endpoint` prints it for scripts).
+process it started. While it is up, the router's endpoint is in the file ``endpoint`` beside the
+credentials folder (``services.common.endpoint``; `pf bus endpoint` prints it for scripts).
 """
 
 from __future__ import annotations
 
 import contextlib
 import logging
-import os
 import signal
 import socket
 import tempfile
@@ -24,6 +23,7 @@ from pathlib import Path
 
 from services.common import security
 from services.common.bus import Bus
+from services.common.endpoint import credentials_path, endpoint_file, published
 from services.common.settings import ServiceSettings
 from services.launcher.supervisor import ProcessSpec, Supervisor
 from services.launcher.system import REPO, SystemOptions, alive_pattern, pf_argv, service_commands
@@ -37,57 +37,9 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
-def absolute_credentials(folder: str | Path) -> Path:
-    """A credentials folder as `pf up` reads it: a relative path is relative to the repository."""
-    folder = Path(folder)
-    return folder if folder.is_absolute() else REPO / folder
-
-
-def endpoint_file(credentials: str | Path) -> Path:
-    """Where a running `pf up` with these credentials leaves its bus endpoint: beside the folder
-    (``.pf/endpoint`` for ``.pf/credentials``), one line, removed when it stops."""
-    return absolute_credentials(credentials).parent / "endpoint"
-
-
-@contextlib.contextmanager
-def published_endpoint(path: Path, endpoint: str) -> Iterator[None]:
-    """``path`` holds ``endpoint`` inside the block; afterwards it is removed unless another
-    `pf up` has written its own since."""
-    tmp = path.with_name(f".{path.name}.{os.getpid()}")
-    tmp.write_text(endpoint + "\n")
-    tmp.replace(path)  # a reader never sees half a line
-    try:
-        yield
-    finally:
-        with contextlib.suppress(OSError):
-            if path.read_text().strip() == endpoint:
-                path.unlink()
-
-
-def running_endpoint(credentials: str | Path) -> str:
-    """The bus endpoint of the `pf up` that runs with ``credentials``.
-
-    Raises:
-        LookupError: none runs (no endpoint file, or its router no longer takes connections: the
-            file of a `pf up` that was killed), with a message that says which.
-    """
-    path = endpoint_file(credentials)
-    try:
-        endpoint = path.read_text().strip()
-    except FileNotFoundError:
-        raise LookupError(f"no `pf up` runs with --credentials {credentials} (it would have written {path})") from None
-    host, _, port = endpoint.removeprefix("tcp/").rpartition(":")
-    try:
-        socket.create_connection((host, int(port)), timeout=1.0).close()
-    except (OSError, ValueError):
-        raise LookupError(f"no `pf up` runs: {path} names {endpoint}, where nothing listens "
-                          "(left by a `pf up` that was killed)") from None
-    return endpoint
-
-
 def credentials_folder(opts: SystemOptions) -> Path:
     """The absolute credentials folder of ``opts``, made (or completed) if anything is missing."""
-    folder = absolute_credentials(opts.credentials)
+    folder = credentials_path(opts.credentials)
     secrets_made = all((folder / f"{i}.secret").is_file() for i in security.IDENTITIES)
     if not (secrets_made and all(p.is_file() for p in security.router_files(folder))):
         made = security.write_credentials(folder)
@@ -148,7 +100,7 @@ def running_system(opts: SystemOptions, ready_timeout: float = 120.0, log_level:
                                        identity="operator")
             with Bus.open(settings, "launcher") as bus:
                 ready = wait_ready(bus, specs, ready_timeout, progress)
-                with published_endpoint(endpoint_file(credentials), endpoint) if ready else contextlib.nullcontext():
+                with published(endpoint_file(credentials), endpoint) if ready else contextlib.nullcontext():
                     yield sup, bus, ready
         finally:
             progress("stopping all services")

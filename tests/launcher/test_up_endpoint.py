@@ -9,9 +9,7 @@ import subprocess
 import sys
 import time
 
-import pytest
-
-from services.launcher.up import endpoint_file, published_endpoint, running_endpoint
+from services.common.endpoint import endpoint_file
 from tests.conftest import REPO, free_port, pf_command
 
 EXAMPLE = REPO / "docs" / "examples" / "watch_particles.py"
@@ -67,21 +65,3 @@ def test_a_script_finds_the_bus_and_the_example_watches_the_particles(tmp_path):
     assert not endpoint_file(creds).exists()  # removed when `pf up` stops
     after = subprocess.run(ask, cwd=REPO, capture_output=True, text=True, timeout=60)
     assert after.returncode == 1 and "no `pf up` runs" in after.stderr, after
-
-
-def test_the_file_of_a_killed_pf_up_reads_as_none_running(tmp_path):
-    creds = tmp_path / "credentials"
-    endpoint_file(creds).write_text(f"tcp/127.0.0.1:{free_port()}\n")  # nothing listens there
-    with pytest.raises(LookupError, match="nothing listens"):
-        running_endpoint(creds)
-
-
-def test_a_pf_up_leaves_the_file_of_a_newer_one_in_place(tmp_path):
-    path = tmp_path / "endpoint"
-    with published_endpoint(path, "tcp/127.0.0.1:1111"):
-        assert path.read_text() == "tcp/127.0.0.1:1111\n"
-        path.write_text("tcp/127.0.0.1:2222\n")  # a second `pf up` with the same credentials
-    assert path.read_text() == "tcp/127.0.0.1:2222\n"
-    with published_endpoint(path, "tcp/127.0.0.1:3333"):
-        pass
-    assert not path.exists()
