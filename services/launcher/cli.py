@@ -7,11 +7,13 @@ from pathlib import Path
 
 from services.launcher.system import DEFAULT_CREDENTIALS, TASKS
 
+#: the tasks `pf demo` has a demo for: the keys of ``demo.DEMO_TASKS``, spelled here because demo.py
+#: imports torch and registration stays light (tests/launcher/test_cli.py checks that they agree)
+DEMO_TASKS = ("box_pushing", "rope_sweeping", "cloth_gathering")
 
-def _system_arguments(p: argparse.ArgumentParser, default_goal: str) -> None:
-    p.add_argument("--task", default="box_pushing", choices=TASKS, help="task (default box_pushing)")
-    p.add_argument("--goal", default=default_goal,
-                   help="'random' (an unseen goal drawn from --seed) or a named goal: short, straight, left, right, turn")
+
+def _system_arguments(p: argparse.ArgumentParser, tasks: tuple[str, ...]) -> None:
+    p.add_argument("--task", default="box_pushing", choices=tasks, help="task (default box_pushing)")
     p.add_argument("--model", default=None,
                    help="shipped model to plan with (a folder of models/<task>/): particleformer-cpu (the long cpu "
                    "preset on 1,000 episodes, where shipped), particleformer, particleformer-cd, gbnd; default: the "
@@ -36,7 +38,7 @@ def register(sub: argparse._SubParsersAction) -> None:
         "pf sim, pf perception (unless --truth-particles), pf worldmodel, pf planner and one "
         "pf robot-bridge per arm. Logs are prefixed per service; a crashed service is restarted "
         "with backoff; Ctrl-C or SIGTERM stops everything.")
-    _system_arguments(up, default_goal="random")
+    _system_arguments(up, TASKS)
     up.add_argument("--no-planner", action="store_true", help="run the world only (sim, perception, bridges)")
     up.set_defaults(func=_up)
     demo = sub.add_parser(
@@ -46,7 +48,10 @@ def register(sub: argparse._SubParsersAction) -> None:
         "(--goal). rope_sweeping: where an unseen scripted sweep leaves the grains for world --seed, judged on "
         "the grains' centroid. cloth_gathering: where an unseen scripted lift of the held cloth leaves the "
         "grains, judged the same way (planned in 3-D).")
-    _system_arguments(demo, default_goal="random")
+    _system_arguments(demo, DEMO_TASKS)
+    demo.add_argument("--goal", default="random",
+                      help="box_pushing's goal: 'random' (an unseen goal drawn from --seed, the default) or a named "
+                      "goal: short, straight, left, right, turn; the grains' tasks draw theirs from --seed")
     demo.add_argument("--out", default="reports/demo", help="report folder (default reports/demo)")
     demo.add_argument("--budget", type=float, default=240.0, help="seconds before giving up (default 240)")
     demo.set_defaults(func=_demo)
