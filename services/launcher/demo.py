@@ -201,9 +201,12 @@ def run_demo(opts: DemoOptions) -> int:
                 client.post("/stop")  # a cloud goal: the demo's verdict on the ground truth ends it
                 status_state = "reached" if goal.reached(errors) else "stopped"
                 break
+        # the judgement is on the ground truth once the planner stopped, a moment (up to one planning
+        # step) after the last step line: shown as a line of its own, which the summary repeats
         final = truth.get()
         errors = goal.errors(final)
         reached = goal.reached(errors)
+        print(f"final      state {status_state:<9} {'':13}  {_describe(errors)}")
         result = {"task": sysopts.task, "model": sysopts.model, "goal": goal.label, **goal.extra,
                   "reached": bool(reached), "planner_state": status_state,
                   **{f"final_{_RESULT_NAMES.get(k, k)}": v for k, v in errors.items()},
@@ -212,8 +215,8 @@ def run_demo(opts: DemoOptions) -> int:
         (opts.out / "result.json").write_text(json.dumps(result, indent=2))
         _plot(opts.out / "report.png", goal.select(first), goal.goal_points, goal.select(final), final, history,
               goal.label, goal.series)
-    print(f"demo: {'REACHED' if reached else 'NOT reached'}: {_describe(errors)} after {last_step} steps; "
-          f"report in {opts.out}")
+    print(f"demo: {'REACHED' if reached else 'NOT reached'}: {_describe(errors)}, measured after the "
+          f"last step ({last_step}); report in {opts.out}")
     return 0 if reached else 1
 
 
@@ -287,12 +290,17 @@ def _plot(path: Path, start, goal, final, last: ParticleSnapshot, history, label
     for key, name, scale in series:
         bx.plot(steps, [h[key] * scale for h in history], label=name)
     costs = [h["cost"] for h in history]
+    curves = [bx]
     if any(isinstance(c, int | float) for c in costs):
         bx2 = bx.twinx()
-        bx2.plot(steps, [c if isinstance(c, int | float) else np.nan for c in costs], "k--", lw=1, label="cost")
+        bx2.plot(steps, [c if isinstance(c, int | float) else np.nan for c in costs], "k--", lw=1,
+                 label="planner cost (right axis)")
         bx2.set_ylabel("planner cost")
+        curves.append(bx2)
     bx.set_xlabel("control step")
-    bx.legend(loc="upper right", fontsize=8)
+    # one legend for both axes (an axes' own lists only its own lines), on the top one so no curve hides it
+    handles = [h for a in curves for h in a.get_legend_handles_labels()[0]]
+    curves[-1].legend(handles=handles, loc="upper right", fontsize=8)
     bx.set_title("cost and error per step")
     fig.tight_layout()
     fig.savefig(path, dpi=110)

@@ -1,6 +1,7 @@
-"""`pf demo` without starting the system: task dispatch and the goals it draws."""
+"""`pf demo` without starting the system: task dispatch, the goals it draws, its closing lines and report."""
 
 import math
+import re
 
 import numpy as np
 import pytest
@@ -69,3 +70,80 @@ def test_gather_goal_is_the_benchmark_goal_and_the_planner_plans_in_3d():
     assert not goal.reached(goal.errors(first)) and "lift" in goal.describe
     planner = commands(Opts(task="cloth_gathering"))["planner"]
     assert "--no-planar" in planner and planner[planner.index("--goal-materials") + 1] == "2"
+
+
+class _Truth:
+    """The simulator's ground truth as `run_demo` reads it: every read finds the box turned 2 degrees further
+    (it keeps moving between the demo's polls)."""
+
+    def __init__(self, first: ParticleSnapshot):
+        import threading
+
+        self.first, self.reads, self.updated = first, 0, threading.Event()
+        self.updated.set()
+
+    def wait(self, timeout: float) -> ParticleSnapshot:
+        return self.first
+
+    def get(self) -> ParticleSnapshot:
+        self.reads += 1
+        box = self.first.object_id == 1
+        pts = np.array(self.first.points)
+        c, s = math.cos(math.radians(2 * self.reads)), math.sin(math.radians(2 * self.reads))
+        centre = pts[box, :2].mean(0)
+        pts[box, :2] = (pts[box, :2] - centre) @ np.array([[c, s], [-s, c]]) + centre
+        fields = ("seq", "scene", "material", "object_id", "objects", "ee_points", "ee_arm", "source")
+        return ParticleSnapshot(**{f: getattr(self.first, f) for f in fields}, points=pts)
+
+
+def test_the_summary_repeats_the_numbers_of_the_last_line_it_follows(tmp_path, monkeypatch, capsys):
+    import contextlib
+    import threading
+    from types import SimpleNamespace
+
+    import httpx
+
+    from services.launcher import demo
+    from services.sim.simulator import Simulator
+
+    sim = Simulator("box_pushing", 0)
+    sim.reset(state="demo")
+    truth = _Truth(_snapshot(sim.world))
+    bus = SimpleNamespace(subscribe_latest=lambda key, kind: truth, query=lambda *a, **k: None)
+    polls = iter([{"state": "planning", "iteration": i, "cost": 1.0 / i} for i in (1, 2, 3)]
+                 + [{"state": "reached", "iteration": 3, "cost": 0.3}])  # no new step when it stops
+
+    def planner(request: httpx.Request) -> httpx.Response:
+        return httpx.Response(200, json=next(polls) if request.url.path == "/status" else {})
+
+    real_client = httpx.Client
+    monkeypatch.setattr(httpx, "Client", lambda **kw: real_client(transport=httpx.MockTransport(planner), **kw))
+    monkeypatch.setattr(demo, "install_stop_signals", threading.Event)
+    monkeypatch.setattr(demo, "running_system", lambda *a, **k: contextlib.nullcontext(
+        (SimpleNamespace(restarts=dict), bus, True)))
+    demo.run_demo(DemoOptions(system=SystemOptions(real_time_factor=100.0), goal="straight", out=tmp_path))
+    lines = capsys.readouterr().out.splitlines()
+    summary = lines[-1]
+    assert summary.startswith("demo: ") and "after the last step (3)" in summary, lines
+    shown = re.search(r"distance to goal .* deg", lines[-2])  # the errors the line before it shows
+    assert shown and shown.group(0) in summary, lines
+    assert any(x.startswith("step    3") for x in lines)
+
+
+def test_the_report_s_dashed_cost_line_has_a_legend_entry(tmp_path, monkeypatch):
+    import matplotlib.pyplot as plt
+
+    from services.launcher.demo import _plot
+
+    figures = []
+    monkeypatch.setattr(plt, "close", figures.append)
+    pts = np.zeros((4, 3))
+    last = ParticleSnapshot(seq=0, scene="t", points=pts.astype(np.float32), material=np.ones(4, np.uint8),
+                            object_id=np.ones(4, np.uint16), objects=[ObjectInfo(id=1, name="box", material=1)],
+                            ee_points=np.zeros((0, 3), np.float32), source="sim-truth")
+    history = [{"step": i, "cost": 1.0 / i, "pos_err": 0.01 * i, "yaw_err_deg": 1.0} for i in (1, 2, 3)]
+    _plot(tmp_path / "r.png", pts, pts, pts, last, history, "straight",
+          (("pos_err", "position error (cm)", 100.0), ("yaw_err_deg", "yaw error (deg)", 1.0)))
+    (fig,) = figures
+    labels = [t.get_text() for a in fig.axes if a.get_legend() for t in a.get_legend().get_texts()]
+    assert "position error (cm)" in labels and any("cost" in x for x in labels), labels
