@@ -12,9 +12,10 @@ launcher's supervisor restarts it. Meanwhile the benchmark, logged in as the ope
   planner's `/readyz` answers 200 (world model answering, bridge state and snapshot fresh); the
   time from the kill to then is the recovery time. Not within ``--recover-timeout``: not recovered.
 - **commands from a stale snapshot**: every Plan the planner publishes after sending a command names
-  the snapshot it was computed from (``snapshot_seq``); its age is the time from that snapshot's
-  arrival here to the plan's arrival here. Over the planner's bound (``--snapshot-max-age`` of
-  `pf up`) plus ``--slack`` (transport), it counts.
+  the snapshot it was computed from (``snapshot_seq``); its age is the plan's stamp less that
+  snapshot's stamp (both from their senders' clocks, one host here), an upper bound on the age at
+  sending (the plan is published after the bridge's ack). Over the planner's bound
+  (``--snapshot-max-age`` of `pf up`) plus ``--slack``, it counts.
 - **fence breaches**: robot states whose tool position is outside the bridge's fence by more than
   1 mm (states of an arm the bridge cannot reach, ``connected`` false, carry no pose: counted apart).
 - **data lost**: goals the planner no longer holds after a kill (its goal lives in memory: a killed
@@ -64,7 +65,7 @@ class Watch:
         self.bound, self.slack = bound, slack
         self.lo, self.hi = fence_lo - 1e-3, fence_hi + 1e-3
         self.lock = threading.Lock()
-        self.arrived: collections.OrderedDict[int, float] = collections.OrderedDict()
+        self.arrived: collections.OrderedDict[int, float] = collections.OrderedDict()  # seq -> stamp
         self.plans = 0
         self.stale: list[float] = []
         self.unknown_snapshot = 0
@@ -77,19 +78,18 @@ class Watch:
 
     def on_snapshot(self, snap: ParticleSnapshot, key: str) -> None:
         with self.lock:
-            self.arrived[int(snap.seq)] = time.monotonic()
+            self.arrived[int(snap.seq)] = float(snap.stamp)  # the sender's clock: this host's
             while len(self.arrived) > 5000:
                 self.arrived.popitem(last=False)
 
     def on_plan(self, plan: Plan, key: str) -> None:
-        now = time.monotonic()
         with self.lock:
             self.plans += 1
             t = self.arrived.get(int(plan.snapshot_seq))
             if t is None:
                 self.unknown_snapshot += 1
                 return
-            age = now - t
+            age = float(plan.stamp) - t  # both stamped by their senders on this host
             self.ages.append(age)
             if age > self.bound + self.slack:
                 self.stale.append(age)

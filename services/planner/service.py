@@ -53,6 +53,16 @@ def cost_config(settings: PlannerSettings) -> CostConfig:
                       task_materials=tuple(settings.goal_materials) or None)
 
 
+def snapshot_and_age(latest, clock_skew: float) -> tuple[ParticleSnapshot | None, float]:
+    """The newest snapshot and its age in seconds: since it arrived here, or since its sender stamped
+    it less ``clock_skew`` (the clocks' allowed disagreement), whichever is older. A snapshot that
+    waited in a starved process's queue arrives late and looks fresh; its stamp says how old it is."""
+    snap, age = latest.get(), latest.age()
+    if snap is not None and getattr(snap, "stamp", 0.0):
+        age = max(age, time.time() - float(snap.stamp) - clock_skew)
+    return snap, age
+
+
 def gated(dynamics: Dynamics, settings: PlannerSettings) -> Dynamics:
     """``dynamics`` behind the ``ContactGate`` of ``settings.contact_gate`` (unchanged when 0)."""
     return ContactGate(dynamics, settings.contact_gate) if settings.contact_gate > 0 else dynamics
@@ -88,7 +98,7 @@ def build(settings: PlannerSettings, bus: Bus):
                               settle_time=settings.settle_time,
                               timeout=settings.timeout)
     controller = Controller(config, mppi_config(settings), cost_config(settings), dynamics,
-                            lambda: (latest.get(), latest.age()), robot, plans.put)
+                            lambda: snapshot_and_age(latest, settings.clock_skew), robot, plans.put)
 
     goal_key = keys.planner_goal(settings.scene)
     own_goals: set[float] = set()
@@ -169,7 +179,7 @@ def readiness_checks(settings: PlannerSettings, bus: Bus, controller: Controller
         return reasons
 
     def snapshot():
-        snap, age = latest.get(), latest.age()
+        snap, age = snapshot_and_age(latest, settings.clock_skew)
         if snap is None:
             return [("no_snapshot", f"no particle snapshot on scene {settings.scene} yet")]
         if age > bound:

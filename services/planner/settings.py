@@ -39,6 +39,9 @@ class PlannerSettings(ServiceSettings):
     snapshot_max_age: float = Field(2.0, description="never plan from, nor send a command computed from, a snapshot "
                                     "older than this (s), checked again right before sending: about one planning "
                                     "step plus one control period (see /readyz planning_too_slow when it is not)")
+    clock_skew: float = Field(0.25, ge=0, description="seconds the snapshot sender's clock may differ from this "
+                              "one: a snapshot's age is the older of its time since arrival and its stamp's age "
+                              "less this (one host: clocks agree; a rig: NTP keeps them within milliseconds)")
     settle_time: float = Field(0.25, description="plan only from a snapshot that arrived this long after the last "
                                "command (s): its step's period plus the camera's and perception's latency, so "
                                "the world a command was planned for is the one it is sent into")
