@@ -226,21 +226,42 @@ class PendingQuery(Generic[M]):
 
 
 class Bus:
-    """A Zenoh session plus typed helpers, fault counters and the service's liveliness token."""
+    """A Zenoh session plus typed helpers, fault counters and the service's liveliness token.
 
-    def __init__(self, session: zenoh.Session, service: str = "tool", instance: str = ""):
+    The token (``pf/alive/<service>/<instance>``) is what `pf up` waits on: it means "this service
+    can do its job". A service that needs more than a session for that (the planner's HTTP API,
+    a model) opens its bus with ``announce=False`` and calls ``announce()`` once it is ready.
+    """
+
+    def __init__(self, session: zenoh.Session, service: str = "tool", instance: str = "",
+                 announce: bool = True):
         self.session = session
         self.service = keys.chunk(service, "service")
         self.instance = keys.chunk(instance or default_instance(), "instance")
         self.faults = FaultCounter(logging.getLogger(f"services.{service}.faults"))
         self._declared: list[Any] = []
-        self._token = session.liveliness().declare_token(keys.alive(self.service, self.instance))
+        self._token: Any = None
+        if announce:
+            self.announce()
+
+    def announce(self) -> None:
+        """Declare the liveliness token (once; later calls do nothing)."""
+        if self._token is None:
+            self._token = self.session.liveliness().declare_token(keys.alive(self.service, self.instance))
+
+    @property
+    def announced(self) -> bool:
+        """Whether the liveliness token is declared."""
+        return self._token is not None
 
     @classmethod
     @contextlib.contextmanager
     def open(cls, settings: ServiceSettings, service: str = "tool",
-             instance: str | None = None) -> Iterator[Bus]:
-        """Open a session from settings; closes it (and every declaration) on exit."""
+             instance: str | None = None, announce: bool = True) -> Iterator[Bus]:
+        """Open a session from settings; closes it (and every declaration) on exit.
+
+        ``announce=False`` leaves the liveliness token to ``Bus.announce()``.
+        """
         conf = zenoh_config(settings, service)
         try:
             session = zenoh.open(conf)
@@ -250,7 +271,7 @@ class Bus:
             raise ConnectionError(f"cannot open a Zenoh session ({settings.mode}, connect "
                                   f"{settings.connect or '-'}): {exc}{hint}") from exc
         with session:
-            bus = cls(session, service, instance or settings.instance)
+            bus = cls(session, service, instance or settings.instance, announce=announce)
             try:
                 yield bus
             finally:
@@ -261,8 +282,10 @@ class Bus:
             with contextlib.suppress(Exception):
                 decl.undeclare()
         self._declared.clear()
-        with contextlib.suppress(Exception):
-            self._token.undeclare()
+        if self._token is not None:
+            with contextlib.suppress(Exception):
+                self._token.undeclare()
+            self._token = None
 
     @property
     def counters(self) -> dict[str, int]:

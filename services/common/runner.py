@@ -6,6 +6,12 @@ SIGINT and SIGTERM raise `ServiceExit` in the main thread, which unwinds `main` 
 session (a callback subscriber would otherwise keep the process alive). If non-daemon threads
 are still alive shortly after, the process exits anyway so a stop never takes more than ~1 s;
 a second signal exits at once.
+
+A service that cannot start for a reason only a change of its settings fixes (its HTTP port is
+taken) raises `StartError`: the runner logs its message as one line, without a traceback, and
+exits with `EXIT_CONFIG` (78, sysexits' EX_CONFIG), which the supervisor of `pf up` does not
+restart. A service whose liveliness token must wait until it can do its job (`pf up` reads the
+token as "ready") passes ``announce=False`` and calls ``bus.announce()`` itself.
 """
 
 from __future__ import annotations
@@ -27,6 +33,13 @@ from services.common.settings import ServiceSettings, add_settings_arguments, se
 log = logging.getLogger(__name__)
 S = TypeVar("S", bound=ServiceSettings)
 EXIT_GRACE_S = 0.6
+#: exit status of a service that cannot start as configured (sysexits.h EX_CONFIG): restarting
+#: it would fail the same way, so the supervisor gives up on it (services/launcher/supervisor.py)
+EXIT_CONFIG = 78
+
+
+class StartError(Exception):
+    """The service cannot start as configured; the message says what to change (a flag)."""
 
 
 class ServiceExit(SystemExit):
@@ -67,8 +80,13 @@ def build_parser(name: str, settings_cls: type[ServiceSettings], description: st
 
 def run_service(name: str, settings_cls: type[S], main: Callable[[S, Bus], None],
                 argv: list[str] | None = None, description: str | None = None,
-                args: argparse.Namespace | None = None) -> int:
-    """Run one service process to completion; returns its exit code."""
+                args: argparse.Namespace | None = None, announce: bool = True) -> int:
+    """Run one service process to completion; returns its exit code.
+
+    0 on a clean stop, 2 for invalid settings, ``EXIT_CONFIG`` when ``main`` raises `StartError`,
+    1 for any other failure. ``announce=False``: ``main`` declares the liveliness token
+    (``bus.announce()``) once the service can do its job.
+    """
     if args is None:
         args = build_parser(name, settings_cls, description).parse_args(argv)
     try:
@@ -80,14 +98,17 @@ def run_service(name: str, settings_cls: type[S], main: Callable[[S, Bus], None]
     install_signal_handlers()
     code = 0
     try:
-        with Bus.open(settings, service=name) as bus:
-            log.info("%s up as %s (mode %s, listen %s, connect %s)", name, bus.instance,
+        with Bus.open(settings, service=name, announce=announce) as bus:
+            log.info("%s on the bus as %s (mode %s, listen %s, connect %s)", name, bus.instance,
                      settings.mode, effective_listen(settings) or "-", settings.connect or "-")
             main(settings, bus)
     except ServiceExit as exc:
         log.info("%s stopping on %s", name, signal.Signals(exc.signum).name)
     except KeyboardInterrupt:
         log.info("%s stopping on interrupt", name)
+    except StartError as exc:
+        log.error("%s cannot start: %s", name, exc)
+        code = EXIT_CONFIG
     except Exception:
         log.exception("%s failed", name)
         code = 1

@@ -3,7 +3,10 @@
 Each `ProcessSpec` becomes one child in its own process group (so its children go with it). Its
 stdout and stderr are merged and relayed line by line with a coloured `name |` prefix. A child
 that exits while the supervisor is running is restarted after a backoff that doubles on each
-crash within a minute of its start (1 s, 2 s, 4 s ... capped), and every crash is reported.
+crash within a minute of its start (1 s, 2 s, 4 s ... capped), and every crash is reported. A child
+that exits with ``EXIT_CONFIG`` (78: it cannot start as configured, e.g. its port is taken) is not
+restarted, since it would fail the same way: it is reported as fatal and listed by `fatal()`, and
+the launcher gives up.
 `stop()` sends SIGTERM to every group, waits, then SIGKILLs what is left: no orphans.
 """
 
@@ -19,6 +22,8 @@ import threading
 import time
 from collections.abc import Callable
 from typing import IO
+
+from services.common.runner import EXIT_CONFIG
 
 log = logging.getLogger(__name__)
 
@@ -55,6 +60,7 @@ class _Child:
     backoff: float = 1.0
     next_start: float = 0.0
     pump: threading.Thread | None = None
+    fatal: bool = False
 
 
 class Supervisor:
@@ -135,6 +141,10 @@ class Supervisor:
     def specs(self) -> list[ProcessSpec]:
         return [c.spec for c in self._children]
 
+    def fatal(self) -> list[str]:
+        """Names of the children that exited with ``EXIT_CONFIG`` (not restarted)."""
+        return [c.spec.name for c in self._children if c.fatal]
+
     # --- internals ------------------------------------------------------------------------
     def _spawn(self, child: _Child) -> None:
         env = {**os.environ, "PYTHONUNBUFFERED": "1", **child.spec.env}
@@ -192,6 +202,11 @@ class Supervisor:
                 child.proc = None
                 if not child.spec.restart:
                     self._event(child, f"exited with code {code} (not restarted)")
+                    continue
+                if code == EXIT_CONFIG:
+                    child.fatal = True
+                    self._event(child, f"cannot start as configured (exit code {code}; see its log above); "
+                                       "not restarted")
                     continue
                 if now - child.started_at > 60:
                     child.backoff = 1.0  # it had been healthy for a while

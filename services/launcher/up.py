@@ -7,14 +7,22 @@ access control written for this run). The launcher, itself logged in as the oper
 until each service's liveliness token shows up, then runs until Ctrl-C / SIGTERM and stops every
 process it started. While it is up, the router's endpoint is in the file ``endpoint`` beside the
 credentials folder (``services.common.endpoint``; `pf bus endpoint` prints it for scripts).
+
+A configuration that cannot work stops `pf up` instead of being restarted forever: before starting
+anything it checks that the planner's API port can be bound (a clear message naming the port and
+``--api-port``), and a service that exits with ``EXIT_CONFIG`` (it cannot start as configured: the
+port taken after that check, say) is not restarted by the supervisor, so `pf up` gives up on it
+while waiting or while up and exits non-zero.
 """
 
 from __future__ import annotations
 
 import contextlib
+import errno
 import logging
 import signal
 import socket
+import sys
 import tempfile
 import threading
 import time
@@ -24,6 +32,7 @@ from pathlib import Path
 from services.common import security
 from services.common.bus import Bus
 from services.common.endpoint import credentials_path, endpoint_file, published
+from services.common.runner import EXIT_CONFIG
 from services.common.settings import ServiceSettings
 from services.launcher.supervisor import ProcessSpec, Supervisor
 from services.launcher.system import REPO, SystemOptions, alive_pattern, pf_argv, service_commands
@@ -35,6 +44,29 @@ def free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         return s.getsockname()[1]
+
+
+def port_problem(port: int, host: str = "127.0.0.1") -> str | None:
+    """Why a TCP server could not bind ``host:port`` now (None: it can), binding as the planner
+    does (SO_REUSEADDR, so a port in TIME_WAIT after a stop is free)."""
+    with socket.socket() as s:
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        try:
+            s.bind((host, port))
+            s.listen(1)
+        except OSError as exc:
+            return "is in use by another program" if exc.errno == errno.EADDRINUSE else f"cannot be bound ({exc.strerror})"
+    return None
+
+
+def preflight(opts: SystemOptions) -> str | None:
+    """What stops ``opts`` from coming up, found before starting anything (None: nothing found)."""
+    if opts.planner and opts.api_port:
+        why = port_problem(opts.api_port)
+        if why:
+            return (f"the planner's API port {opts.api_port} on 127.0.0.1 {why}; choose another port with "
+                    "--api-port (or run the world alone with --no-planner)")
+    return None
 
 
 def credentials_folder(opts: SystemOptions) -> Path:
@@ -63,11 +95,17 @@ def system_specs(opts: SystemOptions, endpoint: str, log_level: str = "INFO", cr
 
 
 def wait_ready(bus: Bus, specs: list[ProcessSpec], timeout: float,
-               progress: Callable[[str], None] = print, alive: Callable[[], bool] = lambda: True) -> bool:
-    """Wait until every spec's liveliness pattern has a token; False on timeout."""
+               progress: Callable[[str], None] = print, alive: Callable[[], bool] = lambda: True,
+               fatal: Callable[[], list[str]] = list) -> bool:
+    """Wait until every spec's liveliness pattern has a token; False on timeout, when ``alive()``
+    turns false, or as soon as ``fatal()`` names a service that cannot start as configured."""
     pending = {s.name: s.ready for s in specs if s.ready}
     deadline = time.monotonic() + timeout
     while pending and time.monotonic() < deadline and alive():
+        failed = fatal()
+        if failed:
+            progress(f"not ready: {', '.join(failed)} cannot start as configured (see the log above); giving up")
+            return False
         tokens = bus.alive()
         for name, pattern in list(pending.items()):
             prefix = pattern.rstrip("*")
@@ -99,7 +137,7 @@ def running_system(opts: SystemOptions, ready_timeout: float = 120.0, log_level:
             settings = ServiceSettings(mode="client", connect=[endpoint], credentials=str(credentials),
                                        identity="operator")
             with Bus.open(settings, "launcher") as bus:
-                ready = wait_ready(bus, specs, ready_timeout, progress)
+                ready = wait_ready(bus, specs, ready_timeout, progress, fatal=sup.fatal)
                 with published(endpoint_file(credentials), endpoint) if ready else contextlib.nullcontext():
                     yield sup, bus, ready
         finally:
@@ -126,16 +164,25 @@ def install_stop_signals() -> threading.Event:
 
 
 def run_up(opts: SystemOptions, ready_timeout: float, log_level: str) -> int:
+    """`pf up`: 0 after Ctrl-C / SIGTERM; ``EXIT_CONFIG`` when the configuration cannot work (the
+    API port taken, a service that cannot start as configured); 1 when the system did not come up."""
+    problem = preflight(opts)
+    if problem:
+        print(f"pf up: {problem}", file=sys.stderr)
+        return EXIT_CONFIG
     stop = install_stop_signals()
     try:
         with running_system(opts, ready_timeout, log_level) as (sup, bus, ready):
             if not ready:
-                return 1
+                return EXIT_CONFIG if sup.fatal() else 1
             if opts.planner:
                 print(f"planner API: http://127.0.0.1:{opts.api_port}/  (status: pf status, goal: pf goal)")
             print("system up; Ctrl-C stops it")
             while not stop.wait(0.5):
-                pass
+                if sup.fatal():
+                    print(f"pf up: {', '.join(sup.fatal())} cannot start as configured (see the log above); "
+                          "stopping", file=sys.stderr)
+                    return EXIT_CONFIG
     except _Stop:
         pass
     return 0

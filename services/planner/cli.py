@@ -46,7 +46,8 @@ def _planner(args: argparse.Namespace) -> int:
     from services.planner.service import main
     from services.planner.settings import PlannerSettings
 
-    return run_service("planner", PlannerSettings, main, args=args)
+    # the token waits for the HTTP API (services/planner/service.py main): `pf up` reads it as ready
+    return run_service("planner", PlannerSettings, main, args=args, announce=False)
 
 
 def _goal(args: argparse.Namespace) -> int:

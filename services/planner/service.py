@@ -9,7 +9,9 @@ runs in the main thread; uvicorn serves the API on a daemon thread.
 
 from __future__ import annotations
 
+import errno
 import logging
+import socket
 import threading
 import time
 
@@ -17,6 +19,7 @@ import numpy as np
 
 from services.common import keys
 from services.common.bus import Bus
+from services.common.runner import StartError
 from services.common.messages import Goal, ParticleSnapshot, Plan, Stats
 from services.planner.app import Readiness, create_app
 from services.planner.controller import Controller, ControllerConfig, arms_without_tool
@@ -205,14 +208,43 @@ def planner_stats(controller: Controller, bus: Bus) -> Stats:
                                         "iteration": status.iteration, "model": status.model})
 
 
-def serve_http(app, host: str, port: int):
-    """Start uvicorn on a daemon thread; returns the server (set ``should_exit`` to stop it)."""
+def bind_http(host: str, port: int) -> socket.socket:
+    """A listening TCP socket on ``host:port`` for the HTTP API, bound here (not in uvicorn's
+    thread) so that a port in use is a clear `StartError` before the service says it is up.
+
+    Raises:
+        StartError: the address cannot be bound (in use, not this machine's, no permission).
+    """
+    family = socket.AF_INET6 if ":" in host else socket.AF_INET
+    sock = socket.socket(family, socket.SOCK_STREAM)
+    sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)  # as uvicorn: a restart binds past TIME_WAIT
+    try:
+        sock.bind((host, port))
+        sock.listen(2048)
+    except OSError as exc:
+        sock.close()
+        why = "is in use by another program" if exc.errno == errno.EADDRINUSE else f"cannot be bound ({exc.strerror})"
+        raise StartError(f"HTTP API port {port} on {host} {why}; choose another port with --http-port "
+                         f"(pf up: --api-port), or --http-port 0 for no HTTP API") from None
+    return sock
+
+
+def serve_http(app, host: str, port: int, sock: socket.socket | None = None):
+    """Start uvicorn on a daemon thread; returns the server (set ``should_exit`` to stop it).
+
+    ``sock``: the listening socket from `bind_http` (bound here when not given).
+
+    Raises:
+        StartError: the port cannot be bound.
+        RuntimeError: uvicorn did not start serving within 10 s.
+    """
     import uvicorn
 
+    sock = sock if sock is not None else bind_http(host, port)
     server = uvicorn.Server(uvicorn.Config(app, host=host, port=port, log_level="warning", access_log=False,
                                            lifespan="off"))
     # uvicorn installs no signal handlers off the main thread: the runner keeps SIGINT/SIGTERM.
-    thread = threading.Thread(target=server.run, name="planner-http", daemon=True)
+    thread = threading.Thread(target=server.run, kwargs={"sockets": [sock]}, name="planner-http", daemon=True)
     thread.start()
     deadline = time.monotonic() + 10.0
     while not server.started and thread.is_alive() and time.monotonic() < deadline:
@@ -224,9 +256,21 @@ def serve_http(app, host: str, port: int):
 
 
 def main(settings: PlannerSettings, bus: Bus) -> None:
-    """Entry point of `pf planner` (called by the runner with an open bus)."""
-    controller, app = build(settings, bus)
-    server = serve_http(app, settings.http_host, settings.http_port) if settings.http_port else None
+    """Entry point of `pf planner` (called by the runner with an open bus, not yet announced).
+
+    The HTTP port is bound first (a port in use fails at once, before a model loads), then the
+    controller is built (loading the model with ``--dynamics local``), the API served, and only
+    then the liveliness token declared: `pf up` reads it as "the planner can do its job".
+    """
+    sock = bind_http(settings.http_host, settings.http_port) if settings.http_port else None
+    try:
+        controller, app = build(settings, bus)
+        server = serve_http(app, settings.http_host, settings.http_port, sock) if sock is not None else None
+    except BaseException:
+        if sock is not None:
+            sock.close()
+        raise
+    bus.announce()
     stop = threading.Event()
     try:
         controller.run(stop)
