@@ -106,6 +106,10 @@ class CostConfig:
         task_materials: material codes compared with the goal cloud (None: all particles).
         pos_scale, yaw_scale: position (m) and yaw (rad) errors that cost 1 (pose goals).
         yaw_symmetry: yaw period of the object's shape (rad); pi for a box.
+        square_tolerance: a pose goal's object whose footprint sides (as observed when the goal
+            is set) differ by less than this fraction of the longer one is treated as square: its
+            yaw period becomes pi/2 (perception cannot tell its sides apart, so a yaw measured by
+            the long side would flip by 90 deg between frames).
         contact_weight: weight of the push-point shaping term (pose goals; 0: off).
         contact_margin: gap between the tool and the object's back at the push point (m).
         contact_lateral_gain: how much more an offset across the push line costs than one along it.
@@ -131,6 +135,7 @@ class CostConfig:
     pos_scale: float = 0.05
     yaw_scale: float = math.radians(30.0)
     yaw_symmetry: float = math.pi
+    square_tolerance: float = 0.08
     contact_weight: float = 0.3
     contact_margin: float = 0.003
     contact_lateral_gain: float = 6.0
@@ -149,7 +154,7 @@ class CostConfig:
             if not value > 0:
                 raise ValueError(f"CostConfig.{name} must be > 0, got {value!r}")
         for name in ("workspace_weight", "penetration_weight", "action_weight", "contact_weight", "contact_margin",
-                     "contact_lateral_gain", "contact_turn"):
+                     "contact_lateral_gain", "contact_turn", "square_tolerance"):
             value = getattr(self, name)
             if not value >= 0:
                 raise ValueError(f"CostConfig.{name} must be >= 0, got {value!r}")
@@ -200,6 +205,15 @@ def footprint_yaw(points: torch.Tensor) -> torch.Tensor:
     return torch.tensor(yaw if yaw != -math.pi / 2 else math.pi / 2, dtype=points.dtype)
 
 
+def footprint_sides(points: torch.Tensor) -> tuple[float, float]:
+    """(long, short) sides in metres of the smallest rectangle around (N, 3) points in the xy plane."""
+    import cv2
+
+    xy = np.ascontiguousarray(points[..., :2].detach().cpu().numpy(), dtype=np.float32)
+    (_, _), (w, h), _ = cv2.minAreaRect(xy)
+    return float(max(w, h)), float(min(w, h))
+
+
 def planar_rotation(ref: torch.Tensor, moved: torch.Tensor) -> torch.Tensor:
     """Yaw of the best 2-D rotation taking (N, 3) ``ref`` to (..., N, 3) ``moved`` (Kabsch). (...,)"""
     a = ref[..., :2] - ref[..., :2].mean(dim=-2, keepdim=True)  # (N, 2)
@@ -243,6 +257,7 @@ class PlanningCost:
         if (goal_points is None) == (goal_pose is None):
             raise ValueError("PlanningCost needs exactly one of goal_points and goal_pose")
         self.config = config
+        self.yaw_symmetry = config.yaw_symmetry  # pi/2 below for a square footprint
         c = config
         self._low = torch.tensor(c.workspace_low, dtype=torch.float32)
         self._high = torch.tensor(c.workspace_high, dtype=torch.float32)
@@ -259,6 +274,10 @@ class PlanningCost:
             self.goal_object, pose = goal_pose
             self.goal_xy, self.goal_yaw = pose_from_matrix(torch.as_tensor(pose, dtype=torch.float32))
             self._task = self._pose_task
+            if reference is not None and bool((reference.object_id == self.goal_object).any()):
+                w, h = footprint_sides(reference.points[reference.object_id == self.goal_object])
+                if abs(w - h) < config.square_tolerance * max(w, h):
+                    self.yaw_symmetry = math.pi / 2
 
     # ---- task terms --------------------------------------------------------------------------
     def _task_mask(self, state: PlanState) -> torch.Tensor | None:
@@ -292,7 +311,7 @@ class PlanningCost:
     def _pose_task(self, state: PlanState, final: torch.Tensor) -> torch.Tensor:
         xy, yaw = self.object_pose(state, final)
         dp = torch.linalg.norm(xy - self.goal_xy.to(xy.device), dim=-1)
-        dyaw = wrap_angle(yaw - self.goal_yaw.to(yaw.device), self.config.yaw_symmetry).abs()
+        dyaw = wrap_angle(yaw - self.goal_yaw.to(yaw.device), self.yaw_symmetry).abs()
         return dp / self.config.pos_scale + dyaw / self.config.yaw_scale
 
     def task(self, state: PlanState, clouds: torch.Tensor) -> torch.Tensor:
@@ -351,7 +370,7 @@ class PlanningCost:
             # A push along d at offset l across it turns the object by torque -l (z up): to turn by
             # +dyaw the push point moves to -l, in proportion to the yaw still to go.
             ref = state.points[sel]
-            dyaw = wrap_angle(self.goal_yaw.to(ref.device) - footprint_yaw(ref), self.config.yaw_symmetry)
+            dyaw = wrap_angle(self.goal_yaw.to(ref.device) - footprint_yaw(ref), self.yaw_symmetry)
             half_width = ((now - now.mean(0)) @ normal).abs().amax()
             turn = torch.clamp(dyaw / self.config.yaw_scale, -1.0, 1.0)
             lateral = lateral + self.config.contact_turn * turn * half_width
@@ -410,7 +429,7 @@ class PlanningCost:
         offset = 0.0
         if self.config.contact_turn > 0:
             dyaw = wrap_angle(self.goal_yaw.to(now.device) - footprint_yaw(state.points[sel]),
-                              self.config.yaw_symmetry)
+                              self.yaw_symmetry)
             offset = -self.config.contact_turn * float(torch.clamp(dyaw / self.config.yaw_scale, -1, 1)) * half_width
         point = centre - d * (extent + radius + self.config.contact_margin) + normal * offset
         return point, d, centre, extent, half_width
@@ -523,7 +542,7 @@ class PlanningCost:
             return float(cd[0]) <= tolerance, float(cd[0])
         xy, yaw = self.object_pose(state, state.points[None])
         dp = float(torch.linalg.norm(xy[0] - self.goal_xy))
-        dyaw = float(wrap_angle(yaw[0] - self.goal_yaw, self.config.yaw_symmetry).abs())
+        dyaw = float(wrap_angle(yaw[0] - self.goal_yaw, self.yaw_symmetry).abs())
         return dp <= tolerance and dyaw <= yaw_tolerance, dp
 
 

@@ -254,3 +254,33 @@ def test_footprint_yaw_follows_the_outline_not_where_the_points_are() -> None:
     err_footprint = abs(float(wrap_angle(footprint_yaw(seen) - 0.3, math.pi)))
     err_pca = abs(float(wrap_angle(planar_yaw(seen) - 0.3, math.pi)))
     assert err_footprint < 0.01 < err_pca
+
+
+def square_cloud(cx: float, cy: float, yaw: float, half: tuple[float, float] = (0.045, 0.0449)) -> torch.Tensor:
+    """(N, 3) particles on the outline of a (nearly) square box's footprint, rotated by yaw."""
+    t = torch.linspace(-1, 1, 9)
+    hx, hy = half
+    xy = torch.cat([torch.stack([t * hx, torch.full_like(t, s * hy)], 1) for s in (-1, 1)]
+                   + [torch.stack([torch.full_like(t, s * hx), t * hy], 1) for s in (-1, 1)])
+    c, s = math.cos(yaw), math.sin(yaw)
+    xy = xy @ torch.tensor([[c, s], [-s, c]]) + torch.tensor([cx, cy])
+    return torch.cat([xy, torch.full((xy.shape[0], 1), 0.02)], 1)
+
+
+def test_a_square_box_has_a_quarter_turn_symmetry_a_rectangle_does_not() -> None:
+    goal = pose(0.3, 0.0, 0.1)
+    # the same square box, its "long" side read along x or along y (0.1 mm apart): one shape
+    for yaw in (0.1, 0.1 + math.pi / 2):
+        square = make_state(square_cloud(0.3, 0.0, yaw))
+        cost = PlanningCost(CostConfig(), goal_pose=(0, goal), reference=square)
+        assert cost.yaw_symmetry == pytest.approx(math.pi / 2)
+        reached, _ = cost.reached(square, tolerance=0.01, yaw_tolerance=math.radians(5))
+        assert reached, yaw
+    # a rectangle turned a quarter is not at its goal, and a strict tolerance makes the square one a rectangle
+    rect = make_state(box_cloud(0.3, 0.0, 0.1 + math.pi / 2))
+    cost = PlanningCost(CostConfig(), goal_pose=(0, goal), reference=rect)
+    assert cost.yaw_symmetry == pytest.approx(math.pi)
+    assert not cost.reached(rect, tolerance=0.01, yaw_tolerance=math.radians(5))[0]
+    strict = PlanningCost(CostConfig(square_tolerance=0.0), goal_pose=(0, goal),
+                          reference=make_state(square_cloud(0.3, 0.0, 0.1)))
+    assert strict.yaw_symmetry == pytest.approx(math.pi)
