@@ -30,6 +30,11 @@ from services.perception.sources import (BadFrame, Frame, ReplaySource, ZedUvcSo
 
 log = logging.getLogger(__name__)
 
+#: an arm's tool points may wait this long (s) from the service's start for its first RobotState
+#: (the robot bridge of `pf up` starts beside perception): left out then is routine (INFO once);
+#: after that, or once its state had come and then went stale, it is a fault (WARNING, counted)
+TOOL_STARTUP_GRACE_S = 30.0
+
 
 class FrameMailbox:
     """One slot holding the newest frame; replacing an untaken frame counts it as stale."""
@@ -84,6 +89,10 @@ class PerceptionService:
         self.stats_pub = bus.publisher(self.stats_key, Stats)
         bus.queryable(self.key, None, self._on_query)
         self.tools = ToolTracker(bus, config.tools) if config.tools else None
+        self.tool_grace_s = TOOL_STARTUP_GRACE_S
+        self._started = time.monotonic()
+        self._tool_seen: set[str] = set()     # arms whose tool points have been placed at least once
+        self._tool_waiting: set[str] = set()  # arms whose routine wait at start-up was logged
 
     # --- inputs ---------------------------------------------------------------------------
     def on_stereo(self, msg: StereoFrame, key: str) -> None:
@@ -149,14 +158,33 @@ class PerceptionService:
         ee_points, ee_arm = np.zeros((0, 3), np.float32), None
         if self.tools is not None:
             ee_points, ee_arm, left_out = self.tools.points()
+            self._tool_seen.update(t.arm for t in self.tools.tools if t.arm not in left_out)
             for arm in left_out:
-                with self._lock:
-                    self.counters[f"tool_pose_missing:{arm}"] += 1
-                self.bus.faults.count(f"tool_pose_missing:{arm}", f"no fresh RobotState for arm {arm}")
+                self.tool_left_out(arm)
         return ParticleSnapshot(seq=frame.seq, scene=self.settings.scene, points=points, material=material,
                                 object_id=object_id, objects=objects, ee_points=ee_points, ee_arm=ee_arm,
                                 source="replay" if self.settings.source == "replay" else "perception",
                                 stamp=frame.stamp)
+
+    def tool_left_out(self, arm: str) -> None:
+        """Count a snapshot without ``arm``'s tool points; a warning unless it is the start-up wait.
+
+        Before the arm's first RobotState and within ``tool_grace_s`` of the start, the bridge is
+        still starting: counted as ``tool_waiting:<arm>`` and logged at INFO once. Otherwise
+        (no state past the grace, or a state that went stale) it is ``tool_pose_missing:<arm>``,
+        a fault logged at WARNING (once, then at powers of ten).
+        """
+        if arm not in self._tool_seen and time.monotonic() - self._started < self.tool_grace_s:
+            with self._lock:
+                self.counters[f"tool_waiting:{arm}"] += 1
+            if arm not in self._tool_waiting:
+                self._tool_waiting.add(arm)
+                log.info("tool points of arm %s wait for its first RobotState (routine while the robot bridge "
+                         "starts; a warning if none comes within %g s)", arm, self.tool_grace_s)
+            return
+        with self._lock:
+            self.counters[f"tool_pose_missing:{arm}"] += 1
+        self.bus.faults.count(f"tool_pose_missing:{arm}", f"no fresh RobotState for arm {arm}")
 
     def worker(self) -> None:
         while not self._stop.is_set():

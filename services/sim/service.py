@@ -48,6 +48,41 @@ from services.sim.world import CONTROL_PERIOD
 
 log = logging.getLogger(__name__)
 
+#: the loop's first seconds, while the other services of `pf up` start on the same cores: running
+#: late then is routine (INFO); late after them, it is a warning
+STARTUP_GRACE_S = 15.0
+
+
+class Lateness:
+    """Control periods the loop ran late, logged by how routine they are.
+
+    Late within ``grace_s`` of ``start()``: INFO, once. Late after that (it persists): WARNING on
+    the first such period and every 100th. ``count`` holds every late period.
+    """
+
+    def __init__(self, grace_s: float = STARTUP_GRACE_S, clock=time.monotonic) -> None:
+        self.grace_s, self._clock = grace_s, clock
+        self._t0 = clock()
+        self.count = 0
+        self.at_start = 0
+        self.persisting = 0
+
+    def start(self) -> None:
+        self._t0 = self._clock()
+
+    def late(self, rate: float) -> None:
+        """One more period late at real-time factor ``rate``."""
+        self.count += 1
+        if self._clock() - self._t0 < self.grace_s:
+            self.at_start += 1
+            if self.at_start == 1:
+                log.info("simulation is slower than real-time factor %.2f while the system starts (routine; "
+                         "a warning if it lasts past the first %g s)", rate, self.grace_s)
+            return
+        self.persisting += 1
+        if self.persisting == 1 or self.persisting % 100 == 0:
+            log.warning("simulation is slower than real-time factor %.2f (%d periods late)", rate, self.count)
+
 
 class SimService:
     """The loop and the handlers around one Simulator.
@@ -65,7 +100,7 @@ class SimService:
         self.rate = settings.real_time_factor
         self.controls: queue.Queue[PendingQuery] = queue.Queue(maxsize=64)
         self.seq = 0
-        self.behind = 0
+        self.lateness = Lateness()
         self.latest: ParticleSnapshot | None = None
         self.render = settings.render
         self._frame_ready = threading.Condition(self.lock)
@@ -233,9 +268,15 @@ class SimService:
             return
         pending.reply(status)
 
+    @property
+    def behind(self) -> int:
+        """Control periods the loop ran late so far."""
+        return self.lateness.count
+
     def run(self, stop: threading.Event | None = None) -> None:
         """Step and publish every period until ``stop`` is set (or forever)."""
         stop = stop or threading.Event()
+        self.lateness.start()
         self.publish()
         next_t = time.monotonic()
         while not stop.is_set():
@@ -266,10 +307,7 @@ class SimService:
             self.publish()
             next_t += CONTROL_PERIOD / self.rate
             if time.monotonic() > next_t + CONTROL_PERIOD:
-                self.behind += 1  # slower than the requested rate: run as fast as we can
-                if self.behind == 1 or self.behind % 100 == 0:
-                    log.warning("simulation is slower than real-time factor %.2f (%d periods late)",
-                                self.rate, self.behind)
+                self.lateness.late(self.rate)  # slower than the requested rate: run as fast as we can
                 next_t = time.monotonic()
 
 
