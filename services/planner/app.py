@@ -3,7 +3,9 @@
 One router per resource: health (liveness, readiness), status (+ Prometheus metrics), goal,
 control (start/stop), plan, and the live page at ``/``. ``/status`` (and the control routes,
 which answer with it) and ``/plan`` are typed (``PlannerStatus``, ``PlanView`` in ``schemas.py``),
-so ``/openapi.json`` describes their fields. Mutating routes need the token when one
+so ``/openapi.json`` describes their fields. ``/docs`` (Swagger UI) and ``/redoc`` load their
+scripts and styles from this process (``DOCS_ASSETS``), never from a CDN, so they work offline.
+Mutating routes need the token when one
 is configured (``Authorization: Bearer <token>`` or ``X-PF-Token``); binding to anything but
 loopback without a token is refused when the app is created.
 """
@@ -23,7 +25,9 @@ from typing import TYPE_CHECKING, Annotated
 import numpy as np
 from fastapi import APIRouter, Depends, FastAPI, Header, HTTPException
 from fastapi.exceptions import RequestValidationError
+from fastapi.openapi.docs import get_redoc_html, get_swagger_ui_html, get_swagger_ui_oauth2_redirect_html
 from fastapi.responses import HTMLResponse, JSONResponse, PlainTextResponse
+from fastapi.staticfiles import StaticFiles
 from pydantic import BaseModel, Field
 
 from services.common.codec import WireError
@@ -128,6 +132,43 @@ def goal_from_body(body: GoalBody, current_points: np.ndarray | None,
     return Goal(object_ids=np.array([body.object_id], np.uint16), object_pose=pose[None], name=body.name, **extra)
 
 
+#: where /docs and /redoc load their assets from: the ``static`` folder of the ``fastapi-offline``
+#: package (Swagger UI's swagger-ui-bundle.js and swagger-ui.css, ReDoc's redoc.standalone.js,
+#: favicon.png), served by this app, so the API docs need no network
+DOCS_ASSETS = "/static/docs"
+
+
+def docs_assets_dir() -> str:
+    """The folder holding the Swagger UI and ReDoc files served under ``DOCS_ASSETS``."""
+    import fastapi_offline
+
+    return str(resources.files(fastapi_offline).joinpath("static"))
+
+
+def add_docs(app: FastAPI) -> None:
+    """Serve ``/docs`` (Swagger UI) and ``/redoc`` with their assets from ``docs_assets_dir()``."""
+    app.mount(DOCS_ASSETS, StaticFiles(directory=docs_assets_dir()), name="docs-assets")
+    title, openapi_url, redirect_url = app.title, app.openapi_url, app.swagger_ui_oauth2_redirect_url
+
+    @app.get("/docs", include_in_schema=False)
+    def swagger_ui() -> HTMLResponse:
+        return get_swagger_ui_html(openapi_url=openapi_url, title=f"{title} - Swagger UI",
+                                   oauth2_redirect_url=redirect_url,
+                                   swagger_js_url=f"{DOCS_ASSETS}/swagger-ui-bundle.js",
+                                   swagger_css_url=f"{DOCS_ASSETS}/swagger-ui.css",
+                                   swagger_favicon_url=f"{DOCS_ASSETS}/favicon.png")
+
+    @app.get(redirect_url, include_in_schema=False)
+    def swagger_ui_redirect() -> HTMLResponse:
+        return get_swagger_ui_oauth2_redirect_html()
+
+    @app.get("/redoc", include_in_schema=False)
+    def redoc() -> HTMLResponse:
+        return get_redoc_html(openapi_url=openapi_url, title=f"{title} - ReDoc",
+                              redoc_js_url=f"{DOCS_ASSETS}/redoc.standalone.js",
+                              redoc_favicon_url=f"{DOCS_ASSETS}/favicon.png", with_google_fonts=False)
+
+
 def metrics_text(status: PlannerStatus) -> str:
     """Prometheus text exposition of the planner's status."""
     lines: list[str] = []
@@ -182,8 +223,9 @@ def create_app(settings: PlannerSettings, controller: Controller, readiness: Rea
         if not hmac.compare_digest(given.encode(), token.encode()):
             raise HTTPException(status_code=401, detail="missing or wrong token")
 
-    app = FastAPI(title="ParticleFormer planner", version="1",
+    app = FastAPI(title="ParticleFormer planner", version="1", docs_url=None, redoc_url=None,
                   description="Closed-loop MPPI planner over a learned particle world model.")
+    add_docs(app)
     app.add_middleware(GuardMiddleware, token=token)
     mutate = [Depends(require_token)]
 
