@@ -112,3 +112,28 @@ def test_config_validation_names_field(field, value):
     kw = {"materials": (1,), "d_model": 32, "n_heads": 4, field: value}
     with pytest.raises(ValueError, match=field if field != "d_model" else "d_model"):
         ParticleFormerConfig(**kw)
+
+
+def test_training_through_the_fused_kernel_gives_the_plain_attention_loss_and_gradients():
+    from services.worldmodel.layers import tool_motion, unroll
+    from services.worldmodel.losses import hybrid_loss
+
+    x, mat, tool, arm, act = _scene(B=4, H=5)
+    target = x.unsqueeze(1) + 0.01 * torch.randn(4, 5, 20, 3, generator=torch.Generator().manual_seed(7))
+    results = []
+    for plain in (False, True):
+        net = _net().train()
+
+        def step(xx, oh, tx, tu, om, tm, net=net, plain=plain):
+            return net.step(xx, oh, tx, tu, obj_mask=om, tool_mask=tm, need_weights=True)[0] if plain else \
+                net.step(xx, oh, tx, tu, obj_mask=om, tool_mask=tm)
+
+        pred = unroll(step, x, net.material_onehot(mat), tool, tool_motion(act, arm))
+        loss = hybrid_loss(pred, target, None, None, 0.5, 0.01, smooth=0.003)
+        loss.backward()
+        results.append((float(loss), {n: p.grad.clone() for n, p in net.named_parameters() if p.grad is not None}))
+    (fused_loss, fused_grads), (plain_loss, plain_grads) = results
+    assert fused_loss == pytest.approx(plain_loss, rel=1e-5)
+    assert fused_grads.keys() == plain_grads.keys() and len(fused_grads) > 10
+    for name in fused_grads:
+        torch.testing.assert_close(fused_grads[name], plain_grads[name], rtol=1e-4, atol=1e-6)
