@@ -41,6 +41,12 @@ class DemoOptions:
     ready_timeout: float = 180.0
     tolerance: float = 0.02
     yaw_tolerance_deg: float = 10.0
+    #: how much tighter than the verdict the planner is asked to be with a perceived box (m, degrees):
+    #: its pose comes from perception, whose box centre is off by up to 0.7 cm and its yaw by up to
+    #: 2 deg (measured on the demo layouts, `tests/perception/test_with_sim.py` checks the centre);
+    #: a planner that stops at the verdict's edge by its own estimate misses it by the truth
+    perception_margin: float = 0.007
+    perception_margin_deg: float = 2.0
 
 
 @dataclasses.dataclass
@@ -59,7 +65,8 @@ class DemoGoal:
         extra: more fields for result.json.
         max_steps: for goals the planner cannot judge itself (a cloud goal judged on a centroid): the
             demo stops the planner once ``reached`` holds or after this many steps; None: the planner
-            decides (its pose tolerance is the demo's).
+            decides (its pose tolerance is the demo's, less ``perception_margin`` for a
+            perceived box).
     """
 
     label: str
@@ -89,10 +96,13 @@ def box_demo_goal(opts: DemoOptions, first: ParticleSnapshot) -> DemoGoal:
         pos, yaw = _pose_error(start_pts, snap, rigid, goal)
         return {"pos_err": pos, "yaw_err_deg": abs(math.degrees(yaw))}
 
+    perceived = not opts.system.truth_particles
+    tolerance = opts.tolerance - (opts.perception_margin if perceived else 0.0)
+    yaw_tolerance = opts.yaw_tolerance_deg - (opts.perception_margin_deg if perceived else 0.0)
     return DemoGoal(
         label=label,
         body={"object_id": int(rigid), "pose": [goal.x, goal.y, _absolute_yaw(first, rigid, goal.yaw)],
-              "tolerance": opts.tolerance, "yaw_tolerance": math.radians(opts.yaw_tolerance_deg), "name": label},
+              "tolerance": tolerance, "yaw_tolerance": math.radians(yaw_tolerance), "name": label},
         describe=f"move the box by ({dx * 100:.1f}, {dy * 100:.1f}) cm, turn {math.degrees(dyaw):.1f} deg",
         errors=errors,
         reached=lambda e: e["pos_err"] <= opts.tolerance and e["yaw_err_deg"] <= opts.yaw_tolerance_deg,

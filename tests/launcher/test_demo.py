@@ -39,6 +39,12 @@ def test_box_goal_errors_are_zero_at_the_goal_and_the_offset_at_the_start():
     at_goal = ParticleSnapshot(**{**{f: getattr(first, f) for f in ("seq", "scene", "material", "object_id", "objects",
                                                                     "ee_points", "ee_arm", "source")}, "points": moved})
     assert goal.reached(goal.errors(at_goal))
+    # the planner judges a perceived box, so it is asked for the verdict less perception's error; on truth, the verdict
+    opts = DemoOptions(system=SystemOptions(), goal="straight")
+    assert goal.body["tolerance"] == pytest.approx(opts.tolerance - opts.perception_margin)
+    assert math.degrees(goal.body["yaw_tolerance"]) == pytest.approx(opts.yaw_tolerance_deg - opts.perception_margin_deg)
+    truth = box_demo_goal(DemoOptions(system=SystemOptions(truth_particles=True), goal="straight"), first)
+    assert truth.body["tolerance"] == pytest.approx(opts.tolerance)
 
 
 def test_sweep_goal_is_the_benchmark_goal_and_is_judged_on_the_grains_centroid():
