@@ -180,7 +180,8 @@ def _drive(settings: PlannerSettings, sim: Simulator, link: SimLink, dynamics_fo
     """
     # the world stands still while the planner thinks here, so no snapshot goes stale: no wall-clock bounds
     config = ControllerConfig(scene="closed-loop", model=settings.model, arms=tuple(sim.arms), timeout=1e9,
-                              snapshot_max_age=1e9)
+                              snapshot_max_age=1e9, give_up_growth=settings.give_up_growth,
+                              give_up_steps=settings.give_up_steps)
     ctl = Controller(config, mppi_config(settings), cost_config(settings), gated(dynamics_for(sim), settings),
                      link.snapshots, link)
     ctl.set_goal(goal)

@@ -3,7 +3,13 @@
 States (``messages.PLANNER_STATES``): ``idle`` (no goal or not started), ``planning``,
 ``holding`` (planning wanted but the world model or the robot bridge is gone, or the snapshot is
 stale: nothing is sent; it resumes by itself), ``reached`` (within the goal tolerance),
-``failed`` (timeout, or a goal that cannot be planned for), ``stopped`` (by request).
+``failed`` (timeout, a goal that cannot be planned for, or a diverging goal), ``stopped`` (by
+request).
+
+**Diverging goals give up**: when the goal error has been more than ``give_up_growth`` times its
+best so far (for this goal; never less than the goal's tolerance) for ``give_up_steps`` planned
+steps in a row, the planner finishes ``failed`` with a reason saying so (``gave_up_diverging``),
+instead of pushing the object further away until the timeout.
 
 The timing rules of the loop (each a counter in ``status().counters`` when it acts):
 
@@ -87,8 +93,14 @@ class ControllerConfig:
     settle_time: float = 0.0
     timeout: float = 120.0
     history: int = 600
+    give_up_growth: float = 3.0
+    give_up_steps: int = 10
 
     def __post_init__(self) -> None:
+        if not (math.isfinite(self.give_up_growth) and self.give_up_growth > 1):
+            raise ValueError(f"ControllerConfig.give_up_growth must be a finite factor > 1, got {self.give_up_growth!r}")
+        if not self.give_up_steps >= 0:
+            raise ValueError(f"ControllerConfig.give_up_steps must be >= 0 (0: never give up), got {self.give_up_steps!r}")
         for name in ("control_period", "snapshot_max_age", "timeout"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"ControllerConfig.{name} must be > 0, got {getattr(self, name)!r}")
@@ -174,6 +186,8 @@ class Controller:
         self.current_cost = math.nan
         self.best_cost = math.nan
         self.error_m = math.nan
+        self.best_error_m = math.nan
+        self._diverging = 0  # planned steps in a row with the error over give_up_growth x its best
         self.last_plan: PlanRecord | None = None
         self._last_seq = -1
         self._last_send: float | None = None  # monotonic time the previous command went out
@@ -200,6 +214,7 @@ class Controller:
             self._cost = self._cost_goal = None  # built against the next snapshot
             self._mppi.reset()
             self.best_cost = math.nan
+            self.best_error_m, self._diverging = math.nan, 0
             self.cost_history.clear()
             if self.state not in ACTIVE:
                 self._set_state("idle", "goal set; waiting for start")
@@ -212,6 +227,7 @@ class Controller:
                 raise ValueError("no goal: set one first")
             self._cost = self._cost_goal = None
             self._mppi.reset()
+            self.best_error_m, self._diverging = math.nan, 0
             self._started = time.monotonic()
             self._last_send = None
             self._set_state("planning", "started")
@@ -327,6 +343,11 @@ class Controller:
         if reached:
             self._finish("reached", f"error {error:.4f} <= tolerance {goal.tolerance:.4f}")
             return
+        diverging = self._diverging_reason(error, goal.tolerance)
+        if diverging:
+            self.counters["gave_up_diverging"] += 1
+            self._finish("failed", diverging)
+            return
         try:
             result = self._mppi.command(state)
         except ModelUnavailable as exc:
@@ -375,6 +396,25 @@ class Controller:
             self._step_times.append(time.monotonic())
             self.last_plan = PlanRecord.of(result, snap)
         self._publish_plan()
+
+    def _diverging_reason(self, error: float, tolerance: float) -> str:
+        """Track the goal error of one planned step; the reason to give up when it diverges, else ''.
+
+        The error diverges when it stays over ``give_up_growth`` times its best so far (at least
+        the tolerance, so wobbling near the goal while the yaw still turns is not divergence) for
+        ``give_up_steps`` steps in a row.
+        """
+        steps, growth = self.config.give_up_steps, self.config.give_up_growth
+        if not steps or not math.isfinite(error):
+            return ""
+        with self._lock:
+            self.best_error_m = error if math.isnan(self.best_error_m) else min(self.best_error_m, error)
+            floor = max(self.best_error_m, tolerance)
+            self._diverging = self._diverging + 1 if error > growth * floor else 0
+            if self._diverging < steps:
+                return ""
+        return (f"diverging: goal error {error * 100:.1f} cm has been over {growth:g} x its best "
+                f"{self.best_error_m * 100:.1f} cm for {steps} steps; giving up (--give-up-growth, --give-up-steps)")
 
     def _publish_plan(self) -> None:
         with self._lock:

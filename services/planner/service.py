@@ -66,6 +66,19 @@ def snapshot_and_age(latest, clock_skew: float) -> tuple[ParticleSnapshot | None
     return snap, age
 
 
+def goal_problem(goal: Goal, object_ids: list[int] | None) -> str:
+    """Why a pose goal cannot be planned for on the current snapshot ('' when it can): an object
+    id the snapshot lacks, named with the ids there are. ``object_ids`` None: no snapshot yet, so
+    nothing to check against (the controller checks again when it plans)."""
+    if goal.points is not None or goal.object_ids is None or object_ids is None:
+        return ""
+    unknown = sorted({int(i) for i in np.asarray(goal.object_ids)} - set(object_ids))
+    if not unknown:
+        return ""
+    return (f"object {', '.join(map(str, unknown))} is not in the current snapshot; "
+            f"objects there: {sorted(object_ids)}")
+
+
 def gated(dynamics: Dynamics, settings: PlannerSettings) -> Dynamics:
     """``dynamics`` behind the ``ContactGate`` of ``settings.contact_gate`` (unchanged when 0)."""
     return ContactGate(dynamics, settings.contact_gate) if settings.contact_gate > 0 else dynamics
@@ -98,8 +111,8 @@ def build(settings: PlannerSettings, bus: Bus):
     plans = bus.publisher(keys.planner_plan(settings.scene), Plan)
     config = ControllerConfig(scene=settings.scene, model=settings.model, arms=tuple(settings.arm),
                               control_period=settings.control_period, snapshot_max_age=settings.snapshot_max_age,
-                              settle_time=settings.settle_time,
-                              timeout=settings.timeout)
+                              settle_time=settings.settle_time, timeout=settings.timeout,
+                              give_up_growth=settings.give_up_growth, give_up_steps=settings.give_up_steps)
     controller = Controller(config, mppi_config(settings), cost_config(settings), dynamics,
                             lambda: snapshot_and_age(latest, settings.clock_skew), robot, plans.put)
 
@@ -115,23 +128,26 @@ def build(settings: PlannerSettings, bus: Bus):
         if goal.stamp in own_goals:
             own_goals.discard(goal.stamp)
             return
+        problem = goal_problem(goal, current_object_ids())
+        if problem:  # refused as the HTTP API refuses it: counted (status faults) and logged
+            controller.faults.count("goal_refused:unknown_object", f"goal from {goal_key} refused: {problem}")
+            return
         controller.set_goal(goal)
-
-    bus.subscribe(goal_key, Goal, on_bus_goal)
 
     def current_points():
         snap = latest.get()
         return None if snap is None else np.asarray(snap.points)
 
-    stats_key = keys.service_stats("planner", bus.instance)
-    bus.queryable(stats_key, None, lambda _req, _key: planner_stats(controller, bus))
-
-    readiness = readiness_checks(settings, bus, controller, dynamics, robot, latest)
-
     def current_object_ids():
         snap = latest.get()
         return None if snap is None else sorted({int(i) for i in np.unique(np.asarray(snap.object_id))})
 
+    bus.subscribe(goal_key, Goal, on_bus_goal)
+
+    stats_key = keys.service_stats("planner", bus.instance)
+    bus.queryable(stats_key, None, lambda _req, _key: planner_stats(controller, bus))
+
+    readiness = readiness_checks(settings, bus, controller, dynamics, robot, latest)
     app = create_app(settings, controller, readiness, on_goal=on_http_goal, current_points=current_points,
                      current_object_ids=current_object_ids)
     return controller, app

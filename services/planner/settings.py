@@ -46,6 +46,11 @@ class PlannerSettings(ServiceSettings):
                                "command (s): its step's period plus the camera's and perception's latency, so "
                                "the world a command was planned for is the one it is sent into")
     timeout: float = Field(120.0, description="give up (state failed) after this long planning (s)")
+    give_up_growth: float = Field(3.0, gt=1, allow_inf_nan=False,
+                                  description="give up (state failed) on a goal whose error has grown past this "
+                                  "factor of its best so far (at least the tolerance) ...")
+    give_up_steps: int = Field(10, ge=0, description="... and stayed there this many planned steps in a row "
+                               "(0: never give up on a diverging goal)")
     horizon: int = Field(5, description="MPPI horizon H (steps)")
     samples: int = Field(64, description="MPPI samples B per iteration")
     iterations: int = Field(2, description="MPPI refinement iterations per control step")
