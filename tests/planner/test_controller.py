@@ -104,7 +104,7 @@ def test_loop_pushes_the_pile_to_the_goal_and_reports_reached() -> None:
     assert plans and plans[-1].state == "reached" and plans[-1].predicted.shape == (25, 3)
     plan = ctl.plan_view()
     assert plan.goal is not None and len(plan.current) == 25 and len(plan.predicted) == 25
-    assert plan.snapshot_seq == ctl.last_plan.snapshot_seq and plan.compute_s == ctl.last_plan["compute_s"] > 0
+    assert plan.snapshot_seq == ctl.last_plan.snapshot_seq and plan.compute_s == ctl.last_plan.compute_s > 0
 
 
 def test_never_acts_twice_on_one_snapshot_nor_on_a_stale_one() -> None:
