@@ -78,6 +78,30 @@ def build_parser(name: str, settings_cls: type[ServiceSettings], description: st
     return parser
 
 
+#: set by a supervisor to its own pid: the service stops (SIGTERM) when that process dies, even by
+#: SIGKILL, instead of running on as an orphan
+PARENT_ENV = "PF_SUPERVISOR_PID"
+
+
+def follow_parent() -> None:
+    """Ask Linux to send SIGTERM to this process when its supervisor (``PF_SUPERVISOR_PID``) dies;
+    exit at once if it already has. Elsewhere, or without the variable, nothing."""
+    want = os.environ.get(PARENT_ENV)
+    if not want or not sys.platform.startswith("linux"):
+        return
+    import ctypes
+
+    pr_set_pdeathsig = 1
+    try:
+        ctypes.CDLL("libc.so.6", use_errno=True).prctl(pr_set_pdeathsig, signal.SIGTERM, 0, 0, 0)
+    except OSError:
+        log.warning("cannot ask to be stopped with the supervisor (prctl failed); an orphan may outlive it")
+        return
+    if str(os.getppid()) != want:  # the supervisor died before the request: it will not be delivered
+        log.error("supervisor %s is gone; stopping", want)
+        sys.exit(1)
+
+
 def run_service(name: str, settings_cls: type[S], main: Callable[[S, Bus], None],
                 argv: list[str] | None = None, description: str | None = None,
                 args: argparse.Namespace | None = None, announce: bool = True) -> int:
@@ -96,6 +120,7 @@ def run_service(name: str, settings_cls: type[S], main: Callable[[S, Bus], None]
         return 2
     setup_logging(settings.log_level, settings.log_json, name)
     install_signal_handlers()
+    follow_parent()
     code = 0
     try:
         with Bus.open(settings, service=name, announce=announce) as bus:

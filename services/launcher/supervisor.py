@@ -147,7 +147,8 @@ class Supervisor:
 
     # --- internals ------------------------------------------------------------------------
     def _spawn(self, child: _Child) -> None:
-        env = {**os.environ, "PYTHONUNBUFFERED": "1", **child.spec.env}
+        # PF_SUPERVISOR_PID: the child stops when this process dies, SIGKILL included (runner.follow_parent)
+        env = {**os.environ, "PYTHONUNBUFFERED": "1", "PF_SUPERVISOR_PID": str(os.getpid()), **child.spec.env}
         child.proc = subprocess.Popen(
             child.spec.argv, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
             text=True, bufsize=1, env=env, cwd=self._cwd, start_new_session=True,
