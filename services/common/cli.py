@@ -48,6 +48,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     endpoint.add_argument("--wait", type=float, default=0.0, metavar="SECONDS",
                           help="wait up to SECONDS for a `pf up` to be up (default 0: answer at once)")
     endpoint.set_defaults(func=_bus_endpoint)
+    _register_recording(sub, build_parser)
     cred = sub.add_parser(
         "credentials", help="make the logins and access control of a secured bus",
         description="Write a credentials folder: one <identity>.secret per login (sim, perception, worldmodel, "
@@ -61,6 +62,94 @@ def register(sub: argparse._SubParsersAction) -> None:
     cred.add_argument("--router-listen", default="tcp/0.0.0.0:7447",
                       help="endpoint of the zenohd configuration, inside its container (default tcp/0.0.0.0:7447)")
     cred.set_defaults(func=_credentials)
+
+
+def _register_recording(sub: argparse._SubParsersAction, build_parser) -> None:
+    record = sub.add_parser(
+        "record", help="record bus traffic into an MCAP file (`pf record info FILE`: what a file holds)",
+        description="Record every sample on --keys into an MCAP file: one channel per key, message encoding "
+        "application/msgpack, schema pf.<Message>.v1, the payload bytes as they were, the bus receive time. "
+        "Stops at SIGINT/SIGTERM or after --duration and prints messages and bytes per key; a killed "
+        "recorder leaves a file readable up to its last flushed chunk (at most --flush-seconds old).")
+    record.add_argument("--keys", nargs="+", default=["pf/**"], metavar="KEYEXPR",
+                        help="key expressions to record (default pf/**)")
+    record.add_argument("--out", default="recording.mcap", metavar="FILE.mcap",
+                        help="output file; rotation writes FILE-0001.mcap, FILE-0002.mcap, ...")
+    record.add_argument("--max-bytes", type=int, default=0, metavar="N",
+                        help="start a new file after N payload bytes (default 0: never)")
+    record.add_argument("--max-seconds", type=float, default=0.0, metavar="S",
+                        help="start a new file every S seconds (default 0: never)")
+    record.add_argument("--duration", type=float, default=0.0, metavar="S",
+                        help="stop after S seconds (default 0: at SIGINT/SIGTERM)")
+    record.add_argument("--flush-seconds", type=float, default=1.0, metavar="S",
+                        help="finish and flush the open chunk at least every S seconds (default 1)")
+    build_parser("record", ServiceSettings, parser=record)
+    record.set_defaults(func=_record)
+    record_sub = record.add_subparsers(dest="record_command", metavar="COMMAND")
+    rinfo = record_sub.add_parser("info", help="channels, message counts, time span and bytes of a recording",
+                                  description="Print the channels of an MCAP recording with their schema, "
+                                  "message counts and bytes, and its time span (also of a truncated file).")
+    rinfo.add_argument("file", help="an MCAP file of `pf record`")
+    rinfo.set_defaults(func=_record_info)
+    replay = sub.add_parser(
+        "replay", help="put a `pf record` MCAP file back on the bus",
+        description="Put every message of FILE back on its key with its original payload bytes and encoding, at "
+        "the recorded timing scaled by --rate. On a secured bus, log in as the identity allowed to publish "
+        "those keys: replaying pf/particles/* needs --identity perception.")
+    replay.add_argument("file", help="an MCAP file of `pf record`")
+    pace = replay.add_mutually_exclusive_group()
+    pace.add_argument("--rate", type=float, default=1.0, help="speed factor on the recorded timing (default 1.0)")
+    pace.add_argument("--as-fast-as-possible", action="store_true", help="no waiting between messages")
+    pace.add_argument("--step", action="store_true", help="wait for Enter before each message")
+    replay.add_argument("--keys", nargs="+", default=[], metavar="KEYEXPR",
+                        help="replay only the keys that intersect these (default: all)")
+    replay.add_argument("--wait", type=float, default=2.0, metavar="S",
+                        help="wait up to S seconds for subscribers of every key before the first put (default 2)")
+    build_parser("replay", ServiceSettings, parser=replay)
+    replay.set_defaults(func=_replay)
+
+
+def _record(args: argparse.Namespace) -> int:
+    import sys
+
+    from services.common.recording import RecordConfig, record_main
+    from services.common.runner import run_service
+
+    try:
+        config = RecordConfig(keys=args.keys, out=args.out, max_bytes=args.max_bytes, max_seconds=args.max_seconds,
+                              duration=args.duration, flush_s=args.flush_seconds)
+    except ValueError as exc:
+        print(f"pf record: {exc}", file=sys.stderr)
+        return 2
+    return run_service("record", ServiceSettings, lambda settings, bus: record_main(config, bus), args=args)
+
+
+def _record_info(args: argparse.Namespace) -> int:
+    import sys
+
+    from services.common.recording import info
+
+    try:
+        print(info(args.file))
+    except OSError as exc:
+        print(f"pf record info: {exc}", file=sys.stderr)
+        return 1
+    return 0
+
+
+def _replay(args: argparse.Namespace) -> int:
+    import sys
+
+    from services.common.recording import ReplayConfig, replay_main
+    from services.common.runner import run_service
+
+    try:
+        config = ReplayConfig(file=args.file, rate=args.rate, fast=args.as_fast_as_possible, step=args.step,
+                              keys=args.keys, wait_s=args.wait)
+    except ValueError as exc:
+        print(f"pf replay: {exc}", file=sys.stderr)
+        return 2
+    return run_service("replay", ServiceSettings, lambda settings, bus: replay_main(config, bus), args=args)
 
 
 def _credentials(args: argparse.Namespace) -> int:
