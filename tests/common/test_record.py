@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import datetime
 import signal
+import subprocess
 import time
 
 import numpy as np
@@ -13,7 +15,7 @@ from mcap.reader import NonSeekingReader, make_reader
 from services.common import keys
 from services.common.bus import Bus
 from services.common.messages import ObjectInfo, ParticleSnapshot, RobotState
-from services.common.recording import (McapRecorder, RecordConfig, ReplayConfig, message_type, read_messages,
+from services.common.recording import (McapRecorder, _stamp_ns, RecordConfig, ReplayConfig, message_type, read_messages,
                                        rotated_path)
 from tests.conftest import free_port, peer_settings, spawn, wait_routed, wait_until
 
@@ -179,3 +181,26 @@ def test_configs_refuse_bad_values():
         RecordConfig(max_bytes=-1)
     with pytest.raises(ValueError, match="rate"):
         ReplayConfig(file="x.mcap", rate=0)
+
+
+@pytest.mark.timeout(60)
+def test_step_replay_puts_one_message_per_enter(tmp_path):
+    cfg = RecordConfig(out=str(tmp_path / "s.mcap"))
+    rec = McapRecorder(cfg)
+    for seq in range(5):
+        rec.write(PARTICLES, snapshot(seq).encode(), ParticleSnapshot.encoding(), seq, seq)
+    rec.close()
+    proc = spawn("replay", cfg.out, "--step", "--wait", "0", "--listen", f"tcp/127.0.0.1:{free_port()}",
+                 "--no-multicast-scouting", stdin=subprocess.PIPE)
+    out, _ = proc.communicate("\n\n\n", timeout=30)  # three Enters, then end of input stops it
+    assert proc.returncode == 0, out
+    assert "[3/5]" in out and "[5/5]" not in out and "replayed 3 of 5 messages" in out, out
+
+
+def test_publish_time_is_the_zenoh_timestamp():
+    class Sample:
+        timestamp = None
+
+    assert _stamp_ns(Sample()) is None
+    Sample.timestamp = type("T", (), {"get_time": lambda self: datetime.datetime(2026, 1, 1, tzinfo=datetime.UTC)})()
+    assert _stamp_ns(Sample()) == int(datetime.datetime(2026, 1, 1, tzinfo=datetime.UTC).timestamp() * 1e9)
