@@ -315,33 +315,45 @@ class ReplayConfig:
 
 
 def replay_main(config: ReplayConfig, bus: Bus) -> None:
-    """Put every message of the file back on its key with its payload bytes and Zenoh encoding."""
+    """Put every message of the file back on its key with its payload bytes and Zenoh encoding,
+    in file order (the order the recorder received them). The file is read twice, never held in
+    memory: once for its keys and count, once to put."""
     import zenoh
 
     wanted = [zenoh.KeyExpr(k) for k in config.keys]
-    messages = [m for m in read_messages(config.file)
-                if not wanted or any(w.intersects(zenoh.KeyExpr(m.key)) for w in wanted)]
-    messages.sort(key=lambda m: m.log_ns)
-    publishers = {}
-    for m in messages:
-        if m.key not in publishers:
-            publishers[m.key] = bus.session.declare_publisher(
-                m.key, encoding=zenoh.Encoding(m.zenoh_encoding), congestion_control=zenoh.CongestionControl.BLOCK)
+
+    def selected() -> Iterator[Recorded]:
+        for m in read_messages(config.file):
+            if not wanted or any(w.intersects(zenoh.KeyExpr(m.key)) for w in wanted):
+                yield m
+
+    encodings: dict[str, str] = {}
+    total = 0
+    for m in selected():
+        encodings.setdefault(m.key, m.zenoh_encoding)
+        total += 1
+    publishers = {key: bus.session.declare_publisher(key, encoding=zenoh.Encoding(enc),
+                                                     congestion_control=zenoh.CongestionControl.BLOCK)
+                  for key, enc in encodings.items()}
     deadline = time.monotonic() + config.wait_s
     while time.monotonic() < deadline and not all(p.matching_status.matching for p in publishers.values()):
         time.sleep(0.02)
-    log.info("replaying %d messages on %d keys from %s", len(messages), len(publishers), config.file)
-    start = time.monotonic()
-    t0 = messages[0].log_ns if messages else 0
+    unmatched = sorted(k for k, p in publishers.items() if not p.matching_status.matching)
+    if unmatched:
+        log.info("no subscriber yet for %s; replaying anyway", ", ".join(unmatched))
+    log.info("replaying %d messages on %d keys from %s", total, len(publishers), config.file)
     counts: dict[str, int] = defaultdict(int)
+    start = t0 = None
     try:
-        for i, m in enumerate(messages):
+        for i, m in enumerate(selected()):
             if config.step:
-                print(f"[{i + 1}/{len(messages)}] {m.key} {m.schema or '-'} {len(m.payload)} B: Enter to put",
+                print(f"[{i + 1}/{total}] {m.key} {m.schema or '-'} {len(m.payload)} B: Enter to put",
                       end="", flush=True)
                 if not sys.stdin.readline():
                     break
             elif not config.fast:
+                if start is None:
+                    start, t0 = time.monotonic(), m.log_ns
                 wait = start + (m.log_ns - t0) / 1e9 / config.rate - time.monotonic()
                 if wait > 0:
                     time.sleep(wait)
@@ -350,5 +362,5 @@ def replay_main(config: ReplayConfig, bus: Bus) -> None:
     finally:
         for p in publishers.values():
             p.undeclare()
-        print(f"replayed {sum(counts.values())} of {len(messages)} messages: "
+        print(f"replayed {sum(counts.values())} of {total} messages: "
               + ", ".join(f"{k} {n}" for k, n in sorted(counts.items())), flush=True)

@@ -15,8 +15,8 @@ from mcap.reader import NonSeekingReader, make_reader
 from services.common import keys
 from services.common.bus import Bus
 from services.common.messages import ObjectInfo, ParticleSnapshot, RobotState
-from services.common.recording import (McapRecorder, _stamp_ns, RecordConfig, ReplayConfig, message_type, read_messages,
-                                       rotated_path)
+from services.common.recording import (McapRecorder, RecordConfig, ReplayConfig, _stamp_ns, message_type,
+                                       read_messages, replay_main, rotated_path)
 from tests.conftest import free_port, peer_settings, spawn, wait_routed, wait_until
 
 SCENE = "demo"
@@ -204,3 +204,22 @@ def test_publish_time_is_the_zenoh_timestamp():
     assert _stamp_ns(Sample()) is None
     Sample.timestamp = type("T", (), {"get_time": lambda self: datetime.datetime(2026, 1, 1, tzinfo=datetime.UTC)})()
     assert _stamp_ns(Sample()) == int(datetime.datetime(2026, 1, 1, tzinfo=datetime.UTC).timestamp() * 1e9)
+
+
+def test_replay_of_chosen_keys_as_fast_as_possible(bus_pair, tmp_path):
+    server, client = bus_pair
+    cfg = RecordConfig(out=str(tmp_path / "k.mcap"))
+    rec = McapRecorder(cfg)
+    states = [state(i).encode() for i in range(6)]
+    for i in range(6):  # ten seconds apart: only --as-fast-as-possible finishes within the test
+        rec.write(PARTICLES, snapshot(i).encode(), ParticleSnapshot.encoding(), i * 10**10, i * 10**10)
+        rec.write(STATE, states[i], RobotState.encoding(), i * 10**10 + 1, i * 10**10 + 1)
+    rec.close()
+    got: list[tuple[str, bytes]] = []
+    client.subscribe("pf/**", None, lambda raw, k: got.append((k, raw)))
+    assert wait_routed(server, STATE)
+    t = time.monotonic()
+    replay_main(ReplayConfig(file=cfg.out, fast=True, keys=["pf/robot/*/state"]), server)
+    assert time.monotonic() - t < 5.0
+    assert wait_until(lambda: len(got) == 6, 5.0), got
+    assert got == [(STATE, raw) for raw in states]
