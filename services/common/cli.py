@@ -112,7 +112,7 @@ def _register_recording(sub: argparse._SubParsersAction, build_parser) -> None:
 def _record(args: argparse.Namespace) -> int:
     import sys
 
-    from services.common.recording import RecordConfig, record_main
+    from services.common.recording import McapRecorder, RecordConfig, record_main
     from services.common.runner import run_service
 
     try:
@@ -121,7 +121,15 @@ def _record(args: argparse.Namespace) -> int:
     except ValueError as exc:
         print(f"pf record: {exc}", file=sys.stderr)
         return 2
-    return run_service("record", ServiceSettings, lambda settings, bus: record_main(config, bus), args=args)
+    recorder = McapRecorder(config)
+
+    def main(settings: ServiceSettings, bus) -> None:
+        try:
+            record_main(recorder, bus)
+        finally:
+            print(recorder.summary(), flush=True)
+
+    return run_service("record", ServiceSettings, main, args=args)
 
 
 def _record_info(args: argparse.Namespace) -> int:
@@ -149,7 +157,20 @@ def _replay(args: argparse.Namespace) -> int:
     except ValueError as exc:
         print(f"pf replay: {exc}", file=sys.stderr)
         return 2
-    return run_service("replay", ServiceSettings, lambda settings, bus: replay_main(config, bus), args=args)
+
+    def prompt(line: str) -> bool:
+        print(f"{line}: Enter to put", end="", flush=True)
+        return bool(sys.stdin.readline())
+
+    def main(settings: ServiceSettings, bus) -> None:
+        counts: dict[str, int] = {}
+        try:
+            replay_main(config, bus, prompt, counts)
+        finally:
+            print(f"replayed {sum(counts.values())} messages: "
+                  + (", ".join(f"{k} {n}" for k, n in sorted(counts.items())) or "none"), flush=True)
+
+    return run_service("replay", ServiceSettings, main, args=args)
 
 
 def _credentials(args: argparse.Namespace) -> int:

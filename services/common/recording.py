@@ -17,7 +17,6 @@ from __future__ import annotations
 import dataclasses
 import logging
 import queue
-import sys
 import time
 from collections import defaultdict
 from collections.abc import Callable, Iterator
@@ -203,9 +202,10 @@ def _stamp_ns(sample) -> int | None:
     return int(ts.get_time().timestamp() * 1e9)
 
 
-def record_main(config: RecordConfig, bus: Bus) -> None:
-    """Subscribe to `config.keys` and write every sample until `duration` or a signal; prints the
-    summary (messages and bytes per key) on the way out, however the loop ends."""
+def record_main(recorder: McapRecorder, bus: Bus) -> None:
+    """Subscribe to the recorder's keys and write every sample until its `duration` or a signal;
+    the file is closed however the loop ends (the caller prints `recorder.summary()`)."""
+    config = recorder.config
     samples: queue.SimpleQueue = queue.SimpleQueue()  # unbounded: a recorder drops nothing
 
     def on_sample(sample) -> None:
@@ -215,7 +215,6 @@ def record_main(config: RecordConfig, bus: Bus) -> None:
 
     for expr in config.keys:
         bus.session.declare_subscriber(expr, on_sample)  # undeclared when the session closes
-    recorder = McapRecorder(config)
     deadline = time.monotonic() + config.duration if config.duration else None
     try:
         while deadline is None or time.monotonic() < deadline:
@@ -230,7 +229,6 @@ def record_main(config: RecordConfig, bus: Bus) -> None:
             except queue.Empty:
                 break
         recorder.close()
-        print(recorder.summary(), flush=True)
 
 
 # --- reading ------------------------------------------------------------------------------------
@@ -314,10 +312,20 @@ class ReplayConfig:
             raise ValueError("fast and step exclude each other, got both")
 
 
-def replay_main(config: ReplayConfig, bus: Bus) -> None:
+def replay_main(config: ReplayConfig, bus: Bus, prompt: Callable[[str], bool] | None = None,
+                counts: dict[str, int] | None = None) -> dict[str, int]:
     """Put every message of the file back on its key with its payload bytes and Zenoh encoding,
     in file order (the order the recorder received them). The file is read twice, never held in
-    memory: once for its keys and count, once to put."""
+    memory: once for its keys and count, once to put.
+
+    Args:
+        prompt: with `config.step`, called with a line about the next message before it is put;
+            False stops the replay.
+        counts: filled with the messages put per key as they go (also when a signal stops it).
+
+    Returns:
+        messages put per key (`counts`).
+    """
     import zenoh
 
     wanted = [zenoh.KeyExpr(k) for k in config.keys]
@@ -342,14 +350,12 @@ def replay_main(config: ReplayConfig, bus: Bus) -> None:
     if unmatched:
         log.info("no subscriber yet for %s; replaying anyway", ", ".join(unmatched))
     log.info("replaying %d messages on %d keys from %s", total, len(publishers), config.file)
-    counts: dict[str, int] = defaultdict(int)
+    counts = {} if counts is None else counts
     start = t0 = None
     try:
         for i, m in enumerate(selected()):
             if config.step:
-                print(f"[{i + 1}/{total}] {m.key} {m.schema or '-'} {len(m.payload)} B: Enter to put",
-                      end="", flush=True)
-                if not sys.stdin.readline():
+                if prompt is None or not prompt(f"[{i + 1}/{total}] {m.key} {m.schema or '-'} {len(m.payload)} B"):
                     break
             elif not config.fast:
                 if start is None:
@@ -358,9 +364,9 @@ def replay_main(config: ReplayConfig, bus: Bus) -> None:
                 if wait > 0:
                     time.sleep(wait)
             publishers[m.key].put(m.payload)
-            counts[m.key] += 1
+            counts[m.key] = counts.get(m.key, 0) + 1
     finally:
         for p in publishers.values():
             p.undeclare()
-        print(f"replayed {sum(counts.values())} of {total} messages: "
-              + ", ".join(f"{k} {n}" for k, n in sorted(counts.items())), flush=True)
+        log.info("replayed %d of %d messages", sum(counts.values()), total)
+    return counts

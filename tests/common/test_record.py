@@ -194,7 +194,7 @@ def test_step_replay_puts_one_message_per_enter(tmp_path):
                  "--no-multicast-scouting", stdin=subprocess.PIPE)
     out, _ = proc.communicate("\n\n\n", timeout=30)  # three Enters, then end of input stops it
     assert proc.returncode == 0, out
-    assert "[3/5]" in out and "[5/5]" not in out and "replayed 3 of 5 messages" in out, out
+    assert "[3/5]" in out and "[5/5]" not in out and "replayed 3 messages" in out, out
 
 
 def test_publish_time_is_the_zenoh_timestamp():
