@@ -52,7 +52,7 @@ class RecordConfig:
         max_seconds: start a new file after this many seconds (0: never).
         duration: stop after this many seconds (0: at SIGINT/SIGTERM).
         chunk_bytes: MCAP chunk size; at most one chunk is lost to a SIGKILL.
-        flush_s: finish and flush the open chunk at least this often.
+        flush_s: finish and flush the open chunk at least this often (0: after every message).
     """
 
     keys: list[str] = dataclasses.field(default_factory=lambda: [f"{keys.ROOT}/**"])
@@ -278,7 +278,8 @@ def info(path: str | Path) -> str:
     n_all, bytes_all = sum(r[1] for r in per_key.values()), sum(r[2] for r in per_key.values())
     lines.append(f"{'total':<40} {'':<28} {n_all:>9} {bytes_all:>12}")
     span = (last - first) / 1e9 if first is not None else 0.0
-    lines.append(f"time span: {span:.3f} s" + (f" ({first / 1e9:.3f} .. {last / 1e9:.3f} unix s)" if first else ""))
+    when = f" ({first / 1e9:.3f} .. {last / 1e9:.3f} unix s)" if first is not None else ""
+    lines.append(f"time span: {span:.3f} s{when}")
     return "\n".join(lines)
 
 
