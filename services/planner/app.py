@@ -33,6 +33,7 @@ from pydantic import BaseModel, Field
 from services.common.codec import WireError
 from services.common.logs import FaultCounter
 from services.common.messages import Goal
+from services.planner.goals import pose_matrix
 from services.planner.schemas import PlannerStatus, PlanView
 from services.planner.settings import PlannerSettings, is_loopback
 
@@ -126,9 +127,7 @@ def goal_from_body(body: GoalBody, current_points: np.ndarray | None,
     if object_ids is not None and body.object_id not in object_ids:
         raise ValueError(f"object {body.object_id} is not in the current snapshot; objects there: {sorted(object_ids)}")
     x, y, yaw = body.pose
-    pose = np.eye(4)
-    pose[:2, :2] = [[math.cos(yaw), -math.sin(yaw)], [math.sin(yaw), math.cos(yaw)]]
-    pose[0, 3], pose[1, 3] = x, y
+    pose = pose_matrix(x, y, yaw)
     return Goal(object_ids=np.array([body.object_id], np.uint16), object_pose=pose[None], name=body.name, **extra)
 
 

@@ -31,7 +31,7 @@ from services.common.geometry import chamfer
 from services.common.messages import GRANULAR, CommandAck, Goal, ParticleSnapshot, RobotCommand
 from services.planner.controller import Controller, ControllerConfig
 from services.planner.costs import footprint_yaw
-from services.planner.goals import PlanarPose, draw_goal, rigid_pose, wrap
+from services.planner.goals import PlanarPose, draw_goal, pose_matrix, rigid_pose, wrap
 from services.planner.service import cost_config, gated, mppi_config
 from services.planner.settings import PlannerSettings
 from services.sim.simulator import Simulator
@@ -115,9 +115,7 @@ def box_goal(sim: Simulator, name: str | tuple[float, float, float], seed: int, 
                                dist * math.sin(heading + math.radians(direction)), math.radians(turn))
     target = PlanarPose(float(xy[0]), float(xy[1]), 0.0).compose(dx, dy, dyaw)
     yaw_abs = wrap(float(footprint_yaw(torch.from_numpy(pts))) + dyaw)
-    pose = np.eye(4)
-    pose[:2, :2] = [[math.cos(yaw_abs), -math.sin(yaw_abs)], [math.sin(yaw_abs), math.cos(yaw_abs)]]
-    pose[:2, 3] = target.x, target.y
+    pose = pose_matrix(target.x, target.y, yaw_abs)
     goal = Goal(object_ids=np.array([rigid], np.uint16), object_pose=pose[None], name=label, tolerance=tolerance,
                 yaw_tolerance=yaw_tolerance)
     return goal, target

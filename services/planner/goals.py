@@ -30,6 +30,18 @@ class PlanarPose:
     def compose(self, dx: float, dy: float, dyaw: float) -> PlanarPose:
         return PlanarPose(self.x + dx, self.y + dy, wrap(self.yaw + dyaw))
 
+    def matrix(self) -> np.ndarray:
+        """(4, 4) homogeneous pose: rotation ``yaw`` about z, translation (x, y, 0)."""
+        return pose_matrix(self.x, self.y, self.yaw)
+
+
+def pose_matrix(x: float, y: float, yaw: float) -> np.ndarray:
+    """(4, 4) homogeneous pose of a planar pose (a Goal's ``object_pose`` row)."""
+    pose = np.eye(4)
+    pose[:2, :2] = [[math.cos(yaw), -math.sin(yaw)], [math.sin(yaw), math.cos(yaw)]]
+    pose[:2, 3] = x, y
+    return pose
+
 
 def wrap(angle: float) -> float:
     return (angle + math.pi) % (2 * math.pi) - math.pi
