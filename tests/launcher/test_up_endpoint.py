@@ -3,6 +3,7 @@
 
 from __future__ import annotations
 
+import os
 import re
 import signal
 import subprocess
@@ -65,3 +66,27 @@ def test_a_script_finds_the_bus_and_the_example_watches_the_particles(tmp_path):
     assert not endpoint_file(creds).exists()  # removed when `pf up` stops
     after = subprocess.run(ask, cwd=REPO, capture_output=True, text=True, timeout=60)
     assert after.returncode == 1 and "no `pf up` runs" in after.stderr, after
+
+
+def readme_tool_snippet() -> str:
+    """The README's "Adding your own tool" code block, as a user copies it."""
+    text = (REPO / "README.md").read_text()
+    start = text.index("**Adding your own tool**")
+    block = text[text.index("```python\n", start) + len("```python\n"):]
+    block = block[:block.index("```")]
+    return "\n".join(line[2:] if line.startswith("  ") else line for line in block.splitlines()) + "\n"
+
+
+def test_the_readme_snippet_runs_as_written_against_a_live_pf_up(tmp_path):
+    creds = REPO / ".pf" / "credentials"  # the snippet's own path: `pf up`'s default folder
+    proc, _ = _start_up(creds)
+    try:
+        script = tmp_path / "mytool.py"
+        script.write_text(readme_tool_snippet())
+        run = subprocess.run([sys.executable, str(script)], cwd=REPO, capture_output=True, text=True, timeout=120,
+                             env={**os.environ, "PYTHONPATH": str(REPO)})
+        assert run.returncode == 0, run.stdout + run.stderr
+        lines = [x for x in run.stdout.splitlines() if x.startswith("pf/particles/demo ")]
+        assert len(lines) == 3, run.stdout + run.stderr
+    finally:
+        _stop(proc)
