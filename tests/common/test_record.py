@@ -59,6 +59,14 @@ def publish(bus: Bus, n: int, period: float = 0.01) -> list[bytes]:
     return payloads
 
 
+def flushed(path) -> int:
+    """Messages a reader finds in ``path`` so far (the recorder flushes every --flush-seconds)."""
+    try:
+        return sum(1 for _ in read_messages(path))
+    except (OSError, ValueError):
+        return 0
+
+
 def stop(proc, sig=signal.SIGINT, timeout: float = 20.0) -> str:
     proc.send_signal(sig)
     out, _ = proc.communicate(timeout=timeout)
@@ -80,7 +88,7 @@ def test_record_info_and_replay_reproduce_the_particle_stream(publisher, tmp_pat
         wait_alive(bus, "record")
         assert wait_routed(bus, PARTICLES) and wait_routed(bus, STATE)
         sent = publish(bus, 30)
-        time.sleep(0.5)
+        assert wait_until(lambda: flushed(out) >= 45, 20.0)  # 30 snapshots and 15 states on disk
     finally:
         summary = stop(rec)
     assert rec.returncode == 0, summary
@@ -130,7 +138,7 @@ def test_a_killed_recorder_leaves_what_it_flushed(publisher, tmp_path):
         wait_alive(bus, "record")
         assert wait_routed(bus, PARTICLES)
         sent = publish(bus, 20)
-        time.sleep(1.0)  # several flush periods: everything so far is in finished chunks
+        assert wait_until(lambda: flushed(out) >= 20, 20.0)  # everything so far is in finished chunks
     finally:
         stop(rec, signal.SIGKILL)
     assert rec.returncode == -signal.SIGKILL

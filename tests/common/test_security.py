@@ -104,14 +104,18 @@ class CommandServer:
         self.estops += 1
 
 
+def answer(bus: Bus, key: str, request, timeout: float) -> CommandAck | None:
+    """The CommandAck a query on ``key`` got, or None when nothing answered."""
+    try:
+        return bus.query(key, request, CommandAck, timeout=timeout)
+    except NoReply:
+        return None
+
+
 def ask(bus: Bus, timeout: float = 1.0) -> bool:
     """True when a command query got an answer."""
     cmd = RobotCommand(kind="ee_delta", value=np.array([0.001, 0.0, 0.0]))
-    try:
-        bus.query(keys.robot_command(ARM), cmd, CommandAck, timeout=timeout)
-        return True
-    except NoReply:
-        return False
+    return answer(bus, keys.robot_command(ARM), cmd, timeout) is not None
 
 
 def test_only_the_planner_and_an_operator_reach_the_bridge(creds):
@@ -150,13 +154,7 @@ def test_only_the_bridge_drives_the_simulated_arm(creds):
                     other.query(key, cmd, CommandAck, timeout=1.0)
         assert asked == []
         with Bus.open(client(endpoint, creds, "bridge-left"), "robot_bridge") as bridge:
-            def reached() -> bool:
-                try:
-                    bridge.query(key, cmd, CommandAck, timeout=0.5)
-                    return True
-                except NoReply:
-                    return False
-            assert wait_until(reached, 10.0)
+            assert wait_until(lambda: answer(bridge, key, cmd, 0.5) is not None, 10.0)
         assert len(asked) >= 1
 
 
@@ -203,12 +201,7 @@ def test_e_stop_release_is_for_an_operator(creds):
                     other.query(key, None, CommandAck, timeout=1.0)
         assert released == []
         with Bus.open(client(endpoint, creds, "operator"), "tool") as operator:
-            def release() -> bool:
-                try:
-                    return operator.query(key, None, CommandAck, timeout=0.5).accepted
-                except NoReply:
-                    return False
-            assert wait_until(release, 10.0)
+            assert wait_until(lambda: (ack := answer(operator, key, None, 0.5)) is not None and ack.accepted, 10.0)
 
 
 def test_pf_credentials_command_writes_a_folder(tmp_path):

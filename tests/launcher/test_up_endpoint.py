@@ -5,41 +5,14 @@ from __future__ import annotations
 
 import os
 import re
-import signal
 import subprocess
 import sys
-import time
 
 from services.common.endpoint import endpoint_file
-from tests.conftest import REPO, free_port, pf_command
+from tests.conftest import REPO, pf_command
+from tests.launcher.up_helpers import start_up, stop_up
 
 EXAMPLE = REPO / "docs" / "examples" / "watch_particles.py"
-
-
-def _start_up(creds) -> tuple[subprocess.Popen, list[str]]:
-    proc = subprocess.Popen(pf_command("up", "--task", "box_pushing", "--truth-particles", "--no-planner",
-                                       "--credentials", str(creds), "--api-port", str(free_port()),
-                                       "--ready-timeout", "120"),
-                            cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-    lines: list[str] = []
-    deadline = time.monotonic() + 150
-    while time.monotonic() < deadline:
-        line = proc.stdout.readline()
-        if not line:
-            break
-        lines.append(line)
-        if "system up" in line:
-            return proc, lines
-    proc.kill()
-    raise AssertionError("".join(lines[-40:]))
-
-
-def _stop(proc: subprocess.Popen) -> None:
-    proc.send_signal(signal.SIGINT)
-    try:
-        proc.wait(timeout=30)
-    except subprocess.TimeoutExpired:
-        proc.kill()
 
 
 def test_a_script_finds_the_bus_and_the_example_watches_the_particles(tmp_path):
@@ -47,7 +20,7 @@ def test_a_script_finds_the_bus_and_the_example_watches_the_particles(tmp_path):
     ask = pf_command("bus", "endpoint", "--credentials", str(creds))
     before = subprocess.run(ask, cwd=REPO, capture_output=True, text=True, timeout=60)
     assert before.returncode == 1 and "no `pf up` runs" in before.stderr, before
-    proc, lines = _start_up(creds)
+    proc, lines = start_up(creds, "--truth-particles")
     try:
         printed = next((m for x in lines if (m := re.match(r"bus: (tcp/127\.0\.0\.1:\d+) ", x))), None)
         assert printed, "".join(lines)
@@ -62,7 +35,7 @@ def test_a_script_finds_the_bus_and_the_example_watches_the_particles(tmp_path):
         assert len(snaps) == 3, watch.stdout
         assert all("sim-truth" in x and "box (rigid)" in x for x in snaps), watch.stdout
     finally:
-        _stop(proc)
+        stop_up(proc)
     assert not endpoint_file(creds).exists()  # removed when `pf up` stops
     after = subprocess.run(ask, cwd=REPO, capture_output=True, text=True, timeout=60)
     assert after.returncode == 1 and "no `pf up` runs" in after.stderr, after
@@ -79,7 +52,7 @@ def readme_tool_snippet() -> str:
 
 def test_the_readme_snippet_runs_as_written_against_a_live_pf_up(tmp_path):
     creds = REPO / ".pf" / "credentials"  # the snippet's own path: `pf up`'s default folder
-    proc, _ = _start_up(creds)
+    proc, _ = start_up(creds, "--truth-particles")
     try:
         script = tmp_path / "mytool.py"
         script.write_text(readme_tool_snippet())
@@ -89,4 +62,4 @@ def test_the_readme_snippet_runs_as_written_against_a_live_pf_up(tmp_path):
         lines = [x for x in run.stdout.splitlines() if x.startswith("pf/particles/demo ")]
         assert len(lines) == 3, run.stdout + run.stderr
     finally:
-        _stop(proc)
+        stop_up(proc)

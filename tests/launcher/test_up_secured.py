@@ -9,7 +9,6 @@ router the only listener, nothing unauthorised gets through, the arm never leave
 
 from __future__ import annotations
 
-import signal
 import subprocess
 import time
 
@@ -21,7 +20,8 @@ from services.common import keys
 from services.common.bus import Bus, NoReply
 from services.common.messages import CommandAck, ParticleSnapshot, RobotCommand, RobotState
 from services.common.settings import ServiceSettings
-from tests.conftest import REPO, free_port, pf_command, wait_until
+from tests.conftest import wait_until
+from tests.launcher.up_helpers import start_up, stop_up
 
 FENCE_X = 0.75  # BridgeSettings.fence_max[0]
 
@@ -29,28 +29,11 @@ FENCE_X = 0.75  # BridgeSettings.fence_max[0]
 @pytest.fixture(scope="module")
 def system(tmp_path_factory):
     creds = tmp_path_factory.mktemp("up") / "credentials"
-    proc = subprocess.Popen(pf_command("up", "--task", "box_pushing", "--no-planner",
-                                       "--credentials", str(creds), "--api-port", str(free_port()),
-                                       "--ready-timeout", "120"),
-                            cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-    lines: list[str] = []
+    proc, _ = start_up(creds)  # perception on: the whole world but the planner
     try:
-        deadline = time.monotonic() + 150
-        while time.monotonic() < deadline:
-            line = proc.stdout.readline()
-            if not line:
-                break
-            lines.append(line)
-            if "system up" in line:
-                break
-        assert any("system up" in x for x in lines), "".join(lines[-40:])
         yield proc, creds
     finally:
-        proc.send_signal(signal.SIGINT)
-        try:
-            proc.wait(timeout=30)
-        except subprocess.TimeoutExpired:
-            proc.kill()
+        stop_up(proc)
 
 
 def listeners(proc: subprocess.Popen) -> dict[int, list[tuple[str, int]]]:
@@ -125,14 +108,11 @@ def test_an_viewer_moves_nothing_and_the_operator_stays_inside_the_fence(system)
             step = RobotCommand(kind="ee_delta", value=np.array([0.005, 0.0, 0.0]), stamp=time.time(), seq=2)
             ack = operator.query(keys.robot_command("left"), step, CommandAck, timeout=3.0)
             assert ack.accepted, ack.reason
-            time.sleep(0.1)
+            time.sleep(0.1)  # the bridge's rate limit
             again = operator.query(keys.robot_command("left"), step, CommandAck, timeout=3.0)
             assert not again.accepted and again.reason.startswith("unsafe"), again.reason  # a replay
-        xs = []
-        t_end = time.monotonic() + 1.5
-        while time.monotonic() < t_end:
-            s = states.get()
-            xs.append(float(s.ee_pose[0]))
-            time.sleep(0.05)
+        xs: list[float] = []
+        viewer.subscribe(keys.robot_state("left"), RobotState, lambda st, k: xs.append(float(st.ee_pose[0])))
+        assert wait_until(lambda: len(xs) >= 15, 10.0)  # 1.5 s of states at 10 Hz after the commands
         assert max(xs) < FENCE_X, max(xs)
         assert wait_until(lambda: states.age() < 0.5, 2.0)  # the bridge still publishes

@@ -1,0 +1,39 @@
+"""A real `pf up` for the launcher tests: started, waited on until "system up", stopped with SIGINT."""
+
+from __future__ import annotations
+
+import signal
+import subprocess
+import time
+
+from tests.conftest import REPO, free_port, pf_command
+
+
+def start_up(creds, *extra: str, timeout: float = 150.0) -> tuple[subprocess.Popen, list[str]]:
+    """`pf up --task box_pushing --no-planner --credentials CREDS EXTRA...` until it prints "system up".
+
+    Returns (the process, the lines it printed so far); AssertionError with its last lines otherwise.
+    """
+    proc = subprocess.Popen(pf_command("up", "--task", "box_pushing", "--no-planner", "--credentials", str(creds),
+                                       "--api-port", str(free_port()), "--ready-timeout", "120", *extra),
+                            cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    lines: list[str] = []
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        line = proc.stdout.readline()
+        if not line:
+            break
+        lines.append(line)
+        if "system up" in line:
+            return proc, lines
+    stop_up(proc)
+    raise AssertionError("".join(lines[-40:]))
+
+
+def stop_up(proc: subprocess.Popen) -> None:
+    """SIGINT, as Ctrl-C; SIGKILL after 30 s."""
+    proc.send_signal(signal.SIGINT)
+    try:
+        proc.wait(timeout=30)
+    except subprocess.TimeoutExpired:
+        proc.kill()
