@@ -196,10 +196,7 @@ def footprint_yaw(points: torch.Tensor) -> torch.Tensor:
     part of its surface the camera sees (the top, one or two sides), whose principal axis leans
     towards the visible sides by several degrees where the footprint does not.
     """
-    import cv2
-
-    xy = np.ascontiguousarray(points[..., :2].detach().cpu().numpy(), dtype=np.float32)
-    (_, _), (w, h), angle = cv2.minAreaRect(xy)
+    w, h, angle = _min_area_rect(points)
     yaw = math.radians(angle if w >= h else angle + 90.0)
     yaw = (yaw + math.pi / 2) % math.pi - math.pi / 2
     return torch.tensor(yaw if yaw != -math.pi / 2 else math.pi / 2, dtype=points.dtype)
@@ -207,11 +204,17 @@ def footprint_yaw(points: torch.Tensor) -> torch.Tensor:
 
 def footprint_sides(points: torch.Tensor) -> tuple[float, float]:
     """(long, short) sides in metres of the smallest rectangle around (N, 3) points in the xy plane."""
+    w, h, _ = _min_area_rect(points)
+    return max(w, h), min(w, h)
+
+
+def _min_area_rect(points: torch.Tensor) -> tuple[float, float, float]:
+    """(width, height, angle in degrees) of OpenCV's smallest rectangle around the points' xy."""
     import cv2
 
     xy = np.ascontiguousarray(points[..., :2].detach().cpu().numpy(), dtype=np.float32)
-    (_, _), (w, h), _ = cv2.minAreaRect(xy)
-    return float(max(w, h)), float(min(w, h))
+    (_, _), (w, h), angle = cv2.minAreaRect(xy)
+    return float(w), float(h), float(angle)
 
 
 def planar_rotation(ref: torch.Tensor, moved: torch.Tensor) -> torch.Tensor:
