@@ -87,6 +87,12 @@ class ServiceSettings(BaseSettings):
         return value
 
 
+def stats_period_field(default: float = 1.0) -> Any:
+    """The ``stats_period`` setting each service declares, with its own default."""
+    return Field(default, ge=0, description="seconds between Stats publications on pf/stats/<service>/<instance> "
+                 "(0: only on request)")
+
+
 def read_config_file(path: str | os.PathLike) -> dict[str, Any]:
     """A YAML (.yaml/.yml/.json) or TOML (.toml) file as a flat dict of field values."""
     path = Path(path)

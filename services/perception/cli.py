@@ -11,17 +11,15 @@ import sys
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    from services.common.runner import build_parser
-    from services.perception.settings import PerceptionSettings
+    from services.common.service import add_service_command
 
-    service = sub.add_parser(
-        "perception", help="stereo frames -> per-object particle snapshots on pf/particles/<scene>",
+    add_service_command(
+        sub, "perception", "services.perception.settings:PerceptionSettings", "services.perception.service:main",
+        help="stereo frames -> per-object particle snapshots on pf/particles/<scene>",
         description="Perceive stereo frames from the simulator (pf/camera/<cam>/stereo), a replay folder or "
         "a ZED-2i over UVC: rectify, mask, SGBM disparity, back-project, filter outliers, sample a fixed "
         "budget per object; publish ParticleSnapshot on pf/particles/<scene> and serve the newest as a "
         "queryable there. Stale frames are dropped, bad frames counted; stats on pf/stats/perception/<id>.")
-    build_parser("perception", PerceptionSettings, parser=service)
-    service.set_defaults(func=_perception)
 
     perceive = sub.add_parser(
         "perceive", help="run the perception pipeline over a rendered dataset (stores perceived/*)",
@@ -41,14 +39,6 @@ def register(sub: argparse._SubParsersAction) -> None:
     perceive.add_argument("--json", metavar="FILE", default=None, help="also write the accuracy table as JSON")
     perceive.add_argument("--log-level", default="INFO", help="logging level")
     perceive.set_defaults(func=_perceive)
-
-
-def _perception(args: argparse.Namespace) -> int:
-    from services.common.runner import run_service
-    from services.perception.service import main
-    from services.perception.settings import PerceptionSettings
-
-    return run_service("perception", PerceptionSettings, main, args=args)
 
 
 def _perceive(args: argparse.Namespace) -> int:

@@ -19,7 +19,7 @@ from services.common import keys
 from services.common.bus import Bus
 from services.common.codec import WireError
 from services.common.messages import ObjectInfo, ParticleSnapshot, StereoFrame, Stats
-from services.common.runner import wait_forever
+from services.common.service import Service, serve
 from services.perception.config import PerceptionConfig, load_config
 from services.perception.pipeline import STAGES, PerceptionResult, Pipeline
 from services.perception.rectify import FrameSizeError
@@ -62,8 +62,8 @@ class FrameMailbox:
             return frame
 
 
-class PerceptionService:
-    """The service's state and threads; `main` wires it to a bus.
+class PerceptionService(Service):
+    """The service's state and threads (the skeleton: `services.common.service`).
 
     Args:
         settings: service settings.
@@ -71,23 +71,23 @@ class PerceptionService:
         bus: an open bus.
     """
 
+    NAME = "perception"
+
     def __init__(self, settings: PerceptionSettings, config: PerceptionConfig, bus: Bus):
+        super().__init__(bus, settings.stats_period)
         self.settings = settings
         self.config = config
-        self.bus = bus
         self.pipeline = Pipeline(config)
         self.mailbox = FrameMailbox()
-        self.counters: Counter[str] = Counter()
-        self.timings: dict[str, deque] = {s: deque(maxlen=50) for s in (*STAGES, "total", "latency")}
+        self.counts: Counter[str] = Counter()
+        self.durations: dict[str, deque] = {s: deque(maxlen=50) for s in (*STAGES, "total", "latency")}
         self.latest: ParticleSnapshot | None = None
         self._lock = threading.Lock()
-        self._stop = threading.Event()
-        self._threads: list[threading.Thread] = []
         self.key = keys.particles(settings.scene)
         self.publisher = bus.publisher(self.key, ParticleSnapshot)
-        self.stats_key = keys.service_stats("perception", bus.instance)
-        self.stats_pub = bus.publisher(self.stats_key, Stats)
         bus.queryable(self.key, None, self._on_query)
+        self._last_report = (0, time.monotonic())  # (published, when) at the last stats log line
+        self.source: ReplaySource | ZedUvcSource | None = None
         self.tools = ToolTracker(bus, config.tools) if config.tools else None
         self.tool_grace_s = TOOL_STARTUP_GRACE_S
         self._started = time.monotonic()
@@ -105,15 +105,15 @@ class PerceptionService:
     def bad_frame(self, exc: BadFrame) -> None:
         """Count a frame that could not be used, logged once per kind."""
         with self._lock:
-            self.counters["bad_frames"] += 1
-            self.counters[f"bad_frame:{exc.kind}"] += 1
-        self.bus.faults.count(f"bad_frame:{exc.kind}", exc.message)
+            self.counts["bad_frames"] += 1
+            self.counts[f"bad_frame:{exc.kind}"] += 1
+        self.faults.count(f"bad_frame:{exc.kind}", exc.message)
 
     def run_source(self, frames) -> None:
         """Reader thread body for replay / zed sources."""
         try:
             for item in frames:
-                if self._stop.is_set():
+                if self.stopping.is_set():
                     return
                 if isinstance(item, BadFrame):
                     self.bad_frame(item)
@@ -123,7 +123,7 @@ class PerceptionService:
         except Exception:
             log.exception("frame source failed")
             with self._lock:
-                self.counters["source_errors"] += 1
+                self.counts["source_errors"] += 1
 
     # --- work -----------------------------------------------------------------------------
     def process(self, frame: Frame) -> ParticleSnapshot | None:
@@ -142,13 +142,13 @@ class PerceptionService:
         self.publisher.put(snapshot)
         with self._lock:
             self.latest = snapshot
-            self.counters["published"] += 1
+            self.counts["published"] += 1
             for stage, seconds in result.timings.items():
-                self.timings[stage].append(seconds)
-            self.timings["latency"].append(max(0.0, time.time() - frame.stamp))
+                self.durations[stage].append(seconds)
+            self.durations["latency"].append(max(0.0, time.time() - frame.stamp))
             for obj in result.objects:
                 if not obj.present:
-                    self.counters[f"absent:{obj.name}"] += 1
+                    self.counts[f"absent:{obj.name}"] += 1
         return snapshot
 
     def snapshot(self, frame: Frame, result: PerceptionResult) -> ParticleSnapshot:
@@ -176,18 +176,18 @@ class PerceptionService:
         """
         if arm not in self._tool_seen and time.monotonic() - self._started < self.tool_grace_s:
             with self._lock:
-                self.counters[f"tool_waiting:{arm}"] += 1
+                self.counts[f"tool_waiting:{arm}"] += 1
             if arm not in self._tool_waiting:
                 self._tool_waiting.add(arm)
                 log.info("tool points of arm %s wait for its first RobotState (routine while the robot bridge "
                          "starts; a warning if none comes within %g s)", arm, self.tool_grace_s)
             return
         with self._lock:
-            self.counters[f"tool_pose_missing:{arm}"] += 1
-        self.bus.faults.count(f"tool_pose_missing:{arm}", f"no fresh RobotState for arm {arm}")
+            self.counts[f"tool_pose_missing:{arm}"] += 1
+        self.faults.count(f"tool_pose_missing:{arm}", f"no fresh RobotState for arm {arm}")
 
     def worker(self) -> None:
-        while not self._stop.is_set():
+        while not self.stopping.is_set():
             frame = self.mailbox.take(timeout=0.2)
             if frame is None:
                 continue
@@ -195,8 +195,8 @@ class PerceptionService:
                 self.process(frame)
             except Exception as exc:  # a bug on one frame must not stop the service
                 with self._lock:
-                    self.counters["pipeline_errors"] += 1
-                self.bus.faults.count(f"pipeline_error:{type(exc).__name__}", repr(exc))
+                    self.counts["pipeline_errors"] += 1
+                self.faults.count(f"pipeline_error:{type(exc).__name__}", repr(exc))
                 log.debug("pipeline failed", exc_info=True)
 
     def _on_query(self, request, key: str) -> ParticleSnapshot:
@@ -207,45 +207,46 @@ class PerceptionService:
         return latest
 
     # --- reporting ------------------------------------------------------------------------
-    def stats(self) -> Stats:
+    def counters(self) -> dict[str, int]:
         with self._lock:
-            counters = dict(self.counters)
-            timings = {k: float(np.median(v)) for k, v in self.timings.items() if v}
-        counters.update(received=self.mailbox.received, dropped_stale=self.mailbox.dropped)
-        counters.update({f"bus:{k}": v for k, v in self.bus.counters.items()})
-        return Stats(service="perception", instance=self.bus.instance, counters=counters, timings=timings,
-                     info={"scene": self.settings.scene, "source": self.settings.source,
-                           "objects": [o.name for o in self.config.objects]})
+            counts = dict(self.counts)
+        return {**counts, "received": self.mailbox.received, "dropped_stale": self.mailbox.dropped}
 
-    def reporter(self) -> None:
-        last_published = 0
-        last_t = time.monotonic()
-        while not self._stop.wait(self.settings.stats_period):
-            stats = self.stats()
-            self.stats_pub.put(stats)
-            now = time.monotonic()
-            published = stats.counters.get("published", 0)
-            hz = (published - last_published) / (now - last_t)
-            last_published, last_t = published, now
-            stages = " ".join(f"{s}={stats.timings[s] * 1e3:.1f}" for s in (*STAGES, "total") if s in stats.timings)
-            log.info("%.1f Hz, %d published, %d stale dropped, %d bad; median ms: %s", hz, published,
-                     stats.counters["dropped_stale"], stats.counters.get("bad_frames", 0), stages or "-")
+    def timings(self) -> dict[str, float]:
+        with self._lock:
+            return {k: float(np.median(v)) for k, v in self.durations.items() if v}
+
+    def info(self) -> dict:
+        return {"scene": self.settings.scene, "source": self.settings.source,
+                "objects": [o.name for o in self.config.objects]}
+
+    def report(self, stats: Stats) -> None:
+        """One log line per stats period: rate, counts and median stage timings."""
+        published, now = stats.counters.get("published", 0), time.monotonic()
+        last_published, last_t = self._last_report
+        self._last_report = (published, now)
+        hz = (published - last_published) / max(now - last_t, 1e-9)
+        stages = " ".join(f"{s}={stats.timings[s] * 1e3:.1f}" for s in (*STAGES, "total") if s in stats.timings)
+        log.info("%.1f Hz, %d published, %d stale dropped, %d bad; median ms: %s", hz, published,
+                 stats.counters["dropped_stale"], stats.counters.get("bad_frames", 0), stages or "-")
+
+    # --- lifecycle --------------------------------------------------------------------------
+    def attach_source(self, source: ReplaySource | ZedUvcSource) -> None:
+        """Read frames from ``source`` (replay, zed) once started; closed with the service."""
+        self.source = source
 
     def start(self) -> None:
-        for name, target in (("perception-worker", self.worker), ("perception-stats", self.reporter)):
-            t = threading.Thread(target=target, name=name, daemon=True)
-            t.start()
-            self._threads.append(t)
+        super().start()
+        self.spawn(self.worker, "perception-worker")
+        if self.source is not None:
+            self.start_source(self.source.frames())
 
     def start_source(self, frames) -> None:
-        t = threading.Thread(target=self.run_source, args=(frames,), name="perception-source", daemon=True)
-        t.start()
-        self._threads.append(t)
+        self.spawn(self.run_source, "perception-source", frames)
 
-    def stop(self) -> None:
-        self._stop.set()
-        for t in self._threads:
-            t.join(timeout=2.0)
+    def close(self) -> None:
+        if isinstance(self.source, ZedUvcSource):
+            self.source.close()
 
 
 def build_config(settings: PerceptionSettings) -> PerceptionConfig:
@@ -262,28 +263,19 @@ def build_config(settings: PerceptionSettings) -> PerceptionConfig:
 
 def main(settings: PerceptionSettings, bus: Bus) -> None:
     """Run the perception service until a signal stops it."""
-    config = build_config(settings)
-    service = PerceptionService(settings, config, bus)
-    service.start()
-    source = None
-    try:
-        if settings.source == "sim":
-            bus.subscribe(keys.camera_stereo(settings.cam), StereoFrame, service.on_stereo)
-            log.info("perceiving %s -> %s", keys.camera_stereo(settings.cam), service.key)
-        elif settings.source == "replay":
-            source = ReplaySource(settings.replay, rate=settings.rate, loop=settings.loop)
-            service.start_source(source.frames())
-            log.info("replaying %d frames from %s -> %s", len(source), settings.replay, service.key)
-        else:
-            device: int | str = int(settings.device) if settings.device.isdigit() else settings.device
-            T = load_extrinsics(settings.extrinsics) if settings.extrinsics else None
-            source = ZedUvcSource(device, settings.calibration or None, T)
-            service.start_source(source.frames())
-            log.info("reading ZED UVC %s -> %s", settings.device, service.key)
-        wait_forever()
-    finally:
-        service.stop()
-        if isinstance(source, ZedUvcSource):
-            source.close()
-        log.info("final counters: %s", service.stats().counters)
-
+    service = PerceptionService(settings, build_config(settings), bus)
+    if settings.source == "sim":
+        bus.subscribe(keys.camera_stereo(settings.cam), StereoFrame, service.on_stereo)
+        log.info("perceiving %s -> %s", keys.camera_stereo(settings.cam), service.key)
+        serve(service)
+        return
+    if settings.source == "replay":
+        source = ReplaySource(settings.replay, rate=settings.rate, loop=settings.loop)
+        log.info("replaying %d frames from %s -> %s", len(source), settings.replay, service.key)
+    else:
+        device: int | str = int(settings.device) if settings.device.isdigit() else settings.device
+        T = load_extrinsics(settings.extrinsics) if settings.extrinsics else None
+        source = ZedUvcSource(device, settings.calibration or None, T)
+        log.info("reading ZED UVC %s -> %s", settings.device, service.key)
+    service.attach_source(source)
+    serve(service)

@@ -6,7 +6,7 @@ from typing import Literal
 
 from pydantic import Field
 
-from services.common.settings import ServiceSettings
+from services.common.settings import ServiceSettings, stats_period_field
 
 
 class PerceptionSettings(ServiceSettings):
@@ -25,4 +25,4 @@ class PerceptionSettings(ServiceSettings):
     device: str = Field("0", description="ZED UVC device index or a side-by-side video path")
     calibration: str = Field("", description="ZED factory calibration SN<serial>.conf (or any format)")
     extrinsics: str = Field("", description="YAML with T_base_cam (4x4) of the left camera")
-    stats_period: float = Field(2.0, description="seconds between stats publications and timing logs")
+    stats_period: float = stats_period_field(2.0)

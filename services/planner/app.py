@@ -23,7 +23,7 @@ from importlib import resources
 from typing import TYPE_CHECKING, Annotated
 
 import numpy as np
-from fastapi import APIRouter, Depends, FastAPI, Header, HTTPException
+from fastapi import APIRouter, Depends, FastAPI, Header, HTTPException, Query
 from fastapi.exceptions import RequestValidationError
 from fastapi.openapi.docs import get_redoc_html, get_swagger_ui_html, get_swagger_ui_oauth2_redirect_html
 from fastapi.responses import HTMLResponse, JSONResponse, PlainTextResponse
@@ -32,9 +32,9 @@ from pydantic import BaseModel, Field
 
 from services.common.codec import WireError
 from services.common.logs import FaultCounter
-from services.common.messages import Goal
+from services.common.messages import Goal, ParticleSnapshot
 from services.planner.goals import pose_matrix
-from services.planner.schemas import PlannerStatus, PlanView
+from services.planner.schemas import PlannerStatus, PlanSummary, PlanView, SnapshotView
 from services.planner.settings import PlannerSettings, is_loopback
 
 if TYPE_CHECKING:
@@ -193,10 +193,23 @@ def metrics_text(status: PlannerStatus) -> str:
     return "\n".join(lines) + "\n"
 
 
+def snapshot_view(snap: ParticleSnapshot, age: float) -> SnapshotView:
+    """A snapshot as ``/snapshot`` reports it (coordinates rounded to 10 um)."""
+    return SnapshotView(
+        seq=int(snap.seq), stamp=float(snap.stamp or 0.0), age_s=float(age) if math.isfinite(age) else -1.0,
+        points=np.asarray(snap.points, dtype=float).round(5).tolist(),
+        material=np.asarray(snap.material, dtype=int).tolist(), object_id=np.asarray(snap.object_id, dtype=int).tolist(),
+        objects=[{"id": int(o.id), "name": o.name, "material": int(o.material), "present": bool(o.present)}
+                 for o in (snap.objects or [])],
+        tool=np.asarray(snap.ee_points, dtype=float).round(5).tolist(), tool_arm=snap.ee_arm_or_zero.astype(int).tolist())
+
+
 def create_app(settings: PlannerSettings, controller: Controller, readiness: Readiness,
                on_goal: Callable[[Goal], None] | None = None,
                current_points: Callable[[], np.ndarray | None] = lambda: None,
-               current_object_ids: Callable[[], list[int] | None] = lambda: None) -> FastAPI:
+               current_object_ids: Callable[[], list[int] | None] = lambda: None,
+               latest_snapshot: Callable[[], tuple[ParticleSnapshot | None, float]] = lambda: (None, math.inf)
+               ) -> FastAPI:
     """Build the planner's FastAPI app.
 
     Args:
@@ -205,6 +218,8 @@ def create_app(settings: PlannerSettings, controller: Controller, readiness: Rea
         readiness: the checks behind /readyz.
         on_goal: called with each accepted Goal (default: ``controller.set_goal``).
         current_points: the newest snapshot's (N, 3) points, for shift goals.
+        current_object_ids: the object ids in the newest snapshot, to check pose goals.
+        latest_snapshot: ``() -> (snapshot or None, age_s)``, for ``/snapshot`` (the live view).
 
     Raises:
         ValueError: a non-loopback bind address without a token.
@@ -261,6 +276,14 @@ def create_app(settings: PlannerSettings, controller: Controller, readiness: Rea
     def get_status() -> PlannerStatus:
         return controller.status()
 
+    @status.get("/snapshot", summary="the newest particle snapshot the planner has (the live view, at its rate)",
+                responses={404: {"description": "no snapshot yet"}})
+    def get_snapshot() -> SnapshotView:
+        snap, age = latest_snapshot()
+        if snap is None:
+            raise HTTPException(status_code=404, detail="no snapshot yet")
+        return snapshot_view(snap, age)
+
     @status.get("/metrics", response_class=PlainTextResponse, summary="Prometheus metrics")
     def metrics() -> PlainTextResponse:
         return PlainTextResponse(metrics_text(controller.status()), media_type="text/plain; version=0.0.4")
@@ -295,13 +318,20 @@ def create_app(settings: PlannerSettings, controller: Controller, readiness: Rea
 
     plan = APIRouter(prefix="/plan", tags=["plan"])
 
-    @plan.get("", summary="the latest plan with current, predicted and goal clouds",
-              responses={404: {"description": "no plan yet"}})
-    def get_plan() -> PlanView:
-        out = controller.plan_view()
+    @plan.get("", summary="the latest plan (or the one of step `iteration`): clouds, tool paths, drift",
+              responses={404: {"description": "no plan yet, or that one is no longer in the history"}})
+    def get_plan(iteration: Annotated[int | None, Query(ge=0, description="a plan of /plan/history")] = None
+                 ) -> PlanView:
+        out = controller.plan_view(iteration)
         if out is None:
-            raise HTTPException(status_code=404, detail="no plan yet")
+            raise HTTPException(status_code=404, detail="no plan yet" if iteration is None else
+                                f"no plan of iteration {iteration} in the history")
         return out
+
+    @plan.get("/history", summary="one summary per plan kept (oldest first): the live view's scrubber")
+    def get_plan_history() -> list[PlanSummary]:
+        return controller.plan_history()
+
 
     page = APIRouter(tags=["page"])
 

@@ -9,16 +9,15 @@ import argparse
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    from services.common.runner import build_parser
-    from services.planner.settings import PlannerSettings  # torch-free
+    from services.common.service import add_service_command
 
-    planner = sub.add_parser(
-        "planner", help="closed-loop MPPI planner with its HTTP status API",
+    # the token waits for the HTTP API (services/planner/service.py main): `pf up` reads it as ready
+    add_service_command(
+        sub, "planner", "services.planner.settings:PlannerSettings", "services.planner.service:main", announce=False,
+        help="closed-loop MPPI planner with its HTTP status API",
         description="Each control period: newest particle snapshot, MPPI plan with the world model "
         "(over Zenoh or in process), first action to the robot bridge, Plan published. "
         "Serves the HTTP API (status, goal, start/stop, metrics, live page).")
-    build_parser("planner", PlannerSettings, parser=planner)
-    planner.set_defaults(func=_planner)
 
     goal = sub.add_parser("goal", help="send a goal to a running planner (HTTP)",
                           description="POST a goal to a planner's HTTP API and optionally start it.")
@@ -39,15 +38,6 @@ def register(sub: argparse._SubParsersAction) -> None:
     status.add_argument("--url", default="http://127.0.0.1:8700", help="planner API base URL")
     status.add_argument("--watch", type=float, default=0.0, metavar="S", help="repeat every S seconds")
     status.set_defaults(func=_status)
-
-
-def _planner(args: argparse.Namespace) -> int:
-    from services.common.runner import run_service
-    from services.planner.service import main
-    from services.planner.settings import PlannerSettings
-
-    # the token waits for the HTTP API (services/planner/service.py main): `pf up` reads it as ready
-    return run_service("planner", PlannerSettings, main, args=args, announce=False)
 
 
 def _goal(args: argparse.Namespace) -> int:

@@ -60,19 +60,23 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
+import torch
 
+from services.common.geometry import chamfer_hausdorff
 from services.common.logs import FaultCounter
 from services.common.messages import Goal, ParticleSnapshot, Plan
 from services.planner.costs import CostConfig, PlanningCost, goal_cost
 from services.planner.dynamics import Dynamics, ModelUnavailable
 from services.planner.mppi import MPPI, MPPIConfig, PlanResult
 from services.planner.robot import RobotUnavailable
-from services.planner.schemas import GoalSummary, PlannerStatus, PlanView
+from services.planner.schemas import Candidate, GoalSummary, PlannerStatus, PlanSummary, PlanView
 from services.planner.state import PlanState
 
 log = logging.getLogger(__name__)
 
 ACTIVE = ("planning", "holding")
+#: one-step predictions over the drift threshold in a row that make a warning (`Controller.drift`)
+DRIFT_STREAK = 5
 
 
 def arms_without_tool(snap: ParticleSnapshot, n_arms: int) -> list[int]:
@@ -95,6 +99,8 @@ class ControllerConfig:
     history: int = 600
     give_up_growth: float = 3.0
     give_up_steps: int = 10
+    drift_threshold: float = 0.01
+    candidates: int = 8
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.give_up_growth) and self.give_up_growth > 1):
@@ -115,7 +121,8 @@ class ControllerConfig:
 
 @dataclass(frozen=True)
 class PlanRecord:
-    """The latest plan that was sent, as the controller keeps it.
+    """A plan that was sent, with what the live view draws of it (the controller keeps the last
+    ``ControllerConfig.history`` of them).
 
     Attributes:
         actions: (H, A) the plan.
@@ -123,9 +130,15 @@ class PlanRecord:
         iteration_costs: best sample cost per MPPI refinement iteration.
         compute_s: wall time MPPI took for it.
         snapshot_seq: the snapshot it was planned from.
-        current: (N, 3) that snapshot's particles.
+        current: (N, 3) that snapshot's particles; material, object_id: (N,) theirs.
+        tool, tool_arm: (M, 3) the snapshot's tool points, (M,) their arm index.
         predicted: (N, 3) the particles predicted at the end of the plan (None: the dynamics
-            returned costs only).
+            returned costs only); predicted_next: after its first step.
+        goal: (K, 3) the goal cloud (a pose goal's object moved to the goal pose).
+        plan_path: (arms, H+1, 3) the tool's centre per arm along the plan.
+        candidates: (k, arms, H+1, 3) the same for the best-scoring samples; candidate_costs (k,).
+        iteration, stamp, goal_name, state: the step count and time it was sent, its goal, the state.
+        error_m: goal error on the snapshot; drift_m, still_m: see `Controller.drift`.
     """
 
     actions: np.ndarray
@@ -135,13 +148,47 @@ class PlanRecord:
     snapshot_seq: int
     current: np.ndarray
     predicted: np.ndarray | None
+    material: np.ndarray | None = None
+    object_id: np.ndarray | None = None
+    tool: np.ndarray | None = None
+    tool_arm: np.ndarray | None = None
+    predicted_next: np.ndarray | None = None
+    goal: np.ndarray | None = None
+    plan_path: np.ndarray | None = None
+    candidates: np.ndarray | None = None
+    candidate_costs: np.ndarray | None = None
+    iteration: int = 0
+    stamp: float = 0.0
+    goal_name: str = ""
+    state: str = "planning"
+    error_m: float = math.nan
+    drift_m: float = math.nan
+    still_m: float = math.nan
 
     @classmethod
-    def of(cls, result: PlanResult, snap: ParticleSnapshot) -> PlanRecord:
+    def of(cls, result: PlanResult, snap: ParticleSnapshot, **extra: Any) -> PlanRecord:
         predicted = result.predicted[0, -1].cpu().numpy() if result.predicted is not None else None
+        predicted_next = result.predicted[0, 0].cpu().numpy() if result.predicted is not None else None
         return cls(actions=result.actions.cpu().numpy(), cost=result.plan_cost,
                    iteration_costs=result.iteration_costs, compute_s=result.compute_s,
-                   snapshot_seq=int(snap.seq), current=np.asarray(snap.points), predicted=predicted)
+                   snapshot_seq=int(snap.seq), current=np.asarray(snap.points), predicted=predicted,
+                   predicted_next=predicted_next, material=np.asarray(snap.material),
+                   object_id=np.asarray(snap.object_id), tool=np.asarray(snap.ee_points),
+                   tool_arm=snap.ee_arm_or_zero, **extra)
+
+
+def tool_centres(ee_points: np.ndarray, ee_arm: np.ndarray, actions: np.ndarray, n_arms: int) -> np.ndarray:
+    """(B, arms, H+1, 3) each arm's tool centre now and after each step of (B, H, A) action sequences
+    (an arm without tool points starts at the origin)."""
+    b, h, _ = actions.shape
+    start = np.zeros((n_arms, 3))
+    for arm in range(n_arms):
+        mine = ee_points[ee_arm == arm]
+        if len(mine):
+            start[arm] = mine.mean(axis=0)
+    steps = actions.reshape(b, h, n_arms, 3).transpose(0, 2, 1, 3).cumsum(axis=2)  # (B, arms, H, 3)
+    return np.concatenate([np.broadcast_to(start[None, :, None], (b, n_arms, 1, 3)), start[None, :, None] + steps],
+                          axis=2)
 
 
 class Controller:
@@ -195,6 +242,9 @@ class Controller:
         self._latency: deque[float] = deque(maxlen=50)
         self._step_times: deque[float] = deque(maxlen=50)
         self.cost_history: deque[tuple[float, float]] = deque(maxlen=config.history)
+        self.plans: deque[PlanRecord] = deque(maxlen=config.history)  # the newest last
+        self.drift_m = self.still_m = math.nan
+        self._drift_streak = 0
         self._plan_seq = 0
 
     def _cost_fn(self, state, actions, prediction):
@@ -320,6 +370,7 @@ class Controller:
                        "perception?)", "no_tool")
             return
         state = PlanState.from_snapshot(snap)
+        drift, still = self.drift(state)
         try:
             with self._lock:  # a goal set from another thread since `goal` was read resets this
                 cost = self._cost if self._cost_goal is goal else None
@@ -394,8 +445,48 @@ class Controller:
                 self.reason = "planning"
             self._latency.append(time.monotonic() - t0)
             self._step_times.append(time.monotonic())
-            self.last_plan = PlanRecord.of(result, snap)
+            candidates, candidate_costs = self._candidates(result, snap)
+            self.last_plan = PlanRecord.of(
+                result, snap, goal=cost.goal_cloud(state).cpu().numpy(), iteration=self.iteration, stamp=time.time(),
+                goal_name=goal.name, state=self.state, error_m=error, drift_m=drift, still_m=still,
+                plan_path=tool_centres(np.asarray(snap.ee_points), snap.ee_arm_or_zero,
+                                       result.actions.cpu().numpy()[None], len(self.config.arms))[0],
+                candidates=candidates, candidate_costs=candidate_costs)
+            self.plans.append(self.last_plan)
         self._publish_plan()
+
+    def drift(self, state: PlanState) -> tuple[float, float]:
+        """How far the last plan's one-step prediction was from ``state`` (a newer snapshot), and
+        how far 'nothing moves' was: Chamfer distances in metres (nan when there is nothing to
+        compare). A drift over ``drift_threshold`` is counted (``drift_flagged``); ``DRIFT_STREAK``
+        of them in a row are a warning in the log."""
+        plan = self.last_plan
+        if plan is None or plan.predicted_next is None or state.seq <= plan.snapshot_seq or not len(state.points):
+            return math.nan, math.nan
+        seen = state.points[None]
+        cd, _ = chamfer_hausdorff(torch.as_tensor(np.stack([plan.predicted_next, plan.current]), dtype=seen.dtype),
+                                  seen.expand(2, -1, -1))
+        drift, still = float(cd[0]), float(cd[1])
+        flagged = drift > self.config.drift_threshold
+        with self._lock:
+            self.drift_m, self.still_m = drift, still
+            self._drift_streak = self._drift_streak + 1 if flagged else 0
+            if flagged:
+                self.counters["drift_flagged"] += 1
+        if self._drift_streak == DRIFT_STREAK:
+            log.warning("the model's one-step predictions have been over %g cm (Chamfer) from what was then seen for %d "
+                        "steps in a row (now %.2f cm; nothing moves: %.2f cm): is it trained for this scene?",
+                        self.config.drift_threshold * 100, DRIFT_STREAK, drift * 100, still * 100)
+        return drift, still
+
+    def _candidates(self, result: PlanResult, snap: ParticleSnapshot) -> tuple[np.ndarray, np.ndarray]:
+        """The tool paths and costs of the ``candidates`` best samples of the last iteration."""
+        costs = result.costs.detach().cpu().numpy()
+        k = min(self.config.candidates, int(np.isfinite(costs).sum()))
+        best = np.argsort(np.where(np.isfinite(costs), costs, np.inf), kind="stable")[:k]
+        paths = tool_centres(np.asarray(snap.ee_points), snap.ee_arm_or_zero,
+                             result.samples.detach().cpu().numpy()[best], len(self.config.arms))
+        return paths, costs[best]
 
     def _diverging_reason(self, error: float, tolerance: float) -> str:
         """Track the goal error of one planned step; the reason to give up when it diverges, else ''.
@@ -481,21 +572,50 @@ class Controller:
                 counters=dict(self.counters),
                 faults=self.faults.snapshot(),
                 cost_history=list(self.cost_history),
+                drift_m=_finite(self.drift_m), still_m=_finite(self.still_m),
             )
 
-    def plan_view(self) -> PlanView | None:
-        """The latest plan with the current, predicted and goal clouds (None before the first)."""
+    def plan_view(self, iteration: int | None = None) -> PlanView | None:
+        """The latest plan (or the one sent at step ``iteration``, while it is in the history) with
+        everything the live view draws; None when there is none."""
         with self._lock:
-            plan, goal = self.last_plan, self.goal
-            if plan is None:
-                return None
-            return PlanView(
-                state=self.state, iteration=self.iteration, cost=_finite(plan.cost), compute_s=plan.compute_s,
-                snapshot_seq=plan.snapshot_seq, actions=plan.actions.tolist(), iteration_costs=plan.iteration_costs,
-                current=plan.current.tolist(),
-                predicted=None if plan.predicted is None else plan.predicted.tolist(),
-                goal=None if goal is None or goal.points is None else np.asarray(goal.points).tolist(),
-            )
+            if iteration is None:
+                plan = self.last_plan
+            else:
+                plan = next((p for p in reversed(self.plans) if p.iteration == iteration), None)
+        if plan is None:
+            return None
+        view = _view(plan, self.config.drift_threshold)
+        if iteration is None:
+            view.state = self.state  # the latest plan reports the planner's state now
+        return view
+
+    def plan_history(self) -> list[PlanSummary]:
+        """One summary per plan in the history, oldest first."""
+        with self._lock:
+            plans = list(self.plans)
+        return [PlanSummary(iteration=p.iteration, stamp=p.stamp, goal_name=p.goal_name, snapshot_seq=p.snapshot_seq,
+                            cost=_finite(p.cost), error_m=_finite(p.error_m), drift_m=_finite(p.drift_m),
+                            drift_flagged=bool(p.drift_m > self.config.drift_threshold)) for p in plans]
+
+
+def _rows(x: np.ndarray | None) -> list | None:
+    return None if x is None else np.asarray(x, dtype=float).round(5).tolist()
+
+
+def _view(plan: PlanRecord, drift_threshold: float) -> PlanView:
+    candidates = [] if plan.candidates is None else [
+        Candidate(cost=_finite(float(c)), path=_rows(path)) for path, c in zip(plan.candidates, plan.candidate_costs)]
+    return PlanView(
+        state=plan.state, iteration=plan.iteration, stamp=plan.stamp, goal_name=plan.goal_name,
+        cost=_finite(plan.cost), compute_s=plan.compute_s, snapshot_seq=plan.snapshot_seq,
+        actions=plan.actions.tolist(), iteration_costs=plan.iteration_costs, current=_rows(plan.current),
+        material=np.asarray(plan.material, dtype=int).tolist(), object_id=np.asarray(plan.object_id, dtype=int).tolist(),
+        tool=_rows(plan.tool), tool_arm=np.asarray(plan.tool_arm, dtype=int).tolist(),
+        predicted=_rows(plan.predicted), predicted_next=_rows(plan.predicted_next), goal=_rows(plan.goal),
+        plan_path=_rows(plan.plan_path), candidates=candidates, error_m=_finite(plan.error_m),
+        drift_m=_finite(plan.drift_m), still_m=_finite(plan.still_m),
+        drift_flagged=bool(plan.drift_m > drift_threshold))
 
 
 def _finite(x: float) -> float | None:

@@ -526,6 +526,20 @@ class PlanningCost:
             + c.contact_weight * t["contact"]
         )
 
+    def goal_cloud(self, state: PlanState) -> torch.Tensor:
+        """(K, 3) what the goal looks like: the goal cloud, or for a pose goal the goal object's
+        particles in ``state`` moved (about their centroid, in the plane) to the goal pose, turned the
+        least that the cost counts as the goal yaw (a box is symmetric)."""
+        if self._task == self._cloud_task:
+            return self.goal_points
+        xy, yaw = self.object_pose(state, state.points[None])
+        moved = state.points[state.object_id == self.goal_object]  # (n, 3)
+        turn = float(wrap_angle(self.goal_yaw - yaw[0], self.yaw_symmetry))  # the smallest turn the cost accepts
+        c, s = math.cos(turn), math.sin(turn)
+        rot = torch.tensor([[c, -s], [s, c]], dtype=moved.dtype, device=moved.device)
+        planar = (moved[:, :2] - xy[0]) @ rot.T + self.goal_xy.to(moved.device)
+        return torch.cat([planar, moved[:, 2:]], dim=1)
+
     def remote_task(self) -> tuple[np.ndarray, dict[str, float]] | None:
         """Goal cloud and ``cost_weights`` that make the rollout service's ``return="cost"``
         (``w_cd * CD + w_hd * HD`` of the final cloud, every particle) equal this task term; None

@@ -51,19 +51,74 @@ class PlannerStatus(BaseModel):
     counters: dict[str, int] = Field(description="planner events by kind (see controller.py)")
     faults: dict[str, int] = Field(description="faults by kind: holds and failed steps")
     cost_history: list[tuple[float, float]] = Field(description="(unix time, cost) per step for this goal")
+    drift_m: float | None = Field(None, description="Chamfer distance (m) from the last one-step prediction to the "
+                                  "snapshot that followed it")
+    still_m: float | None = Field(None, description="the same for 'nothing moves' (the snapshot before)")
+
+
+class Candidate(BaseModel):
+    """One of the MPPI samples that scored best in the plan's last refinement iteration."""
+
+    cost: float | None = Field(description="its planning cost (null when not finite)")
+    path: list[list[list[float]]] = Field(description="(arms, H+1, 3) the tool's centre per arm, now and after "
+                                          "each step, metres")
 
 
 class PlanView(BaseModel):
-    """The latest plan with the current, predicted and goal clouds (``/plan``)."""
+    """A plan with everything the live view draws (``/plan``, ``/plan?iteration=I``)."""
 
     state: PlannerState
-    iteration: int
+    iteration: int = Field(description="the planner's step count when this plan was sent")
+    stamp: float = Field(description="unix time the plan was sent")
+    goal_name: str = Field(description="the goal it planned for")
     cost: float | None = Field(description="planning cost of the plan")
     compute_s: float = Field(description="wall time MPPI took for it")
     snapshot_seq: int = Field(description="the snapshot it was planned from")
     actions: list[list[float]] = Field(description="(H, A) end-effector steps, metres per step")
     iteration_costs: list[float] = Field(description="best sample cost per MPPI refinement iteration")
     current: list[list[float]] = Field(description="(N, 3) the snapshot's particles, metres, base frame")
+    material: list[int] = Field(description="(N,) material code per particle (common.messages MATERIALS)")
+    object_id: list[int] = Field(description="(N,) object id per particle")
+    tool: list[list[float]] = Field(description="(M, 3) the snapshot's tool points")
+    tool_arm: list[int] = Field(description="(M,) arm index per tool point")
     predicted: list[list[float]] | None = Field(description="(N, 3) the particles the model predicts at the "
                                                 "end of the plan")
-    goal: list[list[float]] | None = Field(description="(K, 3) the goal cloud (null for a pose goal)")
+    predicted_next: list[list[float]] | None = Field(description="(N, 3) the particles it predicts after the first "
+                                                     "step, the one sent")
+    goal: list[list[float]] | None = Field(description="(K, 3) the goal cloud; for a pose goal, the goal object's "
+                                           "particles moved to the goal pose")
+    plan_path: list[list[list[float]]] = Field(description="(arms, H+1, 3) the tool's centre per arm along the plan")
+    candidates: list[Candidate] = Field(description="the best-scoring samples, best first")
+    error_m: float | None = Field(description="goal error on the snapshot (m)")
+    drift_m: float | None = Field(description="Chamfer distance (m) from the previous plan's one-step prediction to "
+                                  "this snapshot: how far the model was off (null for a first plan)")
+    still_m: float | None = Field(description="Chamfer distance (m) from the previous plan's snapshot to this one: "
+                                  "what 'nothing moves' would have been off")
+    drift_flagged: bool = Field(description="drift_m is over the planner's --drift-threshold")
+
+
+class PlanSummary(BaseModel):
+    """One entry of ``/plan/history``: enough to draw the timeline and pick a plan."""
+
+    iteration: int
+    stamp: float
+    goal_name: str
+    snapshot_seq: int
+    cost: float | None
+    error_m: float | None
+    drift_m: float | None
+    drift_flagged: bool
+
+
+class SnapshotView(BaseModel):
+    """The newest particle snapshot, as the live view draws it (``/snapshot``)."""
+
+    seq: int
+    stamp: float = Field(description="the sender's unix time")
+    age_s: float = Field(description="how old it is here")
+    points: list[list[float]] = Field(description="(N, 3) object particles, metres, base frame")
+    material: list[int] = Field(description="(N,) material code per particle")
+    object_id: list[int] = Field(description="(N,) object id per particle")
+    objects: list[dict] = Field(description="id, name, material and present of each object")
+    tool: list[list[float]] = Field(description="(M, 3) tool points")
+    tool_arm: list[int] = Field(description="(M,) arm index per tool point")

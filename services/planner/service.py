@@ -20,7 +20,9 @@ import numpy as np
 from services.common import keys
 from services.common.bus import Bus
 from services.common.runner import StartError
-from services.common.messages import Goal, ParticleSnapshot, Plan, Stats
+from services.common.logs import FaultCounter
+from services.common.messages import Goal, ParticleSnapshot, Plan
+from services.common.service import Service, serve
 from services.planner.app import Readiness, create_app
 from services.planner.controller import Controller, ControllerConfig, arms_without_tool
 from services.planner.costs import CostConfig
@@ -112,7 +114,9 @@ def build(settings: PlannerSettings, bus: Bus):
     config = ControllerConfig(scene=settings.scene, model=settings.model, arms=tuple(settings.arm),
                               control_period=settings.control_period, snapshot_max_age=settings.snapshot_max_age,
                               settle_time=settings.settle_time, timeout=settings.timeout,
-                              give_up_growth=settings.give_up_growth, give_up_steps=settings.give_up_steps)
+                              give_up_growth=settings.give_up_growth, give_up_steps=settings.give_up_steps,
+                              drift_threshold=settings.drift_threshold, history=settings.history,
+                              candidates=settings.candidates)
     controller = Controller(config, mppi_config(settings), cost_config(settings), dynamics,
                             lambda: snapshot_and_age(latest, settings.clock_skew), robot, plans.put)
 
@@ -144,12 +148,10 @@ def build(settings: PlannerSettings, bus: Bus):
 
     bus.subscribe(goal_key, Goal, on_bus_goal)
 
-    stats_key = keys.service_stats("planner", bus.instance)
-    bus.queryable(stats_key, None, lambda _req, _key: planner_stats(controller, bus))
-
     readiness = readiness_checks(settings, bus, controller, dynamics, robot, latest)
     app = create_app(settings, controller, readiness, on_goal=on_http_goal, current_points=current_points,
-                     current_object_ids=current_object_ids)
+                     current_object_ids=current_object_ids,
+                     latest_snapshot=lambda: snapshot_and_age(latest, settings.clock_skew))
     return controller, app
 
 
@@ -212,16 +214,48 @@ def readiness_checks(settings: PlannerSettings, bus: Bus, controller: Controller
     return Readiness(session=session, model=model, robot=robot.problems, snapshot=snapshot)
 
 
-def planner_stats(controller: Controller, bus: Bus) -> Stats:
-    """The controller's counters and timings as a Stats message."""
-    status = controller.status()
-    timings = {k: v for k, v in (("step_latency_s", status.step_latency_s), ("snapshot_age_s", status.snapshot_age_s))
-               if v is not None}
-    return Stats(service="planner", instance=bus.instance,
-                 counters={**status.counters, **{f"faults.{k}": v for k, v in status.faults.items()},
-                           **{f"bus.{k}": v for k, v in bus.counters.items()}},
-                 timings=timings, info={"state": status.state, "reason": status.reason,
-                                        "iteration": status.iteration, "model": status.model})
+class PlannerService(Service):
+    """The controller, its HTTP API and its Stats (the skeleton: `services.common.service`).
+
+    Args:
+        settings: planner settings.
+        bus: an open bus (not yet announced: `main` announces once the API serves).
+    """
+
+    NAME = "planner"
+
+    def __init__(self, settings: PlannerSettings, bus: Bus) -> None:
+        super().__init__(bus, settings.stats_period)
+        self.settings = settings
+        self.controller, self.app = build(settings, bus)
+        self.server = None
+
+    def serve_api(self, sock: socket.socket) -> None:
+        """Serve the HTTP API on the bound ``sock`` (from `bind_http`)."""
+        self.server = serve_http(self.app, self.settings.http_host, self.settings.http_port, sock)
+
+    def counters(self) -> dict[str, int]:
+        return dict(self.controller.status().counters)
+
+    def timings(self) -> dict[str, float]:
+        status = self.controller.status()
+        return {k: v for k, v in (("step_latency_s", status.step_latency_s), ("snapshot_age_s", status.snapshot_age_s))
+                if v is not None}
+
+    def info(self) -> dict:
+        status = self.controller.status()
+        return {"state": status.state, "reason": status.reason, "iteration": status.iteration, "model": status.model}
+
+    def fault_counters(self) -> list[FaultCounter]:
+        return [self.faults, self.controller.faults]
+
+    def run(self, stop: threading.Event) -> None:
+        self.controller.run(stop)
+
+    def stop(self) -> None:
+        if self.server is not None:
+            self.server.should_exit = True
+        super().stop()
 
 
 def bind_http(host: str, port: int) -> socket.socket:
@@ -280,17 +314,12 @@ def main(settings: PlannerSettings, bus: Bus) -> None:
     """
     sock = bind_http(settings.http_host, settings.http_port) if settings.http_port else None
     try:
-        controller, app = build(settings, bus)
-        server = serve_http(app, settings.http_host, settings.http_port, sock) if sock is not None else None
+        service = PlannerService(settings, bus)
+        if sock is not None:
+            service.serve_api(sock)
     except BaseException:
         if sock is not None:
             sock.close()
         raise
     bus.announce()
-    stop = threading.Event()
-    try:
-        controller.run(stop)
-    finally:
-        stop.set()
-        if server is not None:
-            server.should_exit = True
+    serve(service)

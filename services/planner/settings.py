@@ -8,7 +8,7 @@ from typing import Literal
 from pydantic import Field, field_validator, model_validator
 
 from services.common import keys
-from services.common.settings import ServiceSettings
+from services.common.settings import ServiceSettings, stats_period_field
 
 
 def is_loopback(host: str) -> bool:
@@ -29,6 +29,7 @@ class PlannerSettings(ServiceSettings):
     arm: list[str] = Field(default_factory=lambda: ["arm0"], description="arm(s) to command, in action order")
     dynamics: Literal["zenoh", "local"] = Field("zenoh", description="world model over Zenoh or loaded in process")
     checkpoint: str = Field("", description="checkpoint for --dynamics local")
+    stats_period: float = stats_period_field(1.0)
     device: str = Field("cpu", description="torch device for --dynamics local")
     rollout_return: Literal["trajectory", "final", "cost"] = Field(
         "trajectory", description="what the rollout service sends back: trajectory; final (less data, "
@@ -51,6 +52,12 @@ class PlannerSettings(ServiceSettings):
                                   "factor of its best so far (at least the tolerance) ...")
     give_up_steps: int = Field(10, ge=0, description="... and stayed there this many planned steps in a row "
                                "(0: never give up on a diverging goal)")
+    drift_threshold: float = Field(0.01, gt=0, description="flag the model's one-step prediction when it is further "
+                                   "than this (Chamfer, m) from the snapshot that followed it (the live view's "
+                                   "drift indicator)")
+    history: int = Field(600, ge=1, description="plans (and costs) kept for the live view's scrubber and /plan/history")
+    candidates: int = Field(8, ge=0, description="best MPPI samples per plan whose tool paths /plan and the live "
+                            "view show")
     horizon: int = Field(5, description="MPPI horizon H (steps)")
     samples: int = Field(64, description="MPPI samples B per iteration")
     iterations: int = Field(2, description="MPPI refinement iterations per control step")

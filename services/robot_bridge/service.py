@@ -9,7 +9,8 @@ One instance per arm. It connects the backend (sim or xarm), then:
   `pf/robot/<arm>/release` lifts it (re-enabling the arm; the router's access control lets only
   an operator ask);
 - runs the command watchdog, and publishes Stats (accepted, refusals by reason, watchdog stops)
-  once a second on `pf/stats/robot_bridge/<instance>`.
+  every ``stats_period`` on `pf/stats/robot_bridge/<instance>` (the skeleton of every service:
+  `services.common.service`).
 """
 
 from __future__ import annotations
@@ -22,7 +23,8 @@ import time
 from services.common import keys
 from services.common.bus import Bus, PendingQuery
 from services.common.codec import WireError
-from services.common.messages import CommandAck, RobotCommand, RobotState, Stats
+from services.common.messages import CommandAck, RobotCommand, RobotState
+from services.common.service import Service, serve
 from services.robot_bridge.kinematics import KinematicsConfig, XArm6Kinematics
 from services.robot_bridge.robot import Robot, RobotConnectionError
 from services.robot_bridge.safety import SafetyGuard
@@ -61,8 +63,8 @@ def connect_with_retry(robot: Robot, timeout: float) -> None:
             time.sleep(0.5)
 
 
-class Bridge:
-    """The running bridge: bus wiring around one SafetyGuard.
+class Bridge(Service):
+    """The running bridge: bus wiring around one SafetyGuard (the skeleton: `services.common.service`).
 
     Args:
         settings: the bridge settings.
@@ -71,43 +73,44 @@ class Bridge:
         kin: the xArm-6 model.
     """
 
+    NAME = SERVICE
+
     def __init__(self, settings: BridgeSettings, bus: Bus, robot: Robot, kin: XArm6Kinematics):
+        super().__init__(bus, settings.stats_period)
         self.settings = settings
-        self.bus = bus
         self.robot = robot
         self.guard = SafetyGuard(robot, kin, settings.safety_config())
         self._commands: queue.Queue[PendingQuery[RobotCommand] | None] = queue.Queue(COMMAND_QUEUE)
         self._estop = threading.Event()
-        self._stopping = threading.Event()
-        self._threads: list[threading.Thread] = []
         self.state_pub = bus.publisher(keys.robot_state(settings.arm), RobotState)
-        self.stats_pub = bus.publisher(keys.service_stats(SERVICE, bus.instance), Stats)
         self.published = 0
+        arm = settings.arm
+        bus.subscribe(keys.robot_estop(arm), None, self._on_estop)
+        bus.queryable_deferred(keys.robot_command(arm), RobotCommand, self._on_command)
+        bus.queryable(keys.robot_release(arm), None, self._on_release)
 
-    # --- wiring -----------------------------------------------------------------------------
+    # --- lifecycle --------------------------------------------------------------------------
     def start(self) -> None:
+        super().start()
         arm = self.settings.arm
-        self.bus.subscribe(keys.robot_estop(arm), None, self._on_estop)
-        self.bus.queryable_deferred(keys.robot_command(arm), RobotCommand, self._on_command)
-        self.bus.queryable(keys.robot_release(arm), None, self._on_release)
         self.guard.start_watchdog()
-        for target, name in ((self._command_loop, "commands"), (self._estop_loop, "estop")):
-            t = threading.Thread(target=target, name=f"{name}-{arm}", daemon=True)
-            t.start()
-            self._threads.append(t)
+        self.spawn(self._command_loop, f"commands-{arm}")
+        self.spawn(self._estop_loop, f"estop-{arm}")
         log.info("robot bridge for arm %s (%s) serving %s", arm, self.robot.backend,
                  keys.robot_command(arm))
 
     def stop(self) -> None:
-        self._stopping.set()
+        self.stopping.set()
         self._estop.set()
         self.guard.stop_watchdog()
         try:
             self._commands.put_nowait(None)
         except queue.Full:
             pass
-        for t in self._threads:
-            t.join(timeout=2.0)
+        super().stop()
+
+    def close(self) -> None:
+        self.robot.disconnect()
 
     def _on_estop(self, _payload: bytes, key: str) -> None:
         self.guard.latch_estop()  # refuse motion at once, even while a command is running
@@ -116,7 +119,7 @@ class Bridge:
     def _estop_loop(self) -> None:
         while True:
             self._estop.wait()
-            if self._stopping.is_set():
+            if self.stopping.is_set():
                 return
             self._estop.clear()
             self.guard.emergency_stop(source=keys.robot_estop(self.settings.arm))
@@ -160,27 +163,21 @@ class Bridge:
         self.published += 1
         return state
 
-    def publish_stats(self) -> None:
+    # --- reporting ------------------------------------------------------------------------
+    def counters(self) -> dict[str, int]:
         g = self.guard
-        counters = {"accepted": g.accepted, "watchdog_stops": g.watchdog_stops,
-                    "states_published": self.published, **{f"refused_{k}": v for k, v in g.refusals.items()},
-                    **self.bus.counters}
-        self.stats_pub.put(Stats(service=SERVICE, instance=self.bus.instance, counters=counters,
-                                 info={"arm": self.settings.arm, "backend": self.robot.backend,
-                                       "estop": g.estopped}))
+        return {"accepted": g.accepted, "watchdog_stops": g.watchdog_stops, "states_published": self.published,
+                **{f"refused_{k}": v for k, v in g.refusals.items()}}
 
-    def run(self, stop: threading.Event | None = None) -> None:
-        """Publish state at the configured rate until `stop` is set (or forever)."""
-        stop = stop or threading.Event()
+    def info(self) -> dict:
+        return {"arm": self.settings.arm, "backend": self.robot.backend, "estop": self.guard.estopped}
+
+    def run(self, stop: threading.Event) -> None:
+        """Publish state at the configured rate until `stop` is set."""
         period = 1.0 / self.settings.state_rate
         next_tick = time.monotonic()
-        next_stats = next_tick
         while not stop.is_set():
             self.publish_state()
-            now = time.monotonic()
-            if now >= next_stats:
-                self.publish_stats()
-                next_stats = now + 1.0
             next_tick += period
             delay = next_tick - time.monotonic()
             if delay < 0:  # fell behind (a slow backend): do not try to catch up in a burst
@@ -194,11 +191,4 @@ def main(settings: BridgeSettings, bus: Bus, stop: threading.Event | None = None
     kin = XArm6Kinematics(KinematicsConfig(tcp_offset=tuple(settings.tcp_offset)))
     robot = make_robot(settings, bus, kin)
     connect_with_retry(robot, settings.connect_timeout)
-    bridge = Bridge(settings, bus, robot, kin)
-    try:
-        bridge.start()
-        bridge.run(stop)
-    finally:
-        bridge.stop()
-        robot.disconnect()
-        log.info("robot bridge for arm %s stopped", settings.arm)
+    serve(Bridge(settings, bus, robot, kin), stop)

@@ -6,7 +6,7 @@ from typing import Literal
 
 from pydantic import Field, model_validator
 
-from services.common.settings import ServiceSettings
+from services.common.settings import ServiceSettings, stats_period_field
 
 
 class BridgeSettings(ServiceSettings):
@@ -22,6 +22,7 @@ class BridgeSettings(ServiceSettings):
                                     description="TCP in the flange frame, m (must equal the controller's)")
     state_rate: float = Field(20.0, description="RobotState publish rate, Hz (>= 10)")
     connect_timeout: float = Field(15.0, description="seconds to keep trying to reach the arm at start")
+    stats_period: float = stats_period_field(1.0)
     # --- safety (SafetyConfig) ---
     fence_min: list[float] = Field(default_factory=lambda: [0.15, -0.40, 0.0],
                                    description="workspace fence lower corner in base, m")

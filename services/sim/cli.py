@@ -40,24 +40,19 @@ def register(sub: argparse._SubParsersAction) -> None:
     show.add_argument("--frames", type=int, default=5, help="frames (columns) per episode (default 5)")
     show.set_defaults(func=_show)
 
-    from services.common.runner import build_parser
-    from services.sim.settings import SimSettings
-    sim = sub.add_parser("sim", help="run the simulated world as a service",
-                         description="The simulated world: publishes ground-truth particles (and the stereo "
-                         "pair with --render) every control period; serves pf/sim/<scene>/control and "
-                         "pf/sim/<scene>/robot/<arm>.")
-    build_parser("sim", SimSettings, parser=sim)
-    sim.set_defaults(func=_sim)
+    from services.common.service import add_service_command
+
+    add_service_command(sub, "sim", "services.sim.settings:SimSettings", "services.sim.service:main",
+                        prepare=_render_environment, help="run the simulated world as a service",
+                        description="The simulated world: publishes ground-truth particles (and the stereo "
+                        "pair with --render) every control period; serves pf/sim/<scene>/control and "
+                        "pf/sim/<scene>/robot/<arm>.")
 
 
-def _sim(args: argparse.Namespace) -> int:
-    from services.common.runner import run_service
-    from services.sim.settings import SimSettings
+def _render_environment() -> None:
     os.environ.setdefault("MUJOCO_GL", "egl")  # headless rendering when --render (or PF_RENDER) asks
     # Mesa's software rasteriser would take every core; one thread leaves the physics its 10 Hz.
     os.environ.setdefault("LP_NUM_THREADS", "1")
-    from services.sim.service import main
-    return run_service("sim", SimSettings, main, args=args)
 
 
 def _datagen(args: argparse.Namespace) -> int:

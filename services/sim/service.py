@@ -32,13 +32,13 @@ import numpy as np
 from services.common import keys
 from services.common.bus import Bus, PendingQuery
 from services.common.codec import WireError
+from services.common.service import Service, serve
 from services.common.messages import (
     ParticleSnapshot,
     RobotCommand,
     RobotState,
     SimControl,
     SimStatus,
-    Stats,
     StereoFrame,
 )
 from services.sim.settings import TASK_NAMES as TASKS
@@ -84,16 +84,19 @@ class Lateness:
             log.warning("simulation is slower than real-time factor %.2f (%d periods late)", rate, self.count)
 
 
-class SimService:
-    """The loop and the handlers around one Simulator.
+class SimService(Service):
+    """The loop and the handlers around one Simulator (the skeleton: `services.common.service`).
 
     Args:
         settings: service settings.
         bus: an open Bus.
     """
 
+    NAME = "sim"
+
     def __init__(self, settings: SimSettings, bus: Bus):
-        self.settings, self.bus = settings, bus
+        super().__init__(bus, settings.stats_period)
+        self.settings = settings
         self.lock = threading.RLock()
         self.sim = Simulator(settings.task, settings.seed, settings.max_step)
         self.paused = settings.paused
@@ -119,7 +122,6 @@ class SimService:
         if settings.publish_truth:
             bus.queryable(keys.particles(scene), None, self._on_latest)
         bus.queryable(keys.particles_truth(scene), None, self._on_latest)
-        bus.queryable(keys.service_stats("sim", bus.instance), None, lambda _req, _key: self.stats())
         self._arm_queryables: set[str] = set()
         self._declare_arms()
 
@@ -167,15 +169,18 @@ class SimService:
         return RobotState(arm=arm, joints=np.zeros(6, np.float32), ee_pose=self.sim.world.ee_pose()[i].astype(np.float32),
                           gripper=self.sim.gripper(i), mode=mode, error=0, connected=True, stamp=time.time())
 
-    def stats(self) -> Stats:
-        """Counters and median timings (step = one control period of physics, render = one pair)."""
+    def counters(self) -> dict[str, int]:
+        return {"frames": self.sim.frame, "snapshots": self.seq, "stereo_frames": self.rendered, "behind": self.behind}
+
+    def timings(self) -> dict[str, float]:
+        """Medians: step = one control period of physics, render = one stereo pair."""
         timings = {"step": statistics.median(self.step_s) if self.step_s else 0.0}
         if self.render_s:
             timings["render"] = statistics.median(self.render_s)
-        counters = {"frames": self.sim.frame, "snapshots": self.seq, "stereo_frames": self.rendered,
-                    "behind": self.behind, **{f"bus.{k}": v for k, v in self.bus.counters.items()}}
-        return Stats(service="sim", instance=self.bus.instance, counters=counters, timings=timings,
-                     info={"task": self.sim.task, "scene": self.settings.scene, "paused": self.paused})
+        return timings
+
+    def info(self) -> dict:
+        return {"task": self.sim.task, "scene": self.settings.scene, "paused": self.paused}
 
     def _status(self) -> SimStatus:
         w = self.sim.world
@@ -202,6 +207,11 @@ class SimService:
             self.pub_particles.put(snap)
         self.pub_truth.put(snap)
         self.seq += 1
+
+    def start(self) -> None:
+        super().start()
+        if self.render:
+            self.spawn(self.render_loop, "render", self.stopping)
 
     def render_loop(self, stop: threading.Event) -> None:
         """Render and publish the newest period's stereo pair, as fast as rendering allows.
@@ -273,9 +283,8 @@ class SimService:
         """Control periods the loop ran late so far."""
         return self.lateness.count
 
-    def run(self, stop: threading.Event | None = None) -> None:
-        """Step and publish every period until ``stop`` is set (or forever)."""
-        stop = stop or threading.Event()
+    def run(self, stop: threading.Event) -> None:
+        """Step and publish every period until ``stop`` is set."""
         self.lateness.start()
         self.publish()
         next_t = time.monotonic()
@@ -315,14 +324,4 @@ def main(settings: SimSettings, bus: Bus) -> None:
     service = SimService(settings, bus)
     log.info("sim %s on scene %s: arms %s%s", settings.task, settings.scene, service.sim.arms,
              ", rendering" if service.render else "")
-    stop = threading.Event()
-    renderer = None
-    if service.render:
-        renderer = threading.Thread(target=service.render_loop, args=(stop,), name="render", daemon=True)
-        renderer.start()
-    try:
-        service.run(stop)
-    finally:
-        stop.set()
-        if renderer is not None:
-            renderer.join(2.0)
+    serve(service)

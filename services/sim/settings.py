@@ -5,7 +5,7 @@ from __future__ import annotations
 from pydantic import Field, field_validator
 
 from services.common import keys
-from services.common.settings import ServiceSettings
+from services.common.settings import ServiceSettings, stats_period_field
 
 #: the task names (`services.sim.tasks.TASKS` holds the builders; a test keeps the two equal)
 TASK_NAMES = ("box_pushing", "rope", "granular", "cloth", "cloth_gathering", "rope_maneuver", "rope_sweeping")
@@ -26,6 +26,7 @@ class SimSettings(ServiceSettings):
     height: int = Field(360, description="rendered image height")
     publish_truth: bool = Field(True, description="also publish ground truth on pf/particles/<scene> (off: perception owns that key; truth always goes to <scene>_truth)")
     max_step: float = Field(0.05, description="longest tool displacement per control period (m)")
+    stats_period: float = stats_period_field(1.0)
 
     @field_validator("task")
     @classmethod

@@ -39,15 +39,13 @@ _KINDS = ("particleformer", "particleformer-cd", "gbnd")
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    from services.common.runner import build_parser
-    from services.worldmodel.settings import WorldModelSettings  # torch-free
+    from services.common.service import add_service_command
 
-    wm = sub.add_parser(
-        "worldmodel", help="serve world-model rollouts over Zenoh (batched)",
+    add_service_command(
+        sub, "worldmodel", "services.worldmodel.settings:WorldModelSettings", "services.worldmodel.service:main",
+        help="serve world-model rollouts over Zenoh (batched)",
         description="Serve pf/worldmodel/<model>/rollout and /info for each --model NAME=CHECKPOINT; "
         "concurrent queries are coalesced into batched forward passes on a worker thread.")
-    build_parser("worldmodel", WorldModelSettings, parser=wm)
-    wm.set_defaults(func=_worldmodel)
     p = sub.add_parser(
         "train", help="train a world model (ParticleFormer, its CD-only ablation, GBND) on a dataset",
         description="Train a world model with the k-step hybrid loss on a dataset folder written by "
@@ -92,13 +90,6 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("--log-level", default="INFO", help="logging level (default INFO)")
     p.set_defaults(func=_train)
-
-
-def _worldmodel(args: argparse.Namespace) -> int:
-    from services.common.runner import run_service
-    from services.worldmodel.service import WorldModelSettings, main
-
-    return run_service("worldmodel", WorldModelSettings, main, args=args)
 
 
 def build_config(args: argparse.Namespace):

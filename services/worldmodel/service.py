@@ -35,7 +35,8 @@ from services.common import keys
 from services.common.bus import Bus, PendingQuery
 from services.common.codec import WireError
 from services.common.geometry import chamfer_hausdorff
-from services.common.messages import ModelCard, RolloutReply, RolloutRequest, Stats
+from services.common.messages import ModelCard, RolloutReply, RolloutRequest
+from services.common.service import Service, serve
 from services.worldmodel.settings import WorldModelSettings  # torch-free, for `pf --help`
 from services.worldmodel.batcher import BatchInfo, BatcherConfig, Job, RolloutBatcher
 
@@ -200,29 +201,36 @@ def goal_costs(final: torch.Tensor, goal: np.ndarray, weights: dict | None) -> t
     return float(w["chamfer"]) * cd + float(w["hausdorff"]) * hd
 
 
-class RolloutService:
-    """Declares every model's queryables on a bus and publishes the service's Stats."""
+class RolloutService(Service):
+    """Declares every model's queryables on a bus (the skeleton: `services.common.service`)."""
 
-    def __init__(self, bus: Bus, servers: dict[str, ModelServer]) -> None:
-        self.bus = bus
+    NAME = "worldmodel"
+
+    def __init__(self, bus: Bus, servers: dict[str, ModelServer], stats_period: float = 1.0) -> None:
+        super().__init__(bus, stats_period)
         self.servers = servers
         self.started = time.time()
         for name, server in servers.items():
             bus.queryable_deferred(keys.worldmodel_rollout(name), RolloutRequest, server.handle)
             bus.queryable(keys.worldmodel_info(name), None, lambda _req, _key, s=server: s.card())
-        self.stats_key = keys.service_stats("worldmodel", bus.instance)
-        bus.queryable(self.stats_key, None, lambda _req, _key: self.stats())
 
-    def stats(self) -> Stats:
+    def _per_model(self) -> tuple[dict[str, int], dict[str, float]]:
         counters: dict[str, int] = {}
         timings: dict[str, float] = {}
         for name, server in self.servers.items():
             c, t = server.stats()
             counters.update({f"{name}.{k}": v for k, v in c.items()})
             timings.update({f"{name}.{k}": v for k, v in t.items()})
-        counters.update({f"bus.{k}": v for k, v in self.bus.counters.items()})
-        return Stats(service="worldmodel", instance=self.bus.instance, counters=counters, timings=timings,
-                     info={"models": sorted(self.servers), "uptime_s": time.time() - self.started})
+        return counters, timings
+
+    def counters(self) -> dict[str, int]:
+        return self._per_model()[0]
+
+    def timings(self) -> dict[str, float]:
+        return self._per_model()[1]
+
+    def info(self) -> dict:
+        return {"models": sorted(self.servers), "uptime_s": time.time() - self.started}
 
     def close(self) -> None:
         for server in self.servers.values():
@@ -251,12 +259,4 @@ def main(settings: WorldModelSettings, bus: Bus) -> None:
         raise ValueError("pf worldmodel needs at least one --model NAME=CHECKPOINT")
     if settings.torch_threads > 0:
         torch.set_num_threads(settings.torch_threads)
-    service = RolloutService(bus, build_servers(settings))
-    publisher = bus.publisher(service.stats_key, Stats)
-    try:
-        while True:
-            time.sleep(settings.stats_period if settings.stats_period > 0 else 3600.0)
-            if settings.stats_period > 0:
-                publisher.put(service.stats())
-    finally:
-        service.close()
+    serve(RolloutService(bus, build_servers(settings), settings.stats_period))

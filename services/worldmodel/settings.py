@@ -5,7 +5,7 @@ from __future__ import annotations
 from pydantic import Field, field_validator
 
 from services.common import keys
-from services.common.settings import ServiceSettings
+from services.common.settings import ServiceSettings, stats_period_field
 
 
 class WorldModelSettings(ServiceSettings):
@@ -22,7 +22,7 @@ class WorldModelSettings(ServiceSettings):
                           "a 3-layer width-64 ParticleFormer on one core of a 2-core CPU, so a request inside it is "
                           "answered within the planner's rollout timeout and a larger one is refused at once")
     torch_threads: int = Field(0, description="torch intra-op threads (0: torch's default)")
-    stats_period: float = Field(1.0, description="seconds between Stats publications (0: never)")
+    stats_period: float = stats_period_field(1.0)
 
     @field_validator("model")
     @classmethod

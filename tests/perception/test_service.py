@@ -93,7 +93,7 @@ def test_bad_and_empty_frames_are_counted_and_the_service_keeps_serving(service,
     assert got[-1].seq == 2 and got[-1].points.shape == (400, 3)
     stats = svc.stats().counters
     assert stats["bad_frame:empty_masks"] == 1
-    assert any(k.startswith("bus:bad_message") for k in stats)
+    assert any(k.startswith("faults.bad_message") for k in stats)
     assert stats["absent:box"] == 1
 
 

@@ -44,14 +44,14 @@ def test_waiting_for_the_first_state_is_info_then_a_stale_state_warns(bus_pair, 
         assert _snapshot(svc, seq).ee_points.shape == (0, 3)
     waits = [r for r in caplog.records if "wait for its first RobotState" in r.getMessage()]
     assert len(waits) == 1 and waits[0].levelno == logging.INFO
-    assert not _warnings(caplog) and svc.counters["tool_waiting:left"] == 5 and not svc.counters["tool_pose_missing:left"]
+    assert not _warnings(caplog) and svc.counts["tool_waiting:left"] == 5 and not svc.counts["tool_pose_missing:left"]
     pose = np.array([0.4, 0.1, 0.004, 1, 0, 0, 0], np.float32)
     assert wait_routed(client, keys.robot_state("left"))
     client.put(keys.robot_state("left"), RobotState(arm="left", joints=np.zeros(6, np.float32), ee_pose=pose))
     assert wait_until(lambda: _snapshot(svc, 9).ee_points.shape[0] > 0, 5.0)
     time.sleep(0.6)  # the tracker's max_age: the state went stale, which is a fault even at start-up
     assert _snapshot(svc, 10).ee_points.shape == (0, 3)
-    assert len(_warnings(caplog)) == 1 and svc.counters["tool_pose_missing:left"] == 1
+    assert len(_warnings(caplog)) == 1 and svc.counts["tool_pose_missing:left"] == 1
 
 
 def test_no_state_past_the_grace_period_warns(bus_pair, caplog):
@@ -63,4 +63,4 @@ def test_no_state_past_the_grace_period_warns(bus_pair, caplog):
     assert not _warnings(caplog)
     time.sleep(0.3)
     _snapshot(svc, 1)
-    assert len(_warnings(caplog)) == 1 and svc.counters["tool_waiting:left"] == 1
+    assert len(_warnings(caplog)) == 1 and svc.counts["tool_waiting:left"] == 1

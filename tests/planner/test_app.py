@@ -124,10 +124,16 @@ def test_openapi_describes_the_status_and_the_plan_field_by_field() -> None:
     for path, method in (("/goal", "post"), ("/start", "post"), ("/stop", "post")):  # they answer the status
         assert _response_schema(spec, path, method) == status
     plan = _response_schema(spec, "/plan")
-    assert set(plan["properties"]) == {"state", "iteration", "cost", "compute_s", "snapshot_seq", "actions",
-                                       "iteration_costs", "current", "predicted", "goal"}
+    assert set(plan["properties"]) == set(PlanView.model_fields)
+    for field in ("current", "material", "object_id", "tool", "predicted", "goal", "candidates", "drift_m"):
+        assert field in plan["properties"], field  # what the live view draws
     assert "(N, 3)" in plan["properties"]["current"]["description"]
     assert "404" in spec["paths"]["/plan"]["get"]["responses"]
+    assert "iteration" in {p["name"] for p in spec["paths"]["/plan"]["get"]["parameters"]}
+    history = spec["paths"]["/plan/history"]["get"]["responses"]["200"]["content"]["application/json"]["schema"]
+    assert history["type"] == "array" and history["items"]["$ref"].endswith("/PlanSummary")
+    snapshot = _response_schema(spec, "/snapshot")
+    assert {"points", "material", "object_id", "tool"} <= set(snapshot["properties"])
 
 
 def test_the_routes_answer_what_their_schemas_say() -> None:

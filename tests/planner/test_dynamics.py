@@ -81,14 +81,15 @@ def test_the_service_wires_an_in_process_model_from_a_checkpoint(bus_pair, tmp_p
 
     from services.common import keys
     from services.common.messages import Stats
-    from services.planner.service import build
+    from services.planner.service import PlannerService
     from services.planner.settings import PlannerSettings
     from tests.planner.helpers import save_tiny_checkpoint
 
     server_bus, client = bus_pair
     ckpt = save_tiny_checkpoint(tmp_path / "tiny.pt")
     settings = PlannerSettings(scene="wire", model="tiny", dynamics="local", checkpoint=str(ckpt), http_port=0)
-    controller, app = build(settings, server_bus)
+    service = PlannerService(settings, server_bus)
+    controller, app = service.controller, service.app
     gate = controller.dynamics  # the contact gate is on by default
     assert isinstance(gate, ContactGate) and gate.radius == settings.contact_gate
     assert isinstance(gate.dynamics, LocalDynamics) and gate.name == "pf-tiny"
