@@ -4,10 +4,12 @@ VENV := .venv
 PY := $(VENV)/bin/python
 PIP := $(PY) -m pip
 DEBIAN_PACKAGES := libusb-1.0-0 libgomp1 libegl1 libegl-mesa0 libgl1 libgl1-mesa-dri libgbm1
+# what only the tests need: a real browser for the planner's live 3D page (tests/launcher/test_live_view.py)
+TEST_DEBIAN_PACKAGES := chromium
 TORCH := torch==2.13.0
 PYTEST_ARGS ?=
 
-.PHONY: setup system-deps test test-e2e demo results clean
+.PHONY: setup system-deps test-deps test test-e2e demo results clean
 
 $(VENV)/.done: pyproject.toml
 	$(MAKE) system-deps
@@ -29,8 +31,17 @@ system-deps:
 	  fi; \
 	fi
 
+test-deps:
+	@if command -v apt-get >/dev/null 2>&1; then \
+	  missing=""; for p in $(TEST_DEBIAN_PACKAGES); do dpkg -s $$p >/dev/null 2>&1 || missing="$$missing $$p"; done; \
+	  if [ -n "$$missing" ]; then \
+	    echo "installing Debian packages for the tests:$$missing"; \
+	    apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq $$missing; \
+	  fi; \
+	fi
+
 # pytest exits 5 when it collects no test; that is not a failure of the suite.
-test: $(VENV)/.done
+test: $(VENV)/.done test-deps
 	MUJOCO_GL=egl $(PY) -m pytest $(PYTEST_ARGS); rc=$$?; if [ $$rc -eq 5 ]; then rc=0; fi; exit $$rc
 
 # the end-to-end closed-loop runs of `pf demo` (real processes; a few minutes)

@@ -1,7 +1,8 @@
 """The planner's HTTP API (FastAPI), served by uvicorn inside the planner process.
 
 One router per resource: health (liveness, readiness), status (+ Prometheus metrics), goal,
-control (start/stop), plan, and the live page at ``/``. ``/status`` (and the control routes,
+control (start/stop), plan, and the live page at ``/`` (a 3D view: ``static/view.js`` with the
+three.js vendored in ``static/vendor/three``, both served under ``VIEW_ASSETS``). ``/status`` (and the control routes,
 which answer with it) and ``/plan`` are typed (``PlannerStatus``, ``PlanView`` in ``schemas.py``),
 so ``/openapi.json`` describes their fields. ``/docs`` (Swagger UI) and ``/redoc`` load their
 scripts and styles from this process (``DOCS_ASSETS``), never from a CDN, so they work offline.
@@ -135,6 +136,8 @@ def goal_from_body(body: GoalBody, current_points: np.ndarray | None,
 #: package (Swagger UI's swagger-ui-bundle.js and swagger-ui.css, ReDoc's redoc.standalone.js,
 #: favicon.png), served by this app, so the API docs need no network
 DOCS_ASSETS = "/static/docs"
+#: the live page's script and its vendored three.js (``static/``), served by this app too
+VIEW_ASSETS = "/static/view"
 
 
 def docs_assets_dir() -> str:
@@ -240,6 +243,8 @@ def create_app(settings: PlannerSettings, controller: Controller, readiness: Rea
     app = FastAPI(title="ParticleFormer planner", version="1", docs_url=None, redoc_url=None,
                   description="Closed-loop MPPI planner over a learned particle world model.")
     add_docs(app)
+    app.mount(VIEW_ASSETS, StaticFiles(directory=str(resources.files("services.planner").joinpath("static"))),
+              name="view-assets")
     app.add_middleware(GuardMiddleware, token=token)
     mutate = [Depends(require_token)]
 

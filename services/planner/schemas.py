@@ -4,7 +4,7 @@ routes, which answer with the status).
 The controller builds these from its state; the HTTP API declares them as ``response_model``, so
 ``/openapi.json`` names every field. A number that is not finite (no cost yet, a diverged
 rollout) is reported as ``null``. The field names are what the live page
-(``static/index.html``), ``pf status``/``pf goal`` and ``pf demo`` read: renaming one breaks them.
+(``static/view.js``), ``pf status``/``pf goal`` and ``pf demo`` read: renaming one breaks them.
 
 Shape legend: H horizon, A action width (3 per arm), N object particles, K goal points.
 """

@@ -9,14 +9,16 @@ import time
 from tests.conftest import REPO, free_port, pf_command
 
 
-def start_up(creds, *extra: str, timeout: float = 150.0) -> tuple[subprocess.Popen, list[str]]:
-    """`pf up --task box_pushing --no-planner --credentials CREDS EXTRA...` until it prints "system up".
+def start_up(creds, *extra: str, planner: bool = False, api_port: int | None = None,
+             timeout: float = 150.0) -> tuple[subprocess.Popen, list[str]]:
+    """`pf up --task box_pushing --credentials CREDS EXTRA...` (with ``--no-planner`` unless
+    ``planner``) until it prints "system up".
 
     Returns (the process, the lines it printed so far); AssertionError with its last lines otherwise.
     """
-    proc = subprocess.Popen(pf_command("up", "--task", "box_pushing", "--no-planner", "--credentials", str(creds),
-                                       "--api-port", str(free_port()), "--ready-timeout", "120", *extra),
-                            cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    args = ["up", "--task", "box_pushing", *([] if planner else ["--no-planner"]), "--credentials", str(creds),
+            "--api-port", str(api_port or free_port()), "--ready-timeout", "120", *extra]
+    proc = subprocess.Popen(pf_command(*args), cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     lines: list[str] = []
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:

@@ -151,7 +151,9 @@ def test_the_routes_answer_what_their_schemas_say() -> None:
     assert PlanView.model_validate(plan).model_dump(mode="json") == plan
     assert plan["snapshot_seq"] == ctl.last_plan.snapshot_seq and plan["actions"] == ctl.last_plan.actions.tolist()
     html = client.get("/").text
-    assert "<canvas" in html and "planner test / push" in html and "fetch(\"status\")" in html
+    assert "planner test / push" in html and "static/view/view.js" in html and "three.module.min.js" in html
+    script = client.get("/static/view/view.js")
+    assert script.status_code == 200 and 'getJSON("status")' in script.text and 'getJSON("snapshot")' in script.text
 
 
 def test_token_is_required_on_mutating_routes_only() -> None:
