@@ -72,7 +72,11 @@ def planning(tmp_path_factory):
 
 
 def test_the_page_draws_observed_predicted_goal_tool_and_candidates_in_3d(planning, tmp_path):
-    state = view_state(browse(planning, tmp_path, "--dump-dom"))
+    dom = browse(planning, tmp_path, "--dump-dom")
+    state = view_state(dom)
+    iteration = re.search(r'<td class="v" id="iter">([^<]*)</td>', dom).group(1)
+    assert re.fullmatch(r"\d+", iteration), iteration  # an integer reads as one, not 22.00
+    assert state["goal"] > 0  # a pose goal is drawn too: the box moved to the goal pose
     assert state["webgl"] and state["frames"] > 5 and state["errors"] == 0, state
     assert state["live"] and state["snapshots"] >= 3 and state["plans"] >= 1, state  # it follows the live system
     assert state["observed"] >= 50 and state["predicted"] == state["observed"], state
