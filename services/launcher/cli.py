@@ -1,4 +1,4 @@
-"""`pf up` and `pf demo`."""
+"""`pf up`, `pf demo` and `pf collect`."""
 
 from __future__ import annotations
 
@@ -10,6 +10,8 @@ from services.launcher.system import DEFAULT_CREDENTIALS, TASKS
 #: the tasks `pf demo` has a demo for: the keys of ``demo.DEMO_TASKS``, spelled here because demo.py
 #: imports torch and registration stays light (tests/launcher/test_cli.py checks that they agree)
 DEMO_TASKS = ("box_pushing", "rope_sweeping", "cloth_gathering")
+#: the tasks `pf collect` drives (``collect.COLLECT_TASKS``, spelled here for the same reason)
+COLLECT_TASKS = ("box_pushing", "rope", "granular")
 
 
 def _system_arguments(p: argparse.ArgumentParser, tasks: tuple[str, ...]) -> None:
@@ -55,6 +57,42 @@ def register(sub: argparse._SubParsersAction) -> None:
     demo.add_argument("--out", default="reports/demo", help="report folder (default reports/demo)")
     demo.add_argument("--budget", type=float, default=240.0, help="seconds before giving up (default 240)")
     demo.set_defaults(func=_demo)
+    collect = sub.add_parser(
+        "collect", help="collect a dataset on a live system: the random policy through the bridge, perceived clouds",
+        description="Drive the task's random interaction policy (the one pf datagen runs) from what perception "
+        "sees, through the robot bridge (fence, step limits and watchdog in force), and write each episode in "
+        "the dataset layout with its perceived clouds (perceived/*) and the simulator's ground truth "
+        "(particles/*), checksummed in manifest.json. Rerun the same command to resume. Without --connect it "
+        "starts its own system (pf up --no-planner, perception on); with --connect it uses a running one, "
+        "resetting the simulated world to each episode's seed. Then: pf train --source perceived --data OUT.")
+    collect.add_argument("--task", required=True, choices=COLLECT_TASKS, help="task (a pushing task)")
+    collect.add_argument("--episodes", type=int, required=True, help="episodes in the dataset")
+    collect.add_argument("--out", required=True, help="dataset folder")
+    collect.add_argument("--frames", type=int, default=30, help="frames per episode (default 30)")
+    collect.add_argument("--seed", type=int, default=0, help="base seed: episode i resets the world to its seed")
+    collect.add_argument("--settle", type=float, default=0.15,
+                         help="seconds after a command before a frame may show its outcome (default 0.15)")
+    collect.add_argument("--scene", default="demo", help="scene name used in every key (default demo)")
+    collect.add_argument("--connect", default=None, metavar="ENDPOINT",
+                         help="a running system's router (e.g. the bus: line of pf up); default: start one")
+    collect.add_argument("--credentials", default=DEFAULT_CREDENTIALS,
+                         help=f"logins (`pf credentials`; default {DEFAULT_CREDENTIALS}); collect logs in as operator")
+    collect.add_argument("--ready-timeout", type=float, default=180.0, help="seconds to wait for its own system")
+    collect.add_argument("--no-progress", action="store_true", help="no progress bar")
+    collect.set_defaults(func=_collect)
+
+
+def _collect(args: argparse.Namespace) -> int:
+    from services.launcher.collect import CollectOptions, run_collect
+
+    try:
+        opts = CollectOptions(task=args.task, episodes=args.episodes, out=args.out, frames=args.frames,
+                              seed=args.seed, settle=args.settle, scene=args.scene)
+    except ValueError as exc:
+        print(f"pf collect: {exc}")
+        return 2
+    return run_collect(opts, connect=args.connect, credentials=args.credentials, ready_timeout=args.ready_timeout,
+                       progress=not args.no_progress)
 
 
 def _options(args: argparse.Namespace, planner: bool = True):

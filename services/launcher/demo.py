@@ -163,7 +163,9 @@ def run_demo(opts: DemoOptions) -> int:
     opts.out.mkdir(parents=True, exist_ok=True)
     base = f"http://127.0.0.1:{sysopts.api_port}"
     t_start = time.monotonic()
-    with running_system(sysopts, opts.ready_timeout, out=_LogFile(opts.out / "services.log")) as (sup, bus, ready):
+    # service logs go to a file (closed after the system stops); the terminal shows progress lines only
+    with open(opts.out / "services.log", "w") as services_log, \
+            running_system(sysopts, opts.ready_timeout, out=services_log) as (sup, bus, ready):
         if not ready:
             print("demo: the system did not come up; see", opts.out / "services.log")
             return 1
@@ -315,19 +317,3 @@ def _plot(path: Path, start, goal, final, last: ParticleSnapshot, history, label
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
-
-
-class _LogFile:
-    """Service logs go to a file during the demo; the terminal shows progress lines only."""
-
-    def __init__(self, path: Path):
-        self._f = open(path, "w")  # noqa: SIM115 (closed with the process)
-
-    def write(self, text: str) -> None:
-        self._f.write(text)
-
-    def flush(self) -> None:
-        self._f.flush()
-
-    def isatty(self) -> bool:
-        return False

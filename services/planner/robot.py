@@ -59,6 +59,10 @@ class BridgeLink:
                 out.append(("robot_disconnected", f"arm {arm} reports disconnected"))
         return out
 
+    def state(self, arm: str) -> RobotState | None:
+        """The newest RobotState of ``arm`` (None before the first)."""
+        return self._states[arm].get()
+
     def present(self) -> tuple[bool, str]:
         """(every arm's state is fresh and connected, the first problem if not)."""
         problems = self.problems()

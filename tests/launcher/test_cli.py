@@ -32,3 +32,13 @@ def test_pf_demo_offers_the_tasks_that_have_a_demo(capsys):
     with pytest.raises(SystemExit) as exc:
         build_parser().parse_args(["demo", "--task", no_demo])
     assert exc.value.code == 2 and "invalid choice" in capsys.readouterr().err
+
+
+def test_pf_collect_offers_the_tasks_it_drives_and_refuses_the_others():
+    from services.launcher.collect import COLLECT_TASKS, CollectOptions
+
+    assert tuple(COLLECT_TASKS) == cli.COLLECT_TASKS == tuple(_options("collect")["--task"].choices)
+    with pytest.raises(ValueError, match="grasp"):
+        CollectOptions(task="cloth", episodes=1, out="x")
+    with pytest.raises(ValueError, match="settle"):
+        CollectOptions(task="box_pushing", episodes=1, out="x", settle=0.05)
