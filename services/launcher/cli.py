@@ -1,4 +1,4 @@
-"""`pf up`, `pf demo` and `pf collect`."""
+"""`pf up`, `pf demo`, `pf collect` and `pf calibrate`."""
 
 from __future__ import annotations
 
@@ -80,6 +80,29 @@ def register(sub: argparse._SubParsersAction) -> None:
     collect.add_argument("--ready-timeout", type=float, default=180.0, help="seconds to wait for its own system")
     collect.add_argument("--no-progress", action="store_true", help="no progress bar")
     collect.set_defaults(func=_collect)
+    cal = sub.add_parser(
+        "calibrate", help="hand-eye calibration of the camera pose (T_base_cam) with a ChArUco board on the arm",
+        description="Move the arm that carries the ChArUco board (services/common/charuco.py) through --views poses "
+        "around --centre (turned up to --turn degrees about each axis), through its robot bridge; find the board "
+        "in each stereo frame taken after the arm stopped, solve the hand-eye problem (OpenCV calibrateHandEye, "
+        "eye-to-hand) and write --out (extrinsics.yaml for pf perception --extrinsics) with the residual. "
+        "Without --connect it starts a simulated system with the board on the tool and reports the error "
+        "against the simulator's camera pose too.")
+    cal.add_argument("--out", default="config/extrinsics.yaml", help="file to write (default config/extrinsics.yaml)")
+    cal.add_argument("--views", type=int, default=12, help="poses to visit (default 12)")
+    cal.add_argument("--centre", type=float, nargs=3, default=(0.42, 0.0, 0.12), metavar=("X", "Y", "Z"),
+                     help="where the poses are drawn around, base frame, m (default 0.42 0 0.12)")
+    cal.add_argument("--spread", type=float, default=0.05, help="position spread, m (default 0.05)")
+    cal.add_argument("--turn", type=float, default=20.0, help="largest turn about each axis, degrees (default 20)")
+    cal.add_argument("--seed", type=int, default=0, help="seed of the poses (default 0)")
+    cal.add_argument("--arm", default="left", help="the arm carrying the board (default left)")
+    cal.add_argument("--cam", default="zed", help="camera name: frames on pf/camera/<cam>/stereo (default zed)")
+    cal.add_argument("--connect", default=None, metavar="ENDPOINT", help="a running system's router; default: start "
+                     "a simulated one with the board on the tool")
+    cal.add_argument("--credentials", default=DEFAULT_CREDENTIALS,
+                     help=f"logins (default {DEFAULT_CREDENTIALS}); calibrate logs in as operator")
+    cal.add_argument("--ready-timeout", type=float, default=180.0, help="seconds to wait for its own system")
+    cal.set_defaults(func=_calibrate)
 
 
 def _collect(args: argparse.Namespace) -> int:
@@ -93,6 +116,18 @@ def _collect(args: argparse.Namespace) -> int:
         return 2
     return run_collect(opts, connect=args.connect, credentials=args.credentials, ready_timeout=args.ready_timeout,
                        progress=not args.no_progress)
+
+
+def _calibrate(args: argparse.Namespace) -> int:
+    from services.launcher.calibrate import CalibrateOptions, run_calibrate
+
+    try:
+        opts = CalibrateOptions(out=args.out, views=args.views, centre=tuple(args.centre), spread=args.spread,
+                                turn=args.turn, seed=args.seed, arm=args.arm, cam=args.cam)
+    except ValueError as exc:
+        print(f"pf calibrate: {exc}")
+        return 2
+    return run_calibrate(opts, connect=args.connect, credentials=args.credentials, ready_timeout=args.ready_timeout)
 
 
 def _options(args: argparse.Namespace, planner: bool = True):

@@ -58,6 +58,7 @@ class SystemOptions:
         real_time_factor: simulator speed (1.0 = real time).
         credentials: the credentials folder every process logs in with (`pf credentials`; made
             on first use), relative to the repository root or absolute.
+        calibration: the scene of `pf calibrate`: the board on the tool, rendered at 1280 x 720.
     """
 
     task: str = "box_pushing"
@@ -70,6 +71,7 @@ class SystemOptions:
     seed: int = 0
     real_time_factor: float = 1.0
     credentials: str = DEFAULT_CREDENTIALS
+    calibration: bool = False
 
     def __post_init__(self) -> None:
         if self.task not in TASK_ARMS:
@@ -112,7 +114,8 @@ def service_commands(opts: SystemOptions) -> dict[str, list[str]]:
     cmds: dict[str, list[str]] = {
         "sim": ["sim", "--task", opts.task, "--scene", opts.scene, "--seed", str(opts.seed),
                 "--real-time-factor", str(opts.real_time_factor)]
-        + ([] if opts.truth_particles else ["--render", "--cam", CAMERA])
+        + ([] if opts.truth_particles and not opts.calibration else ["--render", "--cam", CAMERA])
+        + (["--calibration-board", "--width", "1280", "--height", "720"] if opts.calibration else [])
         + (["--publish-truth"] if opts.truth_particles else ["--no-publish-truth"]),
     }
     if not opts.truth_particles:

@@ -264,3 +264,13 @@ class XArm6Kinematics:
         """
         start = self.fk(joints)
         return self.ik(joints, start.position + np.asarray(delta, dtype=np.float64), None, margin)
+
+
+def rotvec_matrix(rotvec: np.ndarray) -> np.ndarray:
+    """The rotation of a rotation vector (axis times angle, rad): Rodrigues' formula."""
+    angle = float(np.linalg.norm(rotvec))
+    if angle < 1e-12:
+        return np.eye(3)
+    k = np.asarray(rotvec, float) / angle
+    K = np.array([[0.0, -k[2], k[1]], [k[2], 0.0, -k[0]], [-k[1], k[0], 0.0]])
+    return np.eye(3) + math.sin(angle) * K + (1 - math.cos(angle)) * K @ K

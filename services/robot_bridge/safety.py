@@ -8,7 +8,7 @@ IK. A refused command never reaches the backend. A watchdog thread holds the arm
 no fresh motion command arrived within `watchdog_period` after the last one.
 
 Reasons in CommandAck.reason (snake_case, then ": detail"): estop, nan, bad_command, stale,
-rate_limit, not_connected, step_too_large, outside_fence, joint_limit, no_ik_solution,
+rate_limit, not_connected, step_too_large, turn_too_large, outside_fence, joint_limit, no_ik_solution,
 unsupported, and the backend's own (controller_error, not_ready, vendor_error, no_gripper,
 link_lost, sim_error).
 """
@@ -25,7 +25,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from services.common.messages import COMMAND_KINDS, CommandAck, RobotCommand
-from services.robot_bridge.kinematics import XArm6Kinematics, quat_to_matrix
+from services.robot_bridge.kinematics import XArm6Kinematics, quat_to_matrix, rotvec_matrix
 from services.robot_bridge.robot import (
     Robot,
     RobotCommandError,
@@ -57,6 +57,7 @@ class SafetyConfig:
         watchdog_period: no fresh motion command this long after the last -> hold, s.
         max_command_age: commands stamped longer ago (or further ahead) are stale, s.
         min_command_interval: motion commands closer together are rate limited, s.
+        max_turn: an ee_target whose orientation is further than this from the tool's is refused, rad.
     """
 
     fence_min: tuple[float, float, float] = (0.15, -0.40, 0.0)
@@ -72,6 +73,7 @@ class SafetyConfig:
     watchdog_period: float = 0.3
     max_command_age: float = 0.5
     min_command_interval: float = 0.04
+    max_turn: float = 0.2
 
     def __post_init__(self) -> None:
         lo, hi = np.asarray(self.fence_min, float), np.asarray(self.fence_max, float)
@@ -82,7 +84,7 @@ class SafetyConfig:
             raise ValueError(f"fence_min must be below fence_max on every axis, got "
                              f"{self.fence_min!r} and {self.fence_max!r}")
         for name in ("max_step", "max_speed", "min_speed", "control_period", "max_joint_step",
-                     "max_joint_speed", "watchdog_period", "max_command_age"):
+                     "max_joint_speed", "watchdog_period", "max_command_age", "max_turn"):
             value = getattr(self, name)
             if not (math.isfinite(value) and value > 0):
                 raise ValueError(f"{name} must be a positive number, got {value!r}")
@@ -322,15 +324,20 @@ class SafetyGuard:
             raise Refused(res.reason, res.detail)
 
     def _check_ee_delta(self, command: RobotCommand, value: np.ndarray) -> RobotCommand:
-        if value.shape[0] == 6 and np.any(value[3:] != 0.0):
-            raise Refused("unsupported", "rotation steps are not supported; send xyz only")
         ref = self._reference()
         step, speed = self._step_and_speed(value[:3], command.speed)
         target = ref.position + step
         self._check_fence(target)
-        self._check_reach(ref.joints, target, quat_to_matrix(ref.quat))
-        return RobotCommand(kind="ee_delta", value=step, speed=speed, seq=command.seq,
-                            stamp=command.stamp)
+        rotation = quat_to_matrix(ref.quat)
+        turn = value[3:] if value.shape[0] == 6 and np.any(value[3:] != 0.0) else None
+        if turn is not None:  # a rotation vector in the base frame, about the tool's origin
+            angle = float(np.linalg.norm(turn))
+            if angle > self.config.max_turn:
+                raise Refused("turn_too_large", f"{angle:.3f} rad > max_turn {self.config.max_turn} rad")
+            rotation = rotvec_matrix(turn) @ rotation
+        self._check_reach(ref.joints, target, rotation)
+        out = step if turn is None else np.concatenate([step, turn])
+        return RobotCommand(kind="ee_delta", value=out, speed=speed, seq=command.seq, stamp=command.stamp)
 
     def _check_ee_target(self, command: RobotCommand, value: np.ndarray) -> RobotCommand:
         ref = self._reference()
@@ -339,6 +346,9 @@ class SafetyGuard:
         target = ref.position + clipped
         self._check_fence(target)
         rotation = quat_to_matrix(value[3:]) if value.shape[0] == 7 else quat_to_matrix(ref.quat)
+        turn = _angle(quat_to_matrix(ref.quat).T @ rotation)
+        if turn > self.config.max_turn:
+            raise Refused("turn_too_large", f"{turn:.3f} rad > max_turn {self.config.max_turn} rad")
         self._check_reach(ref.joints, target, rotation)
         out = target if value.shape[0] == 3 else np.concatenate([target, value[3:]])
         return RobotCommand(kind="ee_target", value=out, speed=speed, seq=command.seq,
@@ -377,3 +387,9 @@ def _power_of_ten(n: int) -> bool:
     while n >= 10 and n % 10 == 0:
         n //= 10
     return n == 1
+
+
+def _angle(R: np.ndarray) -> float:
+    """The angle of a rotation matrix, radians."""
+    return math.acos(float(np.clip((np.trace(R) - 1.0) / 2.0, -1.0, 1.0)))
+

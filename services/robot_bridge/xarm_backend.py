@@ -30,7 +30,7 @@ from typing import Any, Callable
 import numpy as np
 
 from services.common.messages import RobotCommand, RobotState
-from services.robot_bridge.kinematics import XArm6Kinematics, matrix_to_quat, quat_to_matrix
+from services.robot_bridge.kinematics import XArm6Kinematics, matrix_to_quat, quat_to_matrix, rotvec_matrix
 from services.robot_bridge.robot import (
     Reference,
     Robot,
@@ -400,6 +400,11 @@ class XArmRobot(Robot):
         base = self._target.copy() if self._streaming() else self._pose_now()
         target = base.copy()
         target[:3] += delta * 1000.0
+        value = np.asarray(command.value, dtype=np.float64)
+        if value.shape[0] == 6 and np.any(value[3:]):  # turn about the TCP by a base-frame rotation vector
+            now = _rpy_to_matrix(np.radians(base[3:]))
+            target[3:] = np.degrees(_matrix_to_rpy(rotvec_matrix(value[3:]) @ now))
+            delta = np.concatenate([delta, value[3:]])
         speed = command.speed or self.config.tcp_speed
         self._move_to(target, speed)
         return RobotCommand(kind="ee_delta", value=delta, speed=speed, seq=command.seq)
@@ -466,3 +471,12 @@ def _matrix_to_rpy(rotation: np.ndarray) -> np.ndarray:
     roll = math.atan2(rotation[2, 1], rotation[2, 2])
     yaw = math.atan2(rotation[1, 0], rotation[0, 0])
     return np.array([roll, pitch, yaw])
+
+
+def _rpy_to_matrix(rpy: np.ndarray) -> np.ndarray:
+    """xArm roll, pitch, yaw (rad) -> (3, 3) rotation R = Rz(yaw) Ry(pitch) Rx(roll)."""
+    r, p, y = (float(v) for v in rpy)
+    rx = np.array([[1, 0, 0], [0, math.cos(r), -math.sin(r)], [0, math.sin(r), math.cos(r)]])
+    ry = np.array([[math.cos(p), 0, math.sin(p)], [0, 1, 0], [-math.sin(p), 0, math.cos(p)]])
+    rz = np.array([[math.cos(y), -math.sin(y), 0], [math.sin(y), math.cos(y), 0], [0, 0, 1]])
+    return rz @ ry @ rx

@@ -8,6 +8,7 @@ from __future__ import annotations
 import collections
 import dataclasses
 import logging
+import os
 
 import numpy as np
 
@@ -47,8 +48,10 @@ class Health:
     off_table: int = 0
 
 
-def make_world(task: str, seed: int) -> tuple[World, object, np.random.Generator]:
+def make_world(task: str, seed: int, board: bool = False) -> tuple[World, object, np.random.Generator]:
     """Build, settle (cached where the task allows) and prepare a task's world for ``seed``.
+
+    ``board``: with the ChArUco calibration board on the first arm's tool (`pf calibrate`).
 
     Returns:
         (world, policy, rng) with the policy reset (tools placed, grasps made).
@@ -56,6 +59,8 @@ def make_world(task: str, seed: int) -> tuple[World, object, np.random.Generator
     t = get_task(task)
     rng = np.random.default_rng(seed)
     spec = t.build(rng)
+    if board:
+        spec = dataclasses.replace(spec, xml=board_xml(spec.xml, spec.tools[0].body))
     world = World(spec)
     key = spec.meta.get("settle_key")
     if key is not None and key in _SETTLED and _SETTLED[key].size == world.get_state().size:
@@ -75,6 +80,22 @@ def make_world(task: str, seed: int) -> tuple[World, object, np.random.Generator
     policy.reset(world, rng)
     world.settle(0.02)
     return world, policy, rng
+
+
+def board_xml(xml: str, tool_body: str) -> str:
+    """``xml`` with `services.common.charuco`'s board on ``tool_body`` (its texture written once per process)."""
+    import tempfile
+    from pathlib import Path
+
+    import cv2
+
+    from services.common.charuco import board_image, board_size_m
+    from services.sim.mjcf import with_board
+
+    png = Path(tempfile.gettempdir()) / f"pf-charuco-{os.getpid()}.png"
+    if not png.exists():
+        cv2.imwrite(str(png), board_image())
+    return with_board(xml, tool_body, str(png), board_size_m())
 
 
 def off_table(points: np.ndarray) -> int:

@@ -172,3 +172,22 @@ def box_surface_points(half, n: int, rng: np.random.Generator) -> np.ndarray:
     axis, sign = face // 2, np.where(face % 2 == 0, 1.0, -1.0)
     pts[np.arange(n), axis] = sign * half[axis]
     return pts
+
+
+def with_board(xml: str, tool_body: str, texture_png: str, size_m: tuple[float, float],
+               offset: tuple[float, float, float] = (0.025, 0.0, 0.07)) -> str:
+    """``xml`` with a calibration board on ``tool_body``: a thin plate facing +x (the camera), its
+    texture ``texture_png`` (`services.common.charuco.board_image`), ``offset`` from the tool's origin,
+    without contacts (it touches nothing)."""
+    w, h = size_m
+    asset = (f'  <texture name="calibration_board" type="2d" file="{texture_png}"/>\n'
+             f'  <material name="calibration_board" texture="calibration_board" specular="0" shininess="0"/>\n')
+    geom = (f'   <geom name="calibration_board" type="box" size="0.001 {w / 2:.6g} {h / 2:.6g}" pos="{_f(offset)}" '
+            f'material="calibration_board" contype="0" conaffinity="0" mass="0"/>\n')
+    opening = f'<body name="{tool_body}" mocap="true"'
+    start = xml.find(opening)
+    if start < 0 or "</asset>" not in xml:
+        raise ValueError(f"no mocap body {tool_body!r} (or no <asset>) in the model")
+    line_end = xml.index("\n", start) + 1
+    xml = xml[:line_end] + geom + xml[line_end:]
+    return xml.replace(" </asset>", asset + " </asset>", 1)

@@ -98,7 +98,7 @@ class SimService(Service):
         super().__init__(bus, settings.stats_period)
         self.settings = settings
         self.lock = threading.RLock()
-        self.sim = Simulator(settings.task, settings.seed, settings.max_step)
+        self.sim = Simulator(settings.task, settings.seed, settings.max_step, board=settings.calibration_board)
         self.paused = settings.paused
         self.rate = settings.real_time_factor
         self.controls: queue.Queue[PendingQuery] = queue.Queue(maxsize=64)

@@ -26,6 +26,8 @@ class SimSettings(ServiceSettings):
     height: int = Field(360, description="rendered image height")
     publish_truth: bool = Field(True, description="also publish ground truth on pf/particles/<scene> (off: perception owns that key; truth always goes to <scene>_truth)")
     max_step: float = Field(0.05, description="longest tool displacement per control period (m)")
+    calibration_board: bool = Field(False, description="put the ChArUco calibration board on the first arm's tool "
+                                    "(pf calibrate)")
     stats_period: float = stats_period_field(1.0)
 
     @field_validator("task")

@@ -56,10 +56,11 @@ class Simulator:
         max_step: the longest tool displacement per control period (m); longer ones are clipped.
     """
 
-    def __init__(self, task: str, seed: int = 0, max_step: float = 0.05):
+    def __init__(self, task: str, seed: int = 0, max_step: float = 0.05, board: bool = False):
         if max_step <= 0:
             raise ValueError(f"max_step must be > 0, got {max_step}")
         self.max_step = max_step
+        self.board = board
         self.frame = 0
         self.load(task, seed)
 
@@ -71,7 +72,7 @@ class Simulator:
             raise ValueError(f"unknown state {state!r}; known: {', '.join(NAMED_STATES)}")
         if state == "demo" and task != "box_pushing":
             raise ValueError("state 'demo' exists for box_pushing only")
-        world, _, _ = make_world(task, seed)
+        world, _, _ = make_world(task, seed, board=self.board)
         if state == "demo":
             _demo_layout(world)
         self.world, self.task, self.seed, self.state_name = world, task, int(seed), state or "initial"

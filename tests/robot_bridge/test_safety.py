@@ -136,9 +136,19 @@ UNSAFE = [
      "step_too_large", {}, HOME),
     ("stale stamp", _stale, "stale", {}, HOME),
     ("future stamp", lambda: ee(0.005, stamp=time.time() + 5.0), "stale", {}, HOME),
-    ("rotation step", lambda: RobotCommand(kind="ee_delta", value=np.array([0, 0, 0, 0.1, 0, 0.0])),
-     "unsupported", {}, HOME),
+    ("turn too large", lambda: RobotCommand(kind="ee_delta", value=np.array([0, 0, 0, 0.3, 0, 0.0])),
+     "turn_too_large", {}, HOME),
+    ("target turned too far", lambda: RobotCommand(kind="ee_target", value=np.r_[_home_tcp(), 1.0, 0.0, 0.0, 0.0]),
+     "turn_too_large", {}, HOME),
 ]
+
+
+def test_a_small_turn_is_applied_with_its_step():
+    g, robot = guard()
+    ack = g.handle(RobotCommand(kind="ee_delta", value=np.array([0.005, 0.0, 0.0, 0.0, 0.0, 0.1])))
+    assert ack.accepted, ack.reason
+    np.testing.assert_allclose(ack.applied.value, [0.005, 0.0, 0.0, 0.0, 0.0, 0.1])
+    assert robot.sent[0].value.shape == (6,)
 
 
 @pytest.mark.parametrize("name,make,reason,cfg,joints", UNSAFE, ids=[u[0] for u in UNSAFE])
