@@ -14,7 +14,8 @@ An episode, with the simulator (its `pf/sim/<scene>/control` resets the world to
 2. Place the tool for the policy's first push: lift, move over, lower, in bridge-sized steps.
 3. Record T frames. Each frame is the first perceived snapshot showing the world at least
    ``settle`` seconds after the previous command. Between frames, the policy's next displacement
-   goes to the bridge, and what the bridge applied (it clips to its limits) is stored as the action.
+   goes to the bridge, in steps under its limit where it is longer (a move through the air), and
+   what the bridge applied is stored as the action.
 
 Each frame stores:
 
@@ -163,11 +164,7 @@ class BusWorld:
         over = np.asarray(pos, dtype=float).copy()
         up[2] = over[2] = max(LIFT_Z, start[2])
         for a, b in ((start, up), (up, over), (over, np.asarray(pos, dtype=float))):
-            delta = b - a
-            n = max(1, int(np.ceil(np.linalg.norm(delta) / AIR_STEP - 1e-9)))
-            for _ in range(n):
-                self.step(delta / n)
-                time.sleep(CONTROL_PERIOD)
+            self.move(b - a)
 
     # --- what collection does ---------------------------------------------------------------------
     def state(self) -> RobotState:
@@ -177,7 +174,11 @@ class BusWorld:
         return state
 
     def step(self, displacement: np.ndarray) -> np.ndarray:
-        """Send one displacement; returns what the bridge applied (zeros when it refused)."""
+        """Send one displacement, a control period after the previous at the soonest (the bridge
+        rate-limits closer commands); returns what the bridge applied (zeros when it refused)."""
+        wait = self.last_sent + CONTROL_PERIOD - time.time()
+        if wait > 0:
+            time.sleep(wait)
         try:
             (ack,) = self.link.send(np.asarray(displacement, dtype=np.float64))
         except RobotUnavailable as exc:
@@ -185,9 +186,22 @@ class BusWorld:
         self.last_sent = time.time()
         if not ack.accepted:
             self.refused += 1
-            log.info("the bridge refused a step (%s); recorded as no motion", ack.reason)
+            reason = ack.reason.split(":")[0]
+            self.link.bus.faults.count(f"refused:{reason}", f"the bridge refused a step ({ack.reason}); recorded as "
+                                       "no motion")
             return np.zeros(3, np.float32)
         return np.asarray(ack.applied.value[:3], dtype=np.float32)
+
+    def move(self, displacement: np.ndarray) -> np.ndarray:
+        """A displacement of any length as steps the bridge takes (<= ``AIR_STEP``, one per control
+        period); returns what was applied in all. A policy's moves through the air (8 cm per frame)
+        are longer than one bridge step; its pushes (<= 2 cm) are one."""
+        displacement = np.asarray(displacement, dtype=float)
+        n = max(1, int(np.ceil(np.linalg.norm(displacement) / AIR_STEP - 1e-9)))
+        applied = np.zeros(3, np.float32)
+        for _ in range(n):
+            applied += self.step(displacement / n)
+        return applied
 
     def frame(self) -> tuple[ParticleSnapshot, ParticleSnapshot]:
         """The first (perceived, truth) pair whose world is at least ``settle`` s past the last command."""
@@ -214,7 +228,7 @@ def record_episode(opts: CollectOptions, world: BusWorld, seed: int) -> ds.Episo
     perceived, truths, poses, actions = [], [], [], []
     for t in range(opts.frames):
         if t > 0:
-            actions.append(world.step(policy.act(world, rng)))
+            actions.append(world.move(policy.act(world, rng)))
         snap, truth = world.frame()
         perceived.append(snap)
         truths.append(truth)
@@ -299,7 +313,7 @@ def collect(opts: CollectOptions, bus: Bus, progress: bool = True, stop: threadi
             log.debug("%s in %.1f s (%d steps refused so far)", name, time.monotonic() - t0, world.refused)
     finally:
         bar.close()
-    return ds.load_manifest(folder)
+    return {**ds.load_manifest(folder), "refused": world.refused}
 
 
 def run_collect(opts: CollectOptions, connect: str | None = None, credentials: str = "", ready_timeout: float = 180.0,
@@ -335,5 +349,6 @@ def run_collect(opts: CollectOptions, connect: str | None = None, credentials: s
         print(f"pf collect: {exc} (finished episodes are kept; rerun to resume)")
         return 1
     done = len(man["episodes"])
-    print(f"{done} of {opts.episodes} episodes in {opts.out}" + ("" if done == opts.episodes else " (stopped)"))
+    print(f"{done} of {opts.episodes} episodes in {opts.out}" + ("" if done == opts.episodes else " (stopped)")
+          + f"; {man['refused']} steps refused by the bridge")
     return 0 if done == opts.episodes else 130

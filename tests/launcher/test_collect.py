@@ -26,7 +26,7 @@ def test_collect_writes_checked_episodes_of_the_policy_through_the_bridge(tmp_pa
     proc = collect(out, 2, tmp_path / "creds")
     text, _ = proc.communicate(timeout=400)
     assert proc.returncode == 0, text[-3000:]
-    assert "2 of 2 episodes" in text
+    assert "2 of 2 episodes" in text and "; 0 steps refused by the bridge" in text
     assert verify_dataset(out) == []
     man = load_manifest(out)
     assert man["generator_version"] == "pf-collect-1" and man["settings"]["source"] == "pf collect"
