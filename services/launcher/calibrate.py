@@ -10,7 +10,8 @@ for the camera pose and reports the residual. The result goes to ``extrinsics.ya
 `pf perception --extrinsics`. When the frames carry the camera's true pose (the simulator's do),
 the error against it is reported too.
 
-Frames: the system's ``pf/camera/<cam>/stereo`` (the simulator's; a rig that publishes its camera there).
+Images: the system's ``pf/camera/<cam>/stereo`` (the simulator's), or on a rig a ZED-2i read directly
+over UVC (``--zed DEVICE --zed-calibration SN<serial>.conf``; stop perception first, it holds the camera).
 """
 
 from __future__ import annotations
@@ -131,38 +132,96 @@ class Arm:
                                  "or --turn inside its limits")
 
 
+@dataclasses.dataclass
+class Image:
+    """A left image to find the board in: its intrinsics and distortion, and the camera's true pose
+    when the source knows it (the simulator)."""
+
+    left: np.ndarray
+    K: np.ndarray
+    dist: np.ndarray | None = None
+    T_true: np.ndarray | None = None
+
+
 class Frames:
-    """Stereo frames of one camera; `after` waits for one taken after a moment."""
+    """Images of one camera as they arrive; `after` waits for one taken after a moment.
 
-    def __init__(self, bus: Bus, cam: str) -> None:
+    ``put`` is called by the source: the bus (`BusFrames`) or a ZED read directly (`ZedFrames`).
+    """
+
+    def __init__(self, name: str) -> None:
         self._cond = threading.Condition()
-        self._frames: list[tuple[float, StereoFrame]] = []
-        bus.subscribe(keys.camera_stereo(cam), StereoFrame, self._on_frame)
-        self.key = keys.camera_stereo(cam)
+        self._images: list[tuple[float, Image]] = []
+        self.name = name
 
-    def _on_frame(self, frame: StereoFrame, _key: str) -> None:
+    def put(self, image: Image) -> None:
         with self._cond:
-            self._frames = [*self._frames[-3:], (time.monotonic(), frame)]
+            self._images = [*self._images[-3:], (time.monotonic(), image)]
             self._cond.notify_all()
 
-    def after(self, t: float, timeout: float) -> StereoFrame:
-        """The second frame to arrive after monotonic time ``t``: the first may have been rendered
-        from the world before it (a renderer takes the newest state when it starts a frame)."""
+    def after(self, t: float, timeout: float) -> Image:
+        """The second image to arrive after monotonic time ``t``: the first may show the world before
+        it (a renderer takes the newest state when it starts a frame, a camera exposes before it sends)."""
         with self._cond:
-            ok = self._cond.wait_for(lambda: sum(at > t for at, _ in self._frames) >= 2, timeout)
+            ok = self._cond.wait_for(lambda: sum(at > t for at, _ in self._images) >= 2, timeout)
             if not ok:
-                raise CalibrateError(f"no stereo frames on {self.key} within {timeout:g} s")
-            return [f for at, f in self._frames if at > t][1]
+                raise CalibrateError(f"no images from {self.name} within {timeout:g} s")
+            return [image for at, image in self._images if at > t][1]
+
+    def close(self) -> None:
+        """Stop the source (default nothing)."""
 
 
-def calibrate(opts: CalibrateOptions, bus: Bus, stop: threading.Event | None = None) -> dict:
+class BusFrames(Frames):
+    """StereoFrames on ``pf/camera/<cam>/stereo`` (the simulator's, or a rig that publishes its camera)."""
+
+    def __init__(self, bus: Bus, cam: str) -> None:
+        super().__init__(keys.camera_stereo(cam))
+        bus.subscribe(self.name, StereoFrame, self._on_frame)
+
+    def _on_frame(self, frame: StereoFrame, _key: str) -> None:
+        simulated = frame.segmentation is not None  # a simulator's frame: its T_base_cam is the true pose
+        self.put(Image(np.asarray(frame.left), np.asarray(frame.K), None if frame.D is None else np.asarray(frame.D),
+                       np.asarray(frame.T_base_cam, float) if simulated else None))
+
+
+class ZedFrames(Frames):
+    """A ZED-2i read directly over UVC (perception's source), raw left images with the factory
+    calibration's intrinsics and distortion. Perception must not hold the camera meanwhile."""
+
+    def __init__(self, device: str, calibration: str) -> None:
+        from services.perception.sources import BadFrame, ZedUvcSource
+
+        super().__init__(f"ZED {device}")
+        self._source = ZedUvcSource(int(device) if device.isdigit() else device, calibration)
+        self._stop = threading.Event()
+
+        def read() -> None:
+            for frame in self._source.frames():
+                if self._stop.is_set():
+                    return
+                if not isinstance(frame, BadFrame):
+                    self.put(Image(frame.left, frame.calib.K_left, frame.calib.D_left))
+
+        self._thread = threading.Thread(target=read, name="zed-frames", daemon=True)
+        self._thread.start()
+
+    def close(self) -> None:
+        self._stop.set()
+        self._thread.join(2.0)
+        self._source.close()
+
+
+def calibrate(opts: CalibrateOptions, bus: Bus, stop: threading.Event | None = None,
+              frames: Frames | None = None) -> dict:
     """Visit the poses, solve, write ``opts.out``. Returns a report (also for the simulator's check).
 
     Raises:
         CalibrateError: too few views with the board, or the system failing.
     """
     stop = stop or threading.Event()
-    arm, frames = Arm(bus, opts.arm, opts.timeout), Frames(bus, opts.cam)
+    arm = Arm(bus, opts.arm, opts.timeout)
+    frames = frames or BusFrames(bus, opts.cam)
     tools, cams, truth, rows = [], [], None, []
     start = arm.pose()
     lifted = start.copy()
@@ -175,11 +234,10 @@ def calibrate(opts: CalibrateOptions, bus: Bus, stop: threading.Event | None = N
             raise CalibrateError("stopped")
         arm.move_to(pose)
         time.sleep(opts.settle)
-        frame = frames.after(time.monotonic(), opts.timeout)
+        image = frames.after(time.monotonic(), opts.timeout)
         T_base_tool = arm.pose()
-        found = handeye.detect_board(np.asarray(frame.left), np.asarray(frame.K))
-        if frame.segmentation is not None:  # a simulator's frame: its T_base_cam is the true camera pose
-            truth = np.asarray(frame.T_base_cam, float)
+        found = handeye.detect_board(image.left, image.K, image.dist)
+        truth = image.T_true if image.T_true is not None else truth
         if found is None:
             log.info("view %d: the board is not seen", i + 1)
             rows.append({"view": i + 1, "corners": 0})
@@ -205,8 +263,10 @@ def calibrate(opts: CalibrateOptions, bus: Bus, stop: threading.Event | None = N
 
 
 def run_calibrate(opts: CalibrateOptions, connect: str | None = None, credentials: str = "",
-                  ready_timeout: float = 180.0, task: str = "box_pushing") -> int:
-    """`pf calibrate` on the system at ``connect``, or on a simulated one it starts (the board on the tool)."""
+                  ready_timeout: float = 180.0, task: str = "box_pushing", zed: str | None = None,
+                  zed_calibration: str | None = None) -> int:
+    """`pf calibrate` on the system at ``connect``, or on a simulated one it starts (the board on the tool);
+    images from the bus, or with ``zed`` (a device) from a ZED read directly."""
     from services.common.endpoint import credentials_path
     from services.common.settings import ServiceSettings
     from services.launcher.system import DEFAULT_CREDENTIALS, SystemOptions
@@ -217,8 +277,13 @@ def run_calibrate(opts: CalibrateOptions, connect: str | None = None, credential
         if connect:
             settings = ServiceSettings(mode="client", connect=[connect], identity="operator",
                                        credentials=str(credentials_path(credentials)) if credentials else "")
-            with Bus.open(settings, "calibrate") as bus:
-                report = calibrate(opts, bus, stop)
+            frames = ZedFrames(zed, zed_calibration) if zed else None
+            try:
+                with Bus.open(settings, "calibrate") as bus:
+                    report = calibrate(opts, bus, stop, frames)
+            finally:
+                if frames is not None:
+                    frames.close()
         else:
             system = SystemOptions(task=task, planner=False, truth_particles=True, calibration=True,
                                    credentials=credentials or DEFAULT_CREDENTIALS)

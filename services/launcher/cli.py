@@ -99,6 +99,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     cal.add_argument("--cam", default="zed", help="camera name: frames on pf/camera/<cam>/stereo (default zed)")
     cal.add_argument("--connect", default=None, metavar="ENDPOINT", help="a running system's router; default: start "
                      "a simulated one with the board on the tool")
+    cal.add_argument("--zed", default=None, metavar="DEVICE", help="read a ZED-2i over UVC directly (a device "
+                     "index or path; with --connect, perception stopped) instead of pf/camera/<cam>/stereo")
+    cal.add_argument("--zed-calibration", default=None, metavar="FILE",
+                     help="the ZED's factory calibration SN<serial>.conf (with --zed)")
     cal.add_argument("--credentials", default=DEFAULT_CREDENTIALS,
                      help=f"logins (default {DEFAULT_CREDENTIALS}); calibrate logs in as operator")
     cal.add_argument("--ready-timeout", type=float, default=180.0, help="seconds to wait for its own system")
@@ -127,7 +131,11 @@ def _calibrate(args: argparse.Namespace) -> int:
     except ValueError as exc:
         print(f"pf calibrate: {exc}")
         return 2
-    return run_calibrate(opts, connect=args.connect, credentials=args.credentials, ready_timeout=args.ready_timeout)
+    if args.zed and not (args.connect and args.zed_calibration):
+        print("pf calibrate: --zed needs --connect (the rig's bus) and --zed-calibration")
+        return 2
+    return run_calibrate(opts, connect=args.connect, credentials=args.credentials, ready_timeout=args.ready_timeout,
+                         zed=args.zed, zed_calibration=args.zed_calibration)
 
 
 def _options(args: argparse.Namespace, planner: bool = True):

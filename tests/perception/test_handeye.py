@@ -70,3 +70,31 @@ def test_the_board_is_found_where_it_is_in_an_image(tmp_path):
     assert mm < 3 and deg < 1.0, (mm, deg)  # one view of a resampled texture
     result = he.HandEyeResult(T, np.eye(4), np.array([0.2, 0.3]), np.array([0.01, 0.02]), 2)
     np.testing.assert_allclose(load_extrinsics(he.write_extrinsics(tmp_path / "x.yaml", result)), T, atol=1e-6)
+
+
+def test_calibrate_reads_the_board_from_a_zed_side_by_side_stream(tmp_path):
+    """`pf calibrate --zed`'s reader: raw left images of a ZED (here its side-by-side video) with the factory
+    calibration's intrinsics and distortion, in which the board is found."""
+    from services.launcher.calibrate import ZedFrames
+    from tests.perception.test_calibration import ZED_CONF
+    from tests.perception.test_sources import _sbs_video
+
+    conf = tmp_path / "SN1234.conf"
+    conf.write_text(ZED_CONF)
+    from services.perception.calibration import read_zed_conf
+
+    K = read_zed_conf(conf, "HD").K_left
+    img = board_image()
+    S = np.array([[0.16 / img.shape[1], 0, -0.01], [0, 0.16 / img.shape[1], -0.01], [0, 0, 1]])
+    H = K @ np.column_stack([np.eye(3)[:, 0], np.eye(3)[:, 1], [-0.07, -0.05, 0.6]]) @ S
+    left = cv2.cvtColor(cv2.warpPerspective(img, H, (1280, 720), borderValue=128), cv2.COLOR_GRAY2RGB)
+    _sbs_video(tmp_path / "zed.avi", [(left, left)] * 40)
+    frames = ZedFrames(str(tmp_path / "zed.avi"), str(conf))
+    try:
+        image = frames.after(0.0, timeout=10.0)
+    finally:
+        frames.close()
+    np.testing.assert_allclose(image.K, K)
+    assert image.T_true is None and image.dist is not None
+    found = he.detect_board(image.left, image.K, image.dist)
+    assert found is not None and found[1] >= 20
