@@ -124,6 +124,16 @@ def _record(args: argparse.Namespace) -> int:
     recorder = McapRecorder(config)
 
     def main(settings: ServiceSettings, bus) -> None:
+        if settings.credentials:  # a secured bus refuses a subscription broader than what the identity may read
+            from services.common import security
+
+            identity = settings.identity or "operator"
+            allowed, refused = security.readable(identity, config.keys)
+            if refused:
+                print(f"pf record: {identity} may not read {', '.join(refused)}; not recorded", file=sys.stderr)
+            if allowed != config.keys:
+                print(f"pf record: as {identity}: {', '.join(allowed)}", flush=True)
+            config.keys = allowed
         try:
             record_main(recorder, bus)
         finally:

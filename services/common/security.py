@@ -118,6 +118,25 @@ def capabilities(sim_publishes_particles: bool = False) -> dict[str, dict[str, t
     return caps
 
 
+def readable(identity: str, wanted: list[str]) -> tuple[list[str], list[str]]:
+    """The subscriptions of ``wanted`` key expressions the router lets ``identity`` declare, and those it
+    would refuse. A subscription broader than a rule (``pf/**`` against ``pf/camera/*/stereo``) is
+    refused whole, so each wanted key is narrowed to the rules it includes."""
+    import zenoh
+
+    rules = capabilities(sim_publishes_particles=True).get(identity, {}).get("sub", ())
+    allowed: list[str] = []
+    refused: list[str] = []
+    for key in wanted:
+        expr = zenoh.KeyExpr(key)
+        inside = [key] if any(zenoh.KeyExpr(r).includes(expr) for r in rules) else []
+        narrowed = inside or [r for r in rules if expr.includes(zenoh.KeyExpr(r))]
+        allowed += [k for k in narrowed if k not in allowed]
+        if not narrowed:
+            refused.append(key)
+    return allowed, refused
+
+
 def access_control(sim_publishes_particles: bool = False) -> dict:
     """The router's ``access_control`` configuration block (Zenoh 1.x): deny by default, one
     subject per identity (its login name), one rule per identity, verb and direction."""

@@ -214,3 +214,15 @@ def test_pf_credentials_command_writes_a_folder(tmp_path):
     assert security.read_secret(tmp_path / "c", "viewer")[0] == "viewer"
     zenohd = (tmp_path / "c" / "router" / "zenohd.json5").read_text()
     assert '"default_permission": "deny"' in zenohd and "dictionary_file" in zenohd
+
+
+def test_a_recorder_asks_for_what_its_identity_may_read():
+    """The router refuses a subscription broader than a rule whole (`pf/**` against `pf/camera/*/stereo`):
+    `pf record` narrows its keys to the identity's rules, and says which it may not read at all."""
+    from services.common.security import readable
+
+    allowed, refused = readable("viewer", ["pf/**"])
+    assert {"pf/camera/*/stereo", "pf/planner/*/plan", "pf/particles/**", "pf/robot/*/state"} <= set(allowed)
+    assert not refused and "pf/**" not in allowed
+    allowed, refused = readable("viewer", ["pf/particles/demo", "pf/robot/*/command"])
+    assert allowed == ["pf/particles/demo"] and refused == ["pf/robot/*/command"]
