@@ -93,8 +93,8 @@ def main(argv: list[str] | None = None) -> int:
     both = sorted(set(recorded) & set(fresh))
     distances = []
     for seq in both:
-        a = torch.as_tensor(np.asarray(recorded[seq].points), dtype=torch.float32)[None]
-        b = torch.as_tensor(np.asarray(fresh[seq].points), dtype=torch.float32)[None]
+        a = torch.as_tensor(np.array(recorded[seq].points), dtype=torch.float32)[None]
+        b = torch.as_tensor(np.array(fresh[seq].points), dtype=torch.float32)[None]
         distances.append(float(chamfer_hausdorff(a, b)[0][0]) if a.shape[1] and b.shape[1] else float("nan"))
     print(f"fresh perception: {len(fresh)} snapshots; {len(both)} frames matched by seq")
     if distances:
