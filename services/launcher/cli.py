@@ -33,6 +33,15 @@ def _system_arguments(p: argparse.ArgumentParser, tasks: tuple[str, ...]) -> Non
                    help=f"logins of every process (`pf credentials`; made on first use; default {DEFAULT_CREDENTIALS})")
 
 
+def _live_system_arguments(p: argparse.ArgumentParser, command: str) -> None:
+    """The flags of a tool that works on a running system or starts its own (collect, calibrate)."""
+    p.add_argument("--connect", default=None, metavar="ENDPOINT",
+                   help="a running system's router (the bus: line of pf up, or a rig's); default: start a simulated one")
+    p.add_argument("--credentials", default=DEFAULT_CREDENTIALS,
+                   help=f"logins (`pf credentials`; default {DEFAULT_CREDENTIALS}); {command} logs in as operator")
+    p.add_argument("--ready-timeout", type=float, default=180.0, help="seconds to wait for its own system")
+
+
 def register(sub: argparse._SubParsersAction) -> None:
     up = sub.add_parser(
         "up", help="start the whole system on loopback Zenoh (sim, perception, world model, planner, bridges)",
@@ -73,11 +82,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     collect.add_argument("--settle", type=float, default=0.15,
                          help="seconds after a command before a frame may show its outcome (default 0.15)")
     collect.add_argument("--scene", default="demo", help="scene name used in every key (default demo)")
-    collect.add_argument("--connect", default=None, metavar="ENDPOINT",
-                         help="a running system's router (e.g. the bus: line of pf up); default: start one")
-    collect.add_argument("--credentials", default=DEFAULT_CREDENTIALS,
-                         help=f"logins (`pf credentials`; default {DEFAULT_CREDENTIALS}); collect logs in as operator")
-    collect.add_argument("--ready-timeout", type=float, default=180.0, help="seconds to wait for its own system")
+    _live_system_arguments(collect, "collect")
     collect.add_argument("--no-progress", action="store_true", help="no progress bar")
     collect.set_defaults(func=_collect)
     cal = sub.add_parser(
@@ -97,15 +102,11 @@ def register(sub: argparse._SubParsersAction) -> None:
     cal.add_argument("--seed", type=int, default=0, help="seed of the poses (default 0)")
     cal.add_argument("--arm", default="left", help="the arm carrying the board (default left)")
     cal.add_argument("--cam", default="zed", help="camera name: frames on pf/camera/<cam>/stereo (default zed)")
-    cal.add_argument("--connect", default=None, metavar="ENDPOINT", help="a running system's router; default: start "
-                     "a simulated one with the board on the tool")
     cal.add_argument("--zed", default=None, metavar="DEVICE", help="read a ZED-2i over UVC directly (a device "
                      "index or path; with --connect, perception stopped) instead of pf/camera/<cam>/stereo")
     cal.add_argument("--zed-calibration", default=None, metavar="FILE",
                      help="the ZED's factory calibration SN<serial>.conf (with --zed)")
-    cal.add_argument("--credentials", default=DEFAULT_CREDENTIALS,
-                     help=f"logins (default {DEFAULT_CREDENTIALS}); calibrate logs in as operator")
-    cal.add_argument("--ready-timeout", type=float, default=180.0, help="seconds to wait for its own system")
+    _live_system_arguments(cal, "calibrate")
     cal.set_defaults(func=_calibrate)
 
 
