@@ -7,12 +7,11 @@ from __future__ import annotations
 import json
 import signal
 import subprocess
-import time
 
 import numpy as np
 
 from services.sim.dataset import episode_paths, load_manifest, read_episode, verify_dataset
-from tests.conftest import REPO, pf_command
+from tests.conftest import REPO, pf_command, wait_until
 
 
 def collect(out, episodes: int, creds, *extra: str) -> subprocess.Popen:
@@ -45,11 +44,12 @@ def test_collect_writes_checked_episodes_of_the_policy_through_the_bridge(tmp_pa
 def test_an_interrupted_collect_keeps_its_episodes_and_resumes(tmp_path):
     out, creds = tmp_path / "data", tmp_path / "creds"
     proc = collect(out, 4, creds)
-    deadline = time.monotonic() + 300
-    while time.monotonic() < deadline and proc.poll() is None:
-        if (out / "manifest.json").exists() and len(json.loads((out / "manifest.json").read_text())["episodes"]) >= 1:
-            break
-        time.sleep(0.2)
+
+    def one_written() -> bool:
+        man = out / "manifest.json"
+        return proc.poll() is not None or (man.exists() and len(json.loads(man.read_text())["episodes"]) >= 1)
+
+    assert wait_until(one_written, 300)
     proc.send_signal(signal.SIGINT)
     text, _ = proc.communicate(timeout=60)
     first = {e["file"]: e["sha256"] for e in load_manifest(out)["episodes"]}

@@ -16,7 +16,7 @@ import httpx
 import numpy as np
 import pytest
 
-from tests.conftest import free_port
+from tests.conftest import free_port, wait_until
 from tests.launcher.up_helpers import start_up, stop_up
 
 CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
@@ -62,10 +62,8 @@ def planning(tmp_path_factory):
     try:
         reply = httpx.post(url + "goal", json={"object_id": 1, "pose": [0.5, 0.05, 0.6], "start": True}, timeout=10)
         assert reply.status_code == 200, reply.text
-        deadline = time.monotonic() + 120
-        while time.monotonic() < deadline and len(httpx.get(url + "plan/history", timeout=5).json()) < 3:
-            time.sleep(0.5)
-        assert len(httpx.get(url + "plan/history", timeout=5).json()) >= 3, "".join(lines[-40:])
+        assert wait_until(lambda: len(httpx.get(url + "plan/history", timeout=5).json()) >= 3, 120, poll=0.5), \
+            "".join(lines[-40:])
         yield url
     finally:
         stop_up(proc)
