@@ -46,6 +46,12 @@ services:
       - ../models:/app/models:ro
       - ../data:/app/data
       - ../.pf/credentials/sim.secret:/run/pf-credentials/sim.secret:ro
+    healthcheck:  # its liveliness token: declared once it can do its job
+      test: ["CMD", "pf", "bus", "alive", "sim", "--identity", "sim", "--wait", "3"]
+      interval: 10s
+      timeout: 8s
+      retries: 3
+      start_period: 60s
 
   perception:
     <<: *pf-service
@@ -55,6 +61,17 @@ services:
       - ../models:/app/models:ro
       - ../data:/app/data
       - ../.pf/credentials/perception.secret:/run/pf-credentials/perception.secret:ro
+    healthcheck:  # its liveliness token: declared once it can do its job
+      test: ["CMD", "pf", "bus", "alive", "perception", "--identity", "perception", "--wait", "3"]
+      interval: 10s
+      timeout: 8s
+      retries: 3
+      start_period: 60s
+    depends_on:
+      zenoh:
+        condition: service_started
+      sim:
+        condition: service_healthy
 
   bridge-left:
     <<: *pf-service
@@ -63,6 +80,17 @@ services:
       - ../models:/app/models:ro
       - ../data:/app/data
       - ../.pf/credentials/bridge-left.secret:/run/pf-credentials/bridge-left.secret:ro
+    healthcheck:  # its liveliness token: declared once it can do its job
+      test: ["CMD", "pf", "bus", "alive", "robot_bridge", "--identity", "bridge-left", "--wait", "3"]
+      interval: 10s
+      timeout: 8s
+      retries: 3
+      start_period: 60s
+    depends_on:
+      zenoh:
+        condition: service_started
+      sim:
+        condition: service_healthy
 
   worldmodel:
     <<: *pf-service
@@ -72,6 +100,12 @@ services:
       - ../models:/app/models:ro
       - ../data:/app/data
       - ../.pf/credentials/worldmodel.secret:/run/pf-credentials/worldmodel.secret:ro
+    healthcheck:  # its liveliness token: declared once it can do its job
+      test: ["CMD", "pf", "bus", "alive", "worldmodel", "--identity", "worldmodel", "--wait", "3"]
+      interval: 10s
+      timeout: 8s
+      retries: 3
+      start_period: 60s
 
   planner:
     <<: *pf-service
@@ -82,6 +116,15 @@ services:
       - ../models:/app/models:ro
       - ../data:/app/data
       - ../.pf/credentials/planner.secret:/run/pf-credentials/planner.secret:ro
+    depends_on:
+      zenoh:
+        condition: service_started
+      worldmodel:
+        condition: service_healthy
+      bridge-left:
+        condition: service_healthy
+      perception:
+        condition: service_healthy
     environment:
       <<: *pf-env
       # the API listens beyond loopback inside the container, so it requires a token

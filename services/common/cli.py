@@ -48,6 +48,16 @@ def register(sub: argparse._SubParsersAction) -> None:
     endpoint.add_argument("--wait", type=float, default=0.0, metavar="SECONDS",
                           help="wait up to SECONDS for a `pf up` to be up (default 0: answer at once)")
     endpoint.set_defaults(func=_bus_endpoint)
+    alive = bus_sub.add_parser(
+        "alive", help="exit 0 when a service's liveliness token is on the bus (a container's health check)",
+        description="Look for the liveliness token pf/alive/<SERVICE>/<instance> on the bus for up to --wait seconds; "
+        "exit 0 and print it when found, 1 when not. A service declares its token once it can do its job (the "
+        "planner: its API serving), so this is what a health check asks. In a container, log in with the "
+        "container's own identity (--identity), whose secret is the one mounted there.")
+    alive.add_argument("service", help="service name on the bus: sim, perception, worldmodel, planner, robot_bridge")
+    alive.add_argument("--wait", type=float, default=5.0, metavar="SECONDS", help="how long to look (default 5)")
+    build_parser("bus alive", ServiceSettings, parser=alive)
+    alive.set_defaults(func=_bus_alive)
     _register_recording(sub, build_parser)
     cred = sub.add_parser(
         "credentials", help="make the logins and access control of a secured bus",
@@ -208,6 +218,35 @@ def _bus_endpoint(args: argparse.Namespace) -> int:
                 print(f"pf bus endpoint: {exc}", file=sys.stderr)
                 return 1
         time.sleep(0.2)
+
+
+def _bus_alive(args: argparse.Namespace) -> int:
+    import sys
+    import time
+
+    from services.common import keys
+    from services.common.bus import Bus
+    from services.common.settings import settings_from_args
+
+    try:
+        settings = settings_from_args(ServiceSettings, args)
+        pattern = (keys.alive(args.service, settings.instance) if settings.instance
+                   else f"{keys.ROOT}/alive/{keys.chunk(args.service, 'service')}/*")
+        with Bus.open(settings, "healthcheck", announce=False) as bus:
+            deadline = time.monotonic() + args.wait
+            while True:
+                tokens = bus.alive(pattern, timeout=min(1.0, max(args.wait, 0.1)))
+                if tokens:
+                    print(" ".join(tokens))
+                    return 0
+                if time.monotonic() >= deadline:
+                    break
+                time.sleep(0.2)
+    except (ConnectionError, ValueError) as exc:
+        print(f"pf bus alive: {exc}", file=sys.stderr)
+        return 1
+    print(f"pf bus alive: no {pattern} on the bus within {args.wait:g} s", file=sys.stderr)
+    return 1
 
 
 def _bench(args: argparse.Namespace) -> int:

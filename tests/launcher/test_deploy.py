@@ -96,3 +96,28 @@ def test_services_are_logged_in_clients_of_a_secured_router(tmp_path):
     assert "healthz" in " ".join(planner["healthcheck"]["test"])
     assert "127.0.0.1:8700:8700" in planner["ports"]
     assert planner["environment"]["PF_API_TOKEN"].startswith("${PF_API_TOKEN")
+
+
+def test_every_service_is_healthy_by_its_own_token_and_starts_after_what_it_needs():
+    """Each service's health check asks for its own liveliness token, logged in as its own identity (the
+    one secret in its container); a service starts once what it uses is healthy, not merely started."""
+    from services.common import security
+    from services.launcher.system import SERVICE_OF_COMMAND
+
+    services = load("docker-compose.yml")["services"]
+    parser = build_parser()
+    for name, svc in services.items():
+        if name == "zenoh":
+            continue
+        test = svc["healthcheck"]["test"]
+        assert test[0] == "CMD", name
+        if name == "planner":  # the API the user reaches; its token is declared once that API serves
+            assert "8700/healthz" in " ".join(test)
+        else:
+            args = parser.parse_args(test[2:])
+            assert test[1:4] == ["pf", "bus", "alive"] and args.service == SERVICE_OF_COMMAND[svc["command"][1]], name
+            assert args.identity == name and name in security.IDENTITIES, name
+        for dep, cond in svc["depends_on"].items():
+            assert cond["condition"] == ("service_started" if dep == "zenoh" else "service_healthy"), (name, dep)
+    assert set(services["planner"]["depends_on"]) == {"zenoh", "worldmodel", "bridge-left", "perception"}
+    assert set(services["perception"]["depends_on"]) == {"zenoh", "sim"}
