@@ -14,9 +14,13 @@ RUN apt-get update \
 WORKDIR /app
 # torch first, from the chosen index, so the package install cannot pull another build
 RUN pip install "torch==${TORCH_VERSION}" --index-url "${TORCH_INDEX}"
+# then every other dependency at the exact version of the lock (scripts/lock.sh refreshes it), so two
+# builds install the same versions; the package itself adds nothing to resolve
+COPY deploy/requirements.lock ./
+RUN pip install -r requirements.lock
 COPY pyproject.toml README.md ./
 COPY services ./services
-RUN pip install .
+RUN pip install --no-deps .
 COPY models ./models
 
 # every container runs one `pf` subcommand (see docker-compose.yml)

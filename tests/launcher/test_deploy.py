@@ -121,3 +121,26 @@ def test_every_service_is_healthy_by_its_own_token_and_starts_after_what_it_need
             assert cond["condition"] == ("service_started" if dep == "zenoh" else "service_healthy"), (name, dep)
     assert set(services["planner"]["depends_on"]) == {"zenoh", "worldmodel", "bridge-left", "perception"}
     assert set(services["perception"]["depends_on"]) == {"zenoh", "sim"}
+
+
+def test_the_image_installs_the_lock_and_the_lock_pins_every_dependency():
+    """Two builds install the same versions: every dependency, direct or not, is pinned exactly in
+    deploy/requirements.lock, which the image installs before the package (with --no-deps)."""
+    import re
+
+    from packaging.requirements import Requirement
+
+    lock = (REPO / "deploy" / "requirements.lock").read_text().splitlines()
+    pins = dict(line.split("==") for line in lock if line and not line.startswith("#"))
+    assert all(re.fullmatch(r"[A-Za-z0-9_.-]+", n) and re.fullmatch(r"[0-9][0-9A-Za-z.+!-]*", v) for n, v in pins.items())
+    norm = {re.sub(r"[-_.]+", "-", n).lower() for n in pins}
+    import tomllib
+
+    deps = tomllib.loads((REPO / "pyproject.toml").read_text())["project"]["dependencies"]
+    for dep in deps:
+        name = re.sub(r"[-_.]+", "-", Requirement(dep).name).lower()
+        assert name == "torch" or name in norm, name  # torch: the Dockerfile's TORCH_VERSION, from its index
+    assert "torch" not in norm
+    dockerfile = (REPO / "deploy" / "Dockerfile").read_text()
+    assert "pip install -r requirements.lock" in dockerfile and "pip install --no-deps ." in dockerfile
+    assert dockerfile.index("requirements.lock") < dockerfile.index("pip install --no-deps .")
