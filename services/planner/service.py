@@ -21,7 +21,7 @@ from services.common import keys
 from services.common.bus import Bus
 from services.common.runner import StartError
 from services.common.logs import FaultCounter
-from services.common.messages import Goal, ParticleSnapshot, Plan
+from services.common.messages import Goal, ParticleSnapshot, Plan, Stats
 from services.common.service import Service, serve
 from services.planner.app import Readiness, create_app
 from services.planner.controller import Controller, ControllerConfig, arms_without_tool
@@ -234,16 +234,20 @@ class PlannerService(Service):
         """Serve the HTTP API on the bound ``sock`` (from `bind_http`)."""
         self.server = serve_http(self.app, self.settings.http_host, self.settings.http_port, sock)
 
+    def stats(self) -> Stats:
+        self._status = self.controller.status()  # one snapshot of the controller for the whole message
+        return super().stats()
+
     def counters(self) -> dict[str, int]:
-        return dict(self.controller.status().counters)
+        return dict(self._status.counters)
 
     def timings(self) -> dict[str, float]:
-        status = self.controller.status()
+        status = self._status
         return {k: v for k, v in (("step_latency_s", status.step_latency_s), ("snapshot_age_s", status.snapshot_age_s))
                 if v is not None}
 
     def info(self) -> dict:
-        status = self.controller.status()
+        status = self._status
         return {"state": status.state, "reason": status.reason, "iteration": status.iteration, "model": status.model}
 
     def fault_counters(self) -> list[FaultCounter]:
