@@ -50,7 +50,9 @@ def register(sub: argparse._SubParsersAction) -> None:
         "train", help="train a world model (ParticleFormer, its CD-only ablation, GBND) on a dataset",
         description="Train a world model with the k-step hybrid loss on a dataset folder written by "
         "`pf datagen`. Writes model.pt, best.pt, last.pt, log.jsonl and loss.png into --out. Rerunning "
-        "the same command after an interruption resumes from --out/last.pt.")
+        "the same command after an interruption resumes from --out/last.pt. Data-parallel over N processes: "
+        "`torchrun --nproc-per-node N $(which pf) train ...` (gloo on the CPU, NCCL with --device cuda; "
+        "--batch-size stays the global batch, split over the processes).")
     p.add_argument("--task", required=True, help="task name; must match the dataset's manifest")
     p.add_argument("--data", required=True, help="dataset folder (with manifest.json)")
     p.add_argument("--model", default="particleformer", choices=_KINDS,
@@ -75,7 +77,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                    "--net n_layers=4 for ParticleFormer); applied last")
     p.add_argument("--seed", type=int, help="seed (default 0)")
     p.add_argument("--device", help="auto (default), cpu, cuda, cuda:N")
-    p.add_argument("--threads", type=int, help="torch CPU threads (cpu preset: 1; 0 = torch's choice)")
+    p.add_argument("--threads", type=int, help="torch CPU threads per process (cpu preset: 1; 0 = torch's "
+                   "choice, or the cores divided among torchrun's processes)")
     p.add_argument("--max-minutes", type=float, help="stop after this long (0 = no limit)")
     p.add_argument("--loss-groups", choices=("cloud", "material"),
                    help="match the hybrid loss over the whole cloud (the paper, default) or per material "
@@ -162,6 +165,8 @@ def _train(args: argparse.Namespace) -> int:
     except (ValueError, FileNotFoundError) as e:
         log.error("%s", e)
         return 2
+    if res.rank:
+        return 0  # rank 0 reports for a data-parallel run
     m = res.metrics
     print(f"{res.model_path}  epochs {m['epochs_run']}  best epoch {m['epoch']}  val CD {m['val_cd']:.5f}  "
           f"val HD {m['val_hd']:.5f}" + (f"  val MSE {m['val_mse']:.6f}" if "val_mse" in m else ""))

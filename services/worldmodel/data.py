@@ -151,10 +151,22 @@ class EpisodeWindows:
             target=self.points[e.unsqueeze(1), steps], target_mask=self.valid[e.unsqueeze(1), steps],
             corresponds=self.source == "truth")
 
-    def sample(self, batch_size: int, generator: torch.Generator) -> Window:
-        """A random batch of windows (random episodes and start frames), drawn with ``generator``."""
-        idx = torch.randint(len(self), (batch_size,), generator=generator)
-        return self.batch(idx)
+    def sample(self, batch_size: int, generator: torch.Generator, shard: tuple[int, int] = (0, 1)) -> Window:
+        """A random batch of windows (random episodes and start frames), drawn with ``generator``.
+
+        Args:
+            batch_size: windows of the whole (global) batch.
+            generator: the sampling stream; every process of a data-parallel run holds the same one.
+            shard: ``(rank, world_size)``: the rank-th of ``world_size`` contiguous equal slices of
+                the global batch (the default is all of it). The processes draw the same indices
+                and keep disjoint slices, so together they train on the batch one process would.
+        """
+        rank, world = shard
+        if batch_size % world or not 0 <= rank < world:
+            raise ValueError(f"shard {shard} does not split a batch of {batch_size}")
+        idx = torch.randint(len(self), (batch_size,), generator=generator)  # (B,)
+        per = batch_size // world
+        return self.batch(idx[rank * per:(rank + 1) * per])
 
     def normalization(self) -> dict:
         """Statistics for ``Normalizer.set``: centre and scale of positions, motion and displacement."""

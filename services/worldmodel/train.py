@@ -16,6 +16,10 @@ Output folder:
 - ``loss.png``: train and validation loss per epoch.
 
 CPU and CUDA share this code path: the data lives on the training device as padded tensors.
+
+Several processes (``torchrun --nproc-per-node N $(which pf) train ...``) train one model with
+DistributedDataParallel, the global batch split over them (see ``distributed``); the run, its
+output folder and its checkpoints are the ones one process would make.
 """
 
 from __future__ import annotations
@@ -33,6 +37,8 @@ from tqdm import tqdm
 
 from services.sim import dataset as ds
 from services.worldmodel import checkpoint as ckpt_io
+from services.worldmodel import distributed
+from services.worldmodel.distributed import Replicas
 from services.worldmodel.data import SOURCES, EpisodeWindows, load_split
 from services.worldmodel.losses import correspondence_loss, hybrid_loss, rollout_metrics
 from services.worldmodel.registry import get_arch, model_kind
@@ -53,7 +59,8 @@ class TrainConfig:
         temperature: soft-Hausdorff temperature in metres.
         smooth: pseudo-Huber epsilon (metres) of the loss's NN distances (see ``losses``); 0 = off.
         k: rollout steps per window (paper: 5).
-        batch_size: windows per iteration.
+        batch_size: windows per iteration (the global batch: split over the processes of a
+            data-parallel run, so it must be a multiple of their number).
         epochs: epochs of ``steps_per_epoch`` iterations each.
         steps_per_epoch: optimizer steps per epoch.
         lr: peak learning rate; weight_decay: AdamW decay (matrices only).
@@ -64,7 +71,8 @@ class TrainConfig:
         source: ``truth`` (ground-truth particles) or ``perceived`` (perceived clouds, no correspondence).
         val_windows: fixed validation windows evaluated after every epoch.
         net: overrides of the architecture config (e.g. ``{"d_model": 128}``).
-        threads: torch CPU threads (0 = leave torch's default).
+        threads: torch CPU threads per process (0 = torch's default for one process; with
+            several processes on a machine, its cores divided among them).
         max_minutes: stop cleanly after this long (0 = no limit); ``model.pt`` is still written.
         loss_groups: ``cloud`` (Eq. 6 over the whole cloud, as the paper) or ``material`` (Eq. 6
             per material, averaged; see ``losses``). Validation uses the same loss.
@@ -129,21 +137,19 @@ class TrainConfig:
 
 @dataclasses.dataclass
 class TrainResult:
-    """What ``train`` produced: paths, the per-epoch history and the final metrics."""
+    """What ``train`` produced: paths, the per-epoch history and the final metrics (the same in
+    every process of a data-parallel run; ``rank`` says which process this is)."""
 
     model_path: Path
     history: list[dict]
     metrics: dict
     resumed_from_epoch: int
+    rank: int = 0
 
 
 def resolve_device(device: str) -> torch.device:
-    if device == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    dev = torch.device(device)
-    if dev.type == "cuda" and not torch.cuda.is_available():
-        raise ValueError(f"device {device!r} requested but CUDA is not available")
-    return dev
+    """``auto`` (CUDA if present), ``cpu``, ``cuda``, ``cuda:1`` as a device of one process."""
+    return distributed.resolve_device(device, Replicas())
 
 
 def lr_factor(step: int, cfg: TrainConfig) -> float:
@@ -215,10 +221,17 @@ def evaluate_no_motion(windows: EpisodeWindows, index: torch.Tensor, alpha: floa
 
 
 def train_step(net: torch.nn.Module, opt: torch.optim.Optimizer, sched, windows: EpisodeWindows, cfg: TrainConfig,
-               gen: torch.Generator) -> float:
+               gen: torch.Generator, replicas: Replicas = Replicas()) -> float:
     """One optimizer step of ``train``: sample ``cfg.batch_size`` windows with ``gen``, k-step
-    rollout, hybrid loss, backward, gradient clipping, AdamW and schedule step. Returns the loss."""
-    w = windows.sample(cfg.batch_size, gen)
+    rollout, hybrid loss, backward, gradient clipping, AdamW and schedule step.
+
+    With several ``replicas`` ``net`` is a ``distributed.DistributedRollout``: this process rolls
+    out its shard of the global batch, backward averages the gradients over the processes.
+
+    Returns:
+        the loss of the global batch (the same in every process).
+    """
+    w = windows.sample(cfg.batch_size, gen, replicas.shard)
     pred = net.rollout(w.obj_x, w.material, w.tool_x, w.tool_arm, w.actions, w.obj_mask, w.tool_mask)
     groups = w.material if cfg.loss_groups == "material" else None
     loss = hybrid_loss(pred, w.target, w.obj_mask, w.target_mask, cfg.alpha, cfg.temperature, cfg.smooth, groups=groups)
@@ -231,7 +244,7 @@ def train_step(net: torch.nn.Module, opt: torch.optim.Optimizer, sched, windows:
         torch.nn.utils.clip_grad_norm_(net.parameters(), cfg.grad_clip, foreach=True)
     opt.step()
     sched.step()
-    return loss.detach().item()
+    return replicas.mean(loss.detach())
 
 
 def validation_index(n_windows: int, seed: int, val_windows: int) -> torch.Tensor:
@@ -311,7 +324,8 @@ def _initial_network(cfg: TrainConfig, arch: str, materials: list[int], action_d
 
 
 def train(data_dir: str | Path, out_dir: str | Path, cfg: TrainConfig, task: str | None = None,
-          restart: bool = False, progress: bool = True, stop_after_epochs: int | None = None) -> TrainResult:
+          restart: bool = False, progress: bool = True, stop_after_epochs: int | None = None,
+          replicas: Replicas | None = None) -> TrainResult:
     """Train (or resume training) a world model on a dataset folder.
 
     Args:
@@ -321,26 +335,49 @@ def train(data_dir: str | Path, out_dir: str | Path, cfg: TrainConfig, task: str
         cfg: training configuration.
         task: expected task name; a mismatch with the manifest raises ValueError.
         restart: ignore an existing ``last.pt`` and start over.
-        progress: show a tqdm bar with the running loss.
+        progress: show a tqdm bar with the running loss (rank 0 only).
         stop_after_epochs: stop after this many epochs of this call (simulates an interruption).
+        replicas: this process's place in a data-parallel run; None reads torchrun's environment
+            (one process without it). The process group is joined here unless it is up already.
 
     Returns:
-        TrainResult; ``model.pt`` is written also when the time budget stops training early.
+        TrainResult (the same in every process); ``model.pt`` is written also when the time
+        budget stops training early.
 
     Raises:
-        ValueError: task mismatch, empty train split, or a ``last.pt`` of another kind or dataset.
+        ValueError: task mismatch, empty train split, a ``last.pt`` of another kind or dataset, or a
+            batch that does not split over the processes.
     """
-    data_dir, out_dir = Path(data_dir), Path(out_dir)
+    replicas = distributed.from_env() if replicas is None else replicas
+    replicas.local_batch(cfg.batch_size)  # fail before any process group is up
+    device = distributed.resolve_device(cfg.device, replicas)
+    threads = cfg.threads or (replicas.default_threads() if replicas.local_world_size > 1 else 0)
+    if threads:
+        torch.set_num_threads(threads)
+        if threads * replicas.local_world_size > distributed.available_cores() and replicas.is_main:
+            log.warning("%d processes x %d threads on %d cores: they will spin against each other",
+                        replicas.local_world_size, threads, distributed.available_cores())
+    started = distributed.start(replicas, device)
+    try:
+        return _train(Path(data_dir), Path(out_dir), cfg, task, restart, progress, stop_after_epochs, replicas,
+                      device)
+    finally:
+        if started:
+            distributed.stop()
+
+
+def _train(data_dir: Path, out_dir: Path, cfg: TrainConfig, task: str | None, restart: bool, progress: bool,
+           stop_after_epochs: int | None, replicas: Replicas, device: torch.device) -> TrainResult:
+    """``train`` in each process, the process group (if any) up."""
     manifest = ds.load_manifest(data_dir)
     if task and manifest["task"] != task:
         raise ValueError(f"dataset {data_dir} holds task {manifest['task']!r}, not {task!r}")
     task = manifest["task"]
-    if cfg.threads:
-        torch.set_num_threads(cfg.threads)
-    device = resolve_device(cfg.device)
     kind = model_kind(cfg.kind)
     arch = get_arch(kind.arch)
-    out_dir.mkdir(parents=True, exist_ok=True)
+    main = replicas.is_main
+    if main:
+        out_dir.mkdir(parents=True, exist_ok=True)
     last_path = out_dir / "last.pt"
     dataset_info = {"path": str(data_dir.resolve()), "manifest_sha256": ckpt_io.manifest_sha256(data_dir),
                     "generator_version": manifest["generator_version"], "episodes": len(manifest["episodes"]),
@@ -351,7 +388,8 @@ def train(data_dir: str | Path, out_dir: str | Path, cfg: TrainConfig, task: str
         raise ValueError(f"dataset {data_dir} has no train episodes")
     val_w = load_split(data_dir, "val", cfg.k, cfg.source, device)
     if val_w is None:
-        log.warning("dataset %s has no val episodes; validating on train windows", data_dir)
+        if main:
+            log.warning("dataset %s has no val episodes; validating on train windows", data_dir)
         val_w = train_w
     materials = sorted(set(train_w.materials) | set(val_w.materials)
                        | {int(m) for m in manifest["materials"]} - {ds.END_EFFECTOR})
@@ -377,6 +415,7 @@ def train(data_dir: str | Path, out_dir: str | Path, cfg: TrainConfig, task: str
         net = arch.net_cls(net_cfg).to(device)
         net.norm.set(**train_w.normalization())
     net.train()
+    model = distributed.replicate(net, replicas, device)  # what train_step rolls out; checkpoints take net
     opt, sched = make_optimizer(net, cfg)
     history: list[dict] = []
     start_epoch, best_val, step = 0, math.inf, 0
@@ -386,10 +425,17 @@ def train(data_dir: str | Path, out_dir: str | Path, cfg: TrainConfig, task: str
         sched.load_state_dict(st["scheduler"])
         _set_rng_state(gen, st["rng"])
         start_epoch, step, best_val, history = st["epoch"], st["step"], st["best_val"], list(st["history"])
-        log.info("resuming %s from epoch %d (step %d) of %s", cfg.kind, start_epoch, step, last_path)
+        if main:
+            log.info("resuming %s from epoch %d (step %d) of %s", cfg.kind, start_epoch, step, last_path)
+    if replicas.enabled and main:
+        log.info("%d processes, %d windows each of a global batch of %d, %d torch threads each",
+                 replicas.world_size, replicas.local_batch(cfg.batch_size), cfg.batch_size, torch.get_num_threads())
     val_index = validation_index(len(val_w), cfg.seed, cfg.val_windows)
-    no_motion = evaluate_no_motion(val_w, val_index, cfg.alpha, cfg.temperature, loss_groups=cfg.loss_groups)["loss"]
-    log.info("validation loss of \"nothing moves\" on the same windows: %.5f", no_motion)
+    no_motion = math.nan
+    if main:
+        no_motion = evaluate_no_motion(val_w, val_index, cfg.alpha, cfg.temperature,
+                                       loss_groups=cfg.loss_groups)["loss"]
+        log.info("validation loss of \"nothing moves\" on the same windows: %.5f", no_motion)
     name = f"{cfg.kind}-{task}"
     meta = dict(name=name, kind=cfg.kind, arch=kind.arch, task=task, dataset=dataset_info,
                 train_config=dataclasses.asdict(cfg))
@@ -397,11 +443,11 @@ def train(data_dir: str | Path, out_dir: str | Path, cfg: TrainConfig, task: str
     t_call = time.monotonic()
     epochs_done = 0
     for epoch in range(start_epoch, cfg.epochs):
-        bar = tqdm(range(cfg.steps_per_epoch), desc=f"{name} epoch {epoch + 1}/{cfg.epochs}", disable=not progress,
-                   leave=False, dynamic_ncols=True)
+        bar = tqdm(range(cfg.steps_per_epoch), desc=f"{name} epoch {epoch + 1}/{cfg.epochs}",
+                   disable=not (progress and main), leave=False, dynamic_ncols=True)
         running, losses = None, []
         for _ in bar:
-            value = train_step(net, opt, sched, train_w, cfg, gen)
+            value = train_step(model, opt, sched, train_w, cfg, gen, replicas)
             step += 1
             if not math.isfinite(value):
                 raise FloatingPointError(f"loss became {value} at step {step}; lower lr or check the data")
@@ -409,34 +455,48 @@ def train(data_dir: str | Path, out_dir: str | Path, cfg: TrainConfig, task: str
             running = value if running is None else 0.9 * running + 0.1 * value
             bar.set_postfix(loss=f"{running:.4g}")
         bar.close()
-        val = evaluate(net, val_w, val_index, cfg.alpha, cfg.temperature, loss_groups=cfg.loss_groups)
-        entry = {"epoch": epoch + 1, "step": step, "train_loss": float(np.mean(losses)),
-                 **{f"val_{k}": v for k, v in val.items()}, "lr": sched.get_last_lr()[0],
-                 "elapsed_s": round(time.monotonic() - t0, 2), "time": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
-        history.append(entry)
-        log.info("epoch %d/%d train %.5f val %.5f (cd %.5f hd %.5f)", epoch + 1, cfg.epochs, entry["train_loss"],
-                 val["loss"], val["cd"], val["hd"])
-        if val["loss"] < best_val:
-            best_val = val["loss"]
-            ckpt_io.save_checkpoint(out_dir / "best.pt", ckpt_io.make_checkpoint(
-                net, **meta, metrics={"epoch": epoch + 1, **{f"val_{k}": v for k, v in val.items()}}))
-        state = {"epoch": epoch + 1, "step": step, "optimizer": opt.state_dict(), "scheduler": sched.state_dict(),
-                 "rng": _rng_state(gen), "best_val": best_val, "history": history}
-        ckpt_io.save_checkpoint(last_path, ckpt_io.make_checkpoint(net, **meta, metrics=entry, training_state=state))
-        write_log(out_dir / "log.jsonl", history)
         epochs_done += 1
-        if stop_after_epochs is not None and epochs_done >= stop_after_epochs:
-            log.info("stopping after %d epochs as asked", epochs_done)
+        stop = False
+        if main:  # the others wait in `agree` below
+            val = evaluate(net, val_w, val_index, cfg.alpha, cfg.temperature, loss_groups=cfg.loss_groups)
+            entry = {"epoch": epoch + 1, "step": step, "train_loss": float(np.mean(losses)),
+                     **{f"val_{k}": v for k, v in val.items()}, "lr": sched.get_last_lr()[0],
+                     "elapsed_s": round(time.monotonic() - t0, 2),
+                     "time": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
+            history.append(entry)
+            log.info("epoch %d/%d train %.5f val %.5f (cd %.5f hd %.5f)", epoch + 1, cfg.epochs, entry["train_loss"],
+                     val["loss"], val["cd"], val["hd"])
+            if val["loss"] < best_val:
+                best_val = val["loss"]
+                ckpt_io.save_checkpoint(out_dir / "best.pt", ckpt_io.make_checkpoint(
+                    net, **meta, metrics={"epoch": epoch + 1, **{f"val_{k}": v for k, v in val.items()}}))
+            state = {"epoch": epoch + 1, "step": step, "optimizer": opt.state_dict(),
+                     "scheduler": sched.state_dict(), "rng": _rng_state(gen), "best_val": best_val,
+                     "history": history}
+            ckpt_io.save_checkpoint(last_path, ckpt_io.make_checkpoint(net, **meta, metrics=entry,
+                                                                       training_state=state))
+            write_log(out_dir / "log.jsonl", history)
+            if stop_after_epochs is not None and epochs_done >= stop_after_epochs:
+                log.info("stopping after %d epochs as asked", epochs_done)
+                stop = True
+            elif cfg.max_minutes and time.monotonic() - t_call > 60 * cfg.max_minutes:
+                log.warning("time budget of %.1f min used up after epoch %d", cfg.max_minutes, epoch + 1)
+                stop = True
+        if replicas.agree(stop, device):
             break
-        if cfg.max_minutes and time.monotonic() - t_call > 60 * cfg.max_minutes:
-            log.warning("time budget of %.1f min used up after epoch %d", cfg.max_minutes, epoch + 1)
-            break
-    write_log(out_dir / "log.jsonl", history)
-    plot_losses(out_dir / "loss.png", history, name, cfg)
-    best = ckpt_io.read_checkpoint(out_dir / "best.pt")
-    final = dict(best["metrics"], epochs_run=len(history), train_loss_last=history[-1]["train_loss"],
-                 elapsed_s=history[-1]["elapsed_s"], val_no_motion_loss=no_motion)
-    best["metrics"] = final
-    best["training_state"] = None
-    model_path = ckpt_io.save_checkpoint(out_dir / "model.pt", best)
-    return TrainResult(model_path=model_path, history=history, metrics=final, resumed_from_epoch=start_epoch)
+    if main:
+        write_log(out_dir / "log.jsonl", history)
+        plot_losses(out_dir / "loss.png", history, name, cfg)
+        best = ckpt_io.read_checkpoint(out_dir / "best.pt")
+        final = dict(best["metrics"], epochs_run=len(history), train_loss_last=history[-1]["train_loss"],
+                     elapsed_s=history[-1]["elapsed_s"], val_no_motion_loss=no_motion)
+        best["metrics"] = final
+        best["training_state"] = None
+        ckpt_io.save_checkpoint(out_dir / "model.pt", best)
+    replicas.barrier()  # model.pt is written
+    model_path = out_dir / "model.pt"
+    if not main:
+        history = [json.loads(line) for line in (out_dir / "log.jsonl").read_text().splitlines()]
+        final = ckpt_io.read_checkpoint(model_path)["metrics"]
+    return TrainResult(model_path=model_path, history=history, metrics=final, resumed_from_epoch=start_epoch,
+                       rank=replicas.rank)
