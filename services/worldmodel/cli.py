@@ -35,7 +35,7 @@ PRESETS = {
               "net": {"d_model": 256, "n_heads": 8, "ffn_ratio": 4}, "max_minutes": 0.0},
 }
 
-_KINDS = ("particleformer", "particleformer-cd", "gbnd")
+_KINDS = ("particleformer", "particleformer-cd", "gbnd", "dinowm")
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -57,7 +57,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--data", required=True, help="dataset folder (with manifest.json)")
     p.add_argument("--model", default="particleformer", choices=_KINDS,
                    help="particleformer (hybrid loss), particleformer-cd (Chamfer only: the paper's "
-                   "'w/o Hybrid'), gbnd (graph baseline); default particleformer")
+                   "'w/o Hybrid'), gbnd (graph baseline), dinowm (DINO-WM design over the rendered stereo frames, "
+                   "encoder trained here; frames are rendered beside the dataset on first use); default particleformer")
     p.add_argument("--out", required=True, help="output folder")
     p.add_argument("--preset", default="cpu", choices=sorted(PRESETS), help="hyperparameter preset (default cpu)")
     p.add_argument("--source", default="truth", choices=("truth", "perceived"),
@@ -110,8 +111,8 @@ def build_config(args: argparse.Namespace):
     for flag, field in ((args.d_model, "d_model"), (args.n_heads, "n_heads")):
         if flag is not None:
             kw["net"][field] = flag
-    if args.model == "gbnd":
-        kw["net"] = {}  # the ParticleFormer widths do not apply; GBND keeps its own defaults
+    if args.model in ("gbnd", "dinowm"):
+        kw["net"] = {}  # the ParticleFormer widths do not apply; GBND and DINO-WM keep their own defaults
     kw["net"].update(parse_net_flags(args.model, args.net))
     return TrainConfig(kind=args.model, source=args.source, **kw)
 
@@ -159,6 +160,8 @@ def _train(args: argparse.Namespace) -> int:
     log = logging.getLogger(__name__)
     from services.worldmodel.train import train
 
+    if args.model == "dinowm":
+        from services.worldmodel.dinowm.train import train
     try:
         cfg = build_config(args)
         res = train(args.data, args.out, cfg, task=args.task, restart=args.restart, progress=not args.no_progress)
@@ -168,6 +171,11 @@ def _train(args: argparse.Namespace) -> int:
     if res.rank:
         return 0  # rank 0 reports for a data-parallel run
     m = res.metrics
+    if args.model == "dinowm":
+        print(f"{res.model_path}  epochs {m.get('epochs_run', len(res.history))}  best epoch {m.get('epoch')}  val "
+              f"{cfg.k}-step feature MSE {m.get('val_loss', float('nan')):.5f}  (nothing moves "
+              f"{m.get('val_no_motion_loss', float('nan')):.5f})")
+        return 0
     print(f"{res.model_path}  epochs {m['epochs_run']}  best epoch {m['epoch']}  val CD {m['val_cd']:.5f}  "
           f"val HD {m['val_hd']:.5f}" + (f"  val MSE {m['val_mse']:.6f}" if "val_mse" in m else ""))
     return 0

@@ -68,10 +68,13 @@ MODEL_KINDS: dict[str, ModelKind] = {
     "particleformer": ModelKind("particleformer", alpha=0.5),
     "particleformer-cd": ModelKind("particleformer", alpha=1.0),  # paper's "w/o Hybrid"
     "gbnd": ModelKind("gbnd", alpha=0.5),  # the paper retrains GBND with the hybrid loss
+    # DINO-WM: an image world model (services/worldmodel/dinowm/); alpha plays no part in its loss
+    "dinowm": ModelKind("dinowm", alpha=0.5),
 }
 
 _ARCHS: dict[str, Arch] = {}
-_ARCH_MODULES = {"particleformer": "services.worldmodel.model", "gbnd": "services.worldmodel.gbnd"}
+_ARCH_MODULES = {"particleformer": "services.worldmodel.model", "gbnd": "services.worldmodel.gbnd",
+                 "dinowm": "services.worldmodel.dinowm.model"}
 
 
 def register_arch(name: str, config_cls: type, net_cls: type) -> None:
