@@ -11,7 +11,7 @@ Each goal is an episode of the in-process closed loop (``services/planner/closed
 layout (box at the table centre, pusher 8 cm beyond it), a random unseen goal drawn as `pf demo`
 draws it (4-8 cm ahead within +-30 deg, turned by up to +-10 deg), success = ground-truth position
 within 2 cm and yaw within 10 deg, at most ``--max-steps`` commands. The planner runs with the
-launcher's CPU budget (``services.launcher.system.PLANNER_CPU_FLAGS``) unless ``--planner-flags``
+launcher's CPU budget for the task (``services.launcher.system.task_planner_flags``) unless ``--planner-flags``
 says otherwise. Learned models come from ``<checkpoint-dir>/<model>/model.pt`` (the `pf eval
 all` layout; ``<checkpoint-dir>/<model>.pt`` also works) (missing ones are
 skipped with a note; ``--fallback`` stands in for a missing ParticleFormer); ``oracle`` plans with
@@ -49,7 +49,7 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from services.launcher.system import PLANNER_CPU_FLAGS  # noqa: E402
+from services.launcher.system import task_planner_flags  # noqa: E402
 from services.planner.closed_loop import (GRAIN_GOALS, EpisodeResult, SweepResult, run_box_episode,  # noqa: E402
                                          run_grains_episode)
 from services.planner.dynamics import LocalDynamics  # noqa: E402
@@ -134,12 +134,16 @@ def main() -> int:
     parser.add_argument("--work", default="/tmp/closedloop", help="where the fallback is copied")
     parser.add_argument("--max-steps", type=int, default=30)
     parser.add_argument("--settle", type=int, default=2, help="idle control periods after each command")
-    parser.add_argument("--planner-flags", default=" ".join(PLANNER_CPU_FLAGS), help="`pf planner` flags")
+    parser.add_argument("--planner-flags", default=None,
+                        help="`pf planner` flags (default: the launcher's for the task, "
+                             "services.launcher.system.task_planner_flags)")
     parser.add_argument("--per-goal", action="store_true", help="also print one row per goal")
     args = parser.parse_args()
     args.checkpoint_dir = args.checkpoint_dir or f"models/{args.task}"
     torch.set_num_threads(1)
     logging.basicConfig(level=logging.WARNING)
+    if args.planner_flags is None:
+        args.planner_flags = " ".join(task_planner_flags(args.task))
     flags = shlex.split(args.planner_flags)
     notes: list[str] = []
     seeds = goal_seeds(args.task, args.first_seed, args.goals, notes)

@@ -40,6 +40,18 @@ DEFAULT_CREDENTIALS = ".pf/credentials"
 #: with room for load: no command leaves from a snapshot older than 2 s.
 PLANNER_CPU_FLAGS = ("--samples", "32", "--iterations", "1", "--horizon", "5", "--snapshot-max-age", "2.0",
                      "--rollout-timeout", "10.0")
+#: what a task changes in that budget. rope_sweeping: no action penalty. The learned models predict a
+#: small share of the grains' motion in a sweep (0.2 mm where MuJoCo moves the pile 1 cm), so what a
+#: sweep gains in predicted cost is less than the penalty charges for the step, standing still looks
+#: best and the grains never move; without it the planner takes the sweep the model ranks best
+#: (bench/closed_loop.py --task rope_sweeping on goal seeds 200-204: 0/5 reached with the penalty,
+#: every goal where it started; 2/5 without, every goal closer).
+TASK_PLANNER_FLAGS = {"rope_sweeping": ("--action-weight", "0")}
+
+
+def task_planner_flags(task: str) -> list[str]:
+    """`pf planner` flags for ``task``: the CPU budget with the task's own changes."""
+    return [*PLANNER_CPU_FLAGS, *TASK_PLANNER_FLAGS.get(task, ())]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -127,7 +139,7 @@ def service_commands(opts: SystemOptions) -> dict[str, list[str]]:
         cmds["worldmodel"] = ["worldmodel", "--model", f"{opts.model_name}={opts.checkpoint_path()}",
                               "--torch-threads", "1"]
         cmds["planner"] = ["planner", "--scene", opts.scene, "--model", opts.model_name,
-                           "--arm", *opts.arms, "--http-port", str(opts.api_port), *PLANNER_CPU_FLAGS]
+                           "--arm", *opts.arms, "--http-port", str(opts.api_port), *task_planner_flags(opts.task)]
         if opts.task in TASK_GOAL_MATERIALS:
             cmds["planner"] += ["--goal-materials", *map(str, TASK_GOAL_MATERIALS[opts.task])]
         if opts.task in TASKS_3D:

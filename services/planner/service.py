@@ -52,7 +52,7 @@ def mppi_config(settings: PlannerSettings) -> MPPIConfig:
 def cost_config(settings: PlannerSettings) -> CostConfig:
     return CostConfig(workspace_low=tuple(settings.workspace_low), workspace_high=tuple(settings.workspace_high),
                       no_pass_materials=tuple(settings.no_pass_materials), clearance=settings.clearance,
-                      action_scale=settings.max_step, contact_weight=settings.contact_weight,
+                      action_scale=settings.max_step, action_weight=settings.action_weight, contact_weight=settings.contact_weight,
                       contact_lateral_gain=settings.contact_lateral_gain, contact_turn=settings.contact_turn,
                       reapproach=settings.reapproach,
                       task_materials=tuple(settings.goal_materials) or None)

@@ -78,6 +78,8 @@ class PlannerSettings(ServiceSettings):
                              "contact (pose goals, one arm; see PlanningCost.proposals)")
     contact_gate: float = Field(0.015, description="objects stay put in samples whose tool paths never come this "
                                 "close to them (m; 0: trust the model everywhere; see services/planner/dynamics.py)")
+    action_weight: float = Field(0.01, description="weight of the action-size penalty (a step of --max-step "
+                                 "per axis costs this much; see services/planner/costs.py)")
     planar: bool = Field(True, description="plan in the xy plane only (z steps are 0)")
     seed: int = Field(0, description="MPPI sampling seed")
     workspace_low: list[float] = Field(default_factory=lambda: [-0.6, -0.6, -0.02], description="workspace box low corner (m)")
@@ -111,7 +113,7 @@ class PlannerSettings(ServiceSettings):
         if not 0 <= self.settle_time < self.snapshot_max_age:
             raise ValueError(f"settle_time must be >= 0 and below snapshot_max_age ({self.snapshot_max_age}), "
                              f"got {self.settle_time!r}")
-        for name in ("contact_weight", "contact_lateral_gain", "contact_turn", "contact_gate"):
+        for name in ("contact_weight", "contact_lateral_gain", "contact_turn", "contact_gate", "action_weight"):
             if not getattr(self, name) >= 0:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)!r}")
         if self.dynamics == "local" and not self.checkpoint:

@@ -153,3 +153,30 @@ def test_the_report_s_dashed_cost_line_has_a_legend_entry(tmp_path, monkeypatch)
     (fig,) = figures
     labels = [t.get_text() for a in fig.axes if a.get_legend() for t in a.get_legend().get_texts()]
     assert "position error (cm)" in labels and any("cost" in x for x in labels), labels
+
+
+def test_rope_sweeping_plans_without_the_action_penalty_and_the_bench_plans_as_the_launcher():
+    """The launcher's planner for rope_sweeping has no action penalty (services.launcher.system.TASK_PLANNER_FLAGS),
+    the settings carry it into the cost, and the closed-loop bench's default flags are the launcher's."""
+    import importlib.util
+    from pathlib import Path
+
+    from services.launcher.system import SystemOptions as Opts
+    from services.launcher.system import service_commands as commands
+    from services.launcher.system import task_planner_flags
+    from services.planner.service import cost_config
+    from services.planner.settings import PlannerSettings
+
+    planner = commands(Opts(task="rope_sweeping"))["planner"]
+    assert planner[planner.index("--action-weight") + 1] == "0"
+    assert "--action-weight" not in commands(Opts(task="box_pushing"))["planner"]
+    assert cost_config(PlannerSettings(action_weight=0.0, http_port=0)).action_weight == 0.0
+    assert cost_config(PlannerSettings(http_port=0)).action_weight == 0.01
+    with pytest.raises(ValueError, match="action_weight"):
+        PlannerSettings(action_weight=-1.0, http_port=0)
+    spec = importlib.util.spec_from_file_location("closed_loop_bench", Path(__file__).parents[2] / "bench" / "closed_loop.py")
+    bench = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bench)
+    flags = task_planner_flags("rope_sweeping")
+    settings = bench.planner_settings(flags, "particleformer")
+    assert settings.action_weight == 0.0 and settings.samples == 32
