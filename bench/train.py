@@ -1,7 +1,7 @@
 """Training throughput of ParticleFormer and GBND on a task's real windows, against the matmul peak.
 
     python bench/train.py [--task box_pushing] [--data DIR] [--batches 8,32,64] [--threads 1,2]
-                          [--models particleformer,gbnd] [--preset cpu] [--repeats 5]
+                          [--models particleformer,gbnd] [--preset cpu] [--repeats 5] [--procs 1,2]
     pf bench train ...
 
 For each model and thread count, in a fresh child process (so its peak memory is its own):
@@ -18,6 +18,15 @@ For each model and thread count, in a fresh child process (so its peak memory is
    the row (the machine may be shared: the row is compared with the mean of the two);
 5. the peak memory: growth of the child's resident high-water mark over what it held after
    loading the data (B rises, so each row's figure is its own).
+
+Data-parallel rows (``--procs``): the preset's ParticleFormer step at the preset's global batch B
+and threads per process, run by P processes as ``torchrun --nproc-per-node P ... pf train`` runs it
+(this script started by ``torch.distributed.run``, a gloo group on loopback, DDP, each process
+B/P windows of every batch; ``services.worldmodel.distributed``). Windows/s count the global
+batch; the matmul peak is the sum of the P processes' peaks measured at the same time (the
+machine's peak with P x threads busy), so the share of peak compares across P. P = 1 is the plain
+one-process step, measured the same way in the same run; the line after the table gives each P's
+windows/s against it.
 
 Missing data is generated first (``--episodes``, `pf datagen`'s own code). The last line is the
 configuration of ``--preset`` (its model settings, batch size and threads):
@@ -137,6 +146,81 @@ def child(args: argparse.Namespace) -> int:
     return 0
 
 
+def child_procs(args: argparse.Namespace) -> int:
+    """One process of a ``--procs`` row (started by torch.distributed.run); rank 0 prints its JSON line."""
+    import torch
+
+    from services.worldmodel import distributed
+    from services.worldmodel.cli import PRESETS
+    from services.worldmodel.data import load_split
+    from services.worldmodel.registry import get_arch
+    from services.worldmodel.train import TrainConfig, make_optimizer, train_step
+
+    replicas = distributed.from_env()
+    device = torch.device("cpu")
+    torch.set_num_threads(args.child_threads)
+    started = distributed.start(replicas, device)
+    try:
+        windows = load_split(args.data, "train", 5)
+        preset = PRESETS[args.preset]
+        net_over = dict(preset["net"])
+        batch = preset["batch_size"]
+        arch = get_arch("particleformer")
+        torch.manual_seed(0)
+        cfg = TrainConfig(batch_size=batch, net=net_over, threads=args.child_threads)
+        net = arch.net_cls(arch.config_cls(**net_over, materials=tuple(windows.materials),
+                                           action_dim=windows.action_dim))
+        net.norm.set(**windows.normalization())
+        net.train()
+        model = distributed.replicate(net, replicas, device)
+        opt, sched = make_optimizer(net, cfg)
+        gen = torch.Generator().manual_seed(0)
+
+        def step():
+            # ends with the all-reduce of the loss: every process leaves the step together
+            train_step(model, opt, sched, windows, cfg, gen, replicas)
+
+        def peak() -> float:
+            replicas.barrier()  # all processes multiply at once: the machine's peak with all of them busy
+            return replicas.total(_matmul_peak())
+
+        local = replicas.local_batch(batch)
+        flops = step_flops(step, net) / local
+        peak_before = peak()
+        t = _median_time(step, args.repeats)
+        peak_after = peak()
+        total_peak = 0.5 * (peak_before + peak_after)
+        rate = batch / t
+        if replicas.is_main:
+            print(json.dumps({"procs": replicas.world_size, "threads": args.child_threads, "batch": batch,
+                              "local_batch": local, "step_ms": t * 1e3, "windows_s": rate,
+                              "gflop_window": flops / 1e9, "gflops": rate * flops / 1e9, "peak_gflops": total_peak,
+                              "peak_pct": 100 * rate * flops / 1e9 / total_peak}), flush=True)
+    finally:
+        if started:
+            distributed.stop()
+    return 0
+
+
+def procs_rows(args: argparse.Namespace, procs: list[int], threads: int) -> list[dict]:
+    """The ``--procs`` rows: each P in a fresh ``torch.distributed.run`` of this script."""
+    import socket
+
+    rows = []
+    for n in procs:
+        with socket.socket() as s:  # a free port for the rendezvous on loopback
+            s.bind(("127.0.0.1", 0))
+            port = s.getsockname()[1]
+        cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc-per-node", str(n), "--master-addr",
+               "127.0.0.1", "--master-port", str(port), __file__, "--task", args.task, "--data", args.data,
+               "--preset", args.preset, "--repeats", str(args.repeats), "--child-procs", "--child-threads",
+               str(threads)]
+        out = subprocess.run(cmd, check=True, capture_output=True, text=True,
+                             env={**os.environ, "OMP_NUM_THREADS": str(threads)}).stdout
+        rows += [json.loads(line) for line in out.splitlines() if line.startswith("{")]
+    return rows
+
+
 def ensure_data(task: str, data: Path, episodes: int) -> None:
     if (data / "manifest.json").is_file():
         return
@@ -157,10 +241,16 @@ def main(argv=None) -> int:
     p.add_argument("--threads", default="1,2")
     p.add_argument("--preset", default="cpu", help="preset whose configuration the last line reports")
     p.add_argument("--repeats", type=int, default=5)
+    p.add_argument("--procs", default="1,2",
+                   help="data-parallel processes for the preset's ParticleFormer step, comma list ('' = none; "
+                   "default 1,2)")
     p.add_argument("--child-model", help=argparse.SUPPRESS)
+    p.add_argument("--child-procs", action="store_true", help=argparse.SUPPRESS)
     p.add_argument("--child-threads", type=int, help=argparse.SUPPRESS)
     args = p.parse_args(argv)
     args.data = args.data or str(ROOT / "data" / args.task)
+    if args.child_procs:
+        return child_procs(args)
     if args.child_model:
         return child(args)
 
@@ -170,6 +260,9 @@ def main(argv=None) -> int:
     ensure_data(args.task, Path(args.data), args.episodes)
     batches = sorted({int(b) for b in args.batches.split(",")} | {8, preset["batch_size"]})
     threads = sorted({int(t) for t in args.threads.split(",")} | {1, preset["threads"]})
+    procs = sorted({int(n) for n in args.procs.split(",") if n.strip()})
+    if any(n < 1 for n in procs):
+        p.error(f"--procs takes process counts >= 1, got {args.procs!r}")
     rows = []
     for model in args.models.split(","):
         for t in threads:
@@ -191,6 +284,23 @@ def main(argv=None) -> int:
         print(f"| {r['model']} | {r['threads']} | {r['batch']} | {r['step_ms']:.0f} | {r['windows_s']:.1f} "
               f"| {r['gflop_window']:.3f} | {r['gflops']:.1f} | {r['peak_gflops']:.0f} | {r['peak_pct']:.0f}% "
               f"| {r['mem_mib']:.0f} |")
+
+    if procs:
+        dp = procs_rows(args, procs, preset["threads"])
+        print()
+        print("| processes | threads each | B (global) | B per process | step ms | windows/s | GFLOP/s "
+              "| matmul peak GFLOP/s (all processes) | % of peak |")
+        print("|---|---|---|---|---|---|---|---|---|")
+        for r in dp:
+            print(f"| {r['procs']} | {r['threads']} | {r['batch']} | {r['local_batch']} | {r['step_ms']:.0f} "
+                  f"| {r['windows_s']:.1f} | {r['gflops']:.1f} | {r['peak_gflops']:.0f} | {r['peak_pct']:.0f}% |")
+        base = next((r for r in dp if r["procs"] == 1), None)
+        if base is not None:
+            print()
+            for r in dp:
+                if r["procs"] > 1:
+                    print(f"{r['procs']} processes vs 1 (particleformer, B={r['batch']} global, {r['threads']} "
+                          f"thread(s) each): {r['windows_s'] / base['windows_s']:.2f}x the windows/s")
 
     def row(model: str, b: int, t: int) -> dict:
         return next(r for r in rows if r["model"] == model and r["batch"] == b and r["threads"] == t)
