@@ -4,7 +4,8 @@
 
 A package may import its own modules and those of lower layers, never a higher layer. Inside the
 middle layer the dataset layout (`services.sim.dataset`, written by `pf datagen`) is read by the
-world model's training and by offline perception: those sideways imports are the named exceptions.
+world model's training and by offline perception, and the DINO-WM baseline lifts its predicted
+images to particles with perception's pipeline: those sideways imports are the named exceptions.
 The package graph must have no cycle. Imports inside functions count as much as top-level ones.
 """
 
@@ -15,7 +16,7 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1] / "services"
 LAYERS = {"common": 0, "sim": 1, "perception": 1, "worldmodel": 1, "robot_bridge": 1, "planner": 2, "launcher": 3}
-SIDEWAYS = {("worldmodel", "sim"), ("perception", "sim")}
+SIDEWAYS = {("worldmodel", "sim"), ("perception", "sim"), ("worldmodel", "perception")}
 
 
 def import_edges(root: Path) -> list[tuple[str, str, str]]:

@@ -144,8 +144,10 @@ def evaluate_episodes(wm, paths: list[Path], cfg: EvalConfig, progress: bool = F
 
 def summarize(errors: dict[str, np.ndarray]) -> dict:
     """One-step, k-step-mean and per-step means of per-window errors (plain floats, JSON-ready)."""
-    out: dict = {"windows": int(errors["mse"].shape[0]), "step1": {}, "rollout": {}, "per_step": {}}
+    out: dict = {"windows": int(errors["cd"].shape[0]), "step1": {}, "rollout": {}, "per_step": {}}
     for key in METRICS:
+        if key not in errors:  # MSE of a model without correspondence (an image model's lifted clouds)
+            continue
         e = errors[key]  # (W, k)
         out["step1"][key] = float(e[:, 0].mean())
         out["rollout"][key] = float(e.mean())

@@ -110,14 +110,20 @@ def run_eval(task: str, data: str | Path, checkpoints: list[str | Path], out: st
             log.warning("%s was trained on another dataset version (manifest %s, evaluating %s)", c,
                         trained_sha[:12], sha[:12])
         t0 = time.perf_counter()
-        errors = evaluate_episodes(wm, paths, cfg, progress=progress)
+        extra = {}
+        if wm.arch == "dinowm":  # an image model: frames in, lifted particles out (no MSE)
+            from services.worldmodel.dinowm.evaluate import evaluate_episodes as evaluate_frames
+
+            errors, extra = evaluate_frames(wm, paths, cfg, data, task, progress=progress)
+        else:
+            errors = evaluate_episodes(wm, paths, cfg, progress=progress)
         summary = summarize(errors)
         log.info("%s on %s: one-step MSE %.3g CD %.4g CD+HD %.4g (%d windows, %.1f s)", wm.name, task,
-                 summary["step1"]["mse"], summary["step1"]["cd"], summary["step1"]["cd_hd"], summary["windows"],
-                 time.perf_counter() - t0)
+                 summary["step1"].get("mse", float("nan")), summary["step1"]["cd"], summary["step1"]["cd_hd"],
+                 summary["windows"], time.perf_counter() - t0)
         models.append({"name": wm.name, "kind": wm.kind, "arch": wm.arch, "checkpoint": str(Path(c).resolve()),
                        "trained_on_manifest_sha256": trained_sha, "config": wm.meta.get("config", {}),
-                       "eval_s": round(time.perf_counter() - t0, 3), "metrics": summary})
+                       "eval_s": round(time.perf_counter() - t0, 3), "metrics": summary, **extra})
         wms.append(wm)
     reference = {"name": NoMotion.name, "kind": NoMotion.kind,
                  "metrics": summarize(evaluate_episodes(NoMotion(), paths, cfg))}
@@ -125,8 +131,11 @@ def run_eval(task: str, data: str | Path, checkpoints: list[str | Path], out: st
                "generator_version": manifest["generator_version"], "episodes": len(paths), "k": cfg.k,
                "stride": cfg.stride, "models": models, "reference": reference,
                "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
-    if figures:
-        results["figures"] = make_figures(out, task, paths, wms, method_labels(models), models, cfg)
+    particle = [i for i, wm in enumerate(wms) if wm.arch != "dinowm"]  # the figures draw particle rollouts
+    if figures and particle:
+        results["figures"] = make_figures(out, task, paths, [wms[i] for i in particle],
+                                          [method_labels(models)[i] for i in particle], [models[i] for i in particle],
+                                          cfg)
     (out / "results.json").write_text(json.dumps(results, indent=1) + "\n")
     write_table(out, [results])
     return results

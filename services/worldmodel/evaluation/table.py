@@ -18,8 +18,9 @@ KIND_LABELS = {
     "particleformer": "ParticleFormer",
     "particleformer-cd": "ParticleFormer w/o Hybrid (CD only)",
     "gbnd": "GBND",
+    "dinowm": "DINO-WM design, encoder trained here",
 }
-KIND_ORDER = ("particleformer", "particleformer-cd", "gbnd")
+KIND_ORDER = ("particleformer", "particleformer-cd", "gbnd", "dinowm")
 REFERENCE_LABEL = "_no motion (reference)_"
 TABLE_METRICS = (("mse", "MSE (m²) ↓"), ("cd", "CD (m) ↓"), ("cd_hd", "CD+HD (m) ↓"))
 TASK_ORDER = ("rope", "granular", "cloth", "box_pushing", "cloth_gathering", "rope_maneuver", "rope_sweeping")
@@ -99,7 +100,8 @@ def results_table(results: list[dict], summary: str = "step1", digits_note: bool
     heads = [t + (" *" if t in MULTI_MATERIAL else "") for t in tasks]
     lines = ["| Metric | Method | " + " | ".join(heads) + " |", "|---|---|" + "---|" * len(tasks)]
     for key, title in TABLE_METRICS:
-        best = {t: min((cells[(lb, t)][key] for lb in labels if (lb, t) in cells), default=None) for t in tasks}
+        best = {t: min((cells[(lb, t)][key] for lb in labels if key in cells.get((lb, t), {})), default=None)
+                for t in tasks}
         for j, lb in enumerate(labels):
             row = []
             for t in tasks:
