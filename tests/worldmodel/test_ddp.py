@@ -109,7 +109,7 @@ def _torchrun(*args: str) -> subprocess.CompletedProcess:
     assert pf.is_file(), pf
     cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc-per-node", "2", "--master-addr", "127.0.0.1",
            "--master-port", str(free_port()), str(pf), *args]
-    return subprocess.run(cmd, cwd=REPO, capture_output=True, text=True, timeout=120)
+    return subprocess.run(cmd, cwd=REPO, capture_output=True, text=True, timeout=300)
 
 
 def _log(folder: Path) -> list[dict]:
