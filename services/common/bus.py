@@ -12,6 +12,17 @@ Typical use inside a service's `main(settings, bus)`::
     bus.subscribe(keys.robot_state(arm), RobotState, on_state)
     bus.queryable(keys.sim_control(scene), SimControl, on_control)   # returns a reply message
     status = bus.query(keys.sim_control(scene), SimControl(command="status"), SimStatus, timeout=1.0)
+
+Replicas: several processes may serve one key (``replicated=True`` on the queryable). Each is then
+declared *complete*, so a plain query reaches exactly one of them: Zenoh's default target,
+``BEST_MATCHING``, routes a query to the nearest queryable that is complete for its key and, when
+none is, to *every* matching queryable (so without it each replica would compute every request;
+``zenoh/src/net/routing/dispatcher/queries.rs``, ``compute_final_route``). Which replica that is
+stays the same while it is declared. A caller that wants a given replica (to spread its work, or to
+retry elsewhere) names it, ``query(..., replica=zid)``: the query then goes to every queryable on
+the key with the selector parameter ``replica=<zid>`` and only that session answers; the others drop
+it unanswered. A replica is named by its session's Zenoh id, which every reply carries
+(``PendingReply.replier``); ``repliers(key)`` lists those that answer a key now.
 """
 
 from __future__ import annotations
@@ -47,6 +58,10 @@ class BusError(Exception):
 
 class NoReply(BusError):
     """No queryable answered within the timeout (nobody serves the key, or it is too slow)."""
+
+
+#: selector parameter naming the one replica of a replicated queryable that is to answer (its Zenoh id)
+REPLICA_PARAMETER = "replica"
 
 
 class RemoteError(BusError):
@@ -225,6 +240,29 @@ class PendingQuery(Generic[M]):
                 self._query.drop()
 
 
+class PendingReply(Generic[R]):
+    """A query in flight (``Bus.ask``): ``result()`` waits for its first reply.
+
+    Attributes:
+        replier: the Zenoh id of the session that answered ('' until one did).
+    """
+
+    def __init__(self, replies: Any, reply_type: type[R], key: str, timeout: float) -> None:
+        self._replies = replies
+        self._reply_type = reply_type
+        self._key = key
+        self._timeout = timeout
+        self.replier = ""
+
+    def result(self) -> R:
+        """The first reply. Raises ``NoReply``, ``RemoteError`` or ``WireError`` as ``Bus.query``."""
+        for reply in self._replies:
+            rid = reply.replier_id
+            self.replier = str(rid.zid) if rid is not None else ""
+            return Bus._unwrap(reply, self._reply_type, self._key)
+        raise NoReply(f"no reply on {self._key} within {self._timeout:.2f} s")
+
+
 class Bus:
     """A Zenoh session plus typed helpers, fault counters and the service's liveliness token.
 
@@ -238,6 +276,7 @@ class Bus:
         self.session = session
         self.service = keys.chunk(service, "service")
         self.instance = keys.chunk(instance or default_instance(), "instance")
+        self.zid = str(session.zid())  # this session's Zenoh id: a replica's name (REPLICA_PARAMETER)
         self.faults = FaultCounter(logging.getLogger(f"services.{service}.faults"))
         self._declared: list[Any] = []
         self._token: Any = None
@@ -359,14 +398,19 @@ class Bus:
         return key if "*" not in key and "$" not in key else str(query.key_expr)
 
     def queryable(self, key: str, req_type: type[M] | None,
-                  handler: Callable[[Any, str], Message], *, allow_empty: bool = False) -> zenoh.Queryable:
+                  handler: Callable[[Any, str], Message], *, allow_empty: bool = False,
+                  replicated: bool = False) -> zenoh.Queryable:
         """Serve `key`: `handler(request, key)` returns the reply message, or raises WireError.
 
         `req_type=None` ignores the payload; `allow_empty=True` passes None for an empty payload
-        (e.g. "read the state") and decodes a non-empty one as `req_type`.
+        (e.g. "read the state") and decodes a non-empty one as `req_type`. `replicated=True`: other
+        processes may serve `key` too (see the module doc).
         """
 
         def on_query(query: zenoh.Query) -> None:
+            if replicated and not self._addressed_here(query):
+                query.drop()  # another replica's
+                return
             # Every path below replies once; PendingQuery drops the query after replying.
             pending = PendingQuery(query, None, key, self._reply_key(key, query), self.faults)
             try:
@@ -387,17 +431,22 @@ class Bus:
                 log.debug("queryable %s raised", key, exc_info=True)
                 pending.reply_error("internal", f"{type(exc).__name__}: {exc}")
 
-        qbl = self.session.declare_queryable(key, on_query)
+        qbl = self.session.declare_queryable(key, on_query, complete=replicated)
         self._declared.append(qbl)
         return qbl
 
     def queryable_deferred(self, key: str, req_type: type[M],
-                           handler: Callable[[PendingQuery[M]], None]) -> zenoh.Queryable:
+                           handler: Callable[[PendingQuery[M]], None], *,
+                           replicated: bool = False) -> zenoh.Queryable:
         """Serve `key` with replies sent later: `handler(pending)` must return quickly (enqueue),
         and some thread calls `pending.reply(msg)` or `pending.reply_error(code, message)`.
-        A WireError raised by the handler (e.g. `overloaded`) is answered at once."""
+        A WireError raised by the handler (e.g. `overloaded`) is answered at once.
+        `replicated=True`: other processes may serve `key` too (see the module doc)."""
 
         def on_query(query: zenoh.Query) -> None:
+            if replicated and not self._addressed_here(query):
+                query.drop()  # another replica's
+                return
             pending = PendingQuery(query, None, key, self._reply_key(key, query), self.faults)
             try:
                 pending.request = self._decode_request(query, req_type, key)
@@ -409,23 +458,45 @@ class Bus:
                 self.faults.count(f"handler_error:{type(exc).__name__}", f"{key}: {exc!r}")
                 pending.reply_error("internal", f"{type(exc).__name__}: {exc}")
 
-        qbl = self.session.declare_queryable(key, on_query)
+        qbl = self.session.declare_queryable(key, on_query, complete=replicated)
         self._declared.append(qbl)
         return qbl
 
+    def _addressed_here(self, query: zenoh.Query) -> bool:
+        """Whether a query to a replicated key is this replica's: it names none, or this session."""
+        wanted = query.parameters.get(REPLICA_PARAMETER)
+        return wanted is None or wanted == self.zid
+
     # --- queries --------------------------------------------------------------------------
-    def query(self, key: str, request: Message | None, reply_type: type[R], timeout: float = 2.0) -> R:
-        """One reply to `request` on `key`.
+    def query(self, key: str, request: Message | None, reply_type: type[R], timeout: float = 2.0,
+              replica: str = "") -> R:
+        """One reply to `request` on `key` (from the replica whose Zenoh id is `replica`, if given).
 
         Raises:
             NoReply: nobody answered within `timeout` seconds.
             RemoteError: the replier answered with an error (`.code` is the SPEC code).
             WireError: the reply did not decode as `reply_type`.
         """
-        replies = self._get(key, request, timeout)
-        for reply in replies:
-            return self._unwrap(reply, reply_type, key)
-        raise NoReply(f"no reply on {key} within {timeout:.2f} s")
+        return self.ask(key, request, reply_type, timeout, replica).result()
+
+    def ask(self, key: str, request: Message | None, reply_type: type[R], timeout: float = 2.0,
+            replica: str = "") -> PendingReply[R]:
+        """Send the query now and return at once; ``result()`` waits for the reply (as `query`).
+        With `replica` (a Zenoh id) only that replica of a replicated key answers."""
+        if replica:
+            replies = self._get(f"{key}?{REPLICA_PARAMETER}={replica}", request, timeout, everyone=True)
+        else:
+            replies = self._get(key, request, timeout)
+        return PendingReply(replies, reply_type, key, timeout)
+
+    def repliers(self, key: str, timeout: float = 1.0) -> list[str]:
+        """The Zenoh ids of the sessions that answer an empty query on `key` now (every replica of a
+        replicated key, each once), sorted."""
+        found = set()
+        for reply in self._get(key, None, timeout, everyone=True):
+            if reply.ok is not None and reply.replier_id is not None:
+                found.add(str(reply.replier_id.zid))
+        return sorted(found)
 
     def query_all(self, key: str, request: Message | None, reply_type: type[R],
                   timeout: float = 2.0) -> list[R | RemoteError]:
@@ -438,8 +509,11 @@ class Bus:
                 out.append(exc)
         return out
 
-    def _get(self, key: str, request: Message | None, timeout: float):
+    def _get(self, key: str, request: Message | None, timeout: float, everyone: bool = False):
         kwargs: dict[str, Any] = {"timeout": timeout}
+        if everyone:  # every queryable gets it, and each reply is passed on as it arrives
+            kwargs["target"] = zenoh.QueryTarget.ALL
+            kwargs["consolidation"] = zenoh.QueryConsolidation(zenoh.ConsolidationMode.NONE)
         if request is not None:
             kwargs["payload"] = request.encode()
             kwargs["encoding"] = type(request).encoding()

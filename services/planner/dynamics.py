@@ -13,7 +13,8 @@ same task cost, which leaves the planning cost's contact shaping to order them. 
 What the controller and MPPI need of a dynamics object is the ``Dynamics`` protocol:
 ``dynamics(state: PlanState, actions (B, H, A)) -> (B, T, N, 3)`` predicted particles, T = H
 (trajectory) or 1 (final states only), or ``RemoteCosts`` when the service computes the task
-cost (``remote_costs``, against the goal given to ``set_remote_task``); a ``name`` and ``ping``.
+cost (``remote_costs``, against the goal given to ``set_remote_task``); a ``name``, ``ping`` and
+``counters``.
 Failures of the remote model surface as ``ModelUnavailable`` so the controller can hold and retry.
 
 Legend: B samples, H horizon, A action width, N particles, M tool points.
@@ -21,17 +22,24 @@ Legend: B samples, H horizon, A action width, N particles, M tool points.
 
 from __future__ import annotations
 
+import dataclasses
+import time
+from collections import Counter
 from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 import torch
 
 from services.common import keys
-from services.common.bus import Bus, NoReply, RemoteError
+from services.common.bus import Bus, NoReply, PendingReply, RemoteError
 from services.common.codec import WireError
 from services.common.messages import ModelCard, ObjectInfo, ParticleSnapshot, RolloutReply, RolloutRequest
 from services.planner.costs import RemoteCosts, point_segment_distance
+from services.planner.replicas import ReplicaSet
 from services.planner.state import PlanState, tool_path
+
+#: the shortest time a rollout query is (re)sent with (s): less is not worth a retry
+MIN_ATTEMPT_S = 0.05
 
 #: what a rollout service needs to compute the task cost itself: goal cloud (K, 3) and cost
 #: weights (``PlanningCost.remote_task()``)
@@ -64,6 +72,10 @@ class Dynamics(Protocol):
 
     def set_remote_task(self, task: RemoteTask | None) -> None:
         """The goal and weights for remote costs (None: none); only called when ``remote_costs``."""
+
+    def counters(self) -> dict[str, int]:
+        """What it counts (queries, replicas that served), for the planner's Stats."""
+        return {}
 
 
 class ModelUnavailable(RuntimeError):
@@ -117,7 +129,7 @@ class ContactGate(Dynamics):
 
     Args:
         dynamics: the wrapped dynamics; the rest of the ``Dynamics`` protocol (``name``,
-            ``remote_costs``, ``ping``, ``set_remote_task``) is its.
+            ``remote_costs``, ``ping``, ``set_remote_task``, ``counters``) is its.
         radius: tool-point-path to particle distance (m) below which contact is possible; at
             least the particle spacing (particles sample the object's surface).
 
@@ -146,6 +158,9 @@ class ContactGate(Dynamics):
     def set_remote_task(self, task: RemoteTask | None) -> None:
         self.dynamics.set_remote_task(task)
 
+    def counters(self) -> dict[str, int]:
+        return self.dynamics.counters()
+
     def reachable(self, state: PlanState, actions: torch.Tensor) -> torch.Tensor:
         """(B,) bool: a tool path of the sample comes within ``radius`` of a particle now."""
         tool = tool_path(state.ee_points, state.ee_arm, actions)  # (B, H, M, 3)
@@ -167,7 +182,20 @@ class ContactGate(Dynamics):
 
 
 class ZenohDynamics(Dynamics):
-    """A client of ``pf/worldmodel/<model>/rollout``.
+    """A client of ``pf/worldmodel/<model>/rollout``, served by one world-model process or several
+    replicas (``services.planner.replicas``).
+
+    **Failover**: a query that fails (no reply in time, a replica that died mid-query, an error
+    reply other than ``bad_request``) is sent again to another replica while the call's budget
+    (``timeout`` from its start) lasts: each retry is a fault ``rollout_retry`` on the bus's
+    counter (``faults.rollout_retry`` in the planner's Stats), and the replica that failed sits
+    out a cooldown. A call fails (``ModelUnavailable``) only when no replica answered within the
+    budget; ``bad_request`` is never retried (every replica would refuse it): ``ValueError``.
+
+    **Spreading** (``chunks`` > 1): a batch of B samples is split into up to ``chunks`` parts sent
+    at once, each to a different healthy replica, so their forward passes run in parallel; with
+    one replica up it is one query. ``chunks`` = 1 sends one query and lets Zenoh route it (to
+    another replica than one that failed, while that one sits out).
 
     Args:
         bus: an open Bus.
@@ -176,12 +204,22 @@ class ZenohDynamics(Dynamics):
             "cost": ``RemoteCosts`` (B,) computed by the service against the goal given to
             ``set_remote_task`` (until one is given, and for a batch of one, the plan's own
             evaluation, it asks for final states so the Plan still carries a predicted cloud).
-        timeout: seconds to wait for one reply.
+        timeout: seconds one call may take, retries included.
+        chunks: most parts a batch is split into, one query per replica (1: no split).
+        rediscover: seconds the list of replicas is trusted (``ReplicaSet``).
     """
 
-    def __init__(self, bus: Bus, model: str, return_: str = "trajectory", timeout: float = 2.0) -> None:
+    #: most queries one part of a batch is sent in (the first and its retries)
+    ATTEMPTS = 3
+
+    def __init__(self, bus: Bus, model: str, return_: str = "trajectory", timeout: float = 2.0,
+                 chunks: int = 1, rediscover: float = 5.0) -> None:
         if return_ not in ("trajectory", "final", "cost"):
             raise ValueError(f"return_ must be 'trajectory', 'final' or 'cost', got {return_!r}")
+        if not (isinstance(chunks, int) and chunks >= 1):
+            raise ValueError(f"chunks must be an integer >= 1, got {chunks!r}")
+        if not timeout > 0:
+            raise ValueError(f"timeout must be > 0, got {timeout!r}")
         self.bus = bus
         self.name = model
         self.key = keys.worldmodel_rollout(model)
@@ -189,6 +227,10 @@ class ZenohDynamics(Dynamics):
         self.return_ = return_
         self.remote_costs = return_ == "cost"
         self.timeout = timeout
+        self.chunks = chunks
+        self.replicas = ReplicaSet(bus, self.info_key, rediscover=rediscover, cooldown=rediscover)
+        self.faults = bus.faults
+        self._counts: Counter[str] = Counter()
         self._task: RemoteTask | None = None
 
     def set_remote_task(self, task: RemoteTask | None) -> None:
@@ -196,28 +238,71 @@ class ZenohDynamics(Dynamics):
         self._task = task
 
     def __call__(self, state: PlanState, actions: torch.Tensor) -> torch.Tensor | RemoteCosts:
+        deadline = time.monotonic() + self.timeout
         kind = "final" if self.return_ == "final" else "trajectory"
         goal = weights = None
         if self.remote_costs:
             kind = "final"
             if self._task is not None and actions.shape[0] > 1:
                 kind, (goal, weights) = "cost", self._task
-        req = RolloutRequest(state=snapshot_of(state), actions=actions.detach().cpu().numpy().astype(np.float32),
-                             return_=kind, goal=goal, cost_weights=weights, timeout=self.timeout)
-        try:
-            reply = self.bus.query(self.key, req, RolloutReply, timeout=self.timeout)
-        except NoReply as exc:
-            raise ModelUnavailable("no_reply", str(exc)) from None
-        except RemoteError as exc:
-            if exc.code == "bad_request":
-                raise ValueError(f"world model refused the request: {exc.message}") from None
-            raise ModelUnavailable(exc.code, exc.message) from None
-        except WireError as exc:
-            raise ModelUnavailable("bad_reply", exc.message) from None
+        snapshot = snapshot_of(state)
+        acts = actions.detach().cpu().numpy().astype(np.float32)  # (B, H, A)
+        if self.chunks == 1 and not self.replicas.benched():
+            targets = [""]  # one query, routed by Zenoh to the replica it picks
+        else:  # spread, or keep away from a replica that failed while it sits out
+            targets = self.replicas.pick(min(self.chunks, len(acts))) or [""]
+        parts = np.array_split(acts, len(targets))
+        requests = [RolloutRequest(state=snapshot, actions=part, return_=kind, goal=goal, cost_weights=weights,
+                                   timeout=self.timeout) for part in parts]
+        in_flight = [self.bus.ask(self.key, req, RolloutReply, self.timeout, replica) for req, replica
+                     in zip(requests, targets)]  # all sent before any is waited on
+        self._counts["rollout_queries"] += len(in_flight)
+        if len(in_flight) > 1:
+            self._counts["rollout_spread"] += 1
+        replies = [self._settle(pending, req, replica, deadline)
+                   for pending, req, replica in zip(in_flight, requests, targets)]
         if kind == "cost":
-            return RemoteCosts(torch.from_numpy(np.array(reply.costs, dtype=np.float32)).to(actions.device))
-        states = torch.from_numpy(np.array(reply.states, dtype=np.float32)).to(actions.device)
+            costs = np.concatenate([np.asarray(r.costs, dtype=np.float32) for r in replies])
+            return RemoteCosts(torch.from_numpy(costs).to(actions.device))
+        states = torch.from_numpy(np.concatenate([np.asarray(r.states, dtype=np.float32) for r in replies]))
+        states = states.to(actions.device)
         return states if states.dim() == 4 else states[:, None]  # (B, T, N, 3)
+
+    def _settle(self, pending: PendingReply[RolloutReply], req: RolloutRequest, replica: str,
+                deadline: float) -> RolloutReply:
+        """The reply to one part, retried on other replicas while the budget lasts."""
+        tried: list[str] = []
+        attempt = 1
+        while True:
+            try:
+                reply = pending.result()
+                self.replicas.record(pending.replier)
+                return reply
+            except RemoteError as exc:
+                if exc.code == "bad_request":
+                    raise ValueError(f"world model refused the request: {exc.message}") from None
+                failure = ModelUnavailable(exc.code, exc.message)
+            except NoReply as exc:
+                failure = ModelUnavailable("no_reply", str(exc))
+            except WireError as exc:
+                failure = ModelUnavailable("bad_reply", exc.message)
+            failed = replica or pending.replier  # '': a plain query nobody answered (Zenoh's pick)
+            tried.append(failed)
+            self.replicas.failed(failed)
+            left = deadline - time.monotonic()
+            if attempt == self.ATTEMPTS or left < MIN_ATTEMPT_S:
+                raise failure
+            others = self.replicas.pick(1, avoid=tuple(tried), timeout=min(0.5, left / 4))
+            replica = others[0] if others else ""  # none known besides: let Zenoh route it
+            left = max(deadline - time.monotonic(), MIN_ATTEMPT_S)
+            self.faults.count("rollout_retry", f"rollout on {self.name} via {failed[:8] or 'zenoh'} failed "
+                              f"({failure.code}); retrying via {replica[:8] or 'zenoh'} with {left:.2f} s left")
+            pending = self.bus.ask(self.key, dataclasses.replace(req, timeout=left), RolloutReply, left, replica)
+            attempt += 1
+
+    def counters(self) -> dict[str, int]:
+        """Queries sent, spread calls, and the replicas that served (``ReplicaSet.counters``)."""
+        return {**self._counts, **self.replicas.counters()}
 
     def ping(self) -> bool:
         """Whether the model answers its info query now."""

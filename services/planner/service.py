@@ -106,7 +106,8 @@ def build(settings: PlannerSettings, bus: Bus):
 
         dynamics = LocalDynamics(load_world_model(settings.checkpoint, device=settings.device), settings.device)
     else:
-        dynamics = ZenohDynamics(bus, settings.model, settings.rollout_return, settings.rollout_timeout)
+        dynamics = ZenohDynamics(bus, settings.model, settings.rollout_return, settings.rollout_timeout,
+                                 chunks=settings.rollout_chunks)
     dynamics = gated(dynamics, settings)
     latest = bus.subscribe_latest(keys.particles(settings.scene), ParticleSnapshot)
     robot = BridgeLink(bus, settings.arm, settings.command_timeout, state_max_age=max(0.5, settings.snapshot_max_age))
@@ -239,7 +240,7 @@ class PlannerService(Service):
         return super().stats()
 
     def counters(self) -> dict[str, int]:
-        return dict(self._status.counters)
+        return {**self._status.counters, **self.controller.dynamics.counters()}
 
     def timings(self) -> dict[str, float]:
         status = self._status

@@ -34,7 +34,11 @@ class PlannerSettings(ServiceSettings):
     rollout_return: Literal["trajectory", "final", "cost"] = Field(
         "trajectory", description="what the rollout service sends back: trajectory; final (less data, "
         "penalties against the objects as they are now); cost (B floats: the service computes the task cost)")
-    rollout_timeout: float = Field(2.0, description="seconds to wait for one rollout reply")
+    rollout_timeout: float = Field(2.0, description="seconds one rollout may take, retries on other world-model "
+                                   "replicas included")
+    rollout_chunks: int = Field(1, ge=1, description="split each batch of samples into up to this many rollout "
+                                "queries sent at once, each to another world-model replica (1: one query, which "
+                                "Zenoh routes to one replica)")
     command_timeout: float = Field(0.5, description="seconds to wait for the robot bridge's ack")
     control_period: float = Field(0.1, description="control period (s); one world-model step")
     snapshot_max_age: float = Field(2.0, description="never plan from, nor send a command computed from, a snapshot "

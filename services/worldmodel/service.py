@@ -4,6 +4,14 @@ Serves, for each loaded model, ``pf/worldmodel/<model>/rollout`` (RolloutRequest
 RolloutReply) and ``pf/worldmodel/<model>/info`` (ModelCard), plus the service's Stats on
 ``pf/stats/worldmodel/<instance>`` (queryable, and published every ``stats_period``).
 
+Replicas: several processes may serve the same models (`pf up --worldmodel-replicas N`, compose's
+``deploy.replicas``). Each is its own instance (its Stats key and liveliness token), and all declare
+the same rollout and info keys as *replicated* queryables (``services.common.bus``): a plain query
+is answered by exactly one replica, the one Zenoh routes it to, and a query that names a replica
+by its session's Zenoh id (``?replica=<zid>``) only by that one, which is how the planner spreads
+a batch over replicas and retries elsewhere (``services.planner.dynamics.ZenohDynamics``). The
+Zenoh id is in the Stats info (``zid``) and the start-up log line.
+
 The Zenoh callback only validates and enqueues (``queryable_deferred``); rollouts run on one
 worker thread per model (``batcher.RolloutBatcher``), which coalesces concurrent requests into one
 forward pass. A request can ask for the final states (B, N, 3), the whole trajectories
@@ -211,8 +219,9 @@ class RolloutService(Service):
         self.servers = servers
         self.started = time.time()
         for name, server in servers.items():
-            bus.queryable_deferred(keys.worldmodel_rollout(name), RolloutRequest, server.handle)
-            bus.queryable(keys.worldmodel_info(name), None, lambda _req, _key, s=server: s.card())
+            bus.queryable_deferred(keys.worldmodel_rollout(name), RolloutRequest, server.handle, replicated=True)
+            bus.queryable(keys.worldmodel_info(name), None, lambda _req, _key, s=server: s.card(), replicated=True)
+        log.info("instance %s serves %s as replica %s (zid)", bus.instance, ", ".join(sorted(servers)), bus.zid)
 
     def _per_model(self) -> tuple[dict[str, int], dict[str, float]]:
         counters: dict[str, int] = {}
@@ -230,7 +239,7 @@ class RolloutService(Service):
         return self._per_model()[1]
 
     def info(self) -> dict:
-        return {"models": sorted(self.servers), "uptime_s": time.time() - self.started}
+        return {"models": sorted(self.servers), "uptime_s": time.time() - self.started, "zid": self.bus.zid}
 
     def close(self) -> None:
         for server in self.servers.values():
