@@ -1,6 +1,11 @@
 # One image for every ParticleFormer service. CPU torch by default; the CUDA world model uses
 # docker-compose.cuda.yml, which rebuilds with TORCH_INDEX pointing at a CUDA wheel index.
-FROM python:3.11-slim-bookworm
+# Build arguments for a host without an image registry or the PyTorch index (deploy/compose-smoke.sh
+# sets them there): BASE_IMAGE, a Debian bookworm image with Python 3.11 and pip (deploy/base-image.sh
+# makes one with debootstrap), and TORCH_INDEX, any wheel index with torch and its dependencies (a
+# local one: deploy/wheel-index.sh).
+ARG BASE_IMAGE=python:3.11-slim-bookworm
+FROM ${BASE_IMAGE}
 
 ARG TORCH_VERSION=2.13.0
 ARG TORCH_INDEX=https://download.pytorch.org/whl/cpu
