@@ -5,7 +5,9 @@ configures logging once, opens the bus in a `with` block and calls `main(setting
 SIGINT and SIGTERM raise `ServiceExit` in the main thread, which unwinds `main` and closes the
 session (a callback subscriber would otherwise keep the process alive). If non-daemon threads
 are still alive shortly after, the process exits anyway so a stop never takes more than ~1 s;
-a second signal exits at once.
+a second signal exits at once. A process stopped by a signal then leaves without the interpreter's
+teardown (everything it owns is closed by then): unloading torch, MuJoCo, OpenCV and Zenoh took
+0.5-1.6 s more on two loaded cores, time that `docker compose down` counts against its 10 s grace.
 
 A service that cannot start for a reason only a change of its settings fixes (its HTTP port is
 taken) raises `StartError`: the runner logs its message as one line, without a traceback, and
@@ -108,7 +110,8 @@ def run_service(name: str, settings_cls: type[S], main: Callable[[S, Bus], None]
     """Run one service process to completion; returns its exit code.
 
     0 on a clean stop, 2 for invalid settings, ``EXIT_CONFIG`` when ``main`` raises `StartError`,
-    1 for any other failure. ``announce=False``: ``main`` declares the liveliness token
+    1 for any other failure; a stop by SIGINT/SIGTERM does not return: the process exits 0 at once
+    (`_exit_now`). ``announce=False``: ``main`` declares the liveliness token
     (``bus.announce()``) once the service can do its job.
     """
     if args is None:
@@ -122,6 +125,7 @@ def run_service(name: str, settings_cls: type[S], main: Callable[[S, Bus], None]
     install_signal_handlers()
     follow_parent()
     code = 0
+    signalled = False
     try:
         with Bus.open(settings, service=name, announce=announce) as bus:
             log.info("%s on the bus as %s (mode %s, listen %s, connect %s)", name, bus.instance,
@@ -129,8 +133,10 @@ def run_service(name: str, settings_cls: type[S], main: Callable[[S, Bus], None]
             main(settings, bus)
     except ServiceExit as exc:
         log.info("%s stopping on %s", name, signal.Signals(exc.signum).name)
+        signalled = True
     except KeyboardInterrupt:
         log.info("%s stopping on interrupt", name)
+        signalled = True
     except StartError as exc:
         log.error("%s cannot start: %s", name, exc)
         code = EXIT_CONFIG
@@ -138,7 +144,20 @@ def run_service(name: str, settings_cls: type[S], main: Callable[[S, Bus], None]
         log.exception("%s failed", name)
         code = 1
     _exit_soon(code)
+    if signalled:
+        _exit_now(code)
     return code
+
+
+def _exit_now(code: int) -> None:
+    """Leave at once, without the interpreter's teardown: flush the logs and the standard streams."""
+    logging.shutdown()
+    for stream in (sys.stdout, sys.stderr):
+        try:
+            stream.flush()
+        except (OSError, ValueError):  # a closed or broken pipe: nothing more can be said there
+            pass
+    os._exit(code)
 
 
 def _exit_soon(code: int) -> None:
