@@ -96,6 +96,8 @@ services:
     <<: *pf-service
     command: ["pf", "worldmodel", "--model", "particleformer=models/box_pushing/particleformer/model.pt",
               "--torch-threads", "1"]
+    deploy:  # `pf up --worldmodel-replicas N`; each replica's instance is its container's hostname-pid, so its own
+      replicas: ${PF_WORLDMODEL_REPLICAS:-1}
     volumes:
       - ../models:/app/models:ro
       - ../data:/app/data

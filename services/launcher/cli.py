@@ -51,6 +51,10 @@ def register(sub: argparse._SubParsersAction) -> None:
         "with backoff; Ctrl-C or SIGTERM stops everything.")
     _system_arguments(up, TASKS)
     up.add_argument("--no-planner", action="store_true", help="run the world only (sim, perception, bridges)")
+    up.add_argument("--worldmodel-replicas", type=_at_least_one, default=1, metavar="N",
+                    help="world-model processes serving the model (default 1); with more, each rollout query is "
+                    "answered by one of them, the planner spreads its batches over them and retries a failed "
+                    "rollout on another")
     up.set_defaults(func=_up)
     demo = sub.add_parser(
         "demo", help="closed-loop demo: push the box (or sweep or gather the grains) to an unseen goal, write a report",
@@ -139,6 +143,13 @@ def _calibrate(args: argparse.Namespace) -> int:
                          zed=args.zed, zed_calibration=args.zed_calibration)
 
 
+def _at_least_one(value: str) -> int:
+    n = int(value)
+    if n < 1:
+        raise argparse.ArgumentTypeError(f"must be at least 1, got {n}")
+    return n
+
+
 def _options(args: argparse.Namespace, planner: bool = True):
     from services.launcher.system import SystemOptions
 
@@ -147,7 +158,8 @@ def _options(args: argparse.Namespace, planner: bool = True):
     model = args.model or default_model(args.task)
     return SystemOptions(task=args.task, scene=args.scene, model=model, checkpoint=args.checkpoint,
                          truth_particles=args.truth_particles, planner=planner, api_port=args.api_port,
-                         seed=args.seed, real_time_factor=args.real_time_factor, credentials=args.credentials)
+                         seed=args.seed, real_time_factor=args.real_time_factor, credentials=args.credentials,
+                         worldmodel_replicas=getattr(args, "worldmodel_replicas", 1))
 
 
 def _up(args: argparse.Namespace) -> int:

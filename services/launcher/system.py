@@ -71,6 +71,9 @@ class SystemOptions:
         credentials: the credentials folder every process logs in with (`pf credentials`; made
             on first use), relative to the repository root or absolute.
         calibration: the scene of `pf calibrate`: the board on the tool, rendered at 1280 x 720.
+        worldmodel_replicas: world-model processes serving the model (``services.worldmodel.service``:
+            each query is answered by one of them); with more than one, the planner spreads each
+            batch over them (``--rollout-chunks``) and retries a failed rollout on another.
     """
 
     task: str = "box_pushing"
@@ -84,8 +87,11 @@ class SystemOptions:
     real_time_factor: float = 1.0
     credentials: str = DEFAULT_CREDENTIALS
     calibration: bool = False
+    worldmodel_replicas: int = 1
 
     def __post_init__(self) -> None:
+        if not (isinstance(self.worldmodel_replicas, int) and self.worldmodel_replicas >= 1):
+            raise ValueError(f"worldmodel_replicas must be an integer >= 1, got {self.worldmodel_replicas!r}")
         if self.task not in TASK_ARMS:
             raise ValueError(f"task must be one of {TASKS}, got {self.task!r}")
         keys.chunk(self.scene, "scene")
@@ -140,6 +146,8 @@ def service_commands(opts: SystemOptions) -> dict[str, list[str]]:
                               "--torch-threads", "1"]
         cmds["planner"] = ["planner", "--scene", opts.scene, "--model", opts.model_name,
                            "--arm", *opts.arms, "--http-port", str(opts.api_port), *task_planner_flags(opts.task)]
+        if opts.worldmodel_replicas > 1:
+            cmds["planner"] += ["--rollout-chunks", str(opts.worldmodel_replicas)]
         if opts.task in TASK_GOAL_MATERIALS:
             cmds["planner"] += ["--goal-materials", *map(str, TASK_GOAL_MATERIALS[opts.task])]
         if opts.task in TASKS_3D:

@@ -8,6 +8,11 @@ until each service's liveliness token shows up, then runs until Ctrl-C / SIGTERM
 process it started. While it is up, the router's endpoint is in the file ``endpoint`` beside the
 credentials folder (``services.common.endpoint``; `pf bus endpoint` prints it for scripts).
 
+World-model replicas (``--worldmodel-replicas N``): N `pf worldmodel` processes serve the model,
+supervised as ``worldmodel-1`` ... ``worldmodel-N``, each with its own instance ``<host>-worldmodel<i>``
+(its Stats key and liveliness token, which `pf up` waits on one by one); a query reaches one of
+them, and one that is killed is restarted by the supervisor while the planner plans on the others.
+
 A configuration that cannot work stops `pf up` instead of being restarted forever: before starting
 anything it checks that the planner's API port can be bound (a clear message naming the port and
 ``--api-port``), and a service that exits with ``EXIT_CONFIG`` (it cannot start as configured: the
@@ -29,13 +34,14 @@ import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
 
-from services.common import security
-from services.common.bus import Bus
+from services.common import keys, security
+from services.common.bus import Bus, default_instance
 from services.common.endpoint import credentials_path, endpoint_file, published
 from services.common.runner import EXIT_CONFIG
 from services.common.settings import ServiceSettings
 from services.launcher.supervisor import ProcessSpec, Supervisor
-from services.launcher.system import REPO, SystemOptions, alive_pattern, pf_argv, service_commands
+from services.launcher.system import (REPO, SERVICE_OF_COMMAND, SystemOptions, alive_pattern, pf_argv,
+                                      service_commands)
 
 log = logging.getLogger(__name__)
 
@@ -89,16 +95,33 @@ def system_specs(opts: SystemOptions, endpoint: str, log_level: str = "INFO", cr
         router += ["--acl", str(acl)]
     specs = [ProcessSpec("router", pf_argv(router))]
     for name, args in service_commands(opts).items():
-        argv = pf_argv([*args, "--mode", "client", "--connect", endpoint, *login, "--log-level", log_level])
-        specs.append(ProcessSpec(name, argv, ready=alive_pattern(args)))
+        copies = opts.worldmodel_replicas if name == "worldmodel" else 1
+        for spec_name, own, ready in replicas(name, args, copies):
+            argv = pf_argv([*args, *own, "--mode", "client", "--connect", endpoint, *login, "--log-level", log_level])
+            specs.append(ProcessSpec(spec_name, argv, ready=ready))
     return specs
+
+
+def replicas(name: str, args: list[str], copies: int) -> list[tuple[str, list[str], str]]:
+    """(process name, extra flags, liveliness key it is ready at) for each of ``copies`` processes of one
+    command: one as it is, or ``<name>-<i>`` with its own instance ``<host>-<name><i>``, waited on by its
+    own token."""
+    if copies == 1:
+        return [(name, [], alive_pattern(args))]
+    host = default_instance().rsplit("-", 1)[0]  # `<host>-<pid>` of this launcher, sanitised
+    out = []
+    for i in range(1, copies + 1):
+        instance = f"{host}-{name}{i}"
+        out.append((f"{name}-{i}", ["--instance", instance], keys.alive(SERVICE_OF_COMMAND[args[0]], instance)))
+    return out
 
 
 def wait_ready(bus: Bus, specs: list[ProcessSpec], timeout: float,
                progress: Callable[[str], None] = print, alive: Callable[[], bool] = lambda: True,
                fatal: Callable[[], list[str]] = list) -> bool:
-    """Wait until every spec's liveliness pattern has a token; False on timeout, when ``alive()``
-    turns false, or as soon as ``fatal()`` names a service that cannot start as configured."""
+    """Wait until every spec's liveliness pattern has a token (a pattern ending in ``*``: any token
+    under it; else that very token); False on timeout, when ``alive()`` turns false, or as soon as
+    ``fatal()`` names a service that cannot start as configured."""
     pending = {s.name: s.ready for s in specs if s.ready}
     deadline = time.monotonic() + timeout
     while pending and time.monotonic() < deadline and alive():
@@ -109,7 +132,7 @@ def wait_ready(bus: Bus, specs: list[ProcessSpec], timeout: float,
         tokens = bus.alive()
         for name, pattern in list(pending.items()):
             prefix = pattern.rstrip("*")
-            if any(t.startswith(prefix) for t in tokens):
+            if any(t.startswith(prefix) if prefix != pattern else t == pattern for t in tokens):
                 progress(f"ready: {name}")
                 del pending[name]
         if pending:
