@@ -180,7 +180,8 @@ def plot_losses(path: Path, history: list[dict], title: str) -> None:
         ax.set_xlabel("epoch")
         ax.set_title(f"{stage}: " + ("pixel MSE" if stage == "autoencoder" else "feature MSE (val: k-step)"))
         ax.grid(True, alpha=0.3)
-        ax.legend(fontsize=8)
+        if rows:
+            ax.legend(fontsize=8)
     fig.suptitle(title)
     fig.tight_layout()
     fig.savefig(path)
