@@ -24,9 +24,10 @@ and threads per process, run by P processes as ``torchrun --nproc-per-node P ...
 (this script started by ``torch.distributed.run``, a gloo group on loopback, DDP, each process
 B/P windows of every batch; ``services.worldmodel.distributed``). Windows/s count the global
 batch; the matmul peak is the sum of the P processes' peaks measured at the same time (the
-machine's peak with P x threads busy), so the share of peak compares across P. P = 1 is the plain
-one-process step, measured the same way in the same run; the line after the table gives each P's
-windows/s against it.
+machine's peak with P x threads busy), so the share of peak compares across P. The P = 1 row is
+the plain one-process step on the whole batch, timed by rank 0 of the P-process run while the
+others wait, step by step interleaved with the P-process steps (the same process, the same load
+drift; its peak is rank 0's alone); the line after the table gives each P's windows/s against it.
 
 Missing data is generated first (``--episodes``, `pf datagen`'s own code). The last line is the
 configuration of ``--preset`` (its model settings, batch size and threads):
@@ -147,7 +148,13 @@ def child(args: argparse.Namespace) -> int:
 
 
 def child_procs(args: argparse.Namespace) -> int:
-    """One process of a ``--procs`` row (started by torch.distributed.run); rank 0 prints its JSON line."""
+    """One process of a ``--procs`` run (started by torch.distributed.run); rank 0 prints JSON lines.
+
+    With P > 1 processes rank 0 also times the plain one-process step (the whole global batch, its
+    own network and optimizer) while the others wait at a barrier, interleaved step by step with
+    the P-process steps: the baseline shares the run, the process and the load drift of the
+    machine. Its matmul peak is rank 0's alone, the P-process peak the sum of all at once.
+    """
     import torch
 
     from services.worldmodel import distributed
@@ -157,6 +164,7 @@ def child_procs(args: argparse.Namespace) -> int:
     from services.worldmodel.train import TrainConfig, make_optimizer, train_step
 
     replicas = distributed.from_env()
+    main = replicas.is_main
     device = torch.device("cpu")
     torch.set_num_threads(args.child_threads)
     started = distributed.start(replicas, device)
@@ -166,36 +174,64 @@ def child_procs(args: argparse.Namespace) -> int:
         net_over = dict(preset["net"])
         batch = preset["batch_size"]
         arch = get_arch("particleformer")
-        torch.manual_seed(0)
         cfg = TrainConfig(batch_size=batch, net=net_over, threads=args.child_threads)
-        net = arch.net_cls(arch.config_cls(**net_over, materials=tuple(windows.materials),
-                                           action_dim=windows.action_dim))
-        net.norm.set(**windows.normalization())
-        net.train()
-        model = distributed.replicate(net, replicas, device)
-        opt, sched = make_optimizer(net, cfg)
-        gen = torch.Generator().manual_seed(0)
 
-        def step():
-            # ends with the all-reduce of the loss: every process leaves the step together
-            train_step(model, opt, sched, windows, cfg, gen, replicas)
+        def build(reps):
+            torch.manual_seed(0)
+            net = arch.net_cls(arch.config_cls(**net_over, materials=tuple(windows.materials),
+                                               action_dim=windows.action_dim))
+            net.norm.set(**windows.normalization())
+            net.train()
+            model = distributed.replicate(net, reps, device)
+            opt, sched = make_optimizer(net, cfg)
+            gen = torch.Generator().manual_seed(0)
+            # the P-process step ends with the all-reduce of the loss: every process leaves it together
+            return net, lambda: train_step(model, opt, sched, windows, cfg, gen, reps)
 
-        def peak() -> float:
+        net, step = build(replicas)
+        single = build(distributed.Replicas())[1] if main and replicas.enabled else None
+
+        def alone(fn):
+            """``fn()`` on rank 0 while the others wait; its result on rank 0."""
+            out = fn() if main else None
+            replicas.barrier()
+            return out
+
+        def timed(fn) -> float:
+            t0 = time.perf_counter()
+            fn()
+            return time.perf_counter() - t0
+
+        def peaks() -> tuple[float, float | None]:
             replicas.barrier()  # all processes multiply at once: the machine's peak with all of them busy
-            return replicas.total(_matmul_peak())
+            together = replicas.total(_matmul_peak())
+            return together, alone(_matmul_peak) if replicas.enabled else None
 
         local = replicas.local_batch(batch)
         flops = step_flops(step, net) / local
-        peak_before = peak()
-        t = _median_time(step, args.repeats)
-        peak_after = peak()
-        total_peak = 0.5 * (peak_before + peak_after)
-        rate = batch / t
-        if replicas.is_main:
-            print(json.dumps({"procs": replicas.world_size, "threads": args.child_threads, "batch": batch,
-                              "local_batch": local, "step_ms": t * 1e3, "windows_s": rate,
-                              "gflop_window": flops / 1e9, "gflops": rate * flops / 1e9, "peak_gflops": total_peak,
-                              "peak_pct": 100 * rate * flops / 1e9 / total_peak}), flush=True)
+        if single is not None:
+            single()
+        replicas.barrier()
+        before = peaks()
+        times, times_one = [], []
+        for _ in range(args.repeats):
+            if replicas.enabled:
+                times_one.append(alone(lambda: timed(single)))
+            times.append(timed(step))
+        after = peaks()
+
+        def line(procs: int, local_batch: int, t: float, peak: float, beside: int | None) -> str:
+            rate = batch / t
+            return json.dumps({"procs": procs, "beside": beside, "threads": args.child_threads, "batch": batch,
+                               "local_batch": local_batch, "step_ms": t * 1e3, "windows_s": rate,
+                               "gflop_window": flops / 1e9, "gflops": rate * flops / 1e9, "peak_gflops": peak,
+                               "peak_pct": 100 * rate * flops / 1e9 / peak})
+
+        if main:
+            if replicas.enabled:
+                print(line(1, batch, statistics.median(times_one), 0.5 * (before[1] + after[1]), replicas.world_size))
+            print(line(replicas.world_size, local, statistics.median(times), 0.5 * (before[0] + after[0]), None),
+                  flush=True)
     finally:
         if started:
             distributed.stop()
@@ -203,11 +239,14 @@ def child_procs(args: argparse.Namespace) -> int:
 
 
 def procs_rows(args: argparse.Namespace, procs: list[int], threads: int) -> list[dict]:
-    """The ``--procs`` rows: each P in a fresh ``torch.distributed.run`` of this script."""
+    """The ``--procs`` rows: each P in a fresh ``torch.distributed.run`` of this script (P = 1 alone
+    only when no P > 1 run measures it beside itself)."""
     import socket
 
     rows = []
     for n in procs:
+        if n == 1 and any(m > 1 for m in procs):
+            continue
         with socket.socket() as s:  # a free port for the rendezvous on loopback
             s.bind(("127.0.0.1", 0))
             port = s.getsockname()[1]
@@ -292,15 +331,15 @@ def main(argv=None) -> int:
               "| matmul peak GFLOP/s (all processes) | % of peak |")
         print("|---|---|---|---|---|---|---|---|---|")
         for r in dp:
-            print(f"| {r['procs']} | {r['threads']} | {r['batch']} | {r['local_batch']} | {r['step_ms']:.0f} "
+            who = f"1 (beside {r['beside']}, interleaved)" if r["beside"] else str(r["procs"])
+            print(f"| {who} | {r['threads']} | {r['batch']} | {r['local_batch']} | {r['step_ms']:.0f} "
                   f"| {r['windows_s']:.1f} | {r['gflops']:.1f} | {r['peak_gflops']:.0f} | {r['peak_pct']:.0f}% |")
-        base = next((r for r in dp if r["procs"] == 1), None)
-        if base is not None:
-            print()
-            for r in dp:
-                if r["procs"] > 1:
-                    print(f"{r['procs']} processes vs 1 (particleformer, B={r['batch']} global, {r['threads']} "
-                          f"thread(s) each): {r['windows_s'] / base['windows_s']:.2f}x the windows/s")
+        print()
+        for r in dp:
+            base = next((b for b in dp if b["beside"] == r["procs"]), None)
+            if r["procs"] > 1 and base is not None:
+                print(f"{r['procs']} processes vs 1 (particleformer, B={r['batch']} global, {r['threads']} "
+                      f"thread(s) each, the same run): {r['windows_s'] / base['windows_s']:.2f}x the windows/s")
 
     def row(model: str, b: int, t: int) -> dict:
         return next(r for r in rows if r["model"] == model and r["batch"] == b and r["threads"] == t)
