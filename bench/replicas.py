@@ -29,7 +29,6 @@ import signal
 import statistics
 import subprocess
 import sys
-import tempfile
 import time
 from pathlib import Path
 
@@ -247,7 +246,8 @@ def main() -> None:
         failed = sum(r["failed"] for r in one + plain + spread)
         print(f"{b:>5} {h:>3} {cell(one):>18} {cell(plain):>22} {cell(spread):>22} {ratio:>16.2f}x"
               + (f"  ({failed} failed plans)" if failed else ""))
-        print(f"{'':>9} spread parts served per replica: {', '.join(f'{z[:8]} {n}' for z, n in sorted(served.items()))}")
+        parts = ", ".join(f"{z[:8]} {n}" for z, n in sorted(served.items()))
+        print(f"{'':>9} spread parts served per replica: {parts}")
     if kill is not None:
         print(f"\nA replica SIGKILLed mid-query (B={kill['b']}, H={kill['h']}, spread over 2): {kill['plans']} plans, "
               f"{kill['failed']} failed, {kill['retries']} rollout retries; the plan it died in took "

@@ -230,7 +230,8 @@ class ZenohDynamics(Dynamics):
         self.chunks = chunks
         self.replicas = ReplicaSet(bus, self.info_key, rediscover=rediscover, cooldown=rediscover)
         self.faults = bus.faults
-        self._counts: Counter[str] = Counter()
+        # every key from the start: the stats thread reads it while the loop counts
+        self._counts: Counter[str] = Counter(rollout_queries=0, rollout_spread=0)
         self._task: RemoteTask | None = None
 
     def set_remote_task(self, task: RemoteTask | None) -> None:

@@ -61,14 +61,15 @@ def test_wait_ready_waits_for_each_replicas_own_token(endpoint):
     settings = ServiceSettings(listen=[endpoint], multicast_scouting=False)
     client = ServiceSettings(connect=[endpoint], multicast_scouting=False)
     with Bus.open(settings, "worldmodel", "host-worldmodel10"), Bus.open(client, "test", "launcher") as bus:
-        assert wait_until(lambda: bus.alive() == ["pf/alive/test/launcher", "pf/alive/worldmodel/host-worldmodel10"], 10)
+        ten = keys.alive("worldmodel", "host-worldmodel10")
+        assert wait_until(lambda: ten in bus.alive(), 10)
         said: list[str] = []
         # the token of replica 10 is not replica 1's, though one key starts with the other
-        assert not wait_ready(bus, [ProcessSpec("worldmodel-1", ["true"], ready="pf/alive/worldmodel/host-worldmodel1")],
-                              timeout=1.0, progress=said.append)
+        one = keys.alive("worldmodel", "host-worldmodel1")
+        assert not wait_ready(bus, [ProcessSpec("worldmodel-1", ["true"], ready=one)], timeout=1.0,
+                              progress=said.append)
         assert said == ["not ready after 1 s: worldmodel-1"]
-        assert wait_ready(bus, [ProcessSpec("worldmodel-10", ["true"], ready="pf/alive/worldmodel/host-worldmodel10")],
-                          timeout=5.0, progress=said.append)
+        assert wait_ready(bus, [ProcessSpec("worldmodel-10", ["true"], ready=ten)], timeout=5.0, progress=said.append)
 
 
 def test_compose_replicates_the_world_model_from_an_environment_variable():

@@ -30,7 +30,7 @@ from services.planner.mppi import MPPI, MPPIConfig
 from services.planner.state import PlanState
 from services.worldmodel.batcher import BatcherConfig
 from services.worldmodel.service import Limits, ModelServer, RolloutService
-from tests.conftest import free_port, spawn, wait_until
+from tests.conftest import spawn, wait_until
 from tests.planner.helpers import grid_snapshot, save_tiny_checkpoint, tiny_particleformer
 
 torch.set_num_threads(1)
