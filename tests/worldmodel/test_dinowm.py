@@ -178,3 +178,13 @@ def test_pf_eval_scores_dinowm_on_the_test_windows_with_cd_and_no_mse(trained, b
     table = (tmp_path / "eval" / "table.md").read_text()
     row = next(ln for ln in table.splitlines() if "MSE" in ln and "DINO-WM design, encoder trained here" in ln)
     assert row.rstrip().endswith("| – |")
+
+
+def test_pf_eval_all_trains_dinowm_on_the_multi_material_tasks_by_default():
+    from services.worldmodel.evaluation.pipeline import PipelineConfig, kinds_for
+
+    assert kinds_for("rope_sweeping", None) == ("particleformer", "particleformer-cd", "gbnd", "dinowm")
+    assert "dinowm" not in kinds_for("box_pushing", None)
+    assert kinds_for("box_pushing", ("dinowm",)) == ("dinowm",)  # asked for: trained anywhere
+    with pytest.raises(ValueError, match="kinds must be among"):
+        PipelineConfig(out="o", data_dir="d", kinds=("mlp",))

@@ -129,7 +129,7 @@ def _sweep(args: argparse.Namespace) -> int:
 
 
 def _register_all(ev_sub: argparse._SubParsersAction) -> None:
-    from services.worldmodel.evaluation.pipeline import ALL_KINDS, ALL_TASKS
+    from services.worldmodel.evaluation.pipeline import ALL_TASKS, KNOWN_KINDS
 
     al = ev_sub.add_parser(
         "all", help="regenerate data from seeds, train every model per task, rebuild the whole table",
@@ -140,7 +140,9 @@ def _register_all(ev_sub: argparse._SubParsersAction) -> None:
     al.add_argument("--data-dir", default="data", help="dataset root, one folder per task (default data)")
     al.add_argument("--models-dir", default="models", help="checkpoint root, <task>/<kind>/ (default models)")
     al.add_argument("--tasks", nargs="+", default=list(ALL_TASKS), choices=ALL_TASKS, help="tasks (default all 7)")
-    al.add_argument("--kinds", nargs="+", default=list(ALL_KINDS), choices=ALL_KINDS, help="models (default all 3)")
+    al.add_argument("--kinds", nargs="+", default=None, choices=KNOWN_KINDS,
+                    help="models for every task (default: the three particle models everywhere, and dinowm on "
+                    "the multi-material tasks, as the paper's Table 1)")
     al.add_argument("--episodes", type=int, default=None,
                     help="episodes per task (default 100; box_pushing 300, the data of the model pf demo uses)")
     al.add_argument("--frames", type=int, default=30, help="frames per episode (default 30)")

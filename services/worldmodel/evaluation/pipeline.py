@@ -36,11 +36,24 @@ log = logging.getLogger(__name__)
 
 ALL_TASKS = ("rope", "granular", "cloth", "box_pushing", "cloth_gathering", "rope_maneuver", "rope_sweeping")
 ALL_KINDS = ("particleformer", "particleformer-cd", "gbnd")
+# Image world models (trained on frames rendered beside the dataset); the paper's Table 1 has DINO-WM
+# on the multi-material tasks, so by default they are trained there only.
+IMAGE_KINDS = ("dinowm",)
+KNOWN_KINDS = ALL_KINDS + IMAGE_KINDS
+MULTI_MATERIAL = ("cloth_gathering", "rope_maneuver", "rope_sweeping")
 DEFAULT_EPISODES = 100
 # box_pushing keeps the 300 episodes its shipped models (the ones `pf demo` plans with) were trained on.
 TASK_EPISODES = {"box_pushing": 300}
 # The files of one training run, moved together when the run is set aside as stuck on the plateau.
 RUN_FILES = ("model.pt", "best.pt", "last.pt", "log.jsonl", "loss.png", "card.json")
+
+
+def kinds_for(task: str, kinds: tuple[str, ...] | None) -> tuple[str, ...]:
+    """Model kinds trained for ``task``: ``kinds`` when given, else the particle models everywhere
+    and the image models on the multi-material tasks."""
+    if kinds is not None:
+        return tuple(kinds)
+    return ALL_KINDS + (IMAGE_KINDS if task in MULTI_MATERIAL else ())
 
 
 def episodes_for(task: str, episodes: int | None) -> int:
@@ -57,7 +70,8 @@ class PipelineConfig:
         data_dir: dataset root (``<data_dir>/<task>``).
         models_dir: checkpoint root (``<models_dir>/<task>/<kind>/model.pt`` + ``card.json``).
         tasks: tasks to run.
-        kinds: model kinds to train per task.
+        kinds: model kinds to train for every task; None = ``kinds_for``'s default (DINO-WM on the
+            multi-material tasks only).
         episodes: episodes per task; None = ``TASK_EPISODES`` or ``DEFAULT_EPISODES``.
         frames, seed, workers: ``pf datagen`` settings.
         train_args: extra ``pf train`` flags shared by every model (e.g. ``["--epochs", "2"]``).
@@ -74,7 +88,7 @@ class PipelineConfig:
     data_dir: str
     models_dir: str = "models"
     tasks: tuple[str, ...] = ALL_TASKS
-    kinds: tuple[str, ...] = ALL_KINDS
+    kinds: tuple[str, ...] | None = None
     episodes: int | None = None
     frames: int = 30
     seed: int = 0
@@ -87,13 +101,13 @@ class PipelineConfig:
     plateau_margin: float = 0.02
 
     def __post_init__(self) -> None:
-        self.tasks, self.kinds, self.train_args = tuple(self.tasks), tuple(self.kinds), tuple(self.train_args)
+        self.tasks, self.train_args = tuple(self.tasks), tuple(self.train_args)
+        self.kinds = None if self.kinds is None else tuple(self.kinds)
         bad = [t for t in self.tasks if t not in ALL_TASKS]
         if bad or not self.tasks:
             raise ValueError(f"tasks must be among {ALL_TASKS}, got {list(self.tasks)}")
-        bad = [k for k in self.kinds if k not in ALL_KINDS]
-        if bad or not self.kinds:
-            raise ValueError(f"kinds must be among {ALL_KINDS}, got {list(self.kinds)}")
+        if self.kinds is not None and (not self.kinds or any(k not in KNOWN_KINDS for k in self.kinds)):
+            raise ValueError(f"kinds must be among {KNOWN_KINDS}, got {list(self.kinds)}")
         if not 0.0 <= self.plateau_margin < 1.0:
             raise ValueError(f"plateau_margin must be in [0, 1), got {self.plateau_margin}")
         for name in ("episodes", "frames", "workers", "eval_k", "seeds"):
@@ -274,7 +288,8 @@ def _run_tasks(cfg: PipelineConfig, out: Path, data_root: Path, models_root: Pat
         _pf(gen + ["--workers", str(cfg.workers), "--no-progress"], cmds)
         _pf(["data", "check", str(data)], cmds)
         ckpts, train_cmds, plateaus = [], {}, {}
-        for kind in cfg.kinds:
+        kinds = kinds_for(task, cfg.kinds)
+        for kind in kinds:
             mdir = models_root / task / kind
             train_cmds[kind], plateaus[kind] = _train_kind(cfg, task, kind, data, mdir, cmds)
             ckpts.append(mdir / "model.pt")
@@ -282,7 +297,7 @@ def _run_tasks(cfg: PipelineConfig, out: Path, data_root: Path, models_root: Pat
         _pf(["eval", "--task", task, "--data", str(data), "--checkpoints", *map(str, ckpts), "--out", str(edir),
              "--k", str(cfg.eval_k), "--device", cfg.device, "--no-progress"], cmds)
         results = json.loads((edir / "results.json").read_text())
-        for kind, m in zip(cfg.kinds, results["models"]):
+        for kind, m in zip(kinds, results["models"]):
             test = {"step1": m["metrics"]["step1"], "rollout": m["metrics"]["rollout"],
                     "windows": m["metrics"]["windows"], "k": results["k"]}
             write_card(models_root / task / kind, task, kind, data, train_cmds[kind], test,
