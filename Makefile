@@ -9,7 +9,7 @@ TEST_DEBIAN_PACKAGES := chromium
 TORCH := torch==2.13.0
 PYTEST_ARGS ?=
 
-.PHONY: setup system-deps test-deps test test-e2e demo results clean
+.PHONY: setup system-deps test-deps test test-e2e demo compose-smoke results clean
 
 $(VENV)/.done: pyproject.toml
 	$(MAKE) system-deps
@@ -50,6 +50,11 @@ test-e2e: $(VENV)/.done
 
 demo: $(VENV)/.done
 	MUJOCO_GL=egl $(VENV)/bin/pf demo
+
+# the Compose deployment built, started, checked from the host and stopped (deploy/compose-smoke.sh;
+# as root on a bare Debian host it installs Docker's engine and Compose v2 first; ~10 min)
+compose-smoke: $(VENV)/.done
+	deploy/compose-smoke.sh
 
 clean:
 	rm -rf $(VENV) build *.egg-info

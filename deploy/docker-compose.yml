@@ -111,9 +111,13 @@ services:
 
   planner:
     <<: *pf-service
+    # pf up's planner, but for the snapshot bound: a planning step took 1.6-1.7 s (median) and up to 3.5 s
+    # here, beside the simulator's rendering and perception on a loaded 2-core host (deploy/compose-smoke.sh),
+    # and half the plans missed pf up's 2 s; the arm stands still while the planner thinks, so a 5 s bound
+    # sends what they planned for the world as it still is
     command: ["pf", "planner", "--scene", "demo", "--model", "particleformer", "--arm", "left",
               "--http-port", "8700", "--samples", "32", "--iterations", "1", "--horizon", "5",
-              "--snapshot-max-age", "2.0", "--rollout-timeout", "10.0"]
+              "--snapshot-max-age", "5.0", "--rollout-timeout", "10.0"]
     volumes:
       - ../models:/app/models:ro
       - ../data:/app/data
@@ -134,9 +138,9 @@ services:
       PF_API_TOKEN: ${PF_API_TOKEN:?set PF_API_TOKEN to protect the planner API}
     ports:
       - "127.0.0.1:8700:8700"
-    healthcheck:
-      test: ["CMD", "python", "-c", "import urllib.request; urllib.request.urlopen('http://127.0.0.1:8700/healthz', timeout=2)"]
+    healthcheck:  # ready, not merely alive: its API serves, the world model answers, state and particles are fresh
+      test: ["CMD", "python", "-c", "import urllib.request; urllib.request.urlopen('http://127.0.0.1:8700/readyz', timeout=2)"]
       interval: 10s
       timeout: 3s
       retries: 3
-      start_period: 30s
+      start_period: 60s

@@ -15,7 +15,7 @@ from services.launcher.system import SystemOptions, service_commands
 
 REPO = Path(__file__).resolve().parents[2]
 SCHEMA = REPO / "tests" / "data" / "compose-spec.schema.json"  # compose-spec/compose-spec (see its README)
-COMPOSE_FILES = ["docker-compose.yml", "docker-compose.cuda.yml", "docker-compose.rig.yml"]
+COMPOSE_FILES = ["docker-compose.yml", "docker-compose.cuda.yml", "docker-compose.rig.yml", "docker-compose.standin.yml"]
 
 
 def load(name: str) -> dict:
@@ -42,13 +42,33 @@ def test_schema_rejects_a_broken_file(schema):
         schema.validate(broken)
 
 
+#: where the compose file's commands may differ from pf up's, flag -> value: the planner's snapshot bound,
+#: fitted to a planning step in the containers (deploy/docker-compose.yml says why)
+CONTAINER_FLAGS = {"planner": {"--snapshot-max-age": "5.0"}}
+
+
 def test_every_service_runs_the_command_pf_up_runs():
     compose = load("docker-compose.yml")
     services = compose["services"]
     expected = service_commands(SystemOptions(task="box_pushing", scene="demo"))
     assert set(services) - {"zenoh"} == set(expected)
     for name, args in expected.items():
+        args = list(args)
+        for flag, value in CONTAINER_FLAGS.get(name, {}).items():
+            assert float(value) >= float(args[args.index(flag) + 1])  # only ever a looser bound than pf up's
+            args[args.index(flag) + 1] = value
         assert services[name]["command"] == ["pf", *args], name
+
+
+def test_the_planner_settings_of_the_compose_file_are_valid():
+    """The planner's command makes settings the planner accepts (its checks in __post_init__ included)."""
+    from services.common.settings import settings_from_args
+    from services.planner.settings import PlannerSettings
+
+    args = build_parser().parse_args(load("docker-compose.yml")["services"]["planner"]["command"][1:])
+    settings = settings_from_args(PlannerSettings, args)
+    assert settings.snapshot_max_age == 5.0 and settings.settle_time < settings.snapshot_max_age
+    assert settings.samples == 32 and settings.horizon == 5  # the MPPI budget pf up's figures were measured at
 
 
 def test_every_command_parses_with_the_real_cli():
@@ -93,7 +113,7 @@ def test_services_are_logged_in_clients_of_a_secured_router(tmp_path):
         assert "/app/models" in mounts and "/app/data" in mounts
         assert all(p.startswith("127.0.0.1:") for p in svc.get("ports", [])), name
     planner = compose["services"]["planner"]
-    assert "healthz" in " ".join(planner["healthcheck"]["test"])
+    assert "readyz" in " ".join(planner["healthcheck"]["test"])
     assert "127.0.0.1:8700:8700" in planner["ports"]
     assert planner["environment"]["PF_API_TOKEN"].startswith("${PF_API_TOKEN")
 
@@ -112,7 +132,7 @@ def test_every_service_is_healthy_by_its_own_token_and_starts_after_what_it_need
         test = svc["healthcheck"]["test"]
         assert test[0] == "CMD", name
         if name == "planner":  # the API the user reaches; its token is declared once that API serves
-            assert "8700/healthz" in " ".join(test)
+            assert "8700/readyz" in " ".join(test)
         else:
             args = parser.parse_args(test[2:])
             assert test[1:4] == ["pf", "bus", "alive"] and args.service == SERVICE_OF_COMMAND[svc["command"][1]], name
@@ -144,3 +164,38 @@ def test_the_image_installs_the_lock_and_the_lock_pins_every_dependency():
     dockerfile = (REPO / "deploy" / "Dockerfile").read_text()
     assert "pip install -r requirements.lock" in dockerfile and "pip install --no-deps ." in dockerfile
     assert dockerfile.index("requirements.lock") < dockerfile.index("pip install --no-deps .")
+
+
+def test_the_stand_in_router_is_pf_bus_router_with_the_same_logins_and_port(tmp_path):
+    """Without the eclipse/zenoh image (deploy/docker-compose.standin.yml): `pf bus router` from the
+    project's image, reading the router files `pf credentials` writes, on the port zenohd publishes."""
+    from services.common import security
+
+    base, standin = load("docker-compose.yml")["services"]["zenoh"], load("docker-compose.standin.yml")["services"]["zenoh"]
+    assert standin["image"] == load("docker-compose.yml")["services"]["sim"]["image"]
+    args = build_parser().parse_args(standin["command"][1:])
+    assert standin["command"][:3] == ["pf", "bus", "router"] and args.listen == ["tcp/0.0.0.0:7447"]
+    assert "ports" not in standin and base["ports"] == ["127.0.0.1:7447:7447"]  # the same published port
+    (mount,) = standin["volumes"]
+    source, target = mount.split(":")[:2]
+    assert source == "../.pf/credentials/router" and target == f"{args.credentials}/router"
+    security.write_credentials(tmp_path)
+    passwords, acl = security.router_files(tmp_path)
+    assert passwords.is_file() and acl.is_file()  # what the router reads under --credentials
+
+
+@pytest.mark.parametrize("script", ["compose-smoke.sh", "base-image.sh", "wheel-index.sh", "docker-host.sh"])
+def test_every_deploy_script_explains_itself(script):
+    import subprocess
+
+    out = subprocess.run(["bash", str(REPO / "deploy" / script), "--help"], capture_output=True, text=True, timeout=30)
+    assert out.returncode == 0 and "set -euo" not in out.stdout and len(out.stdout.splitlines()) >= 3, out
+
+
+def test_the_smoke_check_refuses_a_move_larger_than_its_push():
+    import subprocess
+    import sys
+
+    out = subprocess.run([sys.executable, str(REPO / "deploy" / "smoke_check.py"), "--token", "t", "--push", "0.01",
+                          "--min-move", "0.02"], capture_output=True, text=True, timeout=60)
+    assert out.returncode == 2 and "--min-move <= --push" in out.stderr
