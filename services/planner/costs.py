@@ -119,6 +119,14 @@ class CostConfig:
         reapproach: give MPPI the ways back behind the object (``PlanningCost.proposals``) to
             weigh beside its samples (pose goals, one arm).
         reapproach_clearance: how far those ways pass beside and behind the object (m).
+        turn_lever: once a turn is what is left (the yaw error costs more than the position
+            error), where the tool pushes a long side, as a fraction of the half-length from the
+            centre (``PlanningCost.turn_push`` for the shaping, ``turn_paths`` for the proposals).
+        turn_position_weight: what the position error weighs in the task term while a turn is
+            what is left. A push that turns a box also moves it (a single pusher cannot turn it in
+            place), and over a short horizon the move costs more than the turn gains, so at full
+            weight the planner stands still beside a box on its goal position turned 20 deg; a
+            position error is undone by a straight push later, a yaw error is not.
     """
 
     workspace_low: tuple[float, float, float] = (-1.0, -1.0, -0.05)
@@ -142,6 +150,8 @@ class CostConfig:
     contact_turn: float = 0.0
     reapproach: bool = False
     reapproach_clearance: float = 0.02
+    turn_lever: float = 0.7
+    turn_position_weight: float = 0.3
 
     def __post_init__(self) -> None:
         if len(self.workspace_low) != 3 or len(self.workspace_high) != 3:
@@ -149,12 +159,12 @@ class CostConfig:
         if any(lo >= hi for lo, hi in zip(self.workspace_low, self.workspace_high)):
             raise ValueError(f"CostConfig.workspace_low must be below workspace_high, got {self.workspace_low!r}")
         for name in ("workspace_margin", "clearance", "action_scale", "pos_scale", "yaw_scale", "yaw_symmetry",
-                     "reapproach_clearance"):
+                     "reapproach_clearance", "turn_lever"):
             value = getattr(self, name)
             if not value > 0:
                 raise ValueError(f"CostConfig.{name} must be > 0, got {value!r}")
         for name in ("workspace_weight", "penetration_weight", "action_weight", "contact_weight", "contact_margin",
-                     "contact_lateral_gain", "contact_turn", "square_tolerance"):
+                     "contact_lateral_gain", "contact_turn", "square_tolerance", "turn_position_weight"):
             value = getattr(self, name)
             if not value >= 0:
                 raise ValueError(f"CostConfig.{name} must be >= 0, got {value!r}")
@@ -315,7 +325,8 @@ class PlanningCost:
         xy, yaw = self.object_pose(state, final)
         dp = torch.linalg.norm(xy - self.goal_xy.to(xy.device), dim=-1)
         dyaw = wrap_angle(yaw - self.goal_yaw.to(yaw.device), self.yaw_symmetry).abs()
-        return dp / self.config.pos_scale + dyaw / self.config.yaw_scale
+        pos_weight = self.config.turn_position_weight if self._turn_geometry(state) is not None else 1.0
+        return pos_weight * dp / self.config.pos_scale + dyaw / self.config.yaw_scale
 
     def task(self, state: PlanState, clouds: torch.Tensor) -> torch.Tensor:
         """The task term alone for (B, N, 3) clouds of ``state``'s particles. (B,)"""
@@ -355,6 +366,10 @@ class PlanningCost:
         to_goal = self.goal_xy.to(now.device) - now.mean(0)  # (2,)
         d = to_goal / to_goal.norm().clamp(min=1e-6)
         fade = float(torch.clamp(to_goal.norm() / self.config.pos_scale, max=1.0))
+        turning = self.turn_push(state)
+        line = now.mean(0)  # the push line passes through here, along d
+        if turning is not None:  # what is left is a turn: push the long side near an end (turn_paths)
+            d, line, fade = turning
         obj = final[:, sel][..., :2]  # (B, n, 2)
         centre = obj.mean(1)  # (B, 2)
         extent = ((centre[:, None] - obj) @ d).amax(1)  # (B,) how far the object reaches behind its centre
@@ -368,8 +383,8 @@ class PlanningCost:
         final_tool = tool[:, -1, :, :2]  # (B, M, 2)
         tool_centre = torch.einsum("bmc,mk->bkc", final_tool, onehot) / count[:, None]  # (B, K, 2)
         normal = torch.stack([-d[1], d[0]])  # (2,)
-        lateral = (tool_centre - now.mean(0)) @ normal  # (B, K)
-        if self.config.contact_turn > 0:
+        lateral = (tool_centre - line) @ normal  # (B, K)
+        if self.config.contact_turn > 0 and turning is None:
             # A push along d at offset l across it turns the object by torque -l (z up): to turn by
             # +dyaw the push point moves to -l, in proportion to the yaw still to go.
             ref = state.points[sel]
@@ -456,21 +471,95 @@ class PlanningCost:
             return None
         point, d, centre, extent, half_width = self.push_point(state)
         tool = state.ee_points[:, :2].mean(0)
-        if float((tool - point).norm()) < max_step:
-            return None
-        normal = torch.stack([-d[1], d[0]])
         radius = float((state.ee_points[:, :2] - tool).norm(dim=-1).mean())
-        side = half_width + radius + clearance
-        back = extent + radius + clearance
-        depth = float((tool - centre) @ d)
-        paths = []
-        for sign in (1.0, -1.0):
-            out = centre + d * depth + normal * sign * side  # beside the object, at the tool's depth
-            behind = centre - d * back + normal * sign * side
-            paths.append([tool, out, behind, point])
-        paths.append([tool, point])
+        paths = self.turn_paths(state, tool, radius, clearance)
+        if float((tool - point).norm()) >= max_step:
+            normal = torch.stack([-d[1], d[0]])
+            side = half_width + radius + clearance
+            back = extent + radius + clearance
+            depth = float((tool - centre) @ d)
+            for sign in (1.0, -1.0):
+                out = centre + d * depth + normal * sign * side  # beside the object, at the tool's depth
+                behind = centre - d * back + normal * sign * side
+                paths.append([tool, out, behind, point])
+            paths.append([tool, point])
+        if not paths:
+            return None
         seqs = [self._steps(waypoints, horizon, max_step) for waypoints in paths]
         return torch.stack(seqs)
+
+    def _turn_geometry(self, state: PlanState):
+        """(centre, long axis u, u turned by +90 deg v, half-length, half-width, dyaw) of the goal
+        object now, or None when a turn is not what is left: the object is about at its goal
+        position and its yaw error costs more than its position error
+        (``|dyaw| / yaw_scale > |dp| / pos_scale``)."""
+        if self._task != self._pose_task:
+            return None
+        sel = state.object_id == self.goal_object
+        pts = state.points[sel]
+        if pts.shape[0] < 3:
+            return None
+        now = pts[:, :2]
+        centre = now.mean(0)
+        yaw = footprint_yaw(pts)
+        dyaw = float(wrap_angle(self.goal_yaw.to(now.device) - yaw, self.yaw_symmetry))
+        dp = float((self.goal_xy.to(now.device) - centre).norm())
+        if abs(dyaw) / self.config.yaw_scale <= dp / self.config.pos_scale:
+            return None
+        u = torch.tensor([math.cos(float(yaw)), math.sin(float(yaw))], dtype=now.dtype, device=now.device)
+        v = torch.stack([-u[1], u[0]])
+        rel = now - centre
+        return centre, u, v, float((rel @ u).abs().amax()), float((rel @ v).abs().amax()), dyaw
+
+    def _lever(self, dyaw: float, face: float, half_length: float) -> float:
+        """Where along the long axis u to push the side whose outward normal is ``face`` x v so that
+        the object turns by the sign of ``dyaw``: r = a u + face W v, F = -face v, r x F = -face a."""
+        return -face * (1.0 if dyaw > 0 else -1.0) * self.config.turn_lever * half_length
+
+    def turn_push(self, state: PlanState) -> tuple[torch.Tensor, torch.Tensor, float] | None:
+        """For the contact shaping once a turn is what is left (``_turn_geometry``): (push direction
+        (2,), a point of the push line (2,), the shaping's weight ``min(1, |dyaw| / yaw_scale)``), on
+        the long side the tool is on; None otherwise."""
+        geometry = self._turn_geometry(state)
+        if geometry is None:
+            return None
+        centre, u, v, half_length, _, dyaw = geometry
+        tool = state.ee_points[:, :2].mean(0)
+        face = 1.0 if float((tool - centre) @ v) >= 0 else -1.0
+        point = centre + u * self._lever(dyaw, face, half_length)
+        return -face * v, point, min(1.0, abs(dyaw) / self.config.yaw_scale)
+
+    def turn_paths(self, state: PlanState, tool: torch.Tensor, radius: float, clearance: float,
+                   depth: float = 0.03) -> list[list[torch.Tensor]]:
+        """Ways to turn the goal object where it stands: planar waypoints for the tool (E <= 2 lists).
+
+        Once a turn is what is left (``_turn_geometry``), the push point of ``push_point`` has lost
+        its meaning (the direction to the goal points anywhere). A single pusher turns a box by
+        pushing one of its long sides near an end: at ``turn_lever`` x the half-length from the
+        centre, on the side and end whose push turns it towards the goal yaw (``_lever``). One way
+        per long side: from the tool, around the object's nearer end if the tool is not already
+        beyond that side, to ``clearance`` off the side at the lever point, then ``depth`` into it.
+        The cost (the model's prediction) decides between them, the random samples and standing
+        still; none when the turn is not what is left.
+        """
+        geometry = self._turn_geometry(state)
+        if geometry is None:
+            return []
+        centre, u, v, half_length, half_width, dyaw = geometry
+        off = half_width + radius + clearance
+        t = tool - centre
+        paths = []
+        for face in (1.0, -1.0):  # the side whose outward normal is face * v
+            contact = centre + u * self._lever(dyaw, face, half_length) + v * face * off
+            waypoints = [tool]
+            if float(t @ v) * face < half_width + radius:  # the tool is not already beyond that side: round the end
+                end = 1.0 if float(t @ u) >= 0 else -1.0
+                corner = half_length + radius + clearance
+                waypoints.append(centre + u * end * corner + v * float(t @ v))  # past the end, at the tool's side
+                waypoints.append(centre + u * end * corner + v * face * off)
+            waypoints += [contact, contact - v * face * (off - half_width + depth)]
+            paths.append(waypoints)
+        return paths
 
     @staticmethod
     def _steps(waypoints: list[torch.Tensor], horizon: int, max_step: float) -> torch.Tensor:

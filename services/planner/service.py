@@ -54,7 +54,7 @@ def cost_config(settings: PlannerSettings) -> CostConfig:
                       no_pass_materials=tuple(settings.no_pass_materials), clearance=settings.clearance,
                       action_scale=settings.max_step, action_weight=settings.action_weight, contact_weight=settings.contact_weight,
                       contact_lateral_gain=settings.contact_lateral_gain, contact_turn=settings.contact_turn,
-                      reapproach=settings.reapproach,
+                      reapproach=settings.reapproach, turn_position_weight=settings.turn_position_weight,
                       task_materials=tuple(settings.goal_materials) or None)
 
 

@@ -78,6 +78,9 @@ class PlannerSettings(ServiceSettings):
     contact_turn: float = Field(0.5, description="offset of the push point across the push line that turns the "
                                 "object towards its goal yaw, as a fraction of its half-width (0: through the "
                                 "centroid; see services/planner/costs.py)")
+    turn_position_weight: float = Field(0.3, description="what a pose goal's position error weighs once turning "
+                                        "the object is what is left (1: as always; see CostConfig in "
+                                        "services/planner/costs.py)")
     reapproach: bool = Field(True, description="give MPPI ways back behind the object when the tool has lost "
                              "contact (pose goals, one arm; see PlanningCost.proposals)")
     contact_gate: float = Field(0.015, description="objects stay put in samples whose tool paths never come this "
@@ -117,7 +120,8 @@ class PlannerSettings(ServiceSettings):
         if not 0 <= self.settle_time < self.snapshot_max_age:
             raise ValueError(f"settle_time must be >= 0 and below snapshot_max_age ({self.snapshot_max_age}), "
                              f"got {self.settle_time!r}")
-        for name in ("contact_weight", "contact_lateral_gain", "contact_turn", "contact_gate", "action_weight"):
+        for name in ("contact_weight", "contact_lateral_gain", "contact_turn", "contact_gate", "action_weight",
+                     "turn_position_weight"):
             if not getattr(self, name) >= 0:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)!r}")
         if self.dynamics == "local" and not self.checkpoint:

@@ -153,3 +153,18 @@ def test_reapproach_brings_a_pusher_that_overshot_back_behind_the_box() -> None:
     with_ways = run_box_episode(settings(reapproach=True, contact_turn=0.0), oracle, seed=0, **common)
     assert not without.reached, without
     assert with_ways.reached, with_ways
+
+
+@pytest.mark.parametrize("weight, turns", [(0.3, True), (1.0, False)])
+def test_a_box_on_its_goal_position_turned_20_degrees_is_turned_there(weight: float, turns: bool) -> None:
+    """A single pusher cannot turn a box in place: the push that turns it also moves it, and over a
+    short horizon the move costs more than the turn gains. With the position error weighing
+    ``turn_position_weight`` once a turn is what is left, the planner pushes a long side near its end
+    and gets the box within 10 deg; at full weight it stands beside the box."""
+    s = PlannerSettings(samples=32, iterations=1, horizon=5, http_port=0, snapshot_max_age=5.0,
+                        turn_position_weight=weight)
+    r = run_box_episode(s, oracle, seed=300, goal=(0.0, 0.0, 20.0), max_steps=20)
+    if turns:
+        assert r.reached and r.yaw_error_deg <= 10.0, r
+    else:
+        assert not r.reached and r.yaw_error_deg > 15.0, r

@@ -284,3 +284,27 @@ def test_a_square_box_has_a_quarter_turn_symmetry_a_rectangle_does_not() -> None
     strict = PlanningCost(CostConfig(square_tolerance=0.0), goal_pose=(0, goal),
                           reference=make_state(square_cloud(0.3, 0.0, 0.1)))
     assert strict.yaw_symmetry == pytest.approx(math.pi)
+
+
+def test_a_turn_is_what_is_left_once_the_yaw_error_outweighs_the_position_error() -> None:
+    pts = box_cloud()  # 0.16 x 0.08 at the origin, long side along x
+    state = make_state(pts, ee=((0.0, 0.1, 0.02),))  # the tool beside the +y long side
+    cost = PlanningCost(CostConfig(), goal_pose=(0, pose(0.0, 0.0, math.radians(20.0))), reference=state)
+    d, point, weight = cost.turn_push(state)
+    assert d.tolist() == pytest.approx([0.0, -1.0], abs=1e-5)  # into the +y side
+    # at the end whose push turns the box by +20 deg: torque r x F of a push at (x, +W) along -y is x * -1 > 0
+    assert float(point[0]) == pytest.approx(-0.7 * 0.08, abs=1e-3) and weight == pytest.approx(20.0 / 30.0)
+    # position errors weigh turn_position_weight (0.3) while turning: 1 cm costs 0.3 x 0.01 / pos_scale
+    shifted = (pts + torch.tensor([0.01, 0.0, 0.0]))[None]
+    gap = float(cost.task(state, shifted)[0] - cost.task(state, pts[None])[0])
+    assert gap == pytest.approx(0.3 * 0.01 / 0.05, rel=1e-3)
+    # from beyond the +x end, the way to the -y side rounds that end; the last step pushes into the side
+    paths = cost.turn_paths(state, torch.tensor([0.2, 0.0]), radius=0.005, clearance=0.01)
+    assert len(paths) == 2
+    below = [p for p in paths if float(p[-1][1]) < 0][0]
+    assert float(below[1][0]) > 0.08 and float(below[-2][1]) < -0.04 and float(below[-1][1]) > float(below[-2][1])
+    # a box 6 cm from its goal position turned 20 deg: moving it is what is left, not a turn
+    far = PlanningCost(CostConfig(), goal_pose=(0, pose(0.06, 0.0, math.radians(20.0))), reference=state)
+    assert far.turn_push(state) is None and far.turn_paths(state, torch.tensor([0.2, 0.0]), 0.005, 0.01) == []
+    full = float(far.task(state, shifted)[0] - far.task(state, pts[None])[0])
+    assert full == pytest.approx(-0.01 / 0.05, rel=1e-2)
