@@ -136,8 +136,8 @@ def run(args: argparse.Namespace) -> int:
         tool0 = np.asarray(first_truth.ee_points)[:, :2].mean(0)
         heading = (box0 - tool0) / max(float(np.linalg.norm(box0 - tool0)), 1e-9)
         goal_xy = box0 + args.push * heading
-        # the goal's yaw as the planner measures it, on what it sees: the box not turned
-        yaw = float(footprint_yaw(torch.from_numpy(box_points(first, BOX_ID))))
+        # not turned: the box's yaw now, measured as the planner measures a pose goal's (as `pf demo` sets it)
+        yaw = float(footprint_yaw(torch.from_numpy(box_points(first_truth, rigid))))
 
         # 3. a goal with the token; commands sent and applied; the box moves along the push
         body = {"object_id": BOX_ID, "pose": [float(goal_xy[0]), float(goal_xy[1]), yaw], "tolerance": args.tolerance,
@@ -204,7 +204,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--push", type=float, default=0.07, help="how far the goal pushes the box (m)")
     parser.add_argument("--tolerance", type=float, default=0.005,
                         help="the goal's tolerance (m): tight, so the planner is still planning when the check ends")
-    parser.add_argument("--min-move", type=float, default=0.01, help="how far the box must move along the push (m)")
+    parser.add_argument("--min-move", type=float, default=0.005,
+                        help="how far the box must move along the push (m; by the simulator's truth, which has no noise)")
     parser.add_argument("--min-commands", type=int, default=3, help="commands the planner must send and the bridge apply")
     parser.add_argument("--budget", type=float, default=110.0,
                         help="seconds from the goal for all of that (the planner gives up after its --timeout, 120 s)")
