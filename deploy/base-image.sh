@@ -9,7 +9,7 @@
 # TLS-inspecting proxy) are trusted in the image too, so pip reaches PyPI from it as from the host.
 set -euo pipefail
 
-usage() { sed -n '2,10p' "$0" | sed 's/^# \{0,1\}//'; }
+usage() { sed -n '2,9p' "$0" | sed 's/^# \{0,1\}//'; }
 case "${1:-}" in -h|--help) usage; exit 0 ;; esac
 
 IMAGE=${1:-particleformer-base:bookworm}

@@ -10,7 +10,7 @@
 #              dependencies come from the host's own pip index (PyPI). Default: /opt/wheels.
 # TORCH_VERSION: the Dockerfile's (override with PF_TORCH_VERSION).
 set -euo pipefail
-case "${1:-}" in -h|--help|"") sed -n '2,12p' "$0" | sed 's/^# \{0,1\}//'; [ -n "${1:-}" ]; exit ;; esac
+case "${1:-}" in -h|--help|"") sed -n '2,11p' "$0" | sed 's/^# \{0,1\}//'; [ -n "${1:-}" ]; exit ;; esac
 
 repo="$(cd "$(dirname "$0")/.." && pwd)"
 out=$1
