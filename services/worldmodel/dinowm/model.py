@@ -7,8 +7,10 @@ The design of the paper, on the rig's stereo frames:
   fetches weights from a hub at run time), so this encoder is trained here as the encoder of an
   autoencoder on the task's frames (stage 1 of ``services.worldmodel.dinowm.train``) and then
   frozen, as DINO-WM freezes its encoder.
-- **Decoder**: patch tokens back to an image (a ViT and a per-patch linear read-out, then a small
-  convolutional clean-up of the patch seams). The paper trains its decoder on frozen features for
+- **Decoder**: patch tokens back to an image: a ViT and a per-patch linear read-out added to a
+  learned per-eye canvas (the fixed camera's static scene, so the tokens carry what moves rather
+  than the table's wood grain, which a rank-D read-out per patch cannot hold), then a small
+  convolutional clean-up of the patch seams. The paper trains its decoder on frozen features for
   visualisation; here the autoencoder's decoder serves, and it is what the lifting to particles
   reads.
 - **Predictor**: a ViT over the patch tokens of the last ``history`` frames, both eyes; each token
@@ -153,27 +155,35 @@ class Encoder(nn.Module):
 
 
 class Decoder(nn.Module):
-    """(B, P, D) patch features -> (B, 3, H, W) images in [0, 1]."""
+    """(B, P, D) patch features of eye (B,) (0 left, 1 right) -> (B, 3, H, W) images in [0, 1]."""
 
     def __init__(self, cfg: DinoWMConfig):
         super().__init__()
         self.cfg = cfg
         self.inp = nn.Linear(cfg.enc_dim, cfg.enc_dim)
         self.pos = _pos(cfg.patches, cfg.enc_dim)
+        self.eye = nn.Parameter(torch.zeros(EYES, 1, cfg.enc_dim))
+        self.canvas = nn.Parameter(torch.zeros(EYES, 3, cfg.height, cfg.width))  # logits; set from data
         self.blocks = nn.ModuleList(Block(cfg.enc_dim, cfg.enc_heads, cfg.ffn_ratio) for _ in range(cfg.dec_layers))
         self.ln = nn.LayerNorm(cfg.enc_dim)
         self.pixels = nn.Linear(cfg.enc_dim, 3 * cfg.patch * cfg.patch)
         # patch seams would be false edges for stereo matching: a small convolutional clean-up
         self.refine = nn.Sequential(nn.Conv2d(3, 16, 3, padding=1), nn.GELU(), nn.Conv2d(16, 3, 3, padding=1))
 
-    def forward(self, z: torch.Tensor) -> torch.Tensor:
+    def forward(self, z: torch.Tensor, eye: torch.Tensor) -> torch.Tensor:
         c = self.cfg
-        x = self.inp(z) + self.pos
+        x = self.inp(z) + self.pos + self.eye[eye]
         for blk in self.blocks:
             x = blk(x)
         p = self.pixels(self.ln(x))  # (B, P, 3 * patch^2)
-        img = F.fold(p.transpose(1, 2), (c.height, c.width), c.patch, stride=c.patch)  # (B, 3, H, W)
-        return torch.sigmoid(img + self.refine(img))
+        img = self.canvas[eye] + F.fold(p.transpose(1, 2), (c.height, c.width), c.patch, stride=c.patch)
+        return torch.sigmoid(img + self.refine(img))  # (B, 3, H, W)
+
+    @torch.no_grad()
+    def set_canvas(self, mean_left: torch.Tensor, mean_right: torch.Tensor) -> None:
+        """Start the canvas at each eye's mean frame ((3, H, W) in [0, 1])."""
+        for i, m in enumerate((mean_left, mean_right)):
+            self.canvas[i] = torch.logit(m.clamp(0.02, 0.98))
 
 
 def frame_causal_mask(frames: int, tokens: int, history: int, device=None) -> torch.Tensor:
@@ -281,9 +291,10 @@ class DinoWM(nn.Module):
         """(B, S, D) normalised features -> (left, right) (B, H, W, 3) uint8 images."""
         P = self.cfg.patches
         raw = z * self.norm.feat_std + self.norm.feat_mean
-        img = self.decoder(torch.cat([raw[:, :P], raw[:, P:]]))  # (2B, 3, H, W)
-        img = (img.movedim(-3, -1) * 255.0).round().clamp(0, 255).to(torch.uint8)
         B = z.shape[0]
+        eye = torch.arange(EYES, device=z.device).repeat_interleave(B)
+        img = self.decoder(torch.cat([raw[:, :P], raw[:, P:]]), eye)  # (2B, 3, H, W)
+        img = (img.movedim(-3, -1) * 255.0).round().clamp(0, 255).to(torch.uint8)
         return img[:B], img[B:]
 
     def condition(self, action: torch.Tensor, proprio: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:

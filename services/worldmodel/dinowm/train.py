@@ -154,13 +154,19 @@ def _stage_epochs(cfg: TrainConfig, net_cfg: DinoWMConfig) -> tuple[int, int]:
     return ae, cfg.epochs - ae
 
 
-def _frame_batch(data: FrameEpisodes, gen: torch.Generator, B: int) -> torch.Tensor:
-    """(B, 3, H, W) random frames of random eyes in [0, 1]."""
+def _frame_batch(data: FrameEpisodes, gen: torch.Generator, B: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """(B, 3, H, W) random frames in [0, 1] of random eyes, and the eyes (B,) (0 left, 1 right)."""
     e = torch.randint(len(data.files), (B,), generator=gen)
     t = (torch.rand(B, generator=gen) * torch.from_numpy(data.frames)[e]).long()
-    eye = torch.rand(B, generator=gen) < 0.5
-    frames = torch.where(eye[:, None, None, None], data.left[e, t], data.right[e, t])
-    return DinoWM.to_images(frames)
+    eye = (torch.rand(B, generator=gen) < 0.5).long()
+    frames = torch.where(eye[:, None, None, None].bool(), data.right[e, t], data.left[e, t])
+    return DinoWM.to_images(frames), eye
+
+
+def mean_frames(data: FrameEpisodes) -> tuple[torch.Tensor, torch.Tensor]:
+    """Each eye's mean frame (3, H, W) over the split (the decoder's starting canvas)."""
+    valid = torch.cat([torch.arange(n) + i * data.left.shape[1] for i, n in enumerate(data.frames)])
+    return tuple(DinoWM.to_images(x.flatten(0, 1)[valid]).mean(0) for x in (data.left, data.right))
 
 
 def plot_losses(path: Path, history: list[dict], title: str) -> None:
@@ -248,6 +254,7 @@ def train(data_dir: str | Path, out_dir: str | Path, cfg: TrainConfig, task: str
         log.info("resuming dinowm after epoch %d (%s stage next) from %s", len(history), STAGES[st["stage"]], last_path)
     else:
         net = DinoWM(net_cfg).to(device)
+        net.decoder.set_canvas(*mean_frames(train_d))
         motion = train_d.actions[train_d.actions.abs().sum(-1) > 0]
         prop = torch.cat([train_d.proprio[i, :n] for i, n in enumerate(train_d.frames)])
         net.norm.set(action_scale=max(float(motion.pow(2).mean().sqrt()) if motion.numel() else 0.01, 1e-4),
@@ -281,21 +288,23 @@ def train(data_dir: str | Path, out_dir: str | Path, cfg: TrainConfig, task: str
         if resumed is not None:
             opt.load_state_dict(resumed["training_state"]["optimizer"])
             sched.load_state_dict(resumed["training_state"]["scheduler"])
-        val_frames = _frame_batch(val_d, torch.Generator().manual_seed(cfg.seed + 3), min(64, cfg.val_windows))
+        val_frames, val_eyes = _frame_batch(val_d, torch.Generator().manual_seed(cfg.seed + 3), min(64, cfg.val_windows))
         net.train()
         for epoch in range(len(history), ae_epochs):
             losses = []
             for _ in tqdm(range(cfg.steps_per_epoch), desc=f"{name} autoencoder {epoch + 1}/{ae_epochs}",
                           disable=not progress, leave=False, dynamic_ncols=True):
-                img = _frame_batch(train_d, gen, cfg.batch_size).to(device)
-                losses.append(_step(F.mse_loss(net.decoder(net.encoder(img)), img), params, opt, sched, cfg.grad_clip))
+                img, eye = _frame_batch(train_d, gen, cfg.batch_size)
+                img, eye = img.to(device), eye.to(device)
+                losses.append(_step(F.mse_loss(net.decoder(net.encoder(img), eye), img), params, opt, sched,
+                                    cfg.grad_clip))
                 step += 1
                 if not math.isfinite(losses[-1]):
                     raise FloatingPointError(f"autoencoder loss became {losses[-1]} at step {step}")
             with torch.no_grad():
                 net.eval()
                 vf = val_frames.to(device)
-                val_recon = float(F.mse_loss(net.decoder(net.encoder(vf)), vf))
+                val_recon = float(F.mse_loss(net.decoder(net.encoder(vf), val_eyes.to(device)), vf))
                 net.train()
             entry = {"epoch": epoch + 1, "stage": "autoencoder", "step": step, "train_loss": float(np.mean(losses)),
                      "val_recon": val_recon, "lr": sched.get_last_lr()[0],
@@ -391,7 +400,7 @@ def _freeze_and_normalize(net: DinoWM, data: FrameEpisodes, device) -> None:
     net.eval()
     g = torch.Generator().manual_seed(0)
     with torch.no_grad():
-        imgs = _frame_batch(data, g, 256).to(device)
+        imgs = _frame_batch(data, g, 256)[0].to(device)
         z = torch.cat([net.encoder(imgs[i:i + 64]) for i in range(0, len(imgs), 64)])  # (n, P, D)
         flat = z.reshape(-1, z.shape[-1])
         net.norm.set(feat_mean=flat.mean(0), feat_std=flat.std(0).clamp_min(1e-3))
