@@ -1,21 +1,22 @@
 """Replan rate with one and two world-model replicas behind one model key, and a replica killed mid-run.
 
     python bench/replicas.py [--checkpoint models/box_pushing/particleformer-cpu/model.pt] [--particles 150]
-                             [--settings 32x5 128x5] [--plans 20] [--rounds 3] [--torch-threads 1]
+                             [--settings 32x5 128x5] [--plans 30] [--torch-threads 1]
                              [--rollout-return trajectory|final|cost] [--skip-kill]
 
 Topology as `pf up`: a Zenoh router on loopback (in this process), `pf worldmodel` replicas as client
 subprocesses (``--torch-threads`` each, `pf up` gives 1), and the planner's MPPI in this process with
 ``ZenohDynamics``. One plan = one ``MPPI.command`` (``iterations`` rounds of B samples plus the plan's own
-evaluation), planned back to back; replan rate = plans / wall time, and the median plan time.
+evaluation), planned back to back; replan rate = plans / time spent planning, and the median plan time.
 
-Part 1, per (B, H) setting, rounds of ``--plans`` plans each, alternated so machine load hits all alike:
+Part 1, per (B, H) setting, ``--plans`` plans of each configuration:
 
 - ``1 replica``: measured first, with the second replica not yet started;
 - ``2 replicas, one query``: ``--rollout-chunks 1``: Zenoh routes every query to one replica;
 - ``2 replicas, spread``: ``--rollout-chunks 2``: each batch split in two, one half per replica, at once.
 
-The ratio is spread over one query on two replicas (same process set, same run).
+The last two alternate plan by plan, so the machine's load hits both alike; the ratio is spread over one
+query on two replicas (same processes, same minutes).
 
 Part 2: two replicas, spread, planning while one replica is SIGKILLed in the middle of a query (it is
 frozen with SIGSTOP first, so a query is surely waiting on it): failed plans, retries, the longest plan.
@@ -97,19 +98,20 @@ def wait_replicas(bus: Bus, n: int, timeout: float = 120.0) -> list[str]:
     raise TimeoutError(f"{n} replicas did not answer within {timeout:.0f} s")
 
 
-def run_plans(mppi: MPPI, state: PlanState, plans: int) -> dict:
-    """``plans`` plans back to back: plans/s over the run, the median plan time, failures."""
-    times, failed = [], 0
-    t0 = time.perf_counter()
+def run_plans(mppis: list[MPPI], state: PlanState, plans: int) -> list[dict]:
+    """``plans`` plans with each planner, alternating plan by plan: per planner, plans/s over the time it
+    planned, the median plan time, failed plans."""
+    times: list[list[float]] = [[] for _ in mppis]
+    failed = [0] * len(mppis)
     for _ in range(plans):
-        t = time.perf_counter()
-        try:
-            mppi.command(state)
-        except Exception:
-            failed += 1
-        times.append(time.perf_counter() - t)
-    wall = time.perf_counter() - t0
-    return {"rate": plans / wall, "median": statistics.median(times), "max": max(times), "failed": failed}
+        for i, mppi in enumerate(mppis):
+            t = time.perf_counter()
+            try:
+                mppi.command(state)
+            except Exception:
+                failed[i] += 1
+            times[i].append(time.perf_counter() - t)
+    return [{"rate": plans / sum(t), "median": statistics.median(t), "failed": f} for t, f in zip(times, failed)]
 
 
 def stop(procs) -> None:
@@ -141,19 +143,16 @@ def part_rates(args, ckpt: str, state: PlanState) -> list[tuple]:
             for b, h in args.settings:
                 mppi = planner(make[1], state, b, h, args.iterations)
                 mppi.command(state)  # warm-up
-                one[(b, h)] = [run_plans(mppi, state, args.plans) for _ in range(args.rounds)]
+                (one[(b, h)],) = run_plans([mppi], state, args.plans)
             procs.append(start_replica(ckpt, endpoint, "bench-wm2", args.torch_threads))
             wait_replicas(bus, 2)
             for b, h in args.settings:
-                mppis = {c: planner(make[c], state, b, h, args.iterations) for c in (1, 2)}
-                for m in mppis.values():
+                mppis = [planner(make[c], state, b, h, args.iterations) for c in (1, 2)]
+                for m in mppis:
                     m.command(state)  # warm-up (and the replica list for the spread one)
-                runs: dict[int, list] = {1: [], 2: []}
-                for _ in range(args.rounds):
-                    for c, m in mppis.items():
-                        runs[c].append(run_plans(m, state, args.plans))
-                served = make[2].replicas.served
-                rows.append((b, h, one[(b, h)], runs[1], runs[2], dict(served)))
+                make[2].replicas.served.clear()
+                plain, spread = run_plans(mppis, state, args.plans)
+                rows.append((b, h, one[(b, h)], plain, spread, dict(make[2].replicas.served)))
     finally:
         stop(procs)
     return rows
@@ -215,8 +214,7 @@ def main() -> None:
                         type=lambda v: tuple(int(x) for x in v.split("x")),
                         help="(samples, horizon) settings (default 32x5, `pf up`'s budget, and 128x5)")
     parser.add_argument("--iterations", type=int, default=1, help="MPPI refinement rounds (pf up: 1)")
-    parser.add_argument("--plans", type=int, default=20, help="plans per round")
-    parser.add_argument("--rounds", type=int, default=3, help="alternated rounds per configuration")
+    parser.add_argument("--plans", type=int, default=30, help="plans per configuration (and before/after the kill)")
     parser.add_argument("--torch-threads", type=int, default=1, help="torch threads per replica (pf up: 1)")
     parser.add_argument("--rollout-return", default="trajectory", choices=["trajectory", "final", "cost"])
     parser.add_argument("--skip-kill", action="store_true", help="no part 2")
@@ -235,15 +233,14 @@ def main() -> None:
           f"{args.iterations} iteration(s) + plan evaluation, return={args.rollout_return}, {args.torch_threads} torch "
           f"thread(s) per replica, planner in this process (1 thread); {os.cpu_count()} CPUs; load average "
           f"{load0[0]:.1f} before, {load1[0]:.1f} after")
-    print(f"medians over {args.rounds} rounds of {args.plans} plans each (rate = plans / wall time)")
+    print(f"{args.plans} plans each (rate = plans / time planning; ms = median plan)")
     print(f"{'B':>5} {'H':>3} {'1 replica':>18} {'2 replicas, 1 query':>22} {'2 replicas, spread':>22} "
           f"{'spread / 1 query':>17}")
     for b, h, one, plain, spread, served in rows:
-        def cell(runs):
-            return (f"{statistics.median(r['rate'] for r in runs):6.2f}/s "
-                    f"{statistics.median(r['median'] for r in runs) * 1e3:6.0f} ms")
-        ratio = statistics.median(r["rate"] for r in spread) / statistics.median(r["rate"] for r in plain)
-        failed = sum(r["failed"] for r in one + plain + spread)
+        def cell(run):
+            return f"{run['rate']:6.2f}/s {run['median'] * 1e3:6.0f} ms"
+        ratio = spread["rate"] / plain["rate"]
+        failed = one["failed"] + plain["failed"] + spread["failed"]
         print(f"{b:>5} {h:>3} {cell(one):>18} {cell(plain):>22} {cell(spread):>22} {ratio:>16.2f}x"
               + (f"  ({failed} failed plans)" if failed else ""))
         parts = ", ".join(f"{z[:8]} {n}" for z, n in sorted(served.items()))

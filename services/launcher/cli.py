@@ -53,8 +53,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     up.add_argument("--no-planner", action="store_true", help="run the world only (sim, perception, bridges)")
     up.add_argument("--worldmodel-replicas", type=_at_least_one, default=1, metavar="N",
                     help="world-model processes serving the model (default 1); with more, each rollout query is "
-                    "answered by one of them, the planner spreads its batches over them and retries a failed "
-                    "rollout on another")
+                    "answered by one of them and the planner retries a failed rollout on another (to split each "
+                    "batch over them too: PF_ROLLOUT_CHUNKS=N)")
     up.set_defaults(func=_up)
     demo = sub.add_parser(
         "demo", help="closed-loop demo: push the box (or sweep or gather the grains) to an unseen goal, write a report",

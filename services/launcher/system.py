@@ -72,8 +72,10 @@ class SystemOptions:
             on first use), relative to the repository root or absolute.
         calibration: the scene of `pf calibrate`: the board on the tool, rendered at 1280 x 720.
         worldmodel_replicas: world-model processes serving the model (``services.worldmodel.service``:
-            each query is answered by one of them); with more than one, the planner spreads each
-            batch over them (``--rollout-chunks``) and retries a failed rollout on another.
+            each query is answered by one of them); with more than one, the planner retries a failed
+            rollout on another. It does not split its batches over them (``--rollout-chunks``, e.g.
+            ``PF_ROLLOUT_CHUNKS=2`` in pf up's environment): on 2 cores that was no faster
+            (bench/replicas.py).
     """
 
     task: str = "box_pushing"
@@ -146,8 +148,6 @@ def service_commands(opts: SystemOptions) -> dict[str, list[str]]:
                               "--torch-threads", "1"]
         cmds["planner"] = ["planner", "--scene", opts.scene, "--model", opts.model_name,
                            "--arm", *opts.arms, "--http-port", str(opts.api_port), *task_planner_flags(opts.task)]
-        if opts.worldmodel_replicas > 1:
-            cmds["planner"] += ["--rollout-chunks", str(opts.worldmodel_replicas)]
         if opts.task in TASK_GOAL_MATERIALS:
             cmds["planner"] += ["--goal-materials", *map(str, TASK_GOAL_MATERIALS[opts.task])]
         if opts.task in TASKS_3D:

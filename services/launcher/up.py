@@ -11,7 +11,8 @@ credentials folder (``services.common.endpoint``; `pf bus endpoint` prints it fo
 World-model replicas (``--worldmodel-replicas N``): N `pf worldmodel` processes serve the model,
 supervised as ``worldmodel-1`` ... ``worldmodel-N``, each with its own instance ``<host>-worldmodel<i>``
 (its Stats key and liveliness token, which `pf up` waits on one by one); a query reaches one of
-them, and one that is killed is restarted by the supervisor while the planner plans on the others.
+them, and one that is killed is restarted by the supervisor while the planner plans on the others
+(``PF_ROLLOUT_CHUNKS=N`` in the environment makes the planner split each batch over them too).
 
 A configuration that cannot work stops `pf up` instead of being restarted forever: before starting
 anything it checks that the planner's API port can be bound (a clear message naming the port and

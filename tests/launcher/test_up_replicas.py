@@ -1,13 +1,17 @@
 """`pf up --worldmodel-replicas N` and compose's ``deploy.replicas``: several world-model processes, one key.
 
-The last test runs a real `pf up` (ground-truth particles, planner on) with two replicas, plans towards a
-box pose, SIGKILLs one replica while planning and checks that the planner went on without a failed plan
-and that the supervisor's restarted replica serves again.
+The last test runs a real `pf up` (ground-truth particles, planner on) with two replicas and the planner
+splitting its batches over them (``PF_ROLLOUT_CHUNKS=2``, so addressed queries cross the router's access
+control), plans towards a box pose, SIGKILLs one replica while planning and checks that the planner went
+on without a failed plan and that the supervisor's restarted replica serves again.
 """
 
 from __future__ import annotations
 
+import json
+import os
 import re
+import shutil
 import signal
 import subprocess
 import threading
@@ -53,8 +57,7 @@ def test_n_replicas_are_n_processes_each_its_own_instance_and_token():
         argv = three[n].argv
         i = argv.index("--instance")
         assert argv[:i] + argv[i + 2:] == one["worldmodel"].argv
-    planner = three["planner"].argv
-    assert planner[planner.index("--rollout-chunks") + 1] == "3"  # the planner spreads over the three
+    assert three["planner"].argv == one["planner"].argv  # it fails over; it splits batches only when asked
 
 
 def test_wait_ready_waits_for_each_replicas_own_token(endpoint):
@@ -85,6 +88,19 @@ def test_compose_replicates_the_world_model_from_an_environment_variable():
     assert wm["command"] == ["pf", *service_commands(SystemOptions())["worldmodel"]]
 
 
+@pytest.mark.skipif(shutil.which("docker") is None, reason="no docker CLI")
+@pytest.mark.parametrize("env, replicas", [({}, 1), ({"PF_WORLDMODEL_REPLICAS": "3"}, 3)])
+def test_docker_compose_resolves_the_replica_count(env, replicas):
+    out = subprocess.run(["docker", "compose", "-f", "deploy/docker-compose.yml", "config", "--format", "json"],
+                         capture_output=True, text=True, cwd=REPO, timeout=60,
+                         env={**{k: v for k, v in os.environ.items() if k != "PF_WORLDMODEL_REPLICAS"},
+                              "PF_API_TOKEN": "x", **env})
+    if out.returncode != 0 and "compose" in out.stderr and "is not a docker command" in out.stderr:
+        pytest.skip("no docker compose plugin")
+    assert out.returncode == 0, out.stderr
+    assert json.loads(out.stdout)["services"]["worldmodel"]["deploy"]["replicas"] == replicas
+
+
 # --- a real pf up with two replicas -------------------------------------------------------------
 
 
@@ -110,7 +126,8 @@ def served_by(stats: Stats) -> dict[str, int]:
 
 
 @pytest.mark.timeout(500)
-def test_pf_up_with_two_replicas_spreads_and_plans_through_a_killed_replica(tmp_path):
+def test_pf_up_with_two_replicas_spreads_and_plans_through_a_killed_replica(tmp_path, monkeypatch):
+    monkeypatch.setenv("PF_ROLLOUT_CHUNKS", "2")  # the planner's setting, from the environment pf up passes on
     port = free_port()
     creds = tmp_path / "credentials"
     proc, lines = start_up(creds, "--truth-particles", "--worldmodel-replicas", "2", planner=True, api_port=port,
