@@ -26,7 +26,7 @@ from services.common.bus import Bus
 from services.common.messages import Stats
 from services.common.settings import ServiceSettings
 from services.launcher.supervisor import ProcessSpec
-from services.launcher.system import SystemOptions, service_commands
+from services.launcher.system import SystemOptions
 from services.launcher.up import system_specs, wait_ready
 from tests.conftest import REPO, free_port, pf_command, wait_until
 from tests.launcher.up_helpers import start_up, stop_up
@@ -84,8 +84,7 @@ def test_compose_replicates_the_world_model_from_an_environment_variable():
     # hostname unless one is set; nothing a replica would share may be pinned either
     assert not {"hostname", "container_name", "ports"} & set(wm), sorted(wm)
     assert "PF_INSTANCE" not in wm.get("environment", {})
-    assert "--instance" not in wm["command"]
-    assert wm["command"] == ["pf", *service_commands(SystemOptions())["worldmodel"]]
+    assert "--instance" not in wm["command"]  # (that the command is pf up's: test_deploy.py)
 
 
 @pytest.mark.skipif(shutil.which("docker") is None, reason="no docker CLI")
