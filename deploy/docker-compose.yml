@@ -94,7 +94,8 @@ services:
 
   worldmodel:
     <<: *pf-service
-    command: ["pf", "worldmodel", "--model", "particleformer=models/box_pushing/particleformer/model.pt",
+    # the model `pf up --task box_pushing` plans with when none is named (services/launcher/system.py default_model)
+    command: ["pf", "worldmodel", "--model", "particleformer-cpu=models/box_pushing/particleformer-cpu/model.pt",
               "--torch-threads", "1"]
     deploy:  # `pf up --worldmodel-replicas N`; each replica's instance is its container's hostname-pid, so its own
       replicas: ${PF_WORLDMODEL_REPLICAS:-1}
@@ -115,7 +116,7 @@ services:
     # here, beside the simulator's rendering and perception on a loaded 2-core host (deploy/compose-smoke.sh),
     # and half the plans missed pf up's 2 s; the arm stands still while the planner thinks, so a 5 s bound
     # sends what they planned for the world as it still is
-    command: ["pf", "planner", "--scene", "demo", "--model", "particleformer", "--arm", "left",
+    command: ["pf", "planner", "--scene", "demo", "--model", "particleformer-cpu", "--arm", "left",
               "--http-port", "8700", "--samples", "32", "--iterations", "1", "--horizon", "5",
               "--snapshot-max-age", "5.0", "--rollout-timeout", "10.0"]
     volumes:

@@ -204,7 +204,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--push", type=float, default=0.07, help="how far the goal pushes the box (m)")
     parser.add_argument("--tolerance", type=float, default=0.005,
                         help="the goal's tolerance (m): tight, so the planner is still planning when the check ends")
-    parser.add_argument("--min-move", type=float, default=0.005,
+    parser.add_argument("--min-move", type=float, default=0.02,
                         help="how far the box must move along the push (m; by the simulator's truth, which has no noise)")
     parser.add_argument("--min-commands", type=int, default=3, help="commands the planner must send and the bridge apply")
     parser.add_argument("--budget", type=float, default=110.0,

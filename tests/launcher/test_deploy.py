@@ -48,9 +48,12 @@ CONTAINER_FLAGS = {"planner": {"--snapshot-max-age": "5.0"}}
 
 
 def test_every_service_runs_the_command_pf_up_runs():
+    from services.launcher.system import default_model
+
     compose = load("docker-compose.yml")
     services = compose["services"]
-    expected = service_commands(SystemOptions(task="box_pushing", scene="demo"))
+    # what `pf up --task box_pushing` runs, with the model it picks when none is named
+    expected = service_commands(SystemOptions(task="box_pushing", scene="demo", model=default_model("box_pushing")))
     assert set(services) - {"zenoh"} == set(expected)
     for name, args in expected.items():
         args = list(args)
