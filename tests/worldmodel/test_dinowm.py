@@ -175,6 +175,7 @@ def test_pf_eval_scores_dinowm_on_the_test_windows_with_cd_and_no_mse(trained, b
     assert m["lifted_truth"]["windows"] == windows and m["lift"]["frames_lifted"] == windows * 3
     # the lifting floor: the true future frames, lifted, are closer to the truth than a start frame kept
     assert m["lifted_truth"]["rollout"]["cd"] < m["lifted_no_motion"]["rollout"]["cd"]
+    assert (tmp_path / "eval" / res["figures"][f"frames:{m['name']}"]).stat().st_size > 0
     table = (tmp_path / "eval" / "table.md").read_text()
     row = next(ln for ln in table.splitlines() if "MSE" in ln and "DINO-WM design, encoder trained here" in ln)
     assert row.rstrip().endswith("| – |")

@@ -127,3 +127,38 @@ def evaluate_episodes(wm, paths: list[Path], cfg: EvalConfig, data_dir: str | Pa
     log.info("%s: %d predicted frames lifted, %d objects carried over from an earlier frame, %d never found",
              wm.name, counts["frames_lifted"], counts["objects_carried"], counts["objects_missing"])
     return errors, extra
+
+
+@torch.no_grad()
+def frames_figure(out: Path, wm, data_dir: str | Path, path: Path, start: int, k: int) -> str:
+    """``frames_<name>.png``: the true left frames t..t+k over the decoded predictions of one window,
+    and the start frame's reconstruction (what the frozen autoencoder keeps); returns the file name."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    net = wm.net
+    folder = ensure_frames(data_dir, frame_spec(net.cfg), "test")
+    ep = ds.read_episode(path, render=False)
+    left, right = read_frames(folder, path.name)
+    k = min(k, ep.n_frames - 1 - start)
+    z0 = net.encode(torch.from_numpy(left[start:start + 1]), torch.from_numpy(right[start:start + 1]))
+    z = net.rollout_features(z0, torch.from_numpy(proprio_of(ep)[start:start + 1]),
+                             torch.from_numpy(ep.actions[start:start + k]).unsqueeze(0))
+    pred = net.decode(z[0])[0].numpy()
+    recon = net.decode(z0)[0].numpy()[0]
+    fig, axes = plt.subplots(2, k + 1, figsize=(2.6 * (k + 1), 3.2), dpi=110, squeeze=False)
+    for s in range(k + 1):
+        axes[0, s].imshow(left[start + s])
+        axes[0, s].set_title(f"true t+{s}", fontsize=8)
+        axes[1, s].imshow(recon if s == 0 else pred[s - 1])
+        axes[1, s].set_title("reconstructed t" if s == 0 else f"predicted t+{s}", fontsize=8)
+    for ax in axes.ravel():
+        ax.axis("off")
+    fig.suptitle(f"{wm.name}: {path.name} from frame {start} (left eye)", fontsize=9)
+    fig.tight_layout()
+    name = f"frames_{wm.name}.png"
+    fig.savefig(out / name)
+    plt.close(fig)
+    return name

@@ -5,8 +5,9 @@ Per task, with the project's own commands (run as subprocesses, each logged with
 1. ``pf datagen --task T --episodes E --frames F --seed S --out DATA/T`` (resumes; the same seed
    gives the same episodes, so the test split is regenerated, not copied);
 2. ``pf train --task T --data DATA/T --model KIND --out MODELS/T/KIND ...`` for each model kind
-   (ParticleFormer, ParticleFormer-CD, GBND); a finished ``model.pt`` is reused unless
-   ``--retrain``; an interrupted training resumes from its ``last.pt``;
+   (ParticleFormer, ParticleFormer-CD, GBND, and DINO-WM on the multi-material tasks: ``kinds_for``);
+   a finished ``model.pt`` is reused unless ``--retrain``; an interrupted training resumes from its
+   ``last.pt``;
 3. ``pf eval --task T --data DATA/T --checkpoints ... --out OUT/eval/T`` (test split only);
 4. a model card ``MODELS/T/KIND/card.json`` per model: the data manifest hash, the train command,
    the validation metrics chosen on, and the test metrics;

@@ -136,6 +136,12 @@ def run_eval(task: str, data: str | Path, checkpoints: list[str | Path], out: st
         results["figures"] = make_figures(out, task, paths, [wms[i] for i in particle],
                                           [method_labels(models)[i] for i in particle], [models[i] for i in particle],
                                           cfg)
+    if figures and len(particle) < len(wms):  # an image model: its predicted frames beside the true ones
+        from services.worldmodel.dinowm.evaluate import frames_figure
+
+        path, t = display_window(paths, cfg.k)
+        for wm in (w for w in wms if w.arch == "dinowm"):
+            results.setdefault("figures", {})[f"frames:{wm.name}"] = frames_figure(out, wm, data, path, t, cfg.k)
     (out / "results.json").write_text(json.dumps(results, indent=1) + "\n")
     write_table(out, [results])
     return results
