@@ -112,13 +112,13 @@ services:
 
   planner:
     <<: *pf-service
-    # pf up's planner, but for the snapshot bound: a planning step took 1.6-1.7 s (median) and up to 3.5 s
-    # here, beside the simulator's rendering and perception on a loaded 2-core host (deploy/compose-smoke.sh),
-    # and half the plans missed pf up's 2 s; the arm stands still while the planner thinks, so a 5 s bound
-    # sends what they planned for the world as it still is
+    # pf up's planner, but for the snapshot bound: beside the simulator's rendering and perception on a
+    # 2-core host shared with other jobs (deploy/compose-smoke.sh), a planning step took 1.3 s (median,
+    # load average 8-10) to 4.3-6.6 s (load 14-17), where pf up's 2 s dropped every plan and the box never
+    # moved; the arm stands still while the planner thinks, so what it planned still fits the world it sends to
     command: ["pf", "planner", "--scene", "demo", "--model", "particleformer-cpu", "--arm", "left",
               "--http-port", "8700", "--samples", "32", "--iterations", "1", "--horizon", "5",
-              "--snapshot-max-age", "5.0", "--rollout-timeout", "10.0"]
+              "--snapshot-max-age", "8.0", "--rollout-timeout", "10.0"]
     volumes:
       - ../models:/app/models:ro
       - ../data:/app/data

@@ -44,7 +44,7 @@ def test_schema_rejects_a_broken_file(schema):
 
 #: where the compose file's commands may differ from pf up's, flag -> value: the planner's snapshot bound,
 #: fitted to a planning step in the containers (deploy/docker-compose.yml says why)
-CONTAINER_FLAGS = {"planner": {"--snapshot-max-age": "5.0"}}
+CONTAINER_FLAGS = {"planner": {"--snapshot-max-age": "8.0"}}
 
 
 def test_every_service_runs_the_command_pf_up_runs():
@@ -70,7 +70,7 @@ def test_the_planner_settings_of_the_compose_file_are_valid():
 
     args = build_parser().parse_args(load("docker-compose.yml")["services"]["planner"]["command"][1:])
     settings = settings_from_args(PlannerSettings, args)
-    assert settings.snapshot_max_age == 5.0 and settings.settle_time < settings.snapshot_max_age
+    assert settings.snapshot_max_age == 8.0 and settings.settle_time < settings.snapshot_max_age < settings.rollout_timeout
     assert settings.samples == 32 and settings.horizon == 5  # the MPPI budget pf up's figures were measured at
 
 
