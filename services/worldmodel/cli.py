@@ -36,6 +36,11 @@ PRESETS = {
 }
 
 _KINDS = ("particleformer", "particleformer-cd", "gbnd", "dinowm")
+# DINO-WM's architecture per preset (its own fields; the CPU presets keep DinoWMConfig's defaults).
+# paper: DINOv2-S widths, the paper's 6-layer / 16-head predictor over 3 frames, 320 x 160 frames.
+_DINOWM_NETS = {"paper": {"width": 320, "height": 160, "enc_dim": 384, "enc_layers": 6, "enc_heads": 6,
+                          "dec_layers": 4, "pred_dim": 384, "pred_layers": 6, "pred_heads": 16, "history": 3,
+                          "ffn_ratio": 4}}
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -112,7 +117,8 @@ def build_config(args: argparse.Namespace):
         if flag is not None:
             kw["net"][field] = flag
     if args.model in ("gbnd", "dinowm"):
-        kw["net"] = {}  # the ParticleFormer widths do not apply; GBND and DINO-WM keep their own defaults
+        # the ParticleFormer widths do not apply; GBND and DINO-WM keep their own defaults
+        kw["net"] = dict(_DINOWM_NETS.get(args.preset, {})) if args.model == "dinowm" else {}
     kw["net"].update(parse_net_flags(args.model, args.net))
     return TrainConfig(kind=args.model, source=args.source, **kw)
 

@@ -189,3 +189,23 @@ def test_pf_eval_all_trains_dinowm_on_the_multi_material_tasks_by_default():
     assert kinds_for("box_pushing", ("dinowm",)) == ("dinowm",)  # asked for: trained anywhere
     with pytest.raises(ValueError, match="kinds must be among"):
         PipelineConfig(out="o", data_dir="d", kinds=("mlp",))
+
+
+def test_pf_train_flags_build_a_dinowm_config():
+    import argparse
+
+    from services.cli import build_parser
+    from services.worldmodel.cli import build_config
+
+    parser = build_parser()
+    args = parser.parse_args(["train", "--task", "rope_sweeping", "--data", "d", "--model", "dinowm", "--out", "o",
+                              "--preset", "cpu-small", "--net", "history=2"])
+    assert isinstance(args, argparse.Namespace)
+    cfg = build_config(args)
+    assert cfg.kind == "dinowm" and cfg.net == {"history": 2} and cfg.batch_size == 8
+    paper = build_config(parser.parse_args(["train", "--task", "t", "--data", "d", "--model", "dinowm", "--out", "o",
+                                            "--preset", "paper"]))
+    assert DinoWMConfig(**paper.net).enc_dim == 384
+    with pytest.raises(ValueError, match="not a setting of dinowm"):
+        build_config(parser.parse_args(["train", "--task", "t", "--data", "d", "--model", "dinowm", "--out", "o",
+                                        "--net", "d_model=64"]))
