@@ -42,7 +42,7 @@ extra_cas=(/usr/local/share/ca-certificates/*.crt)
 if [ ${#extra_cas[@]} -gt 0 ]; then
   echo "trusting this host's added certificate authorities: ${extra_cas[*]##*/}"
   cp "${extra_cas[@]}" "$root/usr/local/share/ca-certificates/"
-  chroot "$root" update-ca-certificates >/dev/null
+  out=$(chroot "$root" update-ca-certificates 2>&1) || { echo "$out" >&2; exit 1; }  # quiet when it works
 fi
 # an image's Python is the image's own, as in python:3.11-slim: pip installs into it (PEP 668)
 rm -f "$root"/usr/lib/python3*/EXTERNALLY-MANAGED
