@@ -193,7 +193,7 @@ print("compose-smoke: summary")
 print(f"  build            {build_s} s, image {size}")
 print(f"  healthy          every service {healthy_s} s after up (each above)")
 print(f"  /readyz          {r.get('readyz_at_healthy')} right after healthy; goal without token {r.get('goal_without_token')}, "
-      f"with token {r.get('goal_with_token')}")
+      f"with token {r.get('goal_with_token')}; requests sent again after a cut connection: {len(r.get('http_retries', []))}")
 print(f"  particles        {r.get('particles_received')} received on the host ({r.get('particles_rate_hz')} Hz)")
 latency = r.get("step_latency_s")
 print(f"  commands         {r.get('commands_sent')} sent by the planner, {r.get('commands_applied')} applied by the bridge; "
