@@ -351,10 +351,10 @@ def create_app(settings: PlannerSettings, controller: Controller, readiness: Rea
 
 
 class GuardMiddleware:
-    """ASGI middleware in front of every route, before any body is read: a mutating request
-    (POST) without the right token gets 401, and a body over ``MAX_BODY_BYTES`` gets 413 (by its
-    Content-Length, or as it streams in when there is none). So an unauthenticated or oversized
-    request costs the planner neither parsing nor memory."""
+    """ASGI middleware in front of every route, before any body is parsed: a mutating request
+    (POST) without the right token gets 401 (its body read and dropped first, `_drain`), and a body
+    over ``MAX_BODY_BYTES`` gets 413 (by its Content-Length, or as it streams in when there is none).
+    So an unauthenticated or oversized request costs the planner neither parsing nor memory."""
 
     def __init__(self, app, token: str = "") -> None:
         self.app = app
@@ -369,6 +369,7 @@ class GuardMiddleware:
             auth = headers.get("authorization", "")
             given = headers.get("x-pf-token") or (auth[7:] if auth.startswith("Bearer ") else "")
             if not hmac.compare_digest(given.encode(), self.token.encode()):
+                await _drain(receive)
                 await _reply(send, 401, "missing or wrong token")
                 return
         length = headers.get("content-length")
@@ -394,6 +395,20 @@ class GuardMiddleware:
 
 class _TooLarge(Exception):
     pass
+
+
+async def _drain(receive, limit: int = MAX_BODY_BYTES) -> None:
+    """Read a refused request's body and drop it (up to ``limit`` bytes; nothing is parsed or kept).
+    A server that answers and closes with the body unread resets the connection, and the reset can
+    overtake the answer: through Docker's published port a client got a 401's headers without its body."""
+    seen = 0
+    while seen <= limit:
+        message = await receive()
+        if message["type"] != "http.request":  # the client left
+            return
+        seen += len(message.get("body", b""))
+        if not message.get("more_body", False):
+            return
 
 
 async def _reply(send, status: int, detail: str) -> None:
