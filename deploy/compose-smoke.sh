@@ -98,6 +98,30 @@ fi
 build_s=$(since "$t_build")
 image_size=$(docker image inspect -f '{{.Size}}' "$image" | awk '{ printf "%.2f GB", $1 / 1e9 }')
 say "image built in $build_s s ($image_size)"
+# the image installs exactly the lock's versions, so two builds resolve the same ones
+docker run --rm --network none "$image" pip freeze --all >"$out/freeze.txt" 2>"$out/freeze.err" \
+  || { cat "$out/freeze.err" >&2; echo "error: cannot list the image's packages" >&2; exit 1; }
+lock_line=$("$py" - deploy/requirements.lock "$out/freeze.txt" <<'EOF_LOCK'
+import re, sys
+def name(n): return re.sub(r"[-_.]+", "-", n).strip().lower()
+def pins(path):
+    out = {}
+    for line in open(path):
+        line = line.split("#")[0].split(";")[0].strip()
+        if "==" in line and not line.startswith("-"):
+            n, v = line.split("==", 1)
+            out[name(n)] = v.strip()
+    return out
+lock, image = pins(sys.argv[1]), pins(sys.argv[2])
+wrong = [f"{n} {v} (image: {image.get(n, 'missing')})" for n, v in sorted(lock.items()) if image.get(n) != v]
+if wrong:
+    print("error: the image does not hold the lock's versions: " + ", ".join(wrong))
+    sys.exit(1)
+print(f"{len(lock)} of {len(lock)} pins of deploy/requirements.lock installed at their versions "
+      f"({len(image)} packages in the image)")
+EOF_LOCK
+) || { echo "$lock_line" >&2; exit 1; }
+say "lock: $lock_line"
 for pid in "${pids[@]}"; do kill "$pid" 2>/dev/null || true; done; pids=()
 
 router=$(sed -n 's/^    image: \(eclipse\/zenoh:.*\)$/\1/p' deploy/docker-compose.yml)
