@@ -104,7 +104,7 @@ services:
       - ../data:/app/data
       - ../.pf/credentials/worldmodel.secret:/run/pf-credentials/worldmodel.secret:ro
     healthcheck:  # its liveliness token: declared once it can do its job
-      test: ["CMD", "pf", "bus", "alive", "worldmodel", "--identity", "worldmodel", "--wait", "3"]
+      test: ["CMD", "pf", "bus", "alive", "worldmodel", "--this-host", "--identity", "worldmodel", "--wait", "3"]
       interval: 10s
       timeout: 8s
       retries: 3

@@ -56,6 +56,9 @@ def register(sub: argparse._SubParsersAction) -> None:
         "container's own identity (--identity), whose secret is the one mounted there.")
     alive.add_argument("service", help="service name on the bus: sim, perception, worldmodel, planner, robot_bridge")
     alive.add_argument("--wait", type=float, default=5.0, metavar="SECONDS", help="how long to look (default 5)")
+    alive.add_argument("--this-host", action="store_true",
+                       help="only a token of a process on this host (default instance <host>-<pid>): in a container, "
+                       "the container's own service, not another replica's")
     build_parser("bus alive", ServiceSettings, parser=alive)
     alive.set_defaults(func=_bus_alive)
     _register_recording(sub, build_parser)
@@ -225,13 +228,19 @@ def _bus_alive(args: argparse.Namespace) -> int:
     import time
 
     from services.common import keys
-    from services.common.bus import Bus
+    from services.common.bus import Bus, default_instance
     from services.common.settings import settings_from_args
 
     try:
         settings = settings_from_args(ServiceSettings, args)
-        pattern = (keys.alive(args.service, settings.instance) if settings.instance
-                   else f"{keys.ROOT}/alive/{keys.chunk(args.service, 'service')}/*")
+        service = keys.chunk(args.service, "service")
+        if settings.instance:
+            pattern = keys.alive(args.service, settings.instance)
+        elif args.this_host:  # default instances are <host>-<pid> (bus.default_instance)
+            host = default_instance().rsplit("-", 1)[0]
+            pattern = f"{keys.ROOT}/alive/{service}/{host}-$*"  # $*: a wildcard within a chunk
+        else:
+            pattern = f"{keys.ROOT}/alive/{service}/*"
         with Bus.open(settings, "healthcheck", announce=False) as bus:
             deadline = time.monotonic() + args.wait
             while True:

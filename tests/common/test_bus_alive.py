@@ -28,3 +28,19 @@ def test_a_service_with_its_token_is_healthy_and_one_without_is_not(endpoint):
 def test_an_unreachable_bus_is_unhealthy(endpoint):
     gone = alive(endpoint, "sim", "--wait", "0.5", "--mode", "client", "--router-timeout", "1")
     assert gone.returncode == 1 and "pf bus alive" in gone.stderr
+
+
+def test_this_host_finds_only_a_token_of_a_process_on_this_host(endpoint):
+    """Compose's health check of a replicated service asks for its own container's token: default
+    instances are <host>-<pid>, so --this-host looks for <host>-* and not another host's replica."""
+    from services.common.bus import default_instance
+
+    host = default_instance().rsplit("-", 1)[0]
+    with Bus.open(peer_settings(listen=endpoint), "worldmodel", "elsewhere-41"):
+        other = alive(endpoint, "worldmodel", "--this-host", "--wait", "1")
+        assert other.returncode == 1 and f"no pf/alive/worldmodel/{host}-$*" in other.stderr, other.stderr
+        assert alive(endpoint, "worldmodel", "--wait", "1").returncode == 0  # any replica's token
+        with Bus.open(peer_settings(connect=endpoint), "worldmodel", f"{host}-7"):
+            own = alive(endpoint, "worldmodel", "--this-host")
+            assert own.returncode == 0 and f"pf/alive/worldmodel/{host}-7" in own.stdout, own.stderr
+            assert "elsewhere-41" not in own.stdout

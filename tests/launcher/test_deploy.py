@@ -140,6 +140,8 @@ def test_every_service_is_healthy_by_its_own_token_and_starts_after_what_it_need
             args = parser.parse_args(test[2:])
             assert test[1:4] == ["pf", "bus", "alive"] and args.service == SERVICE_OF_COMMAND[svc["command"][1]], name
             assert args.identity == name and name in security.IDENTITIES, name
+            # a replicated service checks its own container's token, not any replica's
+            assert args.this_host == ("replicas" in svc.get("deploy", {})), name
         for dep, cond in svc["depends_on"].items():
             assert cond["condition"] == ("service_started" if dep == "zenoh" else "service_healthy"), (name, dep)
     assert set(services["planner"]["depends_on"]) == {"zenoh", "worldmodel", "bridge-left", "perception"}
