@@ -271,6 +271,7 @@ class PlanningCost:
             raise ValueError("PlanningCost needs exactly one of goal_points and goal_pose")
         self.config = config
         self.yaw_symmetry = config.yaw_symmetry  # pi/2 below for a square footprint
+        self._turn_memo: tuple[PlanState, tuple | None] | None = None  # (state, _turn_geometry of it)
         c = config
         self._low = torch.tensor(c.workspace_low, dtype=torch.float32)
         self._high = torch.tensor(c.workspace_high, dtype=torch.float32)
@@ -492,9 +493,17 @@ class PlanningCost:
         """(centre, long axis u, u turned by +90 deg v, half-length, half-width, dyaw) of the goal
         object now, or None when a turn is not what is left: the object is about at its goal
         position and its yaw error costs more than its position error
-        (``|dyaw| / yaw_scale > |dp| / pos_scale``)."""
+        (``|dyaw| / yaw_scale > |dp| / pos_scale``). Worked out once per state: the task term, the
+        shaping and the proposals all ask for it on every MPPI round."""
         if self._task != self._pose_task:
             return None
+        if self._turn_memo is not None and self._turn_memo[0] is state:
+            return self._turn_memo[1]
+        geometry = self._turn_geometry_of(state)
+        self._turn_memo = (state, geometry)
+        return geometry
+
+    def _turn_geometry_of(self, state: PlanState):
         sel = state.object_id == self.goal_object
         pts = state.points[sel]
         if pts.shape[0] < 3:

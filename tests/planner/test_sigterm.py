@@ -46,7 +46,6 @@ def test_sigterm_mid_planning_step_exits_0_within_two_seconds() -> None:
             r = httpx.post(url + "/goal", json={"shift": [0.05, 0.0, 0.0], "tolerance": 1e-4, "start": True})
             assert r.status_code == 200 and r.json()["state"] == "planning"
             assert wait_until(lambda: held, 20.0), "no rollout query reached the world model"
-            time.sleep(0.3)  # well inside the 10 s the planner would wait for the reply
             assert planner.poll() is None
             t0 = time.monotonic()
             planner.send_signal(signal.SIGTERM)
