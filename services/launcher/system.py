@@ -40,18 +40,31 @@ DEFAULT_CREDENTIALS = ".pf/credentials"
 #: with room for load: no command leaves from a snapshot older than 2 s.
 PLANNER_CPU_FLAGS = ("--samples", "32", "--iterations", "1", "--horizon", "5", "--snapshot-max-age", "2.0",
                      "--rollout-timeout", "10.0")
-#: what a task changes in that budget. rope_sweeping: no action penalty. The learned models predict a
-#: small share of the grains' motion in a sweep (0.2 mm where MuJoCo moves the pile 1 cm), so what a
-#: sweep gains in predicted cost is less than the penalty charges for the step, standing still looks
-#: best and the grains never move; without it the planner takes the sweep the model ranks best
-#: (bench/closed_loop.py --task rope_sweeping on goal seeds 200-204: 0/5 reached with the penalty,
-#: every goal where it started; 2/5 without, every goal closer).
-TASK_PLANNER_FLAGS = {"rope_sweeping": ("--action-weight", "0")}
+#: what a task changes in that budget (a flag given here replaces the budget's value).
+#: rope_sweeping: no action penalty. The learned models predict a small share of the grains' motion in a
+#: sweep (0.2 mm where MuJoCo moves the pile 1 cm), so what a sweep gains in predicted cost is less than the
+#: penalty charges for the step, standing still looks best and the grains never move; without it the
+#: planner takes the sweep the model ranks best (bench/closed_loop.py --task rope_sweeping on goal seeds
+#: 200-204: 0/5 reached with the penalty, every goal where it started; 2/5 without, every goal closer).
+#: And two refinement iterations of 64 samples: on goal seeds 200-209 with the `cpu` ParticleFormer, 6/10
+#: reached against 5/10 with the budget's one iteration of 32 (horizon 8: 6/10 with two iterations, 3/10
+#: with one; bench/results_closed_loop_rope_sweeping.md). A step then plans in about 1.8 s on a loaded 2-core
+#: CPU, so the snapshot bound is 4 s: the grains and the held rope stand still while the planner thinks.
+TASK_PLANNER_FLAGS = {"rope_sweeping": ("--action-weight", "0", "--samples", "64", "--iterations", "2",
+                                        "--snapshot-max-age", "4.0")}
 
 
 def task_planner_flags(task: str) -> list[str]:
-    """`pf planner` flags for ``task``: the CPU budget with the task's own changes."""
-    return [*PLANNER_CPU_FLAGS, *TASK_PLANNER_FLAGS.get(task, ())]
+    """`pf planner` flags for ``task``: the CPU budget with the task's own changes (``--name value``
+    pairs; the task's value replaces the budget's, new flags follow it)."""
+    flags = list(PLANNER_CPU_FLAGS)
+    extra = TASK_PLANNER_FLAGS.get(task, ())
+    for name, value in zip(extra[::2], extra[1::2]):
+        if name in flags:
+            flags[flags.index(name) + 1] = value
+        else:
+            flags += [name, value]
+    return flags
 
 
 @dataclasses.dataclass(frozen=True)

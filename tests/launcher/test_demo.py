@@ -188,4 +188,21 @@ def test_rope_sweeping_plans_without_the_action_penalty_and_the_bench_plans_as_t
     spec.loader.exec_module(bench)
     flags = task_planner_flags("rope_sweeping")
     settings = bench.planner_settings(flags, "particleformer")
-    assert settings.action_weight == 0.0 and settings.samples == 32
+    assert settings.action_weight == 0.0 and (settings.samples, settings.iterations) == (64, 2)
+    assert settings.snapshot_max_age == 4.0 and settings.horizon == 5
+
+
+def test_a_tasks_planner_flags_replace_the_budgets_and_keep_the_rest():
+    """A task's flag given in TASK_PLANNER_FLAGS replaces the CPU budget's value (one occurrence of
+    each flag on the command line, whatever order a parser resolves repeats in); the others are kept."""
+    from services.launcher.system import PLANNER_CPU_FLAGS, SystemOptions, service_commands, task_planner_flags
+
+    assert task_planner_flags("box_pushing") == list(PLANNER_CPU_FLAGS)
+    flags = task_planner_flags("rope_sweeping")
+    names = flags[::2]
+    assert len(names) == len(set(names)), flags
+    pairs = dict(zip(flags[::2], flags[1::2]))
+    assert pairs["--samples"] == "64" and pairs["--iterations"] == "2" and pairs["--action-weight"] == "0"
+    assert pairs["--horizon"] == "5" and pairs["--rollout-timeout"] == "10.0"
+    planner = service_commands(SystemOptions(task="rope_sweeping"))["planner"]
+    assert planner.count("--samples") == 1 and planner[planner.index("--samples") + 1] == "64"
