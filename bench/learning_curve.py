@@ -8,8 +8,7 @@ Each ``--run LABEL=DIR`` names a `pf train` output folder (or a shipped model fo
 ``log.jsonl`` gives, per epoch, the optimizer step and the validation CD and HD of k-step rollouts
 (exact definitions, mean over the k steps) on the run's fixed validation windows, and its
 checkpoint (``model.pt``, else ``last.pt``) the batch size, so windows seen = step x batch. The
-no-motion reference (the same validation windows, nothing moves) is drawn per task when the
-checkpoint records it, since "CD+HD fell" means little without the floor it fell from.
+plot has one panel per task (the label's first word), so runs compare on one task's windows.
 
 Prints one Markdown table (CD+HD at a few fractions of each run, the last epoch, and the fall over
 its last quarter: a run still falling there would gain from more compute; a flat one is limited by
@@ -68,15 +67,20 @@ def main(argv=None) -> int:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, ax = plt.subplots(figsize=(7, 4.5), dpi=110)
-    for label, pts, _ in runs:
-        ax.plot([w for w, _ in pts], [v for _, v in pts], label=label, marker=".", markersize=3)
-    ax.set_xscale("log")
-    ax.set_xlabel("training windows seen (5-step rollouts)")
-    ax.set_ylabel("validation CD + HD (m), mean over 5 steps")
-    ax.set_title("Learning curves (validation split, exact CD and HD)")
-    ax.grid(True, which="both", alpha=0.3)
-    ax.legend(fontsize=8)
+    tasks = list(dict.fromkeys(label.split()[0] for label, _, _ in runs))  # the label's first word, in order
+    fig, axes = plt.subplots(1, len(tasks), figsize=(5.2 * len(tasks), 4.6), dpi=110, squeeze=False)
+    for ax, task in zip(axes[0], tasks):
+        for label, pts, _ in runs:
+            if label.split()[0] == task:
+                ax.plot([w for w, _ in pts], [v for _, v in pts], label=label.split(maxsplit=1)[-1], marker=".",
+                        markersize=3)
+        ax.set_xscale("log")
+        ax.set_xlabel("training windows seen (5-step rollouts)")
+        ax.set_title(task)
+        ax.grid(True, which="both", alpha=0.3)
+        ax.legend(fontsize=8)
+    axes[0][0].set_ylabel("validation CD + HD (m), mean over 5 steps")
+    fig.suptitle("Learning curves (validation split, exact CD and HD)")
     fig.tight_layout()
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
