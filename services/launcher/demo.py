@@ -25,10 +25,11 @@ import torch
 
 from services.common import keys
 from services.common.bus import Bus, Latest
+from services.common.geometry import rigid_pose
 from services.common.messages import GRANULAR, RIGID, ParticleSnapshot, SimControl, SimStatus
 from services.launcher.system import SystemOptions
 from services.launcher.up import install_stop_signals, running_system
-from services.planner.goals import PlanarPose, draw_goal, rigid_pose, wrap
+from services.planner.goals import PlanarPose, draw_goal, wrap
 
 log = logging.getLogger(__name__)
 

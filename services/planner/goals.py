@@ -1,5 +1,5 @@
-"""Box-pushing goals: planar poses, the goal draw of `pf demo` and the closed-loop benchmark, and the
-ground-truth judge's rigid pose (geometry shared by the planner's benchmark loop and the launcher).
+"""Box-pushing goals: planar poses and the goal draw of `pf demo` and the closed-loop benchmark (the
+ground-truth judge's rigid pose is ``services.common.geometry.rigid_pose``).
 """
 
 from __future__ import annotations
@@ -8,8 +8,6 @@ import dataclasses
 import math
 
 import numpy as np
-
-from services.common.geometry import rigid_pose  # noqa: F401  (re-exported: the judges import it from here)
 
 #: named goals for the rigid task: (distance m, direction deg, dyaw deg) of the box relative to its
 #: start pose; the direction is measured from the pusher-to-box direction (0 = straight ahead)

@@ -16,7 +16,7 @@ import pytest
 import torch
 
 from services.planner.closed_loop import EpisodeResult, latent_plan_config, run_latent_box_episode
-from services.planner.goals import rigid_pose
+from services.common.geometry import rigid_pose
 from services.planner.settings import PlannerSettings
 from services.sim.datagen import DatagenConfig, generate
 from services.sim.simulator import Simulator

@@ -16,7 +16,6 @@ RUNS = {"box_pushing GBND cpu": ROOT / "models" / "box_pushing" / "gbnd-cpu",
         "rope_sweeping GBND cpu-small": ROOT / "models" / "rope_sweeping" / "gbnd"}
 
 
-@pytest.mark.skipif(not all((d / "model.pt").exists() for d in RUNS.values()), reason="shipped runs missing")
 def test_windows_seen_are_steps_times_batch_and_each_task_gets_its_panel(tmp_path, capsys):
     import matplotlib.pyplot as plt
 
