@@ -24,7 +24,7 @@ import numpy as np
 import torch
 
 from services.common import keys
-from services.common.bus import Bus, Latest
+from services.common.bus import Latest
 from services.common.geometry import rigid_pose
 from services.common.messages import GRANULAR, RIGID, ParticleSnapshot, SimControl, SimStatus
 from services.launcher.system import SystemOptions
