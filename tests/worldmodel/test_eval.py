@@ -129,6 +129,42 @@ def test_several_result_folders_merge_into_one_table(evaluated):
         assert cells[("cd_hd", "GBND", task)] == pytest.approx(r["models"][2]["metrics"]["step1"]["cd_hd"], rel=1e-3)
 
 
+def test_two_runs_of_one_task_join_side_by_side_only_on_the_same_windows(evaluated, tmp_path):
+    """A model scored later (a retrained one) joins the earlier run's rows; a run on other windows is refused."""
+    import shutil
+
+    root, runs = evaluated
+    data, cks, res, _ = runs["toy_box"]
+    retrained = tmp_path / "retrained" / "particleformer.pt"
+    retrained.parent.mkdir()
+    shutil.copy(cks[0], retrained)
+    later = tmp_path / "later"
+    proc = subprocess.run([sys.executable, "-m", "services.cli", "eval", "--task", "toy_box", "--data", str(data),
+                           "--checkpoints", str(retrained), str(cks[2]), "--out", str(later), "--k", str(K),
+                           "--no-progress", "--no-figures"], capture_output=True, text=True, timeout=240)
+    assert proc.returncode == 0, proc.stderr
+    merged = tmp_path / "merged"
+    proc = subprocess.run([sys.executable, "-m", "services.cli", "eval", "--results", str(res), str(later),
+                           "--out", str(merged)], capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    cells = parse_table((merged / "table.md").read_text().split("## k-step")[0])
+    methods = {method for (key, method, task) in cells if key == "cd_hd" and task == "toy_box"}
+    # GBND was scored by both runs: one row. The two ParticleFormers (the same weights at two paths) get a row each.
+    assert methods == {"particleformer-toy_box (retrained/particleformer.pt)",
+                       "particleformer-toy_box (toy_box_ckpt/particleformer.pt)",
+                       "ParticleFormer w/o Hybrid (CD only)", "GBND", REFERENCE_LABEL}
+    a = cells[("cd_hd", "particleformer-toy_box (retrained/particleformer.pt)", "toy_box")]
+    assert a == cells[("cd_hd", "particleformer-toy_box (toy_box_ckpt/particleformer.pt)", "toy_box")]
+    # A run with another rollout length scored other windows: refused, with the reason.
+    other = tmp_path / "other_k"
+    other.mkdir()
+    r = json.loads((later / "results.json").read_text())
+    (other / "results.json").write_text(json.dumps({**r, "k": K + 1}))
+    proc = subprocess.run([sys.executable, "-m", "services.cli", "eval", "--results", str(res), str(other),
+                           "--out", str(tmp_path / "refused")], capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 2 and "scored different windows" in proc.stderr
+
+
 def test_pf_eval_refuses_a_checkpoint_of_another_task(evaluated, tmp_path, capsys):
     from services.cli import main
 

@@ -1,6 +1,7 @@
 """Markdown tables shaped like the paper's Table 1 / Table 2: metric blocks, rows method, columns task.
 
-Input is one or more ``results.json`` dicts (one per task, written by ``runner.run_eval``). A
+Input is one or more ``results.json`` dicts (written by ``runner.run_eval``; several runs of one task
+that scored the same windows are joined into one column, ``combine_by_task``). A
 method is a row label: the paper's name for the model kind (``ParticleFormer``, ``ParticleFormer
 w/o Hybrid (CD only)``, ``GBND``), or the model name when one task holds two models of one kind
 (and, when two share that name too, the tail of the checkpoint path that tells them apart).
@@ -71,19 +72,48 @@ def _sort_key(label: str) -> tuple[int, str]:
     return (labels.index(label), label) if label in labels else (len(labels), label)
 
 
+def _same_windows(a: dict, b: dict) -> bool:
+    return all(a.get(key) == b.get(key) for key in ("manifest_sha256", "split", "k", "stride"))
+
+
+def combine_by_task(results: list[dict]) -> dict[str, dict]:
+    """One results dict per task, the models of several ``pf eval`` runs of one task side by side.
+
+    Runs of one task join only when they scored the same windows (the same dataset manifest,
+    split, k and stride), so that their rows compare; otherwise ``ValueError``. A checkpoint
+    scored by two runs keeps the later run's entry; the reference row is the first run's (the
+    same windows give the same "nothing moves" figures).
+    """
+    by_task: dict[str, dict] = {}
+    for r in results:
+        first = by_task.get(r["task"])
+        if first is None:
+            by_task[r["task"]] = {**r, "models": list(r["models"])}
+            continue
+        if not _same_windows(first, r):
+            raise ValueError(
+                f"two results of task {r['task']!r} scored different windows (manifest "
+                f"{str(first.get('manifest_sha256'))[:12]} vs {str(r.get('manifest_sha256'))[:12]}, k "
+                f"{first.get('k')} vs {r.get('k')}, stride {first.get('stride')} vs {r.get('stride')}): "
+                "their rows would not compare")
+        new = {str(Path(m.get("checkpoint", "")).resolve()) for m in r["models"] if m.get("checkpoint")}
+        kept = [m for m in first["models"]
+                if not m.get("checkpoint") or str(Path(m["checkpoint"]).resolve()) not in new]
+        first["models"] = kept + list(r["models"])
+    return by_task
+
+
 def results_table(results: list[dict], summary: str = "step1", digits_note: bool = True) -> str:
     """One Markdown table over tasks for one summary (``step1`` or ``rollout``).
 
     Args:
-        results: results dicts (one per task; a later one for the same task replaces an earlier).
+        results: results dicts; several of one task are joined (``combine_by_task``).
         summary: which summary of ``metrics.summarize`` to show.
 
     Returns:
         Markdown text (ends with a newline).
     """
-    by_task: dict[str, dict] = {}
-    for r in results:
-        by_task[r["task"]] = r
+    by_task = combine_by_task(results)
     tasks = sorted(by_task, key=lambda t: (TASK_ORDER.index(t) if t in TASK_ORDER else len(TASK_ORDER), t))
     cells: dict[tuple[str, str], dict] = {}  # (label, task) -> metrics
     labels: list[str] = []
