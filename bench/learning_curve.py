@@ -66,6 +66,7 @@ def main(argv=None) -> int:
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    from matplotlib.ticker import NullFormatter
 
     tasks = list(dict.fromkeys(label.split()[0] for label, _, _ in runs))  # the label's first word, in order
     fig, axes = plt.subplots(1, len(tasks), figsize=(5.2 * len(tasks), 4.6), dpi=110, squeeze=False)
@@ -75,6 +76,7 @@ def main(argv=None) -> int:
                 ax.plot([w for w, _ in pts], [v for _, v in pts], label=label.split(maxsplit=1)[-1], marker=".",
                         markersize=3)
         ax.set_xscale("log")
+        ax.xaxis.set_minor_formatter(NullFormatter())  # a run within one decade would label every minor tick
         ax.set_xlabel("training windows seen (5-step rollouts)")
         ax.set_title(task)
         ax.grid(True, which="both", alpha=0.3)
