@@ -150,11 +150,11 @@ def test_two_runs_of_one_task_join_side_by_side_only_on_the_same_windows(evaluat
     cells = parse_table((merged / "table.md").read_text().split("## k-step")[0])
     methods = {method for (key, method, task) in cells if key == "cd_hd" and task == "toy_box"}
     # GBND was scored by both runs: one row. The two ParticleFormers (the same weights at two paths) get a row each.
-    assert methods == {"particleformer-toy_box (retrained/particleformer.pt)",
-                       "particleformer-toy_box (toy_box_ckpt/particleformer.pt)",
+    assert methods == {"ParticleFormer (retrained/particleformer.pt)",
+                       "ParticleFormer (toy_box_ckpt/particleformer.pt)",
                        "ParticleFormer w/o Hybrid (CD only)", "GBND", REFERENCE_LABEL}
-    a = cells[("cd_hd", "particleformer-toy_box (retrained/particleformer.pt)", "toy_box")]
-    assert a == cells[("cd_hd", "particleformer-toy_box (toy_box_ckpt/particleformer.pt)", "toy_box")]
+    a = cells[("cd_hd", "ParticleFormer (retrained/particleformer.pt)", "toy_box")]
+    assert a == cells[("cd_hd", "ParticleFormer (toy_box_ckpt/particleformer.pt)", "toy_box")]
     # A run with another rollout length scored other windows: refused, with the reason.
     other = tmp_path / "other_k"
     other.mkdir()
@@ -211,8 +211,8 @@ def test_two_seeds_of_one_model_get_two_rows_not_one():
     models = [entry("/m/seed0/particleformer/best.pt", 1.0), entry("/m/seed1/particleformer/best.pt", 2.0),
               {**entry("/m/seed0/gbnd/best.pt", 3.0), "kind": "gbnd", "name": "gbnd-rope"}]
     labels = method_labels(models)
-    assert labels == ["particleformer-rope (seed0/particleformer/best.pt)",
-                      "particleformer-rope (seed1/particleformer/best.pt)", "GBND"]
+    assert labels == ["ParticleFormer (seed0/particleformer/best.pt)",
+                      "ParticleFormer (seed1/particleformer/best.pt)", "GBND"]
     cells = parse_table(results_table([{"task": "rope", "k": 5, "models": models}]))
     assert cells[("mse", labels[0], "rope")] == 1.0
     assert cells[("mse", labels[1], "rope")] == 2.0

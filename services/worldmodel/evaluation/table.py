@@ -3,8 +3,8 @@
 Input is one or more ``results.json`` dicts (written by ``runner.run_eval``; several runs of one task
 that scored the same windows are joined into one column, ``combine_by_task``). A
 method is a row label: the paper's name for the model kind (``ParticleFormer``, ``ParticleFormer
-w/o Hybrid (CD only)``, ``GBND``), or the model name when one task holds two models of one kind
-(and, when two share that name too, the tail of the checkpoint path that tells them apart).
+w/o Hybrid (CD only)``, ``GBND``), followed, when one task holds several models of one kind, by
+the tail of the checkpoint path that tells them apart.
 The best (lowest) value of each metric and task is bold. A last row per metric, in italics, is
 the "nothing moves" reference (not ranked): a model above it has learned nothing useful. Values
 are printed with 4 significant digits in SI units (MSE in m^2, CD and CD+HD in m).
@@ -45,31 +45,42 @@ def load_results(folders: list[str | Path]) -> list[dict]:
     return out
 
 
-def method_labels(models: list[dict]) -> list[str]:
+def method_labels(models: list[dict], tagged: frozenset[str] | set[str] = frozenset()) -> list[str]:
     """Row label of each model entry of one task's results; never the same label twice.
 
-    Models that still share a label (two seeds of one model: same kind, same name) get the
-    shortest tail of their checkpoint path that tells them apart, e.g. ``name (seed1/best.pt)``.
+    One model of a kind gets the kind's label. Several of one kind (two seeds, or a retrained model
+    beside the earlier one), and any of a kind in ``tagged``, get the kind's label and the shortest
+    tail of their checkpoint paths (at least folder and file) that tells them apart, e.g.
+    ``ParticleFormer (seed1/particleformer/best.pt)``, ``GBND (gbnd-cpu/model.pt)``: the same on
+    every task, so a table merged over tasks keeps one row per model folder.
     """
     kinds = [m["kind"] for m in models]
-    labels = [KIND_LABELS.get(m["kind"], m["kind"]) if kinds.count(m["kind"]) == 1 else m["name"] for m in models]
-    for label in {lb for lb in labels if labels.count(lb) > 1}:
-        same = [i for i, lb in enumerate(labels) if lb == label]
+    labels = [KIND_LABELS.get(k, k) for k in kinds]
+    for kind in {k for k in kinds if kinds.count(k) > 1 or k in tagged}:
+        same = [i for i, k in enumerate(kinds) if k == kind]
         parts = [Path(models[i].get("checkpoint", "")).parts for i in same]
-        for depth in range(1, max(map(len, parts)) + 1):
+        if not all(parts):  # no checkpoint recorded
+            if len(same) == 1:
+                continue
+            parts = [()] * len(same)
+        for depth in range(2, max(max(map(len, parts)), 2) + 1):
             tails = ["/".join(p[-depth:]) for p in parts]
             if len(set(tails)) == len(tails):
                 break
         else:  # the same checkpoint twice, or none recorded
             tails = [f"#{n + 1}" for n in range(len(same))]
         for i, tail in zip(same, tails):
-            labels[i] = f"{label} ({tail})"
+            labels[i] = f"{labels[i]} ({tail})"
     return labels
 
 
 def _sort_key(label: str) -> tuple[int, str]:
-    labels = [KIND_LABELS[k] for k in KIND_ORDER]
-    return (labels.index(label), label) if label in labels else (len(labels), label)
+    """Rows in the kinds' order (a kind's several models together), then anything else by name."""
+    for i, kind in enumerate(KIND_ORDER):
+        kl = KIND_LABELS[kind]
+        if label == kl or label.startswith(kl + " ("):
+            return (i, label)
+    return (len(KIND_ORDER), label)
 
 
 def _same_windows(a: dict, b: dict) -> bool:
@@ -117,9 +128,12 @@ def results_table(results: list[dict], summary: str = "step1", digits_note: bool
     tasks = sorted(by_task, key=lambda t: (TASK_ORDER.index(t) if t in TASK_ORDER else len(TASK_ORDER), t))
     cells: dict[tuple[str, str], dict] = {}  # (label, task) -> metrics
     labels: list[str] = []
+    # A kind that one task holds several of is labelled by folder on every task, so its rows line up.
+    tagged = {k for t in tasks for k in (m["kind"] for m in by_task[t]["models"])
+              if [m["kind"] for m in by_task[t]["models"]].count(k) > 1}
     for t in tasks:
         models = by_task[t]["models"]
-        for label, m in zip(method_labels(models), models):
+        for label, m in zip(method_labels(models, tagged), models):
             cells[(label, t)] = m["metrics"][summary]
             if label not in labels:
                 labels.append(label)
@@ -147,9 +161,14 @@ def results_table(results: list[dict], summary: str = "step1", digits_note: bool
         ks = "/".join(str(k) for k in sorted({r.get("k") for r in results}))
         what = "one-step prediction" if summary == "step1" else f"mean over a {ks}-step rollout"
         windows = ", ".join(str(by_task[t]["models"][0]["metrics"]["windows"]) for t in tasks)
-        dash = ("; – = not measured: MSE needs a particle-to-particle match that an image model's lifted cloud "
-                "does not have, and DINO-WM is trained on the multi-material tasks only, as in the paper's Table 1"
-                if any(fmt(None) in ln for ln in lines[2:]) else "")
+        image = KIND_LABELS["dinowm"]
+        dash = ""
+        if any(lb.startswith(image) for lb in labels):
+            dash = ("; – = not measured: MSE needs a particle-to-particle match that an image model's lifted cloud "
+                    "does not have, and DINO-WM is trained on the multi-material tasks only, as in the paper's Table 1")
+        if any((lb, t) not in cells for lb in labels if not lb.startswith(image) for t in tasks):
+            dash += "; – in another row: no such model was evaluated on that task" if dash else \
+                "; – = no such model was evaluated on that task"
         text += (f"\n{what}; test split; * = multi-material task; best per task in bold; "
                  f"no motion = x_t+1 = x_t; windows per task: {windows}{dash}.\n")
     return text
