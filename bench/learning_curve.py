@@ -69,8 +69,12 @@ def main(argv=None) -> int:
     from matplotlib.ticker import NullFormatter
 
     tasks = list(dict.fromkeys(label.split()[0] for label, _, _ in runs))  # the label's first word, in order
-    fig, axes = plt.subplots(1, len(tasks), figsize=(5.2 * len(tasks), 4.6), dpi=110, squeeze=False)
-    for ax, task in zip(axes[0], tasks):
+    ncols = min(4, len(tasks))  # wrap onto rows of four panels
+    nrows = -(-len(tasks) // ncols)
+    fig, axes = plt.subplots(nrows, ncols, figsize=(5.2 * ncols, 4.6 * nrows), dpi=110, squeeze=False)
+    for ax in axes.flat[len(tasks):]:
+        ax.set_visible(False)
+    for ax, task in zip(axes.flat, tasks):
         for label, pts, _ in runs:
             if label.split()[0] == task:
                 ax.plot([w for w, _ in pts], [v for _, v in pts], label=label.split(maxsplit=1)[-1], marker=".",
@@ -81,7 +85,8 @@ def main(argv=None) -> int:
         ax.set_title(task)
         ax.grid(True, which="both", alpha=0.3)
         ax.legend(fontsize=8)
-    axes[0][0].set_ylabel("validation CD + HD (m), mean over 5 steps")
+    for row in axes:
+        row[0].set_ylabel("validation CD + HD (m), mean over 5 steps")
     fig.suptitle("Learning curves (validation split, exact CD and HD)")
     fig.tight_layout()
     out = Path(args.out)

@@ -42,3 +42,19 @@ def test_windows_seen_are_steps_times_batch_and_each_task_gets_its_panel(tmp_pat
 def test_a_run_spec_without_a_folder_is_refused():
     with pytest.raises(SystemExit, match="LABEL=DIR"):
         learning_curve.main(["--run", "no folder here"])
+
+
+def test_more_than_four_tasks_wrap_onto_rows_of_four(tmp_path, capsys):
+    import matplotlib.pyplot as plt
+
+    folder = RUNS["rope_sweeping GBND cpu"]
+    tasks = ["t1", "t2", "t3", "t4", "t5"]
+    plt.close("all")
+    assert learning_curve.main([f"--run={t} GBND={folder}" for t in tasks] + ["--out", str(tmp_path / "c.png")]) == 0
+    capsys.readouterr()
+    (fig,) = [plt.figure(n) for n in plt.get_fignums()]
+    shown = [ax for ax in fig.axes if ax.get_visible()]
+    assert [ax.get_title() for ax in shown] == tasks
+    assert len(fig.axes) == 8 and fig.get_size_inches()[1] > 2 * 4.5  # two rows of four, three left empty
+    assert shown[4].get_position().y1 < shown[0].get_position().y0  # the fifth panel is on the second row
+    plt.close("all")
