@@ -13,6 +13,7 @@ are printed with 4 significant digits in SI units (MSE in m^2, CD and CD+HD in m
 from __future__ import annotations
 
 import json
+from collections import Counter
 from pathlib import Path
 
 KIND_LABELS = {
@@ -129,8 +130,7 @@ def results_table(results: list[dict], summary: str = "step1", digits_note: bool
     cells: dict[tuple[str, str], dict] = {}  # (label, task) -> metrics
     labels: list[str] = []
     # A kind that one task holds several of is labelled by folder on every task, so its rows line up.
-    tagged = {k for t in tasks for k in (m["kind"] for m in by_task[t]["models"])
-              if [m["kind"] for m in by_task[t]["models"]].count(k) > 1}
+    tagged = {k for r in by_task.values() for k, n in Counter(m["kind"] for m in r["models"]).items() if n > 1}
     for t in tasks:
         models = by_task[t]["models"]
         for label, m in zip(method_labels(models, tagged), models):
