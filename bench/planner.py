@@ -34,6 +34,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from services.common import keys  # noqa: E402
 from services.common.bus import Bus  # noqa: E402
+from services.common.machine import describe_cpu  # noqa: E402
 from services.common.messages import ModelCard, ObjectInfo, ParticleSnapshot  # noqa: E402
 from services.common.settings import ServiceSettings  # noqa: E402
 from services.planner.costs import CostConfig, PlanningCost  # noqa: E402
@@ -153,6 +154,7 @@ def bench_zenoh(args) -> None:
         proc.wait(10)
     print(f"\nPlanning step latency, ParticleFormer d64x3 (2 heads, ReLU), {ITERATIONS} iterations + plan evaluation, "
           f"return={args.rollout_return}, device {args.device}, {args.threads} torch thread(s), median of {args.steps}")
+    print(f"on {describe_cpu()}")
     print("(overhead A/B = (Zenoh - in process) / Zenoh; transport = query wall time minus the service's own "
           "compute time, summed over the step's queries, as a share of the Zenoh step)")
     print(f"{'B':>5} {'H':>3} {'N':>5} {'in process s':>13} {'over Zenoh s':>13} {'overhead A/B':>13} "

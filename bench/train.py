@@ -53,6 +53,8 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from services.common.machine import describe_cpu  # noqa: E402
+
 
 def _median_time(fn, repeats: int) -> float:
     fn()
@@ -315,6 +317,7 @@ def main(argv=None) -> int:
     first = rows[0]
     print(f"# training throughput: {args.task} train windows (N={first['n']} object particles, M={first['m']} tool "
           f"points, k=5), load average {load:.1f} on {os.cpu_count()} cores, preset {args.preset}")
+    print(f"# {describe_cpu()}")
     print()
     print("| model | threads | B | step ms | windows/s | GFLOP/window | GFLOP/s | matmul peak GFLOP/s | % of peak "
           "| peak memory MiB |")

@@ -36,6 +36,7 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from services.common import geometry  # noqa: E402
+from services.common.machine import describe_cpu  # noqa: E402
 from services.worldmodel.losses import hybrid_loss  # noqa: E402
 from services.worldmodel.model import ParticleFormer, ParticleFormerConfig  # noqa: E402
 from services.worldmodel.registry import WorldModel  # noqa: E402
@@ -163,6 +164,7 @@ def main(argv=None) -> int:
     print(f"# world-model benchmark: device {device}, torch {torch.__version__}, threads {torch.get_num_threads()}, "
           f"d_model {cfg.d_model}, heads {cfg.n_heads}, layers {cfg.n_layers}, {cfg.activation}, M={m} tool points, "
           f"H={args.horizon}")
+    print(f"# {describe_cpu()}")
     print(f"# matmul peak (2048^3 float32): {peak:.1f} GFLOP/s")
     if "model" in only:
         bench_model(cfg, device, args, peak, sync)
