@@ -90,12 +90,13 @@ def test_compose_replicates_the_world_model_from_an_environment_variable():
 @pytest.mark.skipif(shutil.which("docker") is None, reason="no docker CLI")
 @pytest.mark.parametrize("env, replicas", [({}, 1), ({"PF_WORLDMODEL_REPLICAS": "3"}, 3)])
 def test_docker_compose_resolves_the_replica_count(env, replicas):
+    plugin = subprocess.run(["docker", "compose", "version"], capture_output=True, text=True, timeout=60)
+    if plugin.returncode != 0:  # a docker CLI without the Compose v2 plugin (Debian bookworm's, or a static one)
+        pytest.skip(f"no docker compose plugin: {(plugin.stderr or plugin.stdout).strip()[:200]}")
     out = subprocess.run(["docker", "compose", "-f", "deploy/docker-compose.yml", "config", "--format", "json"],
                          capture_output=True, text=True, cwd=REPO, timeout=60,
                          env={**{k: v for k, v in os.environ.items() if k != "PF_WORLDMODEL_REPLICAS"},
                               "PF_API_TOKEN": "x", **env})
-    if out.returncode != 0 and "compose" in out.stderr and "is not a docker command" in out.stderr:
-        pytest.skip("no docker compose plugin")
     assert out.returncode == 0, out.stderr
     assert json.loads(out.stdout)["services"]["worldmodel"]["deploy"]["replicas"] == replicas
 

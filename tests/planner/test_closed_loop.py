@@ -147,12 +147,17 @@ def test_reapproach_brings_a_pusher_that_overshot_back_behind_the_box() -> None:
                 sim.step()
 
     goal = (0.03, 0.0, 0.0)
-    common = dict(goal=goal, max_steps=30, tolerance=0.02, prepare=overshot)
+    # The way around (lift, carry over, set down behind the box) takes a dozen commands before the box
+    # can move, and the closed loop after it is chaotic: one seed's outcome changes with the CPU's
+    # floating point (seed 0 reached its goal in 30 commands on an Intel machine, in 39 on an AMD one).
+    # So three seeds, 60 commands each, and the claim is the contrast between the two planners.
+    common = dict(goal=goal, max_steps=60, tolerance=0.02, prepare=overshot)
     # only the re-approach differs (the push point stays on the centroid line in both)
-    without = run_box_episode(settings(reapproach=False, contact_turn=0.0), oracle, seed=0, **common)
-    with_ways = run_box_episode(settings(reapproach=True, contact_turn=0.0), oracle, seed=0, **common)
-    assert not without.reached, without
-    assert with_ways.reached, with_ways
+    without = [run_box_episode(settings(reapproach=False, contact_turn=0.0), oracle, seed=s, **common) for s in range(3)]
+    with_ways = [run_box_episode(settings(reapproach=True, contact_turn=0.0), oracle, seed=s, **common) for s in range(3)]
+    assert not any(r.reached for r in without), without
+    assert all(abs(r.position_error_m - 0.03) < 0.002 for r in without), without  # the box never moved
+    assert sum(r.reached for r in with_ways) >= 2, with_ways
 
 
 @pytest.mark.parametrize("weight, turns", [(0.3, True), (1.0, False)])
