@@ -25,9 +25,10 @@ def val_cd_hd(log: Path) -> dict[int, float]:
     return {int(r["epoch"]): float(r["val_cd"]) + float(r["val_hd"]) for r in rows if "val_cd" in r}
 
 
-def gap_percent(models_dir: Path, task: str, suffix: str = "") -> dict[int, float]:
-    """Per epoch both runs reached: 100 * (hybrid / CD-only - 1). ``suffix`` picks a preset's
-    folders (``-cpu``: ``particleformer-cpu/`` against ``particleformer-cd-cpu/``)."""
+def gap_percent(models_dir: Path, task: str, preset: str = "") -> dict[int, float]:
+    """Per epoch both runs reached: 100 * (hybrid / CD-only - 1). ``preset`` picks that preset's
+    folders (``cpu``: ``particleformer-cpu/`` against ``particleformer-cd-cpu/``)."""
+    suffix = f"-{preset}" if preset else ""
     hybrid, cd_only = (val_cd_hd(models_dir / task / f"{kind}{suffix}" / "log.jsonl") for kind in KINDS)
     return {e: 100.0 * (hybrid[e] / cd_only[e] - 1.0) for e in sorted(hybrid) if e in cd_only}
 
@@ -44,7 +45,7 @@ def main(argv: list[str] | None = None) -> int:
     print("|---|---|---|---|---|")
     for task in args.tasks:
         try:
-            gap = gap_percent(args.models_dir, task, f"-{args.preset}" if args.preset else "")
+            gap = gap_percent(args.models_dir, task, args.preset)
         except FileNotFoundError as exc:
             print(f"| {task} | missing log: {exc.filename} | | | |")
             continue

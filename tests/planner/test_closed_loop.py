@@ -153,8 +153,11 @@ def test_reapproach_brings_a_pusher_that_overshot_back_behind_the_box() -> None:
     # So three seeds, 60 commands each, and the claim is the contrast between the two planners.
     common = dict(goal=goal, max_steps=60, tolerance=0.02, prepare=overshot)
     # only the re-approach differs (the push point stays on the centroid line in both)
-    without = [run_box_episode(settings(reapproach=False, contact_turn=0.0), oracle, seed=s, **common) for s in range(3)]
-    with_ways = [run_box_episode(settings(reapproach=True, contact_turn=0.0), oracle, seed=s, **common) for s in range(3)]
+    def episodes(reapproach: bool) -> list:
+        return [run_box_episode(settings(reapproach=reapproach, contact_turn=0.0), oracle, seed=s, **common)
+                for s in range(3)]
+
+    without, with_ways = episodes(False), episodes(True)
     assert not any(r.reached for r in without), without
     assert all(abs(r.position_error_m - 0.03) < 0.002 for r in without), without  # the box never moved
     assert sum(r.reached for r in with_ways) >= 2, with_ways

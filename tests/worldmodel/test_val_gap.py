@@ -43,6 +43,6 @@ def test_a_preset_compares_a_presets_pair_and_not_the_default_folders(tmp_path, 
     _log(tmp_path / "t" / "particleformer-cpu", [{"epoch": 1, "val_cd": 0.01, "val_hd": 0.02}])
     _log(tmp_path / "t" / "particleformer-cd-cpu", [{"epoch": 1, "val_cd": 0.01, "val_hd": 0.03}])
     assert val_gap.gap_percent(tmp_path, "t") == {1: pytest.approx(0.0)}
-    assert val_gap.gap_percent(tmp_path, "t", "-cpu") == {1: pytest.approx(-25.0)}
+    assert val_gap.gap_percent(tmp_path, "t", "cpu") == {1: pytest.approx(-25.0)}
     assert val_gap.main(["t", "--models-dir", str(tmp_path), "--from-epoch", "1", "--preset", "cpu"]) == 0
     assert "| t | 1:-25.0 | -25.0 | -25.0 | -25.0 |" in capsys.readouterr().out
