@@ -44,8 +44,11 @@ def test_killed_datagen_resumes_without_partial_episodes(tmp_path):
             "--workers", "2", "--no-progress")
     proc = spawn(*args)
     try:
-        # kill it hard once some, but not all, episodes are done (mid-episode for the others)
-        assert wait_until(lambda: len(list(out.glob("episode_*.h5"))) >= 2, 120), proc.stdout.read()
+        # kill it hard once some, but not all, episodes are done (mid-episode for the others); "done" is what the
+        # manifest lists: on a loaded machine the parent can record an episode well after its file is in place
+        def recorded() -> int:
+            return len(ds.load_manifest(out)["episodes"]) if (out / "manifest.json").exists() else 0
+        assert wait_until(lambda: recorded() >= 1, 120), proc.stdout.read()
         proc.send_signal(signal.SIGKILL)
         proc.wait(10)
     finally:
