@@ -2,6 +2,7 @@
 
     python bench/train.py [--task box_pushing] [--data DIR] [--batches 8,32,64] [--threads 1,2]
                           [--models particleformer,gbnd] [--preset cpu] [--repeats 5] [--procs 1,2]
+                          [--rigid-points 32]
     pf bench train ...
 
 For each model and thread count, in a fresh child process (so its peak memory is its own):
@@ -28,6 +29,11 @@ machine's peak with P x threads busy), so the share of peak compares across P. T
 the plain one-process step on the whole batch, timed by rank 0 of the P-process run while the
 others wait, step by step interleaved with the P-process steps (the same process, the same load
 drift; its peak is rank 0's alone); the line after the table gives each P's windows/s against it.
+
+Rigid rows (``--rigid-points K``): the preset's ParticleFormer with ``rigid_points = K``, trained
+as ``pf train --rigid-points K`` trains it: K particles of each rigid body in the windows
+(``services.worldmodel.rigid``), so fewer tokens and fewer FLOPs per window. They are labelled
+``particleformer rigid K`` and compared with the full-cloud step of the same batch and threads.
 
 Missing data is generated first (``--episodes``, `pf datagen`'s own code). The last line is the
 configuration of ``--preset`` (its model settings, batch size and threads):
@@ -117,10 +123,15 @@ def child(args: argparse.Namespace) -> int:
 
     torch.set_num_threads(args.child_threads)
     windows = load_split(args.data, "train", 5)
+    rigid_k = args.child_rigid or 0
+    if rigid_k:
+        windows.reduce_rigid(rigid_k)
     base_rss = _rss_mib()
     kind = model_kind(args.child_model)
     preset = PRESETS[args.preset]
     net_over = {} if args.child_model == "gbnd" else dict(preset["net"])
+    if rigid_k:
+        net_over["rigid_points"] = rigid_k
     arch = get_arch(kind.arch)
     for batch in sorted(int(b) for b in args.batches.split(",")):
         torch.manual_seed(0)
@@ -141,7 +152,8 @@ def child(args: argparse.Namespace) -> int:
         peak_after = _matmul_peak()
         peak = 0.5 * (peak_before + peak_after)
         rate = batch / t
-        print(json.dumps({"model": args.child_model, "threads": args.child_threads, "batch": batch,
+        label = f"{args.child_model} rigid {rigid_k}" if rigid_k else args.child_model
+        print(json.dumps({"model": label, "threads": args.child_threads, "batch": batch,
                           "step_ms": t * 1e3, "windows_s": rate, "gflop_window": flops / 1e9,
                           "gflops": rate * flops / 1e9, "peak_gflops": peak,
                           "peak_pct": 100 * rate * flops / 1e9 / peak, "mem_mib": _rss_mib() - base_rss,
@@ -285,7 +297,11 @@ def main(argv=None) -> int:
     p.add_argument("--procs", default="1,2",
                    help="data-parallel processes for the preset's ParticleFormer step, comma list ('' = none; "
                    "default 1,2)")
+    p.add_argument("--rigid-points", default="32",
+                   help="also time the preset's ParticleFormer with rigid_points = K, comma list ('' = none; "
+                   "default 32)")
     p.add_argument("--child-model", help=argparse.SUPPRESS)
+    p.add_argument("--child-rigid", type=int, help=argparse.SUPPRESS)
     p.add_argument("--child-procs", action="store_true", help=argparse.SUPPRESS)
     p.add_argument("--child-threads", type=int, help=argparse.SUPPRESS)
     args = p.parse_args(argv)
@@ -304,12 +320,16 @@ def main(argv=None) -> int:
     procs = sorted({int(n) for n in args.procs.split(",") if n.strip()})
     if any(n < 1 for n in procs):
         p.error(f"--procs takes process counts >= 1, got {args.procs!r}")
+    models = args.models.split(",")
+    rigid = sorted({int(k) for k in args.rigid_points.split(",") if k.strip()} - {0})
+    rigid = rigid if "particleformer" in models else []
+    runs = [(m, 0) for m in models] + [("particleformer", k) for k in rigid]
     rows = []
-    for model in args.models.split(","):
+    for model, k in runs:
         for t in threads:
             cmd = [sys.executable, __file__, "--task", args.task, "--data", args.data, "--preset", args.preset,
                    "--batches", ",".join(map(str, batches)), "--repeats", str(args.repeats),
-                   "--child-model", model, "--child-threads", str(t)]
+                   "--child-model", model, "--child-threads", str(t), "--child-rigid", str(k)]
             out = subprocess.run(cmd, check=True, capture_output=True, text=True,
                                  env={**os.environ, "OMP_NUM_THREADS": str(t)}).stdout
             rows += [json.loads(line) for line in out.splitlines() if line.startswith("{")]
@@ -350,6 +370,13 @@ def main(argv=None) -> int:
     chosen = row("particleformer", preset["batch_size"], preset["threads"])
     old = row("particleformer", 8, 1)
     print()
+    for k in rigid:
+        for t in threads:
+            for b in batches:
+                r, full = row(f"particleformer rigid {k}", b, t), row("particleformer", b, t)
+                print(f"rigid {k} (N={r['n']}) vs all {full['n']} particles (particleformer, B={b}, threads={t}): "
+                      f"{r['windows_s'] / full['windows_s']:.2f}x the windows/s; "
+                      f"{r['windows_s'] / old['windows_s']:.2f}x the old cpu-small step")
     print(f"preset {args.preset} vs the old cpu-small step (B=8, threads=1): "
           f"{chosen['windows_s'] / old['windows_s']:.2f}x the windows/s")
     print(f"train: {chosen['windows_s']:.0f} windows/s, {chosen['peak_pct']:.0f}% of matmul peak "

@@ -78,6 +78,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--smooth", type=float, help="pseudo-Huber epsilon of the loss in metres (default 0.003; 0 = off)")
     p.add_argument("--d-model", type=int, help="network width")
     p.add_argument("--n-heads", type=int, help="attention heads")
+    p.add_argument("--rigid-points", type=int, metavar="K",
+                   help="ParticleFormer: step K particles of each rigid body and move the whole body by their "
+                   "rigid fit (0 = all particles, the default; see services/worldmodel/rigid.py)")
     p.add_argument("--net", action="append", default=[], metavar="KEY=VALUE",
                    help="architecture setting, repeatable (e.g. --net top_k=10 --net max_dist=0.05 for GBND, "
                    "--net n_layers=4 for ParticleFormer); applied last")
@@ -113,10 +116,12 @@ def build_config(args: argparse.Namespace):
              "device": args.device, "threads": args.threads, "max_minutes": args.max_minutes,
              "loss_groups": args.loss_groups, "match_weight": args.match_weight, "init": args.init}
     kw.update({k: v for k, v in flags.items() if v is not None})
-    for flag, field in ((args.d_model, "d_model"), (args.n_heads, "n_heads")):
+    for flag, field in ((args.d_model, "d_model"), (args.n_heads, "n_heads"), (args.rigid_points, "rigid_points")):
         if flag is not None:
             kw["net"][field] = flag
     if args.model in ("gbnd", "dinowm"):
+        if args.rigid_points:
+            raise ValueError(f"--rigid-points is a ParticleFormer setting; {args.model} steps every particle")
         # the ParticleFormer widths do not apply; GBND and DINO-WM keep their own defaults
         kw["net"] = dict(_DINOWM_NETS.get(args.preset, {})) if args.model == "dinowm" else {}
     kw["net"].update(parse_net_flags(args.model, args.net))

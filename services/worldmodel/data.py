@@ -24,6 +24,7 @@ import numpy as np
 import torch
 
 from services.sim import dataset as ds
+from services.worldmodel import rigid
 
 log = logging.getLogger(__name__)
 
@@ -123,6 +124,12 @@ class EpisodeWindows:
             arm[i, : e.tool_arm.shape[0]] = e.tool_arm
             acts[i, : t - 1] = e.actions
             materials |= set(np.unique(m[v.any(0)]).tolist())
+        self.object_id = None
+        if self.source == "truth":
+            oid = np.full((E, N), -1, np.int64)  # -1: padding
+            for i, e in enumerate(eps):
+                oid[i, : e.object_id.shape[0]] = e.object_id
+            self.object_id = torch.from_numpy(oid).to(self.device)  # (E, N)
         self.materials = sorted(materials - {ds.END_EFFECTOR})
         if not self.materials:
             raise ValueError("episodes hold no object particles with a material code")
@@ -136,6 +143,48 @@ class EpisodeWindows:
         self.tool_mask = torch.from_numpy(tmask).to(dev)  # (E, M)
         self.tool_arm = torch.from_numpy(arm).to(dev)  # (E, M)
         self.actions = torch.from_numpy(acts).to(dev)  # (E, T-1, A)
+
+    def reduce_rigid(self, k: int) -> None:
+        """Keep ``k`` particles of each rigid object of every episode (``services.worldmodel.rigid``).
+
+        The kept ones are a farthest-point sample of the object on its episode's first frame, the
+        same slots in every frame, so targets keep their correspondence; the other materials keep
+        all theirs. Episodes whose rigid objects already have ``k`` or fewer are left as they are.
+
+        Raises:
+            ValueError: ``k`` not valid for ``rigid_points``, perceived windows (their slots follow
+                no particle from frame to frame, so no subset is the same particles throughout),
+                or an episode with two rigid objects of one material (a rollout could not tell
+                them apart).
+        """
+        k = rigid.check_rigid_points(k)
+        if not k:
+            return
+        if self.object_id is None:
+            raise ValueError("rigid_points needs source='truth': perceived slots are not the same particles "
+                             "from frame to frame")
+        E, T, N, _ = self.points.shape
+        real = self.valid.any(1)  # (E, N)
+        keep = real.clone()
+        for code in rigid.RIGID_MATERIALS:
+            body = (self.material == code) & real  # (E, N)
+            for e in torch.nonzero(body.any(1)).flatten().tolist():
+                ids = self.object_id[e][body[e]].unique()
+                if len(ids) > 1:
+                    raise ValueError(f"episode {e} holds {len(ids)} rigid objects of material {code} "
+                                     f"(ids {ids.tolist()}); rigid_points needs one per material")
+            chosen = rigid.farthest_points(self.points[:, 0], body, k)
+            keep &= ~body | chosen
+        n_keep = keep.sum(1)
+        width = int(n_keep.max())
+        order = torch.sort((~keep).to(torch.uint8), dim=1, stable=True).indices[:, :width]  # (E, N')
+        slot = torch.arange(width, device=self.device) < n_keep[:, None]  # (E, N')
+        before = int(real.sum())
+        self.points = self.points.gather(2, order[:, None, :, None].expand(E, T, width, 3)).contiguous()
+        self.valid = self.valid.gather(2, order[:, None, :].expand(E, T, width)) & slot[:, None]
+        self.material = torch.where(slot, self.material.gather(1, order), self.materials[0])
+        self.object_id = torch.where(slot, self.object_id.gather(1, order), -1)
+        log.info("rigid_points=%d: %d of %d object particles kept (N<=%d)", k, int(n_keep.sum()), before, width)
 
     def __len__(self) -> int:
         return int(self.starts.shape[0])

@@ -9,7 +9,8 @@ network ``step``; the rest is here, written once:
 - ``MaterialOneHot``: material code -> one-hot row (the end effector, code 0, -> zeros);
 - ``tool_motion`` and ``unroll``: the autoregressive rollout, the model fed its own predictions
   and the tool points moved by their commanded motion;
-- ``StepModel``: the base class whose ``rollout`` ties them together.
+- ``StepModel``: the base class whose ``rollout`` ties them together (and, for a config with
+  ``rigid_points``, steps a subsample of each rigid body: ``services.worldmodel.rigid``).
 
 Legend: B samples, H horizon, N object particles, M end-effector (tool) points, C materials,
 A action width (3 per arm).
@@ -19,6 +20,8 @@ from __future__ import annotations
 
 import torch
 from torch import nn
+
+from services.worldmodel.rigid import RigidReduction
 
 
 def check_io(materials: tuple[int, ...], action_dim: int) -> tuple[int, ...]:
@@ -156,10 +159,22 @@ class StepModel(nn.Module):
             obj_mask, tool_mask: optional padding masks (B, N) / (B, M).
 
         Returns:
-            (B, H, N, 3) object particles after each step.
+            (B, H, N, 3) object particles after each step (every input particle, also where the
+            network stepped a subsample of a rigid body).
         """
         A = actions.shape[2]
         if A != self.cfg.action_dim:
             raise ValueError(f"actions have width {A}, model expects action_dim={self.cfg.action_dim}")
+        u = tool_motion(actions, tool_arm)  # (B, H, M, 3)
+        k = getattr(self.cfg, "rigid_points", 0)
+        if k:
+            B, N, _ = obj_x.shape
+            mat = material.expand(B, N) if material.dim() == 1 else material
+            mask = obj_mask if obj_mask is not None else torch.ones(B, N, dtype=torch.bool, device=obj_x.device)
+            if RigidReduction.needed(mat, mask, k):
+                red = RigidReduction(obj_x, mat, mask, k)
+                traj = unroll(self.step, red.reduce(obj_x), self.material_onehot(red.material), tool_x, u,
+                              red.mask, tool_mask)  # (B, H, N', 3)
+                return red.expand(traj)
         onehot = self.material_onehot(material)  # (N, C) or (B, N, C)
-        return unroll(self.step, obj_x, onehot, tool_x, tool_motion(actions, tool_arm), obj_mask, tool_mask)
+        return unroll(self.step, obj_x, onehot, tool_x, u, obj_mask, tool_mask)

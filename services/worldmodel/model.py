@@ -30,6 +30,7 @@ from torch import nn
 
 from services.worldmodel.layers import MaterialOneHot, Normalizer, StepModel, check_io
 from services.worldmodel.registry import register_arch
+from services.worldmodel.rigid import check_rigid_points
 
 log = logging.getLogger(__name__)
 
@@ -51,6 +52,9 @@ class ParticleFormerConfig:
         dropout: dropout in attention and MLPs (0 for deterministic rollouts).
         activation: ``gelu`` or ``relu`` in every MLP. ReLU (``nn.TransformerEncoderLayer``'s
             default) is ~10% faster per rollout on CPU, where the erf of GELU is not free.
+        rigid_points: particles of each rigid body the network steps (0 = all of them): training
+            keeps that many per rigid object, rollouts move the whole body by the rigid fit of
+            those (``services.worldmodel.rigid``).
     """
 
     materials: tuple[int, ...] = (1,)
@@ -61,9 +65,11 @@ class ParticleFormerConfig:
     ffn_ratio: int = 4
     dropout: float = 0.0
     activation: str = "gelu"
+    rigid_points: int = 0
 
     def __post_init__(self) -> None:
         self.materials = check_io(self.materials, self.action_dim)
+        self.rigid_points = check_rigid_points(self.rigid_points)
         for name in ("d_model", "n_heads", "n_layers", "ffn_ratio"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")

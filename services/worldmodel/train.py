@@ -413,6 +413,12 @@ def _train(data_dir: Path, out_dir: Path, cfg: TrainConfig, task: str | None, re
     else:
         net_cfg = arch.config_cls(**{**cfg.net, "materials": tuple(materials), "action_dim": train_w.action_dim})
         net = arch.net_cls(net_cfg).to(device)
+    rigid_points = getattr(net.cfg, "rigid_points", 0)
+    if rigid_points:
+        # Train on the reduced scenes; validation stays whole (rollouts move each full body by the
+        # rigid fit of its kept particles), so its figures compare with a model that steps them all.
+        train_w.reduce_rigid(rigid_points)
+    if resumed is None and not cfg.init:
         net.norm.set(**train_w.normalization())
     net.train()
     model = distributed.replicate(net, replicas, device)  # what train_step rolls out; checkpoints take net
