@@ -2,14 +2,17 @@
 MPPI against pytorch-mppi on the same toy problem with the same sample budget.
 
     python bench/planner.py [--device cpu] [--threads 2] [--steps 3] [--iterations 2] [--skip-zenoh] [--skip-toy]
-                            [--rollout-return trajectory|final|cost] [--settings 64x5x200 ...]
+                            [--rollout-return trajectory|final|cost] [--settings 64x5x200 ...] [--rigid-points K]
 
 Part 1 serves a ParticleFormer (the shipped models' size: d_model 64, 2 heads, 3 layers, ReLU; untrained weights,
 which do not change the cost of a forward pass) with `pf worldmodel` in a subprocess and plans
 with it over Zenoh (`return="trajectory"` by default, what `pf planner` uses by default), then with the same network
 in this process, alternating the two. One planning step = one `MPPI.command` with `iterations` refinement rounds of B
 samples plus the evaluation of the plan. Medians over `--steps` steps after one warm-up;
-the transport share is measured directly from the service's reported compute time.
+the transport share is measured directly from the service's reported compute time. The scene is a
+granular pile of N particles; with ``--rigid-points K`` it is a rigid box of N particles and the
+network has ``rigid_points = K`` (it steps K of them and moves the box by their rigid fit,
+``services.worldmodel.rigid``), as a model trained with ``pf train --rigid-points K`` does.
 
 Part 2 runs both planners in closed loop on `PushedDisc` (services/planner/toys.py): 60 steps,
 3 seeds, horizon 10, the same number of sampled rollouts per control step, each planner at the
@@ -55,7 +58,7 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
-def make_checkpoint(path: Path) -> Path:
+def make_checkpoint(path: Path, rigid_points: int = 0) -> Path:
     from services.worldmodel.checkpoint import make_checkpoint as make, save_checkpoint
     from services.worldmodel.registry import build_network
 
@@ -63,17 +66,20 @@ def make_checkpoint(path: Path) -> Path:
     from services.worldmodel.cli import PRESETS
 
     # the architecture of the shipped models (`pf train` preset cpu: width 64, 2 heads, 3 layers, ReLU)
-    net = build_network("particleformer", {"materials": (1, 2), "action_dim": 3, **PRESETS["cpu"]["net"]})
+    net = build_network("particleformer", {"materials": (1, 2), "action_dim": 3, **PRESETS["cpu"]["net"],
+                                           "rigid_points": rigid_points})
     net.norm.set(pos_center=[0.0, 0.0, 0.0], pos_scale=0.2, motion_scale=0.01, delta_scale=0.005)
     return save_checkpoint(path, make(net, name="bench", kind="particleformer", arch="particleformer"))
 
 
-def scene(n: int) -> PlanState:
+def scene(n: int, rigid: bool = False) -> PlanState:
+    """N particles of a granular pile (material 2), or of a rigid box (material 1) with ``rigid``."""
     rng = np.random.default_rng(0)
     points = (rng.uniform(-0.1, 0.1, (n, 3)) * [1, 1, 0.1]).astype(np.float32)
     tool = np.array([[-0.15, 0.0, 0.01], [-0.15, 0.01, 0.01], [-0.15, -0.01, 0.01]], np.float32)
-    snap = ParticleSnapshot(seq=0, scene="bench", points=points, material=np.full(n, 2, np.uint8),
-                            object_id=np.zeros(n, np.uint16), objects=[ObjectInfo(id=0, name="pile", material=2)],
+    code, name = (1, "box") if rigid else (2, "pile")
+    snap = ParticleSnapshot(seq=0, scene="bench", points=points, material=np.full(n, code, np.uint8),
+                            object_id=np.zeros(n, np.uint16), objects=[ObjectInfo(id=0, name=name, material=code)],
                             ee_points=tool, ee_arm=np.zeros(3, np.uint8), source="replay")
     return PlanState.from_snapshot(snap)
 
@@ -123,7 +129,7 @@ def interleaved_latency(local, remote, state: PlanState, b: int, h: int, steps: 
 
 def bench_zenoh(args) -> None:
     tmp = Path(tempfile.mkdtemp(prefix="pf-bench-"))
-    ckpt = make_checkpoint(tmp / "bench.pt")
+    ckpt = make_checkpoint(tmp / "bench.pt", args.rigid_points)
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     env = {**os.environ, "OMP_NUM_THREADS": str(args.threads)}
     proc = subprocess.Popen([sys.executable, "-m", "services.cli", "worldmodel", "--model", f"bench={ckpt}",
@@ -148,13 +154,18 @@ def bench_zenoh(args) -> None:
             remote = ZenohDynamics(bus, "bench", args.rollout_return, timeout=60.0)
             local = LocalDynamics(local_model, args.device)
             for b, h, n in args.settings:
-                rows.append((b, h, n, interleaved_latency(local, remote, scene(n), b, h, args.steps)))
+                rows.append((b, h, n, interleaved_latency(local, remote, scene(n, args.rigid_points > 0), b, h,
+                                                          args.steps)))
     finally:
         proc.terminate()
         proc.wait(10)
     print(f"\nPlanning step latency, ParticleFormer d64x3 (2 heads, ReLU), {ITERATIONS} iterations + plan evaluation, "
           f"return={args.rollout_return}, device {args.device}, {args.threads} torch thread(s), median of {args.steps}")
     print(f"on {describe_cpu()}")
+    if args.rigid_points:
+        print(f"scene: a rigid box of N particles, the network stepping {args.rigid_points} of them (rigid_points)")
+    else:
+        print("scene: a granular pile of N particles")
     print("(overhead A/B = (Zenoh - in process) / Zenoh; transport = query wall time minus the service's own "
           "compute time, summed over the step's queries, as a share of the Zenoh step)")
     print(f"{'B':>5} {'H':>3} {'N':>5} {'in process s':>13} {'over Zenoh s':>13} {'overhead A/B':>13} "
@@ -235,6 +246,8 @@ def main() -> None:
     parser.add_argument("--settings", nargs="*", default=SETTINGS, metavar="BxHxN",
                         type=lambda v: tuple(int(x) for x in v.split("x")), help="(B, H, N) settings, e.g. 64x5x200")
     parser.add_argument("--skip-toy", action="store_true")
+    parser.add_argument("--rigid-points", type=int, default=0, metavar="K",
+                        help="plan on a rigid box with a network of rigid_points = K (default 0: a granular pile)")
     args = parser.parse_args()
     ITERATIONS = args.iterations
     torch.set_num_threads(args.threads)
