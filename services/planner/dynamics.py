@@ -233,6 +233,8 @@ class ZenohDynamics(Dynamics):
         # every key from the start: the stats thread reads it while the loop counts
         self._counts: Counter[str] = Counter(rollout_queries=0, rollout_spread=0)
         self._task: RemoteTask | None = None
+        # the service's own compute time for the last call (the slowest part's, as they run at once)
+        self.last_compute_s = 0.0
 
     def set_remote_task(self, task: RemoteTask | None) -> None:
         """Goal cloud (K, 3) and cost weights for ``return_="cost"`` (None: final states)."""
@@ -262,6 +264,7 @@ class ZenohDynamics(Dynamics):
             self._counts["rollout_spread"] += 1
         replies = [self._settle(pending, req, replica, deadline)
                    for pending, req, replica in zip(in_flight, requests, targets)]
+        self.last_compute_s = max(float(r.compute_s) for r in replies)
         if kind == "cost":
             costs = np.concatenate([np.asarray(r.costs, dtype=np.float32) for r in replies])
             return RemoteCosts(torch.from_numpy(costs).to(actions.device))

@@ -29,6 +29,7 @@ def test_zenoh_and_local_dynamics_agree(bus_pair) -> None:
         remote = ZenohDynamics(client, "tiny", "trajectory", timeout=10.0)
         assert remote.ping()
         torch.testing.assert_close(remote(state, actions), local, atol=1e-5, rtol=1e-5)
+        assert 0.0 < remote.last_compute_s < 10.0  # the service's own time, as its reply says
         final = ZenohDynamics(client, "tiny", "final", timeout=10.0)(state, actions)
         assert final.shape == (6, 1, 16, 3)
         torch.testing.assert_close(final[:, 0], local[:, -1], atol=1e-5, rtol=1e-5)
