@@ -175,16 +175,14 @@ class EpisodeWindows:
                                      f"(ids {ids.tolist()}); rigid_points needs one per material")
             chosen = rigid.farthest_points(self.points[:, 0], body, k)
             keep &= ~body | chosen
-        n_keep = keep.sum(1)
-        width = int(n_keep.max())
-        order = torch.sort((~keep).to(torch.uint8), dim=1, stable=True).indices[:, :width]  # (E, N')
-        slot = torch.arange(width, device=self.device) < n_keep[:, None]  # (E, N')
+        order, slot = rigid.kept_slots(keep)  # (E, N') each
+        width = order.shape[1]
         before = int(real.sum())
         self.points = self.points.gather(2, order[:, None, :, None].expand(E, T, width, 3)).contiguous()
         self.valid = self.valid.gather(2, order[:, None, :].expand(E, T, width)) & slot[:, None]
         self.material = torch.where(slot, self.material.gather(1, order), self.materials[0])
         self.object_id = torch.where(slot, self.object_id.gather(1, order), -1)
-        log.info("rigid_points=%d: %d of %d object particles kept (N<=%d)", k, int(n_keep.sum()), before, width)
+        log.info("rigid_points=%d: %d of %d object particles kept (N<=%d)", k, int(keep.sum()), before, width)
 
     def __len__(self) -> int:
         return int(self.starts.shape[0])

@@ -93,6 +93,18 @@ def rigid_fit(p: torch.Tensor, q: torch.Tensor, w: torch.Tensor) -> tuple[torch.
     return R, qc - (R @ pc.unsqueeze(-1)).squeeze(-1)
 
 
+def kept_slots(keep: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Compaction of the kept slots: ``keep`` (B, N) bool -> (index (B, N'), real (B, N') bool).
+
+    ``index`` lists each row's kept slots first, in order (N' = the most any row keeps); ``real``
+    marks the slots of ``index`` that are kept ones rather than padding.
+    """
+    n_keep = keep.sum(1)  # (B,)
+    width = int(n_keep.max())
+    index = torch.sort((~keep).to(torch.uint8), dim=1, stable=True).indices[:, :width]
+    return index, torch.arange(width, device=keep.device) < n_keep[:, None]
+
+
 class RigidReduction:
     """The reduced scene of one rollout and the way back to the full one.
 
@@ -120,11 +132,7 @@ class RigidReduction:
             self.kept.append(chosen)
             rigid |= body
             keep &= ~body | chosen
-        n_keep = keep.sum(1)  # (B,)
-        width = int(n_keep.max())
-        order = torch.sort((~keep).to(torch.uint8), dim=1, stable=True).indices  # kept slots first, in order
-        self.index = order[:, :width]  # (B, N')
-        slot = torch.arange(width, device=obj_x.device) < n_keep[:, None]  # (B, N') real reduced slots
+        self.index, slot = kept_slots(keep)  # (B, N') each
         self.mask = obj_mask.gather(1, self.index) & slot
         self.material = material.gather(1, self.index)
         self.rigid = rigid
@@ -152,7 +160,7 @@ class RigidReduction:
                 continue
             w = kept.gather(1, self.index) & self.mask  # (B, N') the body's kept particles
             R, t = rigid_fit(start.repeat_interleave(H, 0), flat, w.repeat_interleave(H, 0))  # (B*H, 3, 3), (B*H, 3)
-            x0 = self.x0.repeat_interleave(H, 0)  # (B*H, N, 3)
-            moved = (x0 @ R.transpose(1, 2) + t[:, None]).view(B, H, N, 3)
+            R, t = R.view(B, H, 3, 3), t.view(B, H, 1, 3)
+            moved = self.x0.unsqueeze(1) @ R.transpose(-1, -2) + t  # (B, H, N, 3)
             out = torch.where(body[:, None, :, None], moved, out)
         return out
