@@ -1,4 +1,4 @@
-"""`pf eval`: test-split metrics, tables and figures; `pf eval sweep`; `pf eval all`.
+"""`pf eval`: test-split metrics, tables and figures; `pf eval seeds`; `pf eval sweep`; `pf eval all`.
 
 Registration stays light: torch and the evaluation modules are imported inside the handlers.
 """
@@ -16,7 +16,7 @@ def register(sub: argparse._SubParsersAction) -> None:
         description="`pf eval --task T --data DIR --checkpoints A B C --out DIR` computes MSE, CD and CD+HD "
         "(one-step and over a k-step rollout) on the test split and writes results.json, table.md, "
         "rollout_error.png, overlay.png and attention.png. `pf eval --results R1 R2 ... --out DIR` merges "
-        "the results of several tasks into one table. Subcommands: sweep, all.")
+        "the results of several tasks into one table. Subcommands: seeds, sweep, all.")
     ev.add_argument("--task", help="task name (must match the dataset and the checkpoints)")
     ev.add_argument("--data", help="dataset folder (only its test split is read)")
     ev.add_argument("--checkpoints", nargs="+", metavar="CKPT", help="model.pt files to compare")
@@ -29,6 +29,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     ev.add_argument("--no-progress", action="store_true", help="no progress bars")
     ev.set_defaults(func=_eval, eval_parser=ev)
     ev_sub = ev.add_subparsers(dest="eval_command", metavar="COMMAND")
+    _register_seeds(ev_sub)
     _register_sweep(ev_sub)
     _register_all(ev_sub)
 
@@ -75,6 +76,34 @@ def _overrides(items: list[str] | None, flag: str) -> dict:
     from services.worldmodel.cli import key_values
 
     return key_values(items, flag)
+
+
+def _register_seeds(ev_sub: argparse._SubParsersAction) -> None:
+    sd = ev_sub.add_parser(
+        "seeds", help="mean and spread over training seeds, from pf eval results",
+        description="Group the models of pf eval results by recipe (kind, architecture, training settings and data; "
+        "seed, threads, time cap and device aside), and write seeds.md (every run, mean ± sd per recipe, "
+        "\"nothing moves\", each pair of recipes: difference of means, its standard error, ratio), seeds.json and "
+        "seeds.png. Two runs of one recipe with the same seed are refused.")
+    sd.add_argument("--results", nargs="+", required=True, metavar="DIR", help="pf eval output folders (results.json)")
+    sd.add_argument("--out", required=True, help="output folder")
+    sd.add_argument("--no-figures", action="store_true", help="skip seeds.png")
+    sd.set_defaults(func=_seeds)
+
+
+def _seeds(args: argparse.Namespace) -> int:
+    _logging()
+    from pathlib import Path
+
+    from services.worldmodel.evaluation.seeds import run_seeds
+
+    try:
+        run_seeds(args.results, args.out, figures=not args.no_figures)
+    except (FileNotFoundError, ValueError) as exc:
+        print(f"pf eval seeds: {exc}", file=sys.stderr)
+        return 2
+    print((Path(args.out) / "seeds.md").read_text(), end="")
+    return 0
 
 
 def _register_sweep(ev_sub: argparse._SubParsersAction) -> None:

@@ -123,6 +123,7 @@ def run_eval(task: str, data: str | Path, checkpoints: list[str | Path], out: st
                  summary["windows"], time.perf_counter() - t0)
         models.append({"name": wm.name, "kind": wm.kind, "arch": wm.arch, "checkpoint": str(Path(c).resolve()),
                        "trained_on_manifest_sha256": trained_sha, "config": wm.meta.get("config", {}),
+                       "train_config": wm.meta.get("train_config") or {},
                        "eval_s": round(time.perf_counter() - t0, 3), "metrics": summary, **extra})
         wms.append(wm)
     reference = {"name": NoMotion.name, "kind": NoMotion.kind,
