@@ -9,7 +9,8 @@ Measures in one run, with the same threads:
    a shared machine the load drifts, so each row is compared with the mean of the peaks
    measured just before and just after it;
 2. one forward step and an H-step rollout (``WorldModel.rollout``, no_grad) of a ParticleFormer
-   for B in {1, 64, 256} and N in {100, 300} object particles (+ M tool points): milliseconds,
+   for B in {1, 64, 256} and N in {100, 300} object particles (+ M tool points), in the shipped
+   inference chunks and again as one chunk (the whole batch at once): milliseconds,
    sample-steps per second, the model's matmul FLOPs per step (counted analytically, attention
    included) as GFLOP/s and as a percentage of the measured peak;
 3. one training step (k-step rollout + hybrid loss + backward + AdamW) and its peak memory
@@ -17,7 +18,8 @@ Measures in one run, with the same threads:
 4. the planner's cost kernel ``geometry.chamfer_hausdorff`` for B clouds of N points against one
    goal cloud of N points.
 
-``--only train,model,geometry`` picks sections.
+``--only train,model,geometry`` picks sections (the default); ``chunks`` adds the H-step rollout at
+B=64 for each inference chunk size of ``--chunk-sweep`` (tokens) against the whole batch at once.
 
 All figures are medians over ``--repeats`` runs after one warm-up.
 """
@@ -108,10 +110,14 @@ def bench_model(cfg, device, args, peak, sync) -> None:
     torch.nn.init.normal_(net.f_pred[-1].weight, std=0.1)
     wm = WorldModel(net, name="bench", kind="particleformer", arch="particleformer")
     m = args.tool
+    chunk = net.inference_chunk_tokens
     print()
-    print("| B | N | step ms | rollout ms (H) | sample-steps/s | GFLOP/step | GFLOP/s | matmul peak GFLOP/s "
-          "| % of peak |")
-    print("|---|---|---|---|---|---|---|---|---|")
+    print(f"rollouts in chunks of {chunk} tokens (the shipped default; 'one chunk' = the whole batch at once, "
+          "the same rows right after)")
+    print()
+    print("| B | N | step ms | rollout ms (H) | one chunk rollout ms | chunked speed-up | sample-steps/s | GFLOP/step "
+          "| GFLOP/s | matmul peak GFLOP/s | % of peak |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|")
     for n in (100, 300):
         for b in (1, 64, 256):
             x = torch.rand(b, n, 3, device=device) * 0.2
@@ -123,6 +129,9 @@ def bench_model(cfg, device, args, peak, sync) -> None:
             actH = torch.randn(b, args.horizon, 3, device=device) * 0.01
             t1 = median_time(lambda: wm.rollout(x, mat, ee, arm, act1), reps, sync)
             tH = median_time(lambda: wm.rollout(x, mat, ee, arm, actH), reps, sync)
+            net.inference_chunk_tokens = 0
+            tH_one = median_time(lambda: wm.rollout(x, mat, ee, arm, actH), reps, sync)
+            net.inference_chunk_tokens = chunk
             # The machine may be shared: measure the peak again right after each row and compare
             # the row with the mean of the peaks around it, not with a figure from minutes ago.
             after = matmul_peak(device, 2, sync)
@@ -130,8 +139,34 @@ def bench_model(cfg, device, args, peak, sync) -> None:
             peak = after
             gflop = step_flops(cfg, n, m) * b / 1e9
             rate = gflop * args.horizon / tH
-            print(f"| {b} | {n} | {t1 * 1e3:.2f} | {tH * 1e3:.1f} | {b * args.horizon / tH:.0f} | {gflop:.3f} | "
-                  f"{rate:.1f} | {row_peak:.1f} | {100 * rate / row_peak:.0f}% |")
+            print(f"| {b} | {n} | {t1 * 1e3:.2f} | {tH * 1e3:.1f} | {tH_one * 1e3:.1f} | {tH_one / tH:.2f}x | "
+                  f"{b * args.horizon / tH:.0f} | {gflop:.3f} | {rate:.1f} | {row_peak:.1f} | {100 * rate / row_peak:.0f}% |")
+
+
+def bench_chunks(cfg, device, args, sync) -> None:
+    """H-step rollout time at B=64 for each chunk size in tokens (``--chunk-sweep``), against one chunk."""
+    torch.manual_seed(0)
+    net = ParticleFormer(cfg).to(device)
+    torch.nn.init.normal_(net.f_pred[-1].weight, std=0.1)
+    wm = WorldModel(net, name="bench", kind="particleformer", arch="particleformer")
+    sizes = [int(c) for c in args.chunk_sweep.split(",")]
+    print()
+    print("| B | N | " + " | ".join(f"{c} tokens ms" for c in sizes) + " | one chunk ms | best |")
+    print("|---|---|" + "---|" * (len(sizes) + 2))
+    b = 64
+    for n in (100, 200, 300):
+        x = torch.rand(b, n, 3, device=device) * 0.2
+        ee = torch.rand(b, args.tool, 3, device=device) * 0.2
+        mat = torch.ones(n, dtype=torch.uint8, device=device)
+        arm = torch.zeros(args.tool, dtype=torch.uint8, device=device)
+        act = torch.randn(b, args.horizon, 3, device=device) * 0.01
+        times = {}
+        for c in sizes + [0]:
+            net.inference_chunk_tokens = c
+            times[c] = median_time(lambda: wm.rollout(x, mat, ee, arm, act), args.repeats, sync)
+        best = min(sizes, key=times.get)
+        print(f"| {b} | {n} | " + " | ".join(f"{times[c] * 1e3:.1f}" for c in sizes) +
+              f" | {times[0] * 1e3:.1f} | {best} ({times[0] / times[best]:.2f}x one chunk) |")
 
 
 def main(argv=None) -> int:
@@ -146,7 +181,10 @@ def main(argv=None) -> int:
     p.add_argument("--train-batch", type=int, default=8)
     p.add_argument("--train-n", type=int, default=150)
     p.add_argument("--threads", type=int, default=0, help="torch threads (0 = torch's default)")
-    p.add_argument("--only", default="train,model,geometry", help="comma-separated sections to run")
+    p.add_argument("--only", default="train,model,geometry", help="comma-separated sections to run "
+                   "(train, model, chunks, geometry)")
+    p.add_argument("--chunk-sweep", default="1024,2048,4096,8192,16384",
+                   help="chunk sizes in tokens of the 'chunks' section (default 1024,2048,4096,8192,16384)")
     args = p.parse_args(argv)
     only = set(args.only.split(","))
     if args.threads:
@@ -168,6 +206,8 @@ def main(argv=None) -> int:
     print(f"# matmul peak (2048^3 float32): {peak:.1f} GFLOP/s")
     if "model" in only:
         bench_model(cfg, device, args, peak, sync)
+    if "chunks" in only:
+        bench_chunks(cfg, device, args, sync)
     if "train" in only:
         print()
         print(f"training step (B={args.train_batch}, N={args.train_n}, M={m}, k=5, hybrid loss, AdamW): "

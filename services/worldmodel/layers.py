@@ -9,7 +9,8 @@ network ``step``; the rest is here, written once:
 - ``MaterialOneHot``: material code -> one-hot row (the end effector, code 0, -> zeros);
 - ``tool_motion`` and ``unroll``: the autoregressive rollout, the model fed its own predictions
   and the tool points moved by their commanded motion;
-- ``StepModel``: the base class whose ``rollout`` ties them together (and, for a config with
+- ``StepModel``: the base class whose ``rollout`` ties them together (in cache-sized chunks of the
+  batch when no gradient is needed; and, for a config with
   ``rigid_points``, steps a subsample of each rigid body: ``services.worldmodel.rigid``).
 
 Legend: B samples, H horizon, N object particles, M end-effector (tool) points, C materials,
@@ -138,6 +139,12 @@ class StepModel(nn.Module):
     """Base of every architecture: a subclass sets ``cfg`` (with ``action_dim``) and
     ``material_onehot`` and defines ``step(x, onehot, tool_x, tool_u, obj_mask, tool_mask) -> x'``."""
 
+    # A rollout that autograd does not record runs on the CPU in chunks of about this many tokens
+    # (samples x (N + M)): past a few thousand tokens a layer's activations no longer fit the caches
+    # and every op, matmuls and elementwise alike, slows (bench/worldmodel.py measures it against
+    # one chunk). Samples are independent, so the result is the same. 0 = the whole batch at once.
+    inference_chunk_tokens: int = 4096
+
     def rollout(
         self,
         obj_x: torch.Tensor,
@@ -165,6 +172,28 @@ class StepModel(nn.Module):
         A = actions.shape[2]
         if A != self.cfg.action_dim:
             raise ValueError(f"actions have width {A}, model expects action_dim={self.cfg.action_dim}")
+        B = obj_x.shape[0]
+        per = self.chunk_samples(obj_x, tool_x)
+        if per >= B:
+            return self._rollout(obj_x, material, tool_x, tool_arm, actions, obj_mask, tool_mask)
+
+        def rows(t: torch.Tensor | None, i: int, dims: int) -> torch.Tensor | None:
+            return t if t is None or t.dim() < dims else t[i:i + per]
+
+        return torch.cat([self._rollout(obj_x[i:i + per], rows(material, i, 2), tool_x[i:i + per],
+                                        rows(tool_arm, i, 2), actions[i:i + per], rows(obj_mask, i, 2),
+                                        rows(tool_mask, i, 2)) for i in range(0, B, per)], dim=0)
+
+    def chunk_samples(self, obj_x: torch.Tensor, tool_x: torch.Tensor) -> int:
+        """Samples per chunk of a rollout of ``obj_x`` (B, N, 3) with ``tool_x`` (B, M, 3): B (one chunk)
+        while autograd records, on other devices than the CPU, or with ``inference_chunk_tokens`` 0."""
+        B, N, _ = obj_x.shape
+        if not self.inference_chunk_tokens or torch.is_grad_enabled() or obj_x.device.type != "cpu":
+            return B
+        return max(1, self.inference_chunk_tokens // (N + tool_x.shape[1]))
+
+    def _rollout(self, obj_x, material, tool_x, tool_arm, actions, obj_mask, tool_mask) -> torch.Tensor:
+        """``rollout`` of one chunk."""
         u = tool_motion(actions, tool_arm)  # (B, H, M, 3)
         k = getattr(self.cfg, "rigid_points", 0)
         if k:

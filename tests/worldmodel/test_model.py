@@ -137,3 +137,44 @@ def test_training_through_the_fused_kernel_gives_the_plain_attention_loss_and_gr
     assert fused_grads.keys() == plain_grads.keys() and len(fused_grads) > 10
     for name in fused_grads:
         torch.testing.assert_close(fused_grads[name], plain_grads[name], rtol=1e-4, atol=1e-6)
+
+
+@pytest.mark.parametrize("arch", ["particleformer", "gbnd", "rigid"])
+def test_an_inference_rollout_in_chunks_gives_the_whole_batch_result(arch):
+    """Chunks of 2 samples (11 windows: the last chunk short) with per-sample materials, arms and padding
+    masks give the one-chunk rollout; while autograd records, the batch is never split."""
+    from services.sim import dataset as ds
+    from services.worldmodel.gbnd import GBND, GBNDConfig
+
+    if arch == "gbnd":
+        torch.manual_seed(0)
+        net = GBND(GBNDConfig(materials=(1, 3), action_dim=6, d_effect=16, d_hidden=16, top_k=4, max_dist=0.2)).eval()
+        torch.nn.init.normal_(net.predictor[-1].weight, std=0.5)
+        net.norm.set([0.3, 0.0, 0.05], 0.2, 0.01, 0.01)
+    else:
+        net = _net(rigid_points=4 if arch == "rigid" else 0)
+    x, mat, tool, arm, act = _scene(B=11)
+    if arch == "rigid":
+        mat = torch.tensor([ds.RIGID] * 12 + [3] * 8, dtype=torch.uint8)
+    om = torch.ones(11, 20, dtype=torch.bool)
+    om[3, 15:] = False
+    tm = torch.ones(11, 6, dtype=torch.bool)
+    tm[7, 4:] = False
+    mat_b, arm_b = mat.expand(11, -1).clone(), arm.expand(11, -1).clone()
+    mat_b[5, :2] = 3  # another mix of materials in one sample
+    with torch.no_grad():
+        net.inference_chunk_tokens = 0
+        whole = net.rollout(x, mat_b, tool, arm_b, act, om, tm)
+        net.inference_chunk_tokens = 2 * (20 + 6)  # two samples a chunk
+        assert net.chunk_samples(x, tool) == 2
+        chunked = net.rollout(x, mat_b, tool, arm_b, act, om, tm)
+        one_material = net.rollout(x, mat, tool, arm, act)  # (N,) and (M,) codes shared by every sample
+        net.inference_chunk_tokens = 0
+        torch.testing.assert_close(one_material, net.rollout(x, mat, tool, arm, act), rtol=1e-5, atol=1e-6)
+    torch.testing.assert_close(chunked, whole, rtol=1e-5, atol=1e-6)
+    net.inference_chunk_tokens = 2 * (20 + 6)
+    assert net.chunk_samples(x, tool) == 11  # autograd on: one chunk, the graph stays whole
+    with torch.no_grad():
+        assert net.chunk_samples(x, tool) == 2
+        net.inference_chunk_tokens = 1  # fewer tokens than one sample has: one sample a chunk
+        assert net.chunk_samples(x, tool) == 1
