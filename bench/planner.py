@@ -7,7 +7,8 @@ MPPI against pytorch-mppi on the same toy problem with the same sample budget.
 Part 1 serves a ParticleFormer (the shipped models' size: d_model 64, 2 heads, 3 layers, ReLU; untrained weights,
 which do not change the cost of a forward pass) with `pf worldmodel` in a subprocess and plans
 with it over Zenoh (`return="trajectory"` by default, what `pf planner` uses by default), then with the same network
-in this process, alternating the two. One planning step = one `MPPI.command` with `iterations` refinement rounds of B
+in this process, and again in process with the network's inference chunks off (the whole batch at once: the
+baseline of ``StepModel.inference_chunk_tokens``), alternating the three. One planning step = one `MPPI.command` with `iterations` refinement rounds of B
 samples plus the evaluation of the plan. Medians over `--steps` steps after one warm-up;
 the transport share is measured directly from the service's reported compute time. The scene is a
 granular pile of N particles; with ``--rigid-points K`` it is a rigid box of N particles and the
@@ -106,9 +107,13 @@ def make_planner(dynamics, state: PlanState, b: int, h: int) -> MPPI:
     return MPPI(dynamics, cost, config)
 
 
-def interleaved_latency(local, remote, state: PlanState, b: int, h: int, steps: int) -> dict:
-    """Alternate in-process and Zenoh planning steps (so machine load hits both alike)."""
+def interleaved_latency(local, remote, state: PlanState, b: int, h: int, steps: int, one_chunk=None) -> dict:
+    """Alternate in-process and Zenoh planning steps (so machine load hits both alike); with ``one_chunk``
+    (in-process dynamics whose network rolls the whole batch out at once) a third column, the baseline of
+    the inference chunks."""
     runs = {"local": (Timed(local), []), "remote": (Timed(remote), [])}
+    if one_chunk is not None:
+        runs["one_chunk"] = (Timed(one_chunk), [])
     planners = {k: make_planner(t, state, b, h) for k, (t, _) in runs.items()}
     if hasattr(remote, "set_remote_task"):
         remote.set_remote_task(planners["remote"].cost.remote_task())
@@ -123,8 +128,7 @@ def interleaved_latency(local, remote, state: PlanState, b: int, h: int, steps: 
             times.append(time.perf_counter() - t0)
             if k == "remote":
                 transport.append(timed.wall - timed.server)  # query wall time not spent computing
-    return {"local": statistics.median(runs["local"][1]), "remote": statistics.median(runs["remote"][1]),
-            "transport": statistics.median(transport)}
+    return {**{k: statistics.median(times) for k, (_, times) in runs.items()}, "transport": statistics.median(transport)}
 
 
 def bench_zenoh(args) -> None:
@@ -139,6 +143,8 @@ def bench_zenoh(args) -> None:
     from services.worldmodel.checkpoint import load_world_model
 
     local_model = load_world_model(ckpt, device=args.device)
+    whole = load_world_model(ckpt, device=args.device)
+    whole.net.inference_chunk_tokens = 0  # the same network without inference chunks: their baseline
     rows = []
     try:
         with Bus.open(ServiceSettings(connect=[endpoint]), "bench") as bus:
@@ -153,9 +159,10 @@ def bench_zenoh(args) -> None:
                     time.sleep(0.5)
             remote = ZenohDynamics(bus, "bench", args.rollout_return, timeout=60.0)
             local = LocalDynamics(local_model, args.device)
+            one_chunk = LocalDynamics(whole, args.device)
             for b, h, n in args.settings:
                 rows.append((b, h, n, interleaved_latency(local, remote, scene(n, args.rigid_points > 0), b, h,
-                                                          args.steps)))
+                                                          args.steps, one_chunk)))
     finally:
         proc.terminate()
         proc.wait(10)
@@ -167,13 +174,15 @@ def bench_zenoh(args) -> None:
     else:
         print("scene: a granular pile of N particles")
     print("(overhead A/B = (Zenoh - in process) / Zenoh; transport = query wall time minus the service's own "
-          "compute time, summed over the step's queries, as a share of the Zenoh step)")
+          "compute time, summed over the step's queries, as a share of the Zenoh step; one chunk = in process "
+          f"with the whole batch rolled out at once instead of chunks of {local_model.net.inference_chunk_tokens} "
+          "tokens, and its time over the chunked one)")
     print(f"{'B':>5} {'H':>3} {'N':>5} {'in process s':>13} {'over Zenoh s':>13} {'overhead A/B':>13} "
-          f"{'transport s':>12} {'transport':>10}")
+          f"{'transport s':>12} {'transport':>10} {'one chunk s':>12} {'chunks gain':>12}")
     for b, h, n, r in rows:
         print(f"{b:>5} {h:>3} {n:>5} {r['local']:>13.3f} {r['remote']:>13.3f} "
               f"{(r['remote'] - r['local']) / r['remote']:>13.1%} {r['transport']:>12.4f} "
-              f"{r['transport'] / r['remote']:>10.1%}")
+              f"{r['transport'] / r['remote']:>10.1%} {r['one_chunk']:>12.3f} {r['one_chunk'] / r['local']:>11.2f}x")
 
 
 def closed_loop_ours(problem, budget: int, iterations: int, temperature: float, seed: int, steps: int):
