@@ -104,11 +104,16 @@ def bench_train(cfg, device, batch, n, m, k, repeats, sync) -> tuple[float, floa
     return t, mem
 
 
-def bench_model(cfg, device, args, peak, sync) -> None:
+def bench_net(cfg, device) -> tuple[ParticleFormer, WorldModel]:
+    """An untrained network with a non-zero output layer (the cost of a forward pass is the same)."""
     torch.manual_seed(0)
     net = ParticleFormer(cfg).to(device)
     torch.nn.init.normal_(net.f_pred[-1].weight, std=0.1)
-    wm = WorldModel(net, name="bench", kind="particleformer", arch="particleformer")
+    return net, WorldModel(net, name="bench", kind="particleformer", arch="particleformer")
+
+
+def bench_model(cfg, device, args, peak, sync) -> None:
+    net, wm = bench_net(cfg, device)
     m = args.tool
     chunk = net.inference_chunk_tokens
     print()
@@ -145,10 +150,7 @@ def bench_model(cfg, device, args, peak, sync) -> None:
 
 def bench_chunks(cfg, device, args, sync) -> None:
     """H-step rollout time at B=64 for each chunk size in tokens (``--chunk-sweep``), against one chunk."""
-    torch.manual_seed(0)
-    net = ParticleFormer(cfg).to(device)
-    torch.nn.init.normal_(net.f_pred[-1].weight, std=0.1)
-    wm = WorldModel(net, name="bench", kind="particleformer", arch="particleformer")
+    net, wm = bench_net(cfg, device)
     sizes = [int(c) for c in args.chunk_sweep.split(",")]
     print()
     print("| B | N | " + " | ".join(f"{c} tokens ms" for c in sizes) + " | one chunk ms | best |")
