@@ -8,8 +8,8 @@ Part 1 serves a ParticleFormer (the shipped models' size: d_model 64, 2 heads, 3
 which do not change the cost of a forward pass) with `pf worldmodel` in a subprocess and plans
 with it over Zenoh (`return="trajectory"` by default, what `pf planner` uses by default), then with the same network
 in this process, and again in process with the network's inference chunks off (the whole batch at once: the
-baseline of ``StepModel.inference_chunk_tokens``), alternating the three. One planning step = one `MPPI.command` with `iterations` refinement rounds of B
-samples plus the evaluation of the plan. Medians over `--steps` steps after one warm-up;
+baseline of ``StepModel.inference_chunk_tokens``), alternating the three. One planning step = one `MPPI.command`
+with `iterations` refinement rounds of B samples plus the evaluation of the plan. Medians over `--steps` steps after one warm-up;
 the transport share is measured directly from the service's reported compute time. The scene is a
 granular pile of N particles; with ``--rigid-points K`` it is a rigid box of N particles and the
 network has ``rigid_points = K`` (it steps K of them and moves the box by their rigid fit,
@@ -128,7 +128,8 @@ def interleaved_latency(local, remote, state: PlanState, b: int, h: int, steps: 
             times.append(time.perf_counter() - t0)
             if k == "remote":
                 transport.append(timed.wall - timed.server)  # query wall time not spent computing
-    return {**{k: statistics.median(times) for k, (_, times) in runs.items()}, "transport": statistics.median(transport)}
+    medians = {k: statistics.median(times) for k, (_, times) in runs.items()}
+    return {**medians, "transport": statistics.median(transport)}
 
 
 def bench_zenoh(args) -> None:

@@ -145,7 +145,8 @@ def bench_model(cfg, device, args, peak, sync) -> None:
             gflop = step_flops(cfg, n, m) * b / 1e9
             rate = gflop * args.horizon / tH
             print(f"| {b} | {n} | {t1 * 1e3:.2f} | {tH * 1e3:.1f} | {tH_one * 1e3:.1f} | {tH_one / tH:.2f}x | "
-                  f"{b * args.horizon / tH:.0f} | {gflop:.3f} | {rate:.1f} | {row_peak:.1f} | {100 * rate / row_peak:.0f}% |")
+                  f"{b * args.horizon / tH:.0f} | {gflop:.3f} | {rate:.1f} | {row_peak:.1f} | "
+                  f"{100 * rate / row_peak:.0f}% |")
 
 
 def bench_chunks(cfg, device, args, sync) -> None:

@@ -167,7 +167,8 @@ class StepModel(nn.Module):
 
         Returns:
             (B, H, N, 3) object particles after each step (every input particle, also where the
-            network stepped a subsample of a rigid body).
+            network stepped a subsample of a rigid body). Without autograd on the CPU the batch is
+            stepped in chunks of ``chunk_samples`` samples; the result is the same.
         """
         A = actions.shape[2]
         if A != self.cfg.action_dim:
@@ -177,12 +178,13 @@ class StepModel(nn.Module):
         if per >= B:
             return self._rollout(obj_x, material, tool_x, tool_arm, actions, obj_mask, tool_mask)
 
-        def rows(t: torch.Tensor | None, i: int, dims: int) -> torch.Tensor | None:
-            return t if t is None or t.dim() < dims else t[i:i + per]
+        def rows(t: torch.Tensor | None, i: int) -> torch.Tensor | None:
+            """Chunk i of a per-sample tensor; (N,) or (M,) codes are shared by every sample."""
+            return t if t is None or t.dim() == 1 else t[i:i + per]
 
-        return torch.cat([self._rollout(obj_x[i:i + per], rows(material, i, 2), tool_x[i:i + per],
-                                        rows(tool_arm, i, 2), actions[i:i + per], rows(obj_mask, i, 2),
-                                        rows(tool_mask, i, 2)) for i in range(0, B, per)], dim=0)
+        return torch.cat([self._rollout(obj_x[i:i + per], rows(material, i), tool_x[i:i + per], rows(tool_arm, i),
+                                        actions[i:i + per], rows(obj_mask, i), rows(tool_mask, i))
+                          for i in range(0, B, per)], dim=0)
 
     def chunk_samples(self, obj_x: torch.Tensor, tool_x: torch.Tensor) -> int:
         """Samples per chunk of a rollout of ``obj_x`` (B, N, 3) with ``tool_x`` (B, M, 3): B (one chunk)

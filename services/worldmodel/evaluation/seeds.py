@@ -226,7 +226,8 @@ def seeds_markdown(groups: dict[str, list[SeedGroup]], references: dict[str, dic
             for g in gs:
                 s = g.stats(*HEADLINE)
                 if s["mean"] is not None:
-                    spread = "" if s["n"] < 2 else f" (seeds {100 * (1 - s['max'] / base):.0f}-{100 * (1 - s['min'] / base):.0f} %)"
+                    low, high = 100 * (1 - s["max"] / base), 100 * (1 - s["min"] / base)
+                    spread = "" if s["n"] < 2 else f" (seeds {low:.0f}-{high:.0f} %)"
                     lines.append(f"- {g.label}: {100 * (1 - s['mean'] / base):.0f} % below \"nothing moves\" in "
                                  f"5-step CD+HD{spread}, {s['n']} seed{'s' if s['n'] > 1 else ''}.")
             lines.append("")
