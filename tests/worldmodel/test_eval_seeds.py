@@ -13,7 +13,7 @@ from services.worldmodel import checkpoint as ckpt_io
 from services.worldmodel import toy
 from services.worldmodel.data import load_split
 from services.worldmodel.evaluation.seeds import group_runs, locate, run_seeds
-from services.worldmodel.evaluation.table import load_results
+from services.worldmodel.evaluation.table import combine_by_task, load_results
 from services.worldmodel.model import ParticleFormer, ParticleFormerConfig
 
 TASK = "toy_box"
@@ -111,7 +111,7 @@ def test_one_seed_twice_in_a_recipe_is_refused(scored, tmp_path):
     twin = _checkpoint(tmp_path, data, "particleformer", 1, threads=4)  # seed 1 again, another run
     res = _pf_eval(data, [twin], tmp_path / "eval_twin")
     with pytest.raises(ValueError, match="same seed 1"):
-        group_runs(load_results([root / "eval_a", res]))
+        group_runs(combine_by_task(load_results([root / "eval_a", res])))
     proc = subprocess.run([sys.executable, "-m", "services.cli", "eval", "seeds", "--results", str(root / "eval_a"),
                            str(res), "--out", str(tmp_path / "r")], capture_output=True, text=True, timeout=120)
     assert proc.returncode == 2 and "same seed 1" in proc.stderr and not (tmp_path / "r" / "seeds.md").exists()

@@ -26,7 +26,8 @@ from pathlib import Path
 
 import numpy as np
 
-from services.worldmodel.evaluation.table import KIND_LABELS, KIND_ORDER, TASK_ORDER, combine_by_task, load_results
+from services.worldmodel.evaluation.table import (KIND_LABELS, KIND_ORDER, combine_by_task, fmt, load_results,
+                                                  task_order)
 
 log = logging.getLogger(__name__)
 
@@ -148,15 +149,18 @@ def _label(groups: list[SeedGroup]) -> None:
         g.label = f"{base} ({', '.join(tags)})"
 
 
-def group_runs(results: list[dict]) -> dict[str, list[SeedGroup]]:
+def group_runs(by_task: dict[str, dict]) -> dict[str, list[SeedGroup]]:
     """Runs grouped by task and recipe, seeds ascending, groups in the table's kind order.
+
+    Args:
+        by_task: one results dict per task (``table.combine_by_task`` of the ``pf eval`` results).
 
     Raises:
         ValueError: runs of one task scored on different windows; two runs of one recipe with
             the same seed; a run whose recipe cannot be read.
     """
     out: dict[str, list[SeedGroup]] = {}
-    for task, res in combine_by_task(results).items():
+    for task, res in by_task.items():
         groups: list[SeedGroup] = []
         for m in res["models"]:
             train, config, trained_on = _train_meta(m)
@@ -192,33 +196,33 @@ def compare(a: SeedGroup, b: SeedGroup, summary: str = HEADLINE[0], metric: str 
             "ratio": sb["mean"] / sa["mean"] if sa["mean"] else None}
 
 
-def _num(v: float | None, digits: int = 4) -> str:
+def _num(v: float | None, digits: int) -> str:
     return "–" if v is None else f"{v:.{digits}g}"
 
 
 def _mean_sd(s: dict) -> str:
     if s["mean"] is None:
         return "–"
-    return _num(s["mean"]) if s["sd"] is None else f"{_num(s['mean'])} ± {_num(s['sd'], 2)}"
+    return fmt(s["mean"]) if s["sd"] is None else f"{fmt(s['mean'])} ± {_num(s['sd'], 2)}"
 
 
 def seeds_markdown(groups: dict[str, list[SeedGroup]], references: dict[str, dict]) -> str:
     """Per task: every run, each recipe's mean ± sd, "nothing moves", and the recipes compared."""
     lines = []
-    for task in _task_order(groups):
+    for task in task_order(groups):
         gs = groups[task]
         lines += [f"## {task}", "", "| model | seed | " + " | ".join(c[2] for c in COLUMNS) + " |",
                   "|---|---|" + "---|" * len(COLUMNS)]
         for g in gs:
             for r in g.runs:
-                cells = [_num(r.metrics.get(s, {}).get(m)) for s, m, _ in COLUMNS]
+                cells = [fmt(r.metrics.get(s, {}).get(m)) for s, m, _ in COLUMNS]
                 lines.append(f"| {g.label} | {r.seed} | " + " | ".join(cells) + " |")
             if len(g.runs) > 1:
                 cells = [_mean_sd(g.stats(s, m)) for s, m, _ in COLUMNS]
                 lines.append(f"| {g.label} | **mean ± sd (n={len(g.runs)})** | " + " | ".join(cells) + " |")
         ref = references.get(task)
         if ref:
-            cells = [_num(ref.get(s, {}).get(m)) for s, m, _ in COLUMNS]
+            cells = [fmt(ref.get(s, {}).get(m)) for s, m, _ in COLUMNS]
             lines.append("| _nothing moves_ |  | " + " | ".join(cells) + " |")
         lines.append("")
         if ref:
@@ -247,16 +251,12 @@ def seeds_markdown(groups: dict[str, list[SeedGroup]], references: dict[str, dic
     return "\n".join(lines) + "\n"
 
 
-def _task_order(groups: dict) -> list[str]:
-    return sorted(groups, key=lambda t: (TASK_ORDER.index(t) if t in TASK_ORDER else len(TASK_ORDER), t))
-
-
 def seeds_plot(path: str | Path, groups: dict[str, list[SeedGroup]], references: dict[str, dict]) -> Path:
     """One panel per task: each run's 5-step CD+HD as a dot, each recipe's mean ± sd as a bar."""
     from services.worldmodel.evaluation.plots import _plt
 
     plt = _plt()
-    tasks = _task_order(groups)
+    tasks = task_order(groups)
     width = max(4.2, 1.7 * max(len(groups[t]) for t in tasks) + 1.2)  # inches per panel
     fig, axes = plt.subplots(1, len(tasks), figsize=(width * len(tasks), 3.8), dpi=100, squeeze=False)
     for ax, task in zip(axes[0], tasks):
@@ -293,13 +293,13 @@ def run_seeds(folders: list[str | Path], out: str | Path, figures: bool = True) 
         The dict written to ``seeds.json``: per task, each recipe's label, recipe, runs and stats of
         every column, and the pairwise comparisons of the headline figure.
     """
-    results = load_results(folders)
-    groups = group_runs(results)
-    references = {t: r["reference"]["metrics"] for t, r in combine_by_task(results).items() if "reference" in r}
+    by_task = combine_by_task(load_results(folders))
+    groups = group_runs(by_task)
+    references = {t: r["reference"]["metrics"] for t, r in by_task.items() if "reference" in r}
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     report = {"sources": [str(Path(f)) for f in folders], "tasks": {}}
-    for task in _task_order(groups):
+    for task in task_order(groups):
         gs = groups[task]
         report["tasks"][task] = {
             "groups": [{"label": g.label, "kind": g.kind, "recipe": g.recipe,

@@ -34,6 +34,11 @@ def fmt(value: float | None) -> str:
     return "–" if value is None else f"{value:.4g}"
 
 
+def task_order(tasks) -> list[str]:
+    """Tasks in the paper's column order, any others after them by name."""
+    return sorted(tasks, key=lambda t: (TASK_ORDER.index(t) if t in TASK_ORDER else len(TASK_ORDER), t))
+
+
 def load_results(folders: list[str | Path]) -> list[dict]:
     """``results.json`` of each folder (or the file itself)."""
     out = []
@@ -126,7 +131,7 @@ def results_table(results: list[dict], summary: str = "step1", digits_note: bool
         Markdown text (ends with a newline).
     """
     by_task = combine_by_task(results)
-    tasks = sorted(by_task, key=lambda t: (TASK_ORDER.index(t) if t in TASK_ORDER else len(TASK_ORDER), t))
+    tasks = task_order(by_task)
     cells: dict[tuple[str, str], dict] = {}  # (label, task) -> metrics
     labels: list[str] = []
     # A kind that one task holds several of is labelled by folder on every task, so its rows line up.
