@@ -44,7 +44,13 @@ def test_a_bus_goal_for_an_unknown_object_is_refused_with_the_ids(planner, caplo
     assert wait_until(lambda: controller.faults["goal_refused:unknown_object"] == 1, 10)
     assert controller.goal is None and controller.counters["goals"] == 0
     assert controller.status().faults == {"goal_refused:unknown_object": 1}
-    said = [r.getMessage() for r in caplog.records if "goal_refused:unknown_object" in r.getMessage()]
+
+    def refusals() -> list[str]:
+        return [r.getMessage() for r in caplog.records if "goal_refused:unknown_object" in r.getMessage()]
+
+    # the count is visible before the subscriber's thread has written its log line: wait for the line too
+    assert wait_until(lambda: refusals(), 10), caplog.text
+    said = refusals()
     assert len(said) == 1 and "object 5 is not in the current snapshot; objects there: [0]" in said[0], said
     world_bus.put(keys.planner_goal(SCENE), pose_goal(0))
     assert wait_until(lambda: controller.goal is not None, 10)
