@@ -186,8 +186,9 @@ def test_a_replica_killed_mid_query_costs_no_plan(tmp_path, endpoint, chunks) ->
             thread = threading.Thread(target=plan_loop, args=(dynamics, stop, log, errors), daemon=True)
             thread.start()
             assert wait_until(lambda: len(log) >= 3, 60.0), errors
-            # the victim: the replica Zenoh routes plain queries to (with chunks=2 both are busy)
-            victim = next(n for n in procs if dynamics.replicas.served[zid[n]] > 0)
+            # the victim: a replica that served the latest plan, the one Zenoh routes plain queries to now
+            # (it may have routed earlier ones elsewhere); with chunks=2 both serve every plan
+            victim = next(n for n in procs if log[-1][2][zid[n]] > 0)
             survivor = next(n for n in procs if n != victim)
             # freeze it, so the next query to it stays in flight, then kill it in the middle of that query
             os.kill(procs[victim].pid, signal.SIGSTOP)
@@ -201,7 +202,9 @@ def test_a_replica_killed_mid_query_costs_no_plan(tmp_path, endpoint, chunks) ->
             stop.set()
             thread.join(30.0)
             assert errors == []  # no failed plan
-            assert bus.faults["rollout_retry"] >= 1  # the query the replica died in was sent again
+            served_by = [sorted(z[:8] for z in served) for _, _, served in log]
+            # the query the replica died in was sent again
+            assert bus.faults["rollout_retry"] >= 1, (victim, zid, frozen_at, served_by)
             after = [served for start, _, served in log if start > killed_at]
             assert all(set(s) == {zid[survivor]} for s in after), after  # the survivor served every plan since
             assert max(end - start for start, end, _ in log) < dynamics.timeout  # the killed query within budget
