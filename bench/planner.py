@@ -9,8 +9,8 @@ which do not change the cost of a forward pass) with `pf worldmodel` in a subpro
 with it over Zenoh (`return="trajectory"` by default, what `pf planner` uses by default), then with the same network
 in this process, and again in process with the network's inference chunks off (the whole batch at once: the
 baseline of ``StepModel.inference_chunk_tokens``), alternating the three. One planning step = one `MPPI.command`
-with `iterations` refinement rounds of B samples plus the evaluation of the plan. Medians over `--steps` steps after one warm-up;
-the transport share is measured directly from the service's reported compute time. The scene is a
+with `iterations` refinement rounds of B samples plus the evaluation of the plan. Medians over `--steps` steps
+after one warm-up; the transport share is measured directly from the service's reported compute time. The scene is a
 granular pile of N particles; with ``--rigid-points K`` it is a rigid box of N particles and the
 network has ``rigid_points = K`` (it steps K of them and moves the box by their rigid fit,
 ``services.worldmodel.rigid``), as a model trained with ``pf train --rigid-points K`` does.

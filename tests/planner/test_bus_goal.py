@@ -49,7 +49,7 @@ def test_a_bus_goal_for_an_unknown_object_is_refused_with_the_ids(planner, caplo
         return [r.getMessage() for r in caplog.records if "goal_refused:unknown_object" in r.getMessage()]
 
     # the count is visible before the subscriber's thread has written its log line: wait for the line too
-    assert wait_until(lambda: refusals(), 10), caplog.text
+    assert wait_until(refusals, 10), caplog.text
     said = refusals()
     assert len(said) == 1 and "object 5 is not in the current snapshot; objects there: [0]" in said[0], said
     world_bus.put(keys.planner_goal(SCENE), pose_goal(0))

@@ -202,9 +202,9 @@ def test_a_replica_killed_mid_query_costs_no_plan(tmp_path, endpoint, chunks) ->
             stop.set()
             thread.join(30.0)
             assert errors == []  # no failed plan
-            served_by = [sorted(z[:8] for z in served) for _, _, served in log]
-            # the query the replica died in was sent again
-            assert bus.faults["rollout_retry"] >= 1, (victim, zid, frozen_at, served_by)
+            # the query the replica died in was sent again (else: which replicas served each plan)
+            assert bus.faults["rollout_retry"] >= 1, \
+                (victim, zid, frozen_at, [sorted(z[:8] for z in served) for _, _, served in log])
             after = [served for start, _, served in log if start > killed_at]
             assert all(set(s) == {zid[survivor]} for s in after), after  # the survivor served every plan since
             assert max(end - start for start, end, _ in log) < dynamics.timeout  # the killed query within budget
