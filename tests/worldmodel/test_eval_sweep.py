@@ -72,6 +72,7 @@ def test_pf_eval_all_regenerates_trains_evaluates_and_reuses_finished_models(tmp
         "manifest_sha256"]
     assert card["datagen_command"] == f"pf datagen --task box_pushing --episodes 3 --frames 8 --seed 0 --out {tmp_path / 'data' / 'box_pushing'}"
     assert card["command"].startswith(card["datagen_command"] + " && pf train --task box_pushing")
+    assert " --preset cpu-small " in card["command"]  # the pipeline's own schedule, not pf train's default
     assert card["test_metrics"]["windows"] > 0
     proc = subprocess.run(argv, capture_output=True, text=True, timeout=600)
     assert proc.returncode == 0, proc.stderr[-3000:]

@@ -159,13 +159,15 @@ def _sweep(args: argparse.Namespace) -> int:
 
 def _register_all(ev_sub: argparse._SubParsersAction) -> None:
     from services.worldmodel.evaluation.pipeline import ALL_TASKS, KNOWN_KINDS
+    from services.worldmodel.cli import PRESETS
 
     al = ev_sub.add_parser(
         "all", help="regenerate data from seeds, train every model per task, rebuild the whole table",
         description="For each task: pf datagen (from --seed), pf data check, pf train for each model kind (reusing "
         "a finished model.pt unless --retrain; resuming an interrupted one), pf eval; then one merged table.md. "
         "Extra pf train flags go after --train-args.")
-    al.add_argument("--out", default="results", help="report folder (default results)")
+    al.add_argument("--out", default="results/cpu-small",
+                    help="report folder (default results/cpu-small: results/table.md is the cpu preset's table)")
     al.add_argument("--data-dir", default="data", help="dataset root, one folder per task (default data)")
     al.add_argument("--models-dir", default="models", help="checkpoint root, <task>/<kind>/ (default models)")
     al.add_argument("--tasks", nargs="+", default=list(ALL_TASKS), choices=ALL_TASKS, help="tasks (default all 7)")
@@ -186,6 +188,8 @@ def _register_all(ev_sub: argparse._SubParsersAction) -> None:
     al.add_argument("--plateau-margin", type=float, default=0.02,
                     help="a run left the plateau when its best validation loss is this fraction below that of "
                     "'nothing moves' (default 0.02)")
+    al.add_argument("--preset", default="cpu-small", choices=sorted(PRESETS), help="pf train --preset of every model (default cpu-small: "
+                    "30 epochs x 40 steps of batch 8, the schedule of results/cpu-small/)")
     al.add_argument("--train-args", nargs=argparse.REMAINDER, default=[],
                     help="the rest of the line is passed to every pf train (e.g. --epochs 2 --steps-per-epoch 5)")
     al.set_defaults(func=_all)
@@ -198,7 +202,7 @@ def _all(args: argparse.Namespace) -> int:
     try:
         cfg = PipelineConfig(out=args.out, data_dir=args.data_dir, models_dir=args.models_dir, tasks=args.tasks,
                              kinds=args.kinds, episodes=args.episodes, frames=args.frames, seed=args.seed,
-                             workers=args.workers, train_args=args.train_args, eval_k=args.k,
+                             workers=args.workers, preset=args.preset, train_args=args.train_args, eval_k=args.k,
                              retrain=args.retrain, device=args.device, seeds=args.seeds,
                              plateau_margin=args.plateau_margin)
         run_all(cfg)

@@ -75,6 +75,8 @@ class PipelineConfig:
             multi-material tasks only).
         episodes: episodes per task; None = ``TASK_EPISODES`` or ``DEFAULT_EPISODES``.
         frames, seed, workers: ``pf datagen`` settings.
+        preset: the ``pf train --preset`` of every model (default ``cpu-small``, the schedule this
+            pipeline's 100-episode table was trained with; ``train_args`` may override its fields).
         train_args: extra ``pf train`` flags shared by every model (e.g. ``["--epochs", "2"]``).
         eval_k: rollout steps of ``pf eval``.
         retrain: train again even when ``model.pt`` exists (``--restart``).
@@ -94,6 +96,7 @@ class PipelineConfig:
     frames: int = 30
     seed: int = 0
     workers: int = 1
+    preset: str = "cpu-small"
     train_args: tuple[str, ...] = ()
     eval_k: int = 5
     retrain: bool = False
@@ -242,7 +245,7 @@ def _train_kind(cfg: PipelineConfig, task: str, kind: str, data: Path, mdir: Pat
 
     first_seed, shared = _split_seed(cfg.train_args)
     base = ["train", "--task", task, "--data", str(data), "--model", kind, "--out", str(mdir),
-            "--device", cfg.device, "--no-progress", *shared]
+            "--device", cfg.device, "--preset", cfg.preset, "--no-progress", *shared]
     model = mdir / "model.pt"
     stale = model.exists() and _trained_on(model) != manifest_sha256(data)
     if stale:
