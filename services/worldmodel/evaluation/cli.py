@@ -158,8 +158,8 @@ def _sweep(args: argparse.Namespace) -> int:
 
 
 def _register_all(ev_sub: argparse._SubParsersAction) -> None:
-    from services.worldmodel.evaluation.pipeline import ALL_TASKS, KNOWN_KINDS
     from services.worldmodel.cli import PRESETS
+    from services.worldmodel.evaluation.pipeline import ALL_TASKS, KNOWN_KINDS
 
     al = ev_sub.add_parser(
         "all", help="regenerate data from seeds, train every model per task, rebuild the whole table",
@@ -188,8 +188,9 @@ def _register_all(ev_sub: argparse._SubParsersAction) -> None:
     al.add_argument("--plateau-margin", type=float, default=0.02,
                     help="a run left the plateau when its best validation loss is this fraction below that of "
                     "'nothing moves' (default 0.02)")
-    al.add_argument("--preset", default="cpu-small", choices=sorted(PRESETS), help="pf train --preset of every model (default cpu-small: "
-                    "30 epochs x 40 steps of batch 8, the schedule of results/cpu-small/)")
+    al.add_argument("--preset", default="cpu-small", choices=sorted(PRESETS),
+                    help="pf train --preset of every model (default cpu-small: 30 epochs x 40 steps of batch 8, "
+                    "the schedule of results/cpu-small/)")
     al.add_argument("--train-args", nargs=argparse.REMAINDER, default=[],
                     help="the rest of the line is passed to every pf train (e.g. --epochs 2 --steps-per-epoch 5)")
     al.set_defaults(func=_all)
