@@ -185,7 +185,9 @@ def test_a_replica_killed_mid_query_costs_no_plan(tmp_path, endpoint, chunks) ->
             errors: list = []
             thread = threading.Thread(target=plan_loop, args=(dynamics, stop, log, errors), daemon=True)
             thread.start()
-            assert wait_until(lambda: len(log) >= 3, 60.0), errors
+            # with chunks=2, wait until the planner has found both replicas (a plan served by both): before
+            # that it spreads over the one it knows, and the victim may drop out of the next plan unasked
+            assert wait_until(lambda: len(log) >= 3 and (chunks == 1 or len(log[-1][2]) == 2), 60.0), errors
             # the victim: a replica that served the latest plan, the one Zenoh routes plain queries to now
             # (it may have routed earlier ones elsewhere); with chunks=2 both serve every plan
             victim = next(n for n in procs if log[-1][2][zid[n]] > 0)
