@@ -193,6 +193,12 @@ class XArm6Kinematics:
         q = np.asarray(joints, dtype=np.float64)
         return bool(np.all(q >= self.lower + margin) and np.all(q <= self.upper - margin))
 
+    def narrow_limits(self, lower: np.ndarray, upper: np.ndarray) -> None:
+        """Tighten the joint limits to the intersection with (lower, upper) (6,), rad: an arm
+        whose controller allows less than `xarm6.urdf` (the xArm-6 by serial)."""
+        self.lower = np.maximum(self.lower, np.asarray(lower, dtype=np.float64))
+        self.upper = np.minimum(self.upper, np.asarray(upper, dtype=np.float64))
+
     def limit_violations(self, joints: np.ndarray, margin: float = 0.0) -> list[str]:
         """Readable list of the joints outside [lower + margin, upper - margin]."""
         q = np.asarray(joints, dtype=np.float64)

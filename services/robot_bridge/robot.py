@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import abc
 import logging
+from collections import Counter
 from dataclasses import dataclass
 
 import numpy as np
@@ -80,6 +81,15 @@ class Robot(abc.ABC):
 
     def __init__(self, arm: str) -> None:
         self.arm = arm
+        self.faults: Counter[str] = Counter()  # kind -> count; the bridge publishes them in Stats
+
+    def count_fault(self, kind: str, detail: str) -> None:
+        """Count a fault the arm keeps working through (a gripper fault, a read timeout); log
+        it the first time and at every power of ten."""
+        self.faults[kind] += 1
+        n = self.faults[kind]
+        if n == 1 or (n % 10 == 0 and str(n).rstrip("0") == "1"):
+            log.warning("%s arm %s: %s (%s, %d so far)", self.backend, self.arm, detail, kind, n)
 
     # --- lifecycle --------------------------------------------------------------------------
     @property

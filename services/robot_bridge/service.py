@@ -26,7 +26,7 @@ from services.common.codec import WireError
 from services.common.messages import CommandAck, RobotCommand, RobotState
 from services.common.service import Service, serve
 from services.robot_bridge.kinematics import KinematicsConfig, XArm6Kinematics
-from services.robot_bridge.robot import Robot, RobotConnectionError
+from services.robot_bridge.robot import Robot, RobotCommandError, RobotConnectionError
 from services.robot_bridge.safety import SafetyGuard
 from services.robot_bridge.settings import BridgeSettings
 
@@ -45,8 +45,10 @@ def make_robot(settings: BridgeSettings, bus: Bus, kin: XArm6Kinematics) -> Robo
                         SimConfig(scene=settings.scene, timeout=settings.sim_timeout))
     from services.robot_bridge.xarm_backend import XArmConfig, XArmRobot
 
-    return XArmRobot(settings.arm, XArmConfig(address=settings.xarm_address,
-                                              gripper=settings.gripper), kin)
+    return XArmRobot(settings.arm, XArmConfig(
+        address=settings.xarm_address, gripper=settings.gripper,
+        fence_min=tuple(settings.fence_min), fence_max=tuple(settings.fence_max),
+        max_tcp_speed=settings.max_speed, max_joint_speed=settings.max_joint_speed), kin)
 
 
 def connect_with_retry(robot: Robot, timeout: float) -> None:
@@ -153,8 +155,11 @@ class Bridge(Service):
     def publish_state(self) -> RobotState | None:
         try:
             state = self.robot.get_state()
-        except RobotConnectionError as exc:
+        except (RobotConnectionError, RobotCommandError) as exc:  # a read timed out, the link is down
             self.bus.faults.count("state_unavailable", str(exc))
+            return None
+        except Exception as exc:  # a backend bug must not end the bridge: count it, keep serving
+            self.bus.faults.count(f"state_failed:{type(exc).__name__}", repr(exc))
             return None
         state.arm = self.settings.arm
         if self.guard.estopped:
@@ -167,7 +172,8 @@ class Bridge(Service):
     def counters(self) -> dict[str, int]:
         g = self.guard
         return {"accepted": g.accepted, "watchdog_stops": g.watchdog_stops, "states_published": self.published,
-                **{f"refused_{k}": v for k, v in g.refusals.items()}}
+                **{f"refused_{k}": v for k, v in g.refusals.items()},
+                **{f"arm_fault_{k}": v for k, v in self.robot.faults.items()}}
 
     def info(self) -> dict:
         return {"arm": self.settings.arm, "backend": self.robot.backend, "estop": self.guard.estopped}

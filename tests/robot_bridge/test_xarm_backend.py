@@ -28,16 +28,22 @@ from tests.robot_bridge.fake_xarm import FakeXArmAPI
 KIN = XArm6Kinematics()
 
 
-def make(**fake_kwargs):
+ENABLE = ["clean_error", "clean_warn", "set_reduced_tcp_boundary", "set_reduced_joint_range",
+          "set_reduced_max_tcp_speed", "set_reduced_max_joint_speed", "set_fence_mode",
+          "set_reduced_mode", "motion_enable", "set_mode", "set_state"]
+
+
+def make(kin=KIN, config=None, **fake_kwargs):
     fakes = []
 
     def factory(address):
-        fake = FakeXArmAPI(address, do_not_open=True, kinematics=KIN, **fake_kwargs)
+        fake = FakeXArmAPI(address, do_not_open=True, kinematics=kin, **fake_kwargs)
         fakes.append(fake)
         return fake
 
-    cfg = XArmConfig(address="192.168.1.185", reconnect_interval=0.0, gripper=True)
-    return XArmRobot("left", cfg, KIN, api_factory=factory), fakes
+    values = dict(address="192.168.1.185", reconnect_interval=0.0, gripper=True)
+    cfg = XArmConfig(**{**values, **(config or {})})
+    return XArmRobot("left", cfg, kin, api_factory=factory), fakes
 
 
 def delta(x=0.0, y=0.0, z=0.0, speed=None):
@@ -49,10 +55,12 @@ def test_enable_sequence_in_order_and_mode_7():
     robot.connect()
     fake = fakes[0]
     names = fake.names()
-    order = ["connect", "clean_warn", "clean_error", "motion_enable", "set_mode", "set_state"]
+    order = ["connect", *ENABLE]
     assert names[: len(order)] == order
-    assert fake.calls[4][1] == (MODE_CARTESIAN_ONLINE,) and fake.calls[5][1] == (0,)
+    assert fake.calls[len(order) - 2][1] == (MODE_CARTESIAN_ONLINE,)
+    assert fake.calls[len(order) - 1][1] == (0,)
     assert "set_gripper_enable" in names and "set_gripper_mode" in names
+    assert "set_gripper_speed" in names and fake.gripper_speed == 1500.0
     assert fake.mode == 7 and fake.state == 2
     with pytest.raises(RobotAlreadyConnectedError):
         robot.connect()
@@ -89,9 +97,9 @@ def test_ee_delta_sends_mm_target_and_streams_from_last_target():
 
 
 def test_controller_error_is_readable_and_blocks_motion():
-    robot, fakes = make(boundary_mm=(0, 400, -300, 300, 50, 600))
+    robot, fakes = make(config=dict(fence_min=(0.0, -0.3, 0.05), fence_max=(0.4, 0.3, 0.6)))
     with robot:
-        # the fake controller accepts the target, then trips C35 (safety boundary)
+        # the controller's boundary is the fence: it accepts the target, then trips C35
         robot.send(RobotCommand(kind="ee_target", value=np.array([0.3, 0.0, 0.02])))
         state = robot.get_state()
         assert state.error == 35 and "safety boundary" in state.error_message
@@ -134,8 +142,7 @@ def test_reconnect_after_dropped_link():
         # the enable sequence ran again after the reconnect
         names = fake.names()
         after = names[len(names) - 1 - names[::-1].index("connect"):]
-        assert after[:6] == ["connect", "clean_warn", "clean_error", "motion_enable", "set_mode",
-                             "set_state"]
+        assert after[:len(ENABLE) + 1] == ["connect", *ENABLE]
         robot.send(delta(0.005))
         # an unreachable controller: get_state reports disconnected, send raises
         fake.drop_link()
