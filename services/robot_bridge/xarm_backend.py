@@ -49,6 +49,7 @@ from services.robot_bridge.robot import (
     RobotLinkLostError,
     RobotNotConnectedError,
 )
+from services.robot_bridge.safety import SafetyConfig
 from services.robot_bridge.xarm_codes import (  # noqa: F401  (re-exported)
     API_CODES,
     CONTROLLER_ERRORS,
@@ -107,10 +108,10 @@ class XArmConfig:
     reconnect_interval: float = 0.5
     max_model_mismatch: float = 0.005
     controller_limits: bool = True
-    fence_min: tuple[float, float, float] = (0.15, -0.40, 0.0)
-    fence_max: tuple[float, float, float] = (0.75, 0.40, 0.45)
-    max_tcp_speed: float = 0.25
-    max_joint_speed: float = 1.0
+    fence_min: tuple[float, float, float] = SafetyConfig.fence_min
+    fence_max: tuple[float, float, float] = SafetyConfig.fence_max
+    max_tcp_speed: float = SafetyConfig.max_speed
+    max_joint_speed: float = SafetyConfig.max_joint_speed
 
     def __post_init__(self) -> None:
         for name in ("tcp_speed", "tcp_acc", "joint_speed", "joint_acc", "streaming_window",

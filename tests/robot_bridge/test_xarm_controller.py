@@ -19,8 +19,9 @@ from services.common.messages import RobotCommand
 from services.robot_bridge.kinematics import XArm6Kinematics
 from services.robot_bridge.robot import RobotCommandError, RobotConfigurationError
 from services.robot_bridge.safety import SafetyConfig, SafetyGuard
-from services.robot_bridge.xarm_backend import MODE_CARTESIAN_ONLINE
+from services.robot_bridge.xarm_backend import MODE_CARTESIAN_ONLINE, XArmConfig
 from services.robot_bridge.xarm_limits import XARM6_1305_JOINT_LIMITS, boundary_mm
+from tests.robot_bridge.fake_xarm import FakeXArmAPI
 from tests.robot_bridge.test_xarm_backend import KIN, delta, make
 
 
@@ -267,6 +268,38 @@ def test_controller_boundary_equals_the_fence_and_refuses_outside_too():
         with pytest.raises(RobotCommandError) as err:
             robot.send(delta(0.005))
         assert err.value.code == 35 and "C35 safety boundary" in str(err.value)
+
+
+def test_bridge_settings_fence_becomes_the_controller_boundary():
+    """Through the service's wiring: the fence the guard enforces is the boundary read back."""
+    from services.robot_bridge.service import make_robot
+    from services.robot_bridge.settings import BridgeSettings
+
+    settings = BridgeSettings(arm="left", backend="xarm", xarm_address="192.168.1.185",
+                              fence_min=[0.2, -0.3, 0.05], fence_max=[0.7, 0.3, 0.4],
+                              max_speed=0.2, multicast_scouting=False)
+    kin = XArm6Kinematics()
+    robot = make_robot(settings, None, kin)
+    fakes = []
+
+    def factory(address):
+        fakes.append(FakeXArmAPI(address, do_not_open=True, kinematics=kin))
+        return fakes[-1]
+
+    robot._factory = factory
+    with robot:
+        code, states = fakes[0].get_reduced_states(is_radian=True)
+        assert code == 0 and states[0] == 1 and states[5] == 1  # reduced mode, boundary on
+        assert states[1] == [700, 200, 300, -300, 400, 50]
+        assert states[1] == boundary_mm(settings.safety_config().fence_min, settings.safety_config().fence_max)
+        assert states[2] == pytest.approx(200.0)  # mm/s, the bridge's max_speed
+
+
+def test_xarm_defaults_are_the_guards():
+    assert XArmConfig(address="x").fence_min == SafetyConfig().fence_min
+    assert XArmConfig(address="x").fence_max == SafetyConfig().fence_max
+    assert XArmConfig(address="x").max_tcp_speed == SafetyConfig().max_speed
+    assert XArmConfig(address="x").max_joint_speed == SafetyConfig().max_joint_speed
 
 
 def test_limits_not_taken_by_the_controller_refuse_the_connect():
