@@ -233,6 +233,8 @@ class XArmRobot(Robot):
                 f"xArm still reports {describe_controller_error(err) or describe_api_code(code)} "
                 f"after clean_error")
         self._call("clean_warn", _code_of(api.clean_warn()), allow=(0, 2))
+        own = serial_joint_limits(api.sn)  # the arm's own joint limits: our checks use them too
+        self.kin.narrow_limits(np.array([lo for lo, _ in own]), np.array([hi for _, hi in own]))
         if self.config.controller_limits:
             self._set_controller_limits()
         self._call("motion_enable", api.motion_enable(enable=True))
@@ -250,8 +252,6 @@ class XArmRobot(Robot):
     def _set_controller_limits(self) -> None:
         """Reduced mode with the fence as TCP boundary and the joint limits by serial; read back."""
         api = self._api
-        own = serial_joint_limits(api.sn)
-        self.kin.narrow_limits(np.array([lo for lo, _ in own]), np.array([hi for _, hi in own]))
         cfg = self.config
         limits = ControllerLimits.build(cfg.fence_min, cfg.fence_max, self.kin.lower, self.kin.upper,
                                         cfg.max_tcp_speed, cfg.max_joint_speed)

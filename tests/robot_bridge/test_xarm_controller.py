@@ -320,6 +320,25 @@ def test_joint_ranges_by_serial_1305_narrow_ours_and_the_controllers():
         assert kin.limit_violations(np.array([0.0, 2.05, -1.0, 0.0, 1.0, 0.0]))  # fine by the URDF
 
 
+@pytest.mark.parametrize("sn, tight", [("XI130506B21C01", True), ("XI849906B21C01", True),
+                                      ("XI120406B21C01", False), ("XI850006B21C01", False)])
+@pytest.mark.parametrize("controller_limits", [True, False])
+def test_joint_limits_follow_the_serial(sn, tight, controller_limits):
+    """J2 up to 2.025 rad and J3 from -3.822 for serial digits [2:6] in 1305..8499 (the SDK's
+    `XCONF.Robot.JOINT_LIMITS[6][61305]`), our checks narrowed even without controller limits."""
+    kin = XArm6Kinematics()
+    urdf_j2_upper, urdf_j3_lower = kin.upper[1], kin.lower[2]
+    robot, _ = make(kin=kin, sn=sn, config=dict(controller_limits=controller_limits))
+    with robot:
+        if tight:
+            assert kin.upper[1] == pytest.approx(2.024581) and kin.lower[2] == pytest.approx(-3.822271)
+        else:
+            assert kin.upper[1] == pytest.approx(min(urdf_j2_upper, 2.094395))
+            assert kin.lower[2] == pytest.approx(max(urdf_j3_lower, -3.92699))
+        violates = bool(kin.limit_violations(np.array([0.0, 2.05, -1.0, 0.0, 1.0, 0.0])))
+        assert violates == (tight or urdf_j2_upper < 2.05)
+
+
 def test_old_firmware_is_refused():
     robot, _ = make(firmware=(1, 10, 9))
     with pytest.raises(RobotConfigurationError, match=r"mode 7 needs >= 1\.11\.0"):
