@@ -21,6 +21,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     dg.add_argument("--frames", type=int, default=30, help="frames per episode at 10 Hz (default 30)")
     dg.add_argument("--render", action="store_true", help="also render the stereo pair, depth, segmentation")
     dg.add_argument("--hd", action="store_true", help="render at 1280x720 instead of 640x360")
+    dg.add_argument("--layout", choices=("train", "test"), default="train",
+                    help="scene layout (default train): rope_sweeping's train scenes put the rope among the "
+                    "grains, its test scene (the one `pf sim` and the closed loop use) the rope on one side and "
+                    "the grains on the other; the other tasks have one scene for both")
     dg.add_argument("--no-progress", action="store_true", help="no progress bar")
     dg.set_defaults(func=_datagen)
 
@@ -63,7 +67,7 @@ def _datagen(args: argparse.Namespace) -> int:
     try:
         cfg = DatagenConfig(task=args.task, episodes=args.episodes, out=args.out, workers=args.workers,
                             seed=args.seed, frames=args.frames, render=args.render,
-                            width=1280 if args.hd else 640, height=720 if args.hd else 360)
+                            width=1280 if args.hd else 640, height=720 if args.hd else 360, layout=args.layout)
         man = generate(cfg, progress=not args.no_progress)
     except EpisodeFailures as exc:
         print(f"pf datagen: {exc}", file=sys.stderr)

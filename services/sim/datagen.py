@@ -42,6 +42,8 @@ class DatagenConfig:
         render: also render the stereo pair, depth and segmentation.
         width, height: render size.
         val_fraction, test_fraction: split sizes.
+        layout: the scene layout (``services.sim.tasks.LAYOUTS``; rope_sweeping's differ, the other
+            tasks have one scene for both and record no layout).
     """
 
     task: str
@@ -55,10 +57,13 @@ class DatagenConfig:
     height: int = 360
     val_fraction: float = 0.1
     test_fraction: float = 0.1
+    layout: str = "train"
 
     def __post_init__(self) -> None:
-        from services.sim.tasks import get_task
+        from services.sim.tasks import LAYOUTS, get_task
         get_task(self.task)  # raises ValueError naming the known tasks
+        if self.layout not in LAYOUTS:
+            raise ValueError(f"layout must be one of {', '.join(LAYOUTS)}, got {self.layout!r}")
         if self.episodes < 1:
             raise ValueError(f"episodes must be >= 1, got {self.episodes}")
         if self.workers < 1:
@@ -69,10 +74,15 @@ class DatagenConfig:
             raise ValueError(f"width/height must be >= 16, got {self.width}x{self.height}")
 
     def settings(self) -> dict:
-        """Settings that define the data (recorded in the manifest; a resume must match them)."""
-        return {"seed": self.seed, "frames": self.frames, "render": self.render, "width": self.width,
-                "height": self.height, "episodes": self.episodes, "val_fraction": self.val_fraction,
-                "test_fraction": self.test_fraction}
+        """Settings that define the data (recorded in the manifest; a resume must match them). The
+        layout is recorded for a task whose layouts differ, so other tasks' manifests stay as they were."""
+        from services.sim.tasks import get_task
+        out = {"seed": self.seed, "frames": self.frames, "render": self.render, "width": self.width,
+               "height": self.height, "episodes": self.episodes, "val_fraction": self.val_fraction,
+               "test_fraction": self.test_fraction}
+        if get_task(self.task).build_test is not None:
+            out["layout"] = self.layout
+        return out
 
 
 _RENDERER = None
@@ -81,14 +91,14 @@ _RENDERER = None
 def _work(job: tuple) -> dict:
     """Generate and write one episode (runs in a worker process)."""
     global _RENDERER
-    task, index, seed, folder, frames, render, width, height = job
+    task, index, seed, folder, frames, render, width, height, layout = job
     from services.sim.episode import EpisodeConfig, run_episode
     if render and _RENDERER is None:
         from services.sim.render import StereoRenderer
         _RENDERER = StereoRenderer(width=width, height=height)
     t0, c0 = time.perf_counter(), time.process_time()
     try:
-        ep, health = run_episode(task, seed, EpisodeConfig(frames=frames), renderer=_RENDERER if render else None)
+        ep, health = run_episode(task, seed, EpisodeConfig(frames=frames, layout=layout), renderer=_RENDERER if render else None)
     except (FloatingPointError, ValueError) as exc:  # a diverged simulation or an unplaceable layout
         return {"index": index, "seed": seed, "error": f"{type(exc).__name__}: {exc}"}
     name = ds.episode_filename(index)
@@ -156,7 +166,8 @@ def generate(cfg: DatagenConfig, progress: bool = True) -> dict:
     ds.write_manifest(folder, man)
     done = {e["file"] for e in man["episodes"] if (folder / e["file"]).exists()}
     man["episodes"] = [e for e in man["episodes"] if e["file"] in done]
-    jobs = [(cfg.task, i, episode_seed(cfg.seed, i), str(folder), cfg.frames, cfg.render, cfg.width, cfg.height)
+    jobs = [(cfg.task, i, episode_seed(cfg.seed, i), str(folder), cfg.frames, cfg.render, cfg.width, cfg.height,
+             cfg.layout)
             for i in range(cfg.episodes) if ds.episode_filename(i) not in done]
     log.info("%s: %d of %d episodes to generate in %s", cfg.task, len(jobs), cfg.episodes, folder)
     from tqdm import tqdm

@@ -131,6 +131,10 @@ class Perceived:
                              f"material {self.material.shape}")
 
 
+#: the layout of episode files written before layouts existed: their builders are today's ``test`` ones
+LEGACY_LAYOUT = "test"
+
+
 @dataclasses.dataclass
 class Episode:
     """One recorded episode at one frame per control period.
@@ -150,6 +154,9 @@ class Episode:
         generator_version: version string of the generator.
         render: optional rendered stereo data.
         perceived: optional perception output.
+        layout: the scene layout the episode was built from (``services.sim.tasks.LAYOUTS``);
+            files written before layouts existed lack the attribute and read as ``test``, the
+            layout whose builder is the one that made them.
     """
 
     task: str
@@ -166,6 +173,7 @@ class Episode:
     generator_version: str = GENERATOR_VERSION
     render: Render | None = None
     perceived: Perceived | None = None
+    layout: str = "train"
 
     def __post_init__(self) -> None:
         if not self.task:
@@ -257,6 +265,8 @@ def write_episode(path: str | os.PathLike, ep: Episode) -> Path:
             f.attrs["generator_version"] = ep.generator_version
             f.attrs["n_arms"] = ep.n_arms
             f.attrs["objects_json"] = json.dumps(ep.objects)
+            if ep.layout != LEGACY_LAYOUT:  # a task with one layout writes the files it always wrote
+                f.attrs["layout"] = ep.layout
             f.create_dataset("particles/points", data=ep.points)
             f.create_dataset("particles/material", data=ep.material)
             f.create_dataset("particles/object_id", data=ep.object_id)
@@ -323,7 +333,8 @@ def read_episode(path: str | os.PathLike, render: bool = True) -> Episode:
                 tool_points=f["tool/points"][()], tool_arm=f["tool/arm"][()],
                 actions=f["actions"][()], ee_pose=f["ee/pose"][()],
                 frame_period=float(f.attrs["frame_period"]),
-                generator_version=str(f.attrs["generator_version"]), render=rend, perceived=perc)
+                generator_version=str(f.attrs["generator_version"]), render=rend, perceived=perc,
+                layout=str(f.attrs.get("layout", LEGACY_LAYOUT)))
         except KeyError as e:
             raise ValueError(f"{path}: missing field {e}") from e
         if int(f.attrs["n_arms"]) != ep.n_arms:

@@ -12,8 +12,8 @@ import os
 
 import numpy as np
 
-from services.sim.dataset import FRAME_PERIOD, GENERATOR_VERSION, Episode
-from services.sim.tasks import get_task
+from services.sim.dataset import FRAME_PERIOD, GENERATOR_VERSION, LEGACY_LAYOUT, Episode
+from services.sim.tasks import LAYOUTS, get_task
 from services.sim.world import TABLE_CENTER, TABLE_HALF, World
 
 log = logging.getLogger(__name__)
@@ -29,14 +29,18 @@ class EpisodeConfig:
     Attributes:
         frames: recorded frames T (T - 1 actions).
         check: compute the physics health figures (penetration, strain) every frame.
+        layout: the scene layout (``services.sim.tasks.LAYOUTS``).
     """
 
     frames: int = 30
     check: bool = True
+    layout: str = "train"
 
     def __post_init__(self) -> None:
         if self.frames < 2:
             raise ValueError(f"frames must be >= 2, got {self.frames}")
+        if self.layout not in LAYOUTS:
+            raise ValueError(f"layout must be one of {', '.join(LAYOUTS)}, got {self.layout!r}")
 
 
 @dataclasses.dataclass
@@ -48,17 +52,19 @@ class Health:
     off_table: int = 0
 
 
-def make_world(task: str, seed: int, board: bool = False) -> tuple[World, object, np.random.Generator]:
+def make_world(task: str, seed: int, board: bool = False,
+               layout: str = "train") -> tuple[World, object, np.random.Generator]:
     """Build, settle (cached where the task allows) and prepare a task's world for ``seed``.
 
     ``board``: with the ChArUco calibration board on the first arm's tool (`pf calibrate`).
+    ``layout``: the scene layout (``services.sim.tasks.LAYOUTS``).
 
     Returns:
         (world, policy, rng) with the policy reset (tools placed, grasps made).
     """
     t = get_task(task)
     rng = np.random.default_rng(seed)
-    spec = t.build(rng)
+    spec = t.scene(rng, layout)
     if board:
         spec = dataclasses.replace(spec, xml=board_xml(spec.xml, spec.tools[0].body))
     world = World(spec)
@@ -117,7 +123,7 @@ def run_episode(task: str, seed: int, config: EpisodeConfig | None = None, rende
         (episode, health).
     """
     cfg = config or EpisodeConfig()
-    world, policy, rng = make_world(task, seed)
+    world, policy, rng = make_world(task, seed, layout=cfg.layout)
     T = cfg.frames
     N, M, K = len(world.material), len(world.tool_arm), world.n_arms
     points = np.empty((T, N, 3), np.float32)
@@ -142,5 +148,6 @@ def run_episode(task: str, seed: int, config: EpisodeConfig | None = None, rende
     render = renderer.stack(frames) if renderer is not None else None
     ep = Episode(task=task, seed=seed, points=points, material=world.material, object_id=world.object_id,
                  objects=world.spec.objects, tool_points=tool, tool_arm=world.tool_arm, actions=actions,
-                 ee_pose=ee, frame_period=FRAME_PERIOD, generator_version=GENERATOR_VERSION, render=render)
+                 ee_pose=ee, frame_period=FRAME_PERIOD, generator_version=GENERATOR_VERSION, render=render,
+                 layout=cfg.layout if get_task(task).build_test is not None else LEGACY_LAYOUT)
     return ep, health

@@ -226,3 +226,87 @@ class BimanualRopePolicy:
             n = max(1, int(np.ceil(np.linalg.norm(goals - pos, axis=1).max() / speed)))
             self._queue.extend([((goals - pos) / n).reshape(-1)] * n)
         return self._queue.popleft().astype(np.float32)
+
+
+@dataclasses.dataclass
+class SweepRopePolicy:
+    """Two grippers sweep a held rope across the table, through the grains (rope_sweeping's data).
+
+    Each sweep moves the rope about along its own normal (within ``turn`` rad), towards the side of
+    it that holds more of object ``target_id``'s particles within the rope's span (the other side
+    about one sweep in seven), ``reach`` metres, turning the rope by up to ``twist`` rad and drawing a new
+    gripper spread within ``spread`` fractions of its length; the grippers stay low (``z``) so the
+    whole rope touches the table. A rope that wandered more than ``leash`` from the grains' centroid
+    sweeps back towards it. So the rope drives into the grains in most windows, from either layout:
+    among them (train) or beside them (test).
+
+    Attributes:
+        flex: rope flex name; ``ends``: its two end vertex indices.
+        rope_length: rest length (m).
+        target_id: object id of what the rope should sweep.
+        z: (lo, hi) gripper height (m).
+        speed: (lo, hi) m per control period.
+        spread, reach, turn, twist, leash: as above.
+    """
+
+    flex: str
+    ends: tuple[int, int]
+    rope_length: float
+    target_id: int
+    z: tuple[float, float] = (0.005, 0.012)
+    speed: tuple[float, float] = (0.017, 0.02)
+    spread: tuple[float, float] = (0.88, 0.97)
+    reach: tuple[float, float] = (0.10, 0.18)
+    turn: float = 0.5
+    twist: float = 0.1
+    leash: float = 0.12
+
+    def __post_init__(self) -> None:
+        if self.rope_length <= 0:
+            raise ValueError(f"rope_length must be > 0, got {self.rope_length}")
+        self._queue: collections.deque = collections.deque()
+
+    def reset(self, world: World, rng: np.random.Generator) -> None:
+        world.grasp(0, self.flex, self.ends[0])
+        world.grasp(1, self.flex, self.ends[1])
+
+    def _direction(self, pos: np.ndarray, grains: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+        """(3,) unit sweep direction in the table plane from tool positions (2, 3) and grains (G, 3)."""
+        mid = pos.mean(0)
+        to_centre = grains.mean(0) - mid
+        to_centre[2] = 0.0
+        if np.linalg.norm(to_centre) > self.leash:
+            a = np.arctan2(to_centre[1], to_centre[0])
+        else:
+            axis = (pos[0] - pos[1])[:2]
+            axis /= max(np.linalg.norm(axis), 1e-9)
+            normal = np.array([-axis[1], axis[0]])
+            rel = grains[:, :2] - mid[:2]
+            span = np.abs(rel @ axis) < 0.5 * np.linalg.norm(pos[0, :2] - pos[1, :2])
+            ahead = rel @ normal
+            sign = 1.0 if (span & (ahead > 0)).sum() >= (span & (ahead < 0)).sum() else -1.0
+            if rng.random() < 0.15:
+                sign = -sign
+            a = np.arctan2(sign * normal[1], sign * normal[0])
+        a += rng.uniform(-self.turn, self.turn)
+        return np.array([np.cos(a), np.sin(a), 0.0])
+
+    def act(self, world: World, rng: np.random.Generator) -> np.ndarray:
+        if not self._queue:
+            pos = world.tool_pos()  # (2, 3)
+            d = self._direction(pos, world.particles()[world.object_id == self.target_id], rng)
+            goal_mid = pos.mean(0) + d * rng.uniform(*self.reach)
+            # the rope turned by up to `twist`, keeping the arms' order along it so it never crosses itself
+            axis = pos[0] - pos[1]
+            axis[2] = 0.0
+            axis /= max(np.linalg.norm(axis), 1e-9)
+            c, s = np.cos(tw := rng.uniform(-self.twist, self.twist)), np.sin(tw)
+            side = np.array([c * axis[0] - s * axis[1], s * axis[0] + c * axis[1], 0.0])
+            half = 0.5 * self.rope_length * rng.uniform(*self.spread)
+            goals = np.stack([goal_mid + side * half, goal_mid - side * half])
+            goals[:, 2] = rng.uniform(*self.z, size=2)
+            goals = _clip(goals)
+            speed = rng.uniform(*self.speed)
+            n = max(1, int(np.ceil(np.linalg.norm(goals - pos, axis=1).max() / speed)))
+            self._queue.extend([((goals - pos) / n).reshape(-1)] * n)
+        return self._queue.popleft().astype(np.float32)

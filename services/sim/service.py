@@ -98,7 +98,8 @@ class SimService(Service):
         super().__init__(bus, settings.stats_period)
         self.settings = settings
         self.lock = threading.RLock()
-        self.sim = Simulator(settings.task, settings.seed, settings.max_step, board=settings.calibration_board)
+        self.sim = Simulator(settings.task, settings.seed, settings.max_step, board=settings.calibration_board,
+                             layout=settings.layout)
         self.paused = settings.paused
         self.rate = settings.real_time_factor
         self.controls: queue.Queue[PendingQuery] = queue.Queue(maxsize=64)

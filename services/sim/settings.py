@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from typing import Literal
+
 from pydantic import Field, field_validator
 
 from services.common import keys
@@ -17,6 +19,9 @@ class SimSettings(ServiceSettings):
     task: str = Field("box_pushing", description=f"task: {', '.join(TASK_NAMES)}")
     scene: str = Field("default", description="scene name (the <scene> key chunk)")
     seed: int = Field(0, description="episode seed of the initial world")
+    layout: Literal["train", "test"] = Field("test", description="scene layout: test (default), the unseen scene "
+                                             "the robot is judged in; train, the scenes datasets come from "
+                                             "(rope_sweeping: the rope among the grains; the other tasks have one)")
     real_time_factor: float = Field(1.0, description="simulated seconds per wall-clock second "
                                     "(large: as fast as possible)")
     paused: bool = Field(False, description="start paused (advance with the `step` control)")

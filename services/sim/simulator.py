@@ -54,13 +54,22 @@ class Simulator:
         task: task name.
         seed: episode seed of the first world.
         max_step: the longest tool displacement per control period (m); longer ones are clipped.
+        layout: the scene layout (``services.sim.tasks.LAYOUTS``); the world the robot works in is
+            the ``test`` one (rope_sweeping: the rope on one side, the grains on the other), datasets
+            are generated from ``train``.
+
+    Two grippers holding a rope's ends are kept at most the scene's ``max_spread`` apart (a command
+    that would pull them further moves their midpoint as asked and shortens their spread), as the
+    rope would stop a real pair of arms or slip out of their fingers.
     """
 
-    def __init__(self, task: str, seed: int = 0, max_step: float = 0.05, board: bool = False):
+    def __init__(self, task: str, seed: int = 0, max_step: float = 0.05, board: bool = False,
+                 layout: str = "test"):
         if max_step <= 0:
             raise ValueError(f"max_step must be > 0, got {max_step}")
         self.max_step = max_step
         self.board = board
+        self.layout = layout
         self.frame = 0
         self.load(task, seed)
 
@@ -72,12 +81,13 @@ class Simulator:
             raise ValueError(f"unknown state {state!r}; known: {', '.join(NAMED_STATES)}")
         if state == "demo" and task != "box_pushing":
             raise ValueError("state 'demo' exists for box_pushing only")
-        world, _, _ = make_world(task, seed, board=self.board)
+        world, _, _ = make_world(task, seed, board=self.board, layout=self.layout)
         if state == "demo":
             _demo_layout(world)
         self.world, self.task, self.seed, self.state_name = world, task, int(seed), state or "initial"
         self.motions = [ArmMotion() for _ in range(world.n_arms)]
         self.frame = 0
+        self.spread_limited = 0
         log.info("loaded %s seed %d (%s): %d particles, %d arm(s)", task, seed, self.state_name,
                  len(world.material), world.n_arms)
 
@@ -164,7 +174,30 @@ class Simulator:
             lo = np.minimum(COMMAND_LO, pos[i])
             hi = np.maximum(COMMAND_HI, pos[i])
             out[i] = np.clip(pos[i] + out[i], lo, hi) - pos[i]
-        return out.reshape(-1)
+        return self._within_spread(pos, out).reshape(-1)
+
+    def _within_spread(self, pos: np.ndarray, out: np.ndarray) -> np.ndarray:
+        """(K, 3) displacements ``out`` from tool positions ``pos`` with the two grippers holding a
+        rope no further apart than the scene's ``max_spread`` (in xy; the midpoint moves as asked), or
+        than they are now if that is further (a rope starts straight: its ends may only come closer).
+        The straight path between two such positions stays within it too (the norm is convex)."""
+        limit = self.world.spec.meta.get("max_spread")
+        w = self.world
+        if limit is None or len(out) != 2 or not all(g >= 0 and w.data.eq_active[g] for g in w.grasp_ids):
+            return out
+        end = pos + out
+        sep = end[0, :2] - end[1, :2]
+        dist = float(np.linalg.norm(sep))
+        limit = max(limit, float(np.linalg.norm(pos[0, :2] - pos[1, :2])))
+        if dist <= limit + 1e-9:
+            return out
+        mid = end[:, :2].mean(0)
+        end[0, :2], end[1, :2] = mid + sep * (limit / dist / 2), mid - sep * (limit / dist / 2)
+        self.spread_limited += 1
+        if self.spread_limited in (1, 10, 100, 1000):
+            log.info("grippers held %.0f cm apart at most (the rope is %.0f cm): %d command(s) shortened",
+                     limit * 100, self.world.spec.meta["length"] * 100, self.spread_limited)
+        return end - pos
 
     def step(self) -> np.ndarray:
         """Advance one control period; returns the (3 K,) action applied."""

@@ -19,11 +19,19 @@ import numpy as np
 
 from services.sim import mjcf
 from services.sim.dataset import CLOTH, GRANULAR, RIGID, ROPE
-from services.sim.policies import BimanualRopePolicy, GraspMovePolicy, PushPolicy
+from services.sim.policies import BimanualRopePolicy, GraspMovePolicy, PushPolicy, SweepRopePolicy
 from services.sim.world import SceneSpec, ToolSpec, Tracker, World, chain_linear, grid_bilinear
 
 PILE_VARIANTS = 16
 ROPE_SPACING = 0.015        # m between rope vertices (must exceed twice the radius)
+#: two grippers holding a rope's ends stay at most this fraction of its length apart: pulling them
+#: further would tear a real rope (or pull it out of the fingers); in MuJoCo the stiff edge constraints
+#: fight the grasps and fling the grains it touches metres away in one step (`Simulator` enforces it)
+ROPE_MAX_SPREAD = 0.98
+#: scene layouts: ``train`` the scenes datasets are generated from, ``test`` the unseen scene the
+#: closed loop is judged in (the paper's rope sweeping trains with the rope among the grains and tests
+#: with the rope on one side, the grains on the other); a task with one layout uses it for both
+LAYOUTS = ("train", "test")
 OBJ_LO = np.array([0.36, -0.12])   # region where objects are spawned (m)
 OBJ_HI = np.array([0.56, 0.12])
 
@@ -38,6 +46,8 @@ class Task:
         build: rng -> SceneSpec.
         policy: (spec, rng) -> policy with ``reset(world, rng)`` and ``act(world, rng)``.
         prepare: optional (world, spec, rng) -> None run after settling (per-episode transforms).
+        build_test: rng -> SceneSpec of the ``test`` layout, where it differs from ``build``'s (the
+            ``train`` layout).
     """
 
     name: str
@@ -45,6 +55,13 @@ class Task:
     build: Callable[[np.random.Generator], SceneSpec]
     policy: Callable[[SceneSpec, np.random.Generator], object]
     prepare: Callable[[World, SceneSpec, np.random.Generator], None] | None = None
+    build_test: Callable[[np.random.Generator], SceneSpec] | None = None
+
+    def scene(self, rng: np.random.Generator, layout: str = "train") -> SceneSpec:
+        """The scene of ``layout`` (``LAYOUTS``) drawn from ``rng``."""
+        if layout not in LAYOUTS:
+            raise ValueError(f"unknown layout {layout!r}; known: {', '.join(LAYOUTS)}")
+        return (self.build_test or self.build)(rng) if layout == "test" else self.build(rng)
 
 
 # -- shared pieces ------------------------------------------------------------------------------------------------
@@ -265,16 +282,20 @@ def build_rope_maneuver(rng: np.random.Generator) -> SceneSpec:
                      [{"id": 1, "name": "rope", "material": ROPE}, {"id": 2, "name": "box", "material": RIGID}],
                      [_rope_trackers(1, n, 150), Tracker(2, RIGID, "body", name="box",
                                                          local=mjcf.box_surface_points(half, 150, rng))],
-                     tools, settle_s=0.1, meta={"rope_vertices": n, "length": length, "target_id": 2})
+                     tools, settle_s=0.1, meta={"rope_vertices": n, "length": length, "target_id": 2,
+                                                "max_spread": ROPE_MAX_SPREAD * length})
 
 
-def build_rope_sweeping(rng: np.random.Generator) -> SceneSpec:
-    frag, n, _, centre, yaw, length = _held_rope(rng)
-    normal = _yaw_dir(yaw + np.pi / 2) * (1 if rng.random() < 0.5 else -1)
-    radius = rng.uniform(0.004, 0.005)
-    along = _yaw_dir(yaw)
-    # grains scattered in a patch in front of the rope
-    local = _scatter(rng, 100, radius, [-0.35 * length, 0.04], [0.35 * length, 0.16], 0.0)
+#: rope_sweeping's train layout: grains this far (m) on each side of the rope, along 1.1x its length
+SWEEP_TRAIN_REACH = 0.065
+#: and none in a band this wide (m, each side of the centreline beyond the rope's and grain's radii)
+SWEEP_TRAIN_GAP = 0.003
+
+
+def _sweeping_scene(rng: np.random.Generator, frag: str, n: int, centre: np.ndarray, length: float,
+                    radius: float, local: np.ndarray, along: np.ndarray, normal: np.ndarray) -> SceneSpec:
+    """The rope_sweeping scene: the held rope ``frag`` and grains at ``local`` (G, 2: along the rope,
+    along ``normal``) around its ``centre``."""
     grains = centre + local[:, :1] * along + local[:, 1:2] * normal
     grains[:, 2] = radius + 0.0005
     grip_xml, eqs, tools = _two_grippers(n)
@@ -284,12 +305,43 @@ def build_rope_sweeping(rng: np.random.Generator) -> SceneSpec:
                      [{"id": 1, "name": "rope", "material": ROPE}, {"id": 2, "name": "grains", "material": GRANULAR}],
                      [_rope_trackers(1, n, 150), Tracker(2, GRANULAR, "bodies", bodies=tuple(
                          f"g{i}" for i in range(len(grains))))],
-                     tools, settle_s=0.1, meta={"rope_vertices": n, "length": length, "target_id": 2})
+                     tools, settle_s=0.1, meta={"rope_vertices": n, "length": length, "target_id": 2,
+                                                "max_spread": ROPE_MAX_SPREAD * length})
+
+
+def build_rope_sweeping(rng: np.random.Generator) -> SceneSpec:
+    """The train layout (the paper's training scenes): the rope among the grains, grains on both sides
+    of it and past its ends, so that a sweep in any direction across the rope moves some."""
+    frag, n, rope_radius, centre, yaw, length = _held_rope(rng)
+    normal = _yaw_dir(yaw + np.pi / 2)
+    radius = rng.uniform(0.004, 0.005)
+    gap = rope_radius + radius + SWEEP_TRAIN_GAP
+    # both sides of the rope: scatter on one side of the band, then flip a random half across it
+    local = _scatter(rng, 100, radius, [-0.55 * length, 0.0], [0.55 * length, SWEEP_TRAIN_REACH - gap], 0.0)
+    side = np.where(rng.random(len(local)) < 0.5, -1.0, 1.0)
+    local = np.stack([local[:, 0], side * (local[:, 1] + gap)], 1)
+    # the flip can bring two grains of opposite sides together only across the band, which is wider than a grain
+    return _sweeping_scene(rng, frag, n, centre, length, radius, local, _yaw_dir(yaw), normal)
+
+
+def build_rope_sweeping_test(rng: np.random.Generator) -> SceneSpec:
+    """The test layout (the paper's unseen scene, and every rope_sweeping world before layouts): the
+    rope on one side, the grains in a patch on the other, 4-16 cm in front of it."""
+    frag, n, _, centre, yaw, length = _held_rope(rng)
+    normal = _yaw_dir(yaw + np.pi / 2) * (1 if rng.random() < 0.5 else -1)
+    radius = rng.uniform(0.004, 0.005)
+    local = _scatter(rng, 100, radius, [-0.35 * length, 0.04], [0.35 * length, 0.16], 0.0)
+    return _sweeping_scene(rng, frag, n, centre, length, radius, local[:, :2], _yaw_dir(yaw), normal)
 
 
 def _bimanual_policy(spec: SceneSpec, rng: np.random.Generator) -> BimanualRopePolicy:
     n = spec.meta["rope_vertices"]
     return BimanualRopePolicy("rope", (0, n - 1), spec.meta["length"], spec.meta["target_id"])
+
+
+def _sweep_policy(spec: SceneSpec, rng: np.random.Generator) -> SweepRopePolicy:
+    n = spec.meta["rope_vertices"]
+    return SweepRopePolicy("rope", (0, n - 1), spec.meta["length"], spec.meta["target_id"])
 
 
 TASKS: dict[str, Task] = {t.name: t for t in (
@@ -299,7 +351,8 @@ TASKS: dict[str, Task] = {t.name: t for t in (
     Task("cloth", (CLOTH,), build_cloth, _cloth_policy),
     Task("cloth_gathering", (CLOTH, GRANULAR), build_cloth_gathering, _gather_policy),
     Task("rope_maneuver", (ROPE, RIGID), build_rope_maneuver, _bimanual_policy),
-    Task("rope_sweeping", (ROPE, GRANULAR), build_rope_sweeping, _bimanual_policy),
+    Task("rope_sweeping", (ROPE, GRANULAR), build_rope_sweeping, _sweep_policy,
+         build_test=build_rope_sweeping_test),
 )}
 
 
