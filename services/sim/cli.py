@@ -1,4 +1,4 @@
-"""`pf datagen`, `pf data check|show` and `pf sim` (the simulated world as a service)."""
+"""`pf datagen`, `pf data check|show|stats` and `pf sim` (the simulated world as a service)."""
 
 from __future__ import annotations
 
@@ -24,7 +24,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     dg.add_argument("--no-progress", action="store_true", help="no progress bar")
     dg.set_defaults(func=_datagen)
 
-    data = sub.add_parser("data", help="inspect a dataset: check, show", description="Dataset tools")
+    data = sub.add_parser("data", help="inspect a dataset: check, show, stats", description="Dataset tools")
     data_sub = data.add_subparsers(dest="data_command", metavar="COMMAND", required=True)
     check = data_sub.add_parser("check", help="verify checksums and array shapes of a dataset",
                                 description="Verify every episode listed in manifest.json: present, SHA-256 "
@@ -39,6 +39,15 @@ def register(sub: argparse._SubParsersAction) -> None:
     show.add_argument("--episodes", type=int, default=4, help="episodes (rows) to draw (default 4)")
     show.add_argument("--frames", type=int, default=5, help="frames (columns) per episode (default 5)")
     show.set_defaults(func=_show)
+    stats = data_sub.add_parser("stats", help="share of k-step windows in which each material moves",
+                                description="Per material, the share of k-step windows (all splits and per "
+                                "split) in which its centroid moves more than 5 mm between the window's first "
+                                "and last frame, with the window counts. Reads particles/points and "
+                                "particles/material only.")
+    stats.add_argument("dir", help="dataset folder")
+    stats.add_argument("--k", type=int, default=5, help="window length in steps (default 5, as pf eval)")
+    stats.add_argument("--json", action="store_true", help="print JSON instead of the table")
+    stats.set_defaults(func=_stats)
 
     from services.common.service import add_service_command
 
@@ -86,6 +95,19 @@ def _check(args: argparse.Namespace) -> int:
     man = load_manifest(args.dir)
     splits = {s: sum(e["split"] == s for e in man["episodes"]) for s in ("train", "val", "test")}
     print(f"ok: {len(man['episodes'])} episodes of {man['task']} ({splits}), checksums and shapes verified")
+    return 0
+
+
+def _stats(args: argparse.Namespace) -> int:
+    import json
+
+    from services.sim.stats import dataset_stats, stats_table
+    try:
+        stats = dataset_stats(args.dir, k=args.k)
+    except (FileNotFoundError, ValueError, KeyError, OSError) as exc:
+        print(f"pf data stats: {exc}", file=sys.stderr)
+        return 2
+    print(json.dumps(stats, indent=1) if args.json else stats_table(stats), end="\n" if args.json else "")
     return 0
 
 

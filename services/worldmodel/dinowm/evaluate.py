@@ -14,6 +14,9 @@ Two references come with it, on the same windows and through the same lifting: `
 perception error) and ``lifted_no_motion`` (the lifted start frame kept: "nothing moves" as an
 image model sees it).
 
+Each window's per-material centroid shifts and errors (``interaction.lifted_window_motion``) are
+gathered too, for ``pf eval``'s interaction section.
+
 Legend: W windows, k steps, P lifted slots, N true particles.
 """
 
@@ -30,6 +33,7 @@ from services.sim import dataset as ds
 from services.worldmodel.dinowm.frames import ensure_frames, read_camera, read_frames
 from services.worldmodel.dinowm.lift import Lifted, Lifter, carry_absent
 from services.worldmodel.dinowm.train import frame_spec, proprio_of
+from services.worldmodel.evaluation.interaction import lifted_window_motion
 from services.worldmodel.evaluation.metrics import EvalConfig, summarize, window_starts
 
 log = logging.getLogger(__name__)
@@ -61,7 +65,8 @@ def evaluate_episodes(wm, paths: list[Path], cfg: EvalConfig, data_dir: str | Pa
     """Per-window, per-step errors of a DINO-WM over the episodes (of ``data_dir``'s test split).
 
     Returns:
-        (errors: dict of (W, k) arrays for ``LIFT_METRICS`` plus ``episode`` and ``start`` (W,),
+        (errors: dict of (W, k) arrays for ``LIFT_METRICS`` plus ``episode`` and ``start`` (W,) and the
+        ``interaction.motion_key`` arrays,
         extra: {"lifted_truth": summary, "lifted_no_motion": summary, "lift": counters}).
     """
     from tqdm import tqdm
@@ -108,6 +113,9 @@ def evaluate_episodes(wm, paths: list[Path], cfg: EvalConfig, data_dir: str | Pa
                 target = ep.points[t0 + 1:t0 + cfg.k + 1]
                 for key, v in cloud_errors(clouds, target).items():
                     err[key][row] = v
+                for key, v in lifted_window_motion(ep.points[t0], target, ep.material, true_lifts[t0],
+                                                   clouds).items():
+                    parts.setdefault(key, []).append(v)
                 for key, v in cloud_errors(true_lifts[t0 + 1:t0 + cfg.k + 1], target).items():
                     truth_err[key][row] = v
                 for key, v in cloud_errors([true_lifts[t0]] * cfg.k, target).items():

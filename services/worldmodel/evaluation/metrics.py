@@ -118,13 +118,22 @@ def episode_rollouts(wm, ep: ds.Episode, cfg: EvalConfig) -> tuple[np.ndarray, t
     return np.asarray(starts), torch.cat(preds), torch.cat(truths)
 
 
-def evaluate_episodes(wm, paths: list[Path], cfg: EvalConfig, progress: bool = False) -> dict[str, np.ndarray]:
+def evaluate_episodes(wm, paths: list[Path], cfg: EvalConfig, progress: bool = False,
+                      interaction: bool = False) -> dict[str, np.ndarray]:
     """Per-window, per-step errors of ``wm`` over all windows of the episode files.
 
+    Args:
+        interaction: also gather each material's per-window centroid shifts and errors
+            (``interaction.window_motion``) from the same rollouts.
+
     Returns:
-        dict of (W, k) arrays (keys ``METRICS``) plus ``episode`` (W,) and ``start`` (W,).
+        dict of (W, k) arrays (keys ``METRICS``) plus ``episode`` (W,) and ``start`` (W,), and with
+        ``interaction`` the ``motion/<code>/<field>`` arrays (reduced by
+        ``interaction.summarize_interaction``).
     """
     from tqdm import tqdm
+
+    from services.worldmodel.evaluation.interaction import window_motion
 
     parts: dict[str, list[np.ndarray]] = {key: [] for key in (*METRICS, "episode", "start")}
     for i, path in enumerate(tqdm(paths, desc=f"eval {wm.name}", disable=not progress, leave=False)):
@@ -135,6 +144,9 @@ def evaluate_episodes(wm, paths: list[Path], cfg: EvalConfig, progress: bool = F
             continue
         for key, v in step_errors(pred, truth).items():
             parts[key].append(v)
+        if interaction:
+            for key, v in window_motion(ep.points[starts], pred, truth, ep.material).items():
+                parts.setdefault(key, []).append(v)
         parts["episode"].append(np.full(len(starts), i))
         parts["start"].append(starts)
     if not parts["start"]:

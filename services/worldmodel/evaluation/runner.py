@@ -29,8 +29,9 @@ import torch
 from services.sim import dataset as ds
 from services.worldmodel.evaluation import plots
 from services.worldmodel.evaluation.attention import attention_map
+from services.worldmodel.evaluation.interaction import materials_in, summarize_interaction
 from services.worldmodel.evaluation.metrics import EvalConfig, NoMotion, episode_rollouts, evaluate_episodes, summarize
-from services.worldmodel.evaluation.table import method_labels, results_table
+from services.worldmodel.evaluation.table import MULTI_MATERIAL, interaction_table, method_labels, results_table
 
 log = logging.getLogger(__name__)
 
@@ -55,10 +56,16 @@ def display_window(paths: list[Path], k: int) -> tuple[Path, int]:
     return best[0], best[1]
 
 
-def write_table(out: Path, results: list[dict]) -> Path:
-    """``table.md`` with the one-step and the k-step tables of ``results``."""
+def write_table(out: Path, results: list[dict], interaction_tasks: tuple[str, ...] | None = None) -> Path:
+    """``table.md`` with the one-step and the k-step tables of ``results``, then the interaction
+    section (``table.interaction_table``) of the tasks in ``interaction_tasks`` (None = every task)
+    when their results hold interaction figures: results without them give the two tables alone,
+    byte for byte as before the section existed."""
     text = ("## One-step prediction\n\n" + results_table(results, "step1")
             + "\n## k-step rollout (mean over steps 1..k)\n\n" + results_table(results, "rollout"))
+    section = interaction_table(results, interaction_tasks)
+    if section:
+        text += "\n## Interaction (each material on the windows where it moves)\n\n" + section
     path = out / "table.md"
     path.write_text(text)
     return path
@@ -116,8 +123,10 @@ def run_eval(task: str, data: str | Path, checkpoints: list[str | Path], out: st
 
             errors, extra = evaluate_frames(wm, paths, cfg, data, task, progress=progress)
         else:
-            errors = evaluate_episodes(wm, paths, cfg, progress=progress)
+            errors = evaluate_episodes(wm, paths, cfg, progress=progress, interaction=True)
         summary = summarize(errors)
+        if materials_in(errors):
+            extra["interaction"] = summarize_interaction(errors)
         log.info("%s on %s: one-step MSE %.3g CD %.4g CD+HD %.4g (%d windows, %.1f s)", wm.name, task,
                  summary["step1"].get("mse", float("nan")), summary["step1"]["cd"], summary["step1"]["cd_hd"],
                  summary["windows"], time.perf_counter() - t0)
@@ -126,8 +135,9 @@ def run_eval(task: str, data: str | Path, checkpoints: list[str | Path], out: st
                        "train_config": wm.meta.get("train_config") or {},
                        "eval_s": round(time.perf_counter() - t0, 3), "metrics": summary, **extra})
         wms.append(wm)
-    reference = {"name": NoMotion.name, "kind": NoMotion.kind,
-                 "metrics": summarize(evaluate_episodes(NoMotion(), paths, cfg))}
+    still = evaluate_episodes(NoMotion(), paths, cfg, interaction=True)
+    reference = {"name": NoMotion.name, "kind": NoMotion.kind, "metrics": summarize(still),
+                 "interaction": summarize_interaction(still)}
     results = {"task": task, "split": "test", "data": str(data.resolve()), "manifest_sha256": sha,
                "generator_version": manifest["generator_version"], "episodes": len(paths), "k": cfg.k,
                "stride": cfg.stride, "models": models, "reference": reference,
@@ -205,4 +215,4 @@ def merge_tables(folders: list[str | Path], out: str | Path) -> Path:
     out.mkdir(parents=True, exist_ok=True)
     results = load_results(folders)
     (out / "results_all.json").write_text(json.dumps(results, indent=1) + "\n")
-    return write_table(out, results)
+    return write_table(out, results, MULTI_MATERIAL)

@@ -180,8 +180,17 @@ def results_table(results: list[dict], summary: str = "step1", digits_note: bool
 
 
 def parse_table(text: str) -> dict[tuple[str, str, str], float]:
-    """Read a table written by ``results_table`` back: ``(metric key, method, task) -> value``."""
-    rows = [ln for ln in text.splitlines() if ln.startswith("|")]
+    """Read a table written by ``results_table`` back: ``(metric key, method, task) -> value``.
+
+    Reads up to the next ``## `` heading after the table, so a ``table.md`` section that ends in
+    the interaction section reads as its metric table alone.
+    """
+    rows = []
+    for ln in text.splitlines():
+        if ln.startswith("## ") and rows:
+            break
+        if ln.startswith("|"):
+            rows.append(ln)
     tasks = [h.strip().rstrip(" *") for h in rows[0].strip("|").split("|")[2:]]
     titles = {title: key for key, title in TABLE_METRICS}
     out: dict[tuple[str, str, str], float] = {}
@@ -194,3 +203,76 @@ def parse_table(text: str) -> dict[tuple[str, str, str], float]:
             if c != "–":
                 out[(metric, cols[1], t)] = float(c)
     return out
+
+
+INTERACTION_METRICS = (("captured", "captured ↑"), ("captured_median", "median captured ↑"),
+                       ("below_no_motion", "CD+HD below no motion ↑"))
+
+
+def _interaction_cell(key: str, value: float | None) -> str:
+    if value is None:
+        return "–"
+    return f"{100 * value:.1f} %" if key == "below_no_motion" else f"{value:.3f}"
+
+
+def interaction_table(results: list[dict], tasks: tuple[str, ...] | None = None) -> str:
+    """The interaction section (``interaction.summarize_interaction`` figures): one column per task
+    and material, rows method; "" when no result of ``tasks`` (None = every task) holds them.
+
+    Blocks: captured (ratio of sums), its per-window median, and the CD+HD on that material below
+    "nothing moves" (a percentage); the best (highest) per column in bold; a last row gives the
+    moving windows of each column out of all its windows. "Nothing moves" scores 0 on all three and
+    has no row. A model scored without interaction figures (results written before them) gets dashes.
+    """
+    by_task = combine_by_task(results)
+    chosen = [t for t in task_order(by_task) if tasks is None or t in tasks]
+    tagged = {k for r in by_task.values() for k, n in Counter(m["kind"] for m in r["models"]).items() if n > 1}
+    cols: list[tuple[str, str]] = []  # (task, material name)
+    cells: dict[tuple[str, tuple[str, str]], dict] = {}  # (label, column) -> material figures
+    counts: dict[tuple[str, str], dict] = {}
+    labels: list[str] = []
+    thresholds = set()
+    for t in chosen:
+        r = by_task[t]
+        entries = [r["reference"]] if "interaction" in r.get("reference", {}) else []
+        entries += [m for m in r["models"] if "interaction" in m]
+        if not entries:
+            continue
+        for e in entries:
+            thresholds.add(e["interaction"]["threshold_m"])
+            for name, fig in e["interaction"]["materials"].items():
+                if (t, name) not in cols:
+                    cols.append((t, name))
+                counts.setdefault((t, name), fig)
+        for label, m in zip(method_labels(r["models"], tagged), r["models"]):
+            if label not in labels:
+                labels.append(label)
+            for name, fig in m.get("interaction", {}).get("materials", {}).items():
+                cells[(label, (t, name))] = fig
+    if not cols:
+        return ""
+    labels.sort(key=_sort_key)
+    cols.sort(key=lambda c: (chosen.index(c[0]), c[1]))
+    lines = ["| Metric | Method | " + " | ".join(f"{t}: {name}" for t, name in cols) + " |",
+             "|---|---|" + "---|" * len(cols)]
+    for key, title in INTERACTION_METRICS:
+        best = {c: max((cells[(lb, c)][key] for lb in labels if cells.get((lb, c), {}).get(key) is not None),
+                       default=None) for c in cols}
+        for j, lb in enumerate(labels):
+            row = []
+            for c in cols:
+                v = cells.get((lb, c), {}).get(key)
+                s = _interaction_cell(key, v)
+                row.append(f"**{s}**" if v is not None and v == best[c] and len(labels) > 1 else s)
+            lines.append(f"| {title if j == 0 else ''} | {lb} | " + " | ".join(row) + " |")
+    lines.append("|  | _moving windows_ | " + " | ".join(f"{counts[c]['windows']} of {counts[c]['total']}"
+                                                      for c in cols) + " |")
+    mm = "/".join(f"{1000 * th:g}" for th in sorted(thresholds))
+    ks = "/".join(str(k) for k in sorted({by_task[t].get("k") for t in chosen}))
+    return "\n".join(lines) + (
+        f"\n\nPer material, over the {ks}-step test windows in which its true centroid moves more than {mm} mm "
+        "from the window's first frame to its last (moving windows). captured = the predicted centroid shift "
+        "projected on the true one, summed over those windows, over the sum of the true shifts' lengths "
+        "(0 = no motion, 1 = the true motion); median = median of the per-window ratios; below no motion = "
+        "1 − ΣCD+HD(prediction) / ΣCD+HD(nothing moves) on that material's particles (mean over the steps); "
+        "\"nothing moves\" scores 0 on all three; best per column in bold; – = not measured.\n")
