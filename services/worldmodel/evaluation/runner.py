@@ -4,8 +4,11 @@ Output folder:
 
 - ``results.json``: task, dataset (path, manifest hash), windowing, and per model its name,
   kind, checkpoint, training dataset hash, and ``metrics.summarize`` figures; ``reference``: the
-  same figures for "nothing moves" (``metrics.NoMotion``), the floor any model must beat;
-- ``table.md``: the paper-shaped tables (one-step, and mean over the k-step rollout);
+  same figures for "nothing moves" (``metrics.NoMotion``), the floor any model must beat; per model
+  and for the reference, ``interaction``: each material's captured motion and error below "nothing
+  moves" on the windows where it moves (``interaction.summarize_interaction``);
+- ``table.md``: the paper-shaped tables (one-step, and mean over the k-step rollout), then the
+  interaction section (``table.interaction_table``);
 - ``rollout_error.png``: error vs rollout step per model;
 - ``overlay.png``: predicted vs true particles for a few steps of one test window;
 - ``attention.png`` (when a ParticleFormer is among the models): block-wise attention heat map.
