@@ -173,6 +173,10 @@ def test_pf_eval_scores_dinowm_on_the_test_windows_with_cd_and_no_mse(trained, b
     assert m["kind"] == "dinowm" and m["metrics"]["windows"] == res["reference"]["metrics"]["windows"] == windows
     assert "mse" not in m["metrics"]["step1"] and m["metrics"]["rollout"]["cd"] > 0
     assert m["lifted_truth"]["windows"] == windows and m["lift"]["frames_lifted"] == windows * 3
+    # the interaction section from the lifted clouds, on the windows "nothing moves" counts too
+    box, still = m["interaction"]["materials"]["rigid"], res["reference"]["interaction"]["materials"]["rigid"]
+    assert box["total"] == windows and box["windows"] == still["windows"]
+    assert box["windows"] == 0 or box["captured"] is not None
     # the lifting floor: the true future frames, lifted, are closer to the truth than a start frame kept
     assert m["lifted_truth"]["rollout"]["cd"] < m["lifted_no_motion"]["rollout"]["cd"]
     assert (tmp_path / "eval" / res["figures"][f"frames:{m['name']}"]).stat().st_size > 0
