@@ -57,10 +57,12 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from services.launcher.system import task_planner_flags  # noqa: E402
-from services.planner.closed_loop import (GRAIN_GOALS, EpisodeResult, SweepResult, latent_plan_config,  # noqa: E402
-                                         run_box_episode, run_grains_episode, run_latent_box_episode)
+from services.planner.closed_loop import (GRAIN_GOALS, AreaResult, EpisodeResult, SweepResult,  # noqa: E402
+                                          latent_plan_config, run_area_episode, run_box_episode, run_grains_episode,
+                                          run_latent_box_episode)
 from services.planner.dynamics import LocalDynamics  # noqa: E402
 from services.planner.settings import PlannerSettings  # noqa: E402
+from services.sim.area import AREA_OFFSET, AREA_RADIUS, AREA_SHARE, area_goal  # noqa: E402
 from services.sim.oracle import SimOracle  # noqa: E402
 
 MODELS = ("particleformer", "gbnd", "particleformer-cd", "oracle")  # the default rows; any folder of --checkpoint-dir works
@@ -116,7 +118,10 @@ def summary_row(model: str, note: str, results: list[EpisodeResult] | list[Sweep
     ok = [r for r in results if r.reached]
     med = statistics.median
     steps = f"{med([r.steps for r in ok]):.0f}" if ok else "-"
-    if isinstance(results[0], SweepResult):
+    if isinstance(results[0], AreaResult):
+        errors = (f"{med([r.share for r in results]) * 100:.0f} "
+                  f"| {med([r.centroid_error_m for r in results]) * 100:.1f}")
+    elif isinstance(results[0], SweepResult):
         errors = (f"{med([r.centroid_error_m for r in results]) * 100:.1f} "
                   f"| {med([r.chamfer_m for r in results]) * 100:.1f}")
     else:
@@ -126,7 +131,9 @@ def summary_row(model: str, note: str, results: list[EpisodeResult] | list[Sweep
 
 
 def goal_row(model: str, r: EpisodeResult | SweepResult) -> str:
-    if isinstance(r, SweepResult):
+    if isinstance(r, AreaResult):
+        errors = f"{r.start_share * 100:.0f} | {r.share * 100:.0f} | {r.centroid_error_m * 100:.1f}"
+    elif isinstance(r, SweepResult):
         errors = (f"{r.start_centroid_error_m * 100:.1f} | {r.centroid_error_m * 100:.1f} "
                   f"| {r.start_chamfer_m * 100:.1f} | {r.chamfer_m * 100:.1f}")
     else:
@@ -134,14 +141,15 @@ def goal_row(model: str, r: EpisodeResult | SweepResult) -> str:
     return f"| {model} | {r.goal} | {'yes' if r.reached else 'no'} | {errors} | {r.steps} | {r.plan_s:.2f} |"
 
 
-def goal_seeds(task: str, first: int, count: int, notes: list[str]) -> list[int]:
+def goal_seeds(task: str, first: int, count: int, notes: list[str], goal: str = "default") -> list[int]:
     """``count`` world seeds from ``first`` on; for the grains tasks, those with a valid goal (noted)."""
-    if task not in GRAIN_GOALS:
+    make = area_goal if goal == "area" else GRAIN_GOALS.get(task)
+    if make is None:
         return list(range(first, first + count))
     seeds, seed = [], first
     while len(seeds) < count:
         try:
-            GRAIN_GOALS[task](seed, 0.005)
+            make(seed, 0.005)
             seeds.append(seed)
         except RuntimeError as exc:
             notes.append(f"skipped: {exc}")
@@ -165,8 +173,14 @@ def main() -> int:
     parser.add_argument("--planner-flags", default=None,
                         help="`pf planner` flags (default: the launcher's for the task, "
                              "services.launcher.system.task_planner_flags)")
+    parser.add_argument("--goal", choices=("default", "area"), default="default",
+                        help="rope_sweeping only: 'area' is the paper's sweeping test (services/sim/area.py: from the "
+                             "test layout, at least 80 %% of the grains into a 10 cm disc 8 cm beyond the pile); "
+                             "default: the task's goals above")
     parser.add_argument("--per-goal", action="store_true", help="also print one row per goal")
     args = parser.parse_args()
+    if args.goal == "area" and args.task != "rope_sweeping":
+        parser.error("--goal area is rope_sweeping's")
     args.checkpoint_dir = args.checkpoint_dir or f"models/{args.task}"
     if args.models is None:
         args.models = ",".join(MODELS + (LATENT_MODELS if args.task == "box_pushing" else ()))
@@ -176,7 +190,8 @@ def main() -> int:
         args.planner_flags = " ".join(task_planner_flags(args.task))
     flags = shlex.split(args.planner_flags)
     notes: list[str] = []
-    seeds = goal_seeds(args.task, args.first_seed, args.goals, notes)
+    seeds = goal_seeds(args.task, args.first_seed, args.goals, notes, args.goal)
+    area = args.goal == "area"
     rows, per_goal = [], []
     for model in [m.strip() for m in args.models.split(",") if m.strip()]:
         latent = model in LATENT_MODELS
@@ -190,6 +205,8 @@ def main() -> int:
             if latent:
                 r = run_latent_box_episode(factory, latent_plan_config(settings), seed, max_steps=args.max_steps,
                                            settle_periods=args.settle)
+            elif area:
+                r = run_area_episode(settings, factory, seed, max_steps=args.max_steps, settle_periods=args.settle)
             elif args.task in GRAIN_GOALS:
                 r = run_grains_episode(args.task, settings, factory, seed, max_steps=args.max_steps,
                                        settle_periods=args.settle)
@@ -201,17 +218,26 @@ def main() -> int:
         rows.append(summary_row(model, note, results))
     sweep = args.task in GRAIN_GOALS
     success = "grains' centroid within 2 cm of the goal's" if sweep else "within 2 cm and 10 deg"
+    if area:
+        success = (f"at least {AREA_SHARE * 100:.0f} % of the grains inside a {AREA_RADIUS * 100:.0f} cm disc "
+                   f"{AREA_OFFSET * 100:.0f} cm beyond the pile (test layout)")
     print(f"\n{args.task} closed loop: {args.goals} random unseen goals (seeds {', '.join(map(str, seeds))}), "
           f"`pf planner {args.planner_flags}`, at most {args.max_steps} steps, success = {success}\n")
     errors = ("final centroid err. cm (median) | final grains Chamfer cm (median)" if sweep
               else "final pos. err. cm (median) | final yaw err. deg (median)")
+    if area:
+        errors = "grains inside at the end % (median) | final centroid to the disc's centre cm (median)"
     print(f"| model | success | {errors} | steps (median, successes) | plan s/step (median) | checkpoint |")
     print("|---|---|---|---|---|---|---|")
     print("\n".join(rows))
     for n in notes:
         print(f"\n- {n}")
     if args.per_goal:
-        if sweep:
+        if area:
+            print("\n| model | goal | reached | inside at the start % | inside at the end % | final centroid to the "
+                  "centre cm | steps | plan s |")
+            print("|---|---|---|---|---|---|---|---|")
+        elif sweep:
             print("\n| model | goal | reached | start centroid err. cm | final centroid err. cm | start Chamfer cm "
                   "| final Chamfer cm | steps | plan s |")
             print("|---|---|---|---|---|---|---|---|---|")

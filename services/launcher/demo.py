@@ -144,6 +144,43 @@ def grains_demo_goal(opts: DemoOptions, first: ParticleSnapshot) -> DemoGoal:
         max_steps=SWEEP_MAX_STEPS)
 
 
+def area_demo_goal(opts: DemoOptions, first: ParticleSnapshot) -> DemoGoal:
+    """rope_sweeping ``--goal area``: the paper's sweeping test (``services.sim.area``): sweep the grains
+    of the test layout (the simulator's default world) into the disc drawn for world ``--seed``; the
+    planner gets the disc's even fill; judged on the share of grains inside."""
+    from services.sim.area import AREA_SHARE, area_goal
+
+    goal, area = area_goal(opts.system.seed, SWEEP_PLANNER_TOLERANCE)
+
+    def errors(snap: ParticleSnapshot) -> dict:
+        grains = np.array(snap.points[snap.material == GRANULAR])
+        return {"inside": area.share_inside(grains),
+                "centroid_err": float(np.linalg.norm(grains[:, :2].mean(0) - area.centre))}
+
+    return DemoGoal(
+        label=goal.name,
+        body={"points": goal.points.tolist(), "tolerance": SWEEP_PLANNER_TOLERANCE, "name": goal.name[:120]},
+        describe=f"sweep at least {AREA_SHARE * 100:.0f} % of the grains into the disc with the rope",
+        errors=errors,
+        reached=lambda e: e["inside"] >= AREA_SHARE,
+        select=lambda snap: np.array(snap.points[snap.material == GRANULAR]),
+        goal_points=goal.points,
+        series=(("inside", "grains inside the area (%)", 100.0), ("centroid_err", "grains' centroid to the "
+                                                                               "area's centre (cm)", 100.0)),
+        extra={"area_centre": [float(v) for v in area.centre], "area_radius_m": area.radius,
+               "area_share_needed": AREA_SHARE},
+        max_steps=SWEEP_MAX_STEPS)
+
+
+def demo_goal_maker(task: str, goal: str) -> Callable[[DemoOptions, ParticleSnapshot], DemoGoal]:
+    """The goal maker of ``task`` for ``--goal goal`` (``area``: rope_sweeping's area goal)."""
+    if goal == "area":
+        if task != "rope_sweeping":
+            raise ValueError(f"--goal area is rope_sweeping's; {task} has none")
+        return area_demo_goal
+    return DEMO_TASKS[task][1]
+
+
 #: per task: how the demo lays out the world (a named sim state or None) and draws its goal
 DEMO_TASKS: dict[str, tuple[str | None, Callable[[DemoOptions, ParticleSnapshot], DemoGoal]]] = {
     "box_pushing": ("demo", box_demo_goal),  # box square to the robot at the table centre, pusher 8 cm beyond it
@@ -164,7 +201,12 @@ def run_demo(opts: DemoOptions) -> int:
     # loaded machine makes the demo slower, not different; the wall-clock budget is only a guard
     sysopts = dataclasses.replace(sysopts, planner_extra=(*sysopts.planner_extra, "--max-steps", str(opts.max_steps),
                                                           "--timeout", f"{opts.budget_s:g}"))
-    state, make_goal = DEMO_TASKS[sysopts.task]
+    state = DEMO_TASKS[sysopts.task][0]
+    try:
+        make_goal = demo_goal_maker(sysopts.task, opts.goal)
+    except ValueError as exc:
+        print(f"demo: {exc}")
+        return 2
     stop = install_stop_signals()
     opts.out.mkdir(parents=True, exist_ok=True)
     base = f"http://127.0.0.1:{sysopts.api_port}"
@@ -240,12 +282,15 @@ def run_demo(opts: DemoOptions) -> int:
 
 #: result.json names of the errors (kept from the first demo's format)
 _RESULT_NAMES = {"pos_err": "position_error_m", "yaw_err_deg": "yaw_error_deg", "centroid_err": "centroid_error_m",
-                 "chamfer": "chamfer_m"}
+                 "chamfer": "chamfer_m", "inside": "share_inside"}
 
 
 def _describe(errors: dict) -> str:
     if "pos_err" in errors:
         return f"distance to goal {errors['pos_err'] * 100:5.2f} cm, yaw error {errors['yaw_err_deg']:5.1f} deg"
+    if "inside" in errors:
+        return (f"{errors['inside'] * 100:3.0f} % of the grains inside the area, centroid "
+                f"{errors['centroid_err'] * 100:5.2f} cm from its centre")
     return (f"grains' centroid {errors['centroid_err'] * 100:5.2f} cm from the goal's, "
             f"Chamfer {errors['chamfer'] * 100:5.2f} cm")
 

@@ -34,6 +34,7 @@ from services.planner.costs import footprint_yaw
 from services.planner.goals import PlanarPose, draw_goal, pose_matrix, wrap
 from services.planner.service import cost_config, gated, mppi_config
 from services.planner.settings import PlannerSettings
+from services.sim.area import AREA_LAYOUT, AREA_SHARE, area_goal, grains_of
 from services.sim.simulator import Simulator
 from services.sim.world import WORKSPACE_HI, WORKSPACE_LO
 from services.worldmodel.dinowm.frames import FrameRenderer
@@ -457,3 +458,43 @@ def run_sweep_episode(settings: PlannerSettings, dynamics_for: Callable[[Simulat
     """``run_grains_episode`` on rope_sweeping."""
     return run_grains_episode("rope_sweeping", settings, dynamics_for, seed, max_steps, settle_periods, tolerance,
                               planner_tolerance)
+
+
+@dataclasses.dataclass
+class AreaResult(SweepResult):
+    """One area goal's outcome (rope_sweeping ``--goal area``): ``SweepResult``'s figures, the
+    centroid error taken to the disc's centre, plus the share of grains inside the disc."""
+
+    start_share: float = 0.0
+    share: float = 0.0
+
+
+def run_area_episode(settings: PlannerSettings, dynamics_for: Callable[[Simulator], Any], seed: int,
+                     max_steps: int = 30, settle_periods: int = 0, planner_tolerance: float = 0.005) -> AreaResult:
+    """The paper's sweeping test (``services.sim.area``): from rope_sweeping's ``--layout test`` world
+    ``seed``, sweep the grains into the drawn disc, planning on the grains' cloud towards the disc's
+    even fill. Success: at least ``AREA_SHARE`` of the grains inside (the episode ends there, after
+    ``max_steps`` commands, or when the planner stops itself)."""
+    t0 = time.perf_counter()
+    goal_msg, area = area_goal(seed, planner_tolerance)
+    sim = Simulator("rope_sweeping", seed, layout=AREA_LAYOUT)
+    link = SimLink(sim, settle_periods)
+    goal_pts = torch.from_numpy(goal_msg.points)
+
+    def figures() -> tuple[float, float, float]:
+        grains = grains_of(sim)
+        err, cd = grain_errors(grains, goal_pts, area.centre)
+        return area.share_inside(grains), err, cd
+
+    start_share, start_err, start_cd = figures()
+    settings = settings.model_copy(update={"goal_materials": [GRANULAR], "arm": list(sim.arms)})
+    ctl, plan_times = _drive(settings, sim, link, dynamics_for, goal_msg, max_steps,
+                             done=lambda: figures()[0] >= AREA_SHARE)
+    share, err, cd = figures()
+    result = AreaResult(seed=seed, goal=goal_msg.name, reached=share >= AREA_SHARE, centroid_error_m=err,
+                        start_centroid_error_m=start_err, chamfer_m=cd, start_chamfer_m=start_cd, steps=link.commands,
+                        planner_state=ctl.state, plan_s=statistics.median(plan_times) if plan_times else 0.0,
+                        wall_s=time.perf_counter() - t0, start_share=start_share, share=share)
+    log.info("rope_sweeping area seed %d %s: %s, %.0f %% inside (from %.0f %%) after %d steps", seed, result.goal,
+             "reached" if result.reached else "not reached", share * 100, start_share * 100, result.steps)
+    return result

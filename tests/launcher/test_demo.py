@@ -78,6 +78,35 @@ def test_gather_goal_is_the_benchmark_goal_and_the_planner_plans_in_3d():
     assert "--no-planar" in planner and planner[planner.index("--goal-materials") + 1] == "2"
 
 
+def test_area_goal_is_the_benchmark_area_and_is_judged_on_the_share_inside(tmp_path, capsys):
+    from services.launcher.demo import area_demo_goal, demo_goal_maker
+    from services.sim.area import AREA_SHARE, area_goal
+    from services.sim.dataset import GRANULAR
+    from services.sim.simulator import Simulator
+
+    assert demo_goal_maker("rope_sweeping", "area") is area_demo_goal
+    with pytest.raises(ValueError, match="rope_sweeping"):
+        demo_goal_maker("box_pushing", "area")
+    assert run_demo(DemoOptions(system=SystemOptions(task="cloth_gathering"), goal="area", out=tmp_path / "r")) == 2
+    assert "--goal area is rope_sweeping's" in capsys.readouterr().out
+    world = Simulator("rope_sweeping", 100, layout="test").world
+    first = _snapshot(world)
+    goal = area_demo_goal(DemoOptions(system=SystemOptions(task="rope_sweeping", seed=100), goal="area"), first)
+    bench, area = area_goal(100, 0.005)
+    np.testing.assert_array_equal(np.asarray(goal.body["points"], np.float32), bench.points)
+    e = goal.errors(first)
+    assert e["inside"] == pytest.approx(area.share_inside(world.particles()[world.material == GRANULAR]))
+    assert not goal.reached(e)
+    # the grains moved onto the disc's centre: all inside, reached
+    moved = np.array(first.points)
+    grains = first.material == GRANULAR
+    moved[grains, :2] += area.centre - moved[grains, :2].mean(0)
+    moved[grains, :2] = area.centre + 0.5 * (moved[grains, :2] - area.centre)
+    at_goal = ParticleSnapshot(**{**{f: getattr(first, f) for f in ("seq", "scene", "material", "object_id", "objects",
+                                                                    "ee_points", "ee_arm", "source")}, "points": moved})
+    assert goal.errors(at_goal)["inside"] >= AREA_SHARE and goal.reached(goal.errors(at_goal))
+
+
 class _Truth:
     """The simulator's ground truth as `run_demo` reads it: every read finds the box turned 2 degrees further
     (it keeps moving between the demo's polls)."""

@@ -119,3 +119,19 @@ def test_rendering_workers_after_rendering_in_this_process(tmp_path):
     man = generate(DatagenConfig("box_pushing", episodes=2, out=str(tmp_path / "b"), frames=2, render=True,
                                  width=48, height=32, workers=2), progress=False)
     assert len(man["episodes"]) == 2 and ds.verify_dataset(tmp_path / "b") == []
+
+
+def test_a_held_out_evaluation_set_puts_its_episodes_in_the_test_split(tmp_path):
+    """`pf eval` reads only the test split: --val-fraction 0 --test-fraction 0.7 makes a set that is nearly all test."""
+    out = tmp_path / "held"
+    proc = subprocess.run(pf_command("datagen", "--task", "rope", "--episodes", "4", "--out", str(out), "--frames", "3",
+                                     "--val-fraction", "0", "--test-fraction", "0.7", "--no-progress"),
+                          cwd=REPO, capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    man = ds.load_manifest(out)
+    assert [e["split"] for e in man["episodes"]] == ["train", "test", "test", "test"]
+    assert man["settings"]["test_fraction"] == 0.7 and man["settings"]["val_fraction"] == 0.0
+    bad = subprocess.run(pf_command("datagen", "--task", "rope", "--episodes", "4", "--out", str(tmp_path / "bad"),
+                                    "--val-fraction", "0.5", "--test-fraction", "0.5", "--no-progress"),
+                         cwd=REPO, capture_output=True, text=True, timeout=300)
+    assert bad.returncode != 0 and "val_fraction + test_fraction" in bad.stderr
