@@ -211,3 +211,21 @@ def test_the_merged_table_is_unchanged_without_interaction_figures_and_gains_the
     assert "| _moving windows_ | 3 of 10 |" in section and "25.0 %" in section
     dino = next(ln for ln in section.splitlines() if "DINO-WM" in ln)
     assert "0.500" in dino
+
+
+def test_the_interaction_section_can_come_from_held_out_runs_and_names_their_data(tmp_path):
+    shipped = json.loads(open("results/results_all.json").read())
+    before = ("## One-step prediction\n\n" + results_table(shipped, "step1")
+              + "\n## k-step rollout (mean over steps 1..k)\n\n" + results_table(shipped, "rollout"))
+    held = [json.loads(json.dumps(r)) for r in shipped if r["task"] == "rope_maneuver"]
+    fig = {"threshold_m": MOVE_THRESHOLD_M, "error": "cd_hd", "materials": {"rigid": {
+        "code": 1, "windows": 7, "total": 20, "captured": 0.7, "captured_median": 0.6, "below_no_motion": 0.5}}}
+    for r in held:
+        r["data"] = "data/heldout-rope_maneuver"
+        for m in r["models"]:
+            m["interaction"] = fig
+    text = write_table(tmp_path, shipped, ("rope_maneuver",), held).read_text()
+    head, section = text.split("\n## Interaction")
+    assert head == before  # the metric tables are the merged runs', byte for byte
+    assert "rope_maneuver: rigid" in section and "| _moving windows_ | 7 of 20 |" in section
+    assert "held-out evaluation sets that no model trained on (rope_maneuver: `data/heldout-rope_maneuver`)" in section

@@ -21,6 +21,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     ev.add_argument("--data", help="dataset folder (only its test split is read)")
     ev.add_argument("--checkpoints", nargs="+", metavar="CKPT", help="model.pt files to compare")
     ev.add_argument("--results", nargs="+", metavar="DIR", help="merge these result folders into one table")
+    ev.add_argument("--interaction", nargs="+", metavar="DIR",
+                    help="with --results: build the table's interaction section from these result folders "
+                         "(pf eval runs on held-out evaluation sets) instead")
     ev.add_argument("--out", help="output folder")
     ev.add_argument("--k", type=int, default=5, help="rollout steps (default 5, as in the paper)")
     ev.add_argument("--stride", type=int, default=1, help="frames between window starts (default 1)")
@@ -46,7 +49,7 @@ def _eval(args: argparse.Namespace) -> int:
         from services.worldmodel.evaluation.runner import merge_tables
 
         try:
-            path = merge_tables(args.results, args.out)
+            path = merge_tables(args.results, args.out, args.interaction)
         except (FileNotFoundError, ValueError, KeyError) as exc:
             print(f"pf eval: {exc}", file=sys.stderr)
             return 2

@@ -59,14 +59,20 @@ def display_window(paths: list[Path], k: int) -> tuple[Path, int]:
     return best[0], best[1]
 
 
-def write_table(out: Path, results: list[dict], interaction_tasks: tuple[str, ...] | None = None) -> Path:
+def write_table(out: Path, results: list[dict], interaction_tasks: tuple[str, ...] | None = None,
+                interaction_results: list[dict] | None = None) -> Path:
     """``table.md`` with the one-step and the k-step tables of ``results``, then the interaction
     section (``table.interaction_table``) of the tasks in ``interaction_tasks`` (None = every task)
     when their results hold interaction figures: results without them give the two tables alone,
-    byte for byte as before the section existed."""
+    byte for byte as before the section existed. ``interaction_results``, when given, are the runs
+    the section is built from instead (held-out evaluation sets; their data folders are listed)."""
     text = ("## One-step prediction\n\n" + results_table(results, "step1")
             + "\n## k-step rollout (mean over steps 1..k)\n\n" + results_table(results, "rollout"))
-    section = interaction_table(results, interaction_tasks)
+    section = interaction_table(results if interaction_results is None else interaction_results, interaction_tasks)
+    if section and interaction_results is not None:
+        sources = sorted({f"{r['task']}: `{r['data']}`" for r in interaction_results
+                          if interaction_tasks is None or r["task"] in interaction_tasks})
+        section += f"\nScored on held-out evaluation sets that no model trained on ({'; '.join(sources)}).\n"
     if section:
         text += "\n## Interaction (each material on the windows where it moves)\n\n" + section
     path = out / "table.md"
@@ -210,12 +216,15 @@ def _window_episode(ep: ds.Episode, t: int, k: int) -> ds.Episode:
                                perceived=None)
 
 
-def merge_tables(folders: list[str | Path], out: str | Path) -> Path:
-    """One ``table.md`` over the tasks of several result folders."""
+def merge_tables(folders: list[str | Path], out: str | Path,
+                 interaction_folders: list[str | Path] | None = None) -> Path:
+    """One ``table.md`` over the tasks of several result folders; its interaction section from
+    ``interaction_folders`` when given (else from ``folders``)."""
     from services.worldmodel.evaluation.table import load_results
 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     results = load_results(folders)
+    inter = load_results(interaction_folders) if interaction_folders else None
     (out / "results_all.json").write_text(json.dumps(results, indent=1) + "\n")
-    return write_table(out, results, MULTI_MATERIAL)
+    return write_table(out, results, MULTI_MATERIAL, inter)
