@@ -32,6 +32,14 @@ direction to the pile; draws that move the pile's centroid less than 3 cm are re
 and the next seed taken); the planner compares only the grains with it; success = the grains'
 centroid within 2 cm of the goal's.
 
+``--task rope_sweeping --goal area`` is the paper's sweeping test (``services/sim/area.py``): the world
+of the goal seed in the unseen test layout (the rope on one side, the grains on the other; the
+models train on the rope among the grains), a disc of 10 cm radius whose centre lies 8 cm beyond
+the pile's centroid, away from the rope (within +-15 deg), wholly inside the grippers' reach;
+the planner gets the disc's even fill as its goal cloud; success = at least 80 % of the grains
+inside the disc (the episode ends there); worlds where no draw gives a reachable disc with less
+than half the grains inside at the start are skipped, with a note.
+
 ``--task cloth_gathering`` is the paper's third control task: the gripper holds the cloth's edge
 (where world seed's episode grasped it) with 80 grains on the cloth; the goal is where a scripted
 lift the planner never sees leaves the grains (up 7-13 cm, then 0-5 cm level within +-45 deg of
