@@ -1,7 +1,10 @@
 """An in-memory xArm controller behind the `xarm.wrapper.XArmAPI` surface (SDK 1.18), for tests.
 
 Each behaviour below was read from the SDK's source (xarm-python-sdk 1.18.4, installed in the
-venv; the same in 1.18.5) and UFACTORY's API documentation (`xarm_api.md`, `xarm_api_code.md`):
+venv; the same in 1.18.5; github.com/xArm-Developer/xArm-Python-SDK) and UFACTORY's documentation:
+the SDK repository's `doc/api/xarm_api.md` (each call's parameters and notes) and
+`doc/api/xarm_api_code.md` (API codes, C- and W-codes), and "Robot State and Mode Explanation"
+(docs.ufactory.cc/support_articles/faq/robot-state-and-mode-explanation: states 1..5, modes 0..7):
 
 - Return codes (`xarm/x3/base.py: _check_code`, `core/wrapper/uxbus_cmd_tcp.py:
   check_private_protocol`): a reply's status byte carries an error bit (code 1), a warning bit
