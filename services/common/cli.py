@@ -96,6 +96,9 @@ def _register_recording(sub: argparse._SubParsersAction, build_parser) -> None:
                         help="stop after S seconds (default 0: at SIGINT/SIGTERM)")
     record.add_argument("--flush-seconds", type=float, default=1.0, metavar="S",
                         help="finish and flush the open chunk at least every S seconds (default 1)")
+    record.add_argument("--no-foxglove", action="store_true",
+                        help="only the raw msgpack channels: no foxglove.PointCloud / SceneUpdate / FrameTransform "
+                        "protobuf channels beside them (docs/interop.md)")
     build_parser("record", ServiceSettings, parser=record)
     record.set_defaults(func=_record)
     record_sub = record.add_subparsers(dest="record_command", metavar="COMMAND")
@@ -104,6 +107,14 @@ def _register_recording(sub: argparse._SubParsersAction, build_parser) -> None:
                                   "message counts and bytes, and its time span (also of a truncated file).")
     rinfo.add_argument("file", help="an MCAP file of `pf record`")
     rinfo.set_defaults(func=_record_info)
+    export = record_sub.add_parser(
+        "export-foxglove", help="copy a recording, adding the Foxglove protobuf channels",
+        description="Write OUT: every raw channel of IN as it was, plus particles as foxglove.PointCloud, tool, "
+        "plan and predicted cloud as foxglove.SceneUpdate and end-effector poses as foxglove.FrameTransform, in "
+        "the base frame: OUT opens in 3-D in Foxglove and Rerun (docs/interop.md).")
+    export.add_argument("input", metavar="IN", help="an MCAP file of `pf record`")
+    export.add_argument("output", metavar="OUT", help="the MCAP file to write")
+    export.set_defaults(func=_record_export_foxglove)
     replay = sub.add_parser(
         "replay", help="put a `pf record` MCAP file back on the bus",
         description="Put every message of FILE back on its key with its original payload bytes and encoding, at "
@@ -130,7 +141,7 @@ def _record(args: argparse.Namespace) -> int:
 
     try:
         config = RecordConfig(keys=args.keys, out=args.out, max_bytes=args.max_bytes, max_seconds=args.max_seconds,
-                              duration=args.duration, flush_s=args.flush_seconds)
+                              duration=args.duration, flush_s=args.flush_seconds, foxglove=not args.no_foxglove)
     except ValueError as exc:
         print(f"pf record: {exc}", file=sys.stderr)
         return 2
@@ -165,6 +176,20 @@ def _record_info(args: argparse.Namespace) -> int:
     except OSError as exc:
         print(f"pf record info: {exc}", file=sys.stderr)
         return 1
+    return 0
+
+
+def _record_export_foxglove(args: argparse.Namespace) -> int:
+    import sys
+
+    from services.common.recording import export_foxglove
+
+    try:
+        recorder = export_foxglove(args.input, args.output)
+    except (OSError, ValueError) as exc:
+        print(f"pf record export-foxglove: {exc}", file=sys.stderr)
+        return 1
+    print(recorder.summary())
     return 0
 
 

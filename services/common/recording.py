@@ -7,6 +7,11 @@ schema for a key of unknown type), the payload bytes exactly as they arrived. A 
 when the sender gave one, else the receive time. The Zenoh encoding travels in the channel's
 metadata (`zenoh_encoding`) so a replay puts every payload back as it was.
 
+Beside those raw channels, with `foxglove` on (the default), each snapshot, plan, goal and robot
+state is also written in Foxglove's protobuf schemas on its own channel (`foxglove_channels.TOPICS`:
+`/pf/particles/<scene>` as `foxglove.PointCloud`, ...), so the file opens in 3-D in Foxglove and Rerun.
+Those channels have message encoding `protobuf`; `read_messages` and `pf replay` skip them.
+
 A file survives a SIGKILL: the writer finishes a chunk every `chunk_bytes` or `flush_s` seconds and
 flushes it to the OS, so everything up to the last finished chunk can be read back (the file then
 has no summary section; `read_messages` reads it record by record and stops at the torn end).
@@ -53,6 +58,7 @@ class RecordConfig:
         duration: stop after this many seconds (0: at SIGINT/SIGTERM).
         chunk_bytes: MCAP chunk size; at most one chunk is lost to a SIGKILL.
         flush_s: finish and flush the open chunk at least this often (0: after every message).
+        foxglove: also write the Foxglove protobuf channels.
     """
 
     keys: list[str] = dataclasses.field(default_factory=lambda: [f"{keys.ROOT}/**"])
@@ -62,6 +68,7 @@ class RecordConfig:
     duration: float = 0.0
     chunk_bytes: int = 64 << 10
     flush_s: float = 1.0
+    foxglove: bool = True
 
     def __post_init__(self) -> None:
         if not self.keys:
@@ -114,6 +121,13 @@ class McapRecorder:
         self._clock = clock
         self._file = None
         self._writer = None
+        self._foxglove = None
+        if config.foxglove:
+            from services.common.foxglove_channels import FoxgloveConverter
+
+            self._foxglove = FoxgloveConverter()
+        self._undecodable: dict[str, int] = defaultdict(int)
+        self._types: dict[tuple[str, str], str] = {}
 
     def _open(self) -> None:
         from mcap.writer import CompressionType, Writer
@@ -125,6 +139,7 @@ class McapRecorder:
         self._writer.start(profile=PROFILE, library="pf record")
         self._channels: dict[str, int] = {}
         self._schemas: dict[str, int] = {}
+        self._fox_channels: dict[str, int] = {}
         self._sequence: dict[int, int] = defaultdict(int)
         self._file_bytes = 0
         self._opened_at = self._last_flush = self._clock()
@@ -168,7 +183,40 @@ class McapRecorder:
         totals = self.totals[key]
         totals.messages += 1
         totals.bytes += len(payload)
+        if self._foxglove is not None:
+            self._write_foxglove(key, payload, zenoh_encoding, log_ns, publish_ns)
         self.tick(now)
+
+    def _write_foxglove(self, key: str, payload: bytes, zenoh_encoding: str, log_ns: int, publish_ns: int) -> None:
+        from services.common import foxglove_channels as fc
+        from services.common.codec import WireError
+
+        msg_type = self._types.get((key, zenoh_encoding))
+        if msg_type is None:
+            msg_type = self._types[(key, zenoh_encoding)] = message_type(key, zenoh_encoding)
+        try:
+            converted = self._foxglove.convert(key, payload, msg_type)
+        except WireError as exc:  # the raw channel keeps it; only its 3-D form is missing
+            self._undecodable[key] += 1
+            if self._undecodable[key] == 1:
+                log.warning("%s: a %s that does not decode (%s) has no Foxglove channel message; counting",
+                            key, msg_type, exc)
+            return
+        for fm in converted:
+            channel = self._fox_channels.get(fm.topic)
+            if channel is None:
+                schema = self._schemas.get(fm.schema) or self._writer.register_schema(
+                    fm.schema, fc.SCHEMA_ENCODING, fc.schema_data(fm.schema))
+                self._schemas[fm.schema] = schema
+                channel = self._fox_channels[fm.topic] = self._writer.register_channel(
+                    fm.topic, fc.MESSAGE_ENCODING, schema, {"pf_key": key})
+            self._writer.add_message(channel, log_time=log_ns, data=fm.data, publish_time=publish_ns,
+                                     sequence=self._sequence[channel])
+            self._sequence[channel] += 1
+            self._file_bytes += len(fm.data)
+            totals = self.totals[fm.topic]
+            totals.messages += 1
+            totals.bytes += len(fm.data)
 
     def tick(self, now: float | None = None) -> None:
         """Finish and flush the open chunk when `flush_s` has passed since the last flush."""
@@ -243,15 +291,18 @@ class Recorded:
     payload: bytes
 
 
-def read_messages(path: str | Path) -> Iterator[Recorded]:
-    """Every message of an MCAP file in file order, also from a file whose recorder was killed
-    (read record by record up to the last whole chunk; the torn end is logged, not raised)."""
+def read_messages(path: str | Path, foxglove: bool = False) -> Iterator[Recorded]:
+    """Every raw bus message of an MCAP file in file order, also from a file whose recorder was
+    killed (read record by record up to the last whole chunk; the torn end is logged, not raised).
+    With ``foxglove``, the Foxglove protobuf channels' messages too (their `key` is the topic)."""
     from mcap.reader import NonSeekingReader
 
     with open(path, "rb") as f:
         reader = NonSeekingReader(f)
         try:
             for schema, channel, msg in reader.iter_messages(log_time_order=False):
+                if channel.message_encoding != MESSAGE_ENCODING and not foxglove:
+                    continue
                 yield Recorded(channel.topic, schema.name if schema else "",
                                channel.metadata.get("zenoh_encoding", MESSAGE_ENCODING), msg.log_time,
                                msg.publish_time, msg.sequence, msg.data)
@@ -264,13 +315,15 @@ def info(path: str | Path) -> str:
     """A table of channels (key, schema, messages, bytes) and the time span of a recording."""
     per_key: dict[str, list] = {}
     first = last = None
-    for m in read_messages(path):
+    for m in read_messages(path, foxglove=True):
         row = per_key.setdefault(m.key, [m.schema, 0, 0])
         row[1] += 1
         row[2] += len(m.payload)
         first = m.log_ns if first is None else min(first, m.log_ns)
         last = m.log_ns if last is None else max(last, m.log_ns)
-    lines = [f"{path}: {len(per_key)} channels, encoding {MESSAGE_ENCODING}",
+    n_fox = sum(k.startswith("/") for k in per_key)
+    lines = [f"{path}: {len(per_key) - n_fox} channels, encoding {MESSAGE_ENCODING}"
+             + (f"; {n_fox} Foxglove channels, encoding protobuf" if n_fox else ""),
              f"{'key':<40} {'schema':<28} {'messages':>9} {'bytes':>12}"]
     for key in sorted(per_key):
         schema, n, size = per_key[key]
@@ -281,6 +334,25 @@ def info(path: str | Path) -> str:
     when = f" ({first / 1e9:.3f} .. {last / 1e9:.3f} unix s)" if first is not None else ""
     lines.append(f"time span: {span:.3f} s{when}")
     return "\n".join(lines)
+
+
+def export_foxglove(src: str | Path, dst: str | Path) -> McapRecorder:
+    """Write ``dst``: every raw message of the recording ``src`` as it was, plus its Foxglove
+    protobuf channels (a file recorded before they existed, or with `--no-foxglove`). Foxglove
+    channels already in ``src`` are made afresh, not copied twice.
+
+    Returns:
+        the recorder that wrote ``dst`` (its `summary()` is the table `pf record` prints).
+    """
+    if Path(src).resolve() == Path(dst).resolve():
+        raise ValueError(f"the output must be another file than the input, got {dst} twice")
+    recorder = McapRecorder(RecordConfig(out=str(dst), foxglove=True))
+    try:
+        for m in read_messages(src):
+            recorder.write(m.key, m.payload, m.zenoh_encoding, m.log_ns, m.publish_ns)
+    finally:
+        recorder.close()
+    return recorder
 
 
 # --- replay -------------------------------------------------------------------------------------

@@ -148,8 +148,9 @@ def test_a_killed_recorder_leaves_what_it_flushed(publisher, tmp_path):
     with open(out, "rb") as f:
         got = []
         with pytest.raises(EndOfFile):
-            for _, _channel, msg in NonSeekingReader(f).iter_messages(log_time_order=False):
-                got.append(msg.data)
+            for _, channel, msg in NonSeekingReader(f).iter_messages(log_time_order=False):
+                if channel.message_encoding == "application/msgpack":  # not the Foxglove channels beside them
+                    got.append(msg.data)
     assert got == sent
     assert [m.payload for m in read_messages(out)] == sent
 
