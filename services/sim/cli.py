@@ -39,6 +39,26 @@ def register(sub: argparse._SubParsersAction) -> None:
     show.add_argument("--episodes", type=int, default=4, help="episodes (rows) to draw (default 4)")
     show.add_argument("--frames", type=int, default=5, help="frames (columns) per episode (default 5)")
     show.set_defaults(func=_show)
+    export = data_sub.add_parser("export", help="write a dataset in another format (LeRobotDataset v3.0)",
+                                 description="Write the dataset IN as a LeRobotDataset v3.0 in OUT: parquet "
+                                 "frames (observation.particles (N, 3) float32, observation.material, "
+                                 "observation.state, action, ...), meta/info.json, stats, tasks, episodes, and "
+                                 "the stereo frames as video where IN was rendered (docs/interop.md).")
+    export.add_argument("input", metavar="IN", help="dataset folder (with manifest.json)")
+    export.add_argument("output", metavar="OUT", help="folder to write")
+    export.add_argument("--format", choices=["lerobot"], default="lerobot", help="output format (default lerobot)")
+    export.add_argument("--no-video", action="store_true", help="no videos, even of a rendered dataset")
+    export.add_argument("--overwrite", action="store_true", help="replace OUT if it exists")
+    export.set_defaults(func=_export)
+    imp = data_sub.add_parser("import", help="read a dataset of another format (LeRobotDataset v3.0) into ours",
+                              description="Read the LeRobotDataset v3.0 IN (as `pf data export` writes it) into "
+                              "our layout in OUT (one HDF5 file per episode and manifest.json), so that "
+                              "`pf train` trains on it. Numbers come back bit for bit; videos are not imported.")
+    imp.add_argument("input", metavar="IN", help="LeRobotDataset v3.0 folder")
+    imp.add_argument("output", metavar="OUT", help="dataset folder to write")
+    imp.add_argument("--format", choices=["lerobot"], default="lerobot", help="input format (default lerobot)")
+    imp.add_argument("--overwrite", action="store_true", help="replace OUT if it exists")
+    imp.set_defaults(func=_import)
 
     from services.common.service import add_service_command
 
@@ -97,4 +117,34 @@ def _show(args: argparse.Namespace) -> int:
         print(f"pf data show: {exc}", file=sys.stderr)
         return 2
     print(f"wrote {path}")
+    return 0
+
+
+def _export(args: argparse.Namespace) -> int:
+    from services.sim.lerobot import export_lerobot
+    try:
+        info = export_lerobot(args.input, args.output, video=not args.no_video, overwrite=args.overwrite)
+    except (OSError, ValueError, RuntimeError) as exc:
+        print(f"pf data export: {exc}", file=sys.stderr)
+        return 1
+    videos = [k for k, f in info["features"].items() if f["dtype"] == "video"]
+    print(f"LeRobotDataset {info['codebase_version']} in {args.output}: {info['total_episodes']} episodes, "
+          f"{info['total_frames']} frames at {info['fps']} fps, {info['total_tasks']} task(s)")
+    for key, f in info["features"].items():
+        print(f"  {key:<26} {f['dtype']:<8} {tuple(f['shape'])}")
+    if not videos:
+        print("  (no video: the dataset was not rendered, or --no-video)")
+    return 0
+
+
+def _import(args: argparse.Namespace) -> int:
+    from services.sim.lerobot import import_lerobot
+    try:
+        manifest = import_lerobot(args.input, args.output, overwrite=args.overwrite)
+    except (OSError, ValueError, KeyError) as exc:
+        print(f"pf data import: {exc}", file=sys.stderr)
+        return 1
+    splits = {s: sum(e["split"] == s for e in manifest["episodes"]) for s in ("train", "val", "test")}
+    print(f"{len(manifest['episodes'])} episodes of {manifest['task']} in {args.output} ({splits}); "
+          f"`pf data check {args.output}` verifies them")
     return 0
