@@ -85,6 +85,11 @@ class PerceptionService(Service):
         self._lock = threading.Lock()
         self.key = keys.particles(settings.scene)
         self.publisher = bus.publisher(self.key, ParticleSnapshot)
+        self.pub_ros = None
+        if settings.ros_topic:
+            from services.common.ros2 import RosCloudPublisher
+
+            self.pub_ros = RosCloudPublisher(bus, settings.ros_topic)
         bus.queryable(self.key, None, self._on_query)
         self._last_report = (0, time.monotonic())  # (published, when) at the last stats log line
         self.source: ReplaySource | ZedUvcSource | None = None
@@ -140,6 +145,8 @@ class PerceptionService(Service):
             self.bad_frame(BadFrame("empty_masks", f"frame {frame.seq}: no configured object was seen"))
         snapshot = self.snapshot(frame, result)
         self.publisher.put(snapshot)
+        if self.pub_ros is not None:
+            self.pub_ros.put(snapshot)
         with self._lock:
             self.latest = snapshot
             self.counts["published"] += 1

@@ -117,6 +117,11 @@ class SimService(Service):
         # perception owns that key).
         self.pub_particles = bus.publisher(keys.particles(scene), ParticleSnapshot) if settings.publish_truth else None
         self.pub_truth = bus.publisher(keys.particles_truth(scene), ParticleSnapshot)
+        self.pub_ros = None
+        if settings.ros_topic and settings.publish_truth:  # what goes to <scene>, also for ROS 2
+            from services.common.ros2 import RosCloudPublisher
+
+            self.pub_ros = RosCloudPublisher(bus, settings.ros_topic)
         self.pub_stereo = bus.publisher(keys.camera_stereo(settings.cam), StereoFrame) if self.render else None
         bus.queryable_deferred(keys.sim_control(scene), SimControl, self._on_control)
         if settings.publish_truth:
@@ -205,6 +210,8 @@ class SimService(Service):
         self.latest = snap
         if self.pub_particles is not None:
             self.pub_particles.put(snap)
+        if self.pub_ros is not None:
+            self.pub_ros.put(snap)
         self.pub_truth.put(snap)
         self.seq += 1
 

@@ -25,6 +25,9 @@ class SimSettings(ServiceSettings):
     width: int = Field(640, description="rendered image width")
     height: int = Field(360, description="rendered image height")
     publish_truth: bool = Field(True, description="also publish ground truth on pf/particles/<scene> (off: perception owns that key; truth always goes to <scene>_truth)")
+    ros_topic: str = Field("", description="also publish each snapshot as a ROS 2 sensor_msgs/msg/PointCloud2 (CDR) "
+                           "on the key zenoh-bridge-ros2dds maps to this ROS topic, e.g. /pf/particles "
+                           "(empty: off; docs/interop.md)")
     max_step: float = Field(0.05, description="longest tool displacement per control period (m)")
     calibration_board: bool = Field(False, description="put the ChArUco calibration board on the first arm's tool "
                                     "(pf calibrate)")
