@@ -21,6 +21,7 @@ COMMAND_MODULES = (
     "services.planner.cli",
     "services.robot_bridge.cli",
     "services.launcher.cli",
+    "services.interop.cli",
 )
 
 

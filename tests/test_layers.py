@@ -15,7 +15,8 @@ import ast
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1] / "services"
-LAYERS = {"common": 0, "sim": 1, "perception": 1, "worldmodel": 1, "robot_bridge": 1, "planner": 2, "launcher": 3}
+LAYERS = {"common": 0, "sim": 1, "perception": 1, "worldmodel": 1, "robot_bridge": 1, "planner": 2, "launcher": 3,
+          "interop": 1}
 SIDEWAYS = {("worldmodel", "sim"), ("perception", "sim"), ("worldmodel", "perception")}
 
 

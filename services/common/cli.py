@@ -145,6 +145,8 @@ def _record(args: argparse.Namespace) -> int:
     except ValueError as exc:
         print(f"pf record: {exc}", file=sys.stderr)
         return 2
+    if not _join(args, "record", "viewer"):
+        return 1
     recorder = McapRecorder(config)
 
     def main(settings: ServiceSettings, bus) -> None:
@@ -164,6 +166,23 @@ def _record(args: argparse.Namespace) -> int:
             print(recorder.summary(), flush=True)
 
     return run_service("record", ServiceSettings, main, args=args)
+
+
+def _join(args: argparse.Namespace, tool: str, identity: str) -> bool:
+    """Without transport flags, point ``args`` at the running `pf up` (one line says so); False, with the
+    reason printed, when none runs (services/common/discovery.py)."""
+    import sys
+
+    from services.common.discovery import NoSystem, join_running_system
+
+    try:
+        line = join_running_system(args, tool, identity)
+    except (NoSystem, ValueError) as exc:
+        print(f"pf {tool}: {exc}", file=sys.stderr)
+        return False
+    if line:
+        print(line, flush=True)
+    return True
 
 
 def _record_info(args: argparse.Namespace) -> int:
@@ -205,6 +224,9 @@ def _replay(args: argparse.Namespace) -> int:
     except ValueError as exc:
         print(f"pf replay: {exc}", file=sys.stderr)
         return 2
+
+    if not _join(args, "replay", "perception"):  # the identity that may put pf/particles/*
+        return 1
 
     def prompt(line: str) -> bool:
         print(f"{line}: Enter to put", end="", flush=True)

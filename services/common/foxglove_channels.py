@@ -7,8 +7,8 @@ them to an old file, and `pf foxglove` serves them live. Everything is in the `b
 
 | pf key | Foxglove topic | schema | what |
 |---|---|---|---|
-| `pf/particles/<scene>` | `/pf/particles/<scene>` | `foxglove.PointCloud` | x, y, z (f32), material (u8), object_id (u16), red/green/blue/alpha by material |
-| `pf/particles/<scene>` | `/pf/tool/<scene>` | `foxglove.SceneUpdate` | the tool points as spheres |
+| `pf/particles/<name>` | `/pf/particles/<name>` | `foxglove.PointCloud` | x, y, z (f32), material (u8), object_id (u16), red/green/blue/alpha by material |
+| `pf/particles/<name>` | `/pf/tool/<name>` | `foxglove.SceneUpdate` | the tool points as spheres |
 | `pf/planner/<scene>/plan` | `/pf/plan/<scene>` | `foxglove.SceneUpdate` | the planned tool path (a line from the tool's centre) and the predicted cloud (spheres) |
 | `pf/planner/<scene>/goal` | `/pf/goal/<scene>` | `foxglove.PointCloud` | the goal cloud (a pose goal has none) |
 | `pf/robot/<arm>/state` | `/tf` | `foxglove.FrameTransform` | `base` -> `ee_<arm>` (the end-effector pose) |
@@ -145,6 +145,13 @@ def _scene_update(stamp: float, entity_id: str):
     return update, entity
 
 
+def stream_name(key: str, scene: str) -> str:
+    """The name a snapshot stream is shown under: the last part of its key (`pf/particles/demo_truth`:
+    `demo_truth`, the simulator's ground truth beside perception's `demo`), else its scene."""
+    prefix = "pf/particles/"
+    return key[len(prefix):] if key.startswith(prefix) and len(key) > len(prefix) else scene
+
+
 def _chunk(key: str, index: int, default: str) -> str:
     """Chunk ``index`` of a key (`pf/planner/<scene>/goal`: 2 is the scene), else ``default``."""
     parts = key.split("/")
@@ -169,7 +176,7 @@ class FoxgloveConverter:
 
     def convert_message(self, msg, key: str = "") -> Iterable[FoxgloveMessage]:
         if isinstance(msg, m.ParticleSnapshot):
-            yield from self._snapshot(msg)
+            yield from self._snapshot(msg, stream_name(key, msg.scene))
         elif isinstance(msg, m.Plan):
             yield from self._plan(msg)
         elif isinstance(msg, m.Goal):
@@ -177,13 +184,13 @@ class FoxgloveConverter:
         elif isinstance(msg, m.RobotState):
             yield from self._robot_state(msg, key)
 
-    def _snapshot(self, snap: m.ParticleSnapshot) -> Iterable[FoxgloveMessage]:
+    def _snapshot(self, snap: m.ParticleSnapshot, name: str) -> Iterable[FoxgloveMessage]:
         (cloud_topic, cloud_schema), (tool_topic, tool_schema) = TOPICS["ParticleSnapshot"]
         cloud = point_cloud(snap.points, snap.material, snap.object_id, snap.stamp)
-        yield FoxgloveMessage(cloud_topic.format(scene=snap.scene), cloud_schema, cloud.SerializeToString())
+        yield FoxgloveMessage(cloud_topic.format(scene=name), cloud_schema, cloud.SerializeToString())
         update, entity = _scene_update(snap.stamp, "tool")
         _spheres(entity, snap.ee_points, TOOL_SPHERE_M, TOOL_RGBA)
-        yield FoxgloveMessage(tool_topic.format(scene=snap.scene), tool_schema, update.SerializeToString())
+        yield FoxgloveMessage(tool_topic.format(scene=name), tool_schema, update.SerializeToString())
         if len(snap.ee_points):
             self._tool_centre[snap.scene] = snap.ee_points.mean(axis=0)
 

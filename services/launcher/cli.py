@@ -127,7 +127,17 @@ def _collect(args: argparse.Namespace) -> int:
     except ValueError as exc:
         print(f"pf collect: {exc}")
         return 2
-    return run_collect(opts, connect=args.connect, credentials=args.credentials, ready_timeout=args.ready_timeout,
+    connect = args.connect
+    if connect is None:  # a `pf up` already running with these credentials: collect on it, not on a new one
+        from services.common.endpoint import running_endpoint
+
+        try:
+            connect = running_endpoint(args.credentials)
+            print(f"pf collect: joining the running `pf up` at {connect} as operator (credentials {args.credentials}; "
+                  "stop it, or give other --credentials, to collect on a system of its own)", flush=True)
+        except LookupError:
+            pass  # none: start one, as documented
+    return run_collect(opts, connect=connect, credentials=args.credentials, ready_timeout=args.ready_timeout,
                        progress=not args.no_progress)
 
 

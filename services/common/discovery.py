@@ -1,0 +1,71 @@
+"""A client tool beside `pf up` finds the bus by itself.
+
+`pf record`, `pf replay`, `pf foxglove` and `pf rerun` given no transport setting (no `--mode`,
+`--connect` or `--listen` flag, no `PF_*` variable or `--config` file naming one) look for a running
+`pf up` the way `pf bus endpoint` does: the endpoint file beside its credentials folder (`.pf/endpoint`
+next to `.pf/credentials`, or next to the folder `--credentials` names; `services.common.endpoint`),
+whose router must take a connection. Found, the tool becomes a client of that router and logs in with that folder as the
+identity it needs (a viewer for tools that only look), and says so in one line. Not found, it fails at
+once with the reason, instead of waiting as a lone peer that hears nothing.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+
+from services.common.endpoint import credentials_path, running_endpoint
+
+DEFAULT_CREDENTIALS = ".pf/credentials"
+#: the settings whose presence means "the user chose the transport": then nothing is discovered
+TRANSPORT_FIELDS = ("mode", "connect", "listen")
+
+
+class NoSystem(LookupError):
+    """No transport was given and no `pf up` runs; the message says why and what to do."""
+
+
+def transport_given(args: argparse.Namespace, environ: dict | None = None) -> bool:
+    """Whether flags, `PF_*` variables or a settings file name the transport already."""
+    environ = os.environ if environ is None else environ
+    if any(getattr(args, f, None) not in (None, []) for f in TRANSPORT_FIELDS):
+        return True
+    if any(f"PF_{f.upper()}" in environ for f in TRANSPORT_FIELDS):
+        return True
+    config = getattr(args, "config", None) or environ.get("PF_CONFIG")
+    if config:
+        from services.common.settings import read_config_file
+
+        return any(f in read_config_file(config) for f in TRANSPORT_FIELDS)
+    return False
+
+
+def join_running_system(args: argparse.Namespace, tool: str, identity: str = "viewer",
+                        environ: dict | None = None) -> str | None:
+    """Point ``args`` at the running `pf up` when they name no transport.
+
+    Sets ``args.mode``, ``args.connect``, ``args.credentials`` and (unless given) ``args.identity``, so
+    the settings built from them log in to that system's router.
+
+    Returns:
+        the one line to print about it, or None when the transport was given (nothing changed).
+
+    Raises:
+        NoSystem: no transport given and no `pf up` runs with the credentials folder (``args.credentials``,
+            else `PF_CREDENTIALS`, else `.pf/credentials`).
+    """
+    environ = os.environ if environ is None else environ
+    if transport_given(args, environ):
+        return None
+    credentials = getattr(args, "credentials", None) or environ.get("PF_CREDENTIALS") or DEFAULT_CREDENTIALS
+    try:
+        endpoint = running_endpoint(credentials)
+    except LookupError as exc:
+        raise NoSystem(f"{exc}; start the system with `pf up`, or say where the bus is: --connect ENDPOINT "
+                       f"--mode client --credentials DIR --identity NAME (or --listen ENDPOINT for a peer)") from None
+    folder = credentials_path(credentials)
+    args.mode, args.connect, args.credentials = "client", [endpoint], str(folder)
+    if not getattr(args, "identity", None):
+        args.identity = identity
+    return (f"pf {tool}: joining the running `pf up` at {endpoint} as {args.identity} "
+            f"(credentials {credentials}; --connect/--listen/--credentials choose otherwise)")

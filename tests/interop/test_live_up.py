@@ -1,0 +1,148 @@
+"""The client tools against one real `pf up` (ground-truth particles, no planner), as a user next to it
+runs them: with no transport flags they find the bus and log in as viewer by themselves (one line says
+so); `pf record`'s Foxglove channels read back with mcap + mcap-protobuf-support equal the particle
+snapshots; a client speaking the Foxglove WebSocket protocol receives point clouds from `pf foxglove`;
+a `pf rerun --save` file read back with the Rerun SDK holds the points. With no system they fail at
+once with the reason."""
+
+from __future__ import annotations
+
+import json
+import struct
+import subprocess
+import time
+
+import numpy as np
+import pytest
+from mcap.reader import make_reader
+from mcap_protobuf.decoder import DecoderFactory
+
+from services.common.foxglove_channels import POINT_DTYPE
+from services.common.messages import ParticleSnapshot
+from tests.conftest import REPO, free_port, pf_command
+from tests.launcher.up_helpers import start_up, stop_up
+
+SCENE = "demo"  # pf up's scene
+N = 150  # box_pushing's particles
+
+
+@pytest.fixture(scope="module")
+def creds(tmp_path_factory):
+    creds = tmp_path_factory.mktemp("up") / "credentials"
+    proc, _ = start_up(creds, "--truth-particles")
+    try:
+        yield creds
+    finally:
+        stop_up(proc)
+
+
+def tool(*args: str, timeout: float = 120) -> subprocess.CompletedProcess:
+    return subprocess.run(pf_command(*args), cwd=REPO, capture_output=True, text=True, timeout=timeout)
+
+
+def joined(out: str, tool_name: str) -> bool:
+    return any(line.startswith(f"pf {tool_name}: joining the running `pf up` at tcp/127.0.0.1:") and " as viewer " in line
+               for line in out.splitlines())
+
+
+@pytest.mark.timeout(300)
+def test_record_finds_the_bus_and_its_foxglove_channels_equal_the_snapshots(creds, tmp_path):
+    out = tmp_path / "run.mcap"
+    got = tool("record", "--out", str(out), "--duration", "5", "--credentials", str(creds))
+    assert got.returncode == 0, got.stdout + got.stderr
+    assert joined(got.stdout, "record"), got.stdout
+    raw: dict[int, ParticleSnapshot] = {}
+    clouds: dict[int, object] = {}
+    with open(out, "rb") as f:
+        reader = make_reader(f, decoder_factories=[DecoderFactory()])
+        for _, channel, msg in reader.iter_messages(topics=[f"pf/particles/{SCENE}"]):
+            raw[msg.log_time] = ParticleSnapshot.decode(msg.data)
+        f.seek(0)
+        reader = make_reader(f, decoder_factories=[DecoderFactory()])
+        for schema, _, msg, cloud in reader.iter_decoded_messages(topics=[f"/pf/particles/{SCENE}"]):
+            assert schema.name == "foxglove.PointCloud"
+            clouds[msg.log_time] = cloud
+    assert len(raw) >= 10, len(raw)  # ~10 Hz for 5 s
+    assert clouds.keys() == raw.keys()  # one point cloud per snapshot, at its receive time
+    for t, snap in raw.items():
+        rec = np.frombuffer(clouds[t].data, POINT_DTYPE)
+        assert len(rec) == len(snap.points) == N
+        np.testing.assert_array_equal(np.stack([rec["x"], rec["y"], rec["z"]], axis=1), snap.points)
+        np.testing.assert_array_equal(rec["material"], snap.material)
+
+
+@pytest.mark.timeout(300)
+def test_a_foxglove_websocket_client_receives_point_clouds(creds):
+    from foxglove_schemas_protobuf.PointCloud_pb2 import PointCloud
+    from websockets.sync.client import connect
+
+    port = free_port()
+    proc = subprocess.Popen(pf_command("foxglove", "--port", str(port), "--duration", "60", "--credentials", str(creds)),
+                            cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    try:
+        lines = []
+        while not any("serving on ws://" in x for x in lines):
+            line = proc.stdout.readline()
+            assert line, "".join(lines)
+            lines.append(line)
+        assert joined("".join(lines), "foxglove"), lines
+        with connect(f"ws://127.0.0.1:{port}", subprotocols=["foxglove.sdk.v1", "foxglove.websocket.v1"],
+                     open_timeout=10) as ws:
+            channels: dict[str, dict] = {}
+            ops = []
+            deadline = time.monotonic() + 30
+            topic = f"/pf/particles/{SCENE}"
+            while topic not in channels and time.monotonic() < deadline:
+                msg = ws.recv(timeout=10)
+                if isinstance(msg, str):
+                    obj = json.loads(msg)
+                    ops.append(obj["op"])
+                    if obj["op"] == "advertise":
+                        channels.update({c["topic"]: c for c in obj["channels"]})
+            assert ops[0] == "serverInfo", ops
+            cloud = channels[topic]
+            assert cloud["encoding"] == "protobuf" and cloud["schemaName"] == "foxglove.PointCloud"
+            ws.send(json.dumps({"op": "subscribe", "subscriptions": [{"id": 7, "channelId": cloud["id"]}]}))
+            got = []
+            while len(got) < 3 and time.monotonic() < deadline + 30:
+                msg = ws.recv(timeout=10)
+                if isinstance(msg, bytes) and msg[0] == 0x01:  # Message Data: sub id u32, log time u64, payload
+                    sub_id, log_ns = struct.unpack_from("<IQ", msg, 1)
+                    assert sub_id == 7 and log_ns > 0
+                    got.append(PointCloud.FromString(msg[13:]))
+        assert len(got) == 3
+        for pc in got:
+            rec = np.frombuffer(pc.data, POINT_DTYPE)
+            assert pc.frame_id == "base" and len(rec) == N and np.isfinite(rec["x"]).all()
+    finally:
+        proc.terminate()
+        proc.wait(timeout=30)
+
+
+@pytest.mark.timeout(300)
+def test_rerun_save_holds_the_points(creds, tmp_path):
+    import rerun as rr
+
+    out = tmp_path / "live.rrd"
+    got = tool("rerun", "--save", str(out), "--duration", "4", "--credentials", str(creds))
+    assert got.returncode == 0, got.stdout + got.stderr
+    assert joined(got.stdout, "rerun"), got.stdout
+    rows = []
+    for chunk in rr.chunk.RrdReader(str(out)).stream():
+        if chunk.entity_path == f"/world/{SCENE}/particles":
+            batch = chunk.to_record_batch()
+            assert "stamp" in batch.schema.names and "seq" in batch.schema.names
+            rows += batch.column("Points3D:positions").to_pylist()
+    assert len(rows) >= 5, len(rows)
+    assert all(len(points) == N for points in rows)
+    assert all(-0.05 < p[2] < 0.5 for p in rows[-1])  # at the table, base frame, z up
+
+
+def test_with_no_system_and_no_flags_the_tools_fail_at_once(tmp_path):
+    nowhere = tmp_path / "credentials"  # no `pf up` runs with it
+    for args in (("record", "--out", str(tmp_path / "x.mcap")), ("rerun", "--save", str(tmp_path / "x.rrd")),
+                 ("foxglove",), ("replay", str(tmp_path / "x.mcap"))):
+        t0 = time.monotonic()
+        got = tool(*args, "--credentials", str(nowhere), timeout=60)
+        assert got.returncode == 1 and "no `pf up` runs" in got.stderr and "pf up" in got.stderr, (args, got)
+        assert time.monotonic() - t0 < 30, args  # at once: no 8 s of silent recording
