@@ -22,8 +22,17 @@ def register(sub: argparse._SubParsersAction) -> None:
                        help="endpoints of a running `pf bus echo` (e.g. tcp/127.0.0.1:7447)")
     check.set_defaults(func=_bus_check)
     echo = bus_sub.add_parser(
-        "echo", help="serve the echo side of `pf bus check` (a minimal service)",
-        description="A minimal service: echoes every message type for `pf bus check --connect`.")
+        "echo", help="print the samples of KEY... (e.g. pf/particles/**); with no KEY, the echo side of `pf bus check`",
+        description="With KEY...: print one line per sample of those key expressions (key, message type, stamp, "
+        "fields; arrays as dtype[shape]), as `ros2 topic echo` does; beside a running `pf up` it finds the bus and "
+        "logs in as viewer by itself. With no KEY: a minimal service that echoes every message type for "
+        "`pf bus check --connect`.")
+    echo.add_argument("echo_keys", nargs="*", metavar="KEY", help="key expressions to print (default: none, serve the "
+                      "echo side of `pf bus check`)")
+    echo.add_argument("--count", type=int, default=0, metavar="N", help="with KEY: stop after N samples (default 0: "
+                      "no limit)")
+    echo.add_argument("--duration", type=float, default=0.0, metavar="S",
+                      help="with KEY: stop after S seconds (default 0: at Ctrl-C)")
     build_parser("bus-echo", ServiceSettings, parser=echo)
     echo.set_defaults(func=_bus_echo)
     bench = sub.add_parser(
@@ -330,10 +339,40 @@ def _bus_check(args: argparse.Namespace) -> int:
 
 
 def _bus_echo(args: argparse.Namespace) -> int:
-    from services.common.buscheck import echo_main
+    import sys
+
     from services.common.runner import run_service
 
-    return run_service("buscheck", ServiceSettings, echo_main, args=args)
+    if not args.echo_keys:
+        from services.common.buscheck import echo_main
+
+        return run_service("buscheck", ServiceSettings, echo_main, args=args)
+    from services.common.echo import BusEcho, EchoConfig
+
+    try:
+        config = EchoConfig(keys=args.echo_keys, count=args.count, duration=args.duration)
+    except ValueError as exc:
+        print(f"pf bus echo: {exc}", file=sys.stderr)
+        return 2
+    if not _join(args, "bus echo", "viewer"):
+        return 1
+
+    def main(settings: ServiceSettings, bus) -> None:
+        if settings.credentials:  # a secured bus refuses a subscription broader than what the identity may read
+            from services.common import security
+
+            identity = settings.identity or "viewer"
+            allowed, refused = security.readable(identity, config.keys)
+            if refused:
+                print(f"pf bus echo: {identity} may not read {', '.join(refused)}; not shown", file=sys.stderr)
+            if allowed != config.keys:
+                print(f"pf bus echo: as {identity}: {', '.join(allowed)}", file=sys.stderr, flush=True)
+            config.keys = allowed
+        echo = BusEcho(config, bus, lambda line: print(line, flush=True))
+        echo.run()
+        print(f"pf bus echo: {echo.printed} samples", file=sys.stderr, flush=True)
+
+    return run_service("bus-echo", ServiceSettings, main, args=args)
 
 
 def _bus_router(args: argparse.Namespace) -> int:

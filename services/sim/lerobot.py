@@ -18,7 +18,9 @@ Features (T frames, N particles, M tool points, K arms): `observation.particles`
 `observation.material` (N,) uint8, `observation.object_id` (N,) uint16, `observation.tool_points` (M, 3)
 float32, `observation.tool_arm` (M,) uint8, `observation.state` (7K,) float32 (each arm's end-effector xyz +
 quaternion w x y z), `action` (3K,) float32 (the commanded displacement from this frame to the next; the
-last frame of an episode has none and carries zeros), and, where the dataset was rendered,
+last frame of an episode has none and carries zeros), for a `pf collect`ed dataset what perception saw
+(`observation.perceived.particles` (P, 3) float32, `.valid` (P,) bool, `.material` (P,) uint8), and, where
+the dataset was rendered,
 `observation.images.left` / `.right` as video. Point clouds are fixed-shape float32 features: every frame of
 a dataset has the same N (true of each task, docs/dataset.md).
 
@@ -73,8 +75,10 @@ INDEX_FEATURES = {
 }
 
 
-def features_for(n: int, m: int, k: int, image_shape: tuple[int, int] | None, fps: int) -> dict:
-    """The `features` of `meta/info.json` for N particles, M tool points, K arms (and H x W video)."""
+def features_for(n: int, m: int, k: int, image_shape: tuple[int, int] | None, fps: int,
+                 perceived: int | None = None) -> dict:
+    """The `features` of `meta/info.json` for N particles, M tool points, K arms (and H x W video, and P
+    perceived particle slots of a `pf collect`ed dataset: ``perceived``)."""
     state_names = [f"{arm}_{c}" for arm in range(k) for c in ("x", "y", "z", "qw", "qx", "qy", "qz")]
     feats = {
         "observation.particles": {"dtype": "float32", "shape": [n, 3], "names": ["particle", "xyz"]},
@@ -86,6 +90,8 @@ def features_for(n: int, m: int, k: int, image_shape: tuple[int, int] | None, fp
         "action": {"dtype": "float32", "shape": [3 * k],
                    "names": [f"{arm}_d{c}" for arm in range(k) for c in ("x", "y", "z")]},
     }
+    if perceived is not None:
+        feats.update(perceived_features(perceived))
     if image_shape is not None:
         h, w = image_shape
         for key in VIDEO_KEYS.values():
@@ -94,6 +100,15 @@ def features_for(n: int, m: int, k: int, image_shape: tuple[int, int] | None, fp
                                    "video.pix_fmt": "yuv420p", "video.is_depth_map": False, "video.fps": fps,
                                    "video.channels": 3, "has_audio": False}}
     return {**feats, **INDEX_FEATURES}
+
+
+def perceived_features(p: int) -> dict:
+    """What perception saw in a `pf collect`ed dataset (P slots, `valid` where a slot holds a particle)."""
+    return {
+        "observation.perceived.particles": {"dtype": "float32", "shape": [p, 3], "names": ["slot", "xyz"]},
+        "observation.perceived.valid": {"dtype": "bool", "shape": [p], "names": ["slot"]},
+        "observation.perceived.material": {"dtype": "uint8", "shape": [p], "names": ["slot"]},
+    }
 
 
 def hf_features_spec(features: dict) -> dict:
@@ -218,7 +233,11 @@ def export_lerobot(src: str | Path, dst: str | Path, video: bool = True, overwri
                              f"the first episode has {shape}: a LeRobot feature has one shape")
     rendered = video and all(ep.render is not None for ep in episodes)
     image_shape = tuple(first.render.left.shape[1:3]) if rendered else None
-    features = features_for(*shape, image_shape, fps)
+    slots = {ep.perceived.points.shape[1] if ep.perceived is not None else None for ep in episodes}
+    if len(slots) > 1:
+        raise ValueError(f"{src}: episodes disagree on perception's slots ({sorted(map(str, slots))}): a LeRobot "
+                         "feature has one shape")
+    features = features_for(*shape, image_shape, fps, perceived=slots.pop())
     tasks = sorted({TASK_TEXT.get(ep.task, ep.task) for ep in episodes})
 
     cols: dict[str, list[np.ndarray]] = {k: [] for k in features if features[k]["dtype"] != "video"}
@@ -236,6 +255,11 @@ def export_lerobot(src: str | Path, dst: str | Path, video: bool = True, overwri
         cols["observation.tool_points"].append(ep.tool_points)
         cols["observation.tool_arm"].append(np.broadcast_to(ep.tool_arm, (t, *ep.tool_arm.shape)))
         cols["observation.state"].append(ep.ee_pose.reshape(t, -1))  # (T, 7K)
+        if ep.perceived is not None:
+            cols["observation.perceived.particles"].append(ep.perceived.points)  # (T, P, 3)
+            cols["observation.perceived.valid"].append(ep.perceived.valid)  # (T, P)
+            cols["observation.perceived.material"].append(np.broadcast_to(ep.perceived.material,
+                                                                          (t, *ep.perceived.material.shape)))
         cols["action"].append(np.vstack([ep.actions, np.zeros((1, ep.actions.shape[1]), np.float32)]))  # (T, 3K)
         cols["timestamp"].append((np.arange(t) / fps).astype(np.float32))
         cols["frame_index"].append(np.arange(t, dtype=np.int64))
@@ -368,6 +392,10 @@ def import_lerobot(src: str | Path, dst: str | Path, overwrite: bool = False) ->
             ee_pose=frames["observation.state"][rows].reshape(len(rows), k, 7),
             frame_period=meta["frame_period"] if meta else frame_period,
             generator_version=meta["generator_version"] if meta else f"lerobot-{CODEBASE_VERSION}")
+        if "observation.perceived.particles" in frames:
+            ep.perceived = ds.Perceived(points=frames["observation.perceived.particles"][rows],
+                                        valid=frames["observation.perceived.valid"][rows],
+                                        material=frames["observation.perceived.material"][rows[0]])
         file = meta["file"] if meta else ds.episode_filename(i)
         ds.write_episode(dst / file, ep)
         split = meta["split"] if meta else ds.assign_split(i, n_eps)

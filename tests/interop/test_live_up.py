@@ -146,3 +146,63 @@ def test_with_no_system_and_no_flags_the_tools_fail_at_once(tmp_path):
         got = tool(*args, "--credentials", str(nowhere), timeout=60)
         assert got.returncode == 1 and "no `pf up` runs" in got.stderr and "pf up" in got.stderr, (args, got)
         assert time.monotonic() - t0 < 30, args  # at once: no 8 s of silent recording
+
+
+@pytest.mark.timeout(300)
+def test_export_foxglove_of_a_raw_recording_equals_the_snapshots(creds, tmp_path):
+    raw_file, out = tmp_path / "raw.mcap", tmp_path / "fox.mcap"
+    got = tool("record", "--out", str(raw_file), "--duration", "3", "--no-foxglove", "--credentials", str(creds))
+    assert got.returncode == 0 and joined(got.stdout, "record"), got.stdout + got.stderr
+    with open(raw_file, "rb") as f:
+        assert not any(c.topic.startswith("/") for c in make_reader(f).get_summary().channels.values())
+    got = tool("record", "export-foxglove", str(raw_file), str(out))
+    assert got.returncode == 0, got.stdout + got.stderr
+    snaps, clouds = [], []
+    with open(out, "rb") as f:
+        for _, channel, msg in make_reader(f).iter_messages(topics=[f"pf/particles/{SCENE}"]):
+            snaps.append((msg.log_time, ParticleSnapshot.decode(msg.data)))
+        f.seek(0)
+        for schema, _, msg, cloud in make_reader(f, decoder_factories=[DecoderFactory()]).iter_decoded_messages(
+                topics=[f"/pf/particles/{SCENE}"]):
+            assert schema.name == "foxglove.PointCloud"
+            clouds.append((msg.log_time, cloud))
+    assert len(snaps) >= 5 and [t for t, _ in snaps] == [t for t, _ in clouds]
+    for (_, snap), (_, cloud) in zip(snaps, clouds, strict=True):
+        rec = np.frombuffer(cloud.data, POINT_DTYPE)
+        assert len(rec) == len(snap.points) == N
+        np.testing.assert_array_equal(np.stack([rec["x"], rec["y"], rec["z"]], axis=1), snap.points)
+
+
+@pytest.mark.timeout(120)
+def test_bus_echo_finds_the_bus_and_prints_snapshots(creds):
+    got = tool("bus", "echo", "pf/particles/**", "--count", "3", "--credentials", str(creds))
+    assert got.returncode == 0, got.stdout + got.stderr
+    assert joined(got.stdout, "bus echo"), got.stdout
+    lines = [x for x in got.stdout.splitlines() if "  ParticleSnapshot  " in x]
+    assert len(lines) == 3, got.stdout
+    assert all(x.startswith(f"pf/particles/{SCENE}") and f"points=<f4[{N}, 3]" in x for x in lines), lines
+
+
+@pytest.mark.timeout(400)
+def test_collect_on_the_running_up_and_its_lerobot_export_round_trips(creds, tmp_path):
+    """pf collect joins the running `pf up` (as operator: it drives the arm); the collected dataset, with
+    what perception saw, goes to LeRobot and back bit for bit."""
+    from services.sim import dataset as ds
+
+    data, lerobot, back = tmp_path / "data", tmp_path / "lerobot", tmp_path / "back"
+    got = tool("collect", "--task", "box_pushing", "--episodes", "1", "--frames", "4", "--out", str(data),
+               "--credentials", str(creds), "--no-progress", timeout=300)
+    assert got.returncode == 0, got.stdout[-3000:] + got.stderr[-3000:]
+    assert any(x.startswith("pf collect: joining the running `pf up` at tcp/127.0.0.1:") and " as operator " in x
+               for x in got.stdout.splitlines()), got.stdout
+    assert "1 of 1 episodes" in got.stdout
+    got = tool("data", "export", "--format", "lerobot", str(data), str(lerobot))
+    assert got.returncode == 0 and "observation.perceived.particles" in got.stdout, got.stdout + got.stderr
+    got = tool("data", "import", "--format", "lerobot", str(lerobot), str(back))
+    assert got.returncode == 0, got.stdout + got.stderr
+    (a,), (b,) = ([ds.read_episode(p, render=False) for p in ds.episode_paths(d)] for d in (data, back))
+    assert a.perceived is not None and b.perceived is not None
+    for x, y in ((a.points, b.points), (a.actions, b.actions), (a.ee_pose, b.ee_pose),
+                 (a.perceived.points, b.perceived.points), (a.perceived.valid, b.perceived.valid),
+                 (a.perceived.material, b.perceived.material)):
+        assert x.dtype == y.dtype and x.shape == y.shape and x.tobytes() == y.tobytes()
