@@ -80,8 +80,14 @@ def _foxglove(args: argparse.Namespace) -> int:
 
     def main(settings: ServiceSettings, bus) -> None:
         config.keys = _readable(settings, config.keys, "foxglove")
-        serve(config, bus, on_ready=lambda port: print(
-            f"pf foxglove: serving on ws://{config.host}:{port} (open it in the Foxglove app)", flush=True))
+        started = []  # the bridge, to print its counts however serving ends (Ctrl-C included)
+        try:
+            serve(config, bus, on_start=started.append, on_ready=lambda port: print(
+                f"pf foxglove: serving on ws://{config.host}:{port} (open it in the Foxglove app)", flush=True))
+        finally:
+            for bridge in started:
+                print(f"pf foxglove: {bridge.sent} messages on {len(bridge.channels)} channels "
+                      f"({', '.join(sorted(bridge.channels))})", flush=True)
 
     return run_service("foxglove", ServiceSettings, main, args=args)
 
@@ -102,10 +108,11 @@ def _rerun(args: argparse.Namespace) -> int:
         config.keys = _readable(settings, config.keys, "rerun")
         where = config.save or config.connect or "a spawned viewer"
         print(f"pf rerun: logging to {where}", flush=True)
-        logger = None
+        started = []  # the logger, to print its count however logging ends (Ctrl-C included)
         try:
-            logger = run(config, bus)
+            run(config, bus, on_start=started.append)
         finally:
-            print(f"pf rerun: {logger.logged if logger else 'some'} messages logged to {where}", flush=True)
+            for logger in started:
+                print(f"pf rerun: {logger.logged} messages logged to {where}", flush=True)
 
     return run_service("rerun", ServiceSettings, main, args=args)

@@ -64,6 +64,11 @@ class FoxgloveBridge:
         self.sent = 0
         self.undecodable = 0
 
+    @property
+    def channels(self) -> list[str]:
+        """The topics served so far."""
+        return list(self._channels)
+
     def _channel(self, topic: str, schema: str):
         channel = self._channels.get(topic)
         if channel is None:
@@ -87,8 +92,10 @@ class FoxgloveBridge:
             self.sent += 1
 
 
-def serve(config: FoxgloveConfig, bus, on_ready: Callable[[int], None] | None = None) -> FoxgloveBridge:
-    """Serve the bus until ``config.duration`` or a signal; ``on_ready(port)`` once it listens."""
+def serve(config: FoxgloveConfig, bus, on_ready: Callable[[int], None] | None = None,
+          on_start: Callable[[FoxgloveBridge], None] | None = None) -> FoxgloveBridge:
+    """Serve the bus until ``config.duration`` or a signal; ``on_start(bridge)`` before it listens (the
+    caller's handle on its counts, also when a signal ends it), ``on_ready(port)`` once it listens."""
     import foxglove
 
     if not config.loopback:
@@ -97,6 +104,8 @@ def serve(config: FoxgloveConfig, bus, on_ready: Callable[[int], None] | None = 
     context = foxglove.Context()
     server = foxglove.start_server(name="ParticleFormer", host=config.host, port=config.port, context=context)
     bridge = FoxgloveBridge(context)
+    if on_start is not None:
+        on_start(bridge)
     try:
         tap = BusTap(bus, config.keys)
         if on_ready is not None:

@@ -20,6 +20,7 @@ from __future__ import annotations
 import dataclasses
 import logging
 import time
+from collections.abc import Callable
 
 import numpy as np
 
@@ -132,10 +133,14 @@ def open_stream(config: RerunConfig):
     return stream
 
 
-def run(config: RerunConfig, bus) -> RerunLogger:
-    """Log the bus until ``config.duration`` or a signal; the stream is flushed however it ends."""
+def run(config: RerunConfig, bus, on_start: Callable[[RerunLogger], None] | None = None) -> RerunLogger:
+    """Log the bus until ``config.duration`` or a signal; the stream is flushed however it ends.
+    ``on_start(logger)`` once the stream is open: the caller's handle on its counts, also when a signal
+    ends it."""
     stream = open_stream(config)
     logger = RerunLogger(stream)
+    if on_start is not None:
+        on_start(logger)
     try:
         tap = BusTap(bus, config.keys)
         deadline = time.monotonic() + config.duration if config.duration else None

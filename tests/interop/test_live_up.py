@@ -2,15 +2,19 @@
 runs them: with no transport flags they find the bus and log in as viewer by themselves (one line says
 so); `pf record`'s Foxglove channels read back with mcap + mcap-protobuf-support equal the particle
 snapshots; a client speaking the Foxglove WebSocket protocol receives point clouds from `pf foxglove`;
-a `pf rerun --save` file read back with the Rerun SDK holds the points. With no system they fail at
-once with the reason."""
+a `pf rerun --save` file read back with the Rerun SDK holds the points; `pf record export-foxglove` of a
+`--no-foxglove` recording equals the snapshots, also as Rerun's own MCAP importer reads it; `pf bus echo`
+prints snapshots; `pf collect` joins the system as operator and its dataset goes to LeRobot and back bit
+for bit. With no system they fail at once with the reason."""
 
 from __future__ import annotations
 
 import json
 import struct
 import subprocess
+import sys
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -77,7 +81,7 @@ def test_a_foxglove_websocket_client_receives_point_clouds(creds):
     from websockets.sync.client import connect
 
     port = free_port()
-    proc = subprocess.Popen(pf_command("foxglove", "--port", str(port), "--duration", "60", "--credentials", str(creds)),
+    proc = subprocess.Popen(pf_command("foxglove", "--port", str(port), "--duration", "120", "--credentials", str(creds)),
                             cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     try:
         lines = []
@@ -104,19 +108,27 @@ def test_a_foxglove_websocket_client_receives_point_clouds(creds):
             assert cloud["encoding"] == "protobuf" and cloud["schemaName"] == "foxglove.PointCloud"
             ws.send(json.dumps({"op": "subscribe", "subscriptions": [{"id": 7, "channelId": cloud["id"]}]}))
             got = []
-            while len(got) < 3 and time.monotonic() < deadline + 30:
-                msg = ws.recv(timeout=10)
+            deadline = time.monotonic() + 60  # generous: the machine may be loaded
+            while len(got) < 3 and time.monotonic() < deadline:
+                try:
+                    msg = ws.recv(timeout=5)
+                except TimeoutError:
+                    continue
                 if isinstance(msg, bytes) and msg[0] == 0x01:  # Message Data: sub id u32, log time u64, payload
                     sub_id, log_ns = struct.unpack_from("<IQ", msg, 1)
                     assert sub_id == 7 and log_ns > 0
                     got.append(PointCloud.FromString(msg[13:]))
-        assert len(got) == 3
+        assert len(got) == 3, (len(got), proc.poll())
         for pc in got:
             rec = np.frombuffer(pc.data, POINT_DTYPE)
             assert pc.frame_id == "base" and len(rec) == N and np.isfinite(rec["x"]).all()
+        proc.terminate()  # as Ctrl-C: it stops and says what it served
+        rest, _ = proc.communicate(timeout=30)
+        assert "messages on " in rest and f"/pf/particles/{SCENE}" in rest, rest
     finally:
-        proc.terminate()
-        proc.wait(timeout=30)
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait(timeout=30)
 
 
 @pytest.mark.timeout(300)
@@ -171,6 +183,24 @@ def test_export_foxglove_of_a_raw_recording_equals_the_snapshots(creds, tmp_path
         rec = np.frombuffer(cloud.data, POINT_DTYPE)
         assert len(rec) == len(snap.points) == N
         np.testing.assert_array_equal(np.stack([rec["x"], rec["y"], rec["z"]], axis=1), snap.points)
+
+    # Rerun's own MCAP importer (its foxglove decoder) reads the point clouds as Points3D
+    import rerun as rr
+
+    rrd = tmp_path / "fox.rrd"
+    rerun_cli = Path(sys.executable).with_name("rerun")
+    got = subprocess.run([str(rerun_cli), "mcap", "convert", str(out), "-o", str(rrd)], capture_output=True,
+                         text=True, timeout=120)
+    assert got.returncode == 0, got.stderr[-2000:]
+    imported = {}
+    for chunk in rr.chunk.RrdReader(str(rrd)).stream():
+        batch = chunk.to_record_batch()
+        if chunk.entity_path == f"/pf/particles/{SCENE}" and "Points3D:positions" in batch.schema.names:
+            times = batch.column("message_log_time").cast("int64").to_pylist()
+            imported.update(zip(times, batch.column("Points3D:positions").to_pylist(), strict=True))
+    assert sorted(imported) == [t for t, _ in snaps]
+    for t, snap in snaps:
+        np.testing.assert_array_equal(np.asarray(imported[t], np.float32), snap.points)
 
 
 @pytest.mark.timeout(120)

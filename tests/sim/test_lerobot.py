@@ -141,6 +141,21 @@ def test_import_round_trips_bit_for_bit(exported, tmp_path):
         assert b.render is None  # videos are lossy: not imported
 
 
+@pytest.mark.timeout(600)
+def test_pf_train_trains_on_an_imported_dataset(exported, tmp_path):
+    _, out, _ = exported
+    back, model = tmp_path / "back", tmp_path / "model"
+    got = subprocess.run(pf_command("data", "import", str(out), str(back)), cwd=REPO, capture_output=True, text=True,
+                         timeout=300)
+    assert got.returncode == 0, got.stderr
+    got = subprocess.run(pf_command("train", "--task", "box_pushing", "--data", str(back), "--out", str(model),
+                                    "--preset", "cpu-small", "--epochs", "1", "--steps-per-epoch", "2",
+                                    "--batch-size", "2", "--k", "2", "--threads", "1", "--no-progress"),
+                         cwd=REPO, capture_output=True, text=True, timeout=600)
+    assert got.returncode == 0, got.stdout[-2000:] + got.stderr[-2000:]
+    assert (model / "model.pt").is_file() and "val CD" in got.stdout + got.stderr
+
+
 def test_an_existing_output_or_a_foreign_version_is_refused(exported, tmp_path):
     src, out, info = exported
     again = subprocess.run(pf_command("data", "export", str(src), str(out)), cwd=REPO, capture_output=True,
