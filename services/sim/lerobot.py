@@ -11,7 +11,7 @@ meta/episodes/chunk-000/file-000.parquet     per episode: episode_index, tasks, 
 data/chunk-000/file-000.parquet              one row per frame: the features below + timestamp, frame_index,
                                              episode_index, index, task_index
 videos/observation.images.left/chunk-000/file-000.mp4   the left frames of every episode, one after another
-meta/particleformer.json                     what our layout has beyond LeRobot's: manifest, seeds, objects, splits
+meta/particleformer.json                     what our layout has beyond LeRobot's: manifest, seeds, objects, splits, layouts
 ```
 
 Features (T frames, N particles, M tool points, K arms): `observation.particles` (N, 3) float32,
@@ -304,7 +304,7 @@ def export_lerobot(src: str | Path, dst: str | Path, video: bool = True, overwri
     pf_meta = {"manifest": {k: v for k, v in manifest.items() if k != "episodes"},
                "episodes": [{"file": e["file"], "split": e["split"], "seed": ep.seed, "task": ep.task,
                              "objects": ep.objects, "frame_period": ep.frame_period,
-                             "generator_version": ep.generator_version}
+                             "generator_version": ep.generator_version, "layout": ep.layout}
                             for e, ep in zip(entries, episodes, strict=True)]}
     (dst / PF_META_PATH).write_text(json.dumps(pf_meta, indent=1) + "\n")
     log.info("exported %d episodes (%d frames) of %s to %s", len(episodes), start, src, dst)
@@ -391,7 +391,8 @@ def import_lerobot(src: str | Path, dst: str | Path, overwrite: bool = False) ->
             tool_arm=frames["observation.tool_arm"][rows[0]], actions=frames["action"][rows[:-1]],
             ee_pose=frames["observation.state"][rows].reshape(len(rows), k, 7),
             frame_period=meta["frame_period"] if meta else frame_period,
-            generator_version=meta["generator_version"] if meta else f"lerobot-{CODEBASE_VERSION}")
+            generator_version=meta["generator_version"] if meta else f"lerobot-{CODEBASE_VERSION}",
+            layout=meta.get("layout", ds.LEGACY_LAYOUT) if meta else ds.LEGACY_LAYOUT)
         if "observation.perceived.particles" in frames:
             ep.perceived = ds.Perceived(points=frames["observation.perceived.particles"][rows],
                                         valid=frames["observation.perceived.valid"][rows],

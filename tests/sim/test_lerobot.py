@@ -136,8 +136,8 @@ def test_import_round_trips_bit_for_bit(exported, tmp_path):
         for name in ("points", "material", "object_id", "tool_points", "tool_arm", "actions", "ee_pose"):
             x, y = getattr(a, name), getattr(b, name)
             assert x.dtype == y.dtype and x.shape == y.shape and x.tobytes() == y.tobytes(), name
-        assert (a.task, a.seed, a.objects, a.frame_period, a.generator_version) == \
-            (b.task, b.seed, b.objects, b.frame_period, b.generator_version)
+        assert (a.task, a.seed, a.objects, a.frame_period, a.generator_version, a.layout) == \
+            (b.task, b.seed, b.objects, b.frame_period, b.generator_version, b.layout)
         assert b.render is None  # videos are lossy: not imported
 
 
