@@ -93,8 +93,11 @@ def _work(job: tuple) -> dict:
     global _RENDERER
     task, index, seed, folder, frames, render, width, height, layout = job
     from services.sim.episode import EpisodeConfig, run_episode
-    if render and _RENDERER is None:
+    if render and (_RENDERER is None or (_RENDERER.width, _RENDERER.height) != (width, height)):
+        # one renderer per worker process, made again when a later run in the same process asks another size
         from services.sim.render import StereoRenderer
+        if _RENDERER is not None:
+            _RENDERER.close()
         _RENDERER = StereoRenderer(width=width, height=height)
     t0, c0 = time.perf_counter(), time.process_time()
     try:
