@@ -22,8 +22,17 @@ def register(sub: argparse._SubParsersAction) -> None:
                        help="endpoints of a running `pf bus echo` (e.g. tcp/127.0.0.1:7447)")
     check.set_defaults(func=_bus_check)
     echo = bus_sub.add_parser(
-        "echo", help="serve the echo side of `pf bus check` (a minimal service)",
-        description="A minimal service: echoes every message type for `pf bus check --connect`.")
+        "echo", help="print the samples of KEY... (e.g. pf/particles/**); with no KEY, the echo side of `pf bus check`",
+        description="With KEY...: print one line per sample of those key expressions (key, message type, stamp, "
+        "fields; arrays as dtype[shape]), as `ros2 topic echo` does; beside a running `pf up` it finds the bus and "
+        "logs in as viewer by itself. With no KEY: a minimal service that echoes every message type for "
+        "`pf bus check --connect`.")
+    echo.add_argument("echo_keys", nargs="*", metavar="KEY", help="key expressions to print (default: none, serve the "
+                      "echo side of `pf bus check`)")
+    echo.add_argument("--count", type=int, default=0, metavar="N", help="with KEY: stop after N samples (default 0: "
+                      "no limit)")
+    echo.add_argument("--duration", type=float, default=0.0, metavar="S",
+                      help="with KEY: stop after S seconds (default 0: at Ctrl-C)")
     build_parser("bus-echo", ServiceSettings, parser=echo)
     echo.set_defaults(func=_bus_echo)
     bench = sub.add_parser(
@@ -96,6 +105,9 @@ def _register_recording(sub: argparse._SubParsersAction, build_parser) -> None:
                         help="stop after S seconds (default 0: at SIGINT/SIGTERM)")
     record.add_argument("--flush-seconds", type=float, default=1.0, metavar="S",
                         help="finish and flush the open chunk at least every S seconds (default 1)")
+    record.add_argument("--no-foxglove", action="store_true",
+                        help="only the raw msgpack channels: no foxglove.PointCloud / SceneUpdate / FrameTransform "
+                        "protobuf channels beside them (docs/interop.md)")
     build_parser("record", ServiceSettings, parser=record)
     record.set_defaults(func=_record)
     record_sub = record.add_subparsers(dest="record_command", metavar="COMMAND")
@@ -104,6 +116,14 @@ def _register_recording(sub: argparse._SubParsersAction, build_parser) -> None:
                                   "message counts and bytes, and its time span (also of a truncated file).")
     rinfo.add_argument("file", help="an MCAP file of `pf record`")
     rinfo.set_defaults(func=_record_info)
+    export = record_sub.add_parser(
+        "export-foxglove", help="copy a recording, adding the Foxglove protobuf channels",
+        description="Write OUT: every raw channel of IN as it was, plus particles as foxglove.PointCloud, tool, "
+        "plan and predicted cloud as foxglove.SceneUpdate and end-effector poses as foxglove.FrameTransform, in "
+        "the base frame: OUT opens in 3-D in Foxglove and Rerun (docs/interop.md).")
+    export.add_argument("input", metavar="IN", help="an MCAP file of `pf record`")
+    export.add_argument("output", metavar="OUT", help="the MCAP file to write")
+    export.set_defaults(func=_record_export_foxglove)
     replay = sub.add_parser(
         "replay", help="put a `pf record` MCAP file back on the bus",
         description="Put every message of FILE back on its key with its original payload bytes and encoding, at "
@@ -130,10 +150,12 @@ def _record(args: argparse.Namespace) -> int:
 
     try:
         config = RecordConfig(keys=args.keys, out=args.out, max_bytes=args.max_bytes, max_seconds=args.max_seconds,
-                              duration=args.duration, flush_s=args.flush_seconds)
+                              duration=args.duration, flush_s=args.flush_seconds, foxglove=not args.no_foxglove)
     except ValueError as exc:
         print(f"pf record: {exc}", file=sys.stderr)
         return 2
+    if not _join(args, "record", "viewer"):
+        return 1
     recorder = McapRecorder(config)
 
     def main(settings: ServiceSettings, bus) -> None:
@@ -155,6 +177,23 @@ def _record(args: argparse.Namespace) -> int:
     return run_service("record", ServiceSettings, main, args=args)
 
 
+def _join(args: argparse.Namespace, tool: str, identity: str) -> bool:
+    """Without transport flags, point ``args`` at the running `pf up` (one line says so); False, with the
+    reason printed, when none runs (services/common/discovery.py)."""
+    import sys
+
+    from services.common.discovery import NoSystem, join_running_system
+
+    try:
+        line = join_running_system(args, tool, identity)
+    except (NoSystem, ValueError) as exc:
+        print(f"pf {tool}: {exc}", file=sys.stderr)
+        return False
+    if line:
+        print(line, flush=True)
+    return True
+
+
 def _record_info(args: argparse.Namespace) -> int:
     import sys
 
@@ -165,6 +204,20 @@ def _record_info(args: argparse.Namespace) -> int:
     except OSError as exc:
         print(f"pf record info: {exc}", file=sys.stderr)
         return 1
+    return 0
+
+
+def _record_export_foxglove(args: argparse.Namespace) -> int:
+    import sys
+
+    from services.common.recording import export_foxglove
+
+    try:
+        recorder = export_foxglove(args.input, args.output)
+    except (OSError, ValueError) as exc:
+        print(f"pf record export-foxglove: {exc}", file=sys.stderr)
+        return 1
+    print(recorder.summary())
     return 0
 
 
@@ -180,6 +233,9 @@ def _replay(args: argparse.Namespace) -> int:
     except ValueError as exc:
         print(f"pf replay: {exc}", file=sys.stderr)
         return 2
+
+    if not _join(args, "replay", "perception"):  # the identity that may put pf/particles/*
+        return 1
 
     def prompt(line: str) -> bool:
         print(f"{line}: Enter to put", end="", flush=True)
@@ -283,10 +339,40 @@ def _bus_check(args: argparse.Namespace) -> int:
 
 
 def _bus_echo(args: argparse.Namespace) -> int:
-    from services.common.buscheck import echo_main
+    import sys
+
     from services.common.runner import run_service
 
-    return run_service("buscheck", ServiceSettings, echo_main, args=args)
+    if not args.echo_keys:
+        from services.common.buscheck import echo_main
+
+        return run_service("buscheck", ServiceSettings, echo_main, args=args)
+    from services.common.echo import BusEcho, EchoConfig
+
+    try:
+        config = EchoConfig(keys=args.echo_keys, count=args.count, duration=args.duration)
+    except ValueError as exc:
+        print(f"pf bus echo: {exc}", file=sys.stderr)
+        return 2
+    if not _join(args, "bus echo", "viewer"):
+        return 1
+
+    def main(settings: ServiceSettings, bus) -> None:
+        if settings.credentials:  # a secured bus refuses a subscription broader than what the identity may read
+            from services.common import security
+
+            identity = settings.identity or "viewer"
+            allowed, refused = security.readable(identity, config.keys)
+            if refused:
+                print(f"pf bus echo: {identity} may not read {', '.join(refused)}; not shown", file=sys.stderr)
+            if allowed != config.keys:
+                print(f"pf bus echo: as {identity}: {', '.join(allowed)}", file=sys.stderr, flush=True)
+            config.keys = allowed
+        echo = BusEcho(config, bus, lambda line: print(line, flush=True))
+        echo.run()
+        print(f"pf bus echo: {echo.printed} samples", file=sys.stderr, flush=True)
+
+    return run_service("bus-echo", ServiceSettings, main, args=args)
 
 
 def _bus_router(args: argparse.Namespace) -> int:
