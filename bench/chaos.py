@@ -1,6 +1,7 @@
 """Chaos benchmark: the closed loop under `pf up` while services are killed with SIGKILL.
 
-    python bench/chaos.py [--kills 30] [--seed 0] [--truth-particles] [--gap 3 8] [--recover-timeout 90]
+    python bench/chaos.py [--kills 30] [--attacks 0] [--seed 0] [--truth-particles] [--gap 3 8]
+                          [--recover-timeout 90]
 
 Runs the whole system (`running_system`, the processes `pf up` runs, logged in and behind the
 access control), gives the planner box goals one after the other, and every ``--gap`` seconds
@@ -21,6 +22,12 @@ launcher's supervisor restarts it. Meanwhile the benchmark, logged in as the ope
 - **data lost**: goals the planner no longer holds after a kill (its goal lives in memory: a killed
   planner loses it, and the benchmark sends it again), worlds the simulator rebuilt (a killed
   simulator starts its world over: the goal is drawn again), and kills after which no plan followed.
+
+``--attacks N`` adds N rounds of issue 40's three-query attack on the world model, interleaved with
+the kills: one rollout that keeps the model busy (inside its ``--max-work``), one with no timeout,
+one with a 0.1 s timeout behind it (which used to kill the model's worker while it kept its
+liveliness token). Recovered: a small rollout is answered and `/readyz` is 200 again, within
+``--recover-timeout`` (the acceptance bar is 10 s for the rollout).
 
 Prints a line per kill, then a table of recovery times per service (median, max) and the totals.
 Exits 1 when a kill was not recovered, a command came from a stale snapshot or the arm left the
@@ -48,7 +55,9 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from services.common import keys  # noqa: E402
-from services.common.messages import ParticleSnapshot, Plan, RobotState, SimControl, SimStatus  # noqa: E402
+from services.common.bus import BusError  # noqa: E402
+from services.common.messages import (ParticleSnapshot, Plan, RobotState, RolloutReply, RolloutRequest,  # noqa: E402
+                                      SimControl, SimStatus)
 from services.launcher.demo import DemoOptions, box_demo_goal  # noqa: E402
 from services.launcher.system import PLANNER_CPU_FLAGS, SERVICE_OF_COMMAND, SystemOptions  # noqa: E402
 from services.launcher.up import free_port, running_system  # noqa: E402
@@ -120,10 +129,43 @@ def service_name(spec_argv: list[str]) -> str:
     return "router" if cmd == "bus" else SERVICE_OF_COMMAND[cmd]
 
 
+def three_query_attack(bus, model: str, snap: ParticleSnapshot, timeout: float) -> float | None:
+    """Issue 40's attack on the world model, then the seconds until a small rollout is answered (None: not
+    within ``timeout``). The operator may query rollouts, so the benchmark's own login suffices."""
+    key = keys.worldmodel_rollout(model)
+    rng = np.random.default_rng(0)
+
+    def ask(b: int, h: int, wait: float, give_up: float | None = None):
+        actions = (rng.standard_normal((b, h, 3)) * 0.005).astype(np.float32)
+        return bus.ask(key, RolloutRequest(state=snap, actions=actions, return_="final", timeout=give_up),
+                       RolloutReply, timeout=wait)
+
+    n = len(snap.points)
+    busy = ask(max(1, min(64, 190_000 // (20 * n))), 20, 60.0)  # inside the default --max-work of 200,000
+    time.sleep(0.2)
+    waiting = ask(2, 3, 60.0)
+    gone = ask(2, 3, 0.1, give_up=0.1)
+    t0 = time.monotonic()
+    for pending in (gone, busy, waiting):
+        try:
+            pending.result()
+        except BusError:
+            pass
+    while time.monotonic() - t0 < timeout:
+        try:
+            ask(1, 2, 10.0).result()
+            return time.monotonic() - t0
+        except BusError:
+            time.sleep(0.2)
+    return None
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--kills", type=int, default=30, help="processes to kill (default 30)")
+    ap.add_argument("--attacks", type=int, default=0,
+                    help="rounds of the three-query attack on the world model, among the kills (default 0)")
     ap.add_argument("--seed", type=int, default=0, help="seed of the kill schedule and the goals")
     ap.add_argument("--gap", type=float, nargs=2, default=(3.0, 8.0), metavar=("LO", "HI"),
                     help="seconds between a recovery and the next kill, uniform (default 3 8)")
@@ -187,12 +229,25 @@ def main() -> int:
                 return False
 
         send_goal(reset=True)
-        for i in range(args.kills):
+        events = ["kill"] * args.kills + ["attack"] * args.attacks
+        rng.shuffle(events)
+        for i, event in enumerate(events):
             t_gap = time.monotonic() + rng.uniform(*args.gap)
             while time.monotonic() < t_gap:
                 if planner_state() in ("reached", "failed", "idle", "stopped"):
                     send_goal(reset=True)
                 time.sleep(0.5)
+            if event == "attack":
+                snap = truth.wait(10.0)
+                answered = three_query_attack(bus, opts.model_name, snap, args.recover_timeout) if snap else None
+                t_ready = time.monotonic()
+                while answered is not None and not ready_now() and time.monotonic() - t_ready < args.recover_timeout:
+                    time.sleep(0.2)
+                rows.append({"name": "worldmodel-attack", "recovered": answered, "lost": ""})
+                print(f"event {i + 1:3d}/{len(events)}: three-query attack " + (
+                    f"answered a small rollout {answered:5.1f} s after" if answered is not None else
+                    f"NO rollout answered within {args.recover_timeout:.0f} s"), flush=True)
+                continue
             pids = sup.pids()
             candidates = [n for n, pid in pids.items() if pid]
             name = rng.choice(candidates)
@@ -229,13 +284,14 @@ def main() -> int:
                     no_plan_after += 1
                     lost = (lost + "; " if lost else "") + "no plan within 15 s"
             rows.append({"name": name, "recovered": recovered, "lost": lost})
-            print(f"kill {i + 1:3d}/{args.kills}: {name:<12} " + (f"recovered in {recovered:5.1f} s" if recovered
+            print(f"event {i + 1:3d}/{len(events)}: kill {name:<12} " + (f"recovered in {recovered:5.1f} s" if recovered
                   is not None else f"NOT recovered within {args.recover_timeout:.0f} s") + (f"  ({lost})" if lost
                   else ""), flush=True)
         restarts = sup.restarts()
     ok = [r for r in rows if r["recovered"] is not None]
     print()
-    print(f"chaos: {len(rows)} kills over {len({r['name'] for r in rows})} services, box_pushing, "
+    print(f"chaos: {args.kills} kills and {args.attacks} three-query attacks over {len({r['name'] for r in rows})} "
+          "services, box_pushing, "
           f"{'truth particles' if args.truth_particles else 'perception on'}, seed {args.seed}")
     print("| service | kills | recovered | recovery s (median) | recovery s (max) |")
     print("|---|---|---|---|---|")

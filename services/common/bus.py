@@ -288,6 +288,14 @@ class Bus:
         if self._token is None:
             self._token = self.session.liveliness().declare_token(keys.alive(self.service, self.instance))
 
+    def withdraw(self) -> None:
+        """Undeclare the liveliness token (the service can no longer do its job); ``announce`` may
+        declare it again."""
+        token, self._token = self._token, None
+        if token is not None:
+            with contextlib.suppress(Exception):
+                token.undeclare()
+
     @property
     def announced(self) -> bool:
         """Whether the liveliness token is declared."""

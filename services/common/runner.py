@@ -30,6 +30,7 @@ from typing import TypeVar
 
 from services.common.bus import Bus, effective_listen
 from services.common.logs import setup_logging
+from services.common.service import EXIT_UNHEALTHY, Unhealthy
 from services.common.settings import ServiceSettings, add_settings_arguments, settings_from_args
 
 log = logging.getLogger(__name__)
@@ -110,7 +111,8 @@ def run_service(name: str, settings_cls: type[S], main: Callable[[S, Bus], None]
     """Run one service process to completion; returns its exit code.
 
     0 on a clean stop, 2 for invalid settings, ``EXIT_CONFIG`` when ``main`` raises `StartError`,
-    1 for any other failure; a stop by SIGINT/SIGTERM does not return: the process exits 0 at once
+    ``EXIT_UNHEALTHY`` when the service found it could no longer do its job (`Unhealthy`), 1 for any
+    other failure; a stop by SIGINT/SIGTERM does not return: the process exits 0 at once
     (`_exit_now`). ``announce=False``: ``main`` declares the liveliness token
     (``bus.announce()``) once the service can do its job.
     """
@@ -125,7 +127,7 @@ def run_service(name: str, settings_cls: type[S], main: Callable[[S, Bus], None]
     install_signal_handlers()
     follow_parent()
     code = 0
-    signalled = False
+    leave_now = False
     try:
         with Bus.open(settings, service=name, announce=announce) as bus:
             log.info("%s on the bus as %s (mode %s, listen %s, connect %s)", name, bus.instance,
@@ -133,18 +135,22 @@ def run_service(name: str, settings_cls: type[S], main: Callable[[S, Bus], None]
             main(settings, bus)
     except ServiceExit as exc:
         log.info("%s stopping on %s", name, signal.Signals(exc.signum).name)
-        signalled = True
+        leave_now = True
     except KeyboardInterrupt:
         log.info("%s stopping on interrupt", name)
-        signalled = True
+        leave_now = True
     except StartError as exc:
         log.error("%s cannot start: %s", name, exc)
         code = EXIT_CONFIG
+    except Unhealthy as exc:
+        log.error("%s stopped: it can no longer do its job (%s)", name, exc)
+        code = EXIT_UNHEALTHY
+        leave_now = True  # a worker may still be inside torch: leave without the interpreter's teardown
     except Exception:
         log.exception("%s failed", name)
         code = 1
     _exit_soon(code)
-    if signalled:
+    if leave_now:
         _exit_now(code)
     return code
 

@@ -19,6 +19,15 @@ Stats, one scheme for all five: a subclass says what it counts (``counters()``),
 service (``self.faults.count(kind, detail)``: logged once per kind, then at powers of ten). The
 same Stats answers the queryable and is published every ``stats_period`` seconds (0: on request
 only); ``report(stats)`` is a hook for a periodic log line.
+
+Health that tells the truth: the liveliness token says "this service can do its job", so it must
+not outlive the ability. `serve` asks ``problems()`` every ``HEALTH_PERIOD_S``; the base reports
+every *essential* thread (``spawn(..., essential=True)``: a worker the service cannot do without)
+that has ended while the service runs, and a subclass adds its own (the world model: its rollout
+worker died or one batch never ends). On the first problem the token is withdrawn at once, the
+main loop is stopped, and `serve` raises `Unhealthy`, which the runner turns into the exit status
+``EXIT_UNHEALTHY``, so `pf up`'s supervisor and compose's ``restart:`` start the process again.
+A main loop that does not unwind within ``UNHEALTHY_EXIT_S`` is not waited for: the process exits.
 """
 
 from __future__ import annotations
@@ -26,6 +35,7 @@ from __future__ import annotations
 import argparse
 import importlib
 import logging
+import os
 import threading
 from collections.abc import Callable
 from typing import Any, ClassVar
@@ -36,6 +46,17 @@ from services.common.logs import FaultCounter
 from services.common.messages import Stats
 
 log = logging.getLogger(__name__)
+#: how often `serve` asks a service for its problems (s)
+HEALTH_PERIOD_S = 0.5
+#: how long an unhealthy service may take to unwind before the process exits anyway (s)
+UNHEALTHY_EXIT_S = 10.0
+#: exit status of a service that stopped because it could no longer do its job (sysexits.h
+#: EX_SOFTWARE): the supervisor restarts it, as any crash
+EXIT_UNHEALTHY = 70
+
+
+class Unhealthy(RuntimeError):
+    """The service found it can no longer do its job (``Service.problems``); its token is withdrawn."""
 
 
 class Service:
@@ -58,6 +79,7 @@ class Service:
         self.stats_key = keys.service_stats(self.NAME, bus.instance)
         self._stopping = threading.Event()
         self._threads: list[threading.Thread] = []
+        self._essential: list[threading.Thread] = []
         self._stats_pub = bus.publisher(self.stats_key, Stats) if self.stats_period > 0 else None
         bus.queryable(self.stats_key, None, lambda _request, _key: self.stats())
 
@@ -81,6 +103,14 @@ class Service:
     def report(self, stats: Stats) -> None:
         """Called with each published Stats (a hook for a periodic log line; default nothing)."""
 
+    def problems(self) -> list[str]:
+        """Why this service can no longer do its job (empty: it can). The base names each essential
+        thread that has ended while the service runs; a subclass adds its own checks (cheap: they run
+        every ``HEALTH_PERIOD_S``)."""
+        if self._stopping.is_set():
+            return []
+        return [f"thread {t.name} ended" for t in self._essential if not t.is_alive()]
+
     # --- the skeleton ----------------------------------------------------------------------------
     def stats(self) -> Stats:
         """This service's Stats: its counters, ``faults.<kind>`` for each fault, timings, info."""
@@ -91,11 +121,14 @@ class Service:
         return Stats(service=self.NAME, instance=self.bus.instance, counters=counters,
                      timings=dict(self.timings()), info=dict(self.info()))
 
-    def spawn(self, target: Callable[..., None], name: str, *args: Any) -> threading.Thread:
-        """Start a daemon thread that `stop` joins."""
+    def spawn(self, target: Callable[..., None], name: str, *args: Any, essential: bool = False) -> threading.Thread:
+        """Start a daemon thread that `stop` joins. ``essential``: the service cannot work without it,
+        so its end while the service runs is a problem (``problems``) that stops the process."""
         thread = threading.Thread(target=target, args=args, name=name, daemon=True)
         thread.start()
         self._threads.append(thread)
+        if essential:
+            self._essential.append(thread)
         return thread
 
     @property
@@ -133,16 +166,51 @@ class Service:
 
 
 def serve(service: Service, stop: threading.Event | None = None) -> None:
-    """Start ``service``, run its loop until ``stop`` (or a signal), then stop and close it."""
+    """Start ``service``, run its loop until ``stop`` (or a signal), then stop and close it.
+
+    Raises:
+        Unhealthy: ``service.problems()`` named a problem (its token was withdrawn then).
+    """
     stop = stop or threading.Event()
+    found: list[str] = []
+    finished = threading.Event()
+    watcher = threading.Thread(target=_watch_health, args=(service, stop, finished, found),
+                               name=f"{service.NAME}-health", daemon=True)
     try:
         service.start()
+        watcher.start()
         service.run(stop)
     finally:
         stop.set()
-        service.stop()
-        service.close()
-        log.info("%s stopped; counters: %s", service.NAME, service.stats().counters)
+        try:
+            service.stop()
+            service.close()
+            log.info("%s stopped; counters: %s", service.NAME, service.stats().counters)
+        finally:
+            finished.set()
+    if found:
+        raise Unhealthy("; ".join(found))
+
+
+def _watch_health(service: Service, stop: threading.Event, finished: threading.Event, found: list[str]) -> None:
+    """`serve`'s health watcher: on the first problem, withdraw the token and stop the main loop; if
+    `serve` has not unwound ``UNHEALTHY_EXIT_S`` later, end the process."""
+    while not stop.wait(HEALTH_PERIOD_S):
+        try:
+            problems = service.problems()
+        except Exception as exc:  # a check that raises is a failed check
+            problems = [f"health check failed: {type(exc).__name__}: {exc}"]
+        if problems:
+            found.extend(problems)
+            log.error("%s can no longer do its job: %s; withdrawing its liveliness token and exiting",
+                      service.NAME, "; ".join(problems))
+            service.bus.withdraw()
+            stop.set()
+            if finished.wait(UNHEALTHY_EXIT_S):
+                return
+            log.error("%s did not stop within %.0f s; exiting now", service.NAME, UNHEALTHY_EXIT_S)
+            logging.shutdown()
+            os._exit(EXIT_UNHEALTHY)
 
 
 def add_service_command(sub: argparse._SubParsersAction, name: str, settings: str, entry: str, help: str,

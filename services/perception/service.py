@@ -237,7 +237,7 @@ class PerceptionService(Service):
 
     def start(self) -> None:
         super().start()
-        self.spawn(self.worker, "perception-worker")
+        self.spawn(self.worker, "perception-worker", essential=True)
         if self.source is not None:
             self.start_source(self.source.frames())
 

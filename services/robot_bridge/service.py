@@ -94,8 +94,8 @@ class Bridge(Service):
         super().start()
         arm = self.settings.arm
         self.guard.start_watchdog()
-        self.spawn(self._command_loop, f"commands-{arm}")
-        self.spawn(self._estop_loop, f"estop-{arm}")
+        self.spawn(self._command_loop, f"commands-{arm}", essential=True)
+        self.spawn(self._estop_loop, f"estop-{arm}", essential=True)
         log.info("robot bridge for arm %s (%s) serving %s", arm, self.robot.backend,
                  keys.robot_command(arm))
 

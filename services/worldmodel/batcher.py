@@ -8,6 +8,13 @@ passed since the oldest request arrived. When the worker was busy the oldest req
 waited, so under load batches form with no added delay. A full queue raises ``overloaded`` at
 submit time instead of growing without bound.
 
+Health (``problem``): the worker is the service. If its thread has ended (a bug it did not catch)
+or one batch has run longer than a bound (a forward pass that never returns), ``problem()`` says
+so, and the service withdraws its liveliness token and exits non-zero so that its supervisor
+restarts it (``services.common.service.Service.problems``). Jobs are compared by identity
+(``eq=False``): a dataclass ``==`` would compare their tensors, whose truth value is ambiguous,
+and ``deque.remove`` of a job behind another raised inside the worker and ended it (issue 40).
+
 Legend: B samples of one request, S samples of a batch (sum of B), H horizon, N particles,
 M tool points, A action width.
 """
@@ -68,7 +75,7 @@ class BatchInfo:
     compute_s: float
 
 
-@dataclass
+@dataclass(eq=False)  # identity: a generated __eq__ would compare tensors (see the module doc)
 class Job:
     """One rollout request waiting for the worker.
 
@@ -122,6 +129,8 @@ class RolloutBatcher:
         self._queue_s: deque[float] = deque(maxlen=config.window)
         self._compute_s: deque[float] = deque(maxlen=config.window)
         self._batch_requests: deque[int] = deque(maxlen=config.window)
+        self._busy_since: float | None = None  # monotonic start of the batch being computed
+        self._died: str = ""  # why the worker thread ended, if it did while not stopping
         self._thread = threading.Thread(target=self._run, name=f"rollout-{name}", daemon=True)
         self._thread.start()
 
@@ -160,6 +169,20 @@ class RolloutBatcher:
                 "batch_requests": statistics.median(self._batch_requests) if self._batch_requests else 0.0,
             }
         return counts, timings
+
+    def problem(self, stall_s: float) -> str | None:
+        """Why this batcher can no longer serve (None: it can): its worker thread ended, or one
+        batch has been computing for more than ``stall_s`` seconds."""
+        with self._cond:
+            if self._stop:
+                return None
+            if not self._thread.is_alive():
+                return f"model {self.name}: the rollout worker ended ({self._died or 'no reason recorded'})"
+            busy = self._busy_since
+        if busy is not None and time.monotonic() - busy > stall_s:
+            return (f"model {self.name}: one batch has been computing for {time.monotonic() - busy:.1f} s "
+                    f"(bound {stall_s:g} s)")
+        return None
 
     # ---- worker --------------------------------------------------------------------------------
     def _take_batch(self) -> list[Job] | None:
@@ -205,12 +228,20 @@ class RolloutBatcher:
                 log.exception("rollout reply callback failed")
 
     def _run(self) -> None:
-        while True:
-            batch = self._take_batch()
-            if batch is None:
-                return
-            if batch:
-                self._serve(batch)
+        try:
+            while True:
+                batch = self._take_batch()
+                if batch is None:
+                    return
+                if batch:
+                    self._busy_since = time.monotonic()
+                    try:
+                        self._serve(batch)
+                    finally:
+                        self._busy_since = None
+        except BaseException as exc:  # recorded for `problem`, which ends the service
+            self._died = f"{type(exc).__name__}: {exc}"
+            log.exception("rollout worker of %s died", self.name)
 
     def _serve(self, batch: list[Job]) -> None:
         started = time.monotonic()

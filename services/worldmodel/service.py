@@ -25,6 +25,11 @@ action width, a horizon over ``max_horizon``, a batch over ``max_batch``, non-fi
 ``overloaded`` when ``max_queue`` requests are already waiting; ``internal`` if a forward pass
 fails.
 
+Health: a model whose rollout worker has died, or has computed one batch for more than
+``--worker-stall-s``, makes the process withdraw its liveliness token and exit with
+``EXIT_UNHEALTHY`` (``RolloutService.problems``), so `pf bus alive worldmodel` fails, the
+planner's ``/readyz`` says ``model_unreachable`` and the supervisor (or compose) restarts it.
+
 Legend: B samples, H horizon, N particles, M tool points, A action width, K goal points.
 """
 
@@ -214,9 +219,11 @@ class RolloutService(Service):
 
     NAME = "worldmodel"
 
-    def __init__(self, bus: Bus, servers: dict[str, ModelServer], stats_period: float = 1.0) -> None:
+    def __init__(self, bus: Bus, servers: dict[str, ModelServer], stats_period: float = 1.0,
+                 stall_s: float = 30.0) -> None:
         super().__init__(bus, stats_period)
         self.servers = servers
+        self.stall_s = float(stall_s)
         self.started = time.time()
         for name, server in servers.items():
             bus.queryable_deferred(keys.worldmodel_rollout(name), RolloutRequest, server.handle, replicated=True)
@@ -240,6 +247,16 @@ class RolloutService(Service):
 
     def info(self) -> dict:
         return {"models": sorted(self.servers), "uptime_s": time.time() - self.started, "zid": self.bus.zid}
+
+    def problems(self) -> list[str]:
+        """A model's rollout worker that died or is stuck in one batch over ``stall_s``: the service
+        then withdraws its token and exits, to be restarted (``services.common.service``)."""
+        found = super().problems()
+        for server in self.servers.values():
+            problem = server.batcher.problem(self.stall_s)
+            if problem:
+                found.append(problem)
+        return found
 
     def close(self) -> None:
         for server in self.servers.values():
@@ -268,4 +285,4 @@ def main(settings: WorldModelSettings, bus: Bus) -> None:
         raise ValueError("pf worldmodel needs at least one --model NAME=CHECKPOINT")
     if settings.torch_threads > 0:
         torch.set_num_threads(settings.torch_threads)
-    serve(RolloutService(bus, build_servers(settings), settings.stats_period))
+    serve(RolloutService(bus, build_servers(settings), settings.stats_period, settings.worker_stall_s))

@@ -21,6 +21,9 @@ class WorldModelSettings(ServiceSettings):
     max_work: int = Field(200_000, description="most B x H x N one request may ask for (0: no bound); about 2 s of "
                           "a 3-layer width-64 ParticleFormer on one core of a 2-core CPU, so a request inside it is "
                           "answered within the planner's rollout timeout and a larger one is refused at once")
+    worker_stall_s: float = Field(30.0, gt=0, description="a batch computing longer than this (s) means the model is "
+                                  "stuck: the service withdraws its liveliness token and exits, to be restarted "
+                                  "(a request inside --max-work takes about 2 s)")
     torch_threads: int = Field(0, description="torch intra-op threads (0: torch's default)")
     stats_period: float = stats_period_field(1.0)
 

@@ -130,3 +130,33 @@ def test_every_service_is_built_on_the_skeleton(command):
     func = sub.choices[command].get_default("func")
     assert func.__qualname__ == "add_service_command.<locals>.run"  # registered the one way
     assert "--stats-period" in sub.choices[command].format_help()
+
+
+def test_an_essential_thread_that_ends_withdraws_the_token_and_serve_raises_unhealthy(bus_pair):
+    """Health that tells the truth: a worker the service cannot do without has ended, so its liveliness
+    token goes (what `pf bus alive` and `pf up` read) and `serve` raises, for the runner to exit non-zero."""
+    from services.common.service import Unhealthy
+
+    server, client = bus_pair
+    token = keys.alive("test", "server")
+    assert token in client.alive()
+    service = Counting(server, stats_period=0)
+    worker_go = threading.Event()
+    service.spawn(lambda: worker_go.wait(5.0), "worker", essential=True)
+    service.spawn(lambda: None, "one-shot")  # not essential: its end is no problem
+    raised: list[BaseException] = []
+
+    def run():
+        try:
+            serve(service)
+        except BaseException as exc:
+            raised.append(exc)
+
+    loop = threading.Thread(target=run, daemon=True)
+    loop.start()
+    assert service.problems() == []
+    worker_go.set()  # the worker ends while the service runs
+    loop.join(10.0)
+    assert raised and isinstance(raised[0], Unhealthy) and "thread worker ended" in str(raised[0])
+    assert wait_until(lambda: token not in client.alive(), 5.0)
+    assert service.closed

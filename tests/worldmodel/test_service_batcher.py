@@ -178,3 +178,75 @@ def test_requests_whose_caller_gave_up_are_dropped_not_computed() -> None:
         assert results.items[3][1] is None and batcher.stats()[0]["expired"] == 2
     finally:
         batcher.close()
+
+
+def test_an_expired_request_behind_a_waiting_one_is_dropped_and_the_worker_goes_on() -> None:
+    """Issue 40's three queries, in memory: busy, then one that waits, then one that gives up. Removing
+    the third compared it with the second by ``==`` (a dataclass comparing tensors) and killed the worker."""
+    import time
+
+    model, results = GatedModel(), Results()
+    batcher = RolloutBatcher(model.rollout, BatcherConfig(max_batch=64, max_wait_s=0.0))
+    try:
+        batcher.submit(job(0, results))
+        assert model.entered.wait(5.0)
+        batcher.submit(job(1, results))  # no timeout
+        gone = job(2, results)
+        gone.expires = time.monotonic()
+        batcher.submit(gone)
+        model.gate.set()
+        results.wait(3)
+        assert results.items[1][1] is None and results.items[2][1].code == "overloaded"
+        assert batcher.problem(stall_s=5.0) is None
+        batcher.submit(job(3, results))
+        results.wait(1)
+        assert results.items[3][1] is None
+    finally:
+        batcher.close()
+
+
+def test_a_compatible_request_behind_an_incompatible_one_is_served() -> None:
+    """A request with another particle count queued in front of two compatible ones: taking the second
+    of those out of the queue compared it with the incompatible one by ``==`` and killed the worker."""
+    model, results = GatedModel(), Results()
+    batcher = RolloutBatcher(model.rollout, BatcherConfig(max_batch=64, max_wait_s=0.0))
+    try:
+        batcher.submit(job(0, results))
+        assert model.entered.wait(5.0)
+        for i, n in ((1, 4), (2, 9), (3, 4)):
+            batcher.submit(job(i, results, n=n))
+        model.gate.set()
+        results.wait(4)
+        assert all(results.items[i][1] is None for i in range(4))
+        assert batcher.problem(stall_s=5.0) is None
+    finally:
+        batcher.close()
+
+
+def test_problem_names_a_dead_worker_and_a_batch_that_never_ends() -> None:
+    import time
+
+    model, results = GatedModel(), Results()
+    batcher = RolloutBatcher(model.rollout, BatcherConfig(max_batch=64, max_wait_s=0.0))
+    try:
+        batcher.submit(job(0, results))
+        assert model.entered.wait(5.0)
+        assert batcher.problem(stall_s=5.0) is None
+        time.sleep(0.3)
+        assert "computing for" in batcher.problem(stall_s=0.2)
+        model.gate.set()
+        results.wait(1)
+        assert batcher.problem(stall_s=0.2) is None  # idle again
+    finally:
+        batcher.close()
+    assert batcher.problem(stall_s=0.2) is None  # stopped on purpose: not a problem
+
+    def broken(*_):
+        raise SystemExit  # what no `except Exception` catches: the thread ends
+    dead = RolloutBatcher(broken, BatcherConfig(max_batch=64, max_wait_s=0.0))
+    try:
+        dead.submit(job(1, results))
+        time.sleep(0.3)
+        assert "worker ended" in dead.problem(stall_s=5.0)
+    finally:
+        dead.close()
