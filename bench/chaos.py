@@ -60,7 +60,7 @@ from services.common.messages import (ParticleSnapshot, Plan, RobotState, Rollou
                                       SimControl, SimStatus)
 from services.launcher.demo import DemoOptions, box_demo_goal  # noqa: E402
 from services.launcher.system import PLANNER_CPU_FLAGS, SERVICE_OF_COMMAND, SystemOptions  # noqa: E402
-from services.launcher.up import free_port, running_system  # noqa: E402
+from services.launcher.up import api_headers, free_port, running_system  # noqa: E402
 from services.robot_bridge.settings import BridgeSettings  # noqa: E402
 
 ARM = "left"
@@ -130,8 +130,8 @@ def service_name(spec_argv: list[str]) -> str:
 
 
 def three_query_attack(bus, model: str, snap: ParticleSnapshot, timeout: float) -> float | None:
-    """Issue 40's attack on the world model, then the seconds until a small rollout is answered (None: not
-    within ``timeout``). The operator may query rollouts, so the benchmark's own login suffices."""
+    """Issue 40's attack on the world model, then the seconds from its end (its three queries answered or
+    timed out) until a small rollout is answered (None: not within ``timeout``). The operator may query rollouts, so the benchmark's own login suffices."""
     key = keys.worldmodel_rollout(model)
     rng = np.random.default_rng(0)
 
@@ -145,12 +145,12 @@ def three_query_attack(bus, model: str, snap: ParticleSnapshot, timeout: float) 
     time.sleep(0.2)
     waiting = ask(2, 3, 60.0)
     gone = ask(2, 3, 0.1, give_up=0.1)
-    t0 = time.monotonic()
     for pending in (gone, busy, waiting):
         try:
             pending.result()
         except BusError:
             pass
+    t0 = time.monotonic()  # the attack is over: its three queries are answered (or timed out)
     while time.monotonic() - t0 < timeout:
         try:
             ask(1, 2, 10.0).result()
@@ -192,7 +192,7 @@ def main() -> int:
         bus.subscribe(keys.planner_plan(opts.scene), Plan, watch.on_plan)
         bus.subscribe(keys.robot_state(ARM), RobotState, watch.on_state)
         truth = bus.subscribe_latest(keys.particles_truth(opts.scene), ParticleSnapshot)
-        api = httpx.Client(base_url=f"http://127.0.0.1:{opts.api_port}", timeout=3.0)
+        api = httpx.Client(base_url=f"http://127.0.0.1:{opts.api_port}", timeout=3.0, headers=api_headers(opts))
         names = {spec.name: service_name(spec.argv) for spec in sup.specs()}
         goal_n = 0
 

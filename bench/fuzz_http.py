@@ -141,7 +141,7 @@ def run(n: int, seed: int) -> tuple[Counter, dict[str, Counter], float, dict[str
         for _ in range(50):  # until the planner has it
             publisher.put(snap)
             time.sleep(0.05)
-        with TestClient(app, raise_server_exceptions=False) as client:
+        with TestClient(app, base_url="http://127.0.0.1", raise_server_exceptions=False) as client:
             for i in range(n):
                 method, url = rng.choice(METHODS), path(rng)
                 body, ctype = body_bytes(rng)

@@ -170,6 +170,10 @@ class ModelCard(Message):
     metrics: dict = scalar(dict, factory=dict)
 
 
+#: the longest goal name (characters): a name is for people, and every status report carries it
+MAX_GOAL_NAME = 200
+
+
 @message()
 class Goal(Message):
     """A target cloud, or target poses per object, with a tolerance."""
@@ -183,6 +187,8 @@ class Goal(Message):
     yaw_tolerance: float = scalar(float, np.deg2rad(10.0))  # radians
 
     def _validate(self) -> None:
+        if len(self.name) > MAX_GOAL_NAME:
+            raise ValueError(f"name: at most {MAX_GOAL_NAME} characters, got {len(self.name)}")
         if self.points is None and self.object_pose is None:
             raise ValueError("a goal needs points or object_pose")
         if (self.object_pose is None) != (self.object_ids is None):

@@ -28,7 +28,7 @@ from services.common.bus import Latest
 from services.common.geometry import rigid_pose
 from services.common.messages import GRANULAR, RIGID, ParticleSnapshot, SimControl, SimStatus
 from services.launcher.system import SystemOptions
-from services.launcher.up import install_stop_signals, running_system
+from services.launcher.up import api_headers, install_stop_signals, running_system
 from services.planner.goals import PlanarPose, draw_goal, wrap
 
 log = logging.getLogger(__name__)
@@ -190,7 +190,7 @@ def run_demo(opts: DemoOptions) -> int:
         goal = make_goal(opts, first)
         print(f"demo: task {sysopts.task}, goal {goal.label}: {goal.describe}")
         print(f"demo: planner status at {base}/  (JSON: {base}/status)")
-        client = httpx.Client(base_url=base, timeout=5.0)
+        client = httpx.Client(base_url=base, timeout=5.0, headers=api_headers(sysopts))
         resp = client.post("/goal", json={**goal.body, "start": True})
         if resp.status_code >= 400:
             print(f"demo: the planner refused the goal: {resp.status_code} {resp.text}")

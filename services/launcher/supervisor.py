@@ -8,6 +8,8 @@ that exits with ``EXIT_CONFIG`` (78: it cannot start as configured, e.g. its por
 restarted, since it would fail the same way: it is reported as fatal and listed by `fatal()`, and
 the launcher gives up.
 `stop()` sends SIGTERM to every group, waits, then SIGKILLs what is left: no orphans.
+A child inherits the supervisor's environment without the secrets of ``SECRET_ENV`` (the planner
+API's token); a spec's own ``env`` gives one to the child that needs it.
 """
 
 from __future__ import annotations
@@ -27,6 +29,8 @@ from services.common.runner import EXIT_CONFIG
 
 log = logging.getLogger(__name__)
 
+#: environment variables no child inherits (a spec's ``env`` may still set one for its child)
+SECRET_ENV = ("PF_API_TOKEN",)
 COLOURS = ("\033[36m", "\033[35m", "\033[33m", "\033[32m", "\033[34m", "\033[91m", "\033[96m", "\033[93m")
 RESET = "\033[0m"
 
@@ -148,7 +152,8 @@ class Supervisor:
     # --- internals ------------------------------------------------------------------------
     def _spawn(self, child: _Child) -> None:
         # PF_SUPERVISOR_PID: the child stops when this process dies, SIGKILL included (runner.follow_parent)
-        env = {**os.environ, "PYTHONUNBUFFERED": "1", "PF_SUPERVISOR_PID": str(os.getpid()), **child.spec.env}
+        inherited = {k: v for k, v in os.environ.items() if k not in SECRET_ENV}
+        env = {**inherited, "PYTHONUNBUFFERED": "1", "PF_SUPERVISOR_PID": str(os.getpid()), **child.spec.env}
         child.proc = subprocess.Popen(
             child.spec.argv, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
             text=True, bufsize=1, env=env, cwd=self._cwd, start_new_session=True,

@@ -8,6 +8,12 @@ until each service's liveliness token shows up, then runs until Ctrl-C / SIGTERM
 process it started. While it is up, the router's endpoint is in the file ``endpoint`` beside the
 credentials folder (``services.common.endpoint``; `pf bus endpoint` prints it for scripts).
 
+The planner's API always needs a token for what changes anything (goal, start, stop): ``PF_API_TOKEN``
+when given, else the one in ``api-token`` beside the credentials folder (made with mode 0600 on first
+use; its path is printed, never the token). Only the planner's process gets it in its environment:
+the supervisor takes ``PF_API_TOKEN`` out of what every other child inherits. `pf goal`, `pf status`,
+`pf demo` and the benchmarks read the same file (``api_headers``).
+
 World-model replicas (``--worldmodel-replicas N``): N `pf worldmodel` processes serve the model,
 supervised as ``worldmodel-1`` ... ``worldmodel-N``, each with its own instance ``<host>-worldmodel<i>``
 (its Stats key and liveliness token, which `pf up` waits on one by one); a query reaches one of
@@ -26,6 +32,7 @@ from __future__ import annotations
 import contextlib
 import errno
 import logging
+import os
 import signal
 import socket
 import sys
@@ -37,7 +44,7 @@ from pathlib import Path
 
 from services.common import keys, security
 from services.common.bus import Bus, default_instance
-from services.common.endpoint import credentials_path, endpoint_file, published
+from services.common.endpoint import credentials_path, endpoint_file, ensure_api_token, published, read_api_token
 from services.common.runner import EXIT_CONFIG
 from services.common.settings import ServiceSettings
 from services.launcher.supervisor import ProcessSpec, Supervisor
@@ -45,6 +52,8 @@ from services.launcher.system import (REPO, SERVICE_OF_COMMAND, SystemOptions, a
                                       service_commands)
 
 log = logging.getLogger(__name__)
+#: the variable that carries the planner API's token (the planner's ``api_token`` setting)
+API_TOKEN_ENV = "PF_API_TOKEN"
 
 
 def free_port() -> int:
@@ -86,10 +95,27 @@ def credentials_folder(opts: SystemOptions) -> Path:
     return folder
 
 
+def api_token(opts: SystemOptions) -> tuple[str, str]:
+    """(the planner API's token, where it comes from: ``PF_API_TOKEN`` or the token file's path), the
+    file made on first use (see the module doc)."""
+    given = os.environ.get(API_TOKEN_ENV, "")
+    if given:
+        return given, API_TOKEN_ENV
+    token, path = ensure_api_token(opts.credentials)
+    return token, str(path)
+
+
+def api_headers(opts: SystemOptions) -> dict[str, str]:
+    """The HTTP headers that carry the token of the `pf up` of ``opts`` (empty when there is none yet)."""
+    token = os.environ.get(API_TOKEN_ENV, "") or read_api_token(opts.credentials)
+    return {"Authorization": f"Bearer {token}"} if token else {}
+
+
 def system_specs(opts: SystemOptions, endpoint: str, log_level: str = "INFO", credentials: Path | None = None,
-                 acl: Path | None = None) -> list[ProcessSpec]:
+                 acl: Path | None = None, token: str = "") -> list[ProcessSpec]:
     """The router plus every service of `opts`, wired to `endpoint` as clients; with ``credentials``
-    each logs in (the router checks logins and applies ``acl``)."""
+    each logs in (the router checks logins and applies ``acl``); ``token``: the planner's API token,
+    in the planner's environment only."""
     login = ["--credentials", str(credentials)] if credentials else []
     router = ["bus", "router", "--listen", endpoint, "--log-level", "WARNING", *login]
     if credentials and acl:
@@ -99,7 +125,8 @@ def system_specs(opts: SystemOptions, endpoint: str, log_level: str = "INFO", cr
         copies = opts.worldmodel_replicas if name == "worldmodel" else 1
         for spec_name, own, ready in replicas(name, args, copies):
             argv = pf_argv([*args, *own, "--mode", "client", "--connect", endpoint, *login, "--log-level", log_level])
-            specs.append(ProcessSpec(spec_name, argv, ready=ready))
+            env = {API_TOKEN_ENV: token} if name == "planner" and token else {}
+            specs.append(ProcessSpec(spec_name, argv, ready=ready, env=env))
     return specs
 
 
@@ -152,10 +179,14 @@ def running_system(opts: SystemOptions, ready_timeout: float = 120.0, log_level:
     with tempfile.TemporaryDirectory(prefix="pf-up-") as run_dir:
         # this run's access control: the simulator may publish pf/particles/* only without perception
         acl = security.write_acl(Path(run_dir) / "acl.json5", sim_publishes_particles=opts.truth_particles)
-        specs = system_specs(opts, endpoint, log_level, credentials, acl)
+        token, source = api_token(opts) if opts.planner else ("", "")
+        specs = system_specs(opts, endpoint, log_level, credentials, acl, token)
         sup = Supervisor(specs, out=out, cwd=str(REPO))
         progress(f"bus: {endpoint} (a tool logs in with --mode client --connect {endpoint} "
                  f"--credentials {credentials} --identity viewer; `pf bus endpoint` prints it)")
+        if source:
+            progress(f"planner API token: {source} (`pf goal` and `pf status` read it; send it as "
+                     "'Authorization: Bearer <token>')")
         sup.start()
         try:
             settings = ServiceSettings(mode="client", connect=[endpoint], credentials=str(credentials),

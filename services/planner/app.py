@@ -8,7 +8,8 @@ so ``/openapi.json`` describes their fields. ``/docs`` (Swagger UI) and ``/redoc
 scripts and styles from this process (``DOCS_ASSETS``), never from a CDN, so they work offline.
 Mutating routes need the token when one
 is configured (``Authorization: Bearer <token>`` or ``X-PF-Token``); binding to anything but
-loopback without a token is refused when the app is created.
+loopback without a token is refused when the app is created. Every request passes
+``http_guard.GuardMiddleware`` first (Host allow-list, Origin, token, JSON content type, body size).
 """
 
 from __future__ import annotations
@@ -33,8 +34,9 @@ from pydantic import BaseModel, Field
 
 from services.common.codec import WireError
 from services.common.logs import FaultCounter
-from services.common.messages import Goal, ParticleSnapshot
+from services.common.messages import MAX_GOAL_NAME, Goal, ParticleSnapshot
 from services.planner.goals import pose_matrix
+from services.planner.http_guard import MAX_BODY_BYTES, GuardMiddleware, served_hosts  # noqa: F401 (re-exported)
 from services.planner.schemas import PlannerStatus, PlanSummary, PlanView, SnapshotView
 from services.planner.settings import PlannerSettings, is_loopback
 
@@ -74,11 +76,11 @@ class Readiness:
         return out
 
 
-#: the largest request body the API reads (a 65,536-point goal cloud as JSON fits); larger: 413
-MAX_BODY_BYTES = 4 << 20
 #: how far from the robot's base a goal coordinate may lie (m); the reachable workspace is well inside
 MAX_GOAL_M = 5.0
 MAX_GOAL_POINTS = 65_536
+#: the longest goal name (characters): a name is for people, and every /status carries it
+MAX_NAME = MAX_GOAL_NAME
 Coordinate = Annotated[float, Field(ge=-MAX_GOAL_M, le=MAX_GOAL_M, allow_inf_nan=False)]
 
 
@@ -98,7 +100,7 @@ class GoalBody(BaseModel):
     tolerance: float | None = Field(None, gt=0, le=1.0, allow_inf_nan=False,
                                     description="metres (Chamfer distance or position error)")
     yaw_tolerance: float | None = Field(None, gt=0, le=math.pi, allow_inf_nan=False, description="radians (pose goals)")
-    name: str = ""
+    name: str = Field("", max_length=MAX_NAME, description="a name for people (logs, /status)")
     start: bool = Field(False, description="start planning at once")
 
 
@@ -245,7 +247,7 @@ def create_app(settings: PlannerSettings, controller: Controller, readiness: Rea
     add_docs(app)
     app.mount(VIEW_ASSETS, StaticFiles(directory=str(resources.files("services.planner").joinpath("static"))),
               name="view-assets")
-    app.add_middleware(GuardMiddleware, token=token)
+    app.add_middleware(GuardMiddleware, token=token, hosts=served_hosts(settings.http_host, settings.http_allowed_hosts))
     mutate = [Depends(require_token)]
 
     @app.exception_handler(RequestValidationError)
@@ -348,72 +350,3 @@ def create_app(settings: PlannerSettings, controller: Controller, readiness: Rea
     for router in (health, status, goal, control, plan, page):
         app.include_router(router)
     return app
-
-
-class GuardMiddleware:
-    """ASGI middleware in front of every route, before any body is parsed: a mutating request
-    (POST) without the right token gets 401 (its body read and dropped first, `_drain`), and a body
-    over ``MAX_BODY_BYTES`` gets 413 (by its Content-Length, or as it streams in when there is none).
-    So an unauthenticated or oversized request costs the planner neither parsing nor memory."""
-
-    def __init__(self, app, token: str = "") -> None:
-        self.app = app
-        self.token = token
-
-    async def __call__(self, scope, receive, send) -> None:
-        if scope["type"] != "http":
-            await self.app(scope, receive, send)
-            return
-        headers = {k.decode("latin-1").lower(): v.decode("latin-1") for k, v in scope.get("headers", [])}
-        if scope["method"] == "POST" and self.token:
-            auth = headers.get("authorization", "")
-            given = headers.get("x-pf-token") or (auth[7:] if auth.startswith("Bearer ") else "")
-            if not hmac.compare_digest(given.encode(), self.token.encode()):
-                await _drain(receive)
-                await _reply(send, 401, "missing or wrong token")
-                return
-        length = headers.get("content-length")
-        if length is not None and (not length.isdigit() or int(length) > MAX_BODY_BYTES):
-            await _reply(send, 413, f"body over {MAX_BODY_BYTES} bytes")
-            return
-        seen = 0
-
-        async def limited():
-            nonlocal seen
-            message = await receive()
-            if message["type"] == "http.request":
-                seen += len(message.get("body", b""))
-                if seen > MAX_BODY_BYTES:
-                    raise _TooLarge()
-            return message
-
-        try:
-            await self.app(scope, limited, send)
-        except _TooLarge:
-            await _reply(send, 413, f"body over {MAX_BODY_BYTES} bytes")
-
-
-class _TooLarge(Exception):
-    pass
-
-
-async def _drain(receive, limit: int = MAX_BODY_BYTES) -> None:
-    """Read a refused request's body and drop it (up to ``limit`` bytes; nothing is parsed or kept).
-    A server that answers and closes with the body unread resets the connection, and the reset can
-    overtake the answer: through Docker's published port a client got a 401's headers without its body."""
-    seen = 0
-    while seen <= limit:
-        message = await receive()
-        if message["type"] != "http.request":  # the client left
-            return
-        seen += len(message.get("body", b""))
-        if not message.get("more_body", False):
-            return
-
-
-async def _reply(send, status: int, detail: str) -> None:
-    body = json.dumps({"detail": detail}).encode()
-    await send({"type": "http.response.start", "status": status,
-                "headers": [(b"content-type", b"application/json"), (b"content-length", str(len(body)).encode()),
-                            (b"connection", b"close")]})
-    await send({"type": "http.response.body", "body": body})

@@ -22,7 +22,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     goal = sub.add_parser("goal", help="send a goal to a running planner (HTTP)",
                           description="POST a goal to a planner's HTTP API and optionally start it.")
     goal.add_argument("--url", default="http://127.0.0.1:8700", help="planner API base URL")
-    goal.add_argument("--token", default=None, help="API token (also PF_API_TOKEN)")
+    goal.add_argument("--token", default=None, help="API token (default: PF_API_TOKEN, else the api-token file "
+                      "beside --credentials that `pf up` writes)")
+    goal.add_argument("--credentials", default=".pf/credentials", help="the `pf up` credentials folder whose "
+                      "api-token file holds the token (default .pf/credentials)")
     kind = goal.add_mutually_exclusive_group(required=True)
     kind.add_argument("--points", metavar="FILE", help=".npy file with a (K, 3) goal cloud")
     kind.add_argument("--shift", nargs=3, type=float, metavar=("DX", "DY", "DZ"),
@@ -36,6 +39,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     status = sub.add_parser("status", help="print a running planner's status (HTTP)",
                             description="GET /status of a planner's HTTP API and print it as JSON.")
     status.add_argument("--url", default="http://127.0.0.1:8700", help="planner API base URL")
+    status.add_argument("--token", default=None, help="API token (default: PF_API_TOKEN, else the api-token file "
+                        "beside --credentials)")
+    status.add_argument("--credentials", default=".pf/credentials", help="the `pf up` credentials folder whose "
+                        "api-token file holds the token (default .pf/credentials)")
     status.add_argument("--watch", type=float, default=0.0, metavar="S", help="repeat every S seconds")
     status.set_defaults(func=_status)
 

@@ -10,9 +10,16 @@ import time
 
 import httpx
 
+from services.common.endpoint import read_api_token
 
-def _headers(token: str | None) -> dict[str, str]:
-    token = token or os.environ.get("PF_API_TOKEN", "")
+#: the credentials folder of a plain `pf up`, beside which its token file lies (services.launcher.system)
+DEFAULT_CREDENTIALS = ".pf/credentials"
+
+
+def _headers(token: str | None, credentials: str = DEFAULT_CREDENTIALS) -> dict[str, str]:
+    """The token's header: ``--token``, else ``PF_API_TOKEN``, else the token file of the `pf up` that runs
+    with ``credentials`` (``services.common.endpoint.api_token_file``)."""
+    token = token or os.environ.get("PF_API_TOKEN", "") or read_api_token(credentials)
     return {"Authorization": f"Bearer {token}"} if token else {}
 
 
@@ -31,7 +38,7 @@ def send_goal(args: argparse.Namespace) -> int:
     if args.tolerance is not None:
         body["tolerance"] = args.tolerance
     try:
-        r = httpx.post(f"{args.url.rstrip('/')}/goal", json=body, headers=_headers(args.token), timeout=10.0)
+        r = httpx.post(f"{args.url.rstrip('/')}/goal", json=body, headers=_headers(args.token, args.credentials), timeout=10.0)
     except httpx.HTTPError as exc:
         print(f"pf goal: cannot reach {args.url}: {exc}", file=sys.stderr)
         return 1
@@ -48,7 +55,7 @@ def show_status(args: argparse.Namespace) -> int:
     """GET /status once (or every --watch seconds); prints JSON. Exit 1 if unreachable."""
     while True:
         try:
-            r = httpx.get(f"{args.url.rstrip('/')}/status", timeout=5.0)
+            r = httpx.get(f"{args.url.rstrip('/')}/status", headers=_headers(args.token, args.credentials), timeout=5.0)
             r.raise_for_status()
         except httpx.HTTPError as exc:
             print(f"pf status: cannot reach {args.url}: {exc}", file=sys.stderr)

@@ -102,6 +102,8 @@ class PlannerSettings(ServiceSettings):
     http_host: str = Field("127.0.0.1", description="HTTP API bind address (non-loopback needs --api-token)")
     http_port: int = Field(8700, description="HTTP API port (0: no HTTP API)")
     api_token: str = Field("", description="HTTP API token required on mutating routes (required off loopback)")
+    http_allowed_hosts: list[str] = Field(default_factory=list, description="host names the API answers besides "
+                                          "loopback and --http-host (its Host header; a DNS-rebinding page sends its own)")
 
     @field_validator("scene", "model")
     @classmethod

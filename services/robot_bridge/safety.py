@@ -55,7 +55,11 @@ class SafetyConfig:
         joint_margin: joint targets closer than this to a limit are refused, rad.
         check_joint_limits: check joint limits and reachability with the xArm-6 IK.
         watchdog_period: no fresh motion command this long after the last -> hold, s.
-        max_command_age: commands stamped longer ago (or further ahead) are stale, s.
+        max_command_age: commands stamped longer ago are stale, s.
+        max_clock_ahead: commands stamped further ahead of the bridge's clock are refused as stale, s.
+            Small: an accepted command's stamp is the floor for every later one (replays), so one
+            stamped 0.45 s ahead made the bridge refuse every sender's fresh commands for that long
+            (issue 40); now at most this long. Raise it only for senders on hosts with skewed clocks.
         min_command_interval: motion commands closer together are rate limited, s.
         max_turn: an ee_target whose orientation is further than this from the tool's is refused, rad.
     """
@@ -72,6 +76,7 @@ class SafetyConfig:
     check_joint_limits: bool = True
     watchdog_period: float = 0.3
     max_command_age: float = 0.5
+    max_clock_ahead: float = 0.05
     min_command_interval: float = 0.04
     max_turn: float = 0.2
 
@@ -84,7 +89,7 @@ class SafetyConfig:
             raise ValueError(f"fence_min must be below fence_max on every axis, got "
                              f"{self.fence_min!r} and {self.fence_max!r}")
         for name in ("max_step", "max_speed", "min_speed", "control_period", "max_joint_step",
-                     "max_joint_speed", "watchdog_period", "max_command_age", "max_turn"):
+                     "max_joint_speed", "watchdog_period", "max_command_age", "max_clock_ahead", "max_turn"):
             value = getattr(self, name)
             if not (math.isfinite(value) and value > 0):
                 raise ValueError(f"{name} must be a positive number, got {value!r}")
@@ -259,8 +264,10 @@ class SafetyGuard:
         if kind not in COMMAND_KINDS or value.ndim != 1 or value.shape[0] not in COMMAND_KINDS[kind]:
             raise Refused("bad_command", f"{kind} with a value of shape {value.shape}")
         age = self._clock() - command.stamp
-        if abs(age) > cfg.max_command_age:
+        if age > cfg.max_command_age:
             raise Refused("stale", f"stamp is {age:+.3f} s old (limit {cfg.max_command_age} s)")
+        if -age > cfg.max_clock_ahead:
+            raise Refused("stale", f"stamp is {-age:.3f} s ahead of this bridge's clock (limit {cfg.max_clock_ahead} s)")
         order = (float(command.stamp), int(command.seq))
         if self._last_order is not None and order <= self._last_order:
             raise Refused("unsafe", f"stamp {order[0]:.6f} seq {order[1]} is not after the last accepted command's "

@@ -38,6 +38,8 @@ class BridgeSettings(ServiceSettings):
     check_joint_limits: bool = Field(True, description="check joint limits and reach by xArm-6 IK")
     watchdog_period: float = Field(0.3, description="hold still when no command came for this long, s")
     max_command_age: float = Field(0.5, description="refuse commands stamped longer ago, s")
+    max_clock_ahead: float = Field(0.05, description="refuse commands stamped further ahead of this clock, s (each "
+                                   "accepted stamp is the floor for the next: a future one holds off fresh commands)")
     min_command_interval: float = Field(0.04, description="refuse motion commands closer together, s")
     max_turn: float = Field(0.2, description="refuse ee_target orientations further than this from the tool's, rad")
 
@@ -67,5 +69,5 @@ class BridgeSettings(ServiceSettings):
             control_period=self.control_period, max_joint_step=self.max_joint_step,
             max_joint_speed=self.max_joint_speed, joint_margin=self.joint_margin,
             check_joint_limits=self.check_joint_limits, watchdog_period=self.watchdog_period,
-            max_command_age=self.max_command_age, min_command_interval=self.min_command_interval,
+            max_command_age=self.max_command_age, max_clock_ahead=self.max_clock_ahead, min_command_interval=self.min_command_interval,
             max_turn=self.max_turn)

@@ -30,3 +30,32 @@ def test_a_pf_up_leaves_the_file_of_a_newer_one_in_place(tmp_path):
     with published(path, "tcp/127.0.0.1:3333"):
         pass
     assert not path.exists()
+
+
+def test_a_second_pf_up_that_stops_gives_the_file_back_to_the_first(tmp_path):
+    """Issue 40: with two `pf up` in one checkout, the second's stop removed the file while the first
+    still ran. Now the file names the first again (its router still answers)."""
+    import socket
+
+    path = tmp_path / "endpoint"
+    with socket.socket() as first_router:
+        first_router.bind(("127.0.0.1", 0))
+        first_router.listen(1)
+        first = f"tcp/127.0.0.1:{first_router.getsockname()[1]}"
+        with published(path, first):
+            with published(path, f"tcp/127.0.0.1:{free_port()}"):
+                assert path.read_text().strip() != first  # the newer while both run
+            assert path.read_text() == first + "\n"  # the second stopped: the first is named again
+            assert running_endpoint(tmp_path / "credentials") == first
+        assert not path.exists()
+
+
+def test_the_api_token_file_is_made_once_private_and_read_back(tmp_path):
+    from services.common.endpoint import api_token_file, ensure_api_token, read_api_token
+
+    creds = tmp_path / "credentials"
+    assert read_api_token(creds) == ""
+    token, path = ensure_api_token(creds)
+    assert path == api_token_file(creds) == tmp_path / "api-token"
+    assert len(token) >= 32 and path.stat().st_mode & 0o777 == 0o600
+    assert ensure_api_token(creds) == (token, path) and read_api_token(creds) == token

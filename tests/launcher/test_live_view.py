@@ -17,7 +17,7 @@ import numpy as np
 import pytest
 
 from tests.conftest import free_port, wait_until
-from tests.launcher.up_helpers import start_up, stop_up
+from tests.launcher.up_helpers import api_headers, start_up, stop_up
 
 CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
 #: headless on a machine with no display, no GPU and no network (what Chromium tries to reach is refused)
@@ -54,13 +54,14 @@ def view_state(dom: str) -> dict:
 def planning(tmp_path_factory):
     """A `pf up` on ground-truth particles, planning towards a box pose; its API URL once it has plans."""
     port = free_port()
-    proc, lines = start_up(tmp_path_factory.mktemp("up") / "credentials", "--truth-particles", planner=True,
-                           api_port=port)
+    creds = tmp_path_factory.mktemp("up") / "credentials"
+    proc, lines = start_up(creds, "--truth-particles", planner=True, api_port=port)
     drain = threading.Thread(target=lambda: lines.extend(proc.stdout), daemon=True)  # a full pipe would block it
     drain.start()
     url = f"http://127.0.0.1:{port}/"
     try:
-        reply = httpx.post(url + "goal", json={"object_id": 1, "pose": [0.5, 0.05, 0.6], "start": True}, timeout=10)
+        reply = httpx.post(url + "goal", json={"object_id": 1, "pose": [0.5, 0.05, 0.6], "start": True}, timeout=10,
+                           headers=api_headers(creds))
         assert reply.status_code == 200, reply.text
         assert wait_until(lambda: len(httpx.get(url + "plan/history", timeout=5).json()) >= 3, 120, poll=0.5), \
             "".join(lines[-40:])

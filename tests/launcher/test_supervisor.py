@@ -78,3 +78,15 @@ def test_stop_leaves_no_orphans():
 def test_names_must_be_unique():
     with pytest.raises(ValueError, match="unique"):
         Supervisor([ProcessSpec("a", ["true"]), ProcessSpec("a", ["true"])])
+
+
+def test_the_api_token_reaches_only_the_child_whose_spec_gives_it(monkeypatch):
+    """Issue 40: `PF_API_TOKEN` in the launcher's environment was in all six processes' environments."""
+    monkeypatch.setenv("PF_API_TOKEN", "from-the-shell")
+    show = "import os; print('token=' + os.environ.get('PF_API_TOKEN', '-'))"
+    out = io.StringIO()
+    specs = [ProcessSpec("planner", [PY, "-c", show], restart=False, env={"PF_API_TOKEN": "given"}),
+             ProcessSpec("other", [PY, "-c", show], restart=False)]
+    with Supervisor(specs, out=out, colour=False):
+        assert wait_until(lambda: out.getvalue().count("exited with code 0") == 2, 20)
+    assert "planner | token=given" in out.getvalue() and "other   | token=-" in out.getvalue()

@@ -29,7 +29,7 @@ from services.launcher.supervisor import ProcessSpec
 from services.launcher.system import SystemOptions
 from services.launcher.up import system_specs, wait_ready
 from tests.conftest import REPO, free_port, pf_command, wait_until
-from tests.launcher.up_helpers import start_up, stop_up
+from tests.launcher.up_helpers import api_headers, start_up, stop_up
 
 
 def test_pf_up_help_names_the_replicas_flag_and_refuses_zero():
@@ -143,7 +143,8 @@ def test_pf_up_with_two_replicas_spreads_and_plans_through_a_killed_replica(tmp_
         with Bus.open(settings, "test") as bus:
             zids = replica_zids(bus)
             assert len(zids) == 2 and len(set(zids.values())) == 2
-            reply = httpx.post(url + "goal", json={"object_id": 1, "pose": [0.5, 0.05, 0.6], "start": True}, timeout=10)
+            reply = httpx.post(url + "goal", json={"object_id": 1, "pose": [0.5, 0.05, 0.6], "start": True}, timeout=10,
+                               headers=api_headers(creds))
             assert reply.status_code == 200, reply.text
             # both replicas serve the planner's batches (it spreads each over the two)
             assert wait_until(lambda: {z[:8] for z in zids.values()} <= set(served_by(planner_stats(bus))), 120,

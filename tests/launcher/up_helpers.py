@@ -39,3 +39,11 @@ def stop_up(proc: subprocess.Popen) -> None:
         proc.wait(timeout=30)
     except subprocess.TimeoutExpired:
         proc.kill()
+
+
+def api_headers(creds) -> dict[str, str]:
+    """The planner API's token header of the `pf up` with credentials folder ``creds`` (the token file it
+    writes beside the folder)."""
+    from services.common.endpoint import read_api_token
+
+    return {"Authorization": f"Bearer {read_api_token(creds)}"}

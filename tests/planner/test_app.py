@@ -43,7 +43,7 @@ def build(token: str = "", host: str = "127.0.0.1"):
     settings = PlannerSettings(scene="test", model="push", http_host=host, api_token=token, http_port=8700)
     app = create_app(settings, ctl, checks.readiness(world), current_points=lambda: world.snap.points,
                      current_object_ids=lambda: sorted({int(i) for i in world.snap.object_id}))
-    return TestClient(app), ctl, world, checks
+    return TestClient(app, base_url="http://127.0.0.1"), ctl, world, checks
 
 
 def test_health_and_readiness_are_separate_and_real() -> None:
@@ -174,28 +174,33 @@ def test_refuses_to_bind_off_loopback_without_a_token() -> None:
         create_app(settings, None, None)
 
 
-def test_real_uvicorn_server_with_the_cli_clients(capsys) -> None:
+def test_real_uvicorn_server_with_the_cli_clients(capsys, tmp_path, monkeypatch) -> None:
     world = FakeWorld()
     ctl, _, _ = make(world)
     port = free_port()
-    settings = PlannerSettings(scene="test", model="push", http_port=port)
+    from services.common.endpoint import ensure_api_token
+
+    creds = tmp_path / "credentials"  # the token file `pf up` writes beside its credentials: the clients read it
+    token, _ = ensure_api_token(creds)
+    monkeypatch.delenv("PF_API_TOKEN", raising=False)
+    settings = PlannerSettings(scene="test", model="push", http_port=port, api_token=token)
     app = create_app(settings, ctl, Checks().readiness(world), current_points=lambda: world.snap.points)
     server = serve_http(app, "127.0.0.1", port)
     url = f"http://127.0.0.1:{port}"
     try:
         assert httpx.get(f"{url}/healthz").status_code == 200
         args = argparse.Namespace(url=url, token=None, points=None, shift=[0.02, 0.0, 0.0], pose=None,
-                                  tolerance=0.01, start=True)
+                                  tolerance=0.01, start=True, credentials=str(creds))
         assert send_goal(args) == 0
         assert json.loads(capsys.readouterr().out)["state"] == "planning"
         ctl.step()
-        assert show_status(argparse.Namespace(url=url, watch=0.0)) == 0
+        assert show_status(argparse.Namespace(url=url, watch=0.0, token=None, credentials=str(creds))) == 0
         status = json.loads(capsys.readouterr().out)
         assert status["iteration"] == 1 and status["goal"]["tolerance"] == 0.01
         assert "cost_history" not in status and "counters" in status
     finally:
         server.should_exit = True
-    assert show_status(argparse.Namespace(url="http://127.0.0.1:1", watch=0.0)) == 1
+    assert show_status(argparse.Namespace(url="http://127.0.0.1:1", watch=0.0, token=None, credentials=str(creds))) == 1
 
 
 def test_bad_goals_get_422_with_a_reason_and_never_500() -> None:
@@ -236,7 +241,7 @@ def test_a_handler_bug_answers_500_and_logs_its_traceback_once(caplog) -> None:
     import logging
 
     client, ctl, _, _ = build()
-    client = TestClient(client.app, raise_server_exceptions=False)  # as a real client sees it: a 500 answer
+    client = TestClient(client.app, base_url="http://127.0.0.1", raise_server_exceptions=False)  # as a real client sees it: a 500 answer
 
     def broken() -> dict:
         return {}["state"]  # KeyError: a bug in a handler

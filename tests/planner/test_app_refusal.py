@@ -37,7 +37,7 @@ def test_a_refused_post_is_answered_once_its_body_is_in_and_closed_cleanly() -> 
     body = b'{"shift": [0.01, 0, 0]}'
     try:
         with socket.create_connection(("127.0.0.1", port), timeout=5.0) as sock:
-            sock.sendall(b"POST /goal HTTP/1.1\r\nHost: planner\r\nContent-Type: application/json\r\n"
+            sock.sendall(b"POST /goal HTTP/1.1\r\nHost: 127.0.0.1\r\nContent-Type: application/json\r\n"
                          b"Content-Length: %d\r\n\r\n" % len(body))
             sock.settimeout(0.5)
             try:  # the body is not in yet: no answer, and above all no close

@@ -94,7 +94,7 @@ def test_the_service_wires_an_in_process_model_from_a_checkpoint(bus_pair, tmp_p
     gate = controller.dynamics  # the contact gate is on by default
     assert isinstance(gate, ContactGate) and gate.radius == settings.contact_gate
     assert isinstance(gate.dynamics, LocalDynamics) and gate.name == "pf-tiny"
-    http = TestClient(app)
+    http = TestClient(app, base_url="http://127.0.0.1")
     ready = http.get("/readyz").json()  # the model is in process; no particles, no arm yet
     assert [r["code"] for r in ready["reasons"]] == ["robot_state_missing", "no_snapshot"], ready
     from services.common.bus import BusError

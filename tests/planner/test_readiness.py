@@ -96,7 +96,7 @@ def planner(bus_pair):
                        (keys.particles(SCENE), False), (keys.robot_state(ARM), False)):
         assert wait_routed(planner_bus if query else world_bus, key, query=query)
     try:
-        yield controller, TestClient(app), world
+        yield controller, TestClient(app, base_url="http://127.0.0.1"), world
     finally:
         world.close()
 
@@ -163,6 +163,6 @@ def test_readyz_says_the_world_model_is_gone(bus_pair) -> None:
     settings = PlannerSettings(scene=SCENE, model="nobody", arm=[ARM], http_port=0, snapshot_max_age=BOUND,
                                settle_time=0.0, rollout_timeout=0.3)
     _, app = build(settings, planner_bus)
-    client = TestClient(app)
+    client = TestClient(app, base_url="http://127.0.0.1")
     assert codes(client) == ["model_unreachable", "robot_state_missing", "no_snapshot"]
     assert client.get("/readyz").status_code == 503
