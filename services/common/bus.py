@@ -79,6 +79,29 @@ class RemoteError(BusError):
 DEFAULT_LISTEN = ("tcp/127.0.0.1:0",)
 
 
+#: how many incoming connections may be mid-handshake at once (Zenoh's default: 100), and how long one
+#: may take (ms; Zenoh's: 10,000). An idle TCP connection that never logs in holds a slot until the
+#: timeout: with Zenoh's defaults 110 such connections refused 2 of 3 logins and 300 refused all
+#: (issue 40). A login on loopback, challenge included, takes milliseconds; across hosts well under
+#: a second. So: many slots (the router's file-descriptor limit is raised to match, `raise_fd_limit`)
+#: and a short timeout; a flood must now hold ACCEPT_PENDING connections and renew them every
+#: ACCEPT_TIMEOUT_MS to starve the logins.
+ACCEPT_PENDING = 4096
+ACCEPT_TIMEOUT_MS = 5000
+
+
+def raise_fd_limit(want: int = ACCEPT_PENDING + 1024) -> int:
+    """Raise this process's open-file limit towards ``want`` (at most the hard limit); returns the new soft limit."""
+    import resource
+
+    soft, hard = resource.getrlimit(resource.RLIMIT_NOFILE)
+    target = want if hard == resource.RLIM_INFINITY else min(want, hard)
+    if soft != resource.RLIM_INFINITY and soft < target:
+        resource.setrlimit(resource.RLIMIT_NOFILE, (target, hard))
+        soft = target
+    return soft
+
+
 def effective_listen(settings: ServiceSettings) -> list[str]:
     """The endpoints a session of ``settings`` listens on."""
     if settings.listen:
@@ -107,6 +130,9 @@ def zenoh_config(settings: ServiceSettings, service: str = "tool") -> zenoh.Conf
             conf.insert_json5("connect/timeout_ms", str(int(settings.router_timeout * 1000)))
             conf.insert_json5("connect/exit_on_failure", "true")
     conf.insert_json5("scouting/multicast/enabled", "true" if settings.multicast_scouting else "false")
+    if settings.mode != "client":  # it accepts connections: a flood of idle ones must not starve the logins
+        conf.insert_json5("transport/unicast/accept_pending", str(ACCEPT_PENDING))
+        conf.insert_json5("transport/unicast/accept_timeout", str(ACCEPT_TIMEOUT_MS))
     if settings.namespace:
         keys.chunk(settings.namespace.replace("/", "_"), "namespace")  # reject wildcards
         conf.insert_json5("namespace", f'"{settings.namespace}"')

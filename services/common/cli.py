@@ -290,7 +290,9 @@ def _bus_echo(args: argparse.Namespace) -> int:
 
 
 def _bus_router(args: argparse.Namespace) -> int:
+    from services.common.bus import raise_fd_limit
     from services.common.runner import run_service, wait_forever
 
     args.mode = "router"
+    raise_fd_limit()  # room for ACCEPT_PENDING connections mid-handshake
     return run_service("router", ServiceSettings, lambda settings, bus: wait_forever(), args=args)

@@ -26,9 +26,12 @@ viewer         read-only tools: receive particles, camera frames, robot state, p
                stats; query particles, model cards and stats
 =============  ==============================================================================
 
-Every identity may publish an e-stop (``pf/robot/*/estop``, like a physical button), declare a
-liveliness token and ask which services are alive; each service publishes and serves its own
-``pf/stats/<service>/*``.
+Every identity may publish an e-stop (``pf/robot/*/estop``, like a physical button) and ask which
+services are alive; each service publishes and serves its own ``pf/stats/<service>/*`` and declares
+liveliness tokens only under its own ``pf/alive/<service>/*`` (``LIVELINESS_SERVICE``): the router
+drops a token another identity declares there, so a ``viewer`` cannot make `pf bus alive perception`
+(a health check, depends_on, replica discovery) believe in a perception that does not run
+(issue 40). ``operator`` and ``viewer`` declare none (a tool's own token stays in its session).
 
 The credentials folder (``write_credentials``, `pf credentials`):
 
@@ -59,6 +62,10 @@ SERVICE_IDENTITY = {"sim": "sim", "perception": "perception", "worldmodel": "wor
 #: the stats key chunk each identity publishes under (``pf/stats/<service>/<instance>``)
 _STATS_SERVICE = {"sim": "sim", "perception": "perception", "worldmodel": "worldmodel", "planner": "planner",
                   **{f"bridge-{arm}": "robot_bridge" for arm in ARMS}}
+
+#: the ``pf/alive/<service>/*`` chunk each identity may declare its liveliness tokens under
+LIVELINESS_SERVICE = {"sim": "sim", "perception": "perception", "worldmodel": "worldmodel", "planner": "planner",
+                      **{f"bridge-{arm}": "robot_bridge" for arm in ARMS}}
 
 R = keys.ROOT
 PARTICLES = f"{R}/particles/*"
@@ -141,14 +148,21 @@ def access_control(sim_publishes_particles: bool = False) -> dict:
     """The router's ``access_control`` configuration block (Zenoh 1.x): deny by default, one
     subject per identity (its login name), one rule per identity, verb and direction."""
     rules: list[dict] = [
-        {"id": "liveliness", "permission": "allow", "flows": ["ingress", "egress"], "key_exprs": [ALIVE],
-         "messages": ["liveliness_token", "declare_liveliness_subscriber", "liveliness_query", "reply"]},
+        # everyone may ask who is alive and hear the answers; declaring a token is each service's own (below)
+        {"id": "liveliness", "permission": "allow", "flows": ["ingress"], "key_exprs": [ALIVE],
+         "messages": ["declare_liveliness_subscriber", "liveliness_query"]},
+        {"id": "liveliness-out", "permission": "allow", "flows": ["egress"], "key_exprs": [ALIVE],
+         "messages": ["liveliness_token", "reply"]},
         {"id": "declarations", "permission": "allow", "flows": ["egress"], "key_exprs": [f"{R}/**"],
          "messages": ["declare_subscriber", "declare_queryable"]},
     ]
     policies: list[dict] = []
     for identity, verbs in capabilities(sim_publishes_particles).items():
-        ids = ["liveliness", "declarations"]
+        ids = ["liveliness", "liveliness-out", "declarations"]
+        if identity in LIVELINESS_SERVICE:
+            rules.append({"id": f"{identity}-alive", "permission": "allow", "flows": ["ingress"],
+                          "messages": ["liveliness_token"], "key_exprs": [f"{R}/alive/{LIVELINESS_SERVICE[identity]}/*"]})
+            ids.append(f"{identity}-alive")
         for verb, exprs in verbs.items():
             inbound, outbound = _VERBS[verb]
             for flow, messages in (("ingress", inbound), ("egress", outbound)):
@@ -226,6 +240,8 @@ def write_credentials(folder: str | os.PathLike, sim_publishes_particles: bool =
     Returns:
         the identities whose password was made now.
     """
+    from services.common.bus import ACCEPT_PENDING, ACCEPT_TIMEOUT_MS  # the router's handshake limits
+
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True, mode=0o700)
     os.chmod(folder, 0o700)
@@ -241,7 +257,8 @@ def write_credentials(folder: str | os.PathLike, sim_publishes_particles: bool =
     write_acl(acl, sim_publishes_particles)
     zenohd = {"mode": "router", "listen": {"endpoints": [router_listen]},
               "scouting": {"multicast": {"enabled": False}},
-              "transport": {"auth": {"usrpwd": {"dictionary_file": "/zenoh/credentials/passwords.txt"}}},
+              "transport": {"auth": {"usrpwd": {"dictionary_file": "/zenoh/credentials/passwords.txt"}},
+                            "unicast": {"accept_pending": ACCEPT_PENDING, "accept_timeout": ACCEPT_TIMEOUT_MS}},
               "access_control": access_control(sim_publishes_particles)}
     _write_private(passwords.parent / "zenohd.json5",
                    "// zenohd with user/password logins and deny-by-default access control; written by\n"

@@ -226,3 +226,27 @@ def test_a_recorder_asks_for_what_its_identity_may_read():
     assert not refused and "pf/**" not in allowed
     allowed, refused = readable("viewer", ["pf/particles/demo", "pf/robot/*/command"])
     assert allowed == ["pf/particles/demo"] and refused == ["pf/robot/*/command"]
+
+
+@pytest.mark.parametrize("impostor", ["viewer", "operator", "sim"])
+def test_only_a_service_declares_its_own_liveliness_token(creds, impostor):
+    """Issue 40: a `viewer` declared pf/alive/perception/* and `pf bus alive perception` exited 0 with no
+    perception running. The router now drops a token declared under another identity's service."""
+    import subprocess
+
+    from tests.conftest import REPO
+
+    with router(creds) as (endpoint, _), \
+            Bus.open(client(endpoint, creds, "operator"), "watcher") as watcher, \
+            Bus.open(client(endpoint, creds, impostor), "tool") as fake:
+        tokens = [fake.session.liveliness().declare_token(keys.alive(service, "impostor"))  # kept: a dropped one goes
+                  for service in ("perception", "worldmodel", "planner", "robot_bridge")]
+        with Bus.open(client(endpoint, creds, "perception"), "perception", "real"):
+            assert wait_until(lambda: keys.alive("perception", "real") in watcher.alive(), 10.0)
+            found = watcher.alive()
+            assert not [k for k in found if k.endswith("/impostor")], found
+            assert len(tokens) == 4
+        check = subprocess.run(pf_command("bus", "alive", "perception", "--mode", "client", "--connect", endpoint,
+                                          "--credentials", str(creds), "--identity", "viewer", "--wait", "2"),
+                               cwd=REPO, capture_output=True, text=True, timeout=60)
+        assert check.returncode == 1, check.stdout  # the real one has left; the impostor's never counted
