@@ -40,7 +40,7 @@ from typing import Any, Generic, TypeVar
 
 import zenoh
 
-from services.common import keys, security
+from services.common import keys, security, tls
 from services.common.codec import WireError
 from services.common.logs import FaultCounter
 from services.common.messages import ErrorReply
@@ -133,6 +133,7 @@ def zenoh_config(settings: ServiceSettings, service: str = "tool") -> zenoh.Conf
     if settings.mode != "client":  # it accepts connections: a flood of idle ones must not starve the logins
         conf.insert_json5("transport/unicast/accept_pending", str(ACCEPT_PENDING))
         conf.insert_json5("transport/unicast/accept_timeout", str(ACCEPT_TIMEOUT_MS))
+    _tls(conf, settings, service)
     if settings.namespace:
         keys.chunk(settings.namespace.replace("/", "_"), "namespace")  # reject wildcards
         conf.insert_json5("namespace", f'"{settings.namespace}"')
@@ -156,6 +157,23 @@ def _login(conf: zenoh.Config, settings: ServiceSettings, service: str) -> None:
     identity = security.identity_for(service, settings.identity, getattr(settings, "arm", ""))
     user, password = security.read_secret(settings.credentials, identity)
     conf.insert_json5("transport/auth/usrpwd", json.dumps({"user": user, "password": password}))
+
+
+def _tls(conf: zenoh.Config, settings: ServiceSettings, service: str) -> None:
+    """A ``tls/`` endpoint: mutual TLS with the certificates of the credentials folder (`services.common.tls`);
+    a router requires a client certificate of the bus's CA, a client presents its identity's."""
+    listening = [e for e in effective_listen(settings) if e.startswith("tls/")]
+    connecting = [e for e in settings.connect if e.startswith("tls/")]
+    if not (listening or connecting):
+        return
+    if not settings.credentials:
+        raise ValueError(f"a tls/ endpoint ({(listening or connecting)[0]}) needs --credentials: the certificates "
+                         "of `pf credentials`")
+    if settings.mode == "router":
+        identity = "router"
+    else:
+        identity = security.identity_for(service, settings.identity, getattr(settings, "arm", ""))
+    conf.insert_json5("transport/link/tls", tls.link_config(settings.credentials, identity))
 
 
 def _json_list(values: list[str]) -> str:

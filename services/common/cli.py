@@ -67,13 +67,22 @@ def register(sub: argparse._SubParsersAction) -> None:
         description="Write a credentials folder: one <identity>.secret per login (sim, perception, worldmodel, "
         "planner, bridge, operator, viewer), and router/ with the password dictionary, the deny-by-default "
         "access control and a zenohd configuration. Services take it with --credentials DIR (PF_CREDENTIALS) "
-        "and --identity NAME; `pf up` makes .pf/credentials on first use. Existing passwords are kept.")
+        "and --identity NAME; `pf up` makes .pf/credentials on first use. Existing passwords are kept. With the "
+        "openssl command it also makes a CA and one certificate per identity (tls/, router/tls/): a router "
+        "listening on tls/HOST:PORT then requires a client certificate of that CA, and a client connecting to "
+        "a tls/ endpoint presents its identity's (TLS across hosts).")
     cred.add_argument("--out", default=".pf/credentials", help="folder to write (default .pf/credentials)")
     cred.add_argument("--rotate", action="store_true", help="new passwords for every identity")
     cred.add_argument("--sim-publishes-particles", action="store_true",
                       help="let the simulator publish pf/particles/* (a system without perception)")
     cred.add_argument("--router-listen", default="tcp/0.0.0.0:7447",
                       help="endpoint of the zenohd configuration, inside its container (default tcp/0.0.0.0:7447)")
+    cred.add_argument("--router-listen-tls", default="tls/0.0.0.0:7448",
+                      help="mutual-TLS endpoint of the zenohd configuration, beside --router-listen (default "
+                      "tls/0.0.0.0:7448; empty: none)")
+    cred.add_argument("--router-name", action="append", default=[], metavar="NAME",
+                      help="a host name or address clients on other hosts reach the router by, put in the router's "
+                      "certificate (repeatable; zenoh, localhost and 127.0.0.1 always are)")
     cred.set_defaults(func=_credentials)
 
 
@@ -197,11 +206,17 @@ def _replay(args: argparse.Namespace) -> int:
 
 
 def _credentials(args: argparse.Namespace) -> int:
-    from services.common import security
+    from services.common import security, tls
 
-    made = security.write_credentials(args.out, args.sim_publishes_particles, args.rotate, args.router_listen)
+    made = security.write_credentials(args.out, args.sim_publishes_particles, args.rotate, args.router_listen,
+                                      args.router_listen_tls, tuple(args.router_name))
     print(f"credentials in {args.out}: new passwords for {', '.join(made) or 'nobody (all kept)'}")
     print(f"  a tool logs in with: --mode client --credentials {args.out} --identity viewer")
+    if tls.has_tls(args.out, "router"):
+        names = ", ".join(dict.fromkeys([*tls.ROUTER_NAMES, *args.router_name]))
+        print(f"  TLS: CA and certificates in {args.out}/tls, the router's ({names}) in {args.out}/router/tls")
+    else:
+        print("  TLS: no certificates (no openssl command): logins only")
     return 0
 
 

@@ -38,7 +38,10 @@ The credentials folder (``write_credentials``, `pf credentials`):
 - ``<identity>.secret``: the line ``identity:password`` (mode 0600), all a service needs;
 - ``router/passwords.txt``: every identity's line (the router's dictionary, mode 0600);
 - ``router/acl.json5``: the ``access_control`` block of ``access_control()``;
-- ``router/zenohd.json5``: a complete zenohd configuration using both (for Docker).
+- ``router/zenohd.json5``: a complete zenohd configuration using both (for Docker), listening on
+  ``tcp/`` and, with mutual TLS, on ``tls/`` (``ROUTER_LISTEN_TLS``);
+- ``tls/``: the bus's CA and one certificate per identity, ``router/tls/`` the router's
+  (`services.common.tls`: TLS across hosts).
 """
 
 from __future__ import annotations
@@ -223,8 +226,15 @@ def write_acl(path: str | os.PathLike, sim_publishes_particles: bool = False) ->
     return path
 
 
+#: where the zenohd of `pf credentials` listens with mutual TLS (inside its container), beside ``router_listen``
+ROUTER_LISTEN_TLS = "tls/0.0.0.0:7448"
+#: where the router folder is mounted in zenohd's container (deploy/docker-compose.yml)
+ZENOHD_MOUNT = "/zenoh/credentials"
+
+
 def write_credentials(folder: str | os.PathLike, sim_publishes_particles: bool = False,
-                      rotate: bool = False, router_listen: str = "tcp/0.0.0.0:7447") -> list[str]:
+                      rotate: bool = False, router_listen: str = "tcp/0.0.0.0:7447",
+                      router_listen_tls: str = ROUTER_LISTEN_TLS, router_names: tuple[str, ...] = ()) -> list[str]:
     """Make (or complete) a credentials folder (see the module doc).
 
     Existing passwords are kept unless ``rotate``; the router's dictionary, ACL and zenohd
@@ -236,10 +246,14 @@ def write_credentials(folder: str | os.PathLike, sim_publishes_particles: bool =
             run with ``--truth-particles``, no perception).
         rotate: new passwords for every identity.
         router_listen: the endpoint of the zenohd configuration (inside its container).
+        router_listen_tls: its mutual-TLS endpoint (empty: none), where the certificates could be made.
+        router_names: host names and addresses clients reach the router by across hosts, in its
+            certificate beside ``tls.ROUTER_NAMES`` (`services.common.tls`).
 
     Returns:
         the identities whose password was made now.
     """
+    from services.common import tls
     from services.common.bus import ACCEPT_PENDING, ACCEPT_TIMEOUT_MS  # the router's handshake limits
 
     folder = Path(folder)
@@ -255,10 +269,13 @@ def write_credentials(folder: str | os.PathLike, sim_publishes_particles: bool =
     passwords, acl = router_files(folder)
     _write_private(passwords, "\n".join(lines) + "\n")
     write_acl(acl, sim_publishes_particles)
-    zenohd = {"mode": "router", "listen": {"endpoints": [router_listen]},
-              "scouting": {"multicast": {"enabled": False}},
-              "transport": {"auth": {"usrpwd": {"dictionary_file": "/zenoh/credentials/passwords.txt"}},
-                            "unicast": {"accept_pending": ACCEPT_PENDING, "accept_timeout": ACCEPT_TIMEOUT_MS}},
+    has_tls = tls.write_tls(folder, IDENTITIES, router_names, rotate) and bool(router_listen_tls)
+    transport: dict = {"auth": {"usrpwd": {"dictionary_file": f"{ZENOHD_MOUNT}/passwords.txt"}},
+                       "unicast": {"accept_pending": ACCEPT_PENDING, "accept_timeout": ACCEPT_TIMEOUT_MS}}
+    if has_tls:
+        transport["link"] = {"tls": tls.zenohd_link(ZENOHD_MOUNT)}
+    zenohd = {"mode": "router", "listen": {"endpoints": [router_listen, *([router_listen_tls] if has_tls else [])]},
+              "scouting": {"multicast": {"enabled": False}}, "transport": transport,
               "access_control": access_control(sim_publishes_particles)}
     _write_private(passwords.parent / "zenohd.json5",
                    "// zenohd with user/password logins and deny-by-default access control; written by\n"

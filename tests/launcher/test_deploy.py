@@ -15,7 +15,8 @@ from services.launcher.system import SystemOptions, service_commands
 
 REPO = Path(__file__).resolve().parents[2]
 SCHEMA = REPO / "tests" / "data" / "compose-spec.schema.json"  # compose-spec/compose-spec (see its README)
-COMPOSE_FILES = ["docker-compose.yml", "docker-compose.cuda.yml", "docker-compose.rig.yml", "docker-compose.standin.yml"]
+COMPOSE_FILES = ["docker-compose.yml", "docker-compose.cuda.yml", "docker-compose.rig.yml", "docker-compose.standin.yml",
+                 "docker-compose.tls.yml"]
 
 
 def load(name: str) -> dict:
@@ -179,7 +180,7 @@ def test_the_stand_in_router_is_pf_bus_router_with_the_same_logins_and_port(tmp_
     base, standin = load("docker-compose.yml")["services"]["zenoh"], load("docker-compose.standin.yml")["services"]["zenoh"]
     assert standin["image"] == load("docker-compose.yml")["services"]["sim"]["image"]
     args = build_parser().parse_args(standin["command"][1:])
-    assert standin["command"][:3] == ["pf", "bus", "router"] and args.listen == ["tcp/0.0.0.0:7447"]
+    assert standin["command"][:3] == ["pf", "bus", "router"] and args.listen == ["tcp/0.0.0.0:7447", "tls/0.0.0.0:7448"]
     assert "ports" not in standin and base["ports"] == ["127.0.0.1:7447:7447"]  # the same published port
     (mount,) = standin["volumes"]
     source, target = mount.split(":")[:2]
@@ -187,6 +188,38 @@ def test_the_stand_in_router_is_pf_bus_router_with_the_same_logins_and_port(tmp_
     security.write_credentials(tmp_path)
     passwords, acl = security.router_files(tmp_path)
     assert passwords.is_file() and acl.is_file()  # what the router reads under --credentials
+    conf = json.loads((tmp_path / "router" / "zenohd.json5").read_text().split("\n", 2)[2])
+    assert conf["listen"]["endpoints"] == args.listen  # zenohd's endpoints, TLS included
+
+
+def test_across_hosts_every_service_reaches_the_router_over_mutual_tls(tmp_path):
+    """deploy/docker-compose.tls.yml: each service connects to tls/ with its own identity's certificate folder
+    (never the CA's key), and the router's TLS port, which zenohd.json5 listens on with mutual TLS, is published."""
+    from services.common import security, tls
+    from services.launcher.system import SERVICE_OF_COMMAND
+
+    base, over = load("docker-compose.yml")["services"], load("docker-compose.tls.yml")["services"]
+    assert set(over) == set(base)
+    assert over["zenoh"]["ports"] == ["7448:7448"]
+    security.write_credentials(tmp_path)
+    conf = json.loads((tmp_path / "router" / "zenohd.json5").read_text().split("\n", 2)[2])
+    port = conf["listen"]["endpoints"][1].rsplit(":", 1)[1]
+    assert conf["listen"]["endpoints"][1].startswith("tls/") and port == "7448"
+    link = conf["transport"]["link"]["tls"]
+    assert link["enable_mtls"] is True and all(v.startswith(security.ZENOHD_MOUNT + "/tls/") for k, v in link.items()
+                                               if isinstance(v, str))
+    for name, svc in base.items():
+        if name == "zenoh":
+            continue
+        cmd = svc["command"]
+        arm = cmd[cmd.index("--arm") + 1] if cmd[1] == "robot-bridge" else ""
+        identity = security.identity_for(SERVICE_OF_COMMAND[cmd[1]], arm=arm)
+        assert json.loads(over[name]["environment"]["PF_CONNECT"]) == ["tls/${PF_ROUTER_HOST:-zenoh}:7448"], name
+        (mount,) = over[name]["volumes"]
+        source, target, mode = mount.split(":")
+        assert mode == "ro" and source == f"../.pf/credentials/tls/{identity}", name
+        assert target == str(tls.tls_folder(svc["environment"]["PF_CREDENTIALS"], identity)), name
+        assert tls.has_tls(tmp_path, identity) and not (tmp_path / "tls" / identity / "ca.key").exists()
 
 
 @pytest.mark.parametrize("script", ["compose-smoke.sh", "base-image.sh", "wheel-index.sh", "docker-host.sh"])
