@@ -30,13 +30,14 @@ from fastapi.exceptions import RequestValidationError
 from fastapi.openapi.docs import get_redoc_html, get_swagger_ui_html, get_swagger_ui_oauth2_redirect_html
 from fastapi.responses import HTMLResponse, JSONResponse, PlainTextResponse
 from fastapi.staticfiles import StaticFiles
-from pydantic import BaseModel, Field
+from pydantic import BaseModel, ConfigDict, Field
 
 from services.common.codec import WireError
 from services.common.logs import FaultCounter
 from services.common.messages import MAX_GOAL_NAME, Goal, ParticleSnapshot
 from services.planner.goals import pose_matrix
-from services.planner.http_guard import MAX_BODY_BYTES, GuardMiddleware, served_hosts  # noqa: F401 (re-exported)
+from services.planner.http_guard import (  # noqa: F401 (MAX_BODY_BYTES re-exported)
+    MAX_BODY_BYTES, GuardMiddleware, contract_openapi, served_hosts)
 from services.planner.schemas import PlannerStatus, PlanSummary, PlanView, SnapshotView
 from services.planner.settings import PlannerSettings, is_loopback
 
@@ -87,8 +88,12 @@ Coordinate = Annotated[float, Field(ge=-MAX_GOAL_M, le=MAX_GOAL_M, allow_inf_nan
 class GoalBody(BaseModel):
     """A goal: a cloud (``points``), the current cloud shifted (``shift``), or an object pose.
 
-    Every number must be finite and every coordinate within ``MAX_GOAL_M`` of the base (422).
+    Every number must be finite and every coordinate within ``MAX_GOAL_M`` of the base (422). Strict: a value
+    of another JSON type than its schema's (``"tolerance": true``, ``"0.1"``) is refused, not converted, so the
+    OpenAPI document is exactly what is accepted.
     """
+
+    model_config = ConfigDict(strict=True)
 
     points: list[Annotated[list[Coordinate], Field(min_length=3, max_length=3)]] | None = Field(
         None, min_length=1, max_length=MAX_GOAL_POINTS, description="(K, 3) goal cloud, metres, base frame")
@@ -349,4 +354,5 @@ def create_app(settings: PlannerSettings, controller: Controller, readiness: Rea
 
     for router in (health, status, goal, control, plan, page):
         app.include_router(router)
+    app.openapi = lambda: contract_openapi(app)  # every status, the guard's included (http_guard)
     return app

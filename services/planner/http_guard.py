@@ -157,3 +157,103 @@ async def _reply(send, status: int, detail: str) -> None:
                 "headers": [(b"content-type", b"application/json"), (b"content-length", str(len(body)).encode()),
                             (b"connection", b"close")]})
     await send({"type": "http.response.body", "body": body})
+
+
+# --- the OpenAPI document as the API's contract -------------------------------------------------------
+#
+# ``/openapi.json`` is what a client may rely on: every status a route answers is in its ``responses``
+# with the shape of its body, the guard's refusals included, and a goal's "exactly one of points, shift,
+# pose" rule is in the goal's schema. ``contract_openapi(app)`` adds to what FastAPI derives from the
+# routes' signatures; tests/planner/test_openapi_contract.py sends requests generated from the document
+# and checks every answer against it.
+
+#: a refusal's body: ``{"detail": "<why>"}`` (the guard, and every HTTPException of the routes)
+ERROR_SCHEMA = {"type": "object", "required": ["detail"], "properties": {"detail": {"type": "string"}},
+                "title": "Error"}
+#: one reason of a 422 that broke the schema (the app's RequestValidationError handler: no input echoed)
+VALIDATION_ITEM = {"type": "object", "required": ["loc", "msg", "type"], "additionalProperties": False,
+                   "properties": {"loc": {"type": "array", "items": {"type": "string"}}, "msg": {"type": "string"},
+                                  "type": {"type": "string"}}, "title": "ValidationError"}
+#: a 422's body: the schema's reasons (a list), or one sentence when the body is well formed but the goal
+#: cannot be taken (exactly one of points, shift, pose; no snapshot to shift; an object not in the snapshot)
+UNPROCESSABLE_SCHEMA = {"type": "object", "required": ["detail"], "title": "HTTPValidationError",
+                        "properties": {"detail": {"oneOf": [
+                            {"type": "array", "items": {"$ref": "#/components/schemas/ValidationError"}},
+                            {"type": "string"}]}}}
+READINESS_SCHEMA = {"type": "object", "required": ["ready", "reasons"], "title": "Readiness", "properties": {
+    "ready": {"type": "boolean"},
+    "reasons": {"type": "array", "items": {"type": "object", "required": ["code", "detail"],
+                                           "properties": {"code": {"type": "string"}, "detail": {"type": "string"}}}}}}
+#: the statuses routes answer that FastAPI cannot see in their signatures: (method, path) -> status ->
+#: (description, body schema)
+ROUTE_RESPONSES: dict[tuple[str, str], dict[str, tuple[str, dict]]] = {
+    ("get", "/readyz"): {"200": ("ready", READINESS_SCHEMA),
+                         "503": ("not ready: the reasons, each a code and a detail", READINESS_SCHEMA)},
+    ("post", "/start"): {"409": ("no goal to plan towards: set one first", ERROR_SCHEMA)},
+    ("post", "/goal"): {"422": ("the body breaks the schema (a list of reasons), or the goal cannot be taken now "
+                                "(one sentence: no snapshot to shift, an object not in the snapshot)",
+                                UNPROCESSABLE_SCHEMA)},
+}
+#: a goal gives exactly one of points, shift, pose (a pose with its object_id); null counts as not given
+GOAL_ONE_OF = [
+    {"required": ["points"], "properties": {"points": {"type": "array"}}, "title": "cloud goal"},
+    {"required": ["shift"], "properties": {"shift": {"type": "array"}}, "title": "shifted cloud goal"},
+    {"required": ["pose", "object_id"], "properties": {"pose": {"type": "array"}, "object_id": {"type": "integer"}},
+     "title": "pose goal"},
+]
+
+
+def _json(description: str, schema: dict) -> dict:
+    return {"description": description, "content": {"application/json": {"schema": schema}}}
+
+
+def _may_fail_validation(op: dict) -> bool:
+    """Whether a request can break the operation's schema: a body, or a parameter other than an
+    optional string header (the token headers)."""
+    if "requestBody" in op:
+        return True
+    for param in op.get("parameters", []):
+        types = {s.get("type") for s in param.get("schema", {}).get("anyOf", [param.get("schema", {})])}
+        if param.get("in") != "header" or param.get("required") or not types <= {"string", "null"}:
+            return True
+    return False
+
+
+def contract_openapi(app) -> dict:
+    """The app's OpenAPI document with every status its routes and the guard answer (module note above);
+    install with ``app.openapi = lambda: contract_openapi(app)``. Built once, then cached on the app."""
+    if app.openapi_schema:
+        return app.openapi_schema
+    from fastapi.openapi.utils import get_openapi
+
+    spec = get_openapi(title=app.title, version=app.version, description=app.description, routes=app.routes)
+    schemas = spec.setdefault("components", {}).setdefault("schemas", {})
+    schemas.update({"Error": ERROR_SCHEMA, "ValidationError": VALIDATION_ITEM,
+                    "HTTPValidationError": UNPROCESSABLE_SCHEMA, "Readiness": READINESS_SCHEMA})
+    if "GoalBody" in schemas:
+        schemas["GoalBody"]["oneOf"] = GOAL_ONE_OF
+    spec["components"]["securitySchemes"] = {"bearer": {"type": "http", "scheme": "bearer"},
+                                             "token": {"type": "apiKey", "in": "header", "name": "X-PF-Token"}}
+    error = {"$ref": "#/components/schemas/Error"}
+    for path, ops in spec["paths"].items():
+        for method, op in ops.items():
+            responses = op.setdefault("responses", {})
+            for status, (description, schema) in ROUTE_RESPONSES.get((method, path), {}).items():
+                responses[status] = _json(description, schema)
+            for status, answer in responses.items():  # a 404 the route declared without a body shape
+                if status.startswith("4") and "content" not in answer:
+                    answer["content"] = {"application/json": {"schema": error}}
+            if "422" in responses:
+                if _may_fail_validation(op):
+                    responses["422"]["content"] = {"application/json": {
+                        "schema": {"$ref": "#/components/schemas/HTTPValidationError"}}}
+                else:
+                    del responses["422"]
+            guard = {400: GUARD_RESPONSES[400], 413: GUARD_RESPONSES[413]}
+            if method.upper() in MUTATING:
+                guard |= {s: GUARD_RESPONSES[s] for s in (401, 403, 415)}
+                op["security"] = [{"bearer": []}, {"token": []}]
+            for status, description in guard.items():
+                responses.setdefault(str(status), _json(description, error))
+    app.openapi_schema = spec
+    return spec
