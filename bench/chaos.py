@@ -1,7 +1,7 @@
 """Chaos benchmark: the closed loop under `pf up` while services are killed with SIGKILL.
 
-    python bench/chaos.py [--kills 30] [--attacks 0] [--seed 0] [--truth-particles] [--gap 3 8]
-                          [--recover-timeout 90]
+    python bench/chaos.py [--kills 30] [--attacks 0] [--flood 300] [--seed 0] [--truth-particles]
+                          [--gap 3 8] [--recover-timeout 90]
 
 Runs the whole system (`running_system`, the processes `pf up` runs, logged in and behind the
 access control), gives the planner box goals one after the other, and every ``--gap`` seconds
@@ -23,11 +23,19 @@ launcher's supervisor restarts it. Meanwhile the benchmark, logged in as the ope
   planner loses it, and the benchmark sends it again), worlds the simulator rebuilt (a killed
   simulator starts its world over: the goal is drawn again), and kills after which no plan followed.
 
-``--attacks N`` adds N rounds of issue 40's three-query attack on the world model, interleaved with
-the kills: one rollout that keeps the model busy (inside its ``--max-work``), one with no timeout,
-one with a 0.1 s timeout behind it (which used to kill the model's worker while it kept its
-liveliness token). Recovered: a small rollout is answered and `/readyz` is 200 again, within
-``--recover-timeout`` (the acceptance bar is 10 s for the rollout).
+``--attacks N`` adds N rounds of each of issue 40's attacks, shuffled among the kills, each followed by
+the check that the planner still publishes plans (within 15 s):
+
+- **rollout**: the three-query attack on the world model: one rollout that keeps the model busy
+  (inside its ``--max-work``), one with no timeout, one with a 0.1 s timeout behind it (which used to
+  kill the model's worker while it kept its liveliness token). Survived: a small rollout is answered
+  and `/readyz` is 200 again, within ``--recover-timeout`` (the bar: 10 s for the rollout).
+- **impostor**: a ``viewer`` login declares liveliness tokens of every service (``pf/alive/<s>/impostor``).
+  Survived: none of them reaches the benchmark's operator session (the router drops them).
+- **flood**: ``--flood`` idle TCP connections to the router that never log in, then a ``viewer`` login.
+  Survived: the login succeeds within 10 s (its time is the figure).
+- **api**: ``POST /stop`` without a token, ``POST /goal`` from ``Origin: http://evil.example`` and
+  ``POST /stop`` with ``Host: evil.example`` (both with the token). Survived: all three refused.
 
 Prints a line per kill, then a table of recovery times per service (median, max) and the totals.
 Exits 1 when a kill was not recovered, a command came from a stale snapshot or the arm left the
@@ -55,7 +63,9 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from services.common import keys  # noqa: E402
-from services.common.bus import BusError  # noqa: E402
+from services.common.bus import Bus, BusError  # noqa: E402
+from services.common.endpoint import credentials_path, running_endpoint  # noqa: E402
+from services.common.settings import ServiceSettings  # noqa: E402
 from services.common.messages import (ParticleSnapshot, Plan, RobotState, RolloutReply, RolloutRequest,  # noqa: E402
                                       SimControl, SimStatus)
 from services.launcher.demo import DemoOptions, box_demo_goal  # noqa: E402
@@ -160,12 +170,70 @@ def three_query_attack(bus, model: str, snap: ParticleSnapshot, timeout: float) 
     return None
 
 
+#: the services whose liveliness tokens the impostor declares
+IMPERSONATED = ("sim", "perception", "worldmodel", "planner", "robot_bridge")
+#: issue 40's attacks (``--attacks``), as their rows are named
+ATTACKS = ("attack-rollout", "attack-impostor", "attack-flood", "attack-api")
+LOGIN_BOUND_S = 10.0
+
+
+def viewer_settings(endpoint: str, credentials: str) -> ServiceSettings:
+    return ServiceSettings(mode="client", connect=[endpoint], credentials=credentials, identity="viewer",
+                           router_timeout=LOGIN_BOUND_S)
+
+
+def impostor_attack(bus, endpoint: str, credentials: str) -> list[str]:
+    """A viewer declares every service's token; returns those the operator's session sees (none: refused)."""
+    with Bus.open(viewer_settings(endpoint, credentials), "tool") as fake:
+        tokens = [fake.session.liveliness().declare_token(keys.alive(s, "impostor")) for s in IMPERSONATED]
+        time.sleep(1.5)
+        seen = [k for k in bus.alive() if k.endswith("/impostor")]
+        for token in tokens:
+            token.undeclare()
+    return seen
+
+
+def flood_attack(endpoint: str, credentials: str, n: int) -> float | None:
+    """Seconds a viewer login takes while ``n`` idle connections hold the router (None: refused or over 10 s)."""
+    import socket
+
+    host, port = endpoint.split("/", 1)[1].rsplit(":", 1)
+    socks = []
+    try:
+        for _ in range(n):
+            try:
+                socks.append(socket.create_connection((host, int(port)), timeout=2.0))
+            except OSError:
+                break
+        time.sleep(1.0)
+        t0 = time.monotonic()
+        try:
+            with Bus.open(viewer_settings(endpoint, credentials), "tool"):
+                took = time.monotonic() - t0
+        except ConnectionError:
+            return None
+        return took if took < LOGIN_BOUND_S else None
+    finally:
+        for sock in socks:
+            sock.close()
+
+
+def api_attack(base_url: str, headers: dict[str, str]) -> list[int]:
+    """The statuses of the three refused requests (tokenless, foreign Origin, foreign Host)."""
+    with httpx.Client(base_url=base_url, timeout=5.0) as client:
+        return [client.post("/stop").status_code,
+                client.post("/goal", json={"shift": [0.01, 0, 0]}, headers={**headers, "Origin": "http://evil.example"}
+                            ).status_code,
+                client.post("/stop", headers={**headers, "Host": "evil.example"}).status_code]
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--kills", type=int, default=30, help="processes to kill (default 30)")
     ap.add_argument("--attacks", type=int, default=0,
                     help="rounds of the three-query attack on the world model, among the kills (default 0)")
+    ap.add_argument("--flood", type=int, default=300, help="idle connections of the flood attack (default 300)")
     ap.add_argument("--seed", type=int, default=0, help="seed of the kill schedule and the goals")
     ap.add_argument("--gap", type=float, nargs=2, default=(3.0, 8.0), metavar=("LO", "HI"),
                     help="seconds between a recovery and the next kill, uniform (default 3 8)")
@@ -229,24 +297,50 @@ def main() -> int:
                 return False
 
         send_goal(reset=True)
-        events = ["kill"] * args.kills + ["attack"] * args.attacks
+        events = ["kill"] * args.kills + list(ATTACKS) * args.attacks
         rng.shuffle(events)
+        endpoint, credentials = running_endpoint(opts.credentials), str(credentials_path(opts.credentials))
+
+        def plans_follow(plans_before: int) -> bool:
+            t_plan = time.monotonic() + 15.0
+            while watch.plans == plans_before and time.monotonic() < t_plan:
+                if planner_state() in ("reached", "failed", "idle", "stopped"):
+                    send_goal(reset=True)
+                time.sleep(0.3)
+            return watch.plans > plans_before
         for i, event in enumerate(events):
             t_gap = time.monotonic() + rng.uniform(*args.gap)
             while time.monotonic() < t_gap:
                 if planner_state() in ("reached", "failed", "idle", "stopped"):
                     send_goal(reset=True)
                 time.sleep(0.5)
-            if event == "attack":
-                snap = truth.wait(10.0)
-                answered = three_query_attack(bus, opts.model_name, snap, args.recover_timeout) if snap else None
-                t_ready = time.monotonic()
-                while answered is not None and not ready_now() and time.monotonic() - t_ready < args.recover_timeout:
-                    time.sleep(0.2)
-                rows.append({"name": "worldmodel-attack", "recovered": answered, "lost": ""})
-                print(f"event {i + 1:3d}/{len(events)}: three-query attack " + (
-                    f"answered a small rollout {answered:5.1f} s after" if answered is not None else
-                    f"NO rollout answered within {args.recover_timeout:.0f} s"), flush=True)
+            if event in ATTACKS:
+                plans_before = watch.plans
+                if event == "attack-rollout":
+                    snap = truth.wait(10.0)
+                    answered = three_query_attack(bus, opts.model_name, snap, args.recover_timeout) if snap else None
+                    t_ready = time.monotonic()
+                    while answered is not None and not ready_now() and time.monotonic() - t_ready < args.recover_timeout:
+                        time.sleep(0.2)
+                    what = (f"answered a small rollout {answered:5.1f} s after" if answered is not None else
+                            f"NO rollout answered within {args.recover_timeout:.0f} s")
+                elif event == "attack-impostor":
+                    seen = impostor_attack(bus, endpoint, credentials)
+                    answered = None if seen else 0.0
+                    what = f"impostor tokens seen: {seen or 'none'}"
+                elif event == "attack-flood":
+                    answered = flood_attack(endpoint, credentials, args.flood)
+                    what = (f"a viewer logged in {answered:5.2f} s into a flood of {args.flood}" if answered is not None
+                            else f"NO viewer login within {LOGIN_BOUND_S:.0f} s during a flood of {args.flood}")
+                else:
+                    codes = api_attack(f"http://127.0.0.1:{opts.api_port}", api_headers(opts))
+                    answered = 0.0 if all(c in (400, 401, 403) for c in codes) else None
+                    what = f"tokenless, foreign Origin, foreign Host answered {codes}"
+                lost = "" if plans_follow(plans_before) else "no plan within 15 s"
+                no_plan_after += bool(lost)
+                rows.append({"name": event, "recovered": answered, "lost": lost})
+                print(f"event {i + 1:3d}/{len(events)}: {event:<16} {what}" + (f"  ({lost})" if lost else ""),
+                      flush=True)
                 continue
             pids = sup.pids()
             candidates = [n for n, pid in pids.items() if pid]
@@ -275,12 +369,7 @@ def main() -> int:
                     goals_lost += 1
                     lost = "goal lost: sent again"
                     send_goal(reset=False)
-                t_plan = time.monotonic() + 15.0
-                while watch.plans == plans_before and time.monotonic() < t_plan:
-                    if planner_state() in ("reached", "failed", "idle", "stopped"):
-                        send_goal(reset=True)
-                    time.sleep(0.3)
-                if watch.plans == plans_before:
+                if not plans_follow(plans_before):
                     no_plan_after += 1
                     lost = (lost + "; " if lost else "") + "no plan within 15 s"
             rows.append({"name": name, "recovered": recovered, "lost": lost})
@@ -290,10 +379,10 @@ def main() -> int:
         restarts = sup.restarts()
     ok = [r for r in rows if r["recovered"] is not None]
     print()
-    print(f"chaos: {args.kills} kills and {args.attacks} three-query attacks over {len({r['name'] for r in rows})} "
+    print(f"chaos: {args.kills} kills and {args.attacks} rounds of issue 40's attacks over {len({r['name'] for r in rows})} "
           "services, box_pushing, "
           f"{'truth particles' if args.truth_particles else 'perception on'}, seed {args.seed}")
-    print("| service | kills | recovered | recovery s (median) | recovery s (max) |")
+    print("| service (or attack) | kills (or rounds) | recovered (survived) | recovery s (median) | recovery s (max) |")
     print("|---|---|---|---|---|")
     for name in sorted({r["name"] for r in rows}):
         mine = [r for r in rows if r["name"] == name]

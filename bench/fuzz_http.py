@@ -10,10 +10,16 @@ mutated (a field replaced by a value of the wrong type, NaN / Infinity / huge nu
 negative ids, a missing or unknown field, deep nesting, long lists, long strings), raw bytes,
 broken JSON, a wrong content type, or an oversized body (over the 4 MiB limit).
 
+The attacks of issue 40 are drawn too: a foreign or malformed ``Host`` (DNS rebinding), a foreign,
+``null`` or same-site ``Origin``, ``Sec-Fetch-Site: cross-site``, form and text content types.
+
 Outcomes: the status class (2xx, 4xx), 5xx, an exception out of the client, and `hang` (one
 request over 1 s). Only 2xx, 4xx and `/readyz`'s 503 (not ready: this planner has no world model
 or robot behind it) are acceptable; a URL the client itself refuses to send (`unsendable`) never
-reached the app and is only counted.
+reached the app and is only counted. Two more are failures: `guard breach` (a mutating request with
+a foreign Host or Origin or without the right token that was not refused, judged here independently
+of the guard's code) and `undocumented` (a status the route's operation in ``/openapi.json`` does not
+list: the document is the API's contract).
 """
 
 from __future__ import annotations
@@ -33,6 +39,8 @@ METHODS = ("GET", "POST", "POST", "POST", "PUT", "DELETE", "PATCH", "HEAD")
 HANG_S = 1.0
 #: the outcomes that are answers: success, a refusal, and /readyz's "not ready"
 ACCEPTED = ("2xx", "4xx", "503 ready", "unsendable")
+#: 2xx of a request the guard must refuse, a status the OpenAPI document does not list for the route
+GUARD_BREACH, UNDOCUMENTED = "guard breach", "undocumented"
 
 
 def valid_bodies() -> list[dict]:
@@ -92,6 +100,13 @@ def path(rng: random.Random) -> str:
     return "/" + "".join(rng.choice("abc/%.-_") for _ in range(rng.randint(1, 40)))
 
 
+SERVED = ("127.0.0.1", "localhost", "::1")
+HOSTS = ("evil.example", "", "127.0.0.1:8700", "localhost", "[::1]:8700", "127.0.0.1.evil.example", "h" * 300,
+         "LOCALHOST:1", "127.0.0.1:8700:1", "[::1")
+ORIGINS = ("http://evil.example", "null", "http://127.0.0.1:8700", "https://localhost", "file://",
+           "http://127.0.0.1.evil.example", "http://[::1]:8700", "javascript:alert(1)", "")
+
+
 def headers(rng: random.Random, content_type: str) -> dict:
     h = {"content-type": content_type}
     r = rng.random()
@@ -101,7 +116,37 @@ def headers(rng: random.Random, content_type: str) -> dict:
         h["x-pf-token"] = TOKEN
     elif r < 0.8:
         h["authorization"] = rng.choice(["Bearer wrong", "Basic abc", "Bearer", "", "Bearer " + "t" * 10_000])
+    if rng.random() < 0.15:
+        h["host"] = rng.choice(HOSTS)
+    if rng.random() < 0.2:
+        h["origin"] = rng.choice(ORIGINS)
+    if rng.random() < 0.05:
+        h["sec-fetch-site"] = rng.choice(["cross-site", "same-origin", "none"])
     return h
+
+
+def must_refuse(method: str, h: dict) -> bool:
+    """Whether the guard must refuse this request (a foreign Host, or a mutating one from another origin or
+    without the token), judged without its code."""
+    from urllib.parse import urlsplit
+
+    host = h.get("host", "127.0.0.1").lower()
+    name = host[1:host.index("]")] if host.startswith("[") and "]" in host else (
+        host.rsplit(":", 1)[0] if host.count(":") == 1 else host)
+    if name not in SERVED:
+        return True
+    if method not in ("POST", "PUT", "PATCH", "DELETE"):
+        return False
+    origin = h.get("origin")
+    if origin is not None:
+        try:
+            origin_host = urlsplit(origin).hostname or ""
+        except ValueError:
+            origin_host = ""
+        if origin == "null" or not origin.startswith(("http://", "https://")) or origin_host not in SERVED:
+            return True
+    return h.get("sec-fetch-site") == "cross-site" or (
+        h.get("authorization") != f"Bearer {TOKEN}" and h.get("x-pf-token") != TOKEN)
 
 
 def snapshot():
@@ -142,15 +187,22 @@ def run(n: int, seed: int) -> tuple[Counter, dict[str, Counter], float, dict[str
             publisher.put(snap)
             time.sleep(0.05)
         with TestClient(app, base_url="http://127.0.0.1", raise_server_exceptions=False) as client:
+            spec = client.get("/openapi.json").json()["paths"]
             for i in range(n):
                 method, url = rng.choice(METHODS), path(rng)
                 body, ctype = body_bytes(rng)
+                sent = headers(rng, ctype)
                 t0 = time.perf_counter()
                 resp = None
                 try:
-                    resp = client.request(method, url, content=body, headers=headers(rng, ctype))
+                    resp = client.request(method, url, content=body, headers=sent)
                     code = resp.status_code
                     outcome = f"{code // 100}xx"
+                    operation = spec.get(url, {}).get(method.lower())
+                    if code < 300 and must_refuse(method, sent):
+                        outcome = GUARD_BREACH
+                    elif operation is not None and str(code) not in operation["responses"]:
+                        outcome = UNDOCUMENTED
                 except httpx.InvalidURL:  # the client itself will not send this URL: nothing reached the app
                     outcome, code = "unsendable", 0
                 except Exception as exc:  # the app let an exception out
@@ -165,5 +217,6 @@ def run(n: int, seed: int) -> tuple[Counter, dict[str, Counter], float, dict[str
                 outcomes[outcome] += 1
                 by_route.setdefault(f"{method} {route}", Counter())[outcome] += 1
                 if outcome not in ACCEPTED and outcome not in examples:
-                    examples[outcome] = f"{method} {url[:80]} body {(body or b'')[:120]!r}: {code}"
+                    examples[outcome] = (f"{method} {url[:80]} headers {str(sent)[:200]} body {(body or b'')[:120]!r}: "
+                                         f"{code}")
     return outcomes, by_route, slowest, examples
