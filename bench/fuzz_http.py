@@ -203,10 +203,11 @@ def run(n: int, seed: int) -> tuple[Counter, dict[str, Counter], float, dict[str
                         outcome = GUARD_BREACH
                     elif operation is not None and str(code) not in operation["responses"]:
                         outcome = UNDOCUMENTED
-                except httpx.InvalidURL:  # the client itself will not send this URL: nothing reached the app
-                    outcome, code = "unsendable", 0
-                except Exception as exc:  # the app let an exception out
-                    outcome, code = f"exception {type(exc).__name__}", 0
+                except Exception as exc:  # the app let an exception out, or the client would not send the URL
+                    # (httpx's InvalidURL, or that of the httpx fork Starlette's test client may use): nothing
+                    # reached the app
+                    unsendable = isinstance(exc, httpx.InvalidURL) or type(exc).__name__ == "InvalidURL"
+                    outcome, code = ("unsendable" if unsendable else f"exception {type(exc).__name__}"), 0
                 dt = time.perf_counter() - t0
                 slowest = max(slowest, dt)
                 if dt > HANG_S:

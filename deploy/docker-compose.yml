@@ -7,6 +7,7 @@
 # every login and applies deny-by-default access control (services/common/security.py); its
 # port is published on the host's loopback only.
 # Real rig: add -f deploy/docker-compose.rig.yml. CUDA world model: add -f deploy/docker-compose.cuda.yml.
+# Across hosts: add -f deploy/docker-compose.tls.yml (every service on the router's mutual-TLS port 7448).
 name: particleformer
 
 x-pf-service: &pf-service
