@@ -1,4 +1,4 @@
-"""`pf datagen`, `pf data check|show` and `pf sim` (the simulated world as a service)."""
+"""`pf datagen`, `pf data check|show|stats` and `pf sim` (the simulated world as a service)."""
 
 from __future__ import annotations
 
@@ -21,10 +21,18 @@ def register(sub: argparse._SubParsersAction) -> None:
     dg.add_argument("--frames", type=int, default=30, help="frames per episode at 10 Hz (default 30)")
     dg.add_argument("--render", action="store_true", help="also render the stereo pair, depth, segmentation")
     dg.add_argument("--hd", action="store_true", help="render at 1280x720 instead of 640x360")
+    dg.add_argument("--layout", choices=("train", "test"), default="train",
+                    help="scene layout (default train): rope_sweeping's train scenes put the rope among the "
+                    "grains, its test scene (the one `pf sim` and the closed loop use) the rope on one side and "
+                    "the grains on the other; the other tasks have one scene for both")
+    dg.add_argument("--val-fraction", type=float, default=0.1, help="share of episodes in the val split (default 0.1)")
+    dg.add_argument("--test-fraction", type=float, default=0.1,
+                    help="share of episodes in the test split, the last ones (default 0.1); a held-out evaluation "
+                    "set for `pf eval`, which reads only the test split: --val-fraction 0 --test-fraction 0.96")
     dg.add_argument("--no-progress", action="store_true", help="no progress bar")
     dg.set_defaults(func=_datagen)
 
-    data = sub.add_parser("data", help="inspect a dataset: check, show", description="Dataset tools")
+    data = sub.add_parser("data", help="inspect a dataset: check, show, stats", description="Dataset tools")
     data_sub = data.add_subparsers(dest="data_command", metavar="COMMAND", required=True)
     check = data_sub.add_parser("check", help="verify checksums and array shapes of a dataset",
                                 description="Verify every episode listed in manifest.json: present, SHA-256 "
@@ -39,6 +47,15 @@ def register(sub: argparse._SubParsersAction) -> None:
     show.add_argument("--episodes", type=int, default=4, help="episodes (rows) to draw (default 4)")
     show.add_argument("--frames", type=int, default=5, help="frames (columns) per episode (default 5)")
     show.set_defaults(func=_show)
+    stats = data_sub.add_parser("stats", help="share of k-step windows in which each material moves",
+                                description="Per material, the share of k-step windows (all splits and per "
+                                "split) in which its centroid moves more than 5 mm between the window's first "
+                                "and last frame, with the window counts. Reads particles/points and "
+                                "particles/material only.")
+    stats.add_argument("dir", help="dataset folder")
+    stats.add_argument("--k", type=int, default=5, help="window length in steps (default 5, as pf eval)")
+    stats.add_argument("--json", action="store_true", help="print JSON instead of the table")
+    stats.set_defaults(func=_stats)
 
     from services.common.service import add_service_command
 
@@ -63,7 +80,8 @@ def _datagen(args: argparse.Namespace) -> int:
     try:
         cfg = DatagenConfig(task=args.task, episodes=args.episodes, out=args.out, workers=args.workers,
                             seed=args.seed, frames=args.frames, render=args.render,
-                            width=1280 if args.hd else 640, height=720 if args.hd else 360)
+                            width=1280 if args.hd else 640, height=720 if args.hd else 360, layout=args.layout,
+                            val_fraction=args.val_fraction, test_fraction=args.test_fraction)
         man = generate(cfg, progress=not args.no_progress)
     except EpisodeFailures as exc:
         print(f"pf datagen: {exc}", file=sys.stderr)
@@ -86,6 +104,19 @@ def _check(args: argparse.Namespace) -> int:
     man = load_manifest(args.dir)
     splits = {s: sum(e["split"] == s for e in man["episodes"]) for s in ("train", "val", "test")}
     print(f"ok: {len(man['episodes'])} episodes of {man['task']} ({splits}), checksums and shapes verified")
+    return 0
+
+
+def _stats(args: argparse.Namespace) -> int:
+    import json
+
+    from services.sim.stats import dataset_stats, stats_table
+    try:
+        stats = dataset_stats(args.dir, k=args.k)
+    except (FileNotFoundError, ValueError, KeyError, OSError) as exc:
+        print(f"pf data stats: {exc}", file=sys.stderr)
+        return 2
+    print(json.dumps(stats, indent=1) if args.json else stats_table(stats), end="\n" if args.json else "")
     return 0
 
 
