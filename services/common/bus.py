@@ -40,7 +40,7 @@ from typing import Any, Generic, TypeVar
 
 import zenoh
 
-from services.common import keys, security
+from services.common import keys, security, tls
 from services.common.codec import WireError
 from services.common.logs import FaultCounter
 from services.common.messages import ErrorReply
@@ -79,6 +79,29 @@ class RemoteError(BusError):
 DEFAULT_LISTEN = ("tcp/127.0.0.1:0",)
 
 
+#: how many incoming connections may be mid-handshake at once (Zenoh's default: 100), and how long one
+#: may take (ms; Zenoh's: 10,000). An idle TCP connection that never logs in holds a slot until the
+#: timeout: with Zenoh's defaults 110 such connections refused 2 of 3 logins and 300 refused all
+#: (issue 40). A login on loopback, challenge included, takes milliseconds; across hosts well under
+#: a second. So: many slots (the router's file-descriptor limit is raised to match, `raise_fd_limit`)
+#: and a short timeout; a flood must now hold ACCEPT_PENDING connections and renew them every
+#: ACCEPT_TIMEOUT_MS to starve the logins.
+ACCEPT_PENDING = 4096
+ACCEPT_TIMEOUT_MS = 5000
+
+
+def raise_fd_limit(want: int = ACCEPT_PENDING + 1024) -> int:
+    """Raise this process's open-file limit towards ``want`` (at most the hard limit); returns the new soft limit."""
+    import resource
+
+    soft, hard = resource.getrlimit(resource.RLIMIT_NOFILE)
+    target = want if hard == resource.RLIM_INFINITY else min(want, hard)
+    if soft != resource.RLIM_INFINITY and soft < target:
+        resource.setrlimit(resource.RLIMIT_NOFILE, (target, hard))
+        soft = target
+    return soft
+
+
 def effective_listen(settings: ServiceSettings) -> list[str]:
     """The endpoints a session of ``settings`` listens on."""
     if settings.listen:
@@ -107,6 +130,10 @@ def zenoh_config(settings: ServiceSettings, service: str = "tool") -> zenoh.Conf
             conf.insert_json5("connect/timeout_ms", str(int(settings.router_timeout * 1000)))
             conf.insert_json5("connect/exit_on_failure", "true")
     conf.insert_json5("scouting/multicast/enabled", "true" if settings.multicast_scouting else "false")
+    if settings.mode != "client":  # it accepts connections: a flood of idle ones must not starve the logins
+        conf.insert_json5("transport/unicast/accept_pending", str(ACCEPT_PENDING))
+        conf.insert_json5("transport/unicast/accept_timeout", str(ACCEPT_TIMEOUT_MS))
+    _tls(conf, settings, service)
     if settings.namespace:
         keys.chunk(settings.namespace.replace("/", "_"), "namespace")  # reject wildcards
         conf.insert_json5("namespace", f'"{settings.namespace}"')
@@ -130,6 +157,23 @@ def _login(conf: zenoh.Config, settings: ServiceSettings, service: str) -> None:
     identity = security.identity_for(service, settings.identity, getattr(settings, "arm", ""))
     user, password = security.read_secret(settings.credentials, identity)
     conf.insert_json5("transport/auth/usrpwd", json.dumps({"user": user, "password": password}))
+
+
+def _tls(conf: zenoh.Config, settings: ServiceSettings, service: str) -> None:
+    """A ``tls/`` endpoint: mutual TLS with the certificates of the credentials folder (`services.common.tls`);
+    a router requires a client certificate of the bus's CA, a client presents its identity's."""
+    listening = [e for e in effective_listen(settings) if e.startswith("tls/")]
+    connecting = [e for e in settings.connect if e.startswith("tls/")]
+    if not (listening or connecting):
+        return
+    if not settings.credentials:
+        raise ValueError(f"a tls/ endpoint ({(listening or connecting)[0]}) needs --credentials: the certificates "
+                         "of `pf credentials`")
+    if settings.mode == "router":
+        identity = "router"
+    else:
+        identity = security.identity_for(service, settings.identity, getattr(settings, "arm", ""))
+    conf.insert_json5("transport/link/tls", tls.link_config(settings.credentials, identity))
 
 
 def _json_list(values: list[str]) -> str:
@@ -287,6 +331,14 @@ class Bus:
         """Declare the liveliness token (once; later calls do nothing)."""
         if self._token is None:
             self._token = self.session.liveliness().declare_token(keys.alive(self.service, self.instance))
+
+    def withdraw(self) -> None:
+        """Undeclare the liveliness token (the service can no longer do its job); ``announce`` may
+        declare it again."""
+        token, self._token = self._token, None
+        if token is not None:
+            with contextlib.suppress(Exception):
+                token.undeclare()
 
     @property
     def announced(self) -> bool:
