@@ -14,6 +14,7 @@ width, K goal points, P goal objects, H x W image size.
 from __future__ import annotations
 
 import math
+from enum import StrEnum
 
 import numpy as np
 
@@ -195,7 +196,18 @@ class Goal(Message):
             raise ValueError(f"tolerance must be positive, got {self.tolerance}")
 
 
-PLANNER_STATES = {"idle", "planning", "reached", "failed", "stopped", "holding"}
+class PlannerState(StrEnum):
+    """The planner's states (``services/planner/controller.py`` says when each is entered)."""
+
+    IDLE = "idle"
+    PLANNING = "planning"
+    HOLDING = "holding"
+    REACHED = "reached"
+    FAILED = "failed"
+    STOPPED = "stopped"
+
+
+PLANNER_STATES = {s.value for s in PlannerState}
 
 
 @message()

@@ -143,14 +143,15 @@ class MPPI:
 
     Args:
         dynamics: ``dynamics(state, actions (B, H, A)) -> prediction``.
-        cost: ``cost(state, actions (B, H, A), prediction) -> (B,)`` tensor.
+        cost: ``cost(state, actions (B, H, A), prediction) -> (B,)`` tensor; None when every
+            ``command`` call is handed its own (a planner whose cost changes with its goal).
         config: an ``MPPIConfig``.
         proposals: ``proposals(state) -> (E, H, A) | None``, action sequences evaluated beside the
             samples in every iteration (in place of samples 2..E+1), e.g. planned ways around an
             obstacle that random samples over a short horizon do not find.
     """
 
-    def __init__(self, dynamics: Rollout, cost: Cost, config: MPPIConfig,
+    def __init__(self, dynamics: Rollout, cost: Cost | None, config: MPPIConfig,
                  proposals: Callable[[Any], torch.Tensor | None] | None = None) -> None:
         self.dynamics = dynamics
         self.cost = cost
@@ -202,20 +203,23 @@ class MPPI:
         logits = torch.where(finite, -shifted, torch.full_like(costs, -math.inf))
         return torch.softmax(logits, dim=0)
 
-    def _evaluate(self, state: Any, actions: torch.Tensor) -> tuple[torch.Tensor, Any]:
+    def _evaluate(self, state: Any, actions: torch.Tensor, cost: Cost) -> tuple[torch.Tensor, Any]:
         prediction = self.dynamics(state, actions)
-        costs = torch.as_tensor(self.cost(state, actions, prediction), dtype=torch.float32)
+        costs = torch.as_tensor(cost(state, actions, prediction), dtype=torch.float32)
         costs = costs.to(self._device).reshape(-1)
         if costs.shape[0] != actions.shape[0]:
             raise ValueError(f"cost returned {tuple(costs.shape)}, expected ({actions.shape[0]},)")
         return torch.where(torch.isfinite(costs), costs, torch.full_like(costs, math.inf)), prediction
 
-    def command(self, state: Any, shift: bool = True) -> PlanResult:
+    def command(self, state: Any, shift: bool = True, *, cost: Cost | None = None,
+                proposals: torch.Tensor | None = None) -> PlanResult:
         """Plan from ``state`` and return the plan; the warm start is then shifted by one step.
 
         Args:
             state: whatever ``dynamics`` and ``cost`` take as the current state.
             shift: shift the plan after this call (False to re-plan from the same time step).
+            cost: the cost for this call (default: the one given at construction).
+            proposals: (E, H, A) sequences for this call (default: the constructor's ``proposals(state)``).
 
         Returns:
             A ``PlanResult`` whose ``action`` (A,) is to be applied now.
@@ -225,7 +229,12 @@ class MPPI:
         sigma = self._sigma
         iteration_costs: list[float] = []
         nonfinite = 0
-        extra = self.proposals(state) if self.proposals is not None else None
+        cost = self.cost if cost is None else cost
+        if cost is None:
+            raise ValueError("MPPI.command needs a cost: none was given at construction")
+        extra = proposals
+        if extra is None and self.proposals is not None:
+            extra = self.proposals(state)
         for _ in range(c.iterations):
             samples = self._plan.unsqueeze(0) + self._noise(sigma)  # (B, H, A)
             samples[0] = 0.0  # doing nothing is always a candidate
@@ -234,13 +243,13 @@ class MPPI:
                 e = min(int(extra.shape[0]), c.num_samples - 2)
                 samples[2:2 + e] = extra[:e].to(samples)
             samples = torch.maximum(torch.minimum(samples, self._high), self._low)
-            costs, _ = self._evaluate(state, samples)  # (B,)
+            costs, _ = self._evaluate(state, samples, cost)  # (B,)
             nonfinite += int((~torch.isfinite(costs)).sum())
             weights = self._weights(costs)  # (B,)
             self._plan = (weights[:, None, None] * samples).sum(dim=0)  # (H, A)
             iteration_costs.append(float(costs.min()))
             sigma = sigma * c.sigma_decay
-        plan_costs, predicted = self._evaluate(state, self._plan.unsqueeze(0))
+        plan_costs, predicted = self._evaluate(state, self._plan.unsqueeze(0), cost)
         plan = self._plan.clone()
         if shift:
             fill = self._plan[-1:] if c.shift_fill == "last" else torch.zeros_like(self._plan[-1:])

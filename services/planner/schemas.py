@@ -1,7 +1,8 @@
 """What the planner reports: the typed bodies of ``/status`` and ``/plan`` (and of the control
 routes, which answer with the status).
 
-The controller builds these from its state; the HTTP API declares them as ``response_model``, so
+The controller hands its records to the builders at the end (``plan_view``, ``plan_summary``,
+``goal_summary``); the HTTP API declares them as ``response_model``, so
 ``/openapi.json`` names every field. A number that is not finite (no cost yet, a diverged
 rollout) is reported as ``null``. The field names are what the live page
 (``static/view.js``), ``pf status``/``pf goal`` and ``pf demo`` read: renaming one breaks them.
@@ -11,12 +12,20 @@ Shape legend: H horizon, A action width (3 per arm), N object particles, K goal 
 
 from __future__ import annotations
 
-from typing import Literal
+import math
+from typing import TYPE_CHECKING, Literal
 
+import numpy as np
 from pydantic import BaseModel, Field
 
-#: the planner's states (``services.common.messages.PLANNER_STATES``); see ``controller.py``
-PlannerState = Literal["idle", "planning", "holding", "reached", "failed", "stopped"]
+from services.common.messages import PlannerState as _States
+
+if TYPE_CHECKING:
+    from services.common.messages import Goal
+    from services.planner.history import PlanRecord
+
+#: the planner's states (``services.common.messages.PlannerState``); see ``controller.py``
+PlannerState = Literal[tuple(s.value for s in _States)]
 
 
 class GoalSummary(BaseModel):
@@ -122,3 +131,44 @@ class SnapshotView(BaseModel):
     objects: list[dict] = Field(description="id, name, material and present of each object")
     tool: list[list[float]] = Field(description="(M, 3) tool points")
     tool_arm: list[int] = Field(description="(M,) arm index per tool point")
+
+
+# ---- builders --------------------------------------------------------------------------------
+def finite(x: float | None) -> float | None:
+    """``x`` as a float, or None when it is missing or not finite (JSON has no nan)."""
+    return float(x) if x is not None and math.isfinite(x) else None
+
+
+def _rows(x: np.ndarray | None) -> list | None:
+    return None if x is None else np.asarray(x, dtype=float).round(5).tolist()
+
+
+def goal_summary(goal: Goal | None) -> GoalSummary | None:
+    """The goal as ``/status`` names it (None: no goal)."""
+    if goal is None:
+        return None
+    return GoalSummary(kind="cloud" if goal.points is not None else "pose", name=goal.name, tolerance=goal.tolerance,
+                       yaw_tolerance=goal.yaw_tolerance, points=None if goal.points is None else len(goal.points))
+
+
+def plan_view(plan: PlanRecord, drift_threshold: float) -> PlanView:
+    """A sent plan with everything the live view draws (coordinates rounded to 10 um)."""
+    candidates = [] if plan.candidates is None else [
+        Candidate(cost=finite(float(c)), path=_rows(path)) for path, c in zip(plan.candidates, plan.candidate_costs)]
+    return PlanView(
+        state=plan.state, iteration=plan.iteration, stamp=plan.stamp, goal_name=plan.goal_name,
+        cost=finite(plan.cost), compute_s=plan.compute_s, snapshot_seq=plan.snapshot_seq,
+        actions=plan.actions.tolist(), iteration_costs=plan.iteration_costs, current=_rows(plan.current),
+        material=np.asarray(plan.material, dtype=int).tolist(), object_id=np.asarray(plan.object_id, dtype=int).tolist(),
+        tool=_rows(plan.tool), tool_arm=np.asarray(plan.tool_arm, dtype=int).tolist(),
+        predicted=_rows(plan.predicted), predicted_next=_rows(plan.predicted_next), goal=_rows(plan.goal),
+        plan_path=_rows(plan.plan_path), candidates=candidates, error_m=finite(plan.error_m),
+        drift_m=finite(plan.drift_m), still_m=finite(plan.still_m),
+        drift_flagged=bool(plan.drift_m > drift_threshold))
+
+
+def plan_summary(plan: PlanRecord, drift_threshold: float) -> PlanSummary:
+    """One ``/plan/history`` entry."""
+    return PlanSummary(iteration=plan.iteration, stamp=plan.stamp, goal_name=plan.goal_name,
+                       snapshot_seq=plan.snapshot_seq, cost=finite(plan.cost), error_m=finite(plan.error_m),
+                       drift_m=finite(plan.drift_m), drift_flagged=bool(plan.drift_m > drift_threshold))

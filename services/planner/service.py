@@ -24,7 +24,8 @@ from services.common.logs import FaultCounter
 from services.common.messages import Goal, ParticleSnapshot, Plan, Stats
 from services.common.service import Service, serve
 from services.planner.app import Readiness, create_app
-from services.planner.controller import Controller, ControllerConfig, arms_without_tool
+from services.planner.controller import Controller, ControllerConfig
+from services.planner.step import arms_without_tool
 from services.planner.costs import CostConfig
 from services.planner.dynamics import ContactGate, Dynamics, LocalDynamics, ZenohDynamics
 from services.planner.mppi import MPPIConfig

@@ -9,7 +9,8 @@ import numpy as np
 import torch
 
 from services.common.messages import Goal
-from services.planner.controller import Controller, ControllerConfig, tool_centres
+from services.planner.controller import Controller, ControllerConfig
+from services.planner.history import tool_centres
 from services.planner.costs import CostConfig, goal_cost
 from services.planner.dynamics import Dynamics, LocalDynamics
 from services.planner.goals import pose_matrix
