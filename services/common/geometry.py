@@ -20,6 +20,11 @@ are comparable with the paper's tables:
   error ``||a_i - b_i||^2``.
 - ``rigid_pose``: the planar rigid motion between two corresponding clouds (the box's pose as the
   closed loops judge it, and as the goal images of latent planning are made).
+- Planar poses of clouds, as the planner's pose goals measure them: ``footprint_yaw`` (the long
+  side of the smallest rectangle around the cloud, what a pose goal's yaw is), ``planar_yaw``
+  (principal axis), ``planar_rotation`` (2-D Kabsch between corresponding clouds),
+  ``footprint_sides``, ``pose_from_matrix``, ``wrap_angle``; and ``point_segment_distance``
+  (the planner's penetration penalty and contact gate).
 
 Padding masks are bool, True = valid. Every cloud must have at least one valid point; padded
 coordinates must be finite (zeros are fine).
@@ -50,6 +55,13 @@ __all__ = [
     "masked_mean",
     "log_mean_exp",
     "rigid_pose",
+    "wrap_angle",
+    "planar_yaw",
+    "footprint_yaw",
+    "footprint_sides",
+    "planar_rotation",
+    "pose_from_matrix",
+    "point_segment_distance",
 ]
 
 _EPS_SQ = 1e-18  # squared-norm floor (1 nm): keeps sqrt's gradient finite at coincident points
@@ -262,3 +274,69 @@ def rigid_pose(reference: np.ndarray, points: np.ndarray) -> tuple[np.ndarray, f
     h = a.T @ b
     yaw = math.atan2(h[0, 1] - h[1, 0], h[0, 0] + h[1, 1])
     return points[:, :2].mean(0), yaw
+
+
+def wrap_angle(x: torch.Tensor, period: float) -> torch.Tensor:
+    """Angle difference wrapped to [-period/2, period/2)."""
+    return torch.remainder(x + period / 2, period) - period / 2
+
+
+def planar_yaw(points: torch.Tensor) -> torch.Tensor:
+    """Yaw of the principal axis of (..., N, 3) points in the xy plane, in (-pi/2, pi/2]. (...,)"""
+    xy = points[..., :2] - points[..., :2].mean(dim=-2, keepdim=True)
+    sxx = (xy[..., 0] ** 2).mean(-1)
+    syy = (xy[..., 1] ** 2).mean(-1)
+    sxy = (xy[..., 0] * xy[..., 1]).mean(-1)
+    return 0.5 * torch.atan2(2 * sxy, sxx - syy)
+
+
+def footprint_yaw(points: torch.Tensor) -> torch.Tensor:
+    """Yaw of the long side of the smallest rectangle around (N, 3) points in the xy plane, in
+    (-pi/2, pi/2]. ()
+
+    The yaw a pose goal is measured by. Unlike the principal axis (``planar_yaw``) it depends only
+    on the cloud's outline, not on how its points are spread inside it: a perceived box is the
+    part of its surface the camera sees (the top, one or two sides), whose principal axis leans
+    towards the visible sides by several degrees where the footprint does not.
+    """
+    w, h, angle = _min_area_rect(points)
+    yaw = math.radians(angle if w >= h else angle + 90.0)
+    yaw = (yaw + math.pi / 2) % math.pi - math.pi / 2
+    return torch.tensor(yaw if yaw != -math.pi / 2 else math.pi / 2, dtype=points.dtype)
+
+
+def footprint_sides(points: torch.Tensor) -> tuple[float, float]:
+    """(long, short) sides in metres of the smallest rectangle around (N, 3) points in the xy plane."""
+    w, h, _ = _min_area_rect(points)
+    return max(w, h), min(w, h)
+
+
+def _min_area_rect(points: torch.Tensor) -> tuple[float, float, float]:
+    """(width, height, angle in degrees) of OpenCV's smallest rectangle around the points' xy."""
+    import cv2
+
+    xy = np.ascontiguousarray(points[..., :2].detach().cpu().numpy(), dtype=np.float32)
+    (_, _), (w, h), angle = cv2.minAreaRect(xy)
+    return float(w), float(h), float(angle)
+
+
+def planar_rotation(ref: torch.Tensor, moved: torch.Tensor) -> torch.Tensor:
+    """Yaw of the best 2-D rotation taking (N, 3) ``ref`` to (..., N, 3) ``moved`` (Kabsch). (...,)"""
+    a = ref[..., :2] - ref[..., :2].mean(dim=-2, keepdim=True)  # (N, 2)
+    b = moved[..., :2] - moved[..., :2].mean(dim=-2, keepdim=True)  # (..., N, 2)
+    dot = (a * b).sum((-1, -2))
+    cross = (a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]).sum(-1)
+    return torch.atan2(cross, dot)
+
+
+def pose_from_matrix(pose: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """(4, 4) pose -> ((2,) xy position, () yaw about z)."""
+    return pose[:2, 3], torch.atan2(pose[1, 0], pose[0, 0])
+
+
+def point_segment_distance(p: torch.Tensor, a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """Distance of points (..., 1, N, 3) to segments a->b (..., M, 1, 3). Returns (..., M, N)."""
+    ab = b - a
+    t = ((p - a) * ab).sum(-1, keepdim=True) / (ab * ab).sum(-1, keepdim=True).clamp(min=1e-12)
+    closest = a + t.clamp(0.0, 1.0) * ab
+    return torch.linalg.norm(p - closest, dim=-1)

@@ -308,7 +308,7 @@ def _rigid_object(snap: ParticleSnapshot) -> int:
 
 def _absolute_yaw(first: ParticleSnapshot, rigid: int, rel_yaw: float) -> float:
     # the planner's pose goal is in the base frame: the box's current yaw plus the turn
-    from services.planner.costs import footprint_yaw  # the yaw the planner measures pose goals by
+    from services.common.geometry import footprint_yaw  # the yaw the planner measures pose goals by
 
     pts = np.asarray(first.points[first.object_id == rigid])
     return wrap(float(footprint_yaw(torch.from_numpy(pts))) + rel_yaw)

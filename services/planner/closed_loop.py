@@ -30,7 +30,7 @@ import torch
 from services.common.geometry import chamfer, rigid_pose
 from services.common.messages import GRANULAR, CommandAck, Goal, ParticleSnapshot, RobotCommand
 from services.planner.controller import Controller, ControllerConfig
-from services.planner.costs import footprint_yaw
+from services.common.geometry import footprint_yaw
 from services.planner.goals import PlanarPose, draw_goal, pose_matrix, wrap
 from services.planner.service import cost_config, gated, mppi_config
 from services.planner.settings import PlannerSettings

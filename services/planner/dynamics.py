@@ -33,8 +33,9 @@ import torch
 from services.common import keys
 from services.common.bus import Bus, NoReply, PendingReply, RemoteError
 from services.common.codec import WireError
+from services.common.geometry import point_segment_distance
 from services.common.messages import ModelCard, ObjectInfo, ParticleSnapshot, RolloutReply, RolloutRequest
-from services.planner.costs import RemoteCosts, point_segment_distance
+from services.planner.costs import RemoteCosts
 from services.planner.replicas import ReplicaSet
 from services.planner.state import PlanState, tool_path
 

@@ -7,7 +7,8 @@ import math
 import pytest
 import torch
 
-from services.planner.costs import CostConfig, PlanningCost, planar_yaw, wrap_angle
+from services.common.geometry import planar_yaw, wrap_angle
+from services.planner.costs import CostConfig, PlanningCost
 from services.planner.mppi import MPPI, MPPIConfig
 from services.planner.state import PlanState, tool_path
 from services.planner.toys import PushModel
@@ -67,7 +68,7 @@ def test_pose_is_read_from_particles(yaw: float) -> None:
     start = make_state(box_cloud(0.1, -0.1, 0.2))
     cost = PlanningCost(CostConfig(), goal_pose=(0, pose(0.3, 0.2, yaw)))
     moved = box_cloud(0.3, 0.2, yaw)[None]
-    xy, got = cost.object_pose(start, moved)
+    xy, got = cost.goal.object_pose(start, moved)
     assert torch.allclose(xy[0], torch.tensor([0.3, 0.2]), atol=1e-5)
     assert abs(float(wrap_angle(got[0] - yaw, math.pi))) < 1e-4
     assert float(cost.terms(start, torch.zeros(1, 2, 3), moved[:, None])["task"][0]) < 1e-3
@@ -204,7 +205,7 @@ def test_reapproach_proposals_go_around_the_object_to_the_push_point() -> None:
     state = make_state(box, ee=((0.12, 0.0, 0.02), (0.12, 0.01, 0.02), (0.12, -0.01, 0.02)))
     cfg = CostConfig(reapproach=True)
     cost = PlanningCost(cfg, goal_pose=(0, pose(0.08, 0.0, 0.0)), reference=state)
-    point = cost.push_point(state)[0]
+    point = cost.goal.push.push_point(state)[0]
     assert float(point[0]) < -0.08  # behind the box as seen from the goal (+x): on the -x side
     horizon, step = 12, 0.02
     seqs = cost.proposals(state, horizon, step, clearance=0.02)
@@ -238,7 +239,7 @@ def test_mppi_evaluates_the_proposals_beside_its_samples() -> None:
 
 
 def test_footprint_yaw_follows_the_outline_not_where_the_points_are() -> None:
-    from services.planner.costs import footprint_yaw
+    from services.common.geometry import footprint_yaw
 
     for yaw in (-1.2, -0.3, 0.0, 0.4, 1.1):
         assert float(wrap_angle(footprint_yaw(box_cloud(0.1, -0.05, yaw)) - yaw, math.pi)) == pytest.approx(0.0, abs=1e-3)
@@ -273,24 +274,24 @@ def test_a_square_box_has_a_quarter_turn_symmetry_a_rectangle_does_not() -> None
     for yaw in (0.1, 0.1 + math.pi / 2):
         square = make_state(square_cloud(0.3, 0.0, yaw))
         cost = PlanningCost(CostConfig(), goal_pose=(0, goal), reference=square)
-        assert cost.yaw_symmetry == pytest.approx(math.pi / 2)
+        assert cost.goal.yaw_symmetry == pytest.approx(math.pi / 2)
         reached, _ = cost.reached(square, tolerance=0.01, yaw_tolerance=math.radians(5))
         assert reached, yaw
     # a rectangle turned a quarter is not at its goal, and a strict tolerance makes the square one a rectangle
     rect = make_state(box_cloud(0.3, 0.0, 0.1 + math.pi / 2))
     cost = PlanningCost(CostConfig(), goal_pose=(0, goal), reference=rect)
-    assert cost.yaw_symmetry == pytest.approx(math.pi)
+    assert cost.goal.yaw_symmetry == pytest.approx(math.pi)
     assert not cost.reached(rect, tolerance=0.01, yaw_tolerance=math.radians(5))[0]
     strict = PlanningCost(CostConfig(square_tolerance=0.0), goal_pose=(0, goal),
                           reference=make_state(square_cloud(0.3, 0.0, 0.1)))
-    assert strict.yaw_symmetry == pytest.approx(math.pi)
+    assert strict.goal.yaw_symmetry == pytest.approx(math.pi)
 
 
 def test_a_turn_is_what_is_left_once_the_yaw_error_outweighs_the_position_error() -> None:
     pts = box_cloud()  # 0.16 x 0.08 at the origin, long side along x
     state = make_state(pts, ee=((0.0, 0.1, 0.02),))  # the tool beside the +y long side
     cost = PlanningCost(CostConfig(), goal_pose=(0, pose(0.0, 0.0, math.radians(20.0))), reference=state)
-    d, point, weight = cost.turn_push(state)
+    d, point, weight = cost.goal.push.turn_push(state)
     assert d.tolist() == pytest.approx([0.0, -1.0], abs=1e-5)  # into the +y side
     # at the end whose push turns the box by +20 deg: torque r x F of a push at (x, +W) along -y is x * -1 > 0
     assert float(point[0]) == pytest.approx(-0.7 * 0.08, abs=1e-3) and weight == pytest.approx(20.0 / 30.0)
@@ -299,12 +300,12 @@ def test_a_turn_is_what_is_left_once_the_yaw_error_outweighs_the_position_error(
     gap = float(cost.task(state, shifted)[0] - cost.task(state, pts[None])[0])
     assert gap == pytest.approx(0.3 * 0.01 / 0.05, rel=1e-3)
     # from beyond the +x end, the way to the -y side rounds that end; the last step pushes into the side
-    paths = cost.turn_paths(state, torch.tensor([0.2, 0.0]), radius=0.005, clearance=0.01)
+    paths = cost.goal.push.turn_paths(state, torch.tensor([0.2, 0.0]), radius=0.005, clearance=0.01)
     assert len(paths) == 2
     below = [p for p in paths if float(p[-1][1]) < 0][0]
     assert float(below[1][0]) > 0.08 and float(below[-2][1]) < -0.04 and float(below[-1][1]) > float(below[-2][1])
     # a box 6 cm from its goal position turned 20 deg: moving it is what is left, not a turn
     far = PlanningCost(CostConfig(), goal_pose=(0, pose(0.06, 0.0, math.radians(20.0))), reference=state)
-    assert far.turn_push(state) is None and far.turn_paths(state, torch.tensor([0.2, 0.0]), 0.005, 0.01) == []
+    assert far.goal.push.turn_push(state) is None and far.goal.push.turn_paths(state, torch.tensor([0.2, 0.0]), 0.005, 0.01) == []
     full = float(far.task(state, shifted)[0] - far.task(state, pts[None])[0])
     assert full == pytest.approx(-0.01 / 0.05, rel=1e-2)
