@@ -6,7 +6,7 @@
                                 [--max-steps 30] [--settle 2] [--per-goal]
                                 [--planner-flags "--samples 32 --iterations 1 --horizon 5"]
 
-Each goal is an episode of the in-process closed loop (``services/planner/closed_loop.py``): the
+Each goal is an episode of the in-process closed loop (``services/evaluation/closed_loop.py``): the
 `pf planner` controller on the real MuJoCo box_pushing world, world seed = goal seed, the demo
 layout (box at the table centre, pusher 8 cm beyond it), a random unseen goal drawn as `pf demo`
 draws it (4-8 cm ahead within +-30 deg, turned by up to +-10 deg), success = ground-truth position
@@ -21,14 +21,14 @@ the simulator itself (``services/sim/oracle.py``). One torch thread.
 CEM over the predictor's rollouts from the current frame's features, cost = feature distance to
 the goal image's (the goal pose rendered: box at the goal, pusher just behind it), with the same
 samples x horizon x iterations, per-axis step limit and seed as the particle planner's flags
-(``services.planner.closed_loop.run_latent_box_episode``, ``services/worldmodel/dinowm/plan.py``);
+(``services.evaluation.closed_loop.run_latent_box_episode``, ``services/worldmodel/dinowm/plan.py``);
 the same goals, judge, step limit and settle periods.
 
 ``--task rope_sweeping`` is the multi-material case (a rope held by two grippers, 100 grains):
 world seed = goal seed, the task's own random layout, the goal where a scripted sweep the planner
 never sees leaves the grains (both grippers 18 cm in a straight line within +-20 deg of the
 direction to the pile; draws that move the pile's centroid less than 3 cm are redrawn;
-``services.planner.closed_loop.sweep_goal``; a world where no draw does is skipped, with a note,
+``services.sim.goals.sweep_goal``; a world where no draw does is skipped, with a note,
 and the next seed taken); the planner compares only the grains with it; success = the grains'
 centroid within 2 cm of the goal's.
 
@@ -43,7 +43,7 @@ than half the grains inside at the start are skipped, with a note.
 ``--task cloth_gathering`` is the paper's third control task: the gripper holds the cloth's edge
 (where world seed's episode grasped it) with 80 grains on the cloth; the goal is where a scripted
 lift the planner never sees leaves the grains (up 7-13 cm, then 0-5 cm level within +-45 deg of
-the direction to the grains; ``services.planner.closed_loop.gather_goal``); the planner plans in
+the direction to the grains; ``services.sim.goals.gather_goal``); the planner plans in
 3-D on the grains' cloud; success = the grains' centroid within 2 cm of the goal's.
 
 Prints one Markdown table: success rate, median final errors, median steps of the successful
@@ -65,9 +65,9 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from services.launcher.system import task_planner_flags  # noqa: E402
-from services.planner.closed_loop import (GRAIN_GOALS, AreaResult, EpisodeResult, SweepResult,  # noqa: E402
-                                          latent_plan_config, run_area_episode, run_box_episode, run_grains_episode,
-                                          run_latent_box_episode)
+from services.evaluation.closed_loop import (GRAIN_GOALS, AreaResult, EpisodeResult, SweepResult,  # noqa: E402
+                                             latent_plan_config, run_area_episode, run_box_episode, run_grains_episode,
+                                             run_latent_box_episode)
 from services.planner.dynamics import LocalDynamics  # noqa: E402
 from services.planner.settings import PlannerSettings  # noqa: E402
 from services.sim.area import AREA_OFFSET, AREA_RADIUS, AREA_SHARE, area_goal  # noqa: E402

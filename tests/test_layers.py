@@ -1,6 +1,6 @@
 """The layer map of `services/` (README, "How it fits together"), enforced on the import graph.
 
-    common  <-  sim, perception, worldmodel, robot_bridge  <-  planner  <-  launcher
+    common  <-  sim, perception, worldmodel, robot_bridge  <-  planner  <-  launcher, evaluation
 
 A package may import its own modules and those of lower layers, never a higher layer. Inside the
 middle layer the dataset layout (`services.sim.dataset`, written by `pf datagen`) is read by the
@@ -16,7 +16,7 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1] / "services"
 LAYERS = {"common": 0, "sim": 1, "perception": 1, "worldmodel": 1, "robot_bridge": 1, "planner": 2, "launcher": 3,
-          "interop": 1}
+          "interop": 1, "evaluation": 3}
 SIDEWAYS = {("worldmodel", "sim"), ("perception", "sim"), ("worldmodel", "perception")}
 
 

@@ -40,6 +40,8 @@ Legend: B clouds in a batch, N points of ``a``, K points of ``b``, D coordinates
 
 from __future__ import annotations
 
+import dataclasses
+
 import math
 
 import numpy as np
@@ -340,3 +342,31 @@ def point_segment_distance(p: torch.Tensor, a: torch.Tensor, b: torch.Tensor) ->
     t = ((p - a) * ab).sum(-1, keepdim=True) / (ab * ab).sum(-1, keepdim=True).clamp(min=1e-12)
     closest = a + t.clamp(0.0, 1.0) * ab
     return torch.linalg.norm(p - closest, dim=-1)
+
+
+# -- planar poses (box_pushing's goals, numpy) --------------------------------------------------
+
+@dataclasses.dataclass(frozen=True)
+class PlanarPose:
+    x: float
+    y: float
+    yaw: float  # radians
+
+    def compose(self, dx: float, dy: float, dyaw: float) -> PlanarPose:
+        return PlanarPose(self.x + dx, self.y + dy, wrap(self.yaw + dyaw))
+
+    def matrix(self) -> np.ndarray:
+        """(4, 4) homogeneous pose: rotation ``yaw`` about z, translation (x, y, 0)."""
+        return pose_matrix(self.x, self.y, self.yaw)
+
+
+def pose_matrix(x: float, y: float, yaw: float) -> np.ndarray:
+    """(4, 4) homogeneous pose of a planar pose (a Goal's ``object_pose`` row)."""
+    pose = np.eye(4)
+    pose[:2, :2] = [[math.cos(yaw), -math.sin(yaw)], [math.sin(yaw), math.cos(yaw)]]
+    pose[:2, 3] = x, y
+    return pose
+
+
+def wrap(angle: float) -> float:
+    return (angle + math.pi) % (2 * math.pi) - math.pi

@@ -109,7 +109,15 @@ class ParticleSnapshot(Message):
         return np.zeros(len(self.ee_points), dtype=np.uint8)
 
 
-RETURN_KINDS = {"final", "trajectory", "cost"}
+class RolloutReturn(StrEnum):
+    """What a rollout service sends back (``RolloutRequest.return_``)."""
+
+    TRAJECTORY = "trajectory"  # (B, H, N, 3) the particles after each step
+    FINAL = "final"  # (B, 1, N, 3) after the last step only
+    COST = "cost"  # (B,) the task cost, computed by the service against the request's goal
+
+
+RETURN_KINDS = {k.value for k in RolloutReturn}
 
 
 @message()

@@ -39,7 +39,7 @@ def all_messages(seed: int = 0) -> list[m.Message]:
         ),
         snap,
         m.RolloutRequest(state=snap, actions=rng.normal(0, 0.01, (8, 5, 3)).astype(np.float32),
-                         return_="cost", goal=snap.points[:50].copy(), cost_weights={"chamfer": 0.5}),
+                         return_=m.RolloutReturn.COST.value, goal=snap.points[:50].copy(), cost_weights={"chamfer": 0.5}),
         m.RolloutReply(model="pf", states=rng.normal(size=(8, 300, 3)).astype(np.float32), compute_s=0.01),
         m.ModelCard(name="pf", kind="particleformer", materials=[0, 1, 3], action_dim=3, max_batch=256,
                     max_horizon=20, max_particles=1024, device="cpu"),

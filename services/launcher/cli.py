@@ -5,13 +5,13 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from services.common.tasks import TASKS as TASK_SPECS
 from services.launcher.system import DEFAULT_CREDENTIALS, TASKS
 
-#: the tasks `pf demo` has a demo for: the keys of ``demo.DEMO_TASKS``, spelled here because demo.py
-#: imports torch and registration stays light (tests/launcher/test_cli.py checks that they agree)
-DEMO_TASKS = ("box_pushing", "rope_sweeping", "cloth_gathering")
-#: the tasks `pf collect` drives (``collect.COLLECT_TASKS``, spelled here for the same reason)
-COLLECT_TASKS = ("box_pushing", "rope", "granular")
+#: the tasks `pf demo` has a demo for (a demo layout or a goal generator in their ``TaskSpec``)
+DEMO_TASKS = tuple(name for name, spec in TASK_SPECS.items() if spec.in_demo)
+#: the tasks `pf collect` drives (``TaskSpec.collect``: displacements of one arm, no grasp)
+COLLECT_TASKS = tuple(name for name, spec in TASK_SPECS.items() if spec.collect)
 
 
 def _system_arguments(p: argparse.ArgumentParser, tasks: tuple[str, ...]) -> None:

@@ -44,6 +44,7 @@ import numpy as np
 from services.common import keys
 from services.common.bus import Bus, Latest
 from services.common.messages import ParticleSnapshot, RobotState, SimControl, SimStatus
+from services.common.tasks import TASKS as TASK_SPECS
 from services.planner.robot import BridgeLink, RobotUnavailable
 from services.sim import dataset as ds
 from services.sim.datagen import episode_seed
@@ -53,8 +54,8 @@ from services.sim.tasks import get_task
 log = logging.getLogger(__name__)
 
 COLLECT_VERSION = "pf-collect-1"
-#: tasks whose interaction policy is displacements of one arm (no grasp to drive)
-COLLECT_TASKS = ("box_pushing", "rope", "granular")
+#: tasks whose interaction policy is displacements of one arm (no grasp to drive: ``TaskSpec.collect``)
+COLLECT_TASKS = tuple(name for name, spec in TASK_SPECS.items() if spec.collect)
 #: the bridge refuses steps over its --max-step (3 cm by default): moves through the air stay under it
 AIR_STEP = 0.025
 CONTROL_PERIOD = 0.1

@@ -25,11 +25,13 @@ import torch
 
 from services.common import keys
 from services.common.bus import Latest
-from services.common.geometry import rigid_pose
+from services.common.geometry import PlanarPose, rigid_pose, wrap
 from services.common.messages import GRANULAR, RIGID, ParticleSnapshot, SimControl, SimStatus
+from services.common.tasks import TASKS as TASK_SPECS
+from services.common.tasks import get_task_spec
 from services.launcher.system import SystemOptions
 from services.launcher.up import install_stop_signals, running_system
-from services.planner.goals import PlanarPose, draw_goal, wrap
+from services.sim.goals import box_goal, grain_errors
 
 log = logging.getLogger(__name__)
 
@@ -84,15 +86,12 @@ class DemoGoal:
 
 
 def box_demo_goal(opts: DemoOptions, first: ParticleSnapshot) -> DemoGoal:
-    """box_pushing: a pose goal for the box, drawn by `draw_goal` from the pusher-to-box direction."""
+    """box_pushing: a pose goal for the box, drawn by `draw_goal` from the pusher-to-box direction
+    (``services.sim.goals.box_goal``, as the closed-loop benchmark draws it)."""
     rigid = _rigid_object(first)
     start_pts = np.array(first.points[first.object_id == rigid])
-    start_xy, _ = rigid_pose(start_pts, start_pts)
-    start = PlanarPose(float(start_xy[0]), float(start_xy[1]), 0.0)
-    tool_xy = np.asarray(first.ee_points)[:, :2].mean(0)
-    heading = math.atan2(start.y - tool_xy[1], start.x - tool_xy[0])
-    label, (dx, dy, dyaw) = draw_goal(opts.goal, opts.system.seed, heading)
-    goal = start.compose(dx, dy, dyaw)
+    drawn = box_goal(start_pts, np.asarray(first.ee_points), opts.goal, opts.system.seed)
+    label, start, goal, (dx, dy, dyaw) = drawn.label, drawn.start, drawn.target, drawn.offset
 
     def errors(snap: ParticleSnapshot) -> dict:
         pos, yaw = _pose_error(start_pts, snap, rigid, goal)
@@ -103,7 +102,7 @@ def box_demo_goal(opts: DemoOptions, first: ParticleSnapshot) -> DemoGoal:
     yaw_tolerance = opts.yaw_tolerance_deg - (opts.perception_margin_deg if perceived else 0.0)
     return DemoGoal(
         label=label,
-        body={"object_id": int(rigid), "pose": [goal.x, goal.y, _absolute_yaw(first, rigid, goal.yaw)],
+        body={"object_id": int(rigid), "pose": [goal.x, goal.y, drawn.yaw],
               "tolerance": tolerance, "yaw_tolerance": math.radians(yaw_tolerance), "name": label},
         describe=f"move the box by ({dx * 100:.1f}, {dy * 100:.1f}) cm, turn {math.degrees(dyaw):.1f} deg",
         errors=errors,
@@ -116,11 +115,9 @@ def box_demo_goal(opts: DemoOptions, first: ParticleSnapshot) -> DemoGoal:
 
 def grains_demo_goal(opts: DemoOptions, first: ParticleSnapshot) -> DemoGoal:
     """rope_sweeping and cloth_gathering: where the task's unseen scripted motion leaves the grains
-    (``GRAIN_GOALS`` of the closed loop benchmark: a sweep with the held rope, a lift of the held
+    (``services.sim.goals.GRAIN_GOALS``, as the closed-loop benchmark draws them: a sweep with the held rope, a lift of the held
     cloth, for world ``--seed``); judged on the grains' centroid."""
-    from services.planner.closed_loop import GRAIN_GOALS, grain_errors
-
-    goal, target = GRAIN_GOALS[opts.system.task](opts.system.seed, SWEEP_PLANNER_TOLERANCE)
+    goal, target = get_task_spec(opts.system.task).goal_generator()(opts.system.seed, SWEEP_PLANNER_TOLERANCE)
     goal_pts = torch.from_numpy(goal.points)
 
     def grains(snap: ParticleSnapshot) -> np.ndarray:
@@ -181,12 +178,13 @@ def demo_goal_maker(task: str, goal: str) -> Callable[[DemoOptions, ParticleSnap
     return DEMO_TASKS[task][1]
 
 
-#: per task: how the demo lays out the world (a named sim state or None) and draws its goal
+#: per task with a demo (``TaskSpec.in_demo``): how the demo lays out the world (``TaskSpec.demo_layout``: a
+#: named sim state, or None for the task's own layout for --seed) and draws its goal: the task's goal
+#: generator (``TaskSpec.goal``: the grains' tasks), else a pose goal for the box (box_pushing: box square to
+#: the robot at the table centre, pusher 8 cm beyond it)
 DEMO_TASKS: dict[str, tuple[str | None, Callable[[DemoOptions, ParticleSnapshot], DemoGoal]]] = {
-    "box_pushing": ("demo", box_demo_goal),  # box square to the robot at the table centre, pusher 8 cm beyond it
-    "rope_sweeping": (None, grains_demo_goal),  # the task's own layout for --seed, the rope held by both grippers
-    "cloth_gathering": (None, grains_demo_goal),  # the task's own layout for --seed, the cloth's edge held
-}
+    name: (spec.demo_layout, grains_demo_goal if spec.goal else box_demo_goal)
+    for name, spec in TASK_SPECS.items() if spec.in_demo}
 #: the planner's own stop rule for a cloud goal (grains' Chamfer, m): tight, so the demo's verdict decides
 SWEEP_PLANNER_TOLERANCE = 0.005
 SWEEP_MAX_STEPS = 30
@@ -304,14 +302,6 @@ def _rigid_object(snap: ParticleSnapshot) -> int:
         if obj.material == RIGID:
             return obj.id
     raise ValueError("the scene has no rigid object to bring to a pose")
-
-
-def _absolute_yaw(first: ParticleSnapshot, rigid: int, rel_yaw: float) -> float:
-    # the planner's pose goal is in the base frame: the box's current yaw plus the turn
-    from services.common.geometry import footprint_yaw  # the yaw the planner measures pose goals by
-
-    pts = np.asarray(first.points[first.object_id == rigid])
-    return wrap(float(footprint_yaw(torch.from_numpy(pts))) + rel_yaw)
 
 
 def _pose_error(start_pts: np.ndarray, snap: ParticleSnapshot, rigid: int, goal: PlanarPose) -> tuple[float, float]:

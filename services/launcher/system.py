@@ -12,59 +12,37 @@ import sys
 from pathlib import Path
 
 from services.common import keys
-from services.common.messages import GRANULAR
+from services.common.tasks import TASKS as TASK_SPECS
+from services.common.tasks import get_task_spec
 
 REPO = Path(__file__).resolve().parents[2]
 MODELS_DIR = REPO / "models"
 
-#: arms each task uses (two-gripper tasks run two bridge instances)
-TASK_ARMS = {
-    "box_pushing": ("left",),
-    "rope": ("left",),
-    "granular": ("left",),
-    "cloth": ("left",),
-    "cloth_gathering": ("left",),
-    "rope_maneuver": ("left", "right"),
-    "rope_sweeping": ("left", "right"),
-}
-TASKS = tuple(TASK_ARMS)
-#: tasks whose goal clouds concern some materials only (`pf planner --goal-materials`): the grains
-TASK_GOAL_MATERIALS = {"rope_sweeping": (GRANULAR,), "cloth_gathering": (GRANULAR,)}
-#: tasks planned in 3-D (the others push in the table's plane): lifting is the point of cloth_gathering
-TASKS_3D = ("cloth_gathering",)
+#: the tasks (``services.common.tasks.TASKS``: arms, goal materials, 3-D planning, planner overrides)
+TASKS = tuple(TASK_SPECS)
 CAMERA = "zed"
 #: where `pf up` keeps its logins (gitignored; `pf credentials --out` makes others)
 DEFAULT_CREDENTIALS = ".pf/credentials"
 #: MPPI budget that replans within about a second on a 2-core CPU (0.45-0.7 s measured at N = 150-250
 #: with two trainings running), and a snapshot bound of about one such step plus one control period,
-#: with room for load: no command leaves from a snapshot older than 2 s.
-PLANNER_CPU_FLAGS = ("--samples", "32", "--iterations", "1", "--horizon", "5", "--snapshot-max-age", "2.0",
-                     "--rollout-timeout", "10.0")
-#: what a task changes in that budget (a flag given here replaces the budget's value).
-#: rope_sweeping: no action penalty. The learned models predict a small share of the grains' motion in a
-#: sweep (0.2 mm where MuJoCo moves the pile 1 cm), so what a sweep gains in predicted cost is less than the
-#: penalty charges for the step, standing still looks best and the grains never move; without it the
-#: planner takes the sweep the model ranks best (bench/closed_loop.py --task rope_sweeping on goal seeds
-#: 200-204: 0/5 reached with the penalty, every goal where it started; 2/5 without, every goal closer).
-#: And two refinement iterations of 64 samples: on goal seeds 200-209 with the `cpu` ParticleFormer, 6/10
-#: reached against 5/10 with the budget's one iteration of 32 (horizon 8: 6/10 with two iterations, 3/10
-#: with one; bench/results_closed_loop_rope_sweeping.md). A step then plans in about 1.8 s on a loaded 2-core
-#: CPU, so the snapshot bound is 4 s: the grains and the held rope stand still while the planner thinks.
-TASK_PLANNER_FLAGS = {"rope_sweeping": ("--action-weight", "0", "--samples", "64", "--iterations", "2",
-                                        "--snapshot-max-age", "4.0")}
+#: with room for load: no command leaves from a snapshot older than 2 s. A task's ``TaskSpec.planner``
+#: changes it (rope_sweeping: see its row in ``services/common/tasks.py``).
+PLANNER_CPU = {"samples": 32, "iterations": 1, "horizon": 5, "snapshot_max_age": 2.0, "rollout_timeout": 10.0}
+
+
+def planner_flags(settings: dict[str, object]) -> list[str]:
+    """`pf planner` flags (``--name value`` pairs) of ``PlannerSettings`` field values."""
+    return [arg for name, value in settings.items() for arg in (f"--{name.replace('_', '-')}", str(value))]
+
+
+#: the CPU budget as `pf planner` flags
+PLANNER_CPU_FLAGS = tuple(planner_flags(PLANNER_CPU))
 
 
 def task_planner_flags(task: str) -> list[str]:
     """`pf planner` flags for ``task``: the CPU budget with the task's own changes (``--name value``
     pairs; the task's value replaces the budget's, new flags follow it)."""
-    flags = list(PLANNER_CPU_FLAGS)
-    extra = TASK_PLANNER_FLAGS.get(task, ())
-    for name, value in zip(extra[::2], extra[1::2]):
-        if name in flags:
-            flags[flags.index(name) + 1] = value
-        else:
-            flags += [name, value]
-    return flags
+    return planner_flags({**PLANNER_CPU, **get_task_spec(task).planner})
 
 
 @dataclasses.dataclass(frozen=True)
@@ -109,14 +87,14 @@ class SystemOptions:
     def __post_init__(self) -> None:
         if not (isinstance(self.worldmodel_replicas, int) and self.worldmodel_replicas >= 1):
             raise ValueError(f"worldmodel_replicas must be an integer >= 1, got {self.worldmodel_replicas!r}")
-        if self.task not in TASK_ARMS:
+        if self.task not in TASK_SPECS:
             raise ValueError(f"task must be one of {TASKS}, got {self.task!r}")
         keys.chunk(self.scene, "scene")
         keys.chunk(self.model.replace(".", "_"), "model")
 
     @property
     def arms(self) -> tuple[str, ...]:
-        return TASK_ARMS[self.task]
+        return get_task_spec(self.task).arms
 
     @property
     def model_name(self) -> str:
@@ -163,9 +141,10 @@ def service_commands(opts: SystemOptions) -> dict[str, list[str]]:
                               "--torch-threads", "1"]
         cmds["planner"] = ["planner", "--scene", opts.scene, "--model", opts.model_name,
                            "--arm", *opts.arms, "--http-port", str(opts.api_port), *task_planner_flags(opts.task)]
-        if opts.task in TASK_GOAL_MATERIALS:
-            cmds["planner"] += ["--goal-materials", *map(str, TASK_GOAL_MATERIALS[opts.task])]
-        if opts.task in TASKS_3D:
+        spec = get_task_spec(opts.task)
+        if spec.goal_materials:
+            cmds["planner"] += ["--goal-materials", *map(str, spec.goal_materials)]
+        if not spec.planar:
             cmds["planner"] += ["--no-planar"]
         cmds["planner"] += list(opts.planner_extra)
     return cmds

@@ -32,9 +32,9 @@ from fastapi.staticfiles import StaticFiles
 from pydantic import BaseModel, Field
 
 from services.common.codec import WireError
+from services.common.geometry import pose_matrix
 from services.common.logs import FaultCounter
 from services.common.messages import Goal, ParticleSnapshot
-from services.planner.goals import pose_matrix
 from services.planner.schemas import PlannerStatus, PlanSummary, PlanView, SnapshotView
 from services.planner.settings import PlannerSettings, is_loopback
 

@@ -62,19 +62,18 @@ Shape legend: H horizon, A action width (3 per arm), N object particles.
 from __future__ import annotations
 
 import logging
-import math
 import threading
 import time
 from collections import Counter
 from collections.abc import Callable
-from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
 from services.common.logs import FaultCounter
 from services.common.messages import Goal, ParticleSnapshot, Plan, PlannerState
-from services.planner.costs import CostConfig, PlanningCost, goal_cost
+from services.planner.config import ControllerConfig, CostConfig
+from services.planner.costs import PlanningCost, goal_cost
 from services.planner.drift import DriftMonitor
 from services.planner.dynamics import Dynamics, ModelUnavailable
 from services.planner.history import PlanHistory, PlanPublisher, PlanRecord
@@ -88,43 +87,6 @@ from services.planner.step import (Finish, Hold, ModelHealth, Skip, SnapshotRule
 log = logging.getLogger(__name__)
 
 ACTIVE = (PlannerState.PLANNING, PlannerState.HOLDING)
-
-
-@dataclass
-class ControllerConfig:
-    """Loop settings (see ``PlannerSettings`` for their meaning)."""
-
-    scene: str = "sim"
-    model: str = "model"
-    arms: tuple[str, ...] = ("arm0",)
-    control_period: float = 0.1
-    snapshot_max_age: float = 0.5
-    settle_time: float = 0.0
-    timeout: float = 120.0
-    max_steps: int = 0
-    history: int = 600
-    give_up_growth: float = 3.0
-    give_up_steps: int = 10
-    drift_threshold: float = 0.01
-    candidates: int = 8
-
-    def __post_init__(self) -> None:
-        if not (math.isfinite(self.give_up_growth) and self.give_up_growth > 1):
-            raise ValueError(f"ControllerConfig.give_up_growth must be a finite factor > 1, got {self.give_up_growth!r}")
-        if not (isinstance(self.max_steps, int) and self.max_steps >= 0):
-            raise ValueError(f"ControllerConfig.max_steps must be an int >= 0 (0: no bound), got {self.max_steps!r}")
-        if not self.give_up_steps >= 0:
-            raise ValueError(f"ControllerConfig.give_up_steps must be >= 0 (0: never give up), got {self.give_up_steps!r}")
-        for name in ("control_period", "snapshot_max_age", "timeout"):
-            if not getattr(self, name) > 0:
-                raise ValueError(f"ControllerConfig.{name} must be > 0, got {getattr(self, name)!r}")
-        if not (math.isfinite(self.settle_time) and self.settle_time >= 0):
-            raise ValueError(f"ControllerConfig.settle_time must be >= 0, got {self.settle_time!r}")
-        if self.settle_time >= self.snapshot_max_age:
-            raise ValueError(f"ControllerConfig.settle_time ({self.settle_time}) must be below snapshot_max_age "
-                             f"({self.snapshot_max_age}): no snapshot could be both settled and fresh")
-        if not self.arms:
-            raise ValueError("ControllerConfig.arms must name at least one arm")
 
 
 class GoalCosts:

@@ -28,96 +28,15 @@ A action width, N object particles, M end-effector points, K goal points.
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
 import numpy as np
 import torch
 
 from services.common.geometry import point_segment_distance
+from services.planner.config import CostConfig  # noqa: F401 (its home is config.py; the cost's config)
 from services.planner.goal_kinds import GoalKind, make_goal
 from services.planner.state import PlanState, tool_path
-
-
-@dataclass
-class CostConfig:
-    """Weights and scales of the planning cost.
-
-    Attributes:
-        workspace_low, workspace_high: corners of the workspace box (m, base frame).
-        workspace_margin: metres outside the box that cost 1 per point-step.
-        workspace_weight: weight of the workspace penalty.
-        object_workspace: also penalise predicted particles leaving the box.
-        no_pass_materials: material codes the tool must not pass through.
-        clearance: a tool path closer than this to such a particle is penetrating (m).
-        penetration_weight: weight of the penetration penalty.
-        action_scale: step length that costs 1 (m).
-        action_weight: weight of the action magnitude penalty.
-        task_materials: material codes compared with the goal cloud (None: all particles).
-        pos_scale, yaw_scale: position (m) and yaw (rad) errors that cost 1 (pose goals).
-        yaw_symmetry: yaw period of the object's shape (rad); pi for a box.
-        square_tolerance: a pose goal's object whose footprint sides (as observed when the goal
-            is set) differ by less than this fraction of the longer one is treated as square: its
-            yaw period becomes pi/2 (perception cannot tell its sides apart, so a yaw measured by
-            the long side would flip by 90 deg between frames).
-        contact_weight: weight of the push-point shaping term (pose goals; 0: off).
-        contact_margin: gap between the tool and the object's back at the push point (m).
-        contact_lateral_gain: how much more an offset across the push line costs than one along it.
-        contact_turn: how far off the centroid the push point moves to turn the object towards
-            its goal yaw, as a fraction of the object's half-width across the push line at a yaw
-            error of ``yaw_scale`` or more (0: always through the centroid).
-        reapproach: give MPPI the ways back behind the object (``PlanningCost.proposals``) to
-            weigh beside its samples (pose goals, one arm).
-        reapproach_clearance: how far those ways pass beside and behind the object (m).
-        turn_lever: once a turn is what is left (the yaw error costs more than the position
-            error), where the tool pushes a long side, as a fraction of the half-length from the
-            centre (``PlanningCost.turn_push`` for the shaping, ``turn_paths`` for the proposals).
-        turn_position_weight: what the position error weighs in the task term while a turn is
-            what is left. A push that turns a box also moves it (a single pusher cannot turn it in
-            place), and over a short horizon the move costs more than the turn gains, so at full
-            weight the planner stands still beside a box on its goal position turned 20 deg; a
-            position error is undone by a straight push later, a yaw error is not.
-    """
-
-    workspace_low: tuple[float, float, float] = (-1.0, -1.0, -0.05)
-    workspace_high: tuple[float, float, float] = (1.0, 1.0, 1.0)
-    workspace_margin: float = 0.02
-    workspace_weight: float = 1.0
-    object_workspace: bool = False
-    no_pass_materials: tuple[int, ...] = (1,)
-    clearance: float = 0.01
-    penetration_weight: float = 0.5
-    action_scale: float = 0.02
-    action_weight: float = 0.01
-    task_materials: tuple[int, ...] | None = None
-    pos_scale: float = 0.05
-    yaw_scale: float = math.radians(30.0)
-    yaw_symmetry: float = math.pi
-    square_tolerance: float = 0.08
-    contact_weight: float = 0.3
-    contact_margin: float = 0.003
-    contact_lateral_gain: float = 6.0
-    contact_turn: float = 0.0
-    reapproach: bool = False
-    reapproach_clearance: float = 0.02
-    turn_lever: float = 0.7
-    turn_position_weight: float = 0.3
-
-    def __post_init__(self) -> None:
-        if len(self.workspace_low) != 3 or len(self.workspace_high) != 3:
-            raise ValueError(f"CostConfig.workspace_low/high need 3 values, got {self.workspace_low!r}, {self.workspace_high!r}")
-        if any(lo >= hi for lo, hi in zip(self.workspace_low, self.workspace_high)):
-            raise ValueError(f"CostConfig.workspace_low must be below workspace_high, got {self.workspace_low!r}")
-        for name in ("workspace_margin", "clearance", "action_scale", "pos_scale", "yaw_scale", "yaw_symmetry",
-                     "reapproach_clearance", "turn_lever"):
-            value = getattr(self, name)
-            if not value > 0:
-                raise ValueError(f"CostConfig.{name} must be > 0, got {value!r}")
-        for name in ("workspace_weight", "penetration_weight", "action_weight", "contact_weight", "contact_margin",
-                     "contact_lateral_gain", "contact_turn", "square_tolerance", "turn_position_weight"):
-            value = getattr(self, name)
-            if not value >= 0:
-                raise ValueError(f"CostConfig.{name} must be >= 0, got {value!r}")
 
 
 @dataclass

@@ -34,7 +34,8 @@ from services.common import keys
 from services.common.bus import Bus, NoReply, PendingReply, RemoteError
 from services.common.codec import WireError
 from services.common.geometry import point_segment_distance
-from services.common.messages import ModelCard, ObjectInfo, ParticleSnapshot, RolloutReply, RolloutRequest
+from services.common.messages import (RETURN_KINDS, ModelCard, ObjectInfo, ParticleSnapshot, RolloutReply,
+                                      RolloutRequest, RolloutReturn)
 from services.planner.costs import RemoteCosts
 from services.planner.replicas import ReplicaSet
 from services.planner.state import PlanState, tool_path
@@ -138,6 +139,11 @@ class ContactGate(Dynamics):
         gated: samples whose prediction was replaced, over all calls.
     """
 
+    @classmethod
+    def around(cls, dynamics: Dynamics, radius: float) -> Dynamics:
+        """``dynamics`` behind a gate of ``radius`` (``pf planner --contact-gate``), unchanged when 0."""
+        return cls(dynamics, radius) if radius > 0 else dynamics
+
     def __init__(self, dynamics: Dynamics, radius: float) -> None:
         if not radius > 0:
             raise ValueError(f"ContactGate.radius must be > 0, got {radius!r}")
@@ -213,9 +219,9 @@ class ZenohDynamics(Dynamics):
     #: most queries one part of a batch is sent in (the first and its retries)
     ATTEMPTS = 3
 
-    def __init__(self, bus: Bus, model: str, return_: str = "trajectory", timeout: float = 2.0,
+    def __init__(self, bus: Bus, model: str, return_: str = RolloutReturn.TRAJECTORY, timeout: float = 2.0,
                  chunks: int = 1, rediscover: float = 5.0) -> None:
-        if return_ not in ("trajectory", "final", "cost"):
+        if return_ not in RETURN_KINDS:
             raise ValueError(f"return_ must be 'trajectory', 'final' or 'cost', got {return_!r}")
         if not (isinstance(chunks, int) and chunks >= 1):
             raise ValueError(f"chunks must be an integer >= 1, got {chunks!r}")
@@ -225,8 +231,8 @@ class ZenohDynamics(Dynamics):
         self.name = model
         self.key = keys.worldmodel_rollout(model)
         self.info_key = keys.worldmodel_info(model)
-        self.return_ = return_
-        self.remote_costs = return_ == "cost"
+        self.return_ = RolloutReturn(return_)
+        self.remote_costs = self.return_ is RolloutReturn.COST
         self.timeout = timeout
         self.chunks = chunks
         self.replicas = ReplicaSet(bus, self.info_key, rediscover=rediscover, cooldown=rediscover)
@@ -243,12 +249,12 @@ class ZenohDynamics(Dynamics):
 
     def __call__(self, state: PlanState, actions: torch.Tensor) -> torch.Tensor | RemoteCosts:
         deadline = time.monotonic() + self.timeout
-        kind = "final" if self.return_ == "final" else "trajectory"
+        kind = RolloutReturn.FINAL if self.return_ is RolloutReturn.FINAL else RolloutReturn.TRAJECTORY
         goal = weights = None
         if self.remote_costs:
-            kind = "final"
+            kind = RolloutReturn.FINAL
             if self._task is not None and actions.shape[0] > 1:
-                kind, (goal, weights) = "cost", self._task
+                kind, (goal, weights) = RolloutReturn.COST, self._task
         snapshot = snapshot_of(state)
         acts = actions.detach().cpu().numpy().astype(np.float32)  # (B, H, A)
         if self.chunks == 1 and not self.replicas.benched():
@@ -256,7 +262,7 @@ class ZenohDynamics(Dynamics):
         else:  # spread, or keep away from a replica that failed while it sits out
             targets = self.replicas.pick(min(self.chunks, len(acts))) or [""]
         parts = np.array_split(acts, len(targets))
-        requests = [RolloutRequest(state=snapshot, actions=part, return_=kind, goal=goal, cost_weights=weights,
+        requests = [RolloutRequest(state=snapshot, actions=part, return_=kind.value, goal=goal, cost_weights=weights,
                                    timeout=self.timeout) for part in parts]
         in_flight = [self.bus.ask(self.key, req, RolloutReply, self.timeout, replica) for req, replica
                      in zip(requests, targets)]  # all sent before any is waited on
@@ -266,7 +272,7 @@ class ZenohDynamics(Dynamics):
         replies = [self._settle(pending, req, replica, deadline)
                    for pending, req, replica in zip(in_flight, requests, targets)]
         self.last_compute_s = max(float(r.compute_s) for r in replies)
-        if kind == "cost":
+        if kind is RolloutReturn.COST:
             costs = np.concatenate([np.asarray(r.costs, dtype=np.float32) for r in replies])
             return RemoteCosts(torch.from_numpy(costs).to(actions.device))
         states = torch.from_numpy(np.concatenate([np.asarray(r.states, dtype=np.float32) for r in replies]))

@@ -34,7 +34,7 @@ from services.planner.pushing import Pushing
 from services.planner.state import PlanState
 
 if TYPE_CHECKING:
-    from services.planner.costs import CostConfig
+    from services.planner.config import CostConfig
 
 #: what the rollout service needs to compute a task term itself: goal cloud (K, 3), cost weights
 RemoteTask = tuple[np.ndarray, dict[str, float]]

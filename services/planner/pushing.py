@@ -56,7 +56,7 @@ from services.common.geometry import footprint_yaw, wrap_angle
 from services.planner.state import PlanState
 
 if TYPE_CHECKING:
-    from services.planner.costs import CostConfig
+    from services.planner.config import CostConfig
     from services.planner.goal_kinds import PoseGoal
 
 

@@ -24,39 +24,13 @@ from services.common.logs import FaultCounter
 from services.common.messages import Goal, ParticleSnapshot, Plan, Stats
 from services.common.service import Service, serve
 from services.planner.app import Readiness, create_app
-from services.planner.controller import Controller, ControllerConfig
+from services.planner.controller import Controller
 from services.planner.step import arms_without_tool
-from services.planner.costs import CostConfig
 from services.planner.dynamics import ContactGate, Dynamics, LocalDynamics, ZenohDynamics
-from services.planner.mppi import MPPIConfig
 from services.planner.robot import BridgeLink
 from services.planner.settings import PlannerSettings
 
 log = logging.getLogger(__name__)
-
-
-def mppi_config(settings: PlannerSettings) -> MPPIConfig:
-    """MPPI settings for the planner's arms: x, y (and z unless planar) within +-max_step."""
-    n = len(settings.arm)
-    z = 0.0 if settings.planar else settings.max_step
-    z_sigma = 1e-6 if settings.planar else settings.noise_sigma  # sampled, then clipped to 0
-    return MPPIConfig(
-        horizon=settings.horizon, num_samples=settings.samples, action_dim=3 * n,
-        noise_sigma=(settings.noise_sigma, settings.noise_sigma, z_sigma) * n,
-        smoothing=settings.smoothing, temperature=settings.temperature, iterations=settings.iterations,
-        action_low=(-settings.max_step, -settings.max_step, -z) * n,
-        action_high=(settings.max_step, settings.max_step, z) * n, seed=settings.seed,
-        shift_fill=settings.shift_fill,
-    )
-
-
-def cost_config(settings: PlannerSettings) -> CostConfig:
-    return CostConfig(workspace_low=tuple(settings.workspace_low), workspace_high=tuple(settings.workspace_high),
-                      no_pass_materials=tuple(settings.no_pass_materials), clearance=settings.clearance,
-                      action_scale=settings.max_step, action_weight=settings.action_weight, contact_weight=settings.contact_weight,
-                      contact_lateral_gain=settings.contact_lateral_gain, contact_turn=settings.contact_turn,
-                      reapproach=settings.reapproach, turn_position_weight=settings.turn_position_weight,
-                      task_materials=tuple(settings.goal_materials) or None)
 
 
 def snapshot_and_age(latest, clock_skew: float) -> tuple[ParticleSnapshot | None, float]:
@@ -82,11 +56,6 @@ def goal_problem(goal: Goal, object_ids: list[int] | None) -> str:
             f"objects there: {sorted(object_ids)}")
 
 
-def gated(dynamics: Dynamics, settings: PlannerSettings) -> Dynamics:
-    """``dynamics`` behind the ``ContactGate`` of ``settings.contact_gate`` (unchanged when 0)."""
-    return ContactGate(dynamics, settings.contact_gate) if settings.contact_gate > 0 else dynamics
-
-
 class CachedCheck:
     """Run an expensive check at most every ``period`` seconds."""
 
@@ -109,17 +78,12 @@ def build(settings: PlannerSettings, bus: Bus):
     else:
         dynamics = ZenohDynamics(bus, settings.model, settings.rollout_return, settings.rollout_timeout,
                                  chunks=settings.rollout_chunks)
-    dynamics = gated(dynamics, settings)
+    dynamics = ContactGate.around(dynamics, settings.contact_gate)
     latest = bus.subscribe_latest(keys.particles(settings.scene), ParticleSnapshot)
-    robot = BridgeLink(bus, settings.arm, settings.command_timeout, state_max_age=max(0.5, settings.snapshot_max_age))
+    robot = BridgeLink(bus, settings.arm, settings.command_timeout,
+                       state_max_age=max(0.5, settings.loop.snapshot_max_age))
     plans = bus.publisher(keys.planner_plan(settings.scene), Plan)
-    config = ControllerConfig(scene=settings.scene, model=settings.model, arms=tuple(settings.arm),
-                              control_period=settings.control_period, snapshot_max_age=settings.snapshot_max_age,
-                              settle_time=settings.settle_time, timeout=settings.timeout, max_steps=settings.max_steps,
-                              give_up_growth=settings.give_up_growth, give_up_steps=settings.give_up_steps,
-                              drift_threshold=settings.drift_threshold, history=settings.history,
-                              candidates=settings.candidates)
-    controller = Controller(config, mppi_config(settings), cost_config(settings), dynamics,
+    controller = Controller(settings.loop, settings.mppi.config(len(settings.arm)), settings.cost, dynamics,
                             lambda: snapshot_and_age(latest, settings.clock_skew), robot, plans.put)
 
     goal_key = keys.planner_goal(settings.scene)
@@ -182,7 +146,7 @@ def readiness_checks(settings: PlannerSettings, bus: Bus, controller: Controller
     - ``no_snapshot``, ``snapshot_stale`` (older than ``snapshot_max_age``), ``snapshot_no_tool``
       (no tool points for an arm: perception has no pose for it).
     """
-    bound = settings.snapshot_max_age
+    bound = settings.loop.snapshot_max_age
     window = max(MODEL_FAULT_WINDOW_S, 3 * settings.rollout_timeout)
 
     def session():

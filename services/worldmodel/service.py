@@ -43,7 +43,7 @@ from services.common import keys
 from services.common.bus import Bus, PendingQuery
 from services.common.codec import WireError
 from services.common.geometry import chamfer_hausdorff
-from services.common.messages import ModelCard, RolloutReply, RolloutRequest
+from services.common.messages import ModelCard, RolloutReply, RolloutRequest, RolloutReturn
 from services.common.service import Service, serve
 from services.worldmodel.settings import WorldModelSettings  # torch-free, for `pf --help`
 from services.worldmodel.batcher import BatchInfo, BatcherConfig, Job, RolloutBatcher
@@ -168,9 +168,9 @@ class ModelServer:
         try:
             started = time.monotonic()
             states = costs = None
-            if req.return_ == "trajectory":
+            if req.return_ == RolloutReturn.TRAJECTORY:
                 states = trajectory.cpu().numpy()
-            elif req.return_ == "final":
+            elif req.return_ == RolloutReturn.FINAL:
                 states = trajectory[:, -1].cpu().numpy()
             else:
                 costs = goal_costs(trajectory[:, -1], req.goal, req.cost_weights).cpu().numpy()

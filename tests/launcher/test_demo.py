@@ -48,7 +48,7 @@ def test_box_goal_errors_are_zero_at_the_goal_and_the_offset_at_the_start():
 
 
 def test_sweep_goal_is_the_benchmark_goal_and_is_judged_on_the_grains_centroid():
-    from services.planner.closed_loop import sweep_goal
+    from services.sim.goals import sweep_goal
     from services.sim.dataset import GRANULAR
     from services.sim.simulator import Simulator
 
@@ -66,7 +66,7 @@ def test_sweep_goal_is_the_benchmark_goal_and_is_judged_on_the_grains_centroid()
 def test_gather_goal_is_the_benchmark_goal_and_the_planner_plans_in_3d():
     from services.launcher.system import SystemOptions as Opts
     from services.launcher.system import service_commands as commands
-    from services.planner.closed_loop import gather_goal
+    from services.sim.goals import gather_goal
     from services.sim.simulator import Simulator
 
     first = _snapshot(Simulator("cloth_gathering", 0).world)
@@ -166,7 +166,7 @@ def test_the_summary_repeats_the_numbers_of_the_last_line_it_follows(tmp_path, m
 
     planner = service_commands(started[0])["planner"]
     assert planner[-4:] == ["--max-steps", "77", "--timeout", "500"], planner
-    assert PlannerSettings(max_steps=int(planner[-3]), timeout=float(planner[-1]), http_port=0).max_steps == 77
+    assert PlannerSettings(max_steps=int(planner[-3]), timeout=float(planner[-1]), http_port=0).loop.max_steps == 77
     summary = lines[-1]
     assert summary.startswith("demo: ") and "after the last step (3)" in summary, lines
     shown = re.search(r"distance to goal .* deg", lines[-2])  # the errors the line before it shows
@@ -194,7 +194,7 @@ def test_the_report_s_dashed_cost_line_has_a_legend_entry(tmp_path, monkeypatch)
 
 
 def test_rope_sweeping_plans_without_the_action_penalty_and_the_bench_plans_as_the_launcher():
-    """The launcher's planner for rope_sweeping has no action penalty (services.launcher.system.TASK_PLANNER_FLAGS),
+    """The launcher's planner for rope_sweeping has no action penalty (its ``TaskSpec.planner`` in services/common/tasks.py),
     the settings carry it into the cost, and the closed-loop bench's default flags are the launcher's."""
     import importlib.util
     from pathlib import Path
@@ -202,14 +202,13 @@ def test_rope_sweeping_plans_without_the_action_penalty_and_the_bench_plans_as_t
     from services.launcher.system import SystemOptions as Opts
     from services.launcher.system import service_commands as commands
     from services.launcher.system import task_planner_flags
-    from services.planner.service import cost_config
     from services.planner.settings import PlannerSettings
 
     planner = commands(Opts(task="rope_sweeping"))["planner"]
-    assert planner[planner.index("--action-weight") + 1] == "0"
+    assert float(planner[planner.index("--action-weight") + 1]) == 0.0
     assert "--action-weight" not in commands(Opts(task="box_pushing"))["planner"]
-    assert cost_config(PlannerSettings(action_weight=0.0, http_port=0)).action_weight == 0.0
-    assert cost_config(PlannerSettings(http_port=0)).action_weight == 0.01
+    assert PlannerSettings(action_weight=0.0, http_port=0).cost.action_weight == 0.0
+    assert PlannerSettings(http_port=0).cost.action_weight == 0.01
     with pytest.raises(ValueError, match="action_weight"):
         PlannerSettings(action_weight=-1.0, http_port=0)
     spec = importlib.util.spec_from_file_location("closed_loop_bench", Path(__file__).parents[2] / "bench" / "closed_loop.py")
@@ -217,12 +216,12 @@ def test_rope_sweeping_plans_without_the_action_penalty_and_the_bench_plans_as_t
     spec.loader.exec_module(bench)
     flags = task_planner_flags("rope_sweeping")
     settings = bench.planner_settings(flags, "particleformer")
-    assert settings.action_weight == 0.0 and (settings.samples, settings.iterations) == (64, 2)
-    assert settings.snapshot_max_age == 4.0 and settings.horizon == 5
+    assert settings.cost.action_weight == 0.0 and (settings.mppi.samples, settings.mppi.iterations) == (64, 2)
+    assert settings.loop.snapshot_max_age == 4.0 and settings.mppi.horizon == 5
 
 
 def test_a_tasks_planner_flags_replace_the_budgets_and_keep_the_rest():
-    """A task's flag given in TASK_PLANNER_FLAGS replaces the CPU budget's value (one occurrence of
+    """A task's setting in ``TaskSpec.planner`` replaces the CPU budget's value (one occurrence of
     each flag on the command line, whatever order a parser resolves repeats in); the others are kept."""
     from services.launcher.system import PLANNER_CPU_FLAGS, SystemOptions, service_commands, task_planner_flags
 
@@ -231,7 +230,7 @@ def test_a_tasks_planner_flags_replace_the_budgets_and_keep_the_rest():
     names = flags[::2]
     assert len(names) == len(set(names)), flags
     pairs = dict(zip(flags[::2], flags[1::2]))
-    assert pairs["--samples"] == "64" and pairs["--iterations"] == "2" and pairs["--action-weight"] == "0"
+    assert pairs["--samples"] == "64" and pairs["--iterations"] == "2" and float(pairs["--action-weight"]) == 0.0
     assert pairs["--horizon"] == "5" and pairs["--rollout-timeout"] == "10.0"
     planner = service_commands(SystemOptions(task="rope_sweeping"))["planner"]
     assert planner.count("--samples") == 1 and planner[planner.index("--samples") + 1] == "64"

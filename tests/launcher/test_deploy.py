@@ -70,8 +70,8 @@ def test_the_planner_settings_of_the_compose_file_are_valid():
 
     args = build_parser().parse_args(load("docker-compose.yml")["services"]["planner"]["command"][1:])
     settings = settings_from_args(PlannerSettings, args)
-    assert settings.snapshot_max_age == 8.0 and settings.settle_time < settings.snapshot_max_age < settings.rollout_timeout
-    assert settings.samples == 32 and settings.horizon == 5  # the MPPI budget pf up's figures were measured at
+    assert settings.loop.snapshot_max_age == 8.0 and settings.loop.settle_time < settings.loop.snapshot_max_age < settings.rollout_timeout
+    assert settings.mppi.samples == 32 and settings.mppi.horizon == 5  # the MPPI budget pf up's figures were measured at
 
 
 def test_every_command_parses_with_the_real_cli():

@@ -61,3 +61,18 @@ def wait_served(client, model: str, timeout: float = 10.0) -> None:
             if time.monotonic() > deadline:
                 raise
             time.sleep(0.05)
+
+
+#: loop settings for tests that call ``Controller.step`` back to back on a world that answers at
+#: once: no settle time (the world has settled when ``send`` returns), a 0.5 s snapshot bound
+SYNC = {"settle_time": 0.0, "snapshot_max_age": 0.5}
+
+
+def toy_cost(**changes):
+    """A ``CostConfig`` for the toy worlds of these tests: the planner's defaults, but a 2 m
+    workspace box and no turn offset or re-approach paths (what the tests were tuned on)."""
+    from services.planner.config import CostConfig
+
+    base = {"workspace_low": (-1.0, -1.0, -0.05), "workspace_high": (1.0, 1.0, 1.0), "contact_turn": 0.0,
+            "reapproach": False}
+    return CostConfig(**{**base, **changes})

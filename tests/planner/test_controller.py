@@ -8,11 +8,10 @@ import torch
 
 from services.common.messages import CommandAck, Goal, RobotCommand
 from services.planner.controller import Controller, ControllerConfig
-from services.planner.costs import CostConfig
 from services.planner.dynamics import LocalDynamics, ModelUnavailable
 from services.planner.mppi import MPPIConfig
 from services.planner.toys import PushModel
-from tests.planner.helpers import grid_snapshot
+from tests.planner.helpers import SYNC, grid_snapshot, toy_cost
 
 torch.set_num_threads(1)
 PUSHER = [(-0.06, y, 0.01) for y in np.linspace(-0.036, 0.036, 7)]
@@ -63,8 +62,8 @@ def make(world: FakeWorld, timeout: float = 60.0):
     mppi = MPPIConfig(horizon=5, num_samples=48, action_dim=3, noise_sigma=(0.01, 0.01, 1e-6),
                       action_low=(-0.015, -0.015, 0.0), action_high=(0.015, 0.015, 0.0), iterations=2)
     plans = []
-    ctl = Controller(ControllerConfig(scene="test", model="push", timeout=timeout), mppi,
-                     CostConfig(no_pass_materials=()), dynamics, world.snapshots, world, plans.append)
+    ctl = Controller(ControllerConfig(scene="test", model="push", timeout=timeout, **SYNC), mppi,
+                     toy_cost(no_pass_materials=()), dynamics, world.snapshots, world, plans.append)
     return ctl, dynamics, plans
 
 
@@ -214,8 +213,8 @@ def test_a_snapshot_that_ages_past_the_bound_while_planning_is_not_acted_on() ->
     world = FakeWorld()
     mppi = MPPIConfig(horizon=3, num_samples=16, action_dim=3, noise_sigma=0.01, action_low=-0.01, action_high=0.01,
                       iterations=2)  # two rollouts and the plan's evaluation: >= 0.18 s of planning
-    ctl = Controller(ControllerConfig(scene="test", model="push", snapshot_max_age=0.5), mppi,
-                     CostConfig(no_pass_materials=()), SlowDynamics(0.06), world.snapshots, world)
+    ctl = Controller(ControllerConfig(scene="test", model="push", snapshot_max_age=0.5, settle_time=0.0), mppi,
+                     toy_cost(no_pass_materials=()), SlowDynamics(0.06), world.snapshots, world)
     ctl.set_goal(shifted_goal(world, 0.05, tolerance=0.001))
     ctl.start()
     world.age = 0.4  # fresh when planning starts, 0.58 s or older when the plan is ready

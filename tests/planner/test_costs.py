@@ -8,10 +8,11 @@ import pytest
 import torch
 
 from services.common.geometry import planar_yaw, wrap_angle
-from services.planner.costs import CostConfig, PlanningCost
+from services.planner.costs import PlanningCost
 from services.planner.mppi import MPPI, MPPIConfig
 from services.planner.state import PlanState, tool_path
 from services.planner.toys import PushModel
+from tests.planner.helpers import toy_cost
 
 
 def box_cloud(cx: float = 0.0, cy: float = 0.0, yaw: float = 0.0, n: tuple[int, int] = (8, 4)) -> torch.Tensor:
@@ -43,7 +44,7 @@ def pose(x: float, y: float, yaw: float) -> torch.Tensor:
 def test_cloud_task_is_one_at_the_reference_and_zero_at_the_goal() -> None:
     start = make_state(box_cloud())
     goal = box_cloud(0.1, 0.05, 0.3)
-    cost = PlanningCost(CostConfig(), goal_points=goal, reference=start)
+    cost = PlanningCost(toy_cost(), goal_points=goal, reference=start)
     zero = torch.zeros(3, 4, 3)
     clouds = torch.stack([start.points, 0.5 * (start.points + goal), goal])[:, None]  # (3, 1, N, 3)
     task = cost.terms(start, zero, clouds)["task"]
@@ -59,14 +60,14 @@ def test_task_materials_restrict_the_compared_particles() -> None:
     state = make_state(pts)
     material = torch.cat([torch.full((32,), 1), torch.full((32,), 2)]).to(torch.uint8)
     state = PlanState(pts, material, state.object_id, state.ee_points, state.ee_arm)
-    cost = PlanningCost(CostConfig(task_materials=(2,)), goal_points=box_cloud(0.5, 0.5), reference=state)
+    cost = PlanningCost(toy_cost(task_materials=(2,)), goal_points=box_cloud(0.5, 0.5), reference=state)
     assert cost.reached(state, tolerance=1e-4, yaw_tolerance=0.1)[0]
 
 
 @pytest.mark.parametrize("yaw", [0.0, 0.4, -1.2, 2.5])
 def test_pose_is_read_from_particles(yaw: float) -> None:
     start = make_state(box_cloud(0.1, -0.1, 0.2))
-    cost = PlanningCost(CostConfig(), goal_pose=(0, pose(0.3, 0.2, yaw)))
+    cost = PlanningCost(toy_cost(), goal_pose=(0, pose(0.3, 0.2, yaw)))
     moved = box_cloud(0.3, 0.2, yaw)[None]
     xy, got = cost.goal.object_pose(start, moved)
     assert torch.allclose(xy[0], torch.tensor([0.3, 0.2]), atol=1e-5)
@@ -84,7 +85,7 @@ def test_box_yaw_is_symmetric_under_half_turns() -> None:
 
 def test_workspace_penalty_counts_only_outside_the_box() -> None:
     state = make_state(box_cloud(), ee=((0.45, 0.0, 0.02),))
-    cfg = CostConfig(workspace_low=(-0.5, -0.5, 0.0), workspace_high=(0.5, 0.5, 0.5))
+    cfg = toy_cost(workspace_low=(-0.5, -0.5, 0.0), workspace_high=(0.5, 0.5, 0.5))
     cost = PlanningCost(cfg, goal_points=box_cloud(), reference=state)
     actions = torch.zeros(2, 3, 3)
     actions[1, :, 0] = 0.04  # 0.49, 0.53, 0.57: two steps outside by 0.03 and 0.07
@@ -97,7 +98,7 @@ def test_workspace_penalty_counts_only_outside_the_box() -> None:
 def test_penetration_penalises_passing_through_not_touching() -> None:
     # particles about 1 cm apart, as the clearance assumes; the tool passes 5.7 mm from a row
     state = make_state(box_cloud(n=(16, 8)), ee=((-0.2, 0.0, 0.02),))
-    cost = PlanningCost(CostConfig(), goal_points=box_cloud(), reference=state)
+    cost = PlanningCost(toy_cost(), goal_points=box_cloud(), reference=state)
     actions = torch.zeros(3, 2, 3)
     actions[1, :, 0] = 0.055  # stops at x = -0.09, 1 cm before the face at -0.08
     actions[2, :, 0] = 0.2  # sweeps straight through the box
@@ -106,7 +107,7 @@ def test_penetration_penalises_passing_through_not_touching() -> None:
     assert pen[0] == 0 and pen[1] == 0
     assert pen[2] > 0.3
     granular = make_state(box_cloud(n=(16, 8)), material=2)  # not a no-pass material
-    pen_g = PlanningCost(CostConfig(), goal_points=box_cloud(), reference=granular).terms(granular, actions, traj)
+    pen_g = PlanningCost(toy_cost(), goal_points=box_cloud(), reference=granular).terms(granular, actions, traj)
     assert torch.all(pen_g["penetration"] == 0)
 
 
@@ -117,18 +118,18 @@ def test_action_penalty_and_tool_path() -> None:
     path = tool_path(ee, arm, actions)
     assert torch.allclose(path[0, 1], torch.tensor([[0.02, 0, 0], [1.0, 0.04, 0]]))
     state = make_state(box_cloud())
-    cost = PlanningCost(CostConfig(action_scale=0.01), goal_points=box_cloud(), reference=state)
+    cost = PlanningCost(toy_cost(action_scale=0.01), goal_points=box_cloud(), reference=state)
     one_arm = torch.full((1, 4, 3), 0.01)
     assert float(cost.terms(state, one_arm, state.points[None, None])["action"][0]) == pytest.approx(3.0)
 
 
 def test_config_validation_names_the_field() -> None:
     with pytest.raises(ValueError, match="clearance"):
-        CostConfig(clearance=0.0)
+        toy_cost(clearance=0.0)
     with pytest.raises(ValueError, match="workspace_low"):
-        CostConfig(workspace_low=(1, 0, 0), workspace_high=(0, 1, 1))
+        toy_cost(workspace_low=(1, 0, 0), workspace_high=(0, 1, 1))
     with pytest.raises(ValueError, match="exactly one"):
-        PlanningCost(CostConfig())
+        PlanningCost(toy_cost())
 
 
 def test_mppi_with_the_cloud_cost_pushes_particles_to_a_goal() -> None:
@@ -139,7 +140,7 @@ def test_mppi_with_the_cloud_cost_pushes_particles_to_a_goal() -> None:
     state = make_state(pts, material=2, ee=pusher.tolist())
     goal = pts + torch.tensor([0.06, 0.0, 0.0])  # a pose the model never "saw": any goal works
     model = PushModel(radius=0.02)
-    cost = PlanningCost(CostConfig(), goal_points=goal, reference=state)
+    cost = PlanningCost(toy_cost(), goal_points=goal, reference=state)
 
     def dynamics(s: PlanState, actions: torch.Tensor) -> torch.Tensor:
         b = actions.shape[0]
@@ -159,7 +160,7 @@ def test_mppi_with_the_cloud_cost_pushes_particles_to_a_goal() -> None:
 def test_contact_shaping_draws_the_tool_behind_the_object_and_fades_at_the_goal() -> None:
     # a 0.16 x 0.08 box at the origin, goal 0.1 m along +x: the push point is behind it on -x,
     # 0.08 (extent) + 0 (one tool point: radius 0) + contact_margin from the centre
-    cfg = CostConfig()
+    cfg = toy_cost()
     state = make_state(box_cloud(), ee=((-0.3, 0.0, 0.02),))
     cost = PlanningCost(cfg, goal_pose=(0, pose(0.1, 0.0, 0.0)))
     push_x = -0.08 - cfg.contact_margin
@@ -184,7 +185,7 @@ def test_contact_shaping_draws_the_tool_behind_the_object_and_fades_at_the_goal(
     assert float(near.terms(state, steps, still)["contact"][3]) < 0.25 * float(contact[3])
     cloud = PlanningCost(cfg, goal_points=box_cloud(0.1), reference=state)
     assert float(cloud.terms(state, steps, still)["contact"].abs().max()) == 0.0
-    total = cost(state, steps, still) - PlanningCost(CostConfig(contact_weight=0.0), goal_pose=(0, pose(0.1, 0, 0)))(
+    total = cost(state, steps, still) - PlanningCost(toy_cost(contact_weight=0.0), goal_pose=(0, pose(0.1, 0, 0)))(
         state, steps, still)
     assert torch.allclose(total, cfg.contact_weight * contact, atol=1e-5)
 
@@ -203,7 +204,7 @@ def test_reapproach_proposals_go_around_the_object_to_the_push_point() -> None:
     # is on the other side; the ways around must not pass through the box and must end closer to it.
     box = box_cloud(0.0, 0.0)
     state = make_state(box, ee=((0.12, 0.0, 0.02), (0.12, 0.01, 0.02), (0.12, -0.01, 0.02)))
-    cfg = CostConfig(reapproach=True)
+    cfg = toy_cost(reapproach=True)
     cost = PlanningCost(cfg, goal_pose=(0, pose(0.08, 0.0, 0.0)), reference=state)
     point = cost.goal.push.push_point(state)[0]
     assert float(point[0]) < -0.08  # behind the box as seen from the goal (+x): on the -x side
@@ -273,16 +274,16 @@ def test_a_square_box_has_a_quarter_turn_symmetry_a_rectangle_does_not() -> None
     # the same square box, its "long" side read along x or along y (0.1 mm apart): one shape
     for yaw in (0.1, 0.1 + math.pi / 2):
         square = make_state(square_cloud(0.3, 0.0, yaw))
-        cost = PlanningCost(CostConfig(), goal_pose=(0, goal), reference=square)
+        cost = PlanningCost(toy_cost(), goal_pose=(0, goal), reference=square)
         assert cost.goal.yaw_symmetry == pytest.approx(math.pi / 2)
         reached, _ = cost.reached(square, tolerance=0.01, yaw_tolerance=math.radians(5))
         assert reached, yaw
     # a rectangle turned a quarter is not at its goal, and a strict tolerance makes the square one a rectangle
     rect = make_state(box_cloud(0.3, 0.0, 0.1 + math.pi / 2))
-    cost = PlanningCost(CostConfig(), goal_pose=(0, goal), reference=rect)
+    cost = PlanningCost(toy_cost(), goal_pose=(0, goal), reference=rect)
     assert cost.goal.yaw_symmetry == pytest.approx(math.pi)
     assert not cost.reached(rect, tolerance=0.01, yaw_tolerance=math.radians(5))[0]
-    strict = PlanningCost(CostConfig(square_tolerance=0.0), goal_pose=(0, goal),
+    strict = PlanningCost(toy_cost(square_tolerance=0.0), goal_pose=(0, goal),
                           reference=make_state(square_cloud(0.3, 0.0, 0.1)))
     assert strict.goal.yaw_symmetry == pytest.approx(math.pi)
 
@@ -290,7 +291,7 @@ def test_a_square_box_has_a_quarter_turn_symmetry_a_rectangle_does_not() -> None
 def test_a_turn_is_what_is_left_once_the_yaw_error_outweighs_the_position_error() -> None:
     pts = box_cloud()  # 0.16 x 0.08 at the origin, long side along x
     state = make_state(pts, ee=((0.0, 0.1, 0.02),))  # the tool beside the +y long side
-    cost = PlanningCost(CostConfig(), goal_pose=(0, pose(0.0, 0.0, math.radians(20.0))), reference=state)
+    cost = PlanningCost(toy_cost(), goal_pose=(0, pose(0.0, 0.0, math.radians(20.0))), reference=state)
     d, point, weight = cost.goal.push.turn_push(state)
     assert d.tolist() == pytest.approx([0.0, -1.0], abs=1e-5)  # into the +y side
     # at the end whose push turns the box by +20 deg: torque r x F of a push at (x, +W) along -y is x * -1 > 0
@@ -305,7 +306,7 @@ def test_a_turn_is_what_is_left_once_the_yaw_error_outweighs_the_position_error(
     below = [p for p in paths if float(p[-1][1]) < 0][0]
     assert float(below[1][0]) > 0.08 and float(below[-2][1]) < -0.04 and float(below[-1][1]) > float(below[-2][1])
     # a box 6 cm from its goal position turned 20 deg: moving it is what is left, not a turn
-    far = PlanningCost(CostConfig(), goal_pose=(0, pose(0.06, 0.0, math.radians(20.0))), reference=state)
+    far = PlanningCost(toy_cost(), goal_pose=(0, pose(0.06, 0.0, math.radians(20.0))), reference=state)
     assert far.goal.push.turn_push(state) is None and far.goal.push.turn_paths(state, torch.tensor([0.2, 0.0]), 0.005, 0.01) == []
     full = float(far.task(state, shifted)[0] - far.task(state, pts[None])[0])
     assert full == pytest.approx(-0.01 / 0.05, rel=1e-2)

@@ -12,7 +12,7 @@ from services.planner.dynamics import (ContactGate, Dynamics, LocalDynamics, Mod
 from services.planner.state import PlanState
 from services.worldmodel.batcher import BatcherConfig
 from services.worldmodel.service import Limits, ModelServer, RolloutService
-from tests.planner.helpers import grid_snapshot, tiny_particleformer, wait_served
+from tests.planner.helpers import grid_snapshot, tiny_particleformer, toy_cost, wait_served
 
 torch.set_num_threads(1)
 
@@ -44,7 +44,7 @@ def test_zenoh_and_local_dynamics_agree(bus_pair) -> None:
 
 
 def test_the_service_computes_the_same_task_cost_as_the_planner(bus_pair) -> None:
-    from services.planner.costs import CostConfig, PlanningCost, RemoteCosts
+    from services.planner.costs import PlanningCost, RemoteCosts
 
     server_bus, client = bus_pair
     model = tiny_particleformer()
@@ -53,7 +53,7 @@ def test_the_service_computes_the_same_task_cost_as_the_planner(bus_pair) -> Non
     try:
         state = PlanState.from_snapshot(grid_snapshot(4, material=1))
         actions = torch.randn(8, 3, 3, generator=torch.Generator().manual_seed(1)) * 0.02
-        cost = PlanningCost(CostConfig(), goal_points=state.points + torch.tensor([0.03, 0.01, 0.0]), reference=state)
+        cost = PlanningCost(toy_cost(), goal_points=state.points + torch.tensor([0.03, 0.01, 0.0]), reference=state)
         remote = ZenohDynamics(client, "tiny", "cost", timeout=10.0)
         assert remote(state, actions).shape == (8, 1, 16, 3)  # no task given yet: final states
         remote.set_remote_task(cost.remote_task())
@@ -62,7 +62,7 @@ def test_the_service_computes_the_same_task_cost_as_the_planner(bus_pair) -> Non
         final = LocalDynamics(model)(state, actions)[:, -1:]  # (B, 1, N, 3)
         torch.testing.assert_close(cost(state, actions, costs), cost(state, actions, final), atol=1e-4, rtol=1e-4)
         assert remote(state, actions[:1]).shape == (1, 1, 16, 3)  # the plan's own evaluation: a cloud
-        pose = PlanningCost(CostConfig(), goal_pose=(0, torch.eye(4)))
+        pose = PlanningCost(toy_cost(), goal_pose=(0, torch.eye(4)))
         assert pose.remote_task() is None
     finally:
         service.close()
@@ -183,7 +183,6 @@ def test_every_dynamics_is_a_dynamics_and_the_gate_passes_the_protocol_through(b
 @pytest.mark.parametrize("remote_costs", [True, False])
 def test_the_controller_gives_the_task_only_to_a_dynamics_that_computes_costs(remote_costs) -> None:
     from services.planner.controller import Controller, ControllerConfig
-    from services.planner.costs import CostConfig
     from services.planner.mppi import MPPIConfig
     from tests.planner.test_controller import FakeWorld, shifted_goal
 
@@ -191,7 +190,7 @@ def test_the_controller_gives_the_task_only_to_a_dynamics_that_computes_costs(re
     recorder = TaskRecorder(remote_costs)
     mppi = MPPIConfig(horizon=3, num_samples=16, action_dim=3, noise_sigma=0.01, action_low=-0.01, action_high=0.01,
                       iterations=1)
-    ctl = Controller(ControllerConfig(scene="test", model="push"), mppi, CostConfig(no_pass_materials=()),
+    ctl = Controller(ControllerConfig(scene="test", model="push", settle_time=0.0, snapshot_max_age=0.5), mppi, toy_cost(no_pass_materials=()),
                      ContactGate(recorder, radius=0.015), world.snapshots, world)
     ctl.set_goal(shifted_goal(world, 0.03, tolerance=0.001))
     ctl.start()

@@ -18,11 +18,11 @@ import torch
 from services.common import keys
 from services.common.messages import ParticleSnapshot, RobotState
 from services.planner.controller import Controller, ControllerConfig
-from services.planner.costs import CostConfig
 from services.planner.dynamics import ContactGate, LocalDynamics
 from services.planner.mppi import MPPIConfig
 from services.planner.robot import BridgeLink
 from services.planner.toys import PushModel
+from tests.planner.helpers import toy_cost
 from tests.conftest import wait_until
 from tests.planner.test_controller import FakeWorld, shifted_goal
 
@@ -37,8 +37,9 @@ def controller(world, robot=None, dynamics=None, period: float = 0.1) -> Control
     mppi = MPPIConfig(horizon=3, num_samples=16, action_dim=3, noise_sigma=0.01, action_low=-0.01,
                       action_high=0.01, iterations=1)
     dynamics = dynamics or ContactGate(LocalDynamics(PushModel(radius=0.02)), radius=0.015)
-    ctl = Controller(ControllerConfig(scene="test", model="push", control_period=period), mppi,
-                     CostConfig(no_pass_materials=()), dynamics, world.snapshots, robot or world)
+    ctl = Controller(ControllerConfig(scene="test", model="push", control_period=period, settle_time=0.0,
+                                      snapshot_max_age=0.5), mppi,
+                     toy_cost(no_pass_materials=()), dynamics, world.snapshots, robot or world)
     ctl.set_goal(shifted_goal(world, 0.05, tolerance=1e-4))
     ctl.start()
     return ctl

@@ -11,10 +11,10 @@ import pytest
 
 from services.common.messages import Goal
 from services.planner.controller import Controller, ControllerConfig
-from services.planner.costs import CostConfig
 from services.planner.mppi import MPPIConfig
 from services.planner.settings import PlannerSettings
 from services.planner.toys import PushModel
+from tests.planner.helpers import SYNC, toy_cost
 from tests.planner.test_controller import FakeWorld, FlakyDynamics
 
 DRIFT = 0.01  # m per step, away from the goal
@@ -35,7 +35,7 @@ class DriftingWorld(FakeWorld):
 def make(world, **config) -> Controller:
     mppi = MPPIConfig(horizon=3, num_samples=16, action_dim=3, noise_sigma=(0.01, 0.01, 1e-6),
                       action_low=(-0.015, -0.015, 0.0), action_high=(0.015, 0.015, 0.0), iterations=1)
-    return Controller(ControllerConfig(scene="test", model="push", **config), mppi, CostConfig(no_pass_materials=()),
+    return Controller(ControllerConfig(scene="test", model="push", **{**SYNC, **config}), mppi, toy_cost(no_pass_materials=()),
                       FlakyDynamics(PushModel(radius=0.02)), world.snapshots, world)
 
 
@@ -99,7 +99,7 @@ def test_the_settings_and_the_config_refuse_bad_values():
         ControllerConfig(give_up_growth=1.0)
     with pytest.raises(ValueError, match="give_up_steps"):
         ControllerConfig(give_up_steps=-1)
-    assert PlannerSettings().give_up_growth == 3.0 and PlannerSettings().give_up_steps == 10
+    assert PlannerSettings().loop.give_up_growth == 3.0 and PlannerSettings().loop.give_up_steps == 10
     with pytest.raises(ValueError):
         PlannerSettings(give_up_growth=0.5)
 
@@ -156,8 +156,8 @@ def test_max_steps_is_the_same_episode_on_a_slow_machine(monkeypatch):
         world = DriftingWorld()
         mppi = MPPIConfig(horizon=3, num_samples=16, action_dim=3, noise_sigma=(0.01, 0.01, 1e-6),
                           action_low=(-0.015, -0.015, 0.0), action_high=(0.015, 0.015, 0.0), iterations=1, seed=3)
-        ctl = Controller(ControllerConfig(scene="test", model="push", give_up_steps=0, max_steps=6, timeout=1e6),
-                         mppi, CostConfig(no_pass_materials=()), SlowDynamics(PushModel(radius=0.02), delay, clock),
+        ctl = Controller(ControllerConfig(scene="test", model="push", give_up_steps=0, max_steps=6, timeout=1e6, **SYNC),
+                         mppi, toy_cost(no_pass_materials=()), SlowDynamics(PushModel(radius=0.02), delay, clock),
                          world.snapshots, world)
         ctl.set_goal(pose_goal(-0.04))
         ctl.start()
@@ -172,4 +172,4 @@ def test_max_steps_settings_refuse_bad_values():
         ControllerConfig(max_steps=-1)
     with pytest.raises(ValueError):
         PlannerSettings(max_steps=-2)
-    assert PlannerSettings().max_steps == 0 and ControllerConfig().max_steps == 0
+    assert PlannerSettings().loop.max_steps == 0 and ControllerConfig().max_steps == 0

@@ -16,11 +16,10 @@ import torch
 
 from services.common.messages import CommandAck, Goal, RobotCommand
 from services.planner.controller import Controller, ControllerConfig
-from services.planner.costs import CostConfig
 from services.planner.dynamics import LocalDynamics
 from services.planner.mppi import MPPIConfig
 from services.planner.toys import PushModel
-from tests.planner.helpers import grid_snapshot
+from tests.planner.helpers import grid_snapshot, toy_cost
 
 torch.set_num_threads(1)
 PERIOD = 0.02  # the world's period and the controller's control period (s)
@@ -126,7 +125,7 @@ def run_loop(world: AsyncWorld, config: ControllerConfig, delay: float, until, a
     a = 3 * arms
     mppi = MPPIConfig(horizon=3, num_samples=16, action_dim=a, noise_sigma=0.01, action_low=-0.01,
                       action_high=0.01, iterations=1)
-    ctl = Controller(config, mppi, CostConfig(no_pass_materials=()), dynamics, world.snapshots, world)
+    ctl = Controller(config, mppi, toy_cost(no_pass_materials=()), dynamics, world.snapshots, world)
     behind: list[tuple[int, int]] = []
     last_read = [0]  # seq of the newest snapshot the controller read: the one its next command is planned on
     snapshots, send = ctl.snapshots, world.send

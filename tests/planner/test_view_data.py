@@ -11,12 +11,13 @@ import torch
 from services.common.messages import Goal
 from services.planner.controller import Controller, ControllerConfig
 from services.planner.history import tool_centres
-from services.planner.costs import CostConfig, goal_cost
+from services.planner.costs import goal_cost
 from services.planner.dynamics import Dynamics, LocalDynamics
-from services.planner.goals import pose_matrix
+from services.common.geometry import pose_matrix
 from services.planner.mppi import MPPIConfig
 from services.planner.state import PlanState
 from services.planner.toys import PushModel
+from tests.planner.helpers import SYNC, toy_cost
 from tests.planner.test_controller import FakeWorld, shifted_goal
 
 
@@ -35,7 +36,7 @@ class Offset(Dynamics):
 def controller(world: FakeWorld, dynamics: Dynamics, **config) -> Controller:
     mppi = MPPIConfig(horizon=4, num_samples=32, action_dim=3, noise_sigma=(0.01, 0.01, 1e-6),
                       action_low=(-0.015, -0.015, 0.0), action_high=(0.015, 0.015, 0.0), iterations=1)
-    return Controller(ControllerConfig(scene="test", model="push", **config), mppi, CostConfig(no_pass_materials=()),
+    return Controller(ControllerConfig(scene="test", model="push", **{**SYNC, **config}), mppi, toy_cost(no_pass_materials=()),
                       dynamics, world.snapshots, world)
 
 
@@ -98,7 +99,7 @@ def test_a_pose_goal_is_drawn_as_the_object_at_the_goal_pose() -> None:
     state = PlanState.from_snapshot(world.snap)
     goal = Goal(object_ids=np.array([0]), object_pose=pose_matrix(0.05, 0.02, math.radians(30))[None],
                 tolerance=0.01)
-    cloud = goal_cost(CostConfig(), goal, state).goal_cloud(state).numpy()
+    cloud = goal_cost(toy_cost(), goal, state).goal_cloud(state).numpy()
     sel = world.snap.object_id == 0
     assert cloud.shape == (int(sel.sum()), 3)
     np.testing.assert_allclose(cloud[:, :2].mean(axis=0), [0.05, 0.02], atol=1e-5)

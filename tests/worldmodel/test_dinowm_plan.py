@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 import torch
 
-from services.planner.closed_loop import EpisodeResult, latent_plan_config, run_latent_box_episode
+from services.evaluation.closed_loop import EpisodeResult, latent_plan_config, run_latent_box_episode
 from services.common.geometry import rigid_pose
 from services.planner.settings import PlannerSettings
 from services.sim.datagen import DatagenConfig, generate

@@ -15,7 +15,7 @@ contract). The cross-entropy method (CEM) keeps the ``elites`` cheapest sequence
 Gaussian's mean and std to them, ``iterations`` times; the first action of the mean is sent, and
 the rest of the mean warm-starts the next control step (MPC, replanning after every action).
 
-The action limits are the particle planner's (``services.planner.service.mppi_config``): at most
+The action limits are the particle planner's (``services.planner.config.MPPISettings.config``): at most
 ``max_step`` per axis and period, z fixed when ``planar``; every sampled tool path is also kept
 inside the table's tool workspace (``services.sim.world.WORKSPACE_LO/HI``) by projecting each step
 onto it. Sampling is seeded: a planner built with the same seed gives the same plans.

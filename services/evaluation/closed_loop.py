@@ -3,15 +3,20 @@
 No Zenoh, no subprocesses: ``SimLink`` stands in for both the particle stream (ground-truth
 snapshots read from the world) and the robot bridge (an ``ee_delta`` per arm, then one control
 period of simulation), and the planning is the ``Controller`` that `pf planner` runs, built from
-the same ``PlannerSettings`` by the same ``mppi_config`` / ``cost_config`` functions. What this
+the same ``PlannerSettings`` (its ``loop``, ``mppi`` and ``cost`` sections). What this
 loop leaves out is only transport and wall-clock pacing; what the real system adds in between
 (the world idles while the planner thinks: ~1-2 s on a CPU) is ``settle_periods`` of standing
 still after each command.
 
-The goals are the demo's (``services.planner.goals.draw_goal``): the box at the table centre,
+The goals are the demo's (``services.sim.goals``): for box_pushing the box at the table centre,
 the pusher 8 cm beyond it, the box to be moved 4-8 cm ahead within +-30 deg and turned by up to
-+-10 deg; success is judged on the world's ground truth (position within ``tolerance``, yaw
-within ``yaw_tolerance_deg``) exactly as `pf demo` judges it.
++-10 deg (``box_goal``), success judged on the world's ground truth (position within
+``tolerance``, yaw within ``yaw_tolerance_deg``) exactly as `pf demo` judges it; for the grains
+tasks where an unseen scripted motion leaves the grains (``GRAIN_GOALS``), success judged on the
+grains' centroid.
+
+This module sits above the planner (``tests/test_layers.py``): the planner service never imports
+it, and ``bench/closed_loop.py`` and the tests do.
 """
 
 from __future__ import annotations
@@ -27,14 +32,15 @@ from typing import Any
 import numpy as np
 import torch
 
-from services.common.geometry import chamfer, rigid_pose
+from services.common.geometry import PlanarPose, rigid_pose, wrap
 from services.common.messages import GRANULAR, CommandAck, Goal, ParticleSnapshot, RobotCommand
-from services.planner.controller import Controller, ControllerConfig
-from services.common.geometry import footprint_yaw
-from services.planner.goals import PlanarPose, draw_goal, pose_matrix, wrap
-from services.planner.service import cost_config, gated, mppi_config
+from services.common.tasks import TASKS, get_task_spec
+from services.planner.controller import Controller
+from services.planner.dynamics import ContactGate
 from services.planner.settings import PlannerSettings
 from services.sim.area import AREA_LAYOUT, AREA_SHARE, area_goal, grains_of
+from services.sim.goals import grain_errors
+from services.sim.goals import box_goal as draw_box_goal
 from services.sim.simulator import Simulator
 from services.sim.world import WORKSPACE_HI, WORKSPACE_LO
 from services.worldmodel.dinowm.frames import FrameRenderer
@@ -100,29 +106,14 @@ class EpisodeResult:
 
 def box_goal(sim: Simulator, name: str | tuple[float, float, float], seed: int, tolerance: float,
              yaw_tolerance: float) -> tuple[Goal, PlanarPose]:
-    """The demo's goal for the box in ``sim``'s current world (as `pf demo` draws and sends it).
-
-    ``name`` is a `pf demo` goal name (``random``, ``straight``...) or an explicit
-    ``(distance m, direction deg, turn deg)`` relative to the pusher-to-box direction.
-    """
+    """The demo's goal for the box in ``sim``'s current world (``services.sim.goals.box_goal``), as
+    `pf demo` draws and sends it: (the Goal, the target pose relative to the box's start yaw)."""
     w = sim.world
     rigid = next(o["id"] for o in w.spec.objects if o["material"] == 1)
-    pts = w.particles()[w.object_id == rigid]
-    xy = pts[:, :2].mean(0)
-    tool_xy = w.tool_points()[:, :2].mean(0)
-    heading = math.atan2(xy[1] - tool_xy[1], xy[0] - tool_xy[0])
-    if isinstance(name, str):
-        label, (dx, dy, dyaw) = draw_goal(name, seed, heading)
-    else:
-        dist, direction, turn = name
-        label, dx, dy, dyaw = (f"{dist * 100:.0f}cm@{direction:.0f}deg", dist * math.cos(heading + math.radians(direction)),
-                               dist * math.sin(heading + math.radians(direction)), math.radians(turn))
-    target = PlanarPose(float(xy[0]), float(xy[1]), 0.0).compose(dx, dy, dyaw)
-    yaw_abs = wrap(float(footprint_yaw(torch.from_numpy(pts))) + dyaw)
-    pose = pose_matrix(target.x, target.y, yaw_abs)
-    goal = Goal(object_ids=np.array([rigid], np.uint16), object_pose=pose[None], name=label, tolerance=tolerance,
-                yaw_tolerance=yaw_tolerance)
-    return goal, target
+    drawn = draw_box_goal(w.particles()[w.object_id == rigid], w.tool_points(), name, seed)
+    goal = Goal(object_ids=np.array([rigid], np.uint16), object_pose=drawn.pose()[None], name=drawn.label,
+                tolerance=tolerance, yaw_tolerance=yaw_tolerance)
+    return goal, drawn.target
 
 
 def _box_setup(seed: int, goal: str | tuple[float, float, float], settle_periods: int, tolerance: float,
@@ -189,11 +180,12 @@ def latent_plan_config(settings: PlannerSettings) -> LatentPlanConfig:
     """DINO-WM's CEM with the particle planner's budget and limits: its samples, horizon, iterations,
     sampling std, per-axis ``max_step``, ``planar`` and seed; the tool kept inside both the planner's
     workspace box and the table's tool workspace."""
-    return LatentPlanConfig(horizon=settings.horizon, samples=settings.samples, iterations=settings.iterations,
-                            elites=max(2, settings.samples // 8), noise_sigma=settings.noise_sigma,
-                            max_step=settings.max_step, planar=settings.planar, seed=settings.seed,
-                            workspace_low=np.maximum(settings.workspace_low, WORKSPACE_LO),
-                            workspace_high=np.minimum(settings.workspace_high, WORKSPACE_HI))
+    m, c = settings.mppi, settings.cost
+    return LatentPlanConfig(horizon=m.horizon, samples=m.samples, iterations=m.iterations,
+                            elites=max(2, m.samples // 8), noise_sigma=m.noise_sigma,
+                            max_step=m.max_step, planar=m.planar, seed=m.seed,
+                            workspace_low=np.maximum(c.workspace_low, WORKSPACE_LO),
+                            workspace_high=np.minimum(c.workspace_high, WORKSPACE_HI))
 
 
 def run_latent_box_episode(wm, config: LatentPlanConfig, seed: int, goal: str | tuple[float, float, float] = "random",
@@ -257,10 +249,10 @@ def _drive(settings: PlannerSettings, sim: Simulator, link: SimLink, dynamics_fo
         (the controller, the planning time of each step that sent a command).
     """
     # the world stands still while the planner thinks here, so no snapshot goes stale: no wall-clock bounds
-    config = ControllerConfig(scene="closed-loop", model=settings.model, arms=tuple(sim.arms), timeout=1e9,
-                              snapshot_max_age=1e9, give_up_growth=settings.give_up_growth,
-                              give_up_steps=settings.give_up_steps)
-    ctl = Controller(config, mppi_config(settings), cost_config(settings), gated(dynamics_for(sim), settings),
+    loop = settings.loop.model_copy(update={"scene": "closed-loop", "arms": tuple(sim.arms), "timeout": 1e9,
+                                            "snapshot_max_age": 1e9, "settle_time": 0.0, "max_steps": 0})
+    ctl = Controller(loop, settings.mppi.config(len(sim.arms)), settings.cost,
+                     ContactGate.around(dynamics_for(sim), settings.contact_gate),
                      link.snapshots, link)
     ctl.set_goal(goal)
     ctl.start()
@@ -273,68 +265,6 @@ def _drive(settings: PlannerSettings, sim: Simulator, link: SimLink, dynamics_fo
         elif ctl.state == "planning":  # a step that sent nothing and did not finish: a bug, not a plan
             raise RuntimeError(f"controller sent nothing: {ctl.reason}")
     return ctl, plan_times
-
-
-#: the rope_sweeping goal: where the grains end up after a scripted sweep the planner never sees,
-#: both grippers moving together ``SWEEP_STEPS`` x ``SWEEP_STEP`` m in a straight line within
-#: ``SWEEP_SPREAD_DEG`` of the direction from the grippers' midpoint to the pile (so the goal is
-#: reachable by construction); a draw that moves the pile's centroid less than ``SWEEP_MIN_SHIFT``
-#: is replaced by the next draw (a goal the start already meets tests nothing)
-SWEEP_STEPS = 12
-SWEEP_STEP = 0.015
-SWEEP_SPREAD_DEG = 20.0
-SWEEP_MIN_SHIFT = 0.03
-SWEEP_DRAWS = 8
-SWEEP_SEED_STREAM = 2_000_003  # goal draws use SeedSequence([seed, this]): no dataset draws from it
-
-
-def _grains_goal(world, centre: np.ndarray, min_shift: float, tolerance: float,
-                 label: str) -> tuple[Goal, np.ndarray] | None:
-    """The grains of ``world`` as a goal (the Goal named ``label`` and their shift, and their (2,)
-    centroid) when their centroid lies at least ``min_shift`` from ``centre``; else None."""
-    goal = world.particles()[world.material == GRANULAR]
-    target = goal[:, :2].mean(0)
-    shift = float(np.linalg.norm(target - centre))
-    if shift < min_shift:
-        return None
-    return Goal(points=goal.astype(np.float32), name=f"{label} {shift * 100:.1f} cm)", tolerance=tolerance), target
-
-
-def sweep_goal(seed: int, tolerance: float) -> tuple[Goal, np.ndarray]:
-    """The rope_sweeping goal for world ``seed`` (see ``SWEEP_STEPS``), made in a private simulator.
-
-    Returns:
-        (the Goal as the planner gets it: the grains' target cloud; the (2,) target centroid).
-
-    Raises:
-        RuntimeError: no draw moved the pile by ``SWEEP_MIN_SHIFT``.
-    """
-    rng = np.random.default_rng([seed, SWEEP_SEED_STREAM])
-    for _ in range(SWEEP_DRAWS):
-        sim = Simulator("rope_sweeping", seed)
-        w = sim.world
-        start = w.particles()[w.material == GRANULAR]
-        mid, centre = w.tool_points()[:, :2].mean(0), start[:, :2].mean(0)
-        turn = rng.uniform(-SWEEP_SPREAD_DEG, SWEEP_SPREAD_DEG)
-        angle = math.atan2(centre[1] - mid[1], centre[0] - mid[0]) + math.radians(turn)
-        step = SWEEP_STEP * np.array([math.cos(angle), math.sin(angle), 0.0])
-        for _ in range(SWEEP_STEPS):
-            for arm in sim.arms:
-                sim.command(arm, "ee_delta", step)
-            sim.step()
-        found = _grains_goal(w, centre, SWEEP_MIN_SHIFT, tolerance,
-                             f"sweep {SWEEP_STEPS * SWEEP_STEP * 100:.0f}cm@{turn:+.0f}deg (pile")
-        if found is not None:
-            return found
-    raise RuntimeError(f"rope_sweeping seed {seed}: no sweep of {SWEEP_DRAWS} draws moved the pile "
-                       f"{SWEEP_MIN_SHIFT * 100:.0f} cm")
-
-
-def grain_errors(grains: np.ndarray, goal: torch.Tensor, target: np.ndarray) -> tuple[float, float]:
-    """How far grains (P, 3) are from a sweep goal: (centroid distance in xy to ``target`` (2,), Chamfer
-    distance to the goal cloud (K, 3)), metres."""
-    cd = float(chamfer(torch.from_numpy(np.ascontiguousarray(grains, np.float32))[None], goal[None])[0])
-    return float(np.linalg.norm(grains[:, :2].mean(0) - target)), cd
 
 
 @dataclasses.dataclass
@@ -354,61 +284,14 @@ class SweepResult:
     wall_s: float
 
 
-#: the cloth_gathering goal: where the grains end up after a scripted lift the planner never sees:
-#: the gripper (holding the cloth's edge where the world's seed grasped it) rises ``GATHER_LIFT``
-#: (a draw, m) in steps of ``GATHER_STEP``, then moves ``GATHER_MOVE`` (a draw, m) level in a
-#: direction drawn within ``GATHER_SPREAD_DEG`` of the one towards the grains' centroid, so the
-#: grains slide and gather on the lifted cloth; a draw that moves their centroid less than
-#: ``GATHER_MIN_SHIFT`` is replaced by the next draw
-GATHER_LIFT = (0.07, 0.13)
-GATHER_MOVE = (0.0, 0.05)
-GATHER_STEP = 0.012
-GATHER_SPREAD_DEG = 45.0
-GATHER_MIN_SHIFT = 0.025
-GATHER_DRAWS = 8
-GATHER_SEED_STREAM = 2_000_011
+def grain_goals() -> dict[str, Callable[[int, float], tuple[Goal, np.ndarray]]]:
+    """The tasks whose closed-loop goal is a cloud of grains made by their goal generator
+    (``TaskSpec.goal``: rope_sweeping, cloth_gathering), and that generator."""
+    return {name: spec.goal_generator() for name, spec in TASKS.items() if spec.goal is not None}
 
 
-def _straight(sim: Simulator, delta: np.ndarray, step: float) -> None:
-    """Move every arm of ``sim`` by ``delta`` (3,) in equal steps of at most ``step`` per axis."""
-    n = max(1, math.ceil(float(np.abs(delta).max()) / step - 1e-9))
-    for _ in range(n):
-        for arm in sim.arms:
-            sim.command(arm, "ee_delta", delta / n)
-        sim.step()
-
-
-def gather_goal(seed: int, tolerance: float) -> tuple[Goal, np.ndarray]:
-    """The cloth_gathering goal for world ``seed`` (see ``GATHER_LIFT``), made in a private simulator.
-
-    Returns:
-        (the Goal: the grains' target cloud; the (2,) target centroid).
-
-    Raises:
-        RuntimeError: no draw moved the grains' centroid by ``GATHER_MIN_SHIFT``.
-    """
-    rng = np.random.default_rng([seed, GATHER_SEED_STREAM])
-    for _ in range(GATHER_DRAWS):
-        sim = Simulator("cloth_gathering", seed)
-        w = sim.world
-        start = w.particles()[w.material == GRANULAR]
-        centre, tool = start[:, :2].mean(0), w.tool_points()[:, :2].mean(0)
-        lift, move = rng.uniform(*GATHER_LIFT), rng.uniform(*GATHER_MOVE)
-        turn = rng.uniform(-GATHER_SPREAD_DEG, GATHER_SPREAD_DEG)
-        angle = math.atan2(centre[1] - tool[1], centre[0] - tool[0]) + math.radians(turn)
-        _straight(sim, np.array([0.0, 0.0, lift]), GATHER_STEP)
-        _straight(sim, np.array([move * math.cos(angle), move * math.sin(angle), 0.0]), GATHER_STEP)
-        found = _grains_goal(w, centre, GATHER_MIN_SHIFT, tolerance,
-                             f"lift {lift * 100:.0f}cm, move {move * 100:.0f}cm@{turn:+.0f}deg (grains")
-        if found is not None:
-            return found
-    raise RuntimeError(f"cloth_gathering seed {seed}: no lift of {GATHER_DRAWS} draws moved the grains "
-                       f"{GATHER_MIN_SHIFT * 100:.1f} cm")
-
-
-#: the multi-material control tasks whose goal is a cloud of grains: the goal each world seed gets
-GRAIN_GOALS: dict[str, Callable[[int, float], tuple[Goal, np.ndarray]]] = {
-    "rope_sweeping": sweep_goal, "cloth_gathering": gather_goal}
+#: ``grain_goals()`` of the tasks known at import
+GRAIN_GOALS = grain_goals()
 
 
 def run_grains_episode(task: str, settings: PlannerSettings, dynamics_for: Callable[[Simulator], Any], seed: int,
@@ -423,22 +306,23 @@ def run_grains_episode(task: str, settings: PlannerSettings, dynamics_for: Calla
     box episode ends when the planner reaches its pose tolerance), after ``max_steps`` commands, or
     if the planner stops itself (the grains' Chamfer distance to the goal under ``planner_tolerance``).
     """
-    if task not in GRAIN_GOALS:
-        raise ValueError(f"no grains goal for task {task!r}; known: {', '.join(GRAIN_GOALS)}")
+    goals = grain_goals()
+    if task not in goals:
+        raise ValueError(f"no grains goal for task {task!r}; known: {', '.join(goals)}")
+    spec = get_task_spec(task)
     t0 = time.perf_counter()
     sim = Simulator(task, seed)
     link = SimLink(sim, settle_periods)
-    goal_msg, target = GRAIN_GOALS[task](seed, planner_tolerance)
+    goal_msg, target = goals[task](seed, planner_tolerance)
     goal_pts = torch.from_numpy(goal_msg.points)  # (K, 3)
 
     def errors() -> tuple[float, float]:
         return grain_errors(sim.world.particles()[sim.world.material == GRANULAR], goal_pts, target)
 
     start_err, start_cd = errors()
-    update = {"goal_materials": [GRANULAR], "arm": list(sim.arms)}
-    if task == "cloth_gathering":
-        update["planar"] = False
-    settings = settings.model_copy(update=update)
+    # the task's own planning (``TaskSpec``): the goal's materials only, in 3-D where lifting is the point
+    settings = settings.replace(goal_materials=list(spec.goal_materials), arm=list(sim.arms),
+                                planar=settings.mppi.planar and spec.planar)
     ctl, plan_times = _drive(settings, sim, link, dynamics_for, goal_msg, max_steps,
                              done=lambda: errors()[0] <= tolerance)
     err, cd = errors()
@@ -487,7 +371,7 @@ def run_area_episode(settings: PlannerSettings, dynamics_for: Callable[[Simulato
         return area.share_inside(grains), err, cd
 
     start_share, start_err, start_cd = figures()
-    settings = settings.model_copy(update={"goal_materials": [GRANULAR], "arm": list(sim.arms)})
+    settings = settings.replace(goal_materials=[GRANULAR], arm=list(sim.arms))
     ctl, plan_times = _drive(settings, sim, link, dynamics_for, goal_msg, max_steps,
                              done=lambda: figures()[0] >= AREA_SHARE)
     share, err, cd = figures()

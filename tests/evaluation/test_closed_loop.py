@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 import torch
 
-from services.planner.closed_loop import SimLink, run_box_episode
+from services.evaluation.closed_loop import SimLink, run_box_episode
 from services.planner.dynamics import Dynamics, LocalDynamics
 from services.planner.settings import PlannerSettings
 from services.sim.oracle import SimOracle
@@ -69,7 +69,7 @@ class StayPut(Dynamics):
 
 
 def test_sweep_goal_is_where_a_scripted_sweep_leaves_the_grains() -> None:
-    from services.planner.closed_loop import SWEEP_MIN_SHIFT, sweep_goal
+    from services.sim.goals import SWEEP_MIN_SHIFT, sweep_goal
     from services.sim.dataset import GRANULAR
 
     targets = []
@@ -91,7 +91,7 @@ def test_sweep_goal_is_where_a_scripted_sweep_leaves_the_grains() -> None:
 
 
 def test_sweep_episode_with_a_model_that_predicts_nothing_does_not_reach() -> None:
-    from services.planner.closed_loop import run_sweep_episode
+    from services.evaluation.closed_loop import run_sweep_episode
 
     r = run_sweep_episode(settings(), lambda sim: StayPut(), seed=3, max_steps=3)
     assert r.steps == 3 and r.planner_state == "planning" and not r.reached
@@ -100,14 +100,12 @@ def test_sweep_episode_with_a_model_that_predicts_nothing_does_not_reach() -> No
 
 
 def test_goal_materials_reach_the_cost() -> None:
-    from services.planner.service import cost_config
-
-    assert cost_config(settings()).task_materials is None
-    assert cost_config(settings(goal_materials=[2])).task_materials == (2,)
+    assert settings().cost.task_materials is None
+    assert settings(goal_materials=[2]).cost.task_materials == (2,)
 
 
 def test_gather_goal_is_where_a_scripted_lift_leaves_the_grains() -> None:
-    from services.planner.closed_loop import GATHER_MIN_SHIFT, gather_goal
+    from services.sim.goals import GATHER_MIN_SHIFT, gather_goal
     from services.sim.dataset import GRANULAR
 
     w = Simulator("cloth_gathering", seed=0).world
@@ -122,7 +120,7 @@ def test_gather_goal_is_where_a_scripted_lift_leaves_the_grains() -> None:
 
 
 def test_oracle_planner_gathers_the_grains_by_lifting_the_cloth() -> None:
-    from services.planner.closed_loop import run_grains_episode
+    from services.evaluation.closed_loop import run_grains_episode
 
     lift = PlannerSettings(samples=16, iterations=1, horizon=4, http_port=0, snapshot_max_age=5.0)
     r = run_grains_episode("cloth_gathering", lift, oracle, seed=0, max_steps=14)
