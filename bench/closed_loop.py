@@ -167,7 +167,7 @@ def goal_seeds(task: str, first: int, count: int, notes: list[str], goal: str = 
 
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--task", default="box_pushing", choices=("box_pushing", "rope_sweeping", "cloth_gathering"))
+    parser.add_argument("--task", default="box_pushing", choices=("box_pushing", *GRAIN_GOALS))
     parser.add_argument("--goals", type=int, default=10, help="goals (seeds 0..N-1) per model")
     parser.add_argument("--first-seed", type=int, default=0)
     parser.add_argument("--models", default=None,

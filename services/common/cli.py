@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 
+from services.common import keys
 from services.common.settings import ServiceSettings
 
 
@@ -93,7 +94,7 @@ def _register_recording(sub: argparse._SubParsersAction, build_parser) -> None:
         "application/msgpack, schema pf.<Message>.v1, the payload bytes as they were, the bus receive time. "
         "Stops at SIGINT/SIGTERM or after --duration and prints messages and bytes per key; a killed "
         "recorder leaves a file readable up to its last flushed chunk (at most --flush-seconds old).")
-    record.add_argument("--keys", nargs="+", default=["pf/**"], metavar="KEYEXPR",
+    record.add_argument("--keys", nargs="+", default=[keys.ALL], metavar="KEYEXPR",
                         help="key expressions to record (default pf/**)")
     record.add_argument("--out", default="recording.mcap", metavar="FILE.mcap",
                         help="output file; rotation writes FILE-0001.mcap, FILE-0002.mcap, ...")
@@ -283,7 +284,6 @@ def _bus_alive(args: argparse.Namespace) -> int:
     import sys
     import time
 
-    from services.common import keys
     from services.common.bus import Bus, default_instance
     from services.common.settings import settings_from_args
 
@@ -296,7 +296,7 @@ def _bus_alive(args: argparse.Namespace) -> int:
             host = default_instance().rsplit("-", 1)[0]
             pattern = f"{keys.ROOT}/alive/{service}/{host}-$*"  # $*: a wildcard within a chunk
         else:
-            pattern = f"{keys.ROOT}/alive/{service}/*"
+            pattern = keys.alive_of(service)
         with Bus.open(settings, "healthcheck", announce=False) as bus:
             deadline = time.monotonic() + args.wait
             while True:

@@ -52,6 +52,10 @@ def particles_truth(scene: str) -> str:
 
 
 PARTICLES_ALL = _key("particles", "**")
+#: one chunk below `pf/particles`: every scene's snapshots (and their `_truth` twins)
+PARTICLES_ANY = _key("particles", "*")
+#: every scene's ground truth (`particles_truth`)
+PARTICLES_TRUTH_ALL = _key("particles", "$*_truth")
 
 
 # --- world model ----------------------------------------------------------------------------
@@ -66,6 +70,7 @@ def worldmodel_info(model: str) -> str:
 
 
 WORLDMODEL_INFO_ALL = _key("worldmodel", "*", "info")
+WORLDMODEL_ROLLOUT_ALL = _key("worldmodel", "*", "rollout")
 
 
 # --- planner --------------------------------------------------------------------------------
@@ -77,6 +82,10 @@ def planner_goal(scene: str) -> str:
 def planner_plan(scene: str) -> str:
     """`pf/planner/<scene>/plan`: Plan, pub/sub."""
     return _key("planner", chunk(scene, "scene"), "plan")
+
+
+PLANNER_GOAL_ALL = _key("planner", "*", "goal")
+PLANNER_PLAN_ALL = _key("planner", "*", "plan")
 
 
 # --- robot ----------------------------------------------------------------------------------
@@ -103,6 +112,8 @@ def robot_release(arm: str) -> str:
 
 ROBOT_STATE_ALL = _key("robot", "*", "state")
 ROBOT_ESTOP_ALL = _key("robot", "*", "estop")
+ROBOT_COMMAND_ALL = _key("robot", "*", "command")
+ROBOT_RELEASE_ALL = _key("robot", "*", "release")
 
 
 # --- simulator ------------------------------------------------------------------------------
@@ -116,6 +127,15 @@ def sim_robot(scene: str, arm: str) -> str:
     return _key("sim", chunk(scene, "scene"), "robot", chunk(arm, "arm"))
 
 
+SIM_CONTROL_ALL = _key("sim", "*", "control")
+SIM_ROBOT_ALL = _key("sim", "*", "robot", "*")
+
+
+def sim_robot_any_scene(arm: str) -> str:
+    """`pf/sim/*/robot/<arm>`: the simulated arm ``arm`` in any scene (its bridge's access rule)."""
+    return _key("sim", "*", "robot", chunk(arm, "arm"))
+
+
 # --- service bookkeeping --------------------------------------------------------------------
 def service_stats(service: str, instance: str) -> str:
     """`pf/stats/<service>/<instance>`: Stats, pub/sub + queryable (counters and timings)."""
@@ -125,9 +145,23 @@ def service_stats(service: str, instance: str) -> str:
 STATS_ALL = _key("stats", "**")
 
 
+def stats_of(service: str) -> str:
+    """`pf/stats/<service>/*`: every instance's stats of ``service``."""
+    return _key("stats", chunk(service, "service"), "*")
+
+
 def alive(service: str, instance: str) -> str:
     """`pf/alive/<service>/<instance>`: liveliness token of every running service."""
     return _key("alive", chunk(service, "service"), chunk(instance, "instance"))
 
 
 ALIVE_ALL = _key("alive", "**")
+
+
+def alive_of(service: str) -> str:
+    """`pf/alive/<service>/*`: the liveliness tokens of every instance of ``service``."""
+    return _key("alive", chunk(service, "service"), "*")
+
+
+#: everything of the system (what `pf record` records by default)
+ALL = _key("**")

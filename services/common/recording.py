@@ -41,8 +41,8 @@ KEY_TYPES = (
     (keys.CAMERA_ALL, "StereoFrame"),
     (keys.ROBOT_STATE_ALL, "RobotState"),
     (keys.STATS_ALL, "Stats"),
-    ("pf/planner/*/goal", "Goal"),
-    ("pf/planner/*/plan", "Plan"),
+    (keys.PLANNER_GOAL_ALL, "Goal"),
+    (keys.PLANNER_PLAN_ALL, "Plan"),
 )
 
 
@@ -61,7 +61,7 @@ class RecordConfig:
         foxglove: also write the Foxglove protobuf channels.
     """
 
-    keys: list[str] = dataclasses.field(default_factory=lambda: [f"{keys.ROOT}/**"])
+    keys: list[str] = dataclasses.field(default_factory=lambda: [keys.ALL])
     out: str = "recording.mcap"
     max_bytes: int = 0
     max_seconds: float = 0.0

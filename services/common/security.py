@@ -46,38 +46,39 @@ import secrets
 from pathlib import Path
 
 from services.common import keys
+from services.common.roster import SERVICES
 
 #: the arms a credentials folder has a bridge login for (``bridge-<arm>``): every task's arms
 ARMS = ("left", "right")
 #: login names, in the order `pf credentials` lists them
-IDENTITIES = ("sim", "perception", "worldmodel", "planner", *(f"bridge-{arm}" for arm in ARMS), "operator", "viewer")
+IDENTITIES = (*(i for s in SERVICES.values() for i in dict.fromkeys(s.identity_for(arm) for arm in ARMS)),
+              "operator", "viewer")
 
 #: the identity each service logs in as when its settings name none (the bridge: ``bridge-<arm>``;
-#: any other program: operator)
-SERVICE_IDENTITY = {"sim": "sim", "perception": "perception", "worldmodel": "worldmodel", "planner": "planner"}
+#: any other program: operator), from the table of services (``services.common.roster``)
+SERVICE_IDENTITY = {s.name: s.identity for s in SERVICES.values() if "{arm}" not in s.identity}
 
 #: the stats key chunk each identity publishes under (``pf/stats/<service>/<instance>``)
-_STATS_SERVICE = {"sim": "sim", "perception": "perception", "worldmodel": "worldmodel", "planner": "planner",
-                  **{f"bridge-{arm}": "robot_bridge" for arm in ARMS}}
+_STATS_SERVICE = {s.identity_for(arm): s.name for s in SERVICES.values() for arm in ARMS}
 
-R = keys.ROOT
-PARTICLES = f"{R}/particles/*"
+#: the key patterns the rules name (``services.common.keys``: no key is spelled here)
+PARTICLES = keys.PARTICLES_ANY
 #: what readers may subscribe to: also the wildcard a tool uses (``pf/particles/**``)
-PARTICLES_READ = f"{R}/particles/**"
-TRUTH = f"{R}/particles/$*_truth"
-CAMERA = f"{R}/camera/*/stereo"
-ROBOT_COMMAND = f"{R}/robot/*/command"
-ROBOT_RELEASE = f"{R}/robot/*/release"
-ROBOT_STATE = f"{R}/robot/*/state"
-ROBOT_ESTOP = f"{R}/robot/*/estop"
-SIM_CONTROL = f"{R}/sim/*/control"
-SIM_ROBOT = f"{R}/sim/*/robot/*"
-ROLLOUT = f"{R}/worldmodel/*/rollout"
-MODEL_INFO = f"{R}/worldmodel/*/info"
-GOAL = f"{R}/planner/*/goal"
-PLAN = f"{R}/planner/*/plan"
-STATS = f"{R}/stats/**"
-ALIVE = f"{R}/alive/**"
+PARTICLES_READ = keys.PARTICLES_ALL
+TRUTH = keys.PARTICLES_TRUTH_ALL
+CAMERA = keys.CAMERA_ALL
+ROBOT_COMMAND = keys.ROBOT_COMMAND_ALL
+ROBOT_RELEASE = keys.ROBOT_RELEASE_ALL
+ROBOT_STATE = keys.ROBOT_STATE_ALL
+ROBOT_ESTOP = keys.ROBOT_ESTOP_ALL
+SIM_CONTROL = keys.SIM_CONTROL_ALL
+SIM_ROBOT = keys.SIM_ROBOT_ALL
+ROLLOUT = keys.WORLDMODEL_ROLLOUT_ALL
+MODEL_INFO = keys.WORLDMODEL_INFO_ALL
+GOAL = keys.PLANNER_GOAL_ALL
+PLAN = keys.PLANNER_PLAN_ALL
+STATS = keys.STATS_ALL
+ALIVE = keys.ALIVE_ALL
 
 #: how each verb of ``CAPABILITIES`` maps to Zenoh messages the router lets in from the identity
 #: (ingress) and out to it (egress). Declarations of interest (subscribers, queryables) go out to
@@ -102,9 +103,9 @@ def capabilities(sim_publishes_particles: bool = False) -> dict[str, dict[str, t
         "worldmodel": {"serve": (ROLLOUT, MODEL_INFO)},
         "planner": {"sub": (PARTICLES_READ, GOAL, ROBOT_STATE), "pub": (PLAN, GOAL),
                     "query": (ROLLOUT, MODEL_INFO, ROBOT_COMMAND)},
-        **{f"bridge-{arm}": {"serve": (f"{R}/robot/{arm}/command", f"{R}/robot/{arm}/release"),
-                             "pub": (f"{R}/robot/{arm}/state",), "sub": (f"{R}/robot/{arm}/estop",),
-                             "query": (f"{R}/sim/*/robot/{arm}",)} for arm in ARMS},
+        **{f"bridge-{arm}": {"serve": (keys.robot_command(arm), keys.robot_release(arm)),
+                             "pub": (keys.robot_state(arm),), "sub": (keys.robot_estop(arm),),
+                             "query": (keys.sim_robot_any_scene(arm),)} for arm in ARMS},
         "operator": {"sub": viewer_reads, "pub": (GOAL,),
                      "query": (ROBOT_COMMAND, ROBOT_RELEASE, SIM_CONTROL, ROLLOUT, MODEL_INFO, PARTICLES, STATS)},
         "viewer": {"sub": viewer_reads, "query": (PARTICLES, MODEL_INFO, STATS)},
@@ -112,7 +113,7 @@ def capabilities(sim_publishes_particles: bool = False) -> dict[str, dict[str, t
     for identity, verbs in caps.items():
         verbs["pub"] = (*verbs.get("pub", ()), ROBOT_ESTOP)
         if identity in _STATS_SERVICE:
-            own = f"{R}/stats/{_STATS_SERVICE[identity]}/*"
+            own = keys.stats_of(_STATS_SERVICE[identity])
             verbs["pub"] = (*verbs["pub"], own)
             verbs["serve"] = (*verbs.get("serve", ()), own)
     return caps
@@ -143,7 +144,7 @@ def access_control(sim_publishes_particles: bool = False) -> dict:
     rules: list[dict] = [
         {"id": "liveliness", "permission": "allow", "flows": ["ingress", "egress"], "key_exprs": [ALIVE],
          "messages": ["liveliness_token", "declare_liveliness_subscriber", "liveliness_query", "reply"]},
-        {"id": "declarations", "permission": "allow", "flows": ["egress"], "key_exprs": [f"{R}/**"],
+        {"id": "declarations", "permission": "allow", "flows": ["egress"], "key_exprs": [keys.ALL],
          "messages": ["declare_subscriber", "declare_queryable"]},
     ]
     policies: list[dict] = []
@@ -165,7 +166,8 @@ def access_control(sim_publishes_particles: bool = False) -> dict:
 def identity_for(service: str, identity: str = "", arm: str = "") -> str:
     """The login name of ``service`` (an explicit ``identity`` wins; a bridge's depends on its
     ``arm``); ValueError if unknown."""
-    name = identity or (f"bridge-{arm}" if service == "robot_bridge" else SERVICE_IDENTITY.get(service, "operator"))
+    row = SERVICES.get(service)
+    name = identity or (row.identity_for(arm) if row is not None else "operator")
     if name not in IDENTITIES:
         raise ValueError(f"identity must be one of {', '.join(IDENTITIES)}, got {name!r}")
     return name

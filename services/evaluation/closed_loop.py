@@ -33,7 +33,7 @@ import numpy as np
 import torch
 
 from services.common.geometry import PlanarPose, rigid_pose, wrap
-from services.common.messages import GRANULAR, CommandAck, Goal, ParticleSnapshot, RobotCommand
+from services.common.messages import GRANULAR, CommandAck, Goal, ParticleSnapshot, PlannerState, RobotCommand
 from services.common.tasks import TASKS, get_task_spec
 from services.planner.controller import Controller
 from services.planner.dynamics import ContactGate
@@ -232,7 +232,7 @@ def run_latent_box_episode(wm, config: LatentPlanConfig, seed: int, goal: str | 
     reached = reached or (pos_err <= tolerance and yaw_err <= yaw_tolerance_deg)
     result = EpisodeResult(seed=seed, goal=goal_msg.name, reached=reached, position_error_m=pos_err,
                            yaw_error_deg=yaw_err, start_error_m=start_error, steps=link.commands,
-                           planner_state="reached" if reached else "planning",
+                           planner_state=PlannerState.REACHED if reached else PlannerState.PLANNING,
                            plan_s=statistics.median(plan_times) if plan_times else 0.0,
                            wall_s=time.perf_counter() - t0)
     log.info("dinowm seed %d %s: %s, %.1f cm / %.1f deg after %d steps", seed, result.goal,
@@ -257,12 +257,12 @@ def _drive(settings: PlannerSettings, sim: Simulator, link: SimLink, dynamics_fo
     ctl.set_goal(goal)
     ctl.start()
     plan_times = []
-    while ctl.state == "planning" and link.commands < max_steps and not (done is not None and done()):
+    while ctl.state == PlannerState.PLANNING and link.commands < max_steps and not (done is not None and done()):
         before = link.commands
         ctl.step()
         if link.commands > before and ctl.last_plan is not None:
             plan_times.append(ctl.last_plan.compute_s)
-        elif ctl.state == "planning":  # a step that sent nothing and did not finish: a bug, not a plan
+        elif ctl.state == PlannerState.PLANNING:  # a step that sent nothing and did not finish: a bug, not a plan
             raise RuntimeError(f"controller sent nothing: {ctl.reason}")
     return ctl, plan_times
 

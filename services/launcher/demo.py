@@ -26,7 +26,7 @@ import torch
 from services.common import keys
 from services.common.bus import Latest
 from services.common.geometry import PlanarPose, rigid_pose, wrap
-from services.common.messages import GRANULAR, RIGID, ParticleSnapshot, SimControl, SimStatus
+from services.common.messages import GRANULAR, RIGID, ParticleSnapshot, PlannerState, SimControl, SimStatus
 from services.common.tasks import TASKS as TASK_SPECS
 from services.common.tasks import get_task_spec
 from services.launcher.system import SystemOptions
@@ -253,11 +253,11 @@ def run_demo(opts: DemoOptions) -> int:
                 cost = status.get("cost")
                 history.append({"t": round(time.monotonic() - t_start, 2), "step": step, "cost": cost, **errors})
                 print(f"step {step:4d}  state {status_state:<9} cost {_fmt(cost)}  {_describe(errors)}")
-            if status_state in ("reached", "failed", "stopped"):
+            if status_state in (PlannerState.REACHED, PlannerState.FAILED, PlannerState.STOPPED):
                 break
             if goal.max_steps is not None and (goal.reached(errors) or step >= goal.max_steps):
                 client.post("/stop")  # a cloud goal: the demo's verdict on the ground truth ends it
-                status_state = "reached" if goal.reached(errors) else "stopped"
+                status_state = PlannerState.REACHED if goal.reached(errors) else PlannerState.STOPPED
                 break
         # the judgement is on the ground truth once the planner stopped, a moment (up to one planning
         # step) after the last step line: shown as a line of its own, which the summary repeats

@@ -12,6 +12,7 @@ import sys
 from pathlib import Path
 
 from services.common import keys
+from services.common.roster import SERVICE_OF_COMMAND  # the service each command's process declares
 from services.common.tasks import TASKS as TASK_SPECS
 from services.common.tasks import get_task_spec
 
@@ -150,19 +151,10 @@ def service_commands(opts: SystemOptions) -> dict[str, list[str]]:
     return cmds
 
 
-#: the liveliness service name each command's process declares
-SERVICE_OF_COMMAND = {
-    "sim": "sim",
-    "perception": "perception",
-    "robot-bridge": "robot_bridge",
-    "worldmodel": "worldmodel",
-    "planner": "planner",
-}
-
 
 def alive_pattern(args: list[str]) -> str:
     """Liveliness key expression that shows the service of `args` is up."""
-    return f"{keys.ROOT}/alive/{SERVICE_OF_COMMAND[args[0]]}/*"
+    return keys.alive_of(SERVICE_OF_COMMAND[args[0]])
 
 
 def pf_argv(args: list[str]) -> list[str]:

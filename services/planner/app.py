@@ -34,7 +34,7 @@ from pydantic import BaseModel, Field
 from services.common.codec import WireError
 from services.common.geometry import pose_matrix
 from services.common.logs import FaultCounter
-from services.common.messages import Goal, ParticleSnapshot
+from services.common.messages import Goal, ParticleSnapshot, PlannerState
 from services.planner.schemas import PlannerStatus, PlanSummary, PlanView, SnapshotView
 from services.planner.settings import PlannerSettings, is_loopback
 
@@ -182,8 +182,8 @@ def metrics_text(status: PlannerStatus) -> str:
             v = "NaN" if value is None else repr(float(value))
             lines.append(f"pf_planner_{name}{labels} {v}")
 
-    states = ("idle", "planning", "holding", "reached", "failed", "stopped")
-    metric("state", "gauge", "1 for the current state", [(f'{{state="{s}"}}', float(status.state == s)) for s in states])
+    metric("state", "gauge", "1 for the current state",
+           [(f'{{state="{s.value}"}}', float(status.state == s)) for s in PlannerState])
     metric("cost", "gauge", "normalised task cost of the newest snapshot", [("", status.cost)])
     metric("best_cost", "gauge", "lowest task cost so far for this goal", [("", status.best_cost)])
     metric("error_meters", "gauge", "goal error (Chamfer or position, m)", [("", status.error_m)])

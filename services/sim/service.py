@@ -41,7 +41,7 @@ from services.common.messages import (
     SimStatus,
     StereoFrame,
 )
-from services.sim.settings import TASK_NAMES as TASKS
+from services.common.tasks import TASKS
 from services.sim.settings import SimSettings
 from services.sim.simulator import NAMED_STATES, Simulator
 from services.sim.world import CONTROL_PERIOD

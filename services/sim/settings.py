@@ -8,9 +8,11 @@ from pydantic import Field, field_validator
 
 from services.common import keys
 from services.common.settings import ServiceSettings, stats_period_field
+from services.common.tasks import TASKS as TASK_SPECS
 
-#: the task names (`services.sim.tasks.TASKS` holds the builders; a test keeps the two equal)
-TASK_NAMES = ("box_pushing", "rope", "granular", "cloth", "cloth_gathering", "rope_maneuver", "rope_sweeping")
+#: the task names known at import (``services.common.tasks.TASKS``; `services.sim.tasks.TASKS` holds their
+#: scenes); the check of ``--task`` reads the table itself, so a task registered later counts
+TASK_NAMES = tuple(TASK_SPECS)
 
 
 class SimSettings(ServiceSettings):
@@ -41,8 +43,8 @@ class SimSettings(ServiceSettings):
     @field_validator("task")
     @classmethod
     def _task(cls, value: str) -> str:
-        if value not in TASK_NAMES:
-            raise ValueError(f"task must be one of {', '.join(TASK_NAMES)}, got {value!r}")
+        if value not in TASK_SPECS:  # the table as it is now: a task registered at run time counts
+            raise ValueError(f"task must be one of {', '.join(TASK_SPECS)}, got {value!r}")
         return value
 
     @field_validator("scene", "cam")

@@ -13,10 +13,12 @@ from __future__ import annotations
 
 import dataclasses
 from collections.abc import Callable
+from typing import Any
 
 import mujoco
 import numpy as np
 
+from services.common.tasks import TaskSpec, get_task_spec, register
 from services.sim import mjcf
 from services.sim.dataset import CLOTH, GRANULAR, RIGID, ROPE
 from services.sim.policies import BimanualRopePolicy, GraspMovePolicy, PushPolicy, SweepRopePolicy
@@ -38,11 +40,11 @@ OBJ_HI = np.array([0.56, 0.12])
 
 @dataclasses.dataclass(frozen=True)
 class Task:
-    """A task: materials it contains, its scene builder and its policy factory.
+    """A task's scene: its builder and its policy factory. What else a task is (its materials, arms,
+    planning, goals) is its row in ``services.common.tasks`` (``spec``); ``register_task`` adds both.
 
     Attributes:
-        name: CLI name.
-        materials: object material codes.
+        name: CLI name (the key of its ``TaskSpec``).
         build: rng -> SceneSpec.
         policy: (spec, rng) -> policy with ``reset(world, rng)`` and ``act(world, rng)``.
         prepare: optional (world, spec, rng) -> None run after settling (per-episode transforms).
@@ -51,11 +53,19 @@ class Task:
     """
 
     name: str
-    materials: tuple[int, ...]
     build: Callable[[np.random.Generator], SceneSpec]
     policy: Callable[[SceneSpec, np.random.Generator], object]
     prepare: Callable[[World, SceneSpec, np.random.Generator], None] | None = None
     build_test: Callable[[np.random.Generator], SceneSpec] | None = None
+
+    @property
+    def spec(self) -> TaskSpec:
+        return get_task_spec(self.name)
+
+    @property
+    def materials(self) -> tuple[int, ...]:
+        """The objects' material codes (``TaskSpec.materials``)."""
+        return self.spec.materials
 
     def scene(self, rng: np.random.Generator, layout: str = "train") -> SceneSpec:
         """The scene of ``layout`` (``LAYOUTS``) drawn from ``rng``."""
@@ -344,16 +354,28 @@ def _sweep_policy(spec: SceneSpec, rng: np.random.Generator) -> SweepRopePolicy:
     return SweepRopePolicy("rope", (0, n - 1), spec.meta["length"], spec.meta["target_id"])
 
 
+#: the scenes, one per row of the task table and in its order (``services.common.tasks.TASKS``; a test keeps
+#: the two equal)
 TASKS: dict[str, Task] = {t.name: t for t in (
-    Task("box_pushing", (RIGID,), build_box_pushing, _push_policy),
-    Task("rope", (ROPE,), build_rope, _push_policy),
-    Task("granular", (GRANULAR,), build_granular, _push_policy, prepare_granular),
-    Task("cloth", (CLOTH,), build_cloth, _cloth_policy),
-    Task("cloth_gathering", (CLOTH, GRANULAR), build_cloth_gathering, _gather_policy),
-    Task("rope_maneuver", (ROPE, RIGID), build_rope_maneuver, _bimanual_policy),
-    Task("rope_sweeping", (ROPE, GRANULAR), build_rope_sweeping, _sweep_policy,
-         build_test=build_rope_sweeping_test),
+    Task("rope", build_rope, _push_policy),
+    Task("granular", build_granular, _push_policy, prepare_granular),
+    Task("cloth", build_cloth, _cloth_policy),
+    Task("box_pushing", build_box_pushing, _push_policy),
+    Task("cloth_gathering", build_cloth_gathering, _gather_policy),
+    Task("rope_maneuver", build_rope_maneuver, _bimanual_policy),
+    Task("rope_sweeping", build_rope_sweeping, _sweep_policy, build_test=build_rope_sweeping_test),
 )}
+
+
+def register_task(spec: TaskSpec, build: Callable[[np.random.Generator], SceneSpec],
+                  policy: Callable[[SceneSpec, np.random.Generator], object], **scene: Any) -> Task:
+    """Add a task in one call, at run time: its row (``services.common.tasks.register``) and its scene
+    (``Task(spec.name, build, policy, **scene)``; ``scene`` takes ``prepare`` and ``build_test``).
+    It lives in this process only (``pf datagen --workers 1``); a task that ships is added to both
+    tables instead (``docs/adding-a-task.md``)."""
+    register(spec)
+    TASKS[spec.name] = task = Task(spec.name, build, policy, **scene)
+    return task
 
 
 def get_task(name: str) -> Task:

@@ -42,8 +42,8 @@ def test_a_script_finds_the_bus_and_the_example_watches_the_particles(tmp_path):
 
 
 def readme_tool_snippet() -> str:
-    """The README's "Adding your own tool" code block, as a user copies it."""
-    text = (REPO / "README.md").read_text()
+    """The "Adding your own tool" code block of docs/security.md (the README links it), as a user copies it."""
+    text = (REPO / "docs" / "security.md").read_text()
     start = text.index("**Adding your own tool**")
     block = text[text.index("```python\n", start) + len("```python\n"):]
     block = block[:block.index("```")]

@@ -33,15 +33,17 @@ import sys
 import time
 from pathlib import Path
 
+from services.common.tasks import TASKS as TASK_SPECS
+
 log = logging.getLogger(__name__)
 
-ALL_TASKS = ("rope", "granular", "cloth", "box_pushing", "cloth_gathering", "rope_maneuver", "rope_sweeping")
+ALL_TASKS = tuple(TASK_SPECS)  # the task table (services/common/tasks.py), in the results table's order
 ALL_KINDS = ("particleformer", "particleformer-cd", "gbnd")
 # Image world models (trained on frames rendered beside the dataset); the paper's Table 1 has DINO-WM
 # on the multi-material tasks, so by default they are trained there only.
 IMAGE_KINDS = ("dinowm",)
 KNOWN_KINDS = ALL_KINDS + IMAGE_KINDS
-MULTI_MATERIAL = ("cloth_gathering", "rope_maneuver", "rope_sweeping")
+MULTI_MATERIAL = tuple(name for name, spec in TASK_SPECS.items() if spec.multi_material)
 DEFAULT_EPISODES = 100
 # box_pushing keeps the 300 episodes its shipped models (the ones `pf demo` plans with) were trained on.
 TASK_EPISODES = {"box_pushing": 300}

@@ -16,6 +16,8 @@ import json
 from collections import Counter
 from pathlib import Path
 
+from services.common.tasks import TASKS as TASK_SPECS
+
 KIND_LABELS = {
     "particleformer": "ParticleFormer",
     "particleformer-cd": "ParticleFormer w/o Hybrid (CD only)",
@@ -25,8 +27,9 @@ KIND_LABELS = {
 KIND_ORDER = ("particleformer", "particleformer-cd", "gbnd", "dinowm")
 REFERENCE_LABEL = "_no motion (reference)_"
 TABLE_METRICS = (("mse", "MSE (m²) ↓"), ("cd", "CD (m) ↓"), ("cd_hd", "CD+HD (m) ↓"))
-TASK_ORDER = ("rope", "granular", "cloth", "box_pushing", "cloth_gathering", "rope_maneuver", "rope_sweeping")
-MULTI_MATERIAL = ("cloth_gathering", "rope_maneuver", "rope_sweeping")
+#: the results table's columns: the task table's order (services/common/tasks.py), the multi-material ones marked
+TASK_ORDER = tuple(TASK_SPECS)
+MULTI_MATERIAL = tuple(name for name, spec in TASK_SPECS.items() if spec.multi_material)
 
 
 def fmt(value: float | None) -> str:
