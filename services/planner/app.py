@@ -213,7 +213,8 @@ def create_app(settings: PlannerSettings, controller: Controller, readiness: Rea
                current_object_ids: Callable[[], list[int] | None] = lambda: None,
                latest_snapshot: Callable[[], tuple[ParticleSnapshot | None, float]] = lambda: (None, math.inf)
                ) -> FastAPI:
-    """Build the planner's FastAPI app.
+    """Build the planner's FastAPI app: one router per resource (health, status, goal, control,
+    plan, page), the token on every mutating route.
 
     Args:
         settings: the planner's settings (bind address, token, names).
@@ -229,9 +230,25 @@ def create_app(settings: PlannerSettings, controller: Controller, readiness: Rea
     """
     if not is_loopback(settings.http_host) and not settings.api_token:
         raise ValueError(f"refusing to serve on {settings.http_host!r} without a token")
-    on_goal = on_goal or controller.set_goal
     token = settings.api_token
-    faults = FaultCounter(log)  # handler bugs by exception type: logged once (with the traceback), then at 10, 100, ...
+    app = FastAPI(title="ParticleFormer planner", version="1", docs_url=None, redoc_url=None,
+                  description="Closed-loop MPPI planner over a learned particle world model.")
+    add_docs(app)
+    app.mount(VIEW_ASSETS, StaticFiles(directory=str(resources.files("services.planner").joinpath("static"))),
+              name="view-assets")
+    app.add_middleware(GuardMiddleware, token=token)
+    _add_error_handlers(app, FaultCounter(log))
+    mutate = [Depends(token_check(token))]
+    for router in (_health_router(readiness), _status_router(controller, latest_snapshot),
+                   _goal_router(controller, mutate, on_goal or controller.set_goal, current_points, current_object_ids),
+                   _control_router(controller, mutate), _plan_router(controller), _page_router(settings)):
+        app.include_router(router)
+    return app
+
+
+def token_check(token: str) -> Callable[..., None]:
+    """The dependency of a mutating route: the token as ``X-PF-Token`` or ``Authorization: Bearer``
+    (401 otherwise; none needed when the planner has no token)."""
 
     def require_token(authorization: str | None = Header(None), x_pf_token: str | None = Header(None)) -> None:
         if not token:
@@ -240,13 +257,12 @@ def create_app(settings: PlannerSettings, controller: Controller, readiness: Rea
         if not hmac.compare_digest(given.encode(), token.encode()):
             raise HTTPException(status_code=401, detail="missing or wrong token")
 
-    app = FastAPI(title="ParticleFormer planner", version="1", docs_url=None, redoc_url=None,
-                  description="Closed-loop MPPI planner over a learned particle world model.")
-    add_docs(app)
-    app.mount(VIEW_ASSETS, StaticFiles(directory=str(resources.files("services.planner").joinpath("static"))),
-              name="view-assets")
-    app.add_middleware(GuardMiddleware, token=token)
-    mutate = [Depends(require_token)]
+    return require_token
+
+
+def _add_error_handlers(app: FastAPI, faults: FaultCounter) -> None:
+    """422 without the offending input; any bug a clean 500, counted by exception type (logged once
+    with the traceback, then at 10, 100, ...)."""
 
     @app.exception_handler(RequestValidationError)
     async def invalid(_request, exc: RequestValidationError) -> JSONResponse:
@@ -263,6 +279,8 @@ def create_app(settings: PlannerSettings, controller: Controller, readiness: Rea
                            + ("".join(traceback.format_exception(exc)).rstrip() if first else repr(exc)))
         return JSONResponse({"detail": f"internal error: {type(exc).__name__}"}, status_code=500)
 
+
+def _health_router(readiness: Readiness) -> APIRouter:
     health = APIRouter(tags=["health"])
 
     @health.get("/healthz", summary="liveness: the process answers")
@@ -275,6 +293,11 @@ def create_app(settings: PlannerSettings, controller: Controller, readiness: Rea
         reasons = readiness.reasons()
         return JSONResponse({"ready": not reasons, "reasons": reasons}, status_code=503 if reasons else 200)
 
+    return health
+
+
+def _status_router(controller: Controller,
+                   latest_snapshot: Callable[[], tuple[ParticleSnapshot | None, float]]) -> APIRouter:
     status = APIRouter(tags=["status"])
 
     @status.get("/status", summary="state, goal, costs, iteration, latency, rate, model, arms")
@@ -293,6 +316,12 @@ def create_app(settings: PlannerSettings, controller: Controller, readiness: Rea
     def metrics() -> PlainTextResponse:
         return PlainTextResponse(metrics_text(controller.status()), media_type="text/plain; version=0.0.4")
 
+    return status
+
+
+def _goal_router(controller: Controller, mutate: list, on_goal: Callable[[Goal], None],
+                 current_points: Callable[[], np.ndarray | None],
+                 current_object_ids: Callable[[], list[int] | None]) -> APIRouter:
     goal = APIRouter(prefix="/goal", tags=["goal"])
 
     @goal.post("", dependencies=mutate, summary="set the goal (cloud, shift of the current cloud, or pose)")
@@ -306,6 +335,10 @@ def create_app(settings: PlannerSettings, controller: Controller, readiness: Rea
             controller.start()
         return controller.status()
 
+    return goal
+
+
+def _control_router(controller: Controller, mutate: list) -> APIRouter:
     control = APIRouter(tags=["control"])
 
     @control.post("/start", dependencies=mutate, summary="start planning towards the goal")
@@ -321,6 +354,10 @@ def create_app(settings: PlannerSettings, controller: Controller, readiness: Rea
         controller.stop()
         return controller.status()
 
+    return control
+
+
+def _plan_router(controller: Controller) -> APIRouter:
     plan = APIRouter(prefix="/plan", tags=["plan"])
 
     @plan.get("", summary="the latest plan (or the one of step `iteration`): clouds, tool paths, drift",
@@ -337,7 +374,10 @@ def create_app(settings: PlannerSettings, controller: Controller, readiness: Rea
     def get_plan_history() -> list[PlanSummary]:
         return controller.plan_history()
 
+    return plan
 
+
+def _page_router(settings: PlannerSettings) -> APIRouter:
     page = APIRouter(tags=["page"])
 
     @page.get("/", response_class=HTMLResponse, include_in_schema=False)
@@ -345,9 +385,7 @@ def create_app(settings: PlannerSettings, controller: Controller, readiness: Rea
         html = resources.files("services.planner").joinpath("static/index.html").read_text()
         return HTMLResponse(html.replace("{{TITLE}}", f"planner {settings.scene} / {settings.model}"))
 
-    for router in (health, status, goal, control, plan, page):
-        app.include_router(router)
-    return app
+    return page
 
 
 class GuardMiddleware:

@@ -147,12 +147,13 @@ def test_max_steps_fails_after_that_many_commands_with_the_reason():
 def test_max_steps_is_the_same_episode_on_a_slow_machine(monkeypatch):
     """The bound counts commands, not seconds: a model 50x slower per step sends the same commands
     (the world waits for the planner), where a wall-clock timeout would have cut it short."""
-    from services.planner import controller
+    from services.planner import controller, step
 
     runs = {}
     for label, delay in (("fast", 0.001), ("slow", 0.05)):
         clock = Clock()
         monkeypatch.setattr(controller, "time", clock)
+        monkeypatch.setattr(step, "time", clock)  # the guards' clock (snapshot age, settling)
         world = DriftingWorld()
         mppi = MPPIConfig(horizon=3, num_samples=16, action_dim=3, noise_sigma=(0.01, 0.01, 1e-6),
                           action_low=(-0.015, -0.015, 0.0), action_high=(0.015, 0.015, 0.0), iterations=1, seed=3)
