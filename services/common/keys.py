@@ -79,12 +79,14 @@ def planner_goal(scene: str) -> str:
     return _key("planner", chunk(scene, "scene"), "goal")
 
 
+PLANNER_GOAL_ALL = _key("planner", "*", "goal")
+
+
 def planner_plan(scene: str) -> str:
     """`pf/planner/<scene>/plan`: Plan, pub/sub."""
     return _key("planner", chunk(scene, "scene"), "plan")
 
 
-PLANNER_GOAL_ALL = _key("planner", "*", "goal")
 PLANNER_PLAN_ALL = _key("planner", "*", "plan")
 
 

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from collections.abc import Callable
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -124,6 +125,33 @@ def _grains_goal(world, centre: np.ndarray, min_shift: float, tolerance: float,
     return Goal(points=goal.astype(np.float32), name=f"{label} {shift * 100:.1f} cm)", tolerance=tolerance), target
 
 
+def _scripted_start(task: str, seed: int) -> tuple[Simulator, np.ndarray, float]:
+    """A private simulator of ``task``'s world ``seed`` for a scripted motion: (it, the grains' (2,)
+    centroid, the direction from the tools' centroid to it, rad)."""
+    from services.sim.simulator import Simulator  # mujoco: imported when a goal is made
+
+    sim = Simulator(task, seed)
+    w = sim.world
+    centre = w.particles()[w.material == GRANULAR][:, :2].mean(0)
+    tool = w.tool_points()[:, :2].mean(0)
+    return sim, centre, math.atan2(centre[1] - tool[1], centre[0] - tool[0])
+
+
+def _scripted_goal(task: str, seed: int, stream: int, draws: int, min_shift: float, tolerance: float,
+                   motion: Callable[[Simulator, float, np.random.Generator], str]) -> tuple[Goal, np.ndarray] | None:
+    """The first of ``draws`` scripted motions (``motion(sim, heading, rng) -> label`` on a fresh world
+    ``seed``, its draws from ``SeedSequence([seed, stream])``) that moves the grains' centroid at least
+    ``min_shift``: where it leaves the grains, as a goal; None when none does."""
+    rng = np.random.default_rng([seed, stream])
+    for _ in range(draws):
+        sim, centre, heading = _scripted_start(task, seed)
+        label = motion(sim, heading, rng)
+        found = _grains_goal(sim.world, centre, min_shift, tolerance, label)
+        if found is not None:
+            return found
+    return None
+
+
 def sweep_goal(seed: int, tolerance: float) -> tuple[Goal, np.ndarray]:
     """The rope_sweeping goal for world ``seed`` (see ``SWEEP_STEPS``), made in a private simulator.
 
@@ -133,27 +161,21 @@ def sweep_goal(seed: int, tolerance: float) -> tuple[Goal, np.ndarray]:
     Raises:
         RuntimeError: no draw moved the pile by ``SWEEP_MIN_SHIFT``.
     """
-    from services.sim.simulator import Simulator  # mujoco: imported when a goal is made
-
-    rng = np.random.default_rng([seed, SWEEP_SEED_STREAM])
-    for _ in range(SWEEP_DRAWS):
-        sim = Simulator("rope_sweeping", seed)
-        w = sim.world
-        start = w.particles()[w.material == GRANULAR]
-        mid, centre = w.tool_points()[:, :2].mean(0), start[:, :2].mean(0)
+    def sweep(sim: Simulator, heading: float, rng: np.random.Generator) -> str:
         turn = rng.uniform(-SWEEP_SPREAD_DEG, SWEEP_SPREAD_DEG)
-        angle = math.atan2(centre[1] - mid[1], centre[0] - mid[0]) + math.radians(turn)
+        angle = heading + math.radians(turn)
         step = SWEEP_STEP * np.array([math.cos(angle), math.sin(angle), 0.0])
         for _ in range(SWEEP_STEPS):
             for arm in sim.arms:
                 sim.command(arm, "ee_delta", step)
             sim.step()
-        found = _grains_goal(w, centre, SWEEP_MIN_SHIFT, tolerance,
-                             f"sweep {SWEEP_STEPS * SWEEP_STEP * 100:.0f}cm@{turn:+.0f}deg (pile")
-        if found is not None:
-            return found
-    raise RuntimeError(f"rope_sweeping seed {seed}: no sweep of {SWEEP_DRAWS} draws moved the pile "
-                       f"{SWEEP_MIN_SHIFT * 100:.0f} cm")
+        return f"sweep {SWEEP_STEPS * SWEEP_STEP * 100:.0f}cm@{turn:+.0f}deg (pile"
+
+    found = _scripted_goal("rope_sweeping", seed, SWEEP_SEED_STREAM, SWEEP_DRAWS, SWEEP_MIN_SHIFT, tolerance, sweep)
+    if found is None:
+        raise RuntimeError(f"rope_sweeping seed {seed}: no sweep of {SWEEP_DRAWS} draws moved the pile "
+                           f"{SWEEP_MIN_SHIFT * 100:.0f} cm")
+    return found
 
 
 def grain_errors(grains: np.ndarray, goal: torch.Tensor, target: np.ndarray) -> tuple[float, float]:
@@ -196,22 +218,17 @@ def gather_goal(seed: int, tolerance: float) -> tuple[Goal, np.ndarray]:
     Raises:
         RuntimeError: no draw moved the grains' centroid by ``GATHER_MIN_SHIFT``.
     """
-    from services.sim.simulator import Simulator  # mujoco: imported when a goal is made
-
-    rng = np.random.default_rng([seed, GATHER_SEED_STREAM])
-    for _ in range(GATHER_DRAWS):
-        sim = Simulator("cloth_gathering", seed)
-        w = sim.world
-        start = w.particles()[w.material == GRANULAR]
-        centre, tool = start[:, :2].mean(0), w.tool_points()[:, :2].mean(0)
-        lift, move = rng.uniform(*GATHER_LIFT), rng.uniform(*GATHER_MOVE)
+    def lift(sim: Simulator, heading: float, rng: np.random.Generator) -> str:
+        up, move = rng.uniform(*GATHER_LIFT), rng.uniform(*GATHER_MOVE)
         turn = rng.uniform(-GATHER_SPREAD_DEG, GATHER_SPREAD_DEG)
-        angle = math.atan2(centre[1] - tool[1], centre[0] - tool[0]) + math.radians(turn)
-        _straight(sim, np.array([0.0, 0.0, lift]), GATHER_STEP)
+        angle = heading + math.radians(turn)
+        _straight(sim, np.array([0.0, 0.0, up]), GATHER_STEP)
         _straight(sim, np.array([move * math.cos(angle), move * math.sin(angle), 0.0]), GATHER_STEP)
-        found = _grains_goal(w, centre, GATHER_MIN_SHIFT, tolerance,
-                             f"lift {lift * 100:.0f}cm, move {move * 100:.0f}cm@{turn:+.0f}deg (grains")
-        if found is not None:
-            return found
-    raise RuntimeError(f"cloth_gathering seed {seed}: no lift of {GATHER_DRAWS} draws moved the grains "
-                       f"{GATHER_MIN_SHIFT * 100:.1f} cm")
+        return f"lift {up * 100:.0f}cm, move {move * 100:.0f}cm@{turn:+.0f}deg (grains"
+
+    found = _scripted_goal("cloth_gathering", seed, GATHER_SEED_STREAM, GATHER_DRAWS, GATHER_MIN_SHIFT, tolerance,
+                           lift)
+    if found is None:
+        raise RuntimeError(f"cloth_gathering seed {seed}: no lift of {GATHER_DRAWS} draws moved the grains "
+                           f"{GATHER_MIN_SHIFT * 100:.1f} cm")
+    return found

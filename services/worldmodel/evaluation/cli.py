@@ -8,6 +8,20 @@ from __future__ import annotations
 import argparse
 import logging
 import sys
+from collections.abc import Callable
+from pathlib import Path
+
+
+def _report(command: str, run: Callable[[], object], page: Path) -> int:
+    """Run ``run`` and print the page it wrote; a missing file or a bad value is the caller's
+    mistake: one line on stderr and exit 2, no traceback."""
+    try:
+        run()
+    except (FileNotFoundError, ValueError) as exc:
+        print(f"{command}: {exc}", file=sys.stderr)
+        return 2
+    print(page.read_text(), end="")
+    return 0
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -61,17 +75,10 @@ def _eval(args: argparse.Namespace) -> int:
     from services.worldmodel.evaluation.metrics import EvalConfig
     from services.worldmodel.evaluation.runner import run_eval
 
-    try:
-        cfg = EvalConfig(k=args.k, stride=args.stride)
-        run_eval(args.task, args.data, args.checkpoints, args.out, cfg, device=args.device,
-                 figures=not args.no_figures, progress=not args.no_progress)
-    except (FileNotFoundError, ValueError) as exc:
-        print(f"pf eval: {exc}", file=sys.stderr)
-        return 2
-    from pathlib import Path
-
-    print((Path(args.out) / "table.md").read_text(), end="")
-    return 0
+    return _report("pf eval", lambda: run_eval(args.task, args.data, args.checkpoints, args.out,
+                                               EvalConfig(k=args.k, stride=args.stride), device=args.device,
+                                               figures=not args.no_figures, progress=not args.no_progress),
+                   Path(args.out) / "table.md")
 
 
 def _overrides(items: list[str] | None, flag: str) -> dict:
@@ -96,17 +103,10 @@ def _register_seeds(ev_sub: argparse._SubParsersAction) -> None:
 
 def _seeds(args: argparse.Namespace) -> int:
     _logging()
-    from pathlib import Path
-
     from services.worldmodel.evaluation.seeds import run_seeds
 
-    try:
-        run_seeds(args.results, args.out, figures=not args.no_figures)
-    except (FileNotFoundError, ValueError) as exc:
-        print(f"pf eval seeds: {exc}", file=sys.stderr)
-        return 2
-    print((Path(args.out) / "seeds.md").read_text(), end="")
-    return 0
+    return _report("pf eval seeds", lambda: run_seeds(args.results, args.out, figures=not args.no_figures),
+                   Path(args.out) / "seeds.md")
 
 
 def _register_sweep(ev_sub: argparse._SubParsersAction) -> None:
@@ -142,7 +142,7 @@ def _sweep(args: argparse.Namespace) -> int:
     _logging()
     from services.worldmodel.evaluation.sweep import SweepConfig, run_sweep
 
-    try:
+    def run() -> None:
         train = {"epochs": args.epochs, "steps_per_epoch": args.steps_per_epoch, "batch_size": args.batch_size,
                  "k": args.k, "lr": args.lr, "max_minutes": args.max_minutes, "threads": args.threads,
                  "warmup_steps": min(50, args.epochs * args.steps_per_epoch // 10)}
@@ -151,13 +151,8 @@ def _sweep(args: argparse.Namespace) -> int:
                           particleformer=not args.no_particleformer, eval_k=args.eval_k,
                           profile_steps=args.profile_steps)
         run_sweep(args.data, args.out, cfg, device=args.device, progress=not args.no_progress)
-    except (FileNotFoundError, ValueError) as exc:
-        print(f"pf eval sweep: {exc}", file=sys.stderr)
-        return 2
-    from pathlib import Path
 
-    print((Path(args.out) / "sweep.md").read_text(), end="")
-    return 0
+    return _report("pf eval sweep", run, Path(args.out) / "sweep.md")
 
 
 def _register_all(ev_sub: argparse._SubParsersAction) -> None:
@@ -213,7 +208,5 @@ def _all(args: argparse.Namespace) -> int:
     except (ValueError, CommandFailed) as exc:
         print(f"pf eval all: {exc}", file=sys.stderr)
         return 2
-    from pathlib import Path
-
     print((Path(args.out) / "table.md").read_text(), end="")
     return 0
