@@ -14,6 +14,7 @@ width, K goal points, P goal objects, H x W image size.
 from __future__ import annotations
 
 import math
+from enum import StrEnum
 
 import numpy as np
 
@@ -108,7 +109,15 @@ class ParticleSnapshot(Message):
         return np.zeros(len(self.ee_points), dtype=np.uint8)
 
 
-RETURN_KINDS = {"final", "trajectory", "cost"}
+class RolloutReturn(StrEnum):
+    """What a rollout service sends back (``RolloutRequest.return_``)."""
+
+    TRAJECTORY = "trajectory"  # (B, H, N, 3) the particles after each step
+    FINAL = "final"  # (B, 1, N, 3) after the last step only
+    COST = "cost"  # (B,) the task cost, computed by the service against the request's goal
+
+
+RETURN_KINDS = {k.value for k in RolloutReturn}
 
 
 @message()
@@ -201,7 +210,18 @@ class Goal(Message):
             raise ValueError(f"tolerance must be positive, got {self.tolerance}")
 
 
-PLANNER_STATES = {"idle", "planning", "reached", "failed", "stopped", "holding"}
+class PlannerState(StrEnum):
+    """The planner's states (``services/planner/controller.py`` says when each is entered)."""
+
+    IDLE = "idle"
+    PLANNING = "planning"
+    HOLDING = "holding"
+    REACHED = "reached"
+    FAILED = "failed"
+    STOPPED = "stopped"
+
+
+PLANNER_STATES = {s.value for s in PlannerState}
 
 
 @message()

@@ -15,7 +15,6 @@ loopback without a token is refused when the app is created. Every request passe
 from __future__ import annotations
 
 import hmac
-import json
 import logging
 import math
 import traceback
@@ -33,9 +32,9 @@ from fastapi.staticfiles import StaticFiles
 from pydantic import BaseModel, ConfigDict, Field
 
 from services.common.codec import WireError
+from services.common.geometry import pose_matrix
 from services.common.logs import FaultCounter
-from services.common.messages import MAX_GOAL_NAME, Goal, ParticleSnapshot
-from services.planner.goals import pose_matrix
+from services.common.messages import MAX_GOAL_NAME, Goal, ParticleSnapshot, PlannerState
 from services.planner.http_guard import (  # noqa: F401 (MAX_BODY_BYTES re-exported)
     MAX_BODY_BYTES, GuardMiddleware, contract_openapi, served_hosts)
 from services.planner.schemas import PlannerStatus, PlanSummary, PlanView, SnapshotView
@@ -189,8 +188,8 @@ def metrics_text(status: PlannerStatus) -> str:
             v = "NaN" if value is None else repr(float(value))
             lines.append(f"pf_planner_{name}{labels} {v}")
 
-    states = ("idle", "planning", "holding", "reached", "failed", "stopped")
-    metric("state", "gauge", "1 for the current state", [(f'{{state="{s}"}}', float(status.state == s)) for s in states])
+    metric("state", "gauge", "1 for the current state",
+           [(f'{{state="{s.value}"}}', float(status.state == s)) for s in PlannerState])
     metric("cost", "gauge", "normalised task cost of the newest snapshot", [("", status.cost)])
     metric("best_cost", "gauge", "lowest task cost so far for this goal", [("", status.best_cost)])
     metric("error_meters", "gauge", "goal error (Chamfer or position, m)", [("", status.error_m)])
@@ -220,7 +219,8 @@ def create_app(settings: PlannerSettings, controller: Controller, readiness: Rea
                current_object_ids: Callable[[], list[int] | None] = lambda: None,
                latest_snapshot: Callable[[], tuple[ParticleSnapshot | None, float]] = lambda: (None, math.inf)
                ) -> FastAPI:
-    """Build the planner's FastAPI app.
+    """Build the planner's FastAPI app: one router per resource (health, status, goal, control,
+    plan, page), the token on every mutating route.
 
     Args:
         settings: the planner's settings (bind address, token, names).
@@ -236,9 +236,26 @@ def create_app(settings: PlannerSettings, controller: Controller, readiness: Rea
     """
     if not is_loopback(settings.http_host) and not settings.api_token:
         raise ValueError(f"refusing to serve on {settings.http_host!r} without a token")
-    on_goal = on_goal or controller.set_goal
     token = settings.api_token
-    faults = FaultCounter(log)  # handler bugs by exception type: logged once (with the traceback), then at 10, 100, ...
+    app = FastAPI(title="ParticleFormer planner", version="1", docs_url=None, redoc_url=None,
+                  description="Closed-loop MPPI planner over a learned particle world model.")
+    add_docs(app)
+    app.mount(VIEW_ASSETS, StaticFiles(directory=str(resources.files("services.planner").joinpath("static"))),
+              name="view-assets")
+    app.add_middleware(GuardMiddleware, token=token, hosts=served_hosts(settings.http_host, settings.http_allowed_hosts))
+    _add_error_handlers(app, FaultCounter(log))
+    mutate = [Depends(token_check(token))]
+    for router in (_health_router(readiness), _status_router(controller, latest_snapshot),
+                   _goal_router(controller, mutate, on_goal or controller.set_goal, current_points, current_object_ids),
+                   _control_router(controller, mutate), _plan_router(controller), _page_router(settings)):
+        app.include_router(router)
+    app.openapi = lambda: contract_openapi(app)  # every status, the guard's included (http_guard)
+    return app
+
+
+def token_check(token: str) -> Callable[..., None]:
+    """The dependency of a mutating route: the token as ``X-PF-Token`` or ``Authorization: Bearer``
+    (401 otherwise; none needed when the planner has no token)."""
 
     def require_token(authorization: str | None = Header(None), x_pf_token: str | None = Header(None)) -> None:
         if not token:
@@ -247,13 +264,12 @@ def create_app(settings: PlannerSettings, controller: Controller, readiness: Rea
         if not hmac.compare_digest(given.encode(), token.encode()):
             raise HTTPException(status_code=401, detail="missing or wrong token")
 
-    app = FastAPI(title="ParticleFormer planner", version="1", docs_url=None, redoc_url=None,
-                  description="Closed-loop MPPI planner over a learned particle world model.")
-    add_docs(app)
-    app.mount(VIEW_ASSETS, StaticFiles(directory=str(resources.files("services.planner").joinpath("static"))),
-              name="view-assets")
-    app.add_middleware(GuardMiddleware, token=token, hosts=served_hosts(settings.http_host, settings.http_allowed_hosts))
-    mutate = [Depends(require_token)]
+    return require_token
+
+
+def _add_error_handlers(app: FastAPI, faults: FaultCounter) -> None:
+    """422 without the offending input; any bug a clean 500, counted by exception type (logged once
+    with the traceback, then at 10, 100, ...)."""
 
     @app.exception_handler(RequestValidationError)
     async def invalid(_request, exc: RequestValidationError) -> JSONResponse:
@@ -270,6 +286,8 @@ def create_app(settings: PlannerSettings, controller: Controller, readiness: Rea
                            + ("".join(traceback.format_exception(exc)).rstrip() if first else repr(exc)))
         return JSONResponse({"detail": f"internal error: {type(exc).__name__}"}, status_code=500)
 
+
+def _health_router(readiness: Readiness) -> APIRouter:
     health = APIRouter(tags=["health"])
 
     @health.get("/healthz", summary="liveness: the process answers")
@@ -282,6 +300,11 @@ def create_app(settings: PlannerSettings, controller: Controller, readiness: Rea
         reasons = readiness.reasons()
         return JSONResponse({"ready": not reasons, "reasons": reasons}, status_code=503 if reasons else 200)
 
+    return health
+
+
+def _status_router(controller: Controller,
+                   latest_snapshot: Callable[[], tuple[ParticleSnapshot | None, float]]) -> APIRouter:
     status = APIRouter(tags=["status"])
 
     @status.get("/status", summary="state, goal, costs, iteration, latency, rate, model, arms")
@@ -300,6 +323,12 @@ def create_app(settings: PlannerSettings, controller: Controller, readiness: Rea
     def metrics() -> PlainTextResponse:
         return PlainTextResponse(metrics_text(controller.status()), media_type="text/plain; version=0.0.4")
 
+    return status
+
+
+def _goal_router(controller: Controller, mutate: list, on_goal: Callable[[Goal], None],
+                 current_points: Callable[[], np.ndarray | None],
+                 current_object_ids: Callable[[], list[int] | None]) -> APIRouter:
     goal = APIRouter(prefix="/goal", tags=["goal"])
 
     @goal.post("", dependencies=mutate, summary="set the goal (cloud, shift of the current cloud, or pose)")
@@ -313,6 +342,10 @@ def create_app(settings: PlannerSettings, controller: Controller, readiness: Rea
             controller.start()
         return controller.status()
 
+    return goal
+
+
+def _control_router(controller: Controller, mutate: list) -> APIRouter:
     control = APIRouter(tags=["control"])
 
     @control.post("/start", dependencies=mutate, summary="start planning towards the goal")
@@ -328,6 +361,10 @@ def create_app(settings: PlannerSettings, controller: Controller, readiness: Rea
         controller.stop()
         return controller.status()
 
+    return control
+
+
+def _plan_router(controller: Controller) -> APIRouter:
     plan = APIRouter(prefix="/plan", tags=["plan"])
 
     @plan.get("", summary="the latest plan (or the one of step `iteration`): clouds, tool paths, drift",
@@ -344,7 +381,10 @@ def create_app(settings: PlannerSettings, controller: Controller, readiness: Rea
     def get_plan_history() -> list[PlanSummary]:
         return controller.plan_history()
 
+    return plan
 
+
+def _page_router(settings: PlannerSettings) -> APIRouter:
     page = APIRouter(tags=["page"])
 
     @page.get("/", response_class=HTMLResponse, include_in_schema=False)
@@ -352,7 +392,4 @@ def create_app(settings: PlannerSettings, controller: Controller, readiness: Rea
         html = resources.files("services.planner").joinpath("static/index.html").read_text()
         return HTMLResponse(html.replace("{{TITLE}}", f"planner {settings.scene} / {settings.model}"))
 
-    for router in (health, status, goal, control, plan, page):
-        app.include_router(router)
-    app.openapi = lambda: contract_openapi(app)  # every status, the guard's included (http_guard)
-    return app
+    return page
