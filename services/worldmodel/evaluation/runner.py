@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import json
 import logging
+import os
 import time
 from pathlib import Path
 
@@ -70,7 +71,7 @@ def write_table(out: Path, results: list[dict], interaction_tasks: tuple[str, ..
             + "\n## k-step rollout (mean over steps 1..k)\n\n" + results_table(results, "rollout"))
     section = interaction_table(results if interaction_results is None else interaction_results, interaction_tasks)
     if section and interaction_results is not None:
-        sources = sorted({f"{r['task']}: `{r['data']}`" for r in interaction_results
+        sources = sorted({f"{r['task']}: `{os.path.relpath(r['data'])}`" for r in interaction_results
                           if interaction_tasks is None or r["task"] in interaction_tasks})
         section += f"\nScored on held-out evaluation sets that no model trained on ({'; '.join(sources)}).\n"
     if section:
