@@ -32,9 +32,9 @@ import torch
 
 from services.common import keys
 from services.common.bus import Bus
+from services.common.geometry import footprint_yaw
 from services.common.messages import ParticleSnapshot, SimControl, SimStatus, Stats
 from services.common.settings import ServiceSettings
-from services.planner.costs import footprint_yaw
 
 #: the object id of the box in services/perception/configs/box_pushing.yaml
 BOX_ID = 1
