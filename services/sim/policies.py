@@ -229,7 +229,7 @@ class BimanualRopePolicy:
 
 
 @dataclasses.dataclass
-class SweepRopePolicy:
+class SweepRopePolicy(BimanualRopePolicy):
     """Two grippers sweep a held rope across the table, through the grains (rope_sweeping's data).
 
     Each sweep moves the rope about along its own normal (within ``turn`` rad), towards the side of
@@ -249,10 +249,6 @@ class SweepRopePolicy:
         spread, reach, turn, twist, leash: as above.
     """
 
-    flex: str
-    ends: tuple[int, int]
-    rope_length: float
-    target_id: int
     z: tuple[float, float] = (0.005, 0.012)
     speed: tuple[float, float] = (0.017, 0.02)
     spread: tuple[float, float] = (0.88, 0.97)
@@ -260,15 +256,6 @@ class SweepRopePolicy:
     turn: float = 0.5
     twist: float = 0.1
     leash: float = 0.12
-
-    def __post_init__(self) -> None:
-        if self.rope_length <= 0:
-            raise ValueError(f"rope_length must be > 0, got {self.rope_length}")
-        self._queue: collections.deque = collections.deque()
-
-    def reset(self, world: World, rng: np.random.Generator) -> None:
-        world.grasp(0, self.flex, self.ends[0])
-        world.grasp(1, self.flex, self.ends[1])
 
     def _direction(self, pos: np.ndarray, grains: np.ndarray, rng: np.random.Generator) -> np.ndarray:
         """(3,) unit sweep direction in the table plane from tool positions (2, 3) and grains (G, 3)."""
