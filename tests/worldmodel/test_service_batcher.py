@@ -236,6 +236,9 @@ def test_problem_names_a_dead_worker_and_a_batch_that_never_ends() -> None:
         assert "computing for" in batcher.problem(stall_s=0.2)
         model.gate.set()
         results.wait(1)
+        deadline = time.monotonic() + 5.0  # the reply goes out a moment before the worker is idle
+        while batcher.problem(stall_s=0.2) is not None and time.monotonic() < deadline:
+            time.sleep(0.01)
         assert batcher.problem(stall_s=0.2) is None  # idle again
     finally:
         batcher.close()
