@@ -185,21 +185,29 @@ MAX_GOAL_NAME = 200
 
 @message()
 class Goal(Message):
-    """A target cloud, or target poses per object, with a tolerance."""
+    """A target cloud, target poses per object, or a target area on the table, with a tolerance.
+
+    ``area`` is ``(x, y, radius, share)``: a disc in the table plane (metres) that at least ``share``
+    of the goal materials' particles are to lie inside (in xy); ``points`` beside it is only what a
+    viewer draws of it.
+    """
 
     scene: str = scalar(str, "")
     name: str = scalar(str, "")
     points: np.ndarray | None = array("<f4", ("K", 3), optional=True, bound=MAX_COORD_M)
     object_ids: np.ndarray | None = array("<u2", ("P",), optional=True)
     object_pose: np.ndarray | None = array("<f8", ("P", 4, 4), optional=True, bound=MAX_COORD_M)
+    area: np.ndarray | None = array("<f8", (4,), optional=True, bound=MAX_COORD_M)
     tolerance: float = scalar(float, 0.02)  # metres (position) or cost units (cloud)
     yaw_tolerance: float = scalar(float, np.deg2rad(10.0))  # radians
 
     def _validate(self) -> None:
         if len(self.name) > MAX_GOAL_NAME:
             raise ValueError(f"name: at most {MAX_GOAL_NAME} characters, got {len(self.name)}")
-        if self.points is None and self.object_pose is None:
-            raise ValueError("a goal needs points or object_pose")
+        if self.points is None and self.object_pose is None and self.area is None:
+            raise ValueError("a goal needs points, object_pose or area")
+        if self.area is not None and (np.shape(self.area) != (4,) or not (self.area[2] > 0 and 0 < self.area[3] <= 1)):
+            raise ValueError(f"area: (x, y, radius > 0, 0 < share <= 1), got {np.asarray(self.area).tolist()}")
         if (self.object_pose is None) != (self.object_ids is None):
             raise ValueError("object_pose and object_ids come together")
         if self.points is not None and len(self.points) == 0:

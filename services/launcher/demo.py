@@ -144,7 +144,7 @@ def grains_demo_goal(opts: DemoOptions, first: ParticleSnapshot) -> DemoGoal:
 def area_demo_goal(opts: DemoOptions, first: ParticleSnapshot) -> DemoGoal:
     """rope_sweeping ``--goal area``: the paper's sweeping test (``services.sim.area``): sweep the grains
     of the test layout (the simulator's default world) into the disc drawn for world ``--seed``; the
-    planner gets the disc's even fill; judged on the share of grains inside."""
+    planner gets the disc as an area goal; judged on the share of grains inside."""
     from services.sim.area import AREA_SHARE, area_goal
 
     goal, area = area_goal(opts.system.seed, SWEEP_PLANNER_TOLERANCE)
@@ -156,7 +156,7 @@ def area_demo_goal(opts: DemoOptions, first: ParticleSnapshot) -> DemoGoal:
 
     return DemoGoal(
         label=goal.name,
-        body={"points": goal.points.tolist(), "tolerance": SWEEP_PLANNER_TOLERANCE, "name": goal.name[:120]},
+        body={"area": goal.area.tolist(), "name": goal.name[:120]},
         describe=f"sweep at least {AREA_SHARE * 100:.0f} % of the grains into the disc with the rope",
         errors=errors,
         reached=lambda e: e["inside"] >= AREA_SHARE,

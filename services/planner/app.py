@@ -79,13 +79,15 @@ class Readiness:
 #: how far from the robot's base a goal coordinate may lie (m); the reachable workspace is well inside
 MAX_GOAL_M = 5.0
 MAX_GOAL_POINTS = 65_536
+#: an area goal without a share asks for this share of the particles inside (the sweeping test's rule)
+DEFAULT_AREA_SHARE = 0.8
 #: the longest goal name (characters): a name is for people, and every /status carries it
 MAX_NAME = MAX_GOAL_NAME
 Coordinate = Annotated[float, Field(ge=-MAX_GOAL_M, le=MAX_GOAL_M, allow_inf_nan=False)]
 
 
 class GoalBody(BaseModel):
-    """A goal: a cloud (``points``), the current cloud shifted (``shift``), or an object pose.
+    """A goal: a cloud (``points``), the current cloud shifted (``shift``), an object pose, or an area (a disc).
 
     Every number must be finite and every coordinate within ``MAX_GOAL_M`` of the base (422). Strict: a value
     of another JSON type than its schema's (``"tolerance": true``, ``"0.1"``) is refused, not converted, so the
@@ -101,6 +103,9 @@ class GoalBody(BaseModel):
                                   "current snapshot)")
     pose: list[Annotated[float, Field(ge=-MAX_GOAL_M, le=MAX_GOAL_M, allow_inf_nan=False)]] | None = Field(
         None, min_length=3, max_length=3, description="x, y (m), yaw (rad)")
+    area: list[Coordinate] | None = Field(
+        None, min_length=3, max_length=4, description="x, y, radius (m) of a disc on the table, and the share of the "
+        "goal materials' particles to bring inside it (default 0.8)")
     tolerance: float | None = Field(None, gt=0, le=1.0, allow_inf_nan=False,
                                     description="metres (Chamfer distance or position error)")
     yaw_tolerance: float | None = Field(None, gt=0, le=math.pi, allow_inf_nan=False, description="radians (pose goals)")
@@ -115,10 +120,15 @@ def goal_from_body(body: GoalBody, current_points: np.ndarray | None,
     ``object_ids``: the ids in the current snapshot; a pose goal for another id is refused with
     the list of those there are (None: no snapshot to check against yet).
     """
-    given = [x is not None for x in (body.points, body.shift, body.pose)]
+    given = [x is not None for x in (body.points, body.shift, body.pose, body.area)]
     if sum(given) != 1:
-        raise ValueError("give exactly one of points, shift, pose")
+        raise ValueError("give exactly one of points, shift, pose, area")
     extra = {k: v for k, v in (("tolerance", body.tolerance), ("yaw_tolerance", body.yaw_tolerance)) if v is not None}
+    if body.area is not None:
+        x, y, radius, share = [*body.area, DEFAULT_AREA_SHARE][:4]
+        if not (radius > 0 and 0 < share <= 1):
+            raise ValueError(f"area: needs radius > 0 and 0 < share <= 1, got radius {radius}, share {share}")
+        return Goal(area=np.array([x, y, radius, share]), name=body.name, **extra)
     if body.points is not None:
         pts = np.asarray(body.points, dtype=np.float32)
         if pts.ndim != 2 or pts.shape[1] != 3 or len(pts) == 0 or not np.isfinite(pts).all():

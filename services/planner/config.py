@@ -70,7 +70,7 @@ class CostConfig(_Section):
     """Weights and scales of the planning cost (``costs.py``; the terms are explained there).
 
     ``pos_scale``, ``yaw_scale``, ``yaw_symmetry`` and ``square_tolerance`` are the pose goals'
-    (``goal_kinds.PoseGoal``); ``contact_*``, ``reapproach*`` and ``turn_*`` the pushing
+    (``goal_kinds.PoseGoal``), ``area_margin`` the area goals' (``goal_kinds.AreaGoal``); ``contact_*``, ``reapproach*`` and ``turn_*`` the pushing
     heuristics' (``pushing.Pushing``).
     """
 
@@ -91,6 +91,8 @@ class CostConfig(_Section):
     pos_scale: float = internal(0.05, "position error (m) that costs 1 (pose goals)", gt=0)
     yaw_scale: float = internal(math.radians(30.0), "yaw error (rad) that costs 1 (pose goals)", gt=0)
     yaw_symmetry: float = internal(math.pi, "yaw period of the object's shape (rad); pi for a box", gt=0)
+    area_margin: float = internal(0.02, "an area goal's task term counts particles beyond a disc this much smaller "
+                                  "than the target (m; see goal_kinds.AreaGoal)", ge=0)
     square_tolerance: float = internal(
         0.08, "a pose goal's object whose footprint sides (as observed when the goal is set) differ by less than "
         "this fraction of the longer one is square: its yaw period becomes pi/2", ge=0)

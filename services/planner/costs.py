@@ -4,7 +4,7 @@ The total cost of a sample is
 
     c = task + w_ws * workspace + w_pen * penetration + w_act * action + w_con * contact
 
-The task term is the goal's (``goal_kinds``: a goal cloud, or an object's goal pose); so is the
+The task term is the goal's (``goal_kinds``: a goal cloud, an object's goal pose, or an area); so is the
 shaping term ``contact`` (pose goals: the pushing heuristics of ``pushing.py``; cloud goals: 0).
 
 With ``pf planner --rollout-return cost`` the rollout service computes the cloud task term
@@ -59,7 +59,8 @@ class PlanningCost:
         config: a ``CostConfig``.
         goal_points: (K, 3) goal cloud, or None with ``goal_pose``.
         goal_pose: (object_id, (4, 4) pose) of the object to bring to a pose.
-        reference: state the cloud task cost is normalised against (required for a cloud goal).
+        goal_area: (x, y, radius, share) of a disc to bring a share of the particles into.
+        reference: state the cloud and area task costs are normalised against (required for both).
     """
 
     def __init__(
@@ -68,10 +69,11 @@ class PlanningCost:
         *,
         goal_points: torch.Tensor | None = None,
         goal_pose: tuple[int, torch.Tensor] | None = None,
+        goal_area: torch.Tensor | None = None,
         reference: PlanState | None = None,
     ) -> None:
         self.config = c = config
-        self.goal: GoalKind = make_goal(config, goal_points, goal_pose, reference)
+        self.goal: GoalKind = make_goal(config, goal_points, goal_pose, reference, goal_area)
         self._low = torch.tensor(c.workspace_low, dtype=torch.float32)
         self._high = torch.tensor(c.workspace_high, dtype=torch.float32)
         self._no_pass = torch.tensor(list(c.no_pass_materials), dtype=torch.uint8)
@@ -169,7 +171,9 @@ class PlanningCost:
 
 
 def goal_cost(config: CostConfig, goal, reference: PlanState) -> PlanningCost:
-    """Build the cost for a decoded ``Goal`` message (cloud, else the first object's pose)."""
+    """Build the cost for a decoded ``Goal`` message (an area, else a cloud, else the first object's pose)."""
+    if goal.area is not None:
+        return PlanningCost(config, goal_area=torch.tensor(goal.area, dtype=torch.float32), reference=reference)
     if goal.points is not None:
         return PlanningCost(config, goal_points=torch.tensor(goal.points, dtype=torch.float32), reference=reference)
     return PlanningCost(

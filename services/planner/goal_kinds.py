@@ -9,6 +9,12 @@ class here and one more branch in ``make_goal``.
   two are averaged: ``task = (CD / CD_ref + HD / HD_ref) / 2``. So the task cost is unitless,
   1.0 means "no better than when we started", 0 means "on the goal", and CD and HD weigh the same
   whatever the scene's scale. The reach test uses the raw Chamfer distance in metres. No shaping.
+- **Area goal** (the paper's sweeping test): bring a share of the particles (those of
+  ``task_materials``, or all) inside a disc on the table. ``task`` is the particles' mean distance
+  (xy) outside a disc ``area_margin`` smaller than the target, divided by that at the reference
+  state: 1.0 is "no better than the start", 0 "all well inside"; particles already inside cost
+  nothing, so the plan pushes the stragglers and is not asked to spread a pile over the disc as a
+  filled goal cloud's Chamfer would. Reached: the share inside the disc itself.
 - **Pose goal** (rigid task): the object's planar pose (centroid x, y and yaw) is read from its
   particles. The yaw of the current cloud is that of its footprint (``footprint_yaw``); the
   predicted yaw is that plus the rotation (2-D Kabsch) from the current to the predicted
@@ -121,6 +127,66 @@ class CloudGoal:
         return None
 
 
+class AreaGoal:
+    """Bring at least ``share`` of the particles (those of ``task_materials``, or all) inside a disc.
+
+    Args:
+        config: the cost's ``CostConfig`` (``area_margin``: how far inside the rim the task term
+            stops counting, m).
+        area: (x, y, radius, share): the disc in the table plane (m) and the share to bring inside.
+        reference: the state the task term is normalised against (the cloud when the goal was set).
+    """
+
+    def __init__(self, config: CostConfig, area: torch.Tensor, reference: PlanState | None) -> None:
+        if reference is None:
+            raise ValueError("an area goal needs the reference state it is normalised against")
+        area = torch.as_tensor(area, dtype=torch.float32)
+        self.config = config
+        self.centre, self.radius, self.share = area[:2], float(area[2]), float(area[3])
+        self.inner = max(self.radius - config.area_margin, 0.0)
+        self.ref = float(self.outside(reference, reference.points[None])[0].clamp(min=1e-4))
+
+    def _mask(self, state: PlanState) -> torch.Tensor:
+        if self.config.task_materials is None:
+            return torch.ones_like(state.material, dtype=torch.bool)
+        codes = torch.tensor(list(self.config.task_materials), dtype=torch.uint8, device=state.material.device)
+        return torch.isin(state.material, codes)
+
+    def _radii(self, state: PlanState, clouds: torch.Tensor) -> torch.Tensor:
+        """Distance (xy, m) of each goal particle from the disc's centre. (B, n)"""
+        return torch.linalg.norm(clouds[:, self._mask(state), :2] - self.centre.to(clouds.device), dim=-1)
+
+    def outside(self, state: PlanState, clouds: torch.Tensor) -> torch.Tensor:
+        """Mean distance (m) of the goal particles outside the inner disc, (B,) for (B, N, 3) clouds."""
+        return torch.relu(self._radii(state, clouds) - self.inner).mean(dim=-1)
+
+    def task(self, state: PlanState, final: torch.Tensor) -> torch.Tensor:
+        return self.outside(state, final) / self.ref
+
+    def reached(self, state: PlanState, tolerance: float, yaw_tolerance: float) -> tuple[bool, float]:
+        """The share inside the disc >= ``share``; the error is the share still outside."""
+        inside = float((self._radii(state, state.points[None])[0] <= self.radius).float().mean())
+        return inside >= self.share, 1.0 - inside
+
+    def goal_cloud(self, state: PlanState) -> torch.Tensor:
+        """(n, 3) the disc filled evenly (a sunflower pattern) at the goal particles' mean height."""
+        n = int(self._mask(state).sum().clamp(min=1))
+        i = torch.arange(n, dtype=torch.float32) + 0.5
+        r, theta = self.radius * torch.sqrt(i / n), i * math.pi * (3.0 - math.sqrt(5.0))
+        z = state.points[self._mask(state), 2].mean() if n else torch.tensor(0.0)
+        return torch.stack([self.centre[0] + r * torch.cos(theta), self.centre[1] + r * torch.sin(theta),
+                            z.expand(n)], dim=1)
+
+    def remote_task(self) -> None:
+        return None  # the rollout service computes cloud distances only
+
+    def contact(self, state: PlanState, tool: torch.Tensor, final: torch.Tensor) -> torch.Tensor:
+        return tool.new_zeros(tool.shape[0])
+
+    def proposals(self, state: PlanState, horizon: int, max_step: float, clearance: float) -> None:
+        return None
+
+
 class PoseGoal:
     """Bring one object to a planar pose.
 
@@ -188,10 +254,13 @@ class PoseGoal:
 
 
 def make_goal(config: CostConfig, goal_points: torch.Tensor | None, goal_pose: tuple[int, torch.Tensor] | None,
-              reference: PlanState | None) -> GoalKind:
-    """The goal kind for exactly one of a goal cloud and an (object id, (4, 4) pose)."""
-    if (goal_points is None) == (goal_pose is None):
-        raise ValueError("PlanningCost needs exactly one of goal_points and goal_pose")
+              reference: PlanState | None, goal_area: torch.Tensor | None = None) -> GoalKind:
+    """The goal kind for exactly one of a goal cloud, an (object id, (4, 4) pose) and an area
+    (x, y, radius, share)."""
+    if sum(g is not None for g in (goal_points, goal_pose, goal_area)) != 1:
+        raise ValueError("PlanningCost needs exactly one of goal_points, goal_pose and goal_area")
+    if goal_area is not None:
+        return AreaGoal(config, goal_area, reference)
     if goal_points is not None:
         return CloudGoal(config, goal_points, reference)
     return PoseGoal(config, int(goal_pose[0]), goal_pose[1], reference)

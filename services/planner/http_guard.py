@@ -163,7 +163,7 @@ async def _reply(send, status: int, detail: str) -> None:
 #
 # ``/openapi.json`` is what a client may rely on: every status a route answers is in its ``responses``
 # with the shape of its body, the guard's refusals included, and a goal's "exactly one of points, shift,
-# pose" rule is in the goal's schema. ``contract_openapi(app)`` adds to what FastAPI derives from the
+# pose, area" rule is in the goal's schema. ``contract_openapi(app)`` adds to what FastAPI derives from the
 # routes' signatures; tests/planner/test_openapi_contract.py sends requests generated from the document
 # and checks every answer against it.
 
@@ -175,7 +175,7 @@ VALIDATION_ITEM = {"type": "object", "required": ["loc", "msg", "type"], "additi
                    "properties": {"loc": {"type": "array", "items": {"type": "string"}}, "msg": {"type": "string"},
                                   "type": {"type": "string"}}, "title": "ValidationError"}
 #: a 422's body: the schema's reasons (a list), or one sentence when the body is well formed but the goal
-#: cannot be taken (exactly one of points, shift, pose; no snapshot to shift; an object not in the snapshot)
+#: cannot be taken (exactly one of points, shift, pose, area; no snapshot to shift; an object not in the snapshot)
 UNPROCESSABLE_SCHEMA = {"type": "object", "required": ["detail"], "title": "HTTPValidationError",
                         "properties": {"detail": {"oneOf": [
                             {"type": "array", "items": {"$ref": "#/components/schemas/ValidationError"}},
@@ -194,12 +194,13 @@ ROUTE_RESPONSES: dict[tuple[str, str], dict[str, tuple[str, dict]]] = {
                                 "(one sentence: no snapshot to shift, an object not in the snapshot)",
                                 UNPROCESSABLE_SCHEMA)},
 }
-#: a goal gives exactly one of points, shift, pose (a pose with its object_id); null counts as not given
+#: a goal gives exactly one of points, shift, pose (a pose with its object_id), area; null counts as not given
 GOAL_ONE_OF = [
     {"required": ["points"], "properties": {"points": {"type": "array"}}, "title": "cloud goal"},
     {"required": ["shift"], "properties": {"shift": {"type": "array"}}, "title": "shifted cloud goal"},
     {"required": ["pose", "object_id"], "properties": {"pose": {"type": "array"}, "object_id": {"type": "integer"}},
      "title": "pose goal"},
+    {"required": ["area"], "properties": {"area": {"type": "array"}}, "title": "area goal"},
 ]
 
 

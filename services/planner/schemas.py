@@ -31,7 +31,8 @@ PlannerState = Literal[tuple(s.value for s in _States)]
 class GoalSummary(BaseModel):
     """The current goal, without its cloud (``/plan`` carries that)."""
 
-    kind: Literal["cloud", "pose"] = Field(description="a target cloud, or a target object pose")
+    kind: Literal["cloud", "pose", "area"] = Field(description="a target cloud, a target object pose, or a target "
+                                                   "area (a disc)")
     name: str
     tolerance: float = Field(description="metres (Chamfer distance or position error)")
     yaw_tolerance: float = Field(description="radians (pose goals)")
@@ -147,7 +148,8 @@ def goal_summary(goal: Goal | None) -> GoalSummary | None:
     """The goal as ``/status`` names it (None: no goal)."""
     if goal is None:
         return None
-    return GoalSummary(kind="cloud" if goal.points is not None else "pose", name=goal.name, tolerance=goal.tolerance,
+    kind = "area" if goal.area is not None else "cloud" if goal.points is not None else "pose"
+    return GoalSummary(kind=kind, name=goal.name, tolerance=goal.tolerance,
                        yaw_tolerance=goal.yaw_tolerance, points=None if goal.points is None else len(goal.points))
 
 

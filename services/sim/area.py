@@ -20,9 +20,12 @@ layout puts the rope among the grains):
   has 29-45 % inside (seeds 0-9, 100-109), and a sweep must carry the band of grains the rope pushes
   8 cm on without spilling it past the disc's sides.
 
-The planner gets the area as a cloud goal (``Goal.points``): the disc filled evenly (a sunflower
-pattern) with as many points as there are grains, at the grains' height; its Chamfer term then
-pulls the grains inside and spreads them over the disc. The judge is the share inside.
+The planner gets the area itself (``Goal.area``: centre, radius and the share to reach;
+``services.planner.goal_kinds.AreaGoal``): its task term is the grains' mean distance outside a disc
+2 cm smaller, so the plan pushes the grains still outside and leaves those inside where they are.
+(Until this issue's second round it got the disc filled evenly as a goal cloud, whose Chamfer term
+also asked the sweep to spread the pile over the whole disc; ``Goal.points`` still carries that
+fill, for the live view.) The judge is the share inside.
 
 The values were chosen on world seeds 0-9 (``python bench/closed_loop.py --task rope_sweeping --goal
 area --first-seed 0``); the reported rows use seeds 100-109.
@@ -112,6 +115,7 @@ def area_goal(seed: int, tolerance: float) -> tuple[Goal, Area]:
         if start < AREA_MAX_START_SHARE and area.within(COMMAND_LO, COMMAND_HI):
             z = float(grains[:, 2].mean())
             name = f"{area.label()}, {start * 100:.0f} % inside at the start"
-            return Goal(points=area.fill(len(grains), z), name=name, tolerance=tolerance), area
+            return Goal(area=np.array([*area.centre, area.radius, AREA_SHARE]), points=area.fill(len(grains), z),
+                        name=name, tolerance=tolerance), area
     raise RuntimeError(f"rope_sweeping seed {seed}: no area of {AREA_DRAWS} draws lies within the grippers' "
                        f"reach with less than {AREA_MAX_START_SHARE * 100:.0f} % of the grains inside")

@@ -168,8 +168,16 @@ def test_cross_field_rules():
         m.RolloutRequest(state=snap, actions=np.zeros((2, 3, 3), np.float32), return_="cost")
     with pytest.raises(WireError, match="length"):
         m.RobotCommand(kind="joints", value=np.zeros(3))
-    with pytest.raises(WireError, match="needs points or object_pose"):
+    with pytest.raises(WireError, match="needs points, object_pose or area"):
         m.Goal()
+    with pytest.raises(WireError, match="radius > 0"):
+        m.Goal(area=np.array([0.1, 0.0, 0.0, 0.8]))
+    with pytest.raises(WireError, match="share <= 1"):
+        m.Goal(area=np.array([0.1, 0.0, 0.1, 1.2]))
+    with pytest.raises(WireError, match="area: "):
+        m.Goal(area=np.array([0.1, 0.0, 0.1]))
+    goal = m.Goal.decode(m.Goal(area=np.array([0.1, -0.2, 0.1, 0.8])).encode())
+    assert goal.area.tolist() == [0.1, -0.2, 0.1, 0.8] and goal.points is None
     # encode also checks shapes agree across fields
     bad = samples.snapshot(n=10)
     bad.material = np.ones(9, np.uint8)

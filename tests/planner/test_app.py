@@ -89,6 +89,11 @@ def test_goal_start_plan_stop_and_metrics() -> None:
     assert client.post("/stop").json()["state"] == "stopped" and world.stops == 1
     pose = client.post("/goal", json={"object_id": 0, "pose": [0.1, 0.0, 0.3], "start": True})
     assert pose.status_code == 200 and pose.json()["goal"]["kind"] == "pose" and pose.json()["state"] == "planning"
+    area = client.post("/goal", json={"area": [0.1, 0.0, 0.05], "start": True})
+    assert area.status_code == 200 and area.json()["goal"]["kind"] == "area" and area.json()["state"] == "planning"
+    assert ctl.goal.area.tolist() == [0.1, 0.0, 0.05, 0.8]  # the share defaults to the sweeping test's
+    ctl.step()
+    assert len(client.get("/plan").json()["goal"]) == 25  # the disc drawn with as many points as particles
 
 
 def test_openapi_and_the_live_page() -> None:
@@ -214,6 +219,10 @@ def test_bad_goals_get_422_with_a_reason_and_never_500() -> None:
         {"points": [[50.0, 0.0, 0.0]]},  # 50 m from the robot
         {"points": []},
         {"shift": [0.01, 0, 0], "tolerance": float("inf")},
+        {"area": [0.1, 0.0, -0.05]},  # a negative radius
+        {"area": [0.1, 0.0, 0.05, 1.5]},  # a share over 1
+        {"area": [0.1, 0.0]},
+        {"area": [0.1, 0.0, 0.05], "shift": [0.01, 0, 0]},
     ]
     for body in bad:
         r = client.post("/goal", content=json.dumps(body), headers={"content-type": "application/json"})

@@ -310,3 +310,36 @@ def test_a_turn_is_what_is_left_once_the_yaw_error_outweighs_the_position_error(
     assert far.goal.push.turn_push(state) is None and far.goal.push.turn_paths(state, torch.tensor([0.2, 0.0]), 0.005, 0.01) == []
     full = float(far.task(state, shifted)[0] - far.task(state, pts[None])[0])
     assert full == pytest.approx(-0.01 / 0.05, rel=1e-2)
+
+
+def test_area_task_counts_only_what_lies_outside_and_is_reached_by_the_share_inside() -> None:
+    """An area goal (x, y, radius, share): 1 at the reference, 0 once every particle is well inside the disc,
+    the same whether the particles inside are piled or spread, and reached by the share inside."""
+    ring = torch.tensor([[0.3 * math.cos(a), 0.3 * math.sin(a), 0.01] for a in torch.linspace(0, 6.0, 40)])
+    start = make_state(ring)  # every particle 30 cm from the centre
+    area = torch.tensor([0.0, 0.0, 0.10, 0.8])
+    cost = PlanningCost(toy_cost(), goal_area=area, reference=start)
+    piled = torch.zeros_like(ring) + torch.tensor([0.0, 0.0, 0.01])
+    spread = ring * torch.tensor([0.2, 0.2, 1.0])  # 6 cm out: inside, 4 cm from the rim, beyond the 2 cm margin
+    halfway = ring * torch.tensor([0.5, 0.5, 1.0])
+    zero = torch.zeros(4, 4, 3)
+    task = cost.terms(start, zero, torch.stack([ring, piled, spread, halfway])[:, None])["task"]
+    assert task[0] == pytest.approx(1.0, abs=1e-5)
+    assert task[1] == pytest.approx(0.0, abs=1e-6) and task[2] == pytest.approx(0.0, abs=1e-6)
+    assert task[3] == pytest.approx((0.15 - 0.08) / (0.3 - 0.08), abs=1e-4)
+    assert cost.reached(make_state(spread), 0.005, 0.1) == (True, pytest.approx(0.0))
+    some = ring.clone()
+    some[:30] *= torch.tensor([0.2, 0.2, 1.0])  # 75 % inside: below the share
+    reached, outside = cost.reached(make_state(some), 0.005, 0.1)
+    assert not reached and outside == pytest.approx(0.25)
+    assert cost.goal_cloud(start).shape == (40, 3)
+    assert torch.linalg.norm(cost.goal_cloud(start)[:, :2], dim=1).max() <= 0.10 + 1e-6
+    assert cost.remote_task() is None
+
+
+def test_area_task_materials_restrict_the_counted_particles() -> None:
+    pts = torch.cat([torch.full((10, 3), 0.4), torch.zeros(10, 3)])
+    state = make_state(pts)
+    state.material[10:] = 2
+    cost = PlanningCost(toy_cost(task_materials=(2,)), goal_area=torch.tensor([0.0, 0.0, 0.1, 1.0]), reference=state)
+    assert cost.reached(state, 0.005, 0.1)[0]  # the material-1 particles far away do not count

@@ -154,7 +154,7 @@ def test_the_document_names_every_status_and_the_goal_rule(api):
         if method == "post":
             assert {"401", "403", "415"} <= set(op["responses"]), path
     goal = spec["components"]["schemas"]["GoalBody"]
-    assert [b["required"] for b in goal["oneOf"]] == [["points"], ["shift"], ["pose", "object_id"]]
+    assert [b["required"] for b in goal["oneOf"]] == [["points"], ["shift"], ["pose", "object_id"], ["area"]]
     one = validator(spec, {"$ref": "#/components/schemas/GoalBody"})
     assert one.is_valid({"shift": [0.01, 0, 0]}) and one.is_valid({"points": None, "shift": [0, 0, 0]})
     assert not one.is_valid({"shift": [0.01, 0, 0], "points": [[0, 0, 0]]}) and not one.is_valid({})
