@@ -167,3 +167,36 @@ def alive_of(service: str) -> str:
 
 #: everything of the system (what `pf record` records by default)
 ALL = _key("**")
+
+
+# --- ROS 2, through zenoh-bridge-ros2dds ------------------------------------------------------
+#: where ROS 2 traffic goes on the bus, apart from pf's own msgpack keys: the namespace a bridge runs
+#: with (`zenoh-bridge-ros2dds -n /ros`) to show `ros/<topic>` as the ROS topic `/<topic>`
+ROS_NAMESPACE = "ros"
+_ROS_NAME = re.compile(r"[A-Za-z][A-Za-z0-9_]*(/[A-Za-z][A-Za-z0-9_]*)*")
+
+
+def ros_key(topic: str, namespace: str = ROS_NAMESPACE) -> str:
+    """The key zenoh-bridge-ros2dds routes the ROS 2 topic ``topic`` on, the bridge run with ``namespace``:
+    `/a/b` -> `<namespace>/a/b` (`a/b` with no namespace; the bridge adds its namespace to every topic it
+    routes, absolute ones too).
+
+    Raises:
+        InvalidKey: ``topic`` is not an absolute ROS 2 topic name (`/` then tokens of letters, digits and
+            `_`, each starting with a letter), ``namespace`` not such tokens (a leading `/` is dropped, as
+            in the bridge's `-n /ros`), or the key falls under `pf/**`: every payload there is a pf
+            msgpack message (SPEC section 4), and the tools subscribed to `pf/particles/**` would get
+            CDR bytes where they decode snapshots.
+    """
+    if not (isinstance(topic, str) and topic.startswith("/") and _ROS_NAME.fullmatch(topic[1:])):
+        raise InvalidKey(f"a ROS 2 topic is absolute, like /pf/particles (tokens of letters, digits and _, "
+                         f"each starting with a letter), got {topic!r}")
+    ns = namespace.strip("/") if isinstance(namespace, str) else namespace
+    if ns and not _ROS_NAME.fullmatch(ns):
+        raise InvalidKey(f"a ROS 2 namespace is tokens of letters, digits and _ (like ros or /ros), got {namespace!r}")
+    key = f"{ns}/{topic[1:]}" if ns else topic[1:]
+    if key == ROOT or key.startswith(ROOT + "/"):
+        raise InvalidKey(f"the ROS 2 topic {topic!r} with namespace {namespace!r} maps to the key {key!r}, inside "
+                         f"{ROOT}/**, where every payload is a pf message; give the namespace the bridge runs with "
+                         f"(default {ROS_NAMESPACE!r}: `zenoh-bridge-ros2dds -n /{ROS_NAMESPACE}`) or a topic outside /{ROOT}")
+    return key

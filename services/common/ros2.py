@@ -1,12 +1,13 @@
 """Particle snapshots as ROS 2 `sensor_msgs/msg/PointCloud2` in CDR, on a key that zenoh-bridge-ros2dds
 maps to a ROS topic, so RViz shows them.
 
-zenoh-bridge-ros2dds routes the ROS 2 topic `/a/b` to the Zenoh key `a/b` (the bridge's own `namespace`
-setting, if any, is added by the bridge) and carries the message as its CDR bytes: the 4-byte
-encapsulation header (`00 01 00 00`: CDR, little-endian) and the fields in order, each aligned to its own
-size from the end of the header. `ros_key` maps a topic to its key; `pointcloud2_cdr` writes the bytes by
-hand from the message definition (a few dozen lines, no ROS install needed); the tests decode them with
-`rosbags`, an independent implementation.
+zenoh-bridge-ros2dds routes the ROS 2 topic `/a/b` to the Zenoh key `a/b`, with the bridge's namespace
+in front when it runs with one (`-n /ros`: `ros/a/b`), and carries the message as its CDR bytes: the
+4-byte encapsulation header (`00 01 00 00`: CDR, little-endian) and the fields in order, each aligned to
+its own size from the end of the header. `keys.ros_key` maps a topic to its key (under `ros/` by default,
+apart from pf's own msgpack keys); `pointcloud2_cdr` writes the bytes by hand from the message definition
+(a few dozen lines, no ROS install needed); the tests decode them with `rosbags`, an independent
+implementation.
 
 The cloud has one point per particle, `POINT_STEP` bytes each: x, y, z (FLOAT32), material (UINT8),
 object_id (UINT16), and rgb (FLOAT32 holding 0x00RRGGBB, RViz's convention) coloured by material, in the
@@ -15,12 +16,13 @@ object_id (UINT16), and rgb (FLOAT32 holding 0x00RRGGBB, RViz's convention) colo
 
 from __future__ import annotations
 
-import re
 import struct
 
 import numpy as np
+from pydantic import BaseModel, Field, model_validator
 
 from services.common.foxglove_channels import FRAME, MATERIAL_RGBA, UNKNOWN_RGBA
+from services.common.keys import ROS_NAMESPACE, ros_key
 from services.common.messages import ParticleSnapshot
 
 ROS_TYPE = "sensor_msgs/msg/PointCloud2"
@@ -32,22 +34,6 @@ POINT_DTYPE = np.dtype([("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("material", "
 POINT_STEP = POINT_DTYPE.itemsize  # 20
 FIELDS = (("x", 0, FLOAT32), ("y", 4, FLOAT32), ("z", 8, FLOAT32), ("material", 12, UINT8),
           ("object_id", 14, UINT16), ("rgb", 16, FLOAT32))
-_TOPIC = re.compile(r"/[A-Za-z][A-Za-z0-9_]*(/[A-Za-z][A-Za-z0-9_]*)*")
-
-
-def ros_key(topic: str) -> str:
-    """The Zenoh key zenoh-bridge-ros2dds uses for the ROS 2 topic ``topic`` (`/pf/particles` -> `pf/particles`).
-
-    Raises:
-        ValueError: not an absolute ROS 2 topic name (`/` then tokens of letters, digits and `_`, each
-            starting with a letter).
-    """
-    if not _TOPIC.fullmatch(topic):
-        raise ValueError(f"a ROS 2 topic is absolute, like /pf/particles (tokens of letters, digits and _, "
-                         f"each starting with a letter), got {topic!r}")
-    return topic[1:]
-
-
 class _Cdr:
     """A little-endian CDR writer: each primitive aligned to its size from the end of the header."""
 
@@ -107,13 +93,30 @@ def pointcloud2_cdr(snap: ParticleSnapshot, frame_id: str = FRAME) -> bytes:
     return bytes(w.buf)
 
 
+class RosCloudSettings(BaseModel):
+    """The `--ros-topic` / `--ros-namespace` settings of a service that publishes snapshots (sim,
+    perception); checked at start (`keys.ros_key`)."""
+
+    ros_topic: str = Field("", description="also publish each snapshot as a ROS 2 sensor_msgs/msg/PointCloud2 (CDR) "
+                           "on the key zenoh-bridge-ros2dds maps to this ROS topic, e.g. /pf/particles "
+                           "(empty: off; docs/interop.md)")
+    ros_namespace: str = Field(ROS_NAMESPACE, description="the namespace the bridge runs with (zenoh-bridge-ros2dds -n): "
+                               "the key is <namespace>/<topic>; empty: none (the topic must then lie outside /pf)")
+
+    @model_validator(mode="after")
+    def _ros_key(self):
+        if self.ros_topic:
+            ros_key(self.ros_topic, self.ros_namespace)
+        return self
+
+
 class RosCloudPublisher:
     """Puts every snapshot it is given also as a PointCloud2 on the key of a ROS 2 topic."""
 
-    def __init__(self, bus, topic: str) -> None:
+    def __init__(self, bus, topic: str, namespace: str = ROS_NAMESPACE) -> None:
         import zenoh
 
-        self.key = ros_key(topic)
+        self.key = ros_key(topic, namespace)
         self._pub = bus.session.declare_publisher(self.key, encoding=zenoh.Encoding(ZENOH_ENCODING))
         self.sent = 0
 

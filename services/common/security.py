@@ -102,9 +102,13 @@ _VERBS = {
 }
 
 
-def capabilities(sim_publishes_particles: bool = False) -> dict[str, dict[str, tuple[str, ...]]]:
-    """identity -> verb (pub, sub, query, serve) -> key expressions (see the module doc)."""
-    viewer_reads = (PARTICLES_READ, CAMERA, ROBOT_STATE, PLAN, GOAL, STATS, ROBOT_ESTOP)
+def capabilities(sim_publishes_particles: bool = False, ros_key: str = "") -> dict[str, dict[str, tuple[str, ...]]]:
+    """identity -> verb (pub, sub, query, serve) -> key expressions (see the module doc). With ``ros_key``
+    (a system run with `--ros-topic`, ``keys.ros_key``): the identity that publishes ``pf/particles/<scene>``
+    (perception; the simulator with ``sim_publishes_particles``) may publish there too, and the viewer and
+    the operator (zenoh-bridge-ros2dds logs in as viewer) may subscribe."""
+    ros_read = (ros_key,) if ros_key else ()
+    viewer_reads = (PARTICLES_READ, CAMERA, ROBOT_STATE, PLAN, GOAL, STATS, ROBOT_ESTOP, *ros_read)
     sim_particles = (TRUTH, PARTICLES) if sim_publishes_particles else (TRUTH,)
     caps = {
         "sim": {"pub": (CAMERA, *sim_particles), "serve": (SIM_CONTROL, SIM_ROBOT, *sim_particles)},
@@ -120,6 +124,9 @@ def capabilities(sim_publishes_particles: bool = False) -> dict[str, dict[str, t
                      "query": (ROBOT_COMMAND, ROBOT_RELEASE, SIM_CONTROL, ROLLOUT, MODEL_INFO, PARTICLES, STATS)},
         "viewer": {"sub": viewer_reads, "query": (PARTICLES, MODEL_INFO, STATS)},
     }
+    if ros_key:
+        publisher = caps["sim" if sim_publishes_particles else "perception"]
+        publisher["pub"] = (*publisher["pub"], ros_key)
     for identity, verbs in caps.items():
         verbs["pub"] = (*verbs.get("pub", ()), ROBOT_ESTOP)
         if identity in _STATS_SERVICE:
@@ -148,9 +155,10 @@ def readable(identity: str, wanted: list[str]) -> tuple[list[str], list[str]]:
     return allowed, refused
 
 
-def access_control(sim_publishes_particles: bool = False) -> dict:
+def access_control(sim_publishes_particles: bool = False, ros_key: str = "") -> dict:
     """The router's ``access_control`` configuration block (Zenoh 1.x): deny by default, one
-    subject per identity (its login name), one rule per identity, verb and direction."""
+    subject per identity (its login name), one rule per identity, verb and direction (``ros_key``: see
+    ``capabilities``)."""
     rules: list[dict] = [
         # everyone may ask who is alive and hear the answers; declaring a token is each service's own (below)
         {"id": "liveliness", "permission": "allow", "flows": ["ingress"], "key_exprs": [ALIVE],
@@ -161,7 +169,7 @@ def access_control(sim_publishes_particles: bool = False) -> dict:
          "messages": ["declare_subscriber", "declare_queryable"]},
     ]
     policies: list[dict] = []
-    for identity, verbs in capabilities(sim_publishes_particles).items():
+    for identity, verbs in capabilities(sim_publishes_particles, ros_key).items():
         ids = ["liveliness", "liveliness-out", "declarations"]
         if identity in LIVELINESS_SERVICE:
             rules.append({"id": f"{identity}-alive", "permission": "allow", "flows": ["ingress"],
@@ -221,10 +229,10 @@ def _write_private(path: Path, text: str) -> None:
     os.chmod(path, 0o600)
 
 
-def write_acl(path: str | os.PathLike, sim_publishes_particles: bool = False) -> Path:
+def write_acl(path: str | os.PathLike, sim_publishes_particles: bool = False, ros_key: str = "") -> Path:
     """Write ``access_control()`` as JSON5 (plain JSON) to ``path``; returns it."""
     path = Path(path)
-    _write_private(path, json.dumps(access_control(sim_publishes_particles), indent=1) + "\n")
+    _write_private(path, json.dumps(access_control(sim_publishes_particles, ros_key), indent=1) + "\n")
     return path
 
 

@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from services.common import keys
 from services.common.tasks import TASKS as TASK_SPECS
 from services.launcher.system import DEFAULT_CREDENTIALS, TASKS
 
@@ -55,6 +56,12 @@ def register(sub: argparse._SubParsersAction) -> None:
                     help="world-model processes serving the model (default 1); with more, each rollout query is "
                     "answered by one of them and the planner retries a failed rollout on another (to split each "
                     "batch over them too: PF_ROLLOUT_CHUNKS=N)")
+    up.add_argument("--ros-topic", default="", metavar="TOPIC",
+                    help="also publish the particle snapshots as ROS 2 sensor_msgs/msg/PointCloud2 (CDR) for this topic, "
+                    "e.g. /pf/particles, on the key zenoh-bridge-ros2dds maps it to (off by default; docs/interop.md)")
+    up.add_argument("--ros-namespace", default=keys.ROS_NAMESPACE, metavar="NS",
+                    help=f"the namespace that bridge runs with (-n): the key is NS/TOPIC (default {keys.ROS_NAMESPACE}; "
+                    "empty: none, the topic then outside /pf)")
     up.set_defaults(func=_up)
     demo = sub.add_parser(
         "demo", help="closed-loop demo: push the box (or sweep or gather the grains) to an unseen goal, write a report",
@@ -174,13 +181,20 @@ def _options(args: argparse.Namespace, planner: bool = True):
     return SystemOptions(task=args.task, scene=args.scene, model=model, checkpoint=args.checkpoint,
                          truth_particles=args.truth_particles, planner=planner, api_port=args.api_port,
                          seed=args.seed, real_time_factor=args.real_time_factor, credentials=args.credentials,
-                         worldmodel_replicas=getattr(args, "worldmodel_replicas", 1))
+                         worldmodel_replicas=getattr(args, "worldmodel_replicas", 1),
+                         ros_topic=getattr(args, "ros_topic", ""),
+                         ros_namespace=getattr(args, "ros_namespace", keys.ROS_NAMESPACE))
 
 
 def _up(args: argparse.Namespace) -> int:
     from services.launcher.up import run_up
 
-    return run_up(_options(args, planner=not args.no_planner), args.ready_timeout, args.log_level)
+    try:
+        opts = _options(args, planner=not args.no_planner)
+    except ValueError as exc:
+        print(f"pf up: {exc}")
+        return 2
+    return run_up(opts, args.ready_timeout, args.log_level)
 
 
 def _demo(args: argparse.Namespace) -> int:

@@ -69,6 +69,11 @@ class SystemOptions:
             ``PF_ROLLOUT_CHUNKS=2`` in pf up's environment): on 2 cores that was no faster
             (bench/replicas.py).
         planner_extra: more `pf planner` flags after the task's (`pf demo`'s episode bounds).
+        ros_topic: also publish the particle snapshots as ROS 2 PointCloud2 for this topic (empty: off),
+            from the service that publishes ``pf/particles/<scene>`` (perception, or the simulator with
+            ``truth_particles``), on ``ros_key``; the run's access control lets that identity alone put
+            there (``security.capabilities``).
+        ros_namespace: the namespace zenoh-bridge-ros2dds runs with (``keys.ros_key``).
     """
 
     task: str = "box_pushing"
@@ -84,6 +89,8 @@ class SystemOptions:
     calibration: bool = False
     worldmodel_replicas: int = 1
     planner_extra: tuple[str, ...] = ()
+    ros_topic: str = ""
+    ros_namespace: str = keys.ROS_NAMESPACE
 
     def __post_init__(self) -> None:
         if not (isinstance(self.worldmodel_replicas, int) and self.worldmodel_replicas >= 1):
@@ -92,6 +99,13 @@ class SystemOptions:
             raise ValueError(f"task must be one of {TASKS}, got {self.task!r}")
         keys.chunk(self.scene, "scene")
         keys.chunk(self.model.replace(".", "_"), "model")
+        if self.ros_topic:
+            keys.ros_key(self.ros_topic, self.ros_namespace)
+
+    @property
+    def ros_key(self) -> str:
+        """The key the ROS 2 point clouds go to ("" without ``ros_topic``)."""
+        return keys.ros_key(self.ros_topic, self.ros_namespace) if self.ros_topic else ""
 
     @property
     def arms(self) -> tuple[str, ...]:
@@ -135,6 +149,9 @@ def service_commands(opts: SystemOptions) -> dict[str, list[str]]:
     if not opts.truth_particles:
         cmds["perception"] = ["perception", "--scene", opts.scene, "--source", "sim", "--cam", CAMERA,
                               "--objects", f"services/perception/configs/{opts.task}.yaml"]
+    if opts.ros_topic:  # from the service that publishes pf/particles/<scene>
+        cmds["sim" if opts.truth_particles else "perception"] += ["--ros-topic", opts.ros_topic,
+                                                                  "--ros-namespace", opts.ros_namespace]
     for arm in opts.arms:
         cmds[f"bridge-{arm}"] = ["robot-bridge", "--arm", arm, "--backend", "sim", "--scene", opts.scene]
     if opts.planner:

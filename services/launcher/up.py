@@ -178,12 +178,16 @@ def running_system(opts: SystemOptions, ready_timeout: float = 120.0, log_level:
     credentials = credentials_folder(opts)
     with tempfile.TemporaryDirectory(prefix="pf-up-") as run_dir:
         # this run's access control: the simulator may publish pf/particles/* only without perception
-        acl = security.write_acl(Path(run_dir) / "acl.json5", sim_publishes_particles=opts.truth_particles)
+        acl = security.write_acl(Path(run_dir) / "acl.json5", sim_publishes_particles=opts.truth_particles,
+                                 ros_key=opts.ros_key)
         token, source = api_token(opts) if opts.planner else ("", "")
         specs = system_specs(opts, endpoint, log_level, credentials, acl, token)
         sup = Supervisor(specs, out=out, cwd=str(REPO))
         progress(f"bus: {endpoint} (a tool logs in with --mode client --connect {endpoint} "
                  f"--credentials {credentials} --identity viewer; `pf bus endpoint` prints it)")
+        if opts.ros_topic:
+            progress(f"ROS 2: the particles as sensor_msgs/msg/PointCloud2 on {opts.ros_key} (zenoh-bridge-ros2dds "
+                     f"-n /{opts.ros_namespace}: the topic {opts.ros_topic}; docs/interop.md)")
         if source:
             progress(f"planner API token: {source} (`pf goal` and `pf status` read it; send it as "
                      "'Authorization: Bearer <token>')")

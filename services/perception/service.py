@@ -89,7 +89,7 @@ class PerceptionService(Service):
         if settings.ros_topic:
             from services.common.ros2 import RosCloudPublisher
 
-            self.pub_ros = RosCloudPublisher(bus, settings.ros_topic)
+            self.pub_ros = RosCloudPublisher(bus, settings.ros_topic, settings.ros_namespace)
         bus.queryable(self.key, None, self._on_query)
         self._last_report = (0, time.monotonic())  # (published, when) at the last stats log line
         self.source: ReplaySource | ZedUvcSource | None = None

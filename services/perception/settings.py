@@ -6,10 +6,11 @@ from typing import Literal
 
 from pydantic import Field
 
+from services.common.ros2 import RosCloudSettings
 from services.common.settings import ServiceSettings, stats_period_field
 
 
-class PerceptionSettings(ServiceSettings):
+class PerceptionSettings(ServiceSettings, RosCloudSettings):
     """Settings of the perception service (flags `--scene`, `--source`, ...)."""
 
     scene: str = Field("default", description="scene name: snapshots go to pf/particles/<scene>")
@@ -25,7 +26,4 @@ class PerceptionSettings(ServiceSettings):
     device: str = Field("0", description="ZED UVC device index or a side-by-side video path")
     calibration: str = Field("", description="ZED factory calibration SN<serial>.conf (or any format)")
     extrinsics: str = Field("", description="YAML with T_base_cam (4x4) of the left camera")
-    ros_topic: str = Field("", description="also publish each snapshot as a ROS 2 sensor_msgs/msg/PointCloud2 (CDR) "
-                           "on the key zenoh-bridge-ros2dds maps to this ROS topic, e.g. /pf/particles "
-                           "(empty: off; docs/interop.md)")
     stats_period: float = stats_period_field(2.0)

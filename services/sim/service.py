@@ -122,7 +122,7 @@ class SimService(Service):
         if settings.ros_topic and settings.publish_truth:  # what goes to <scene>, also for ROS 2
             from services.common.ros2 import RosCloudPublisher
 
-            self.pub_ros = RosCloudPublisher(bus, settings.ros_topic)
+            self.pub_ros = RosCloudPublisher(bus, settings.ros_topic, settings.ros_namespace)
         self.pub_stereo = bus.publisher(keys.camera_stereo(settings.cam), StereoFrame) if self.render else None
         bus.queryable_deferred(keys.sim_control(scene), SimControl, self._on_control)
         if settings.publish_truth:

@@ -7,6 +7,7 @@ from typing import Literal
 from pydantic import Field, field_validator
 
 from services.common import keys
+from services.common.ros2 import RosCloudSettings
 from services.common.settings import ServiceSettings, stats_period_field
 from services.common.tasks import TASKS as TASK_SPECS
 
@@ -15,7 +16,7 @@ from services.common.tasks import TASKS as TASK_SPECS
 TASK_NAMES = tuple(TASK_SPECS)
 
 
-class SimSettings(ServiceSettings):
+class SimSettings(ServiceSettings, RosCloudSettings):
     """Settings of `pf sim`."""
 
     task: str = Field("box_pushing", description=f"task: {', '.join(TASK_NAMES)}")
@@ -32,9 +33,6 @@ class SimSettings(ServiceSettings):
     width: int = Field(640, description="rendered image width")
     height: int = Field(360, description="rendered image height")
     publish_truth: bool = Field(True, description="also publish ground truth on pf/particles/<scene> (off: perception owns that key; truth always goes to <scene>_truth)")
-    ros_topic: str = Field("", description="also publish each snapshot as a ROS 2 sensor_msgs/msg/PointCloud2 (CDR) "
-                           "on the key zenoh-bridge-ros2dds maps to this ROS topic, e.g. /pf/particles "
-                           "(empty: off; docs/interop.md)")
     max_step: float = Field(0.05, description="longest tool displacement per control period (m)")
     calibration_board: bool = Field(False, description="put the ChArUco calibration board on the first arm's tool "
                                     "(pf calibrate)")

@@ -12,7 +12,8 @@ from rosbags.typesys import Stores, get_typestore
 from services.common import keys, samples
 from services.common.foxglove_channels import MATERIAL_RGBA
 from services.common.messages import ParticleSnapshot
-from services.common.ros2 import POINT_DTYPE, ROS_TYPE, pointcloud2_cdr, ros_key
+from services.common.keys import InvalidKey, ros_key
+from services.common.ros2 import POINT_DTYPE, ROS_TYPE, pointcloud2_cdr
 from services.sim.service import SimService
 from services.sim.settings import SimSettings
 from tests.conftest import wait_until
@@ -49,21 +50,41 @@ def test_rosbags_decodes_the_same_points(n):
 
 
 def test_ros_topic_maps_as_the_bridge_does():
-    assert ros_key("/pf/particles") == "pf/particles"
-    assert ros_key("/cloud") == "cloud"
-    for bad in ("pf/particles", "/pf//x", "/pf/*", "/1abc", ""):
-        with pytest.raises(ValueError):
+    # the bridge routes /a/b on a/b, with its namespace (-n /ros) in front
+    assert ros_key("/pf/particles") == "ros/pf/particles"
+    assert ros_key("/pf/particles", "/ros") == "ros/pf/particles"
+    assert ros_key("/cloud", "") == "cloud"
+    assert ros_key("/cloud", "bot1") == "bot1/cloud"
+    for bad in ("pf/particles", "/pf//x", "/pf/*", "/1abc", "", "/a/"):
+        with pytest.raises(InvalidKey, match="absolute"):
             ros_key(bad)
+    for bad in ("ro s", "*", "a//b"):
+        with pytest.raises(InvalidKey, match="namespace"):
+            ros_key("/cloud", bad)
+
+
+@pytest.mark.parametrize("topic, namespace", [("/pf/particles", ""), ("/pf", ""), ("/particles", "pf"),
+                                              ("/x", "pf/ros")])
+def test_a_ros_key_never_lands_among_the_pf_messages(topic, namespace):
+    # pf/particles would reach every tool subscribed to pf/particles/**, which decodes snapshots there
+    with pytest.raises(InvalidKey, match="inside pf/"):
+        ros_key(topic, namespace)
+
+
+def test_a_service_with_a_ros_topic_that_cannot_work_does_not_start():
+    with pytest.raises(ValueError, match="inside pf/"):
+        SimSettings(ros_topic="/pf/particles", ros_namespace="")
+    assert SimSettings(ros_topic="/pf/particles").ros_namespace == "ros"
 
 
 @pytest.mark.timeout(60)
 def test_the_simulator_publishes_pointcloud2_beside_its_snapshots(bus_pair):
     server, client = bus_pair
-    svc = SimService(SimSettings(task="box_pushing", scene="ros", ros_topic="/pf/ros/particles"), server)
+    svc = SimService(SimSettings(task="box_pushing", scene="ros", ros_topic="/pf/particles"), server)
     snaps: dict[float, ParticleSnapshot] = {}
     clouds: list[bytes] = []
     client.subscribe(keys.particles("ros"), ParticleSnapshot, lambda m, k: snaps.__setitem__(m.stamp, m))
-    client.session.declare_subscriber("pf/ros/particles", lambda s: clouds.append(s.payload.to_bytes()))
+    client.session.declare_subscriber("ros/pf/particles", lambda s: clouds.append(s.payload.to_bytes()))
     stop = threading.Event()
     loop = threading.Thread(target=svc.run, args=(stop,), daemon=True)
     loop.start()
