@@ -26,6 +26,10 @@ viewer         read-only tools: receive particles, camera frames, robot state, p
                stats; query particles, model cards and stats
 =============  ==============================================================================
 
+A system run with `--ros-topic` (``keys.ros_key``: ROS 2 point clouds for zenoh-bridge-ros2dds) adds one
+key outside ``pf/``: the identity that publishes ``pf/particles/<scene>`` may publish there, ``viewer`` and
+``operator`` (the bridge logs in as viewer) may subscribe; nobody else may do anything there.
+
 Every identity may publish an e-stop (``pf/robot/*/estop``, like a physical button) and ask which
 services are alive; each service publishes and serves its own ``pf/stats/<service>/*`` and declares
 liveliness tokens only under its own ``pf/alive/<service>/*`` (``LIVELINESS_SERVICE``): the router

@@ -236,3 +236,18 @@ def test_collect_on_the_running_up_and_its_lerobot_export_round_trips(creds, tmp
                  (a.perceived.points, b.perceived.points), (a.perceived.valid, b.perceived.valid),
                  (a.perceived.material, b.perceived.material)):
         assert x.dtype == y.dtype and x.shape == y.shape and x.tobytes() == y.tobytes()
+
+
+def test_without_ros_topic_nothing_goes_to_ros_2(creds):
+    """No process of this `pf up` (run without --ros-topic) publishes ROS 2 point clouds, and its router's
+    access control names no key outside pf/ (tests/interop/test_ros_up.py: the system with it)."""
+    import psutil
+
+    procs = [p for p in psutil.process_iter(["cmdline"]) if str(creds) in (p.info["cmdline"] or [])]
+    argvs = [p.info["cmdline"] for p in procs]
+    assert len(argvs) >= 3, argvs  # the router, the simulator, the bridge
+    assert not [a for a in argvs if "--ros-topic" in a], argvs
+    (router,) = [a for a in argvs if "router" in a and "--acl" in a]
+    acl = json.loads(Path(router[router.index("--acl") + 1]).read_text())
+    named = {k for rule in acl["rules"] for k in rule["key_exprs"]}
+    assert named and all(k.startswith("pf/") for k in named), named
