@@ -143,7 +143,9 @@ def capabilities(sim_publishes_particles: bool = False, ros_key: str = "") -> di
 def readable(identity: str, wanted: list[str]) -> tuple[list[str], list[str]]:
     """The subscriptions of ``wanted`` key expressions the router lets ``identity`` declare, and those it
     would refuse. A subscription broader than a rule (``pf/**`` against ``pf/camera/*/stereo``) is
-    refused whole, so each wanted key is narrowed to the rules it includes."""
+    refused whole, so each wanted key is narrowed to the rules it includes. A key apart from ``pf/**`` is
+    kept as it is: the running system's access control decides (with `--ros-topic`, viewer and operator
+    may read its ROS 2 key)."""
     import zenoh
 
     rules = capabilities(sim_publishes_particles=True).get(identity, {}).get("sub", ())
@@ -151,6 +153,9 @@ def readable(identity: str, wanted: list[str]) -> tuple[list[str], list[str]]:
     refused: list[str] = []
     for key in wanted:
         expr = zenoh.KeyExpr(key)
+        if not expr.intersects(zenoh.KeyExpr(keys.ALL)):
+            allowed += [key] if key not in allowed else []
+            continue
         inside = [key] if any(zenoh.KeyExpr(r).includes(expr) for r in rules) else []
         narrowed = inside or [r for r in rules if expr.includes(zenoh.KeyExpr(r))]
         allowed += [k for k in narrowed if k not in allowed]

@@ -143,3 +143,18 @@ def test_without_ros_topic_no_service_publishes_there_and_no_rule_names_it():
     assert not any("--ros-topic" in args for args in service_commands(opts).values())
     acl = security.access_control(False, opts.ros_key)
     assert not [r for r in acl["rules"] if any(not k.startswith(f"{keys.ROOT}/") for k in r["key_exprs"])]
+
+
+@pytest.mark.timeout(120)
+def test_bus_echo_as_viewer_shows_the_clouds_arrive(system):
+    import subprocess
+
+    from tests.conftest import REPO, pf_command
+
+    creds, _ = system
+    got = subprocess.run(pf_command("bus", "echo", KEY, "--count", "2", "--duration", "60", "--credentials", str(creds)),
+                         cwd=REPO, capture_output=True, text=True, timeout=100)
+    assert got.returncode == 0, got.stdout + got.stderr
+    lines = [x for x in got.stdout.splitlines() if x.startswith(KEY)]
+    assert len(lines) == 2 and "not a pf message type" in lines[0], got.stdout + got.stderr
+    assert "pf bus echo: 2 samples" in got.stderr, got.stderr
