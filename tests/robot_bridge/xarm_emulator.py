@@ -181,6 +181,7 @@ class XArmEmulator:
         self.requests: list[Request] = []
         self.unhandled: dict[int, int] = {}  # register -> count of requests answered with no data
         self._clients = 0
+        self._after_reply: list = []  # what happens on the controller once the reply is out
         self._closing = threading.Event()
         self._threads: list[threading.Thread] = []
         self._conns: list[socket.socket] = []
@@ -300,6 +301,10 @@ class XArmEmulator:
                     continue
                 data, status = self._handle(register, payload)
             conn.sendall(struct.pack(">HHHBB", trans, prot, len(data) + 2, register, status) + data)
+            with self.lock:
+                for then in self._after_reply:
+                    then()
+                self._after_reply.clear()
 
     def _serve_reports(self, conn, size) -> None:
         while not self._closing.is_set():
@@ -321,6 +326,12 @@ class XArmEmulator:
             self.state, self.mode, self.pending_mode = 4, 0, 0
             self.enabled = False
             self.segment, self.queue = None, []
+
+    def stop(self) -> None:
+        """The control box's stop: state 4, the motion dropped (the next report wakes any
+        SDK call waiting for the pause to end)."""
+        with self.lock:
+            self.state, self.segment, self.queue = 4, None, []
 
     def pose(self) -> list[float]:
         """TCP pose now: x, y, z mm, roll, pitch, yaw rad."""
@@ -405,7 +416,8 @@ class XArmEmulator:
         target = [now[i] if not math.isfinite(values[i]) else float(values[i]) for i in range(6)]
         speed = max(float(values[6]), 0.1)  # mm/s
         if self.fence_on and not self._inside(target[:3]):
-            self.raise_controller_error(35)  # tripped at the boundary: the arm stops there
+            # accepted; the arm trips C35 at the boundary, after this reply went out
+            self._after_reply.append(lambda: self.raise_controller_error(35))
             return reply
         seed = self.queue[-1].end if (self.mode == 0 and self.queue) else self.joints
         res = self.kin.ik(seed, np.array(target[:3]) / 1000.0)
