@@ -9,6 +9,8 @@ Each emulator binds the SDK's fixed ports (502, 30001, 30002) on a free address 
 from __future__ import annotations
 
 import contextlib
+import socket
+import struct
 import threading
 import time
 
@@ -31,6 +33,7 @@ from tests.robot_bridge.xarm_emulator import (  # noqa: E402
     CLEAN_WAR,
     GET_ERROR,
     GET_JOINT_POS,
+    GET_STATE,
     GET_VERSION,
     MOVE_LINE,
     SET_STATE,
@@ -252,3 +255,37 @@ def test_controller_boundary_equals_the_fence_and_refuses_outside_too(emulator):
         with pytest.raises(RobotCommandError) as err:
             robot.send(delta(0.005))
         assert err.value.code == 35 and "C35 safety boundary" in str(err.value)
+
+
+# --- the wire itself, on free ports (no SDK, no privileged port) ------------------------------
+def _request(sock, trans, register, payload=b""):
+    sock.sendall(struct.pack(">HHHB", trans, 2, len(payload) + 1, register) + payload)
+    head = sock.recv(8)
+    t, prot, length, reg, status = struct.unpack(">HHHBB", head)
+    data = b""
+    while len(data) < length - 2:
+        data += sock.recv(length - 2 - len(data))
+    assert (t, prot, reg) == (trans, 2, register)
+    return status, data
+
+
+def test_frames_and_status_bits_on_free_ports():
+    with XArmEmulator("127.0.0.1", control_port=0, normal_port=0, rich_port=0) as emu:
+        with socket.create_connection(("127.0.0.1", emu.ports["control"]), timeout=2.0) as sock:
+            status, version = _request(sock, 1, GET_VERSION)
+            assert version.rstrip(b"\0") == b"6,6,XI130412B21C01,AC1300,v2.3.0"
+            assert status == 0x10  # not ready: stopped, motion disabled
+            emu.raise_controller_error(31)
+            status, codes = _request(sock, 2, CLEAN_WAR)
+            assert status & 0x40 and codes == b""  # the error bit: the SDK's clean_warn returns 1
+            status, codes = _request(sock, 3, GET_ERROR)
+            assert codes == bytes([31, 0])
+            _request(sock, 4, CLEAN_ERR)
+            status, state = _request(sock, 5, GET_STATE)
+            assert not status & 0x40 and state == bytes([4])
+        with socket.create_connection(("127.0.0.1", emu.ports["rich"]), timeout=2.0) as sock:
+            report = b""
+            while len(report) < 245:
+                report += sock.recv(245 - len(report))
+            assert struct.unpack(">I", report[:4])[0] == 245
+            assert report[4] == 4 | 0 << 4 and report[89:91] == bytes([0, 0])  # state 4, mode 0

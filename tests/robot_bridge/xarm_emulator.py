@@ -185,9 +185,9 @@ class XArmEmulator:
         self._closing = threading.Event()
         self._threads: list[threading.Thread] = []
         self._conns: list[socket.socket] = []
-        self._listeners = self._bind(host, {control_port: self._serve_commands,
-                                            normal_port: lambda c, n: self._serve_reports(c, 145),
-                                            rich_port: lambda c, n: self._serve_reports(c, 245)})
+        self._listeners = self._bind(host, [(control_port, self._serve_commands),
+                                            (normal_port, lambda c, n: self._serve_reports(c, 145)),
+                                            (rich_port, lambda c, n: self._serve_reports(c, 245))])
         self.host = self._listeners[0][0].getsockname()[0]
         self.ports = {"control": self._listeners[0][0].getsockname()[1],
                       "normal": self._listeners[1][0].getsockname()[1],
@@ -195,6 +195,8 @@ class XArmEmulator:
 
     # --- sockets ----------------------------------------------------------------------------
     def _bind(self, host, handlers):
+        """Listen on each (port, handler) on `host`, or on the first free 127.x.y.z."""
+        ports = [port for port, _ in handlers]
         hosts = [host] if host is not None else [
             f"127.{random.randint(1, 254)}.{random.randint(0, 255)}.{random.randint(1, 254)}"
             for _ in range(40)]
@@ -202,7 +204,7 @@ class XArmEmulator:
         for candidate in hosts:
             socks = []
             try:
-                for port, handler in handlers.items():
+                for port, handler in handlers:
                     s = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
                     socks.append(s)
                     s.bind((candidate, port))
@@ -212,12 +214,12 @@ class XArmEmulator:
                 return socks
             except PermissionError as exc:
                 self._close_all(socks)
-                raise PermissionError(f"binding {candidate}:{list(handlers)} needs root or "
+                raise PermissionError(f"binding {candidate}:{ports} needs root or "
                                       f"net.ipv4.ip_unprivileged_port_start <= 502: {exc}") from exc
             except OSError as exc:  # taken: try another address
                 self._close_all(socks)
                 last = exc
-        raise OSError(f"no free address for the xArm ports {list(handlers)}: {last}")
+        raise OSError(f"no free address for the xArm ports {ports}: {last}")
 
     @staticmethod
     def _close_all(socks):
