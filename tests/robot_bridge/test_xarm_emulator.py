@@ -51,6 +51,8 @@ def emulator():
         pytest.skip(str(exc))
     with emu:
         yield emu
+    # every request the SDK made is one the emulator knows (else it answered with no data)
+    assert not emu.unhandled, f"registers the emulator does not handle: {emu.unhandled}"
 
 
 def make_robot(emu, **config):
@@ -202,7 +204,6 @@ def test_gripper_fault_and_read_timeout_keep_the_bridge_publishing(emulator):
         with pytest.raises(RobotCommandError) as err:  # a gripper command on a faulty gripper
             robot.send(RobotCommand(kind="gripper", value=np.array([1.0])))
         assert err.value.reason == "gripper_fault" and err.value.code == 102
-    assert not emulator.unhandled, f"requests the emulator does not know: {emulator.unhandled}"
 
 
 # --- 5. recovery after a C31 collision --------------------------------------------------------
