@@ -23,7 +23,7 @@ from xarm.wrapper import XArmAPI  # noqa: E402
 
 from services.common.messages import RobotCommand  # noqa: E402
 from services.robot_bridge.kinematics import XArm6Kinematics  # noqa: E402
-from services.robot_bridge.robot import RobotCommandError  # noqa: E402
+from services.robot_bridge.robot import RobotCommandError, RobotLinkLostError  # noqa: E402
 from services.robot_bridge.safety import SafetyConfig, SafetyGuard  # noqa: E402
 from services.robot_bridge.xarm_backend import MODE_CARTESIAN_ONLINE, XArmConfig, XArmRobot  # noqa: E402
 from services.robot_bridge.xarm_limits import boundary_mm  # noqa: E402
@@ -256,6 +256,21 @@ def test_controller_boundary_equals_the_fence_and_refuses_outside_too(emulator):
         with pytest.raises(RobotCommandError) as err:
             robot.send(delta(0.005))
         assert err.value.code == 35 and "C35 safety boundary" in str(err.value)
+
+
+# --- a dropped link -------------------------------------------------------------------------
+def test_dropped_link_is_reconnected_and_reenabled(emulator):
+    robot = make_robot(emulator)
+    with robot:
+        robot.send(delta(0.005))
+        emulator.drop_links()
+        assert wait_for(lambda: not robot.is_connected, 3.0), "the SDK did not see the link drop"
+        with pytest.raises(RobotLinkLostError):
+            robot.send(delta(0.005))  # the command that met the drop is not sent
+        assert robot.is_connected and emulator.mode == MODE_CARTESIAN_ONLINE and emulator.state == 2
+        assert len(emulator.requests_of(GET_VERSION)) == 2  # connected again, enable sequence rerun
+        robot.send(delta(0.005))
+        assert len(emulator.moves) == 2
 
 
 # --- the wire itself, on free ports (no SDK, no privileged port) ------------------------------

@@ -49,8 +49,9 @@ argument to change them. So each emulator binds those ports on an address of its
 and the SDK is pointed at it by its one documented argument, the IP. Port 502 needs root or
 `net.ipv4.ip_unprivileged_port_start <= 502`. For the raw protocol any ports can be given.
 
-Test levers: `raise_controller_error`, `warn_next_move`, `gripper_fault`, `withhold`; another
-client (UFACTORY Studio) is another `XArmAPI` on the same emulator.
+Test levers: `raise_controller_error`, `warn_next_move`, `gripper_fault`, `withhold` (no reply:
+the SDK times out with code 3), `drop_links`, `stop`; another client (UFACTORY Studio, a pendant)
+is another `XArmAPI` on the same emulator. `requests`, `moves` and `unhandled` say what came in.
 """
 
 from __future__ import annotations
@@ -328,6 +329,17 @@ class XArmEmulator:
             self.state, self.mode, self.pending_mode = 4, 0, 0
             self.enabled = False
             self.segment, self.queue = None, []
+
+    def drop_links(self) -> None:
+        """The network goes away (cable pulled): every client connection is closed; the
+        controller keeps listening, so a client can connect again."""
+        for conn in list(self._conns):
+            try:
+                conn.shutdown(socket.SHUT_RDWR)
+            except OSError:
+                pass  # already closed by its client
+            conn.close()
+        self._conns.clear()
 
     def stop(self) -> None:
         """The control box's stop: state 4, the motion dropped (the next report wakes any
