@@ -28,7 +28,7 @@ from services.robot_bridge.safety import SafetyConfig, SafetyGuard  # noqa: E402
 from services.robot_bridge.xarm_backend import MODE_CARTESIAN_ONLINE, XArmConfig, XArmRobot  # noqa: E402
 from services.robot_bridge.xarm_limits import boundary_mm  # noqa: E402
 from tests.robot_bridge.test_xarm_controller import StubBus  # noqa: E402
-from tests.robot_bridge.xarm_emulator import (  # noqa: E402
+from tests.robot_bridge.xarm_controller_model import (  # noqa: E402
     CLEAN_ERR,
     CLEAN_WAR,
     GET_ERROR,
@@ -37,8 +37,8 @@ from tests.robot_bridge.xarm_emulator import (  # noqa: E402
     GET_VERSION,
     MOVE_LINE,
     SET_STATE,
-    XArmEmulator,
 )
+from tests.robot_bridge.xarm_emulator import XArmEmulator  # noqa: E402
 
 FENCE = dict(fence_min=(0.15, -0.40, 0.0), fence_max=(0.75, 0.40, 0.34))  # the TCP starts at z 0.333
 
