@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 
 from services.common import keys
+from services.common.discovery import readable_keys, run_client_tool
 from services.common.settings import ServiceSettings
 
 
@@ -153,55 +154,19 @@ def _register_recording(sub: argparse._SubParsersAction, build_parser) -> None:
 
 
 def _record(args: argparse.Namespace) -> int:
-    import sys
-
     from services.common.recording import McapRecorder, RecordConfig, record_main
-    from services.common.runner import run_service
 
-    try:
-        config = RecordConfig(keys=args.keys, out=args.out, max_bytes=args.max_bytes, max_seconds=args.max_seconds,
-                              duration=args.duration, flush_s=args.flush_seconds, foxglove=not args.no_foxglove)
-    except ValueError as exc:
-        print(f"pf record: {exc}", file=sys.stderr)
-        return 2
-    if not _join(args, "record", "viewer"):
-        return 1
-    recorder = McapRecorder(config)
-
-    def main(settings: ServiceSettings, bus) -> None:
-        if settings.credentials:  # a secured bus refuses a subscription broader than what the identity may read
-            from services.common import security
-
-            identity = settings.identity or "operator"
-            allowed, refused = security.readable(identity, config.keys)
-            if refused:
-                print(f"pf record: {identity} may not read {', '.join(refused)}; not recorded", file=sys.stderr)
-            if allowed != config.keys:
-                print(f"pf record: as {identity}: {', '.join(allowed)}", flush=True)
-            config.keys = allowed
+    def main(config: RecordConfig, settings: ServiceSettings, bus) -> None:
+        config.keys = readable_keys(settings, config.keys, "record", "operator", "not recorded")
+        recorder = McapRecorder(config)
         try:
             record_main(recorder, bus)
         finally:
             print(recorder.summary(), flush=True)
 
-    return run_service("record", ServiceSettings, main, args=args)
-
-
-def _join(args: argparse.Namespace, tool: str, identity: str) -> bool:
-    """Without transport flags, point ``args`` at the running `pf up` (one line says so); False, with the
-    reason printed, when none runs (services/common/discovery.py)."""
-    import sys
-
-    from services.common.discovery import NoSystem, join_running_system
-
-    try:
-        line = join_running_system(args, tool, identity)
-    except (NoSystem, ValueError) as exc:
-        print(f"pf {tool}: {exc}", file=sys.stderr)
-        return False
-    if line:
-        print(line, flush=True)
-    return True
+    return run_client_tool(args, "record", "viewer", lambda: RecordConfig(
+        keys=args.keys, out=args.out, max_bytes=args.max_bytes, max_seconds=args.max_seconds,
+        duration=args.duration, flush_s=args.flush_seconds, foxglove=not args.no_foxglove), main)
 
 
 def _record_info(args: argparse.Namespace) -> int:
@@ -235,23 +200,12 @@ def _replay(args: argparse.Namespace) -> int:
     import sys
 
     from services.common.recording import ReplayConfig, replay_main
-    from services.common.runner import run_service
-
-    try:
-        config = ReplayConfig(file=args.file, rate=args.rate, fast=args.as_fast_as_possible, step=args.step,
-                              keys=args.keys, wait_s=args.wait)
-    except ValueError as exc:
-        print(f"pf replay: {exc}", file=sys.stderr)
-        return 2
-
-    if not _join(args, "replay", "perception"):  # the identity that may put pf/particles/*
-        return 1
 
     def prompt(line: str) -> bool:
         print(f"{line}: Enter to put", end="", flush=True)
         return bool(sys.stdin.readline())
 
-    def main(settings: ServiceSettings, bus) -> None:
+    def main(config: ReplayConfig, settings: ServiceSettings, bus) -> None:
         counts: dict[str, int] = {}
         try:
             replay_main(config, bus, prompt, counts)
@@ -259,7 +213,10 @@ def _replay(args: argparse.Namespace) -> int:
             print(f"replayed {sum(counts.values())} messages: "
                   + (", ".join(f"{k} {n}" for k, n in sorted(counts.items())) or "none"), flush=True)
 
-    return run_service("replay", ServiceSettings, main, args=args)
+    # perception: the identity that may put pf/particles/*
+    return run_client_tool(args, "replay", "perception", lambda: ReplayConfig(
+        file=args.file, rate=args.rate, fast=args.as_fast_as_possible, step=args.step, keys=args.keys,
+        wait_s=args.wait), main)
 
 
 def _credentials(args: argparse.Namespace) -> int:
@@ -364,30 +321,14 @@ def _bus_echo(args: argparse.Namespace) -> int:
         return run_service("buscheck", ServiceSettings, echo_main, args=args)
     from services.common.echo import BusEcho, EchoConfig
 
-    try:
-        config = EchoConfig(keys=args.echo_keys, count=args.count, duration=args.duration)
-    except ValueError as exc:
-        print(f"pf bus echo: {exc}", file=sys.stderr)
-        return 2
-    if not _join(args, "bus echo", "viewer"):
-        return 1
-
-    def main(settings: ServiceSettings, bus) -> None:
-        if settings.credentials:  # a secured bus refuses a subscription broader than what the identity may read
-            from services.common import security
-
-            identity = settings.identity or "viewer"
-            allowed, refused = security.readable(identity, config.keys)
-            if refused:
-                print(f"pf bus echo: {identity} may not read {', '.join(refused)}; not shown", file=sys.stderr)
-            if allowed != config.keys:
-                print(f"pf bus echo: as {identity}: {', '.join(allowed)}", file=sys.stderr, flush=True)
-            config.keys = allowed
+    def main(config: EchoConfig, settings: ServiceSettings, bus) -> None:
+        config.keys = readable_keys(settings, config.keys, "bus echo", "viewer", "not shown")
         echo = BusEcho(config, bus, lambda line: print(line, flush=True))
         echo.run()
         print(f"pf bus echo: {echo.printed} samples", file=sys.stderr, flush=True)
 
-    return run_service("bus-echo", ServiceSettings, main, args=args)
+    return run_client_tool(args, "bus echo", "viewer", lambda: EchoConfig(
+        keys=args.echo_keys, count=args.count, duration=args.duration), main, service="bus-echo")
 
 
 def _bus_router(args: argparse.Namespace) -> int:

@@ -13,12 +13,20 @@ from __future__ import annotations
 
 import argparse
 import os
+import sys
+from collections.abc import Callable, Sequence
+from typing import TYPE_CHECKING, TypeVar
 
 from services.common.endpoint import credentials_path, running_endpoint
+
+if TYPE_CHECKING:
+    from services.common.bus import Bus
+    from services.common.settings import ServiceSettings
 
 DEFAULT_CREDENTIALS = ".pf/credentials"
 #: the settings whose presence means "the user chose the transport": then nothing is discovered
 TRANSPORT_FIELDS = ("mode", "connect", "listen")
+C = TypeVar("C")
 
 
 class NoSystem(LookupError):
@@ -69,3 +77,62 @@ def join_running_system(args: argparse.Namespace, tool: str, identity: str = "vi
         args.identity = identity
     return (f"pf {tool}: joining the running `pf up` at {endpoint} as {args.identity} "
             f"(credentials {credentials}; --connect/--listen/--credentials choose otherwise)")
+
+
+def join_or_say_why(args: argparse.Namespace, tool: str, identity: str) -> bool:
+    """``join_running_system`` for a command handler: the one line about it on stdout, True; False, with the
+    reason on stderr, when no transport was given and no `pf up` runs."""
+    try:
+        line = join_running_system(args, tool, identity)
+    except (NoSystem, ValueError) as exc:
+        print(f"pf {tool}: {exc}", file=sys.stderr)
+        return False
+    if line:
+        print(line, flush=True)
+    return True
+
+
+def readable_keys(settings: ServiceSettings, wanted: Sequence[str], tool: str, identity: str, dropped: str) -> list[str]:
+    """The subscriptions of ``wanted`` that a secured bus lets the tool's login declare (the router refuses a
+    broader one whole: ``security.readable``); on stderr, the keys it may not read at all (``dropped``: what
+    the tool does not do with them, e.g. "not shown") and the narrowed list. Off a secured bus, ``wanted``.
+
+    Args:
+        settings: the tool's ``ServiceSettings`` (``credentials``, ``identity``).
+        identity: the login when ``settings.identity`` names none.
+    """
+    wanted = list(wanted)
+    if not settings.credentials:
+        return wanted
+    from services.common import security
+
+    identity = settings.identity or identity
+    allowed, refused = security.readable(identity, wanted)
+    if refused:
+        print(f"pf {tool}: {identity} may not read {', '.join(refused)}; {dropped}", file=sys.stderr)
+    if allowed != wanted:
+        print(f"pf {tool}: as {identity}: {', '.join(allowed)}", file=sys.stderr, flush=True)
+    return allowed
+
+
+def run_client_tool(args: argparse.Namespace, tool: str, identity: str, make_config: Callable[[], C],
+                    main: Callable[[C, ServiceSettings, Bus], None], service: str | None = None) -> int:
+    """The life of a client tool's command (`pf record`, `pf replay`, `pf bus echo KEY`, `pf foxglove`,
+    `pf rerun`): its config from the flags, the running `pf up` joined, then ``main(config, settings, bus)``
+    as the service ``service`` (default ``tool``) of ``services.common.runner.run_service``.
+
+    Returns:
+        2 when ``make_config`` refuses a flag (``ValueError``, one line on stderr), 1 when no system runs,
+        else ``run_service``'s exit code.
+    """
+    from services.common.runner import run_service
+    from services.common.settings import ServiceSettings
+
+    try:
+        config = make_config()
+    except ValueError as exc:
+        print(f"pf {tool}: {exc}", file=sys.stderr)
+        return 2
+    if not join_or_say_why(args, tool, identity):
+        return 1
+    return run_service(service or tool, ServiceSettings, lambda settings, bus: main(config, settings, bus), args=args)

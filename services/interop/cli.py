@@ -3,8 +3,8 @@
 from __future__ import annotations
 
 import argparse
-import sys
 
+from services.common.discovery import readable_keys, run_client_tool
 from services.common.settings import ServiceSettings
 
 
@@ -40,46 +40,11 @@ def register(sub: argparse._SubParsersAction) -> None:
     rer.set_defaults(func=_rerun)
 
 
-def _join(args: argparse.Namespace, tool: str) -> bool:
-    from services.common.discovery import NoSystem, join_running_system
-
-    try:
-        line = join_running_system(args, tool, "viewer")
-    except (NoSystem, ValueError) as exc:
-        print(f"pf {tool}: {exc}", file=sys.stderr)
-        return False
-    if line:
-        print(line, flush=True)
-    return True
-
-
-def _readable(settings: ServiceSettings, wanted: tuple[str, ...], tool: str) -> tuple[str, ...]:
-    """On a secured bus, the subscriptions the router lets this identity declare (a broader one is refused
-    whole); elsewhere ``wanted`` as it is."""
-    if not settings.credentials:
-        return wanted
-    from services.common import security
-
-    allowed, refused = security.readable(settings.identity or "viewer", list(wanted))
-    if refused:
-        print(f"pf {tool}: {settings.identity or 'viewer'} may not read {', '.join(refused)}; not shown", file=sys.stderr)
-    return tuple(allowed)
-
-
 def _foxglove(args: argparse.Namespace) -> int:
-    from services.common.runner import run_service
     from services.interop.foxglove_live import FoxgloveConfig, serve
 
-    try:
-        config = FoxgloveConfig(host=args.host, port=args.port, duration=args.duration)
-    except ValueError as exc:
-        print(f"pf foxglove: {exc}", file=sys.stderr)
-        return 2
-    if not _join(args, "foxglove"):
-        return 1
-
-    def main(settings: ServiceSettings, bus) -> None:
-        config.keys = _readable(settings, config.keys, "foxglove")
+    def main(config: FoxgloveConfig, settings: ServiceSettings, bus) -> None:
+        config.keys = tuple(readable_keys(settings, config.keys, "foxglove", "viewer", "not shown"))
         started = []  # the bridge, to print its counts however serving ends (Ctrl-C included)
         try:
             serve(config, bus, on_start=started.append, on_ready=lambda port: print(
@@ -89,23 +54,15 @@ def _foxglove(args: argparse.Namespace) -> int:
                 print(f"pf foxglove: {bridge.sent} messages on {len(bridge.channels)} channels "
                       f"({', '.join(sorted(bridge.channels))})", flush=True)
 
-    return run_service("foxglove", ServiceSettings, main, args=args)
+    return run_client_tool(args, "foxglove", "viewer", lambda: FoxgloveConfig(
+        host=args.host, port=args.port, duration=args.duration), main)
 
 
 def _rerun(args: argparse.Namespace) -> int:
-    from services.common.runner import run_service
     from services.interop.rerun_live import RerunConfig, run
 
-    try:
-        config = RerunConfig(save=args.save or "", connect=args.viewer or "", spawn=args.spawn, duration=args.duration)
-    except ValueError as exc:
-        print(f"pf rerun: {exc}", file=sys.stderr)
-        return 2
-    if not _join(args, "rerun"):
-        return 1
-
-    def main(settings: ServiceSettings, bus) -> None:
-        config.keys = _readable(settings, config.keys, "rerun")
+    def main(config: RerunConfig, settings: ServiceSettings, bus) -> None:
+        config.keys = tuple(readable_keys(settings, config.keys, "rerun", "viewer", "not shown"))
         where = config.save or config.connect or "a spawned viewer"
         print(f"pf rerun: logging to {where}", flush=True)
         started = []  # the logger, to print its count however logging ends (Ctrl-C included)
@@ -115,4 +72,5 @@ def _rerun(args: argparse.Namespace) -> int:
             for logger in started:
                 print(f"pf rerun: {logger.logged} messages logged to {where}", flush=True)
 
-    return run_service("rerun", ServiceSettings, main, args=args)
+    return run_client_tool(args, "rerun", "viewer", lambda: RerunConfig(
+        save=args.save or "", connect=args.viewer or "", spawn=args.spawn, duration=args.duration), main)

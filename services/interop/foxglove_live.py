@@ -12,7 +12,6 @@ from __future__ import annotations
 import dataclasses
 import ipaddress
 import logging
-import time
 from collections.abc import Callable
 
 from services.common import foxglove_channels as fc
@@ -110,11 +109,7 @@ def serve(config: FoxgloveConfig, bus, on_ready: Callable[[int], None] | None = 
         tap = BusTap(bus, config.keys)
         if on_ready is not None:
             on_ready(server.port)
-        deadline = time.monotonic() + config.duration if config.duration else None
-        while deadline is None or time.monotonic() < deadline:
-            item = tap.get(timeout=0.2)
-            if item is not None:
-                bridge.forward(*item)
+        tap.forward_for(config.duration, bridge.forward)
     finally:
         server.stop()
         log.info("served %d Foxglove messages", bridge.sent)

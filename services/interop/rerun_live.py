@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import dataclasses
 import logging
-import time
 from collections.abc import Callable
 
 import numpy as np
@@ -143,11 +142,7 @@ def run(config: RerunConfig, bus, on_start: Callable[[RerunLogger], None] | None
         on_start(logger)
     try:
         tap = BusTap(bus, config.keys)
-        deadline = time.monotonic() + config.duration if config.duration else None
-        while deadline is None or time.monotonic() < deadline:
-            item = tap.get(timeout=0.2)
-            if item is not None:
-                logger.forward(*item)
+        tap.forward_for(config.duration, logger.forward)
     finally:
         stream.flush()
         stream.disconnect()

@@ -11,6 +11,7 @@ import collections
 import logging
 import threading
 import time
+from collections.abc import Callable
 
 from services.common import keys
 from services.common.recording import message_type
@@ -58,3 +59,12 @@ class BusTap:
             if not self._queue:
                 self._ready.wait(timeout)
             return self._queue.popleft() if self._queue else None
+
+    def forward_for(self, duration: float, forward: Callable[[str, bytes, str, int], None]) -> None:
+        """Hand every sample, oldest first, to ``forward(key, payload, type, receive_ns)`` for ``duration``
+        seconds (0: until a signal ends the process)."""
+        deadline = time.monotonic() + duration if duration else None
+        while deadline is None or time.monotonic() < deadline:
+            item = self.get(timeout=0.2)
+            if item is not None:
+                forward(*item)

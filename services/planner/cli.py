@@ -21,11 +21,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
     goal = sub.add_parser("goal", help="send a goal to a running planner (HTTP)",
                           description="POST a goal to a planner's HTTP API and optionally start it.")
-    goal.add_argument("--url", default="http://127.0.0.1:8700", help="planner API base URL")
-    goal.add_argument("--token", default=None, help="API token (default: PF_API_TOKEN, else the api-token file "
-                      "beside --credentials that `pf up` writes)")
-    goal.add_argument("--credentials", default=".pf/credentials", help="the `pf up` credentials folder whose "
-                      "api-token file holds the token (default .pf/credentials)")
+    _api_arguments(goal)
     kind = goal.add_mutually_exclusive_group(required=True)
     kind.add_argument("--points", metavar="FILE", help=".npy file with a (K, 3) goal cloud")
     kind.add_argument("--shift", nargs=3, type=float, metavar=("DX", "DY", "DZ"),
@@ -38,13 +34,18 @@ def register(sub: argparse._SubParsersAction) -> None:
 
     status = sub.add_parser("status", help="print a running planner's status (HTTP)",
                             description="GET /status of a planner's HTTP API and print it as JSON.")
-    status.add_argument("--url", default="http://127.0.0.1:8700", help="planner API base URL")
-    status.add_argument("--token", default=None, help="API token (default: PF_API_TOKEN, else the api-token file "
-                        "beside --credentials)")
-    status.add_argument("--credentials", default=".pf/credentials", help="the `pf up` credentials folder whose "
-                        "api-token file holds the token (default .pf/credentials)")
+    _api_arguments(status)
     status.add_argument("--watch", type=float, default=0.0, metavar="S", help="repeat every S seconds")
     status.set_defaults(func=_status)
+
+
+def _api_arguments(p: argparse.ArgumentParser) -> None:
+    """Where a running planner's HTTP API is and how to log in to it (services/planner/client.py)."""
+    p.add_argument("--url", default="http://127.0.0.1:8700", help="planner API base URL")
+    p.add_argument("--token", default=None, help="API token (default: PF_API_TOKEN, else the api-token file "
+                   "beside --credentials that `pf up` writes)")
+    p.add_argument("--credentials", default=".pf/credentials", help="the `pf up` credentials folder whose "
+                   "api-token file holds the token (default .pf/credentials)")
 
 
 def _goal(args: argparse.Namespace) -> int:

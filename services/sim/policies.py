@@ -204,6 +204,17 @@ class BimanualRopePolicy:
         world.grasp(0, self.flex, self.ends[0])
         world.grasp(1, self.flex, self.ends[1])
 
+    def _move_to(self, pos: np.ndarray, goal_mid: np.ndarray, side: np.ndarray, rng: np.random.Generator) -> None:
+        """Queue equal steps that bring the grippers at ``pos`` (2, 3) to either side of ``goal_mid`` (3,)
+        along the unit ``side`` (3,), a new spread of the rope's length apart, at new heights."""
+        half = 0.5 * self.rope_length * rng.uniform(*self.spread)
+        goals = np.stack([goal_mid + side * half, goal_mid - side * half])
+        goals[:, 2] = rng.uniform(*self.z, size=2)
+        goals = _clip(goals)
+        speed = rng.uniform(*self.speed)
+        n = max(1, int(np.ceil(np.linalg.norm(goals - pos, axis=1).max() / speed)))
+        self._queue.extend([((goals - pos) / n).reshape(-1)] * n)
+
     def act(self, world: World, rng: np.random.Generator) -> np.ndarray:
         if not self._queue:
             pos = world.tool_pos()  # (2, 3)
@@ -218,13 +229,7 @@ class BimanualRopePolicy:
             # keep the arms' order along the side axis so the rope never crosses itself
             if np.dot(pos[0] - pos[1], side) < 0:
                 side = -side
-            half = 0.5 * self.rope_length * rng.uniform(*self.spread)
-            goals = np.stack([goal_mid + side * half, goal_mid - side * half])
-            goals[:, 2] = rng.uniform(*self.z, size=2)
-            goals = _clip(goals)
-            speed = rng.uniform(*self.speed)
-            n = max(1, int(np.ceil(np.linalg.norm(goals - pos, axis=1).max() / speed)))
-            self._queue.extend([((goals - pos) / n).reshape(-1)] * n)
+            self._move_to(pos, goal_mid, side, rng)
         return self._queue.popleft().astype(np.float32)
 
 
@@ -241,11 +246,8 @@ class SweepRopePolicy(BimanualRopePolicy):
     among them (train) or beside them (test).
 
     Attributes:
-        flex: rope flex name; ``ends``: its two end vertex indices.
-        rope_length: rest length (m).
+        flex, ends, rope_length, z, speed: as ``BimanualRopePolicy``'s (lower and faster here).
         target_id: object id of what the rope should sweep.
-        z: (lo, hi) gripper height (m).
-        speed: (lo, hi) m per control period.
         spread, reach, turn, twist, leash: as above.
     """
 
@@ -289,11 +291,5 @@ class SweepRopePolicy(BimanualRopePolicy):
             axis /= max(np.linalg.norm(axis), 1e-9)
             c, s = np.cos(tw := rng.uniform(-self.twist, self.twist)), np.sin(tw)
             side = np.array([c * axis[0] - s * axis[1], s * axis[0] + c * axis[1], 0.0])
-            half = 0.5 * self.rope_length * rng.uniform(*self.spread)
-            goals = np.stack([goal_mid + side * half, goal_mid - side * half])
-            goals[:, 2] = rng.uniform(*self.z, size=2)
-            goals = _clip(goals)
-            speed = rng.uniform(*self.speed)
-            n = max(1, int(np.ceil(np.linalg.norm(goals - pos, axis=1).max() / speed)))
-            self._queue.extend([((goals - pos) / n).reshape(-1)] * n)
+            self._move_to(pos, goal_mid, side, rng)
         return self._queue.popleft().astype(np.float32)

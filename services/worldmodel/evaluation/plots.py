@@ -26,6 +26,14 @@ def _plt():
     return plt
 
 
+def save_figure(fig, path: str | Path) -> Path:
+    """Lay ``fig`` out, write it to ``path`` and free it (pyplot keeps every open figure)."""
+    fig.tight_layout()
+    fig.savefig(path)
+    _plt().close(fig)
+    return Path(path)
+
+
 def rollout_error_plot(path: str | Path, task: str, curves: dict[str, dict[str, list[float]]]) -> Path:
     """Error after each rollout step, one line per method.
 
@@ -47,10 +55,7 @@ def rollout_error_plot(path: str | Path, task: str, curves: dict[str, dict[str, 
         ax.set_yscale("log")
     axes[0].legend(fontsize=8)
     fig.suptitle(f"{task}: rollout error vs step (test split)")
-    fig.tight_layout()
-    fig.savefig(path)
-    plt.close(fig)
-    return Path(path)
+    return save_figure(fig, path)
 
 
 def overlay_plot(path: str | Path, task: str, truth: np.ndarray, preds: dict[str, np.ndarray], material: np.ndarray,
@@ -93,10 +98,7 @@ def overlay_plot(path: str | Path, task: str, truth: np.ndarray, preds: dict[str
                 ax.set_ylabel(f"{name} (m)", fontsize=7)
     axes[0, 0].legend(fontsize=6, loc="best")
     fig.suptitle(f"{task}: predicted (colour) vs true (black rings) particles")
-    fig.tight_layout()
-    fig.savefig(path)
-    plt.close(fig)
-    return Path(path)
+    return save_figure(fig, path)
 
 
 def attention_plot(path: str | Path, title: str, amap) -> Path:
@@ -130,7 +132,4 @@ def attention_plot(path: str | Path, title: str, amap) -> Path:
     axb.set_title("share of a query's attention per group", fontsize=9)
     fig.colorbar(imb, ax=axb, fraction=0.046)
     fig.suptitle(title)
-    fig.tight_layout()
-    fig.savefig(path)
-    plt.close(fig)
-    return Path(path)
+    return save_figure(fig, path)

@@ -253,7 +253,7 @@ def seeds_markdown(groups: dict[str, list[SeedGroup]], references: dict[str, dic
 
 def seeds_plot(path: str | Path, groups: dict[str, list[SeedGroup]], references: dict[str, dict]) -> Path:
     """One panel per task: each run's 5-step CD+HD as a dot, each recipe's mean ± sd as a bar."""
-    from services.worldmodel.evaluation.plots import _plt
+    from services.worldmodel.evaluation.plots import _plt, save_figure
 
     plt = _plt()
     tasks = task_order(groups)
@@ -280,10 +280,7 @@ def seeds_plot(path: str | Path, groups: dict[str, list[SeedGroup]], references:
         ax.set_ylabel("5-step CD+HD (m), test")
         ax.grid(True, axis="y", alpha=0.3)
     fig.suptitle("seeds: each run (dot, seed beside it), mean ± sd (bar)")
-    fig.tight_layout()
-    fig.savefig(path)
-    plt.close(fig)
-    return Path(path)
+    return save_figure(fig, path)
 
 
 def run_seeds(folders: list[str | Path], out: str | Path, figures: bool = True) -> dict:

@@ -220,11 +220,9 @@ def sweep_table(result: dict) -> str:
 
 def sweep_plot(path: str | Path, result: dict) -> Path:
     """Error, memory and step time against top_k (one line per max_dist; ParticleFormer dashed)."""
-    import matplotlib
+    from services.worldmodel.evaluation.plots import _plt, save_figure
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
+    plt = _plt()
     k = result["eval_k"]
     panels = ((lambda r: r["metrics"]["rollout"]["mse"], f"test MSE, {k}-step mean (m²)", True),
               (lambda r: r["profile"]["saved_mb"], "autograd memory per step (MB)", False),
@@ -245,7 +243,4 @@ def sweep_plot(path: str | Path, result: dict) -> Path:
             ax.set_yscale("log")
     axes[0].legend(fontsize=7)
     fig.suptitle(f"{result['task']}: GBND top_k / max_dist sensitivity vs ParticleFormer ({result['device']})")
-    fig.tight_layout()
-    fig.savefig(path)
-    plt.close(fig)
-    return Path(path)
+    return save_figure(fig, path)
