@@ -154,10 +154,12 @@ def _register_recording(sub: argparse._SubParsersAction, build_parser) -> None:
 
 
 def _record(args: argparse.Namespace) -> int:
+    import sys
+
     from services.common.recording import McapRecorder, RecordConfig, record_main
 
     def main(config: RecordConfig, settings: ServiceSettings, bus) -> None:
-        config.keys = readable_keys(settings, config.keys, "record", "operator", "not recorded")
+        config.keys = readable_keys(settings, config.keys, "record", "operator", "not recorded", sys.stdout)
         recorder = McapRecorder(config)
         try:
             record_main(recorder, bus)
@@ -322,7 +324,7 @@ def _bus_echo(args: argparse.Namespace) -> int:
     from services.common.echo import BusEcho, EchoConfig
 
     def main(config: EchoConfig, settings: ServiceSettings, bus) -> None:
-        config.keys = readable_keys(settings, config.keys, "bus echo", "viewer", "not shown")
+        config.keys = readable_keys(settings, config.keys, "bus echo", "viewer", "not shown", sys.stderr)
         echo = BusEcho(config, bus, lambda line: print(line, flush=True))
         echo.run()
         print(f"pf bus echo: {echo.printed} samples", file=sys.stderr, flush=True)

@@ -15,7 +15,7 @@ import argparse
 import os
 import sys
 from collections.abc import Callable, Sequence
-from typing import TYPE_CHECKING, TypeVar
+from typing import TYPE_CHECKING, TextIO, TypeVar
 
 from services.common.endpoint import credentials_path, running_endpoint
 
@@ -92,14 +92,16 @@ def join_or_say_why(args: argparse.Namespace, tool: str, identity: str) -> bool:
     return True
 
 
-def readable_keys(settings: ServiceSettings, wanted: Sequence[str], tool: str, identity: str, dropped: str) -> list[str]:
+def readable_keys(settings: ServiceSettings, wanted: Sequence[str], tool: str, identity: str, dropped: str,
+                  narrowed_to: TextIO | None = None) -> list[str]:
     """The subscriptions of ``wanted`` that a secured bus lets the tool's login declare (the router refuses a
     broader one whole: ``security.readable``); on stderr, the keys it may not read at all (``dropped``: what
-    the tool does not do with them, e.g. "not shown") and the narrowed list. Off a secured bus, ``wanted``.
+    the tool does not do with them, e.g. "not shown"). Off a secured bus, ``wanted``.
 
     Args:
         settings: the tool's ``ServiceSettings`` (``credentials``, ``identity``).
         identity: the login when ``settings.identity`` names none.
+        narrowed_to: where to say the narrowed list, when it differs from ``wanted`` (None: nowhere).
     """
     wanted = list(wanted)
     if not settings.credentials:
@@ -110,8 +112,8 @@ def readable_keys(settings: ServiceSettings, wanted: Sequence[str], tool: str, i
     allowed, refused = security.readable(identity, wanted)
     if refused:
         print(f"pf {tool}: {identity} may not read {', '.join(refused)}; {dropped}", file=sys.stderr)
-    if allowed != wanted:
-        print(f"pf {tool}: as {identity}: {', '.join(allowed)}", file=sys.stderr, flush=True)
+    if narrowed_to is not None and allowed != wanted:
+        print(f"pf {tool}: as {identity}: {', '.join(allowed)}", file=narrowed_to, flush=True)
     return allowed
 
 
