@@ -6,7 +6,7 @@ network ``step``; the rest is here, written once:
 - ``check_io``: the checks of the two config fields every architecture has (``materials``,
   ``action_dim``);
 - ``Normalizer``: the position, motion and displacement scales saved with a model;
-- ``MaterialOneHot``: material code -> one-hot row (the end effector, code 0, -> zeros);
+- ``MaterialOneHot``: an object particle's material code -> its one-hot row;
 - ``tool_motion`` and ``unroll``: the autoregressive rollout, the model fed its own predictions
   and the tool points moved by their commanded motion;
 - ``StepModel``: the base class whose ``rollout`` ties them together (in cache-sized chunks of the
@@ -74,9 +74,10 @@ class Normalizer(nn.Module):
 class MaterialOneHot(nn.Module):
     """Material code -> one-hot row over a model's materials (shared by every architecture).
 
-    Code 0 (end effector) is not among the materials and maps to the zero row (paper: m = 0 for
-    tool particles); any other unknown code is an error. The lookup tables are non-persistent
-    buffers, rebuilt from the config, so checkpoints hold none of this.
+    Only object particles are looked up: a code outside the model's materials is an error, the end
+    effector's code 0 too (its tokens get the zero row, the paper's m = 0, from the architecture
+    itself). The lookup tables are non-persistent buffers, rebuilt from the config, so checkpoints
+    hold none of this.
     """
 
     def __init__(self, materials: tuple[int, ...]):
