@@ -9,8 +9,10 @@ callback that raises, and the timing medians. The model is an in-memory fake.
 
 from __future__ import annotations
 
+import contextlib
 import threading
 import time
+from collections.abc import Iterator
 
 import torch
 
@@ -52,10 +54,18 @@ class Replies:
             assert self._lock.wait_for(lambda: len(self.got) >= n, timeout), self.got.keys()
 
 
-def test_an_idle_worker_waits_for_a_compatible_request_to_share_the_pass():
-    model, replies = Shift(), Replies()
-    batcher = RolloutBatcher(model.rollout, BatcherConfig(max_batch=64, max_wait_s=0.5))
+@contextlib.contextmanager
+def _serving(max_batch: int, max_wait_s: float) -> Iterator[tuple[Shift, Replies, RolloutBatcher]]:
+    model = Shift()
+    batcher = RolloutBatcher(model.rollout, BatcherConfig(max_batch=max_batch, max_wait_s=max_wait_s))
     try:
+        yield model, Replies(), batcher
+    finally:
+        batcher.close()
+
+
+def test_an_idle_worker_waits_for_a_compatible_request_to_share_the_pass():
+    with _serving(max_batch=64, max_wait_s=0.5) as (model, replies, batcher):
         sent = time.monotonic()
         batcher.submit(_job(1.0, replies.to(1.0)))
         batcher.submit(_job(2.0, replies.to(2.0)))
@@ -69,32 +79,23 @@ def test_an_idle_worker_waits_for_a_compatible_request_to_share_the_pass():
             assert replies.at[key] - sent >= 0.5 - 0.01  # served at the end of the first one's wait
             assert info.queue_s >= 0.5 - 0.01
         assert replies.got[3.0][2].requests == 1
-    finally:
-        batcher.close()
 
 
 def test_a_full_batch_ends_the_wait_at_once():
-    model, replies = Shift(), Replies()
-    batcher = RolloutBatcher(model.rollout, BatcherConfig(max_batch=4, max_wait_s=1.0))
-    try:
+    with _serving(max_batch=4, max_wait_s=1.0) as (model, replies, batcher):
         sent = time.monotonic()
         batcher.submit(_job(1.0, replies.to(1.0)))
         batcher.submit(_job(2.0, replies.to(2.0)))  # 2 + 2 = max_batch
         replies.wait(2)
         assert model.calls == [4]
         assert max(replies.at.values()) - sent < 0.9  # not the full second (generous: a loaded machine)
-    finally:
-        batcher.close()
 
 
 def test_a_reply_callback_that_raises_does_not_stop_the_worker():
-    model, replies = Shift(), Replies()
-    batcher = RolloutBatcher(model.rollout, BatcherConfig(max_batch=64, max_wait_s=0.0))
-
     def broken(traj, err, info):
         raise RuntimeError("the caller's reply failed")
 
-    try:
+    with _serving(max_batch=64, max_wait_s=0.0) as (_, replies, batcher):
         batcher.submit(_job(1.0, broken))
         time.sleep(0.2)
         batcher.submit(_job(2.0, replies.to(2.0)))
@@ -104,5 +105,3 @@ def test_a_reply_callback_that_raises_does_not_stop_the_worker():
         counts, timings = batcher.stats()
         assert counts["requests"] == 2 and counts["errors"] == 0 and counts["queued"] == 0
         assert timings["compute_s"] > 0 and timings["batch_requests"] == 1
-    finally:
-        batcher.close()
