@@ -296,10 +296,15 @@ def build_rope_maneuver(rng: np.random.Generator) -> SceneSpec:
                                                 "max_spread": ROPE_MAX_SPREAD * length})
 
 
-#: rope_sweeping's train layout: grains this far (m) on each side of the rope, along 1.1x its length
-SWEEP_TRAIN_REACH = 0.065
-#: and none in a band this wide (m, each side of the centreline beyond the rope's and grain's radii)
-SWEEP_TRAIN_GAP = 0.003
+#: rope_sweeping's train layout, drawn per scene: no grains in a band this wide (m, each side of the
+#: centreline beyond the rope's and grain's radii), then grains in a strip this deep (m) beyond it,
+SWEEP_TRAIN_GAP = (0.003, 0.03)
+SWEEP_TRAIN_DEPTH = (0.052, 0.15)
+#: along a span of this share of the rope's length, each side holding a share of the grains in this range;
+SWEEP_TRAIN_SPAN = (0.6, 1.1)
+SWEEP_TRAIN_SIDE_SHARE = (0.3, 0.7)
+#: the strip is at least this large (m^2): 100 grains of 1 cm fit there without jamming the scatter
+SWEEP_TRAIN_AREA = 0.0185
 
 
 def _sweeping_scene(rng: np.random.Generator, frag: str, n: int, centre: np.ndarray, length: float,
@@ -321,14 +326,20 @@ def _sweeping_scene(rng: np.random.Generator, frag: str, n: int, centre: np.ndar
 
 def build_rope_sweeping(rng: np.random.Generator) -> SceneSpec:
     """The train layout (the paper's training scenes): the rope among the grains, grains on both sides
-    of it and past its ends, so that a sweep in any direction across the rope moves some."""
+    of it, so that a sweep in any direction across the rope moves some. How wide the empty band along
+    the rope is, how deep and long the strips of grains beyond it are and how the two sides share them
+    are drawn per scene (``SWEEP_TRAIN_*``): dense strips against the rope and sparse fields a few
+    centimetres off it, so the rope meets grains both at once and after crossing bare table."""
     frag, n, rope_radius, centre, yaw, length = _held_rope(rng)
     normal = _yaw_dir(yaw + np.pi / 2)
     radius = rng.uniform(0.004, 0.005)
-    gap = rope_radius + radius + SWEEP_TRAIN_GAP
-    # both sides of the rope: scatter on one side of the band, then flip a random half across it
-    local = _scatter(rng, 100, radius, [-0.55 * length, 0.0], [0.55 * length, SWEEP_TRAIN_REACH - gap], 0.0)
-    side = np.where(rng.random(len(local)) < 0.5, -1.0, 1.0)
+    gap = rope_radius + radius + rng.uniform(*SWEEP_TRAIN_GAP)
+    half_span = 0.5 * rng.uniform(*SWEEP_TRAIN_SPAN) * length
+    lo, hi = SWEEP_TRAIN_DEPTH
+    depth = rng.uniform(max(lo, SWEEP_TRAIN_AREA / (2 * half_span)), hi)
+    # both sides of the rope: scatter on one side of the band, then flip a share across it
+    local = _scatter(rng, 100, radius, [-half_span, 0.0], [half_span, depth], 0.0)
+    side = np.where(rng.random(len(local)) < rng.uniform(*SWEEP_TRAIN_SIDE_SHARE), -1.0, 1.0)
     local = np.stack([local[:, 0], side * (local[:, 1] + gap)], 1)
     # the flip can bring two grains of opposite sides together only across the band, which is wider than a grain
     return _sweeping_scene(rng, frag, n, centre, length, radius, local, _yaw_dir(yaw), normal)
