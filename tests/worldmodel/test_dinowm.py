@@ -136,10 +136,9 @@ def test_dinowm_trains_and_beats_nothing_moves_in_feature_space(trained, box_dat
 
 # Sparse Chamfer perception reports at the rig's 640 x 360 (services/perception/README.md, "Accuracy
 # on rendered simulator episodes", episodes of seed 1), per object; the lift reads frames with 2.5x
-# fewer pixels per side, which costs up to three quarters of that (box 1.03x, grains 1.21x, and the
-# rope, thin and among the grains of the train layout, 1.75x, measured on those episodes), so each is
-# allowed 2x (a camera put in the wrong place misses by centimetres).
-REPORTED_MM = {"box_pushing": {1: 12.87}, "rope_sweeping": {1: 6.19, 2: 10.93}}
+# fewer pixels per side, which costs up to about a third of that (box 1.03x, grains 1.17x, rope 1.29x
+# measured on those episodes), so each is allowed 1.4x.
+REPORTED_MM = {"box_pushing": {1: 12.87}, "rope_sweeping": {1: 6.26, 2: 10.95}}
 
 
 @pytest.mark.parametrize("task", ["box_pushing", "rope_sweeping"])
@@ -163,7 +162,7 @@ def test_lifting_rendered_frames_recovers_the_known_cloud_within_perception_accu
                                                              torch.from_numpy(truth[None]))[0]))
     for oid, reported in REPORTED_MM[task].items():
         median_mm = 1000 * float(np.median(per[oid]))
-        assert median_mm < 2.0 * reported, (task, oid, median_mm, reported)
+        assert median_mm < 1.4 * reported, (task, oid, median_mm, reported)
 
 
 def test_pf_eval_scores_dinowm_on_the_test_windows_with_cd_and_no_mse(trained, box_data, tmp_path):
