@@ -8,6 +8,15 @@ passed since the oldest request arrived. When the worker was busy the oldest req
 waited, so under load batches form with no added delay. A full queue raises ``overloaded`` at
 submit time instead of growing without bound.
 
+Slices: one forward pass computes at most ``slice_work`` sample-steps x particles (B x H x N). A
+larger request is served a slice of its samples at a time, and after each slice its rest goes to the
+back of the queue, behind the requests that arrived meanwhile (round robin; samples are independent,
+so the answer is the same). So a request waits for at most one slice of each request ahead of it,
+not for the whole of a large one: issue 40's three-query attack kept the one worker busy with one
+large rollout, the small rollouts behind it waited for all of it, and at load the stall detector
+took the pass for a hang and restarted the service (34 s without an answer). A caller that gave up
+is dropped between slices too.
+
 Health (``problem``): the worker is the service. If its thread has ended (a bug it did not catch)
 or one batch has run longer than a bound (a forward pass that never returns), ``problem()`` says
 so, and the service withdraws its liveliness token and exits non-zero so that its supervisor
@@ -49,25 +58,31 @@ class BatcherConfig:
         max_wait_s: longest a request waits for others to share its forward pass.
         max_queue: most requests waiting; one more is refused with ``overloaded``.
         window: how many recent batches the timing medians cover.
+        slice_work: most B x H x N one forward pass computes (at least one sample); a larger
+            request is served in slices, others between them (see the module doc). 0: no bound.
     """
 
     max_batch: int = 256
     max_wait_s: float = 0.002
     max_queue: int = 32
     window: int = 200
+    slice_work: int = 0
 
     def __post_init__(self) -> None:
         for name in ("max_batch", "max_queue", "window"):
             value = getattr(self, name)
             if not isinstance(value, int) or value < 1:
                 raise ValueError(f"BatcherConfig.{name} must be an int >= 1, got {value!r}")
+        if not isinstance(self.slice_work, int) or self.slice_work < 0:
+            raise ValueError(f"BatcherConfig.slice_work must be an int >= 0, got {self.slice_work!r}")
         if not 0.0 <= self.max_wait_s <= 1.0:
             raise ValueError(f"BatcherConfig.max_wait_s must be in [0, 1] s, got {self.max_wait_s!r}")
 
 
 @dataclass
 class BatchInfo:
-    """How a request was served: requests and samples in its forward pass, and its timings."""
+    """How a request was served: requests and samples in its (last) forward pass, the time it queued
+    before its first pass and the compute time of all its passes."""
 
     requests: int
     samples: int
@@ -84,6 +99,8 @@ class Job:
         actions: (B, H, A) action sequences.
         done: ``done(trajectory (B, H, N, 3) | None, error | None, info)``, called once on the
             worker thread.
+        taken: samples handed to the worker so far (a request served in slices: see the module doc).
+        parts: the trajectories of the slices computed so far, each (b, H, N, 3).
     """
 
     points: torch.Tensor
@@ -95,6 +112,10 @@ class Job:
     enqueued: float = field(default_factory=time.monotonic)
     expires: float = float("inf")  # monotonic time the caller stops waiting
     group: tuple = ()
+    taken: int = 0
+    parts: list[torch.Tensor] = field(default_factory=list)
+    first_pass: float | None = None  # monotonic start of its first forward pass
+    compute_s: float = 0.0  # of its passes so far
 
     def __post_init__(self) -> None:
         b, h, a = self.actions.shape
@@ -106,6 +127,24 @@ class Job:
     @property
     def samples(self) -> int:
         return int(self.actions.shape[0])
+
+    @property
+    def left(self) -> int:
+        """Samples not yet handed to the worker."""
+        return self.samples - self.taken
+
+
+@dataclass(eq=False)
+class Slice:
+    """``count`` samples of ``job`` from sample ``start``: its part of one forward pass."""
+
+    job: Job
+    start: int
+    count: int
+
+    @property
+    def last(self) -> bool:
+        return self.start + self.count == self.job.samples
 
 
 class RolloutBatcher:
@@ -125,7 +164,8 @@ class RolloutBatcher:
         self._cond = threading.Condition()
         self._stop = False
         self._counts = {"requests": 0, "samples": 0, "batches": 0, "coalesced_requests": 0,
-                        "max_batch_requests": 0, "overloaded": 0, "errors": 0, "expired": 0}
+                        "max_batch_requests": 0, "overloaded": 0, "errors": 0, "expired": 0,
+                        "sliced_requests": 0}
         self._queue_s: deque[float] = deque(maxlen=config.window)
         self._compute_s: deque[float] = deque(maxlen=config.window)
         self._batch_requests: deque[int] = deque(maxlen=config.window)
@@ -185,8 +225,11 @@ class RolloutBatcher:
         return None
 
     # ---- worker --------------------------------------------------------------------------------
-    def _take_batch(self) -> list[Job] | None:
-        """Block for the oldest job, then gather compatible ones until full or its wait is over."""
+    def _take_batch(self) -> list[Slice] | None:
+        """Block for the oldest job, then gather compatible ones until full or its wait is over.
+        Each job gives the samples that fit (all of a small one, a slice of a large one); a job taken
+        whole leaves the queue, and so does a sliced one until its slice is computed (``_serve``
+        puts its rest back at the end)."""
         cfg = self.config
         with self._cond:
             while not self._pending and not self._stop:
@@ -197,20 +240,34 @@ class RolloutBatcher:
             if not self._pending:
                 return []
             first = self._pending[0]
+            cap = self._cap(first)
             deadline = first.enqueued + cfg.max_wait_s
             while True:
                 batch, total = [], 0
                 for job in self._pending:
-                    if job.group == first.group and total + job.samples <= cfg.max_batch:
-                        batch.append(job)
-                        total += job.samples
+                    room = cap - total
+                    # whole if it fits; a slice only of one that needs slicing anyway (a request that
+                    # fits one pass is not split over two)
+                    if job.group == first.group and room > 0 and (job.left <= room or job.left > cap):
+                        count = min(job.left, room)
+                        batch.append(Slice(job, job.taken, count))
+                        total += count
                 remaining = deadline - time.monotonic()
-                if total >= cfg.max_batch or remaining <= 0 or self._stop:
+                if total >= cap or remaining <= 0 or self._stop:
                     break
                 self._cond.wait(remaining)
-            for job in batch:
-                self._pending.remove(job)
+            for part in batch:
+                part.job.taken += part.count
+                self._pending.remove(part.job)
             return batch
+
+    def _cap(self, job: Job) -> int:
+        """Most samples of ``job``'s group in one forward pass: ``max_batch``, fewer where
+        ``slice_work`` bounds B x H x N (one sample at least)."""
+        if not self.config.slice_work:
+            return self.config.max_batch
+        h, n = int(job.actions.shape[1]), int(job.points.shape[0])
+        return max(1, min(self.config.max_batch, self.config.slice_work // (h * n)))
 
     def _drop_expired(self) -> None:
         """Answer and forget queued jobs whose caller has given up (under ``_cond``): a request that
@@ -243,14 +300,14 @@ class RolloutBatcher:
             self._died = f"{type(exc).__name__}: {exc}"
             log.exception("rollout worker of %s died", self.name)
 
-    def _serve(self, batch: list[Job]) -> None:
+    def _serve(self, batch: list[Slice]) -> None:
         started = time.monotonic()
-        first = batch[0]
-        sizes = [job.samples for job in batch]
+        first = batch[0].job
+        sizes = [part.count for part in batch]
         try:
-            points = torch.cat([job.points.expand(job.samples, -1, -1) for job in batch])  # (S, N, 3)
-            ee_points = torch.cat([job.ee_points.expand(job.samples, -1, -1) for job in batch])  # (S, M, 3)
-            actions = torch.cat([job.actions for job in batch])  # (S, H, A)
+            points = torch.cat([p.job.points.expand(p.count, -1, -1) for p in batch])  # (S, N, 3)
+            ee_points = torch.cat([p.job.ee_points.expand(p.count, -1, -1) for p in batch])  # (S, M, 3)
+            actions = torch.cat([p.job.actions[p.start:p.start + p.count] for p in batch])  # (S, H, A)
             trajectory = self.rollout(points, first.material, ee_points, first.ee_arm, actions)  # (S, H, N, 3)
             parts = torch.split(trajectory, sizes)
             error = None
@@ -258,22 +315,43 @@ class RolloutBatcher:
             log.debug("rollout of %d requests failed", len(batch), exc_info=True)
             parts, error = [None] * len(batch), exc
         compute_s = time.monotonic() - started
+        finished: list[Job] = []
         with self._cond:
             c = self._counts
-            c["requests"] += len(batch)
             c["samples"] += sum(sizes)
             c["batches"] += 1
             if len(batch) > 1:
                 c["coalesced_requests"] += len(batch)
             c["max_batch_requests"] = max(c["max_batch_requests"], len(batch))
-            c["errors"] += len(batch) if error is not None else 0
             self._compute_s.append(compute_s)
             self._batch_requests.append(len(batch))
-            for job in batch:
-                self._queue_s.append(started - job.enqueued)
-        for job, part in zip(batch, parts):
-            info = BatchInfo(len(batch), sum(sizes), started - job.enqueued, compute_s)
+            for piece, part in zip(batch, parts):
+                job = piece.job
+                if job.first_pass is None:
+                    job.first_pass = started
+                    self._queue_s.append(started - job.enqueued)
+                job.compute_s += compute_s
+                if error is None:
+                    job.parts.append(part)
+                if error is not None or piece.last:
+                    finished.append(job)
+                    c["requests"] += 1
+                    c["errors"] += error is not None
+                    c["sliced_requests"] += len(job.parts) > 1
+                elif self._stop:
+                    finished.append(job)
+                else:  # the rest of a sliced request queues behind the ones that came meanwhile
+                    self._pending.append(job)
+                    self._cond.notify()
+        for job in finished:
+            info = BatchInfo(len(batch), sum(sizes), job.first_pass - job.enqueued, job.compute_s)
+            if error is not None:
+                result, failure = None, error
+            elif job.taken < job.samples:
+                result, failure = None, WireError("not_ready", "service stopping")
+            else:
+                result, failure = (job.parts[0] if len(job.parts) == 1 else torch.cat(job.parts)), None
             try:
-                job.done(part, error, info)
+                job.done(result, failure, info)
             except Exception:  # a reply callback must not kill the worker either
                 log.exception("rollout reply callback failed")

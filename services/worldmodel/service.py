@@ -14,7 +14,8 @@ Zenoh id is in the Stats info (``zid``) and the start-up log line.
 
 The Zenoh callback only validates and enqueues (``queryable_deferred``); rollouts run on one
 worker thread per model (``batcher.RolloutBatcher``), which coalesces concurrent requests into one
-forward pass. A request can ask for the final states (B, N, 3), the whole trajectories
+forward pass and serves a large request in slices (``--slice-work``) with the others between them.
+A request can ask for the final states (B, N, 3), the whole trajectories
 (B, H, N, 3), or costs (B,) against a goal cloud, ``w_cd * CD + w_hd * HD`` of the final states
 (``cost_weights`` {"chamfer", "hausdorff"}, default 1 and 1, so the planner can pass its
 normalisation as weights and pull B floats instead of B x N x 3).
@@ -25,8 +26,8 @@ action width, a horizon over ``max_horizon``, a batch over ``max_batch``, non-fi
 ``overloaded`` when ``max_queue`` requests are already waiting; ``internal`` if a forward pass
 fails.
 
-Health: a model whose rollout worker has died, or has computed one batch for more than
-``--worker-stall-s``, makes the process withdraw its liveliness token and exit with
+Health: a model whose rollout worker has died, or has computed one forward pass (at most one
+slice) for more than ``--worker-stall-s``, makes the process withdraw its liveliness token and exit with
 ``EXIT_UNHEALTHY`` (``RolloutService.problems``), so `pf bus alive worldmodel` fails, the
 planner's ``/readyz`` says ``model_unreachable`` and the supervisor (or compose) restarts it.
 
@@ -269,7 +270,7 @@ def build_servers(settings: WorldModelSettings, loader=None) -> dict[str, ModelS
         from services.worldmodel.checkpoint import load_world_model as loader
     limits = Limits(settings.max_batch, settings.max_horizon, settings.max_particles, settings.max_work)
     batcher = BatcherConfig(max_batch=settings.max_batch, max_wait_s=settings.max_wait_ms / 1000.0,
-                            max_queue=settings.max_queue)
+                            max_queue=settings.max_queue, slice_work=settings.slice_work)
     servers = {}
     for name, path in parse_model_specs(settings.model).items():
         model = loader(path, device=settings.device)

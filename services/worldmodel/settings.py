@@ -21,9 +21,13 @@ class WorldModelSettings(ServiceSettings):
     max_work: int = Field(200_000, description="most B x H x N one request may ask for (0: no bound); about 2 s of "
                           "a 3-layer width-64 ParticleFormer on one core of a 2-core CPU, so a request inside it is "
                           "answered within the planner's rollout timeout and a larger one is refused at once")
-    worker_stall_s: float = Field(30.0, gt=0, description="a batch computing longer than this (s) means the model is "
-                                  "stuck: the service withdraws its liveliness token and exits, to be restarted "
-                                  "(a request inside --max-work takes about 2 s)")
+    slice_work: int = Field(32_000, ge=0, description="most B x H x N one forward pass computes (0: no bound); a "
+                            "larger request is served in slices of its samples with other requests between them, so "
+                            "a small rollout never waits for the whole of a large one. 32,000 is one request of the "
+                            "planner's CPU budget (32 samples x horizon 5 x 200 particles), about 0.3 s on one core")
+    worker_stall_s: float = Field(30.0, gt=0, description="a forward pass computing longer than this (s) means the "
+                                  "model is stuck: the service withdraws its liveliness token and exits, to be "
+                                  "restarted (one pass is at most --slice-work, about 0.3 s)")
     torch_threads: int = Field(0, description="torch intra-op threads (0: torch's default)")
     stats_period: float = stats_period_field(1.0)
 

@@ -78,11 +78,38 @@ def test_three_rollout_queries_do_not_stop_a_real_world_model(tmp_path, endpoint
         assert proc.poll() is None
 
 
+@pytest.mark.timeout(240)
+def test_a_small_rollout_is_answered_within_10_s_while_a_large_one_computes(tmp_path, endpoint) -> None:
+    """Issue 40's bar: the world model answers a small rollout within 10 s after the three-query attack.
+    The large query alone takes 20 s or more of one core (B x H x N = 2,880,000; the operator's
+    --max-work 0 lets one request be that large), and the small ones waited for all of it (at load the
+    stall detector even took it for a hang and restarted the service: 34 s without an answer). Served
+    in slices of --slice-work, the small rollout goes between two slices."""
+    with world_model(tmp_path, endpoint, "--max-work", "0") as (bus, proc):
+        token = keys.alive("worldmodel", "wm")
+        busy = bus.ask(ROLLOUT, request(256, 50, 15), RolloutReply, timeout=300.0)
+        time.sleep(0.2)
+        waiting = bus.ask(ROLLOUT, request(2, 3, 4), RolloutReply, timeout=60.0)
+        gone = bus.ask(ROLLOUT, request(2, 3, 4, timeout=0.1), RolloutReply, timeout=0.1)
+        with contextlib.suppress(BusError):
+            gone.result()
+        started = time.monotonic()  # the attack is made: the large query computes, the other two queue
+        small = bus.query(ROLLOUT, request(1, 2, 4), RolloutReply, timeout=10.0)
+        answered = time.monotonic() - started
+        assert small.states.shape == (1, 16, 3) and answered < 10.0, answered
+        assert waiting.result().states.shape == (2, 16, 3)
+        stats = bus.query(keys.service_stats("worldmodel", "wm"), None, Stats, timeout=5.0)
+        assert stats.counters[f"{MODEL}.samples"] < 256 + 3, stats.counters  # the large one is not done
+        assert proc.poll() is None and token in bus.alive()
+        del busy  # torn down with the process
+
+
 @pytest.mark.timeout(180)
 def test_a_stuck_world_model_withdraws_its_token_and_exits_to_be_restarted(tmp_path, endpoint) -> None:
     """A batch computing longer than --worker-stall-s: the token goes within seconds, `pf bus alive
     worldmodel` fails, and the process exits with EXIT_UNHEALTHY (the supervisor restarts that)."""
-    with world_model(tmp_path, endpoint, "--worker-stall-s", "1", "--max-work", "0") as (bus, proc):
+    flags = ("--worker-stall-s", "1", "--max-work", "0", "--slice-work", "0")  # one pass of about 5 s
+    with world_model(tmp_path, endpoint, *flags) as (bus, proc):
         token = keys.alive("worldmodel", "wm")
         assert token in bus.alive()
         stuck = bus.ask(ROLLOUT, request(128, 20, 15), RolloutReply, timeout=60.0)  # about 5 s here

@@ -253,3 +253,67 @@ def test_problem_names_a_dead_worker_and_a_batch_that_never_ends() -> None:
         assert "worker ended" in dead.problem(stall_s=5.0)
     finally:
         dead.close()
+
+
+def test_a_large_request_is_served_in_slices_with_others_between_them() -> None:
+    """Issue 40: one large rollout kept the one worker busy and the small rollouts behind it waited for
+    all of it. Sliced (``slice_work``), the small one is served after the large one's first slice, and the
+    large one's answer is the same as one pass would give."""
+    model, results = GatedModel(), Results()
+    batcher = RolloutBatcher(model.rollout, BatcherConfig(max_batch=64, max_wait_s=0.0, slice_work=24))
+    try:
+        large = job(0, results, b=8)  # 8 samples x H 3 x N 4 = 96 > 24: slices of 2 samples
+        large.actions = torch.randn(8, 3, 3)
+        batcher.submit(large)
+        assert model.entered.wait(5.0)  # the large one's first slice is computing
+        batcher.submit(job(1, results, b=1, h=2))
+        model.gate.set()
+        results.wait(2)
+        assert model.calls == [2, 1, 2, 2, 2]
+        assert list(results.items) == [1, 0]  # the small one first
+        traj, err, info = results.items[0]
+        whole = large.points[None, None] + large.actions.cumsum(dim=1)[:, :, None]  # (8, 3, 4, 3)
+        assert err is None and torch.allclose(traj, whole)
+        assert info.compute_s > 0
+        counts, _ = batcher.stats()
+        assert counts["requests"] == 2 and counts["batches"] == 5 and counts["sliced_requests"] == 1
+        assert counts["samples"] == 9
+    finally:
+        batcher.close()
+
+
+def test_a_sliced_request_whose_caller_gave_up_is_dropped_between_slices() -> None:
+    import time
+
+    model, results = GatedModel(), Results()
+    batcher = RolloutBatcher(model.rollout, BatcherConfig(max_batch=64, max_wait_s=0.0, slice_work=24))
+    try:
+        large = job(0, results, b=8)
+        batcher.submit(large)
+        assert model.entered.wait(5.0)
+        large.expires = time.monotonic()  # its caller stops waiting during the first slice
+        model.gate.set()
+        results.wait(1)
+        traj, err, _ = results.items[0]
+        assert traj is None and err.code == "overloaded"
+        assert model.calls == [2] and batcher.stats()[0]["expired"] == 1
+    finally:
+        batcher.close()
+
+
+def test_slice_work_bounds_coalesced_passes_too() -> None:
+    model, results = GatedModel(), Results()
+    batcher = RolloutBatcher(model.rollout, BatcherConfig(max_batch=64, max_wait_s=0.0, slice_work=48))
+    try:
+        batcher.submit(job(0, results, b=1))
+        assert model.entered.wait(5.0)
+        for i in range(1, 4):
+            batcher.submit(job(i, results, b=3))  # 3 x H 3 x N 4 = 36 each: at most 4 samples (48) a pass
+        model.gate.set()
+        results.wait(4)
+        assert model.calls == [1, 3, 3, 3]  # two would not fit one pass, and none is split over two
+        assert all(results.items[i][1] is None and results.items[i][0].shape == (3, 3, 4, 3) for i in range(1, 4))
+    finally:
+        batcher.close()
+    with pytest.raises(ValueError, match="slice_work"):
+        BatcherConfig(slice_work=-1)
