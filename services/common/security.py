@@ -3,8 +3,9 @@
 Every shipped configuration (`pf up`, `deploy/docker-compose.yml`) runs one Zenoh router that
 is the only listener; every service is a client of it, logs in with Zenoh's user/password
 authentication (a challenge over a nonce: the password does not cross the wire) and the router
-filters each message by the sender's and the receiver's login name. Nothing is allowed unless a
-rule below allows it (``default_permission: deny``).
+filters each message by the sender's and the receiver's login name (over ``tls/``, the login name
+and the common name of the client's certificate, which must agree: ``subjects``). Nothing is
+allowed unless a rule below allows it (``default_permission: deny``).
 
 Identities (SPEC section 7) and what each may do (``capabilities``; scene and model chunks are ``*``):
 
@@ -149,8 +150,9 @@ def readable(identity: str, wanted: list[str]) -> tuple[list[str], list[str]]:
 
 
 def access_control(sim_publishes_particles: bool = False) -> dict:
-    """The router's ``access_control`` configuration block (Zenoh 1.x): deny by default, one
-    subject per identity (its login name), one rule per identity, verb and direction."""
+    """The router's ``access_control`` configuration block (Zenoh 1.x): deny by default, two
+    subjects per identity (``subjects``: its login over ``tcp/``, its login with its own certificate
+    over ``tls/``), one rule per identity, verb and direction."""
     rules: list[dict] = [
         # everyone may ask who is alive and hear the answers; declaring a token is each service's own (below)
         {"id": "liveliness", "permission": "allow", "flows": ["ingress"], "key_exprs": [ALIVE],
@@ -174,10 +176,24 @@ def access_control(sim_publishes_particles: bool = False) -> dict:
                 rules.append({"id": rule_id, "permission": "allow", "flows": [flow], "messages": list(messages),
                               "key_exprs": sorted(set(exprs))})
                 ids.append(rule_id)
-        policies.append({"id": identity, "rules": ids, "subjects": [identity]})
-    subjects = [{"id": identity, "usernames": [identity]} for identity in IDENTITIES]
-    return {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": subjects,
+        policies.append({"id": identity, "rules": ids, "subjects": [identity, f"{identity}{TLS_SUBJECT}"]})
+    return {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": subjects(),
             "policies": policies}
+
+
+#: the suffix of an identity's subject over ``tls/`` (``subjects``)
+TLS_SUBJECT = "-tls"
+
+
+def subjects() -> list[dict]:
+    """Who the router takes for each identity: over ``tcp/`` its login name; over ``tls/`` its login name
+    *and* the common name of the client certificate it presented (`services.common.tls` issues each
+    identity's with its name), so a password used with another identity's certificate matches no subject
+    and gets nothing (deny by default). A login over any other link protocol matches none either."""
+    return [subject for identity in IDENTITIES for subject in (
+        {"id": identity, "usernames": [identity], "link_protocols": ["tcp"]},
+        {"id": f"{identity}{TLS_SUBJECT}", "usernames": [identity], "cert_common_names": [identity],
+         "link_protocols": ["tls"]})]
 
 
 def identity_for(service: str, identity: str = "", arm: str = "") -> str:

@@ -137,3 +137,34 @@ def test_a_tls_endpoint_needs_credentials():
     with pytest.raises(ValueError, match="credentials"):
         with Bus.open(ServiceSettings(mode="client", connect=["tls/127.0.0.1:1"]), "tool"):
             pass
+
+
+def test_a_login_over_tls_counts_only_with_its_own_certificate(creds):
+    """Issue 40: the access control keyed on the login name alone, so perception's password with the
+    viewer's certificate (both valid) published particles as perception. Now the router takes an identity
+    over tls/ only with its own certificate (the login and the certificate's common name agree)."""
+    import time
+
+    with router(creds) as (tcp, port), Bus.open(client(tcp, creds, "viewer"), "tool") as viewer:
+        got: list[str] = []
+        viewer.subscribe(keys.particles("demo"), None, lambda _payload, key: got.append(key))
+
+        def published(cert_of: str) -> int:
+            """Particles a perception login with ``cert_of``'s certificate gets to the viewer."""
+            own = tls.tls_folder(creds, cert_of)
+            conf = raw_client(f"tls/127.0.0.1:{port}", creds, "perception", {
+                "root_ca_certificate": str(own / "ca.pem"), "enable_mtls": True, "verify_name_on_connect": True,
+                "connect_certificate": str(own / "cert.pem"), "connect_private_key": str(own / "key.pem")})
+            got.clear()
+            with zenoh.open(conf) as session:
+                pub = session.declare_publisher(keys.particles("demo"))
+                wait_until(lambda: pub.matching_status.matching, 5.0)
+                for _ in range(3):
+                    pub.put(b"particles")
+                    time.sleep(0.1)
+                wait_until(lambda: len(got) == 3, 3.0)
+                pub.undeclare()
+            return len(got)
+
+        assert published("perception") == 3  # the control: its own certificate
+        assert published("viewer") == 0  # a valid certificate of another identity: nothing gets through
