@@ -28,8 +28,9 @@ the check that the planner still publishes plans (within 15 s):
 
 - **rollout**: the three-query attack on the world model: one rollout that keeps the model busy
   (inside its ``--max-work``), one with no timeout, one with a 0.1 s timeout behind it (which used to
-  kill the model's worker while it kept its liveliness token). Survived: a small rollout is answered
-  and `/readyz` is 200 again, within ``--recover-timeout`` (the bar: 10 s for the rollout).
+  kill the model's worker while it kept its liveliness token), then at once a small rollout, while the
+  large one still computes. Survived: the small rollout is answered within 10 s of the attack (issue
+  40's bar; its time is the figure) and `/readyz` is 200 again.
 - **impostor**: a ``viewer`` login declares liveliness tokens of every service (``pf/alive/<s>/impostor``).
   Survived: none of them reaches the benchmark's operator session (the router drops them).
 - **flood**: ``--flood`` idle TCP connections to the router that never log in, then a ``viewer`` login.
@@ -46,6 +47,7 @@ from __future__ import annotations
 
 import argparse
 import collections
+import contextlib
 import dataclasses
 import math
 import os
@@ -139,9 +141,11 @@ def service_name(spec_argv: list[str]) -> str:
     return "router" if cmd == "bus" else SERVICE_OF_COMMAND[cmd]
 
 
-def three_query_attack(bus, model: str, snap: ParticleSnapshot, timeout: float) -> float | None:
-    """Issue 40's attack on the world model, then the seconds from its end (its three queries answered or
-    timed out) until a small rollout is answered (None: not within ``timeout``). The operator may query rollouts, so the benchmark's own login suffices."""
+def three_query_attack(bus, model: str, snap: ParticleSnapshot, timeout: float) -> tuple[float | None, str]:
+    """Issue 40's attack on the world model, then a small rollout sent at once, while the large query still
+    computes. Returns (the seconds from the attack made, its three queries sent and the third given up, until
+    the small rollout is answered, None: not within ``timeout``; what became of the large query). The
+    operator may query rollouts, so the benchmark's own login suffices."""
     key = keys.worldmodel_rollout(model)
     rng = np.random.default_rng(0)
 
@@ -151,23 +155,29 @@ def three_query_attack(bus, model: str, snap: ParticleSnapshot, timeout: float) 
                        RolloutReply, timeout=wait)
 
     n = len(snap.points)
-    busy = ask(max(1, min(64, 190_000 // (20 * n))), 20, 60.0)  # inside the default --max-work of 200,000
+    sent = time.monotonic()
+    busy = ask(max(1, min(64, 190_000 // (20 * n))), 20, 120.0)  # inside the default --max-work of 200,000
     time.sleep(0.2)
     waiting = ask(2, 3, 60.0)
     gone = ask(2, 3, 0.1, give_up=0.1)
-    for pending in (gone, busy, waiting):
-        try:
-            pending.result()
-        except BusError:
-            pass
-    t0 = time.monotonic()  # the attack is over: its three queries are answered (or timed out)
-    while time.monotonic() - t0 < timeout:
+    with contextlib.suppress(BusError):
+        gone.result()
+    t0 = time.monotonic()  # the attack is made: the large query computes, the one without a timeout waits
+    answered = None
+    while answered is None and time.monotonic() - t0 < timeout:
         try:
             ask(1, 2, 10.0).result()
-            return time.monotonic() - t0
+            answered = time.monotonic() - t0
         except BusError:
             time.sleep(0.2)
-    return None
+    with contextlib.suppress(BusError):
+        waiting.result()
+    try:
+        busy.result()
+        large = f"the large one answered {time.monotonic() - sent:.1f} s after it was sent"
+    except BusError as exc:
+        large = f"the large one failed: {exc}"
+    return answered, large
 
 
 #: the services whose liveliness tokens the impostor declares
@@ -175,6 +185,8 @@ IMPERSONATED = ("sim", "perception", "worldmodel", "planner", "robot_bridge")
 #: issue 40's attacks (``--attacks``), as their rows are named
 ATTACKS = ("attack-rollout", "attack-impostor", "attack-flood", "attack-api")
 LOGIN_BOUND_S = 10.0
+#: issue 40's bar: a small rollout answered within this many seconds of the three-query attack
+ROLLOUT_BOUND_S = 10.0
 
 
 def viewer_settings(endpoint: str, credentials: str) -> ServiceSettings:
@@ -318,12 +330,17 @@ def main() -> int:
                 plans_before = watch.plans
                 if event == "attack-rollout":
                     snap = truth.wait(10.0)
-                    answered = three_query_attack(bus, opts.model_name, snap, args.recover_timeout) if snap else None
+                    answered, large = (three_query_attack(bus, opts.model_name, snap, args.recover_timeout) if snap
+                                       else (None, "no snapshot to attack with"))
                     t_ready = time.monotonic()
                     while answered is not None and not ready_now() and time.monotonic() - t_ready < args.recover_timeout:
                         time.sleep(0.2)
-                    what = (f"answered a small rollout {answered:5.1f} s after" if answered is not None else
-                            f"NO rollout answered within {args.recover_timeout:.0f} s")
+                    what = (f"answered a small rollout {answered:5.1f} s into the attack ({large})"
+                            if answered is not None else
+                            f"NO rollout answered within {args.recover_timeout:.0f} s ({large})")
+                    if answered is not None and answered >= ROLLOUT_BOUND_S:
+                        what += f": over the {ROLLOUT_BOUND_S:g} s bar"
+                        answered = None
                 elif event == "attack-impostor":
                     seen = impostor_attack(bus, endpoint, credentials)
                     answered = None if seen else 0.0
