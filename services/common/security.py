@@ -29,10 +29,11 @@ viewer         read-only tools: receive particles, camera frames, robot state, p
 
 Every identity may publish an e-stop (``pf/robot/*/estop``, like a physical button) and ask which
 services are alive; each service publishes and serves its own ``pf/stats/<service>/*`` and declares
-liveliness tokens only under its own ``pf/alive/<service>/*`` (``LIVELINESS_SERVICE``): the router
-drops a token another identity declares there, so a ``viewer`` cannot make `pf bus alive perception`
-(a health check, depends_on, replica discovery) believe in a perception that does not run
-(issue 40). ``operator`` and ``viewer`` declare none (a tool's own token stays in its session).
+liveliness tokens only under its own ``pf/alive/<service>/*``, a bridge only its arm's
+``pf/alive/robot_bridge/<arm>`` (``LIVELINESS``): the router drops a token another identity
+declares there, so a ``viewer`` cannot make `pf bus alive perception` (a health check, depends_on,
+replica discovery) believe in a perception that does not run (issue 40). ``operator`` and
+``viewer`` declare none (a tool's own token stays in its session).
 
 The credentials folder (``write_credentials``, `pf credentials`):
 
@@ -68,9 +69,12 @@ SERVICE_IDENTITY = {s.name: s.identity for s in SERVICES.values() if "{arm}" not
 #: the stats key chunk each identity publishes under (``pf/stats/<service>/<instance>``)
 _STATS_SERVICE = {s.identity_for(arm): s.name for s in SERVICES.values() for arm in ARMS}
 
-#: the ``pf/alive/<service>/*`` chunk each identity may declare its liveliness tokens under
-LIVELINESS_SERVICE = {"sim": "sim", "perception": "perception", "worldmodel": "worldmodel", "planner": "planner",
-                      **{f"bridge-{arm}": "robot_bridge" for arm in ARMS}}
+#: the liveliness tokens each identity may declare: its service's ``pf/alive/<service>/*``; a bridge only
+#: its arm's, ``pf/alive/robot_bridge/<arm>`` (a bridge's instance is its arm), so the left arm's bridge
+#: cannot pass for the right one's
+LIVELINESS = {"sim": keys.alive_of("sim"), "perception": keys.alive_of("perception"),
+              "worldmodel": keys.alive_of("worldmodel"), "planner": keys.alive_of("planner"),
+              **{f"bridge-{arm}": keys.alive("robot_bridge", arm) for arm in ARMS}}
 
 #: the key patterns the rules name (``services.common.keys``: no key is spelled here)
 PARTICLES = keys.PARTICLES_ANY
@@ -165,9 +169,9 @@ def access_control(sim_publishes_particles: bool = False) -> dict:
     policies: list[dict] = []
     for identity, verbs in capabilities(sim_publishes_particles).items():
         ids = ["liveliness", "liveliness-out", "declarations"]
-        if identity in LIVELINESS_SERVICE:
+        if identity in LIVELINESS:
             rules.append({"id": f"{identity}-alive", "permission": "allow", "flows": ["ingress"],
-                          "messages": ["liveliness_token"], "key_exprs": [keys.alive_of(LIVELINESS_SERVICE[identity])]})
+                          "messages": ["liveliness_token"], "key_exprs": [LIVELINESS[identity]]})
             ids.append(f"{identity}-alive")
         for verb, exprs in verbs.items():
             inbound, outbound = _VERBS[verb]

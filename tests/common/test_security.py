@@ -250,3 +250,19 @@ def test_only_a_service_declares_its_own_liveliness_token(creds, impostor):
                                           "--credentials", str(creds), "--identity", "viewer", "--wait", "2"),
                                cwd=REPO, capture_output=True, text=True, timeout=60)
         assert check.returncode == 1, check.stdout  # the real one has left; the impostor's never counted
+
+
+def test_a_bridge_declares_only_its_own_arms_liveliness_token(creds):
+    """Within the robot_bridge service the instances were not separated: the left arm's bridge could declare
+    ``pf/alive/robot_bridge/right`` and pass for the right arm's. A bridge's instance is its arm, and the
+    router now lets each bridge identity declare only that one."""
+    with router(creds) as (endpoint, _), \
+            Bus.open(client(endpoint, creds, "operator"), "watcher") as watcher, \
+            Bus.open(client(endpoint, creds, "bridge-left"), "tool") as left:
+        liveliness = left.session.liveliness()
+        tokens = [liveliness.declare_token(keys.alive("robot_bridge", name)) for name in ("right", "left-2", "left")]
+        assert wait_until(lambda: keys.alive("robot_bridge", "left") in watcher.alive(), 10.0)  # its own
+        found = [k for k in watcher.alive() if "/robot_bridge/" in k]
+        assert found == [keys.alive("robot_bridge", "left")], found
+        for token in tokens:
+            token.undeclare()
