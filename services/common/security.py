@@ -3,8 +3,9 @@
 Every shipped configuration (`pf up`, `deploy/docker-compose.yml`) runs one Zenoh router that
 is the only listener; every service is a client of it, logs in with Zenoh's user/password
 authentication (a challenge over a nonce: the password does not cross the wire) and the router
-filters each message by the sender's and the receiver's login name. Nothing is allowed unless a
-rule below allows it (``default_permission: deny``).
+filters each message by the sender's and the receiver's login name (over ``tls/``, the login name
+and the common name of the client's certificate, which must agree: ``subjects``). Nothing is
+allowed unless a rule below allows it (``default_permission: deny``).
 
 Identities (SPEC section 7) and what each may do (``capabilities``; scene and model chunks are ``*``):
 
@@ -32,10 +33,11 @@ key outside ``pf/``: the identity that publishes ``pf/particles/<scene>`` may pu
 
 Every identity may publish an e-stop (``pf/robot/*/estop``, like a physical button) and ask which
 services are alive; each service publishes and serves its own ``pf/stats/<service>/*`` and declares
-liveliness tokens only under its own ``pf/alive/<service>/*`` (``LIVELINESS_SERVICE``): the router
-drops a token another identity declares there, so a ``viewer`` cannot make `pf bus alive perception`
-(a health check, depends_on, replica discovery) believe in a perception that does not run
-(issue 40). ``operator`` and ``viewer`` declare none (a tool's own token stays in its session).
+liveliness tokens only under its own ``pf/alive/<service>/*``, a bridge only its arm's
+``pf/alive/robot_bridge/<arm>`` (``LIVELINESS``): the router drops a token another identity
+declares there, so a ``viewer`` cannot make `pf bus alive perception` (a health check, depends_on,
+replica discovery) believe in a perception that does not run (issue 40). ``operator`` and
+``viewer`` declare none (a tool's own token stays in its session).
 
 The credentials folder (``write_credentials``, `pf credentials`):
 
@@ -71,9 +73,12 @@ SERVICE_IDENTITY = {s.name: s.identity for s in SERVICES.values() if "{arm}" not
 #: the stats key chunk each identity publishes under (``pf/stats/<service>/<instance>``)
 _STATS_SERVICE = {s.identity_for(arm): s.name for s in SERVICES.values() for arm in ARMS}
 
-#: the ``pf/alive/<service>/*`` chunk each identity may declare its liveliness tokens under
-LIVELINESS_SERVICE = {"sim": "sim", "perception": "perception", "worldmodel": "worldmodel", "planner": "planner",
-                      **{f"bridge-{arm}": "robot_bridge" for arm in ARMS}}
+#: the liveliness tokens each identity may declare: its service's ``pf/alive/<service>/*``; a bridge only
+#: its arm's, ``pf/alive/robot_bridge/<arm>`` (a bridge's instance is its arm), so the left arm's bridge
+#: cannot pass for the right one's
+LIVELINESS = {"sim": keys.alive_of("sim"), "perception": keys.alive_of("perception"),
+              "worldmodel": keys.alive_of("worldmodel"), "planner": keys.alive_of("planner"),
+              **{f"bridge-{arm}": keys.alive("robot_bridge", arm) for arm in ARMS}}
 
 #: the key patterns the rules name (``services.common.keys``: no key is spelled here)
 PARTICLES = keys.PARTICLES_ANY
@@ -165,9 +170,9 @@ def readable(identity: str, wanted: list[str]) -> tuple[list[str], list[str]]:
 
 
 def access_control(sim_publishes_particles: bool = False, ros_key: str = "") -> dict:
-    """The router's ``access_control`` configuration block (Zenoh 1.x): deny by default, one
-    subject per identity (its login name), one rule per identity, verb and direction (``ros_key``: see
-    ``capabilities``)."""
+    """The router's ``access_control`` configuration block (Zenoh 1.x): deny by default, two
+    subjects per identity (``subjects``: its login over ``tcp/``, its login with its own certificate
+    over ``tls/``), one rule per identity, verb and direction (``ros_key``: see ``capabilities``)."""
     rules: list[dict] = [
         # everyone may ask who is alive and hear the answers; declaring a token is each service's own (below)
         {"id": "liveliness", "permission": "allow", "flows": ["ingress"], "key_exprs": [ALIVE],
@@ -180,9 +185,9 @@ def access_control(sim_publishes_particles: bool = False, ros_key: str = "") -> 
     policies: list[dict] = []
     for identity, verbs in capabilities(sim_publishes_particles, ros_key).items():
         ids = ["liveliness", "liveliness-out", "declarations"]
-        if identity in LIVELINESS_SERVICE:
+        if identity in LIVELINESS:
             rules.append({"id": f"{identity}-alive", "permission": "allow", "flows": ["ingress"],
-                          "messages": ["liveliness_token"], "key_exprs": [keys.alive_of(LIVELINESS_SERVICE[identity])]})
+                          "messages": ["liveliness_token"], "key_exprs": [LIVELINESS[identity]]})
             ids.append(f"{identity}-alive")
         for verb, exprs in verbs.items():
             inbound, outbound = _VERBS[verb]
@@ -191,10 +196,24 @@ def access_control(sim_publishes_particles: bool = False, ros_key: str = "") -> 
                 rules.append({"id": rule_id, "permission": "allow", "flows": [flow], "messages": list(messages),
                               "key_exprs": sorted(set(exprs))})
                 ids.append(rule_id)
-        policies.append({"id": identity, "rules": ids, "subjects": [identity]})
-    subjects = [{"id": identity, "usernames": [identity]} for identity in IDENTITIES]
-    return {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": subjects,
+        policies.append({"id": identity, "rules": ids, "subjects": [identity, f"{identity}{TLS_SUBJECT}"]})
+    return {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": subjects(),
             "policies": policies}
+
+
+#: the suffix of an identity's subject over ``tls/`` (``subjects``)
+TLS_SUBJECT = "-tls"
+
+
+def subjects() -> list[dict]:
+    """Who the router takes for each identity: over ``tcp/`` its login name; over ``tls/`` its login name
+    *and* the common name of the client certificate it presented (`services.common.tls` issues each
+    identity's with its name), so a password used with another identity's certificate matches no subject
+    and gets nothing (deny by default). A login over any other link protocol matches none either."""
+    return [subject for identity in IDENTITIES for subject in (
+        {"id": identity, "usernames": [identity], "link_protocols": ["tcp"]},
+        {"id": f"{identity}{TLS_SUBJECT}", "usernames": [identity], "cert_common_names": [identity],
+         "link_protocols": ["tls"]})]
 
 
 def identity_for(service: str, identity: str = "", arm: str = "") -> str:
