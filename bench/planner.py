@@ -1,19 +1,22 @@
-"""Planner benchmark: MPPI step latency with the world model over Zenoh vs in process, and this
-MPPI against pytorch-mppi on the same toy problem with the same sample budget.
+"""Planner benchmark: where a planning step's time goes, today's path against the new one, in
+process and over Zenoh; and this MPPI against pytorch-mppi on the same toy problem.
 
     python bench/planner.py [--device cpu] [--threads 2] [--steps 3] [--iterations 2] [--skip-zenoh] [--skip-toy]
-                            [--rollout-return trajectory|final|cost] [--settings 64x5x200 ...] [--rigid-points K]
+                            [--rollout-return trajectory|final|cost] [--new-return cost] [--plan-particles 64]
+                            [--settings 64x5x200 ...] [--rigid-points K]
 
 Part 1 serves a ParticleFormer (the shipped models' size: d_model 64, 2 heads, 3 layers, ReLU; untrained weights,
-which do not change the cost of a forward pass) with `pf worldmodel` in a subprocess and plans
-with it over Zenoh (`return="trajectory"` by default, what `pf planner` uses by default), then with the same network
-in this process, and again in process with the network's inference chunks off (the whole batch at once: the
-baseline of ``StepModel.inference_chunk_tokens``), alternating the three. One planning step = one `MPPI.command`
-with `iterations` refinement rounds of B samples plus the evaluation of the plan. Medians over `--steps` steps
-after one warm-up; the transport share is measured directly from the service's reported compute time. The scene is a
-granular pile of N particles; with ``--rigid-points K`` it is a rigid box of N particles and the
-network has ``rigid_points = K`` (it steps K of them and moves the box by their rigid fit,
-``services.worldmodel.rigid``), as a model trained with ``pf train --rigid-points K`` does.
+which do not change the cost of a forward pass) with `pf worldmodel` in a subprocess and plans with it four ways,
+alternated step by step so that machine load hits them alike: the previous path (every particle; over Zenoh with
+``--rollout-return``, trajectory by default, what `pf planner` uses by default) and the new path (at most
+``--plan-particles`` particles per object, ``services/planner/subset.py``; over Zenoh with ``--new-return``, cost by
+default: B floats on the wire), each in this process and over Zenoh. One planning step = one `MPPI.command` with
+`iterations` refinement rounds of B samples plus the evaluation of the plan. Per path the table gives the
+median of each stage over ``--steps`` steps after one warm-up (``PlanResult.stages``): sampling, the model's
+rollout, transport (the query's wall time less the compute time the service reports in its reply), the cost,
+the MPPI update and the rest, which add up to the step. The scene is a granular pile of N particles; with
+``--rigid-points K`` a rigid box whose network has ``rigid_points = K``. The last line is
+``planner: S s a step at BxHxN, R x the previous path`` (over Zenoh, 64x5x200 when it is among the settings).
 
 Part 2 runs both planners in closed loop on `PushedDisc` (services/planner/toys.py): 60 steps,
 3 seeds, horizon 10, the same number of sampled rollouts per control step, each planner at the
@@ -42,12 +45,14 @@ from services.common.machine import describe_cpu  # noqa: E402
 from services.common.messages import ModelCard, ObjectInfo, ParticleSnapshot  # noqa: E402
 from services.common.settings import ServiceSettings  # noqa: E402
 from services.planner.costs import CostConfig, PlanningCost  # noqa: E402
-from services.planner.dynamics import LocalDynamics, ZenohDynamics  # noqa: E402
+from services.planner.dynamics import Dynamics, LocalDynamics, ZenohDynamics  # noqa: E402
 from services.planner.mppi import MPPI, MPPIConfig  # noqa: E402
 from services.planner.state import PlanState  # noqa: E402
+from services.planner.subset import ParticleSubset  # noqa: E402
 from services.planner.toys import PushedDisc  # noqa: E402
 
-SETTINGS = [(32, 5, 100), (64, 5, 200), (128, 5, 200)]  # (B, H, N)
+SETTINGS = [(64, 5, 200)]  # (B, H, N)
+STAGE_COLUMNS = ("total", "sample", "model", "transport", "cost", "update", "other")
 ITERATIONS = 2
 
 
@@ -85,17 +90,24 @@ def scene(n: int, rigid: bool = False) -> PlanState:
     return PlanState.from_snapshot(snap)
 
 
-class Timed:
-    """Wraps a dynamics callable; accumulates wall time and (remote) server compute time."""
+class Served(Dynamics):
+    """Wraps the Zenoh dynamics; sums the service's own compute time over a step's queries
+    (``ZenohDynamics.last_compute_s``, read as an attribute: a dynamics without it is an error here,
+    not a silent 0, which is how the old table came to call 96-98 % of the step transport)."""
 
-    def __init__(self, dynamics) -> None:
-        self.dynamics, self.wall, self.server = dynamics, 0.0, 0.0
+    def __init__(self, dynamics: ZenohDynamics) -> None:
+        self.dynamics, self.server = dynamics, 0.0
+        self.name, self.remote_costs = dynamics.name, dynamics.remote_costs
+
+    def set_remote_task(self, task) -> None:
+        self.dynamics.set_remote_task(task)
+
+    def steps(self, horizon: int) -> int:
+        return self.dynamics.steps(horizon)
 
     def __call__(self, state, actions):
-        t0 = time.perf_counter()
         out = self.dynamics(state, actions)
-        self.wall += time.perf_counter() - t0
-        self.server += getattr(self.dynamics, "last_compute_s", 0.0)
+        self.server += self.dynamics.last_compute_s
         return out
 
 
@@ -104,52 +116,55 @@ def make_planner(dynamics, state: PlanState, b: int, h: int) -> MPPI:
     cost = PlanningCost(CostConfig(no_pass_materials=()), goal_points=goal, reference=state)
     config = MPPIConfig(horizon=h, num_samples=b, action_dim=3, iterations=ITERATIONS,
                         noise_sigma=(0.01, 0.01, 1e-6), action_low=(-0.02, -0.02, 0.0), action_high=(0.02, 0.02, 0.0))
-    return MPPI(dynamics, cost, config)
+    planner = MPPI(dynamics, cost, config)
+    if dynamics.remote_costs:
+        dynamics.set_remote_task(cost.remote_task())
+    return planner
 
 
-def interleaved_latency(local, remote, state: PlanState, b: int, h: int, steps: int, one_chunk=None) -> dict:
-    """Alternate in-process and Zenoh planning steps (so machine load hits both alike); with ``one_chunk``
-    (in-process dynamics whose network rolls the whole batch out at once) a third column, the baseline of
-    the inference chunks."""
-    runs = {"local": (Timed(local), []), "remote": (Timed(remote), [])}
-    if one_chunk is not None:
-        runs["one_chunk"] = (Timed(one_chunk), [])
-    planners = {k: make_planner(t, state, b, h) for k, (t, _) in runs.items()}
-    if hasattr(remote, "set_remote_task"):
-        remote.set_remote_task(planners["remote"].cost.remote_task())
-    for p in planners.values():
-        p.command(state)  # warm-up
-    transport = []
+def stage_row(result, served: Served | None) -> dict[str, float]:
+    """One step's time by stage; the columns add up to the step's wall time."""
+    st = result.stages
+    model = st["rollout"] if served is None else served.server
+    row = {"sample": st["sample"], "model": model, "transport": st["rollout"] - model, "cost": st["cost"],
+           "update": st["update"]}
+    row["other"] = result.compute_s - sum(row.values())
+    row["total"] = result.compute_s
+    return row
+
+
+def interleaved_stages(planners: dict[str, tuple[MPPI, Served | None]], state: PlanState, steps: int) -> dict:
+    """Alternate the planners step by step (so machine load hits them alike); per planner the median
+    of each stage over ``steps`` steps after one warm-up."""
+    for planner, _ in planners.values():
+        planner.command(state)  # warm-up
+    rows: dict[str, list[dict[str, float]]] = {k: [] for k in planners}
     for _ in range(steps):
-        for k, (timed, times) in runs.items():
-            timed.wall = timed.server = 0.0
-            t0 = time.perf_counter()
-            planners[k].command(state)
-            times.append(time.perf_counter() - t0)
-            if k == "remote":
-                transport.append(timed.wall - timed.server)  # query wall time not spent computing
-    medians = {k: statistics.median(times) for k, (_, times) in runs.items()}
-    return {**medians, "transport": statistics.median(transport)}
+        for k, (planner, served) in planners.items():
+            if served is not None:
+                served.server = 0.0
+            rows[k].append(stage_row(planner.command(state), served))
+    return {k: {c: statistics.median(r[c] for r in rs) for c in rs[0]} for k, rs in rows.items()}
 
 
-def bench_zenoh(args) -> None:
+def bench_zenoh(args) -> str:
+    """The per-stage table of the previous path and the new one, in process and over Zenoh; returns
+    the last line."""
     tmp = Path(tempfile.mkdtemp(prefix="pf-bench-"))
     ckpt = make_checkpoint(tmp / "bench.pt", args.rigid_points)
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     env = {**os.environ, "OMP_NUM_THREADS": str(args.threads)}
     proc = subprocess.Popen([sys.executable, "-m", "services.cli", "worldmodel", "--model", f"bench={ckpt}",
                              "--listen", endpoint, "--device", args.device, "--torch-threads", str(args.threads),
-                             "--max-wait-ms", "0", "--log-level", "WARNING"],
+                             "--max-wait-ms", "0", "--worker-stall-s", "600", "--log-level", "WARNING"],
                             cwd=Path(__file__).resolve().parents[1], env=env)
     from services.worldmodel.checkpoint import load_world_model
 
-    local_model = load_world_model(ckpt, device=args.device)
-    whole = load_world_model(ckpt, device=args.device)
-    whole.net.inference_chunk_tokens = 0  # the same network without inference chunks: their baseline
-    rows = []
+    local = LocalDynamics(load_world_model(ckpt, device=args.device), args.device)
+    results = []
     try:
         with Bus.open(ServiceSettings(connect=[endpoint]), "bench") as bus:
-            deadline = time.monotonic() + 60
+            deadline = time.monotonic() + 120
             while True:
                 try:
                     bus.query(keys.worldmodel_info("bench"), None, ModelCard, timeout=1.0)
@@ -158,32 +173,46 @@ def bench_zenoh(args) -> None:
                     if time.monotonic() > deadline:
                         raise
                     time.sleep(0.5)
-            remote = ZenohDynamics(bus, "bench", args.rollout_return, timeout=60.0)
-            local = LocalDynamics(local_model, args.device)
-            one_chunk = LocalDynamics(whole, args.device)
             for b, h, n in args.settings:
-                rows.append((b, h, n, interleaved_latency(local, remote, scene(n, args.rigid_points > 0), b, h,
-                                                          args.steps, one_chunk)))
+                state = scene(n, args.rigid_points > 0)
+                old_remote = Served(ZenohDynamics(bus, "bench", args.rollout_return, timeout=600.0))
+                new_remote = Served(ZenohDynamics(bus, "bench", args.new_return, timeout=600.0))
+                paths = {
+                    "previous, in process": (local, None),
+                    "previous, Zenoh": (old_remote, old_remote),
+                    "new, in process": (ParticleSubset.around(local, args.plan_particles), None),
+                    "new, Zenoh": (ParticleSubset.around(new_remote, args.plan_particles), new_remote),
+                }
+                planners = {k: (make_planner(d, state, b, h), served) for k, (d, served) in paths.items()}
+                results.append((b, h, n, interleaved_stages(planners, state, args.steps)))
     finally:
         proc.terminate()
         proc.wait(10)
-    print(f"\nPlanning step latency, ParticleFormer d64x3 (2 heads, ReLU), {ITERATIONS} iterations + plan evaluation, "
-          f"return={args.rollout_return}, device {args.device}, {args.threads} torch thread(s), median of {args.steps}")
-    print(f"on {describe_cpu()}")
-    if args.rigid_points:
-        print(f"scene: a rigid box of N particles, the network stepping {args.rigid_points} of them (rigid_points)")
-    else:
-        print("scene: a granular pile of N particles")
-    print("(overhead A/B = (Zenoh - in process) / Zenoh; transport = query wall time minus the service's own "
-          "compute time, summed over the step's queries, as a share of the Zenoh step; one chunk = in process "
-          f"with the whole batch rolled out at once instead of chunks of {local_model.net.inference_chunk_tokens} "
-          "tokens, and its time over the chunked one)")
-    print(f"{'B':>5} {'H':>3} {'N':>5} {'in process s':>13} {'over Zenoh s':>13} {'overhead A/B':>13} "
-          f"{'transport s':>12} {'transport':>10} {'one chunk s':>12} {'chunks gain':>12}")
-    for b, h, n, r in rows:
-        print(f"{b:>5} {h:>3} {n:>5} {r['local']:>13.3f} {r['remote']:>13.3f} "
-              f"{(r['remote'] - r['local']) / r['remote']:>13.1%} {r['transport']:>12.4f} "
-              f"{r['transport'] / r['remote']:>10.1%} {r['one_chunk']:>12.3f} {r['one_chunk'] / r['local']:>11.2f}x")
+    print(f"\nPlanning step by stage, ParticleFormer d64x3 (2 heads, ReLU; untrained weights), {ITERATIONS} "
+          f"iterations + plan evaluation, device {args.device}, {args.threads} torch thread(s), median of "
+          f"{args.steps} steps, the paths alternated step by step")
+    print(f"on {describe_cpu()}; load average at the end {os.getloadavg()[0]:.1f}")
+    scene_kind = (f"a rigid box of N particles, the network stepping {args.rigid_points} of them" if args.rigid_points
+                  else "a granular pile of N particles")
+    print(f"scene: {scene_kind}; previous = every particle, return={args.rollout_return}; new = at most "
+          f"{args.plan_particles} particles per object (services/planner/subset.py), return={args.new_return}")
+    print("(sample: noise and clipping; model: the network's rollout, in process or as the service reports it; "
+          "transport: the query's wall time less the service's compute; cost: the planning cost; update: weights "
+          "and plan; other: the rest of the step. The columns add up to the step.)")
+    head = f"{'B':>4} {'H':>3} {'N':>4} {'path':<22}" + "".join(f"{c:>10}" for c in STAGE_COLUMNS) + f"{'transport':>10}"
+    print(head)
+    last = ""
+    for b, h, n, r in results:
+        for path, row in r.items():
+            print(f"{b:>4} {h:>3} {n:>4} {path:<22}" + "".join(f"{row[c]:>10.4f}" for c in STAGE_COLUMNS)
+                  + f"{row['transport'] / row['total']:>10.1%}")
+        for where in ("in process", "Zenoh"):
+            old, new = r[f"previous, {where}"]["total"], r[f"new, {where}"]["total"]
+            print(f"{'':>13}{where}: new path {new:.3f} s, previous {old:.3f} s: {old / new:.2f}x")
+        if (b, h, n) == (64, 5, 200) or not last:
+            old, new = r["previous, Zenoh"]["total"], r["new, Zenoh"]["total"]
+            last = f"planner: {new:.3f} s a step at {b}x{h}x{n}, {old / new:.2f} x the previous path"
+    return last
 
 
 def closed_loop_ours(problem, budget: int, iterations: int, temperature: float, seed: int, steps: int):
@@ -256,6 +285,10 @@ def main() -> None:
     parser.add_argument("--settings", nargs="*", default=SETTINGS, metavar="BxHxN",
                         type=lambda v: tuple(int(x) for x in v.split("x")), help="(B, H, N) settings, e.g. 64x5x200")
     parser.add_argument("--skip-toy", action="store_true")
+    parser.add_argument("--new-return", default="cost", choices=["trajectory", "final", "cost"],
+                        help="what the rollout service returns over Zenoh on the new path (default cost)")
+    parser.add_argument("--plan-particles", type=int, default=64, metavar="K",
+                        help="the new path's most particles per object (pf planner --plan-particles)")
     parser.add_argument("--rigid-points", type=int, default=0, metavar="K",
                         help="plan on a rigid box with a network of rigid_points = K (default 0: a granular pile)")
     args = parser.parse_args()
@@ -264,7 +297,7 @@ def main() -> None:
     if not args.skip_toy:
         bench_toy(args)
     if not args.skip_zenoh:
-        bench_zenoh(args)
+        print(bench_zenoh(args))
 
 
 if __name__ == "__main__":

@@ -36,7 +36,7 @@ from services.common.geometry import PlanarPose, rigid_pose, wrap
 from services.common.messages import GRANULAR, CommandAck, Goal, ParticleSnapshot, PlannerState, RobotCommand
 from services.common.tasks import TASKS, get_task_spec
 from services.planner.controller import Controller
-from services.planner.dynamics import ContactGate
+from services.planner.subset import planning_dynamics
 from services.planner.settings import PlannerSettings
 from services.sim.area import AREA_LAYOUT, AREA_SHARE, area_goal, grains_of
 from services.sim.goals import grain_errors
@@ -252,7 +252,7 @@ def _drive(settings: PlannerSettings, sim: Simulator, link: SimLink, dynamics_fo
     loop = settings.loop.model_copy(update={"scene": "closed-loop", "arms": tuple(sim.arms), "timeout": 1e9,
                                             "snapshot_max_age": 1e9, "settle_time": 0.0, "max_steps": 0})
     ctl = Controller(loop, settings.mppi.config(len(sim.arms)), settings.cost,
-                     ContactGate.around(dynamics_for(sim), settings.contact_gate),
+                     planning_dynamics(dynamics_for(sim), settings.contact_gate, settings.plan_particles),
                      link.snapshots, link)
     ctl.set_goal(goal)
     ctl.start()

@@ -10,11 +10,14 @@ one does) then cannot make such a pass look like a push, and all the no-contact 
 same task cost, which leaves the planning cost's contact shaping to order them. Grasped objects
 (the gripper sits on a particle) and everything a tool comes near are left to the model.
 
+The gate decides before the rollout: only the samples it lets through are rolled out (in the
+box approach, often none), which gives the same clouds as overruling the model afterwards.
+
 What the controller and MPPI need of a dynamics object is the ``Dynamics`` protocol:
 ``dynamics(state: PlanState, actions (B, H, A)) -> (B, T, N, 3)`` predicted particles, T = H
-(trajectory) or 1 (final states only), or ``RemoteCosts`` when the service computes the task
-cost (``remote_costs``, against the goal given to ``set_remote_task``); a ``name``, ``ping`` and
-``counters``.
+(trajectory) or 1 (final states only; ``steps`` says which), or ``RemoteCosts`` when the service
+computes the task cost (``remote_costs``, against the goal given to ``set_remote_task``); a
+``name``, ``ping`` and ``counters``.
 Failures of the remote model surface as ``ModelUnavailable`` so the controller can hold and retry.
 
 Legend: B samples, H horizon, A action width, N particles, M tool points.
@@ -71,6 +74,11 @@ class Dynamics(Protocol):
     def ping(self) -> bool:
         """Whether the model answers now."""
         return True
+
+    def steps(self, horizon: int) -> int:
+        """T, the steps a call with actions of ``horizon`` steps returns clouds for (H, or 1 for
+        final states only)."""
+        return horizon
 
     def set_remote_task(self, task: RemoteTask | None) -> None:
         """The goal and weights for remote costs (None: none); only called when ``remote_costs``."""
@@ -177,14 +185,22 @@ class ContactGate(Dynamics):
                                       tool.unsqueeze(3))  # (B, H, M, N)
         return dist.flatten(1).amin(1) < self.radius
 
+    def steps(self, horizon: int) -> int:
+        return self.dynamics.steps(horizon)
+
     def __call__(self, state: PlanState, actions: torch.Tensor) -> torch.Tensor | RemoteCosts:
-        out = self.dynamics(state, actions)
-        if isinstance(out, RemoteCosts):  # only costs came back: nothing to gate
-            return out
-        still = ~self.reachable(state, actions.to(out.device))  # (B,)
-        if bool(still.any()):
-            out = torch.where(still[:, None, None, None], state.points.to(out.device).expand_as(out), out)
-            self.gated += int(still.sum())
+        """Only the samples a tool path can bring into contact are rolled out: the others' objects
+        stand still, as the model would have been overruled to say (the same result, less work)."""
+        if self.remote_costs and actions.shape[0] > 1:  # the service answers costs: nothing to gate
+            return self.dynamics(state, actions)
+        reach = self.reachable(state, actions)  # (B,)
+        if bool(reach.all()):
+            return self.dynamics(state, actions)
+        b = actions.shape[0]
+        self.gated += b - int(reach.sum())
+        out = state.points.expand(b, self.steps(actions.shape[1]), -1, -1).clone()  # (B, T, N, 3) nothing moves
+        if bool(reach.any()):
+            out[reach] = self.dynamics(state, actions[reach]).to(out.device)
         return out
 
 
@@ -246,6 +262,9 @@ class ZenohDynamics(Dynamics):
     def set_remote_task(self, task: RemoteTask | None) -> None:
         """Goal cloud (K, 3) and cost weights for ``return_="cost"`` (None: final states)."""
         self._task = task
+
+    def steps(self, horizon: int) -> int:
+        return horizon if self.return_ is RolloutReturn.TRAJECTORY else 1  # "cost" answers clouds as "final"
 
     def __call__(self, state: PlanState, actions: torch.Tensor) -> torch.Tensor | RemoteCosts:
         deadline = time.monotonic() + self.timeout

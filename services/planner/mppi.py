@@ -31,6 +31,9 @@ Rollout = Callable[[Any, torch.Tensor], Any]
 # cost(state, actions (B, H, A), prediction) -> (B,)
 Cost = Callable[[Any, torch.Tensor, Any], torch.Tensor]
 
+#: the stages of a ``command`` call that ``PlanResult.stages`` times
+STAGES = ("sample", "rollout", "cost", "update")
+
 
 def _as_tuple(value: float | Sequence[float], width: int, name: str) -> tuple[float, ...]:
     if isinstance(value, (int, float)):
@@ -123,6 +126,10 @@ class PlanResult:
         iteration_costs: best sample cost per iteration.
         compute_s: wall time of the call.
         nonfinite: samples whose cost was not finite, over all iterations.
+        stages: wall time (s) of the call by stage, over all iterations and the plan's evaluation:
+            ``sample`` (noise, proposals, clipping), ``rollout`` (the dynamics call), ``cost``
+            (the cost call) and ``update`` (weights and the new plan); ``compute_s`` minus their
+            sum is the rest of the call (Python between the stages).
     """
 
     action: torch.Tensor
@@ -136,6 +143,7 @@ class PlanResult:
     iteration_costs: list[float] = field(default_factory=list)
     compute_s: float = 0.0
     nonfinite: int = 0
+    stages: dict[str, float] = field(default_factory=dict)
 
 
 class MPPI:
@@ -203,9 +211,14 @@ class MPPI:
         logits = torch.where(finite, -shifted, torch.full_like(costs, -math.inf))
         return torch.softmax(logits, dim=0)
 
-    def _evaluate(self, state: Any, actions: torch.Tensor, cost: Cost) -> tuple[torch.Tensor, Any]:
+    def _evaluate(self, state: Any, actions: torch.Tensor, cost: Cost,
+                  stages: dict[str, float]) -> tuple[torch.Tensor, Any]:
+        t0 = time.perf_counter()
         prediction = self.dynamics(state, actions)
+        t1 = time.perf_counter()
         costs = torch.as_tensor(cost(state, actions, prediction), dtype=torch.float32)
+        stages["rollout"] += t1 - t0
+        stages["cost"] += time.perf_counter() - t1
         costs = costs.to(self._device).reshape(-1)
         if costs.shape[0] != actions.shape[0]:
             raise ValueError(f"cost returned {tuple(costs.shape)}, expected ({actions.shape[0]},)")
@@ -229,6 +242,7 @@ class MPPI:
         sigma = self._sigma
         iteration_costs: list[float] = []
         nonfinite = 0
+        stages = dict.fromkeys(STAGES, 0.0)
         cost = self.cost if cost is None else cost
         if cost is None:
             raise ValueError("MPPI.command needs a cost: none was given at construction")
@@ -236,6 +250,7 @@ class MPPI:
         if extra is None and self.proposals is not None:
             extra = self.proposals(state)
         for _ in range(c.iterations):
+            t_sample = time.perf_counter()
             samples = self._plan.unsqueeze(0) + self._noise(sigma)  # (B, H, A)
             samples[0] = 0.0  # doing nothing is always a candidate
             samples[1] = self._plan  # so is the current plan (warm start)
@@ -243,13 +258,16 @@ class MPPI:
                 e = min(int(extra.shape[0]), c.num_samples - 2)
                 samples[2:2 + e] = extra[:e].to(samples)
             samples = torch.maximum(torch.minimum(samples, self._high), self._low)
-            costs, _ = self._evaluate(state, samples, cost)  # (B,)
+            stages["sample"] += time.perf_counter() - t_sample
+            costs, _ = self._evaluate(state, samples, cost, stages)  # (B,)
+            t_update = time.perf_counter()
             nonfinite += int((~torch.isfinite(costs)).sum())
             weights = self._weights(costs)  # (B,)
             self._plan = (weights[:, None, None] * samples).sum(dim=0)  # (H, A)
             iteration_costs.append(float(costs.min()))
             sigma = sigma * c.sigma_decay
-        plan_costs, predicted = self._evaluate(state, self._plan.unsqueeze(0), cost)
+            stages["update"] += time.perf_counter() - t_update
+        plan_costs, predicted = self._evaluate(state, self._plan.unsqueeze(0), cost, stages)
         plan = self._plan.clone()
         if shift:
             fill = self._plan[-1:] if c.shift_fill == "last" else torch.zeros_like(self._plan[-1:])
@@ -268,4 +286,5 @@ class MPPI:
             iteration_costs=iteration_costs,
             compute_s=time.perf_counter() - t0,
             nonfinite=nonfinite,
+            stages=stages,
         )

@@ -26,9 +26,10 @@ from services.common.service import Service, serve
 from services.planner.app import Readiness, create_app
 from services.planner.controller import Controller
 from services.planner.step import arms_without_tool
-from services.planner.dynamics import ContactGate, Dynamics, LocalDynamics, ZenohDynamics
+from services.planner.dynamics import Dynamics, LocalDynamics, ZenohDynamics
 from services.planner.robot import BridgeLink
 from services.planner.settings import PlannerSettings
+from services.planner.subset import planning_dynamics
 
 log = logging.getLogger(__name__)
 
@@ -78,7 +79,7 @@ def build(settings: PlannerSettings, bus: Bus):
     else:
         dynamics = ZenohDynamics(bus, settings.model, settings.rollout_return, settings.rollout_timeout,
                                  chunks=settings.rollout_chunks)
-    dynamics = ContactGate.around(dynamics, settings.contact_gate)
+    dynamics = planning_dynamics(dynamics, settings.contact_gate, settings.plan_particles)
     latest = bus.subscribe_latest(keys.particles(settings.scene), ParticleSnapshot)
     robot = BridgeLink(bus, settings.arm, settings.command_timeout,
                        state_max_age=max(0.5, settings.loop.snapshot_max_age))

@@ -53,6 +53,9 @@ class PlannerSettings(ServiceSettings):
     contact_gate: float = Field(0.015, ge=0, description="objects stay put in samples whose tool paths never come "
                                 "this close to them (m; 0: trust the model everywhere; see "
                                 "services/planner/dynamics.py)")
+    plan_particles: int = Field(0, ge=0, description="roll out at most this many particles per object (a "
+                                "farthest-point subset; the rest of each object follows it, so the cost sees every "
+                                "particle; 0: all of them; see services/planner/subset.py)")
     mppi: MPPISettings = Field(default_factory=MPPISettings, description="MPPI's sampling")
     cost: CostConfig = Field(default_factory=CostConfig, description="the planning cost")
     loop: ControllerConfig = Field(default_factory=ControllerConfig, description="the control loop")

@@ -115,8 +115,12 @@ class Drifting(Dynamics):
 
     name = "drift"
 
+    def __init__(self) -> None:
+        self.rolled: list[int] = []  # the batch size of each call
+
     def __call__(self, state, actions):
         b, h, _ = actions.shape
+        self.rolled.append(b)
         steps = torch.arange(1, h + 1, dtype=torch.float32)[None, :, None, None] * torch.tensor([0.01, 0.0, 0.0])
         return state.points.expand(b, h, -1, -1) + steps
 
@@ -133,8 +137,18 @@ def test_contact_gate_keeps_objects_still_where_no_tool_path_comes_near() -> Non
     torch.testing.assert_close(out[0], Drifting()(state, actions)[0])
     torch.testing.assert_close(out[1:], state.points.expand(2, 4, -1, -1))
     assert gate.ping() and gate.name == "drift"  # the rest of the dynamics' API passes through
+    assert gate.dynamics.rolled == [1]  # the gate decides first: only the reachable sample was rolled out
+    gate(state, actions[1:])
+    assert gate.dynamics.rolled == [1] and gate.gated == 4  # none reachable: the model is not called at all
     costs = RemoteCosts(torch.ones(3))
-    gate.dynamics = lambda s, a: costs
+
+    class CostsOnly(Dynamics):
+        name, remote_costs = "costs", True
+
+        def __call__(self, s, a):
+            return costs
+
+    gate.dynamics = CostsOnly()
     assert gate(state, actions) is costs
     with pytest.raises(ValueError, match="radius"):
         ContactGate(Drifting(), radius=0.0)
