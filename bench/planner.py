@@ -26,11 +26,13 @@ best of a small temperature sweep. Prints the final disc distance to the goal an
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import os
 import statistics
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 from pathlib import Path
 
@@ -42,14 +44,15 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from services.common import keys  # noqa: E402
 from services.common.bus import Bus  # noqa: E402
 from services.common.machine import describe_cpu  # noqa: E402
-from services.common.messages import ModelCard, ObjectInfo, ParticleSnapshot  # noqa: E402
+from services.common.messages import (CommandAck, Goal, ModelCard, ObjectInfo, ParticleSnapshot,  # noqa: E402
+                                      RobotCommand)
 from services.common.settings import ServiceSettings  # noqa: E402
 from services.planner.costs import CostConfig, PlanningCost  # noqa: E402
 from services.planner.dynamics import Dynamics, LocalDynamics, ZenohDynamics  # noqa: E402
 from services.planner.mppi import MPPI, MPPIConfig  # noqa: E402
 from services.planner.state import PlanState  # noqa: E402
 from services.planner.subset import ParticleSubset  # noqa: E402
-from services.planner.toys import PushedDisc  # noqa: E402
+from services.planner.toys import PushedDisc, PushModel  # noqa: E402
 
 SETTINGS = [(64, 5, 200)]  # (B, H, N)
 STAGE_COLUMNS = ("total", "sample", "model", "transport", "cost", "update", "other")
@@ -215,6 +218,92 @@ def bench_zenoh(args) -> str:
     return last
 
 
+class Camera:
+    """A snapshot stream at ``hz``: the scene's snapshot with a new ``seq`` every period; and a robot
+    bridge that takes every command (the world does not move: only the rates are measured)."""
+
+    def __init__(self, snap: ParticleSnapshot, hz: float) -> None:
+        self.snap, self.period, self.arrived, self.frames = snap, 1.0 / hz, time.monotonic(), 0
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+
+    def _run(self) -> None:
+        while not self._stop.wait(self.period):
+            self.snap = dataclasses.replace(self.snap, seq=self.snap.seq + 1)
+            self.arrived = time.monotonic()
+            self.frames += 1
+
+    def __enter__(self) -> Camera:
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self._stop.set()
+        self._thread.join()
+
+    def snapshots(self):
+        return self.snap, time.monotonic() - self.arrived
+
+    def present(self):
+        return True, ""
+
+    def send(self, action):
+        return [CommandAck(accepted=True, applied=RobotCommand(kind="ee_delta", value=action.astype(np.float64)))]
+
+    def stop(self) -> None:
+        pass
+
+
+def achieved_rates(dynamics, state: PlanState, b: int, h: int, camera_hz: float, seconds: float) -> dict:
+    """Run the controller's own loop for ``seconds`` on a camera of ``camera_hz``: plans and
+    commands per second, and why the loop's other periods did nothing."""
+    from services.planner.controller import Controller, ControllerConfig
+
+    loop = ControllerConfig(scene="bench", model="bench", timeout=1e9, snapshot_max_age=1e9)
+    mppi = MPPIConfig(horizon=h, num_samples=b, action_dim=3, iterations=ITERATIONS, noise_sigma=(0.01, 0.01, 1e-6),
+                      action_low=(-0.02, -0.02, 0.0), action_high=(0.02, 0.02, 0.0))
+    goal = Goal(points=(state.points + torch.tensor([0.05, 0.0, 0.0])).numpy(), tolerance=1e-6)
+    with Camera(state.snapshot, camera_hz) as camera:
+        ctl = Controller(loop, mppi, CostConfig(no_pass_materials=()), dynamics, camera.snapshots, camera)
+        ctl.set_goal(goal)
+        ctl.start()
+        stop = threading.Event()
+        worker = threading.Thread(target=ctl.run, args=(stop,), daemon=True)
+        t0 = time.monotonic()
+        worker.start()
+        time.sleep(seconds)
+        stop.set()
+        wall, frames, c = time.monotonic() - t0, camera.frames, dict(ctl.counters)  # one window for all three
+        worker.join()
+    c = {k: c.get(k, 0) for k in ("plans", "commands_sent", "unsettled_snapshot", "no_new_snapshot",
+                                  "already_planned", "overruns")}
+    return {"camera": frames / wall, "plans": c["plans"] / wall, "commands": c["commands_sent"] / wall,
+            "frames": frames, "planned": c["plans"], "latency": ctl.timing.latency() or 0.0,
+            "skips": {k: c[k] for k in ("unsettled_snapshot", "no_new_snapshot", "already_planned", "overruns")}}
+
+
+def bench_rates(args) -> None:
+    """The planning and command rates the loop achieves on a 10 Hz camera, the previous and the new path."""
+    from services.worldmodel.checkpoint import load_world_model
+
+    tmp = Path(tempfile.mkdtemp(prefix="pf-bench-"))
+    local = LocalDynamics(load_world_model(make_checkpoint(tmp / "bench.pt"), device=args.device), args.device)
+    b, h, n = args.settings[0]
+    state = scene(n)
+    print(f"\nAchieved rates, `Controller.run` for {args.rate_seconds:g} s on a {args.camera_hz:g} Hz camera "
+          f"({b}x{h}x{n}, {ITERATIONS} iterations, control period 0.1 s, settle time 0.25 s, the defaults); "
+          f"load average {os.getloadavg()[0]:.1f}")
+    print(f"{'path':<24}{'camera Hz':>10}{'plans/s':>9}{'commands/s':>11}{'plans':>7}{'frames':>7}"
+          f"{'step s':>8}  periods that did nothing")
+    for name, dyn in (("previous", local), (f"new (--plan-particles {args.plan_particles})",
+                                            ParticleSubset.around(local, args.plan_particles)),
+                      ("analytic push model", LocalDynamics(PushModel(radius=0.02)))):
+        r = achieved_rates(dyn, state, b, h, args.camera_hz, args.rate_seconds)
+        skips = ", ".join(f"{k} {v}" for k, v in r["skips"].items() if v)
+        print(f"{name:<24}{r['camera']:>10.1f}{r['plans']:>9.2f}{r['commands']:>11.2f}{r['planned']:>7}"
+              f"{r['frames']:>7}{r['latency']:>8.3f}  {skips}")
+
+
 def closed_loop_ours(problem, budget: int, iterations: int, temperature: float, seed: int, steps: int):
     b = budget // iterations
     cfg = MPPIConfig(horizon=10, num_samples=b, action_dim=2, noise_sigma=0.03, action_low=-0.03, action_high=0.03,
@@ -285,6 +374,9 @@ def main() -> None:
     parser.add_argument("--settings", nargs="*", default=SETTINGS, metavar="BxHxN",
                         type=lambda v: tuple(int(x) for x in v.split("x")), help="(B, H, N) settings, e.g. 64x5x200")
     parser.add_argument("--skip-toy", action="store_true")
+    parser.add_argument("--skip-rates", action="store_true")
+    parser.add_argument("--camera-hz", type=float, default=10.0, help="the rate part's camera (default 10 Hz)")
+    parser.add_argument("--rate-seconds", type=float, default=20.0, help="how long each rate run lasts")
     parser.add_argument("--new-return", default="cost", choices=["trajectory", "final", "cost"],
                         help="what the rollout service returns over Zenoh on the new path (default cost)")
     parser.add_argument("--plan-particles", type=int, default=64, metavar="K",
@@ -296,6 +388,8 @@ def main() -> None:
     torch.set_num_threads(args.threads)
     if not args.skip_toy:
         bench_toy(args)
+    if not args.skip_rates:
+        bench_rates(args)
     if not args.skip_zenoh:
         print(bench_zenoh(args))
 

@@ -195,6 +195,7 @@ def metrics_text(status: PlannerStatus) -> str:
     metric("error_meters", "gauge", "goal error (Chamfer or position, m)", [("", status.error_m)])
     metric("step_latency_seconds", "gauge", "median control step latency", [("", status.step_latency_s)])
     metric("control_rate_hertz", "gauge", "commands per second recently", [("", status.control_rate_hz)])
+    metric("plan_rate_hertz", "gauge", "plans per second recently", [("", status.plan_rate_hz)])
     metric("snapshot_age_seconds", "gauge", "age of the newest snapshot", [("", status.snapshot_age_s)])
     metric("iterations_total", "counter", "control steps that sent a command", [("", status.iteration)])
     events = sorted(status.counters.items())

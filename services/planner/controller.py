@@ -30,7 +30,9 @@ The timing rules of the loop (each a counter in ``status().counters`` when it ac
    before planning (else ``holding``, ``hold_stale_snapshot``) and right before the command is
    sent, planning time included (else the plan is dropped, ``stale_plan_dropped``); a command is
    only ever computed from a snapshot newer than the one behind the previous command
-   (``no_new_snapshot``), and from one that has tool points for every arm (a snapshot without
+   (``no_new_snapshot``), a plan at most once from one snapshot, also when it was not sent
+   (``already_planned``: a fast step plans at the camera's rate, not the loop's), and from one
+   that has tool points for every arm (a snapshot without
    them, as perception publishes while the bridge's state is missing, holds: ``hold_no_tool``).
 4. **Whole steps only**: with several arms, a step some arm refused or did not acknowledge is
    not left half-applied: every arm is told to stop (``partial_command_stopped``).
@@ -248,7 +250,8 @@ class Controller:
                 return
             ctx = StepContext(goal=self.goal, started=self._started, t0=time.monotonic())
         rules, timing = self.snapshot_rules, self.timing
-        for guard in (self._within_timeout, rules.fresh, timing.settled, timing.new_snapshot, self._robot_present,
+        for guard in (self._within_timeout, rules.fresh, timing.settled, timing.new_snapshot, timing.unplanned,
+                      self._robot_present,
                       rules.tools_seen, self._goal_measured, self._goal_open, self._planned, rules.plan_still_fresh,
                       self._sent):
             verdict = guard(ctx)
@@ -297,6 +300,8 @@ class Controller:
             if proposals is not None:
                 self.counters["reapproach_proposed"] += 1
             ctx.result = self._mppi.command(ctx.state, cost=ctx.cost, proposals=proposals)
+            self.timing.planned(ctx)
+            self.counters["plans"] += 1
         except ModelUnavailable as exc:
             self.model.outcome(exc.code, str(exc))
             return Hold(f"world model {self.config.model}: {exc}", "model")
@@ -352,6 +357,7 @@ class Controller:
                 cost=finite(progress.current_cost), best_cost=finite(progress.best_cost),
                 error_m=finite(progress.error_m), plan_cost=None if last is None else finite(last.cost),
                 iteration=self.iteration, step_latency_s=self.timing.latency(), control_rate_hz=self.timing.rate(),
+                plan_rate_hz=self.timing.plan_rate(),
                 snapshot_age_s=finite(age), snapshot_seq=None if snap is None else int(snap.seq),
                 elapsed_s=time.monotonic() - self._started if self._started else 0.0,
                 counters=dict(self.counters), faults=self.faults.snapshot(), cost_history=list(progress.cost_history),

@@ -54,6 +54,7 @@ class PlannerStatus(BaseModel):
     iteration: int = Field(description="control steps that sent a command")
     step_latency_s: float | None = Field(description="median latency of the recent control steps")
     control_rate_hz: float = Field(description="commands per second recently")
+    plan_rate_hz: float = Field(0.0, description="plans per second recently (at most one per snapshot)")
     snapshot_age_s: float | None = Field(description="age of the newest particle snapshot")
     snapshot_seq: int | None = Field(description="its sequence number")
     elapsed_s: float = Field(description="seconds since planning started (0 before)")

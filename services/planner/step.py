@@ -80,11 +80,14 @@ class StepTiming:
         self.settle_time = settle_time
         self.last_send: float | None = None  # monotonic time the previous command went out
         self.last_seq = -1  # the snapshot behind the previous command
+        self.last_planned = -1  # the snapshot the previous plan was computed from
         self._latency: deque[float] = deque(maxlen=50)
         self._sent_at: deque[float] = deque(maxlen=50)
+        self._planned_at: deque[float] = deque(maxlen=50)
 
     def restart(self) -> None:
         self.last_send = None
+        self.last_planned = -1
 
     def settled(self, ctx: StepContext) -> Verdict:
         """Rule 2: only a snapshot that arrived ``settle_time`` after the last command."""
@@ -95,6 +98,16 @@ class StepTiming:
     def new_snapshot(self, ctx: StepContext) -> Verdict:
         """Rule 3: never twice from the same snapshot."""
         return Skip("no_new_snapshot") if ctx.snap.seq == self.last_seq else None
+
+    def unplanned(self, ctx: StepContext) -> Verdict:
+        """The camera's rate: at most one plan per snapshot, also where the last plan was not sent
+        (the bridge was away): a fast step waits for the next snapshot rather than plan again."""
+        return Skip("already_planned") if ctx.snap.seq == self.last_planned else None
+
+    def planned(self, ctx: StepContext) -> None:
+        """A plan was computed from ``ctx``'s snapshot."""
+        self.last_planned = ctx.snap.seq
+        self._planned_at.append(time.monotonic())
 
     def sent(self) -> None:
         self.last_send = time.monotonic()
@@ -111,8 +124,17 @@ class StepTiming:
 
     def rate(self) -> float:
         """Commands per second recently."""
-        times = list(self._sent_at)
-        return (len(times) - 1) / (times[-1] - times[0]) if len(times) > 2 and times[-1] > times[0] else 0.0
+        return _rate(self._sent_at)
+
+    def plan_rate(self) -> float:
+        """Plans per second recently (at most the snapshots' rate)."""
+        return _rate(self._planned_at)
+
+
+def _rate(stamps: deque[float]) -> float:
+    """Events per second over the monotonic ``stamps`` (0 with fewer than three)."""
+    times = list(stamps)
+    return (len(times) - 1) / (times[-1] - times[0]) if len(times) > 2 and times[-1] > times[0] else 0.0
 
 
 def arms_without_tool(snap: ParticleSnapshot, n_arms: int) -> list[int]:

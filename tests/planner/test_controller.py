@@ -106,6 +106,45 @@ def test_loop_pushes_the_pile_to_the_goal_and_reports_reached() -> None:
     assert plan.snapshot_seq == ctl.last_plan.snapshot_seq and plan.compute_s == ctl.last_plan.compute_s > 0
 
 
+class Counting(FlakyDynamics):
+    """Counts the batches rolled out."""
+
+    def __init__(self, model) -> None:
+        super().__init__(model)
+        self.calls = 0
+
+    def __call__(self, state, actions):
+        self.calls += 1
+        return super().__call__(state, actions)
+
+
+def test_plans_at_most_once_per_snapshot_even_when_the_plan_was_not_sent() -> None:
+    from services.planner.robot import RobotUnavailable
+
+    world = FakeWorld()
+    ctl, _, _ = make(world)
+    ctl.dynamics = ctl._mppi.dynamics = dynamics = Counting(PushModel(radius=0.02))
+    ctl.set_goal(shifted_goal(world, 0.05, tolerance=0.001))
+    ctl.start()
+    send = world.send
+
+    def away(action):
+        raise RobotUnavailable("no ack")
+
+    world.send = away
+    ctl.step()  # planned, the bridge did not take it: holding
+    planned = dynamics.calls
+    assert planned == 3 and ctl.state == "holding" and not world.sent  # 2 iterations + the plan's evaluation
+    world.send = send
+    for _ in range(3):  # the same snapshot: no second plan from it, however fast the loop
+        ctl.step()
+    assert dynamics.calls == planned and ctl.counters["already_planned"] == 3 and not world.sent
+    world.snap = type(world.snap)(**{**world.snap.__dict__, "seq": world.snap.seq + 1})  # the camera's next
+    ctl.step()
+    assert dynamics.calls == 2 * planned and len(world.sent) == 1
+    assert ctl.status().plan_rate_hz == 0.0  # two plans: too few for a rate yet
+
+
 def test_never_acts_twice_on_one_snapshot_nor_on_a_stale_one() -> None:
     world = FakeWorld()
     ctl, _, _ = make(world)
