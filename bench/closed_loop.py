@@ -118,8 +118,8 @@ def dynamics_factory(model: str, args: argparse.Namespace):
         return None, f"no checkpoint at {path}"
     from services.worldmodel.checkpoint import load_world_model
 
-    wm = load_world_model(path)
-    return (lambda sim: LocalDynamics(wm)), str(path)
+    wm = load_world_model(path, device=args.device)
+    return (lambda sim: LocalDynamics(wm, args.device)), str(path)
 
 
 def summary_row(model: str, note: str, results: list[EpisodeResult] | list[SweepResult]) -> str:
@@ -186,6 +186,7 @@ def main() -> int:
                              "test layout, at least 80 %% of the grains into a 10 cm disc 8 cm beyond the pile); "
                              "default: the task's goals above")
     parser.add_argument("--per-goal", action="store_true", help="also print one row per goal")
+    parser.add_argument("--device", default="cpu", help="torch device of the learned particle models (default cpu)")
     args = parser.parse_args()
     if args.goal == "area" and args.task != "rope_sweeping":
         parser.error("--goal area is rope_sweeping's")

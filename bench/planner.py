@@ -159,7 +159,8 @@ def bench_zenoh(args) -> str:
     env = {**os.environ, "OMP_NUM_THREADS": str(args.threads)}
     proc = subprocess.Popen([sys.executable, "-m", "services.cli", "worldmodel", "--model", f"bench={ckpt}",
                              "--listen", endpoint, "--device", args.device, "--torch-threads", str(args.threads),
-                             "--max-wait-ms", "0", "--worker-stall-s", "600", "--log-level", "WARNING"],
+                             "--max-wait-ms", "0", "--worker-stall-s", "600", "--log-level", "WARNING",
+                             "--max-batch", str(max(b for b, _, _ in args.settings)), "--max-work", "0"],
                             cwd=Path(__file__).resolve().parents[1], env=env)
     from services.worldmodel.checkpoint import load_world_model
 
@@ -167,7 +168,7 @@ def bench_zenoh(args) -> str:
     results = []
     try:
         with Bus.open(ServiceSettings(connect=[endpoint]), "bench") as bus:
-            deadline = time.monotonic() + 120
+            deadline = time.monotonic() + 600  # a loaded machine imports torch slowly
             while True:
                 try:
                     bus.query(keys.worldmodel_info("bench"), None, ModelCard, timeout=1.0)
