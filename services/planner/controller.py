@@ -253,7 +253,7 @@ class Controller:
         for guard in (self._within_timeout, rules.fresh, timing.settled, timing.new_snapshot, timing.unplanned,
                       self._robot_present,
                       rules.tools_seen, self._goal_measured, self._goal_open, self._planned, rules.plan_still_fresh,
-                      self._sent):
+                      timing.kept, self._sent):
             verdict = guard(ctx)
             if verdict is not None:
                 self._apply(verdict)

@@ -105,9 +105,15 @@ class StepTiming:
         return Skip("already_planned") if ctx.snap.seq == self.last_planned else None
 
     def planned(self, ctx: StepContext) -> None:
-        """A plan was computed from ``ctx``'s snapshot."""
-        self.last_planned = ctx.snap.seq
+        """A plan was computed from ``ctx``'s snapshot (the plan rate)."""
         self._planned_at.append(time.monotonic())
+
+    def kept(self, ctx: StepContext) -> Verdict:
+        """The plan passed the last freshness check: its snapshot is spent. (A plan dropped as too
+        late leaves it plannable: where no newer one came, as in a world that waits for the
+        planner, planning it again is the only way on.)"""
+        self.last_planned = ctx.snap.seq
+        return None
 
     def sent(self) -> None:
         self.last_send = time.monotonic()
