@@ -1,6 +1,4 @@
-"""Outlier removal for one object's points: depth MAD, then statistical outliers (open3d's rule,
-computed with a SciPy k-d tree: open3d alone is ~200 MB resident and seconds of start-up in a
-process that needs one function of it).
+"""Outlier removal for one object's points: depth MAD, then statistical outliers (open3d).
 
 Legend: N points.
 """
@@ -10,7 +8,7 @@ from __future__ import annotations
 import logging
 
 import numpy as np
-from scipy.spatial import cKDTree
+import open3d as o3d
 
 log = logging.getLogger(__name__)
 
@@ -52,12 +50,8 @@ def statistical_filter(points: np.ndarray, neighbors: int, std_ratio: float) -> 
     n = points.shape[0]
     if neighbors <= 0 or n <= neighbors:
         return np.ones(n, bool)
-    # open3d's PointCloud.remove_statistical_outlier, step by step: the k nearest include the
-    # point itself; a point whose mean is 0 (k copies of it) counts in the mean's divisor but not in
-    # its sum, and is dropped; the spread is the sample standard deviation; the bound is strict
-    dist, _ = cKDTree(points.astype(np.float64)).query(points.astype(np.float64), k=neighbors)  # (N, k)
-    mean = dist.mean(axis=1)  # (N,)
-    positive = mean > 0
-    cloud_mean = mean[positive].sum() / n
-    spread = np.sqrt(np.square(mean[positive] - cloud_mean).sum() / (n - 1))
-    return positive & (mean < cloud_mean + std_ratio * spread)
+    cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points.astype(np.float64)))
+    _, kept = cloud.remove_statistical_outlier(nb_neighbors=neighbors, std_ratio=std_ratio)
+    keep = np.zeros(n, bool)
+    keep[np.asarray(kept, dtype=np.int64)] = True
+    return keep

@@ -37,22 +37,6 @@ def test_depth_mad_filter_removes_far_values():
     assert depth_mad_filter(np.zeros(0), 3.0).size == 0
 
 
-def test_statistical_filter_keeps_what_open3d_keeps():
-    o3d = pytest.importorskip("open3d")  # the rule's reference; perception itself no longer imports it
-    rng = np.random.default_rng(3)
-    for trial in range(6):
-        cloud = rng.normal(0.0, 0.01, (400, 3))
-        cloud[:8] += rng.normal(0.0, 0.05, (8, 3))  # strays
-        cloud[8:12] = cloud[12]  # duplicates: a mean neighbour distance of 0 with k <= 5
-        for neighbors, ratio in ((5, 1.0), (12, 2.0), (20, 0.5)):
-            pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(cloud))
-            _, kept = pc.remove_statistical_outlier(nb_neighbors=neighbors, std_ratio=ratio)
-            expected = np.zeros(len(cloud), bool)
-            expected[np.asarray(kept, dtype=np.int64)] = True
-            np.testing.assert_array_equal(statistical_filter(cloud, neighbors, ratio), expected,
-                                          err_msg=f"trial {trial}, k {neighbors}, ratio {ratio}")
-
-
 def test_statistical_filter_drops_isolated_points():
     rng = np.random.default_rng(2)
     cloud = rng.uniform(0, 0.05, (800, 3))
