@@ -155,12 +155,10 @@ class Controller:
         self.costs = GoalCosts(cost_config, dynamics, self._lock, mppi_config)
         self.progress = GoalProgress(config.give_up_growth, config.give_up_steps, config.history)
         self.drift = DriftMonitor(config.drift_threshold, self.counters, self._lock)
-        self.plans = PlanHistory(config.history)
-        self.model = ModelHealth(self._lock)
+        self.plans, self.model = PlanHistory(config.history), ModelHealth(self._lock)
         self.timing = StepTiming(config.settle_time)
         self.snapshot_rules = SnapshotRules(lambda: self.snapshots(), config.snapshot_max_age, config.arms, self.counters, self.model)
-        self.iteration = 0
-        self._started = 0.0
+        self.iteration, self._started = 0, 0.0
         self.publisher = PlanPublisher(config.scene, config.model, publish, self.counters)
 
     @property
@@ -251,9 +249,8 @@ class Controller:
             ctx = StepContext(goal=self.goal, started=self._started, t0=time.monotonic())
         rules, timing = self.snapshot_rules, self.timing
         for guard in (self._within_timeout, rules.fresh, timing.settled, timing.new_snapshot, timing.unplanned,
-                      self._robot_present,
-                      rules.tools_seen, self._goal_measured, self._goal_open, self._planned, rules.plan_still_fresh,
-                      timing.kept, self._sent):
+                      self._robot_present, rules.tools_seen, self._goal_measured, self._goal_open, self._planned,
+                      rules.plan_still_fresh, timing.kept, self._sent):
             verdict = guard(ctx)
             if verdict is not None:
                 self._apply(verdict)
@@ -297,8 +294,7 @@ class Controller:
     def _planned(self, ctx: StepContext) -> Verdict:
         try:
             proposals = self.costs.proposals(ctx.cost, ctx.state)
-            if proposals is not None:
-                self.counters["reapproach_proposed"] += 1
+            self.counters["reapproach_proposed"] += proposals is not None
             ctx.result = self._mppi.command(ctx.state, cost=ctx.cost, proposals=proposals)
             self.timing.planned(ctx)
             self.counters["plans"] += 1

@@ -224,6 +224,16 @@ class MPPI:
             raise ValueError(f"cost returned {tuple(costs.shape)}, expected ({actions.shape[0]},)")
         return torch.where(torch.isfinite(costs), costs, torch.full_like(costs, math.inf)), prediction
 
+    def _sample(self, sigma: torch.Tensor, extra: torch.Tensor | None) -> torch.Tensor:
+        """(B, H, A) one iteration's samples about the plan, clipped to the action bounds."""
+        samples = self._plan.unsqueeze(0) + self._noise(sigma)
+        samples[0] = 0.0  # doing nothing is always a candidate
+        samples[1] = self._plan  # so is the current plan (warm start)
+        if extra is not None:  # and the caller's proposals (e.g. ways back to the object)
+            e = min(int(extra.shape[0]), self.config.num_samples - 2)
+            samples[2:2 + e] = extra[:e].to(samples)
+        return torch.maximum(torch.minimum(samples, self._high), self._low)
+
     def command(self, state: Any, shift: bool = True, *, cost: Cost | None = None,
                 proposals: torch.Tensor | None = None) -> PlanResult:
         """Plan from ``state`` and return the plan; the warm start is then shifted by one step.
@@ -251,13 +261,7 @@ class MPPI:
             extra = self.proposals(state)
         for _ in range(c.iterations):
             t_sample = time.perf_counter()
-            samples = self._plan.unsqueeze(0) + self._noise(sigma)  # (B, H, A)
-            samples[0] = 0.0  # doing nothing is always a candidate
-            samples[1] = self._plan  # so is the current plan (warm start)
-            if extra is not None:  # and the caller's proposals (e.g. ways back to the object)
-                e = min(int(extra.shape[0]), c.num_samples - 2)
-                samples[2:2 + e] = extra[:e].to(samples)
-            samples = torch.maximum(torch.minimum(samples, self._high), self._low)
+            samples = self._sample(sigma, extra)  # (B, H, A)
             stages["sample"] += time.perf_counter() - t_sample
             costs, _ = self._evaluate(state, samples, cost, stages)  # (B,)
             t_update = time.perf_counter()
