@@ -56,7 +56,7 @@ def test_sweep_goal_is_the_benchmark_goal_and_is_judged_on_the_grains_centroid()
     first = _snapshot(world)
     goal = grains_demo_goal(DemoOptions(system=SystemOptions(task="rope_sweeping", seed=0)), first)
     bench, target = sweep_goal(0, 0.005)
-    assert goal.body["area"] == bench.area.tolist() == [*area.centre, area.radius, AREA_SHARE]  # the bench's area goal
+    np.testing.assert_array_equal(np.asarray(goal.body["points"], np.float32), bench.points)
     e = goal.errors(first)
     start = first.points[first.material == GRANULAR][:, :2].mean(0)
     assert e["centroid_err"] == pytest.approx(float(np.linalg.norm(start - target)), abs=1e-6)
@@ -72,7 +72,7 @@ def test_gather_goal_is_the_benchmark_goal_and_the_planner_plans_in_3d():
     first = _snapshot(Simulator("cloth_gathering", 0).world)
     goal = grains_demo_goal(DemoOptions(system=SystemOptions(task="cloth_gathering", seed=0)), first)
     bench, target = gather_goal(0, 0.005)
-    assert goal.body["area"] == bench.area.tolist() == [*area.centre, area.radius, AREA_SHARE]  # the bench's area goal
+    np.testing.assert_array_equal(np.asarray(goal.body["points"], np.float32), bench.points)
     assert not goal.reached(goal.errors(first)) and "lift" in goal.describe
     planner = commands(Opts(task="cloth_gathering"))["planner"]
     assert "--no-planar" in planner and planner[planner.index("--goal-materials") + 1] == "2"
