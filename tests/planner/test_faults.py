@@ -116,7 +116,8 @@ def test_a_bridge_that_never_acknowledges_logs_once_then_at_powers_of_ten(bus_pa
         world = FakeWorld()
         ctl = controller(world, robot=link)
         caplog.clear()
-        for _ in range(12):
+        for _ in range(12):  # a new frame each period, as a camera gives: the planner plans once per snapshot
+            world.snap = type(world.snap)(**{**world.snap.__dict__, "seq": world.snap.seq + 1})
             ctl.step()
         assert ctl.state == "holding" and "no ack" in ctl.reason, ctl.reason
         assert ctl.counters["hold_robot"] == 1 and ctl.faults["hold_robot"] == 12
