@@ -134,7 +134,34 @@ def snapshot_of(state: PlanState, scene: str = "planner") -> ParticleSnapshot:
     )
 
 
-class ContactGate(Dynamics):
+class DynamicsWrapper(Dynamics):
+    """A ``Dynamics`` around another one (``self.dynamics``): ``name``, ``remote_costs``, ``ping``,
+    ``set_remote_task``, ``counters`` and ``steps`` are the wrapped one's; a subclass changes the call."""
+
+    dynamics: Dynamics
+
+    @property
+    def name(self) -> str:
+        return self.dynamics.name
+
+    @property
+    def remote_costs(self) -> bool:
+        return self.dynamics.remote_costs
+
+    def ping(self) -> bool:
+        return self.dynamics.ping()
+
+    def set_remote_task(self, task: RemoteTask | None) -> None:
+        self.dynamics.set_remote_task(task)
+
+    def counters(self) -> dict[str, int]:
+        return self.dynamics.counters()
+
+    def steps(self, horizon: int) -> int:
+        return self.dynamics.steps(horizon)
+
+
+class ContactGate(DynamicsWrapper):
     """Objects stay put in samples whose tools never come within ``radius`` of them (see above).
 
     Args:
@@ -159,23 +186,6 @@ class ContactGate(Dynamics):
         self.radius = float(radius)
         self.gated = 0
 
-    @property
-    def name(self) -> str:
-        return self.dynamics.name
-
-    @property
-    def remote_costs(self) -> bool:
-        return self.dynamics.remote_costs
-
-    def ping(self) -> bool:
-        return self.dynamics.ping()
-
-    def set_remote_task(self, task: RemoteTask | None) -> None:
-        self.dynamics.set_remote_task(task)
-
-    def counters(self) -> dict[str, int]:
-        return self.dynamics.counters()
-
     def reachable(self, state: PlanState, actions: torch.Tensor) -> torch.Tensor:
         """(B,) bool: a tool path of the sample comes within ``radius`` of a particle now."""
         tool = tool_path(state.ee_points, state.ee_arm, actions)  # (B, H, M, 3)
@@ -184,9 +194,6 @@ class ContactGate(Dynamics):
         dist = point_segment_distance(state.points[None, None, None], start.unsqueeze(3),
                                       tool.unsqueeze(3))  # (B, H, M, N)
         return dist.flatten(1).amin(1) < self.radius
-
-    def steps(self, horizon: int) -> int:
-        return self.dynamics.steps(horizon)
 
     def __call__(self, state: PlanState, actions: torch.Tensor) -> torch.Tensor | RemoteCosts:
         """Only the samples a tool path can bring into contact are rolled out: the others' objects

@@ -28,7 +28,7 @@ import torch
 
 from services.common.messages import RIGID
 from services.planner.costs import RemoteCosts
-from services.planner.dynamics import ContactGate, Dynamics, RemoteTask, snapshot_of
+from services.planner.dynamics import ContactGate, Dynamics, DynamicsWrapper, snapshot_of
 from services.planner.state import PlanState
 from services.worldmodel.rigid import farthest_points, rigid_fit
 
@@ -90,7 +90,7 @@ class Reduction:
         return out
 
 
-class ParticleSubset(Dynamics):
+class ParticleSubset(DynamicsWrapper):
     """``dynamics`` run on at most ``k`` particles per object (``pf planner --plan-particles K``).
 
     Args:
@@ -113,26 +113,6 @@ class ParticleSubset(Dynamics):
         self.k = k
         self._for: PlanState | None = None
         self.last: Reduction | None = None
-
-    @property
-    def name(self) -> str:
-        return self.dynamics.name
-
-    @property
-    def remote_costs(self) -> bool:
-        return self.dynamics.remote_costs
-
-    def ping(self) -> bool:
-        return self.dynamics.ping()
-
-    def set_remote_task(self, task: RemoteTask | None) -> None:
-        self.dynamics.set_remote_task(task)
-
-    def counters(self) -> dict[str, int]:
-        return self.dynamics.counters()
-
-    def steps(self, horizon: int) -> int:
-        return self.dynamics.steps(horizon)
 
     def reduction(self, state: PlanState) -> Reduction | None:
         """The subset of ``state`` (the same object for every call with this state); None when no
