@@ -60,9 +60,12 @@ def request(b: int, h: int, side: int, timeout: float | None = None) -> RolloutR
 def test_three_rollout_queries_do_not_stop_a_real_world_model(tmp_path, endpoint) -> None:
     """One query that keeps the model busy (inside the default --max-work), one with no timeout, one with a
     0.1 s timeout behind it: dropping the third compared it with the second by ``==`` and the worker died,
-    while the process kept its liveliness token. Now the model answers a small rollout within 10 s."""
-    with world_model(tmp_path, endpoint) as (bus, proc):
-        busy = bus.ask(ROLLOUT, request(64, 20, 10), RolloutReply, timeout=60.0)  # B x H x N = 128,000
+    while the process kept its liveliness token. Now the model answers a small rollout within 10 s.
+    Served whole (``--slice-work 0``, as before slicing), the busy query holds the worker for the whole
+    of its pass, so the third query expires in the queue on a fast machine too (served in slices, it
+    can go between two slices in time and nothing expires)."""
+    with world_model(tmp_path, endpoint, "--slice-work", "0") as (bus, proc):
+        busy = bus.ask(ROLLOUT, request(64, 31, 10), RolloutReply, timeout=60.0)  # B x H x N = 198,400
         time.sleep(0.2)
         waiting = bus.ask(ROLLOUT, request(2, 3, 4), RolloutReply, timeout=60.0)
         gone = bus.ask(ROLLOUT, request(2, 3, 4, timeout=0.1), RolloutReply, timeout=0.1)
