@@ -104,8 +104,10 @@ class CostConfig(_Section):
     contact_turn: float = Field(0.5, ge=0, description="offset of the push point across the push line that turns "
                                 "the object towards its goal yaw, as a fraction of its half-width (0: through the "
                                 "centroid; see services/planner/pushing.py)")
-    reapproach: bool = Field(True, description="give MPPI ways back behind the object when the tool has lost "
-                             "contact (pose goals, one arm; see Pushing.proposals)")
+    reapproach: bool = Field(True, description="give MPPI the goal's own paths beside its samples: ways back "
+                             "behind the object when the tool has lost contact (pose goals, one arm; see "
+                             "Pushing.proposals), a held rope bent and carried to the disc (area goals, two "
+                             "arms; see Sweeping.proposals)")
     reapproach_clearance: float = internal(0.02, "how far the ways back pass beside and behind the object (m)", gt=0)
     turn_lever: float = internal(0.7, "once a turn is what is left, where the tool pushes a long side, as a "
                                  "fraction of the half-length from the centre", gt=0)

@@ -37,6 +37,7 @@ import torch
 from services.common.geometry import (chamfer_hausdorff, footprint_sides, footprint_yaw, planar_rotation,
                                       pose_from_matrix, wrap_angle)
 from services.planner.pushing import Pushing
+from services.planner.sweeping import Sweeping, rope_length
 from services.planner.state import PlanState
 
 if TYPE_CHECKING:
@@ -145,6 +146,8 @@ class AreaGoal:
         self.centre, self.radius, self.share = area[:2], float(area[2]), float(area[3])
         self.inner = max(self.radius - config.area_margin, 0.0)
         self.ref = float(self.outside(reference, reference.points[None])[0].clamp(min=1e-4))
+        length = rope_length(reference)
+        self.sweep = Sweeping(self.centre, length) if length is not None else None
 
     def _mask(self, state: PlanState) -> torch.Tensor:
         if self.config.task_materials is None:
@@ -183,8 +186,11 @@ class AreaGoal:
     def contact(self, state: PlanState, tool: torch.Tensor, final: torch.Tensor) -> torch.Tensor:
         return tool.new_zeros(tool.shape[0])
 
-    def proposals(self, state: PlanState, horizon: int, max_step: float, clearance: float) -> None:
-        return None
+    def proposals(self, state: PlanState, horizon: int, max_step: float, clearance: float) -> torch.Tensor | None:
+        """A held rope's bend-and-carry paths towards the disc (``sweeping.Sweeping``), or None."""
+        if self.sweep is None:
+            return None
+        return self.sweep.proposals(state, state.points[self._mask(state)], horizon, max_step)
 
 
 class PoseGoal:
