@@ -459,33 +459,18 @@ class Bus:
         processes may serve `key` too (see the module doc).
         """
 
-        def on_query(query: zenoh.Query) -> None:
-            if replicated and not self._addressed_here(query):
-                query.drop()  # another replica's
-                return
-            # Every path below replies once; PendingQuery drops the query after replying.
-            pending = PendingQuery(query, None, key, self._reply_key(key, query), self.faults)
-            try:
-                if allow_empty and (query.payload is None or not query.payload.to_bytes()):
-                    request = None
-                else:
-                    request = self._decode_request(query, req_type, key)
-                pending.request = request
-                reply = handler(request, str(query.key_expr))
-                if not isinstance(reply, Message):
-                    raise TypeError(f"handler for {key} returned {type(reply).__name__}, not a message")
-                pending.reply(reply)
-            except WireError as exc:
-                self.faults.count(f"request_{exc.code}:{key}", exc.message)
-                pending.reply_error(exc.code, exc.message)
-            except Exception as exc:
-                self.faults.count(f"handler_error:{type(exc).__name__}", f"{key}: {exc!r}")
-                log.debug("queryable %s raised", key, exc_info=True)
-                pending.reply_error("internal", f"{type(exc).__name__}: {exc}")
+        def answer(query: zenoh.Query, pending: PendingQuery) -> None:
+            if allow_empty and (query.payload is None or not query.payload.to_bytes()):
+                request = None
+            else:
+                request = self._decode_request(query, req_type, key)
+            pending.request = request
+            reply = handler(request, str(query.key_expr))
+            if not isinstance(reply, Message):
+                raise TypeError(f"handler for {key} returned {type(reply).__name__}, not a message")
+            pending.reply(reply)
 
-        qbl = self.session.declare_queryable(key, on_query, complete=replicated)
-        self._declared.append(qbl)
-        return qbl
+        return self._serve(key, answer, replicated)
 
     def queryable_deferred(self, key: str, req_type: type[M],
                            handler: Callable[[PendingQuery[M]], None], *,
@@ -495,19 +480,33 @@ class Bus:
         A WireError raised by the handler (e.g. `overloaded`) is answered at once.
         `replicated=True`: other processes may serve `key` too (see the module doc)."""
 
+        def answer(query: zenoh.Query, pending: PendingQuery[M]) -> None:
+            pending.request = self._decode_request(query, req_type, key)
+            handler(pending)
+
+        return self._serve(key, answer, replicated)
+
+    def _serve(self, key: str, answer: Callable[[zenoh.Query, PendingQuery], None],
+               replicated: bool) -> zenoh.Queryable:
+        """Declare a queryable on `key` whose queries `answer(query, pending)` takes, the part both
+        kinds of queryable share: a replicated key's query for another replica is dropped; a
+        WireError that `answer` raises is answered with its code, any other exception with
+        ``internal``, each counted (``request_<code>:<key>``, ``handler_error:<type>``)."""
+
         def on_query(query: zenoh.Query) -> None:
             if replicated and not self._addressed_here(query):
                 query.drop()  # another replica's
                 return
+            # Every path below replies once; PendingQuery drops the query after replying.
             pending = PendingQuery(query, None, key, self._reply_key(key, query), self.faults)
             try:
-                pending.request = self._decode_request(query, req_type, key)
-                handler(pending)
+                answer(query, pending)
             except WireError as exc:
                 self.faults.count(f"request_{exc.code}:{key}", exc.message)
                 pending.reply_error(exc.code, exc.message)
             except Exception as exc:
                 self.faults.count(f"handler_error:{type(exc).__name__}", f"{key}: {exc!r}")
+                log.debug("queryable %s raised", key, exc_info=True)
                 pending.reply_error("internal", f"{type(exc).__name__}: {exc}")
 
         qbl = self.session.declare_queryable(key, on_query, complete=replicated)
