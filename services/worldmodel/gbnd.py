@@ -38,7 +38,7 @@ import math
 import torch
 from torch import nn
 
-from services.worldmodel.layers import MaterialOneHot, Normalizer, StepModel, check_io
+from services.worldmodel.layers import StepModel, check_io
 from services.worldmodel.registry import register_arch
 
 log = logging.getLogger(__name__)
@@ -174,9 +174,7 @@ class GBND(StepModel):
     kind = KIND
 
     def __init__(self, cfg: GBNDConfig) -> None:
-        super().__init__()
-        self.cfg = cfg
-        self.norm = Normalizer()
+        super().__init__(cfg)
         F_in, D = cfg.in_features, cfg.d_effect
         self.particle_encoder = _mlp(F_in, cfg.d_hidden, D, relu_out=True)
         self.relation_encoder = _mlp(2 * F_in + 3, cfg.d_hidden, D, relu_out=True)
@@ -188,14 +186,9 @@ class GBND(StepModel):
         self.part_prop_enc = nn.Linear(D, D)
         self.part_prop_agg = nn.Linear(D, D, bias=False)
         self.predictor = _mlp(D, D, 3, relu_out=False)
-        self.onehot = MaterialOneHot(cfg.materials)
         # Start as the identity dynamics (dx = 0), as ParticleFormer does: same training treatment.
         nn.init.zeros_(self.predictor[-1].weight)
         nn.init.zeros_(self.predictor[-1].bias)
-
-    def material_onehot(self, material: torch.Tensor) -> torch.Tensor:
-        """(..., N) integer codes -> (..., N, C) float one-hot. Raises ValueError on unknown codes."""
-        return self.onehot(material)
 
     def graph(self, obj_x, tool_x, obj_mask=None, tool_mask=None) -> Graph:
         """This model's interaction graph of a state (see ``build_graph``)."""

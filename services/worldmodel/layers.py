@@ -137,14 +137,26 @@ def unroll(step, obj_x, onehot, tool_x, tool_u, obj_mask=None, tool_mask=None) -
 
 
 class StepModel(nn.Module):
-    """Base of every architecture: a subclass sets ``cfg`` (with ``action_dim``) and
-    ``material_onehot`` and defines ``step(x, onehot, tool_x, tool_u, obj_mask, tool_mask) -> x'``."""
+    """Base of every architecture: it keeps the config ``cfg`` (with ``materials`` and ``action_dim``),
+    the ``Normalizer`` ``norm`` saved with the model and the ``MaterialOneHot`` ``onehot`` of its
+    materials; a subclass builds its layers after ``super().__init__(cfg)`` and defines
+    ``step(x, onehot, tool_x, tool_u, obj_mask, tool_mask) -> x'``."""
 
     # A rollout that autograd does not record runs on the CPU in chunks of about this many tokens
     # (samples x (N + M)): past a few thousand tokens a layer's activations no longer fit the caches
     # and every op, matmuls and elementwise alike, slows (bench/worldmodel.py measures it against
     # one chunk). Samples are independent, so the result is the same. 0 = the whole batch at once.
     inference_chunk_tokens: int = 4096
+
+    def __init__(self, cfg) -> None:
+        super().__init__()
+        self.cfg = cfg
+        self.norm = Normalizer()
+        self.onehot = MaterialOneHot(cfg.materials)
+
+    def material_onehot(self, material: torch.Tensor) -> torch.Tensor:
+        """(..., N) integer codes -> (..., N, C) float one-hot. Raises ValueError on unknown codes."""
+        return self.onehot(material)
 
     def rollout(
         self,

@@ -28,7 +28,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from services.worldmodel.layers import MaterialOneHot, Normalizer, StepModel, check_io
+from services.worldmodel.layers import StepModel, check_io
 from services.worldmodel.registry import register_arch
 from services.worldmodel.rigid import check_rigid_points
 
@@ -144,25 +144,18 @@ class ParticleFormer(StepModel):
     kind = KIND
 
     def __init__(self, cfg: ParticleFormerConfig) -> None:
-        super().__init__()
-        self.cfg = cfg
-        self.norm = Normalizer()
+        super().__init__(cfg)
         D = cfg.d_model
         act = _ACTIVATIONS[cfg.activation]
         self.f_proj = nn.Sequential(nn.Linear(cfg.in_features, D), act(), nn.Linear(D, D))  # Eq. 2
         self.f_dyn = nn.ModuleList(EncoderBlock(cfg) for _ in range(cfg.n_layers))  # Eq. 3
         self.ln_f = nn.LayerNorm(D)
         self.f_pred = nn.Sequential(nn.Linear(D, D), act(), nn.Linear(D, 3))  # Eq. 4
-        self.onehot = MaterialOneHot(cfg.materials)
         # PyTorch's default (fan-in) init everywhere: at these widths it trains several times
         # faster than GPT-style N(0, 0.02). The last layer starts at zero, i.e. the identity
         # dynamics (dx = 0): training moves away from "nothing moves".
         nn.init.zeros_(self.f_pred[-1].weight)
         nn.init.zeros_(self.f_pred[-1].bias)
-
-    def material_onehot(self, material: torch.Tensor) -> torch.Tensor:
-        """(..., N) integer codes -> (..., N, C) float one-hot. Raises ValueError on unknown codes."""
-        return self.onehot(material)
 
     def step(
         self,

@@ -21,9 +21,7 @@ class Follow(StepModel):
     whose rollout is known in closed form, and that records what it was fed."""
 
     def __init__(self, materials=(1, 3), action_dim=6, gain=0.5):
-        super().__init__()
-        self.cfg = SimpleNamespace(action_dim=action_dim, materials=materials)
-        self.material_onehot = MaterialOneHot(materials)
+        super().__init__(SimpleNamespace(action_dim=action_dim, materials=materials))
         self.gain = gain
         self.fed: list[tuple[torch.Tensor, torch.Tensor, torch.Tensor]] = []
 
