@@ -53,6 +53,13 @@ def _check(name: str, arr: np.ndarray, dtype: Any, ndim: int) -> np.ndarray:
     return arr
 
 
+def _check_fields(record: Any, prefix: str, **arrays: tuple[Any, int]) -> None:
+    """Replace each named array field of ``record`` by its ``_check``ed array, in the order given:
+    ``name=(dtype, ndim)``, errors naming the field as ``prefix + name``."""
+    for name, (dtype, ndim) in arrays.items():
+        setattr(record, name, _check(prefix + name, getattr(record, name), dtype, ndim))
+
+
 @dataclasses.dataclass
 class Render:
     """Rendered stereo pair with ground-truth depth and segmentation (left camera).
@@ -81,12 +88,8 @@ class Render:
     surface_object_id: np.ndarray | None = None
 
     def __post_init__(self) -> None:
-        self.left = _check("render.left", self.left, np.uint8, 4)
-        self.right = _check("render.right", self.right, np.uint8, 4)
-        self.depth = _check("render.depth", self.depth, np.float32, 3)
-        self.segmentation = _check("render.segmentation", self.segmentation, np.int32, 3)
-        self.K = _check("render.K", self.K, np.float32, 2)
-        self.T_base_cam = _check("render.T_base_cam", self.T_base_cam, np.float32, 2)
+        _check_fields(self, "render.", left=(np.uint8, 4), right=(np.uint8, 4), depth=(np.float32, 3),
+                      segmentation=(np.int32, 3), K=(np.float32, 2), T_base_cam=(np.float32, 2))
         if self.left.shape != self.right.shape or self.left.shape[-1] != 3:
             raise ValueError(f"render.left/right shapes differ or are not RGB: {self.left.shape}, {self.right.shape}")
         if self.depth.shape != self.left.shape[:3] or self.segmentation.shape != self.left.shape[:3]:
@@ -99,8 +102,7 @@ class Render:
         if (self.surface is None) != (self.surface_object_id is None):
             raise ValueError("render.surface and render.surface_object_id come together")
         if self.surface is not None:
-            self.surface = _check("render.surface", self.surface, np.float32, 3)
-            self.surface_object_id = _check("render.surface_object_id", self.surface_object_id, np.uint16, 1)
+            _check_fields(self, "render.", surface=(np.float32, 3), surface_object_id=(np.uint16, 1))
             T, D, C = self.surface.shape
             if T != self.left.shape[0] or C != 3 or self.surface_object_id.shape != (D,):
                 raise ValueError(f"render.surface must be ({self.left.shape[0]}, D, 3) with (D,) ids, got "
@@ -123,8 +125,7 @@ class Perceived:
 
     def __post_init__(self) -> None:
         self.points = _check("perceived.points", np.nan_to_num(np.asarray(self.points, np.float32)), np.float32, 3)
-        self.valid = _check("perceived.valid", self.valid, bool, 2)
-        self.material = _check("perceived.material", self.material, np.uint8, 1)
+        _check_fields(self, "perceived.", valid=(bool, 2), material=(np.uint8, 1))
         T, P, _ = self.points.shape
         if self.valid.shape != (T, P) or self.material.shape != (P,):
             raise ValueError(f"perceived shapes disagree: points {self.points.shape}, valid {self.valid.shape}, "
@@ -179,13 +180,9 @@ class Episode:
         if not self.task:
             raise ValueError("task must be a non-empty string")
         self.seed = int(self.seed)
-        self.points = _check("points", self.points, np.float32, 3)
-        self.material = _check("material", self.material, np.uint8, 1)
-        self.object_id = _check("object_id", self.object_id, np.uint16, 1)
-        self.tool_points = _check("tool_points", self.tool_points, np.float32, 3)
-        self.tool_arm = _check("tool_arm", self.tool_arm, np.uint8, 1)
-        self.actions = _check("actions", self.actions, np.float32, 2)
-        self.ee_pose = _check("ee_pose", self.ee_pose, np.float32, 3)
+        _check_fields(self, "", points=(np.float32, 3), material=(np.uint8, 1), object_id=(np.uint16, 1),
+                      tool_points=(np.float32, 3), tool_arm=(np.uint8, 1), actions=(np.float32, 2),
+                      ee_pose=(np.float32, 3))
         T, N, _ = self.points.shape
         K = self.ee_pose.shape[1]
         if T < 2 or self.points.shape[2] != 3:
