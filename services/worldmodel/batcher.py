@@ -40,6 +40,7 @@ from dataclasses import dataclass, field
 
 import torch
 
+from services.common.checks import whole_numbers
 from services.common.codec import WireError
 
 log = logging.getLogger(__name__)
@@ -69,12 +70,8 @@ class BatcherConfig:
     slice_work: int = 0
 
     def __post_init__(self) -> None:
-        for name in ("max_batch", "max_queue", "window"):
-            value = getattr(self, name)
-            if not isinstance(value, int) or value < 1:
-                raise ValueError(f"BatcherConfig.{name} must be an int >= 1, got {value!r}")
-        if not isinstance(self.slice_work, int) or self.slice_work < 0:
-            raise ValueError(f"BatcherConfig.slice_work must be an int >= 0, got {self.slice_work!r}")
+        whole_numbers(self, 1, "max_batch", "max_queue", "window")
+        whole_numbers(self, 0, "slice_work")
         if not 0.0 <= self.max_wait_s <= 1.0:
             raise ValueError(f"BatcherConfig.max_wait_s must be in [0, 1] s, got {self.max_wait_s!r}")
 

@@ -39,6 +39,7 @@ import mujoco
 import numpy as np
 import torch
 
+from services.common.checks import positive, whole_numbers
 from services.common.geometry import rigid_pose
 from services.common.messages import RIGID
 from services.sim.world import WORKSPACE_HI, WORKSPACE_LO, World, quat_yaw
@@ -88,15 +89,11 @@ class LatentPlanConfig:
     seed: int = 0
 
     def __post_init__(self) -> None:
-        for name in ("horizon", "samples", "iterations", "elites"):
-            if not isinstance(getattr(self, name), int) or getattr(self, name) < 1:
-                raise ValueError(f"LatentPlanConfig.{name} must be an int >= 1, got {getattr(self, name)!r}")
+        whole_numbers(self, 1, "horizon", "samples", "iterations", "elites")
         if not 2 <= self.samples or self.elites > self.samples:
             raise ValueError(f"LatentPlanConfig.elites ({self.elites}) must not exceed samples ({self.samples}), "
                              "and samples must be >= 2")
-        for name in ("noise_sigma", "min_sigma", "max_step", "step_base"):
-            if not getattr(self, name) > 0:
-                raise ValueError(f"LatentPlanConfig.{name} must be > 0, got {getattr(self, name)!r}")
+        positive(self, "noise_sigma", "min_sigma", "max_step", "step_base")
         if self.proprio_weight < 0:
             raise ValueError(f"LatentPlanConfig.proprio_weight must be >= 0, got {self.proprio_weight!r}")
         if self.objective not in OBJECTIVES:

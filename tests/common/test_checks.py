@@ -1,0 +1,42 @@
+"""services/common/checks.py: the field checks configs share name the class, the field and the value,
+and refuse what the hand-written checks they replace refused (a float for an int, NaN as positive)."""
+
+from dataclasses import dataclass
+
+import pytest
+
+from services.common.checks import positive, whole_numbers
+from services.worldmodel.batcher import BatcherConfig
+
+
+@dataclass
+class Box:
+    count: object = 2
+    width: object = 0.5
+    depth: object = 0.5
+
+
+@pytest.mark.parametrize("count", [0, -3, 2.0, "2", None])
+def test_whole_numbers_refuses_what_is_not_an_int_at_least_the_minimum(count):
+    with pytest.raises(ValueError, match=rf"^Box\.count must be an int >= 1, got {count!r}$"):
+        whole_numbers(Box(count=count), 1, "count")
+
+
+def test_whole_numbers_takes_ints_at_the_minimum_and_above():
+    whole_numbers(Box(count=1), 1, "count")
+    whole_numbers(Box(count=0), 0, "count")
+
+
+@pytest.mark.parametrize("bad", [0, 0.0, -1e-9, float("nan")])
+def test_positive_refuses_zero_negative_and_nan_naming_the_first_bad_field(bad):
+    with pytest.raises(ValueError, match=r"^Box\.depth must be > 0, got "):
+        positive(Box(depth=bad), "width", "depth")
+    positive(Box(), "width", "depth")
+
+
+def test_a_config_built_on_them_names_its_own_field():
+    with pytest.raises(ValueError, match=r"BatcherConfig\.window must be an int >= 1, got 0"):
+        BatcherConfig(window=0)
+    with pytest.raises(ValueError, match=r"BatcherConfig\.slice_work must be an int >= 0, got -1"):
+        BatcherConfig(slice_work=-1)
+    assert BatcherConfig(slice_work=0).slice_work == 0
