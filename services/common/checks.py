@@ -15,6 +15,14 @@ def whole_numbers(config: Any, minimum: int, *names: str) -> None:
             raise ValueError(f"{type(config).__name__}.{name} must be an int >= {minimum}, got {value!r}")
 
 
+def at_least(config: Any, minimum: float, *names: str) -> None:
+    """Each field ``names`` of ``config`` is a number of at least ``minimum`` (NaN is not)."""
+    for name in names:
+        value = getattr(config, name)
+        if not value >= minimum:
+            raise ValueError(f"{type(config).__name__}.{name} must be >= {minimum}, got {value!r}")
+
+
 def positive(config: Any, *names: str) -> None:
     """Each field ``names`` of ``config`` is above 0 (NaN is not)."""
     for name in names:

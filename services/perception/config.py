@@ -23,6 +23,8 @@ from pathlib import Path
 import numpy as np
 import yaml
 
+from services.common.checks import at_least, positive
+
 MATERIALS = {0: "end_effector", 1: "rigid", 2: "granular", 3: "rope", 4: "cloth"}
 
 
@@ -109,8 +111,7 @@ class SgbmConfig:
             raise ValueError(f"num_disparities must be a positive multiple of 16, got {self.num_disparities}")
         if self.block_size < 1 or self.block_size % 2 == 0:
             raise ValueError(f"block_size must be odd and >= 1, got {self.block_size}")
-        if self.crop_margin < 0:
-            raise ValueError(f"crop_margin must be >= 0, got {self.crop_margin}")
+        at_least(self, 0, "crop_margin")
         if self.depth_range is not None:
             near, far = (float(v) for v in self.depth_range)
             if not 0 < near < far:
@@ -151,18 +152,9 @@ class FilterConfig:
     thin: float = 4.0
 
     def __post_init__(self) -> None:
-        if self.thin < 1:
-            raise ValueError(f"thin must be >= 1, got {self.thin}")
-        if self.erode < 0:
-            raise ValueError(f"erode must be >= 0, got {self.erode}")
-        if self.mad_k <= 0:
-            raise ValueError(f"mad_k must be > 0, got {self.mad_k}")
-        if self.stat_neighbors < 0 or self.stat_std <= 0:
-            raise ValueError(f"stat_neighbors >= 0 and stat_std > 0 needed, got {self.stat_neighbors}, {self.stat_std}")
-        if self.min_points < 1:
-            raise ValueError(f"min_points must be >= 1, got {self.min_points}")
-        if self.max_depth <= 0:
-            raise ValueError(f"max_depth must be > 0, got {self.max_depth}")
+        at_least(self, 1, "thin", "min_points")
+        at_least(self, 0, "erode", "stat_neighbors")
+        positive(self, "mad_k", "stat_std", "max_depth")
 
 
 @dataclass(frozen=True)

@@ -5,7 +5,7 @@ from dataclasses import dataclass
 
 import pytest
 
-from services.common.checks import positive, whole_numbers
+from services.common.checks import at_least, positive, whole_numbers
 from services.worldmodel.batcher import BatcherConfig
 
 
@@ -40,3 +40,10 @@ def test_a_config_built_on_them_names_its_own_field():
     with pytest.raises(ValueError, match=r"BatcherConfig\.slice_work must be an int >= 0, got -1"):
         BatcherConfig(slice_work=-1)
     assert BatcherConfig(slice_work=0).slice_work == 0
+
+
+@pytest.mark.parametrize("width", [0.25, -1, float("nan")])
+def test_at_least_refuses_numbers_below_the_minimum_and_nan(width):
+    with pytest.raises(ValueError, match=r"^Box\.width must be >= 0\.5, got "):
+        at_least(Box(width=width), 0.5, "width")
+    at_least(Box(width=0.5), 0.5, "width")
