@@ -36,7 +36,7 @@ import torch
 
 from services.common.geometry import (chamfer_hausdorff, footprint_sides, footprint_yaw, planar_rotation,
                                       pose_from_matrix, wrap_angle)
-from services.planner.pushing import Pushing
+from services.planner.pushing import PoseTarget, Pushing
 from services.planner.state import PlanState
 
 if TYPE_CHECKING:
@@ -206,7 +206,7 @@ class PoseGoal:
             w, h = footprint_sides(reference.points[reference.object_id == self.goal_object])
             if abs(w - h) < config.square_tolerance * max(w, h):
                 self.yaw_symmetry = math.pi / 2
-        self.push = Pushing(config, self)
+        self.push = Pushing(config, PoseTarget(self.goal_object, self.goal_xy, self.goal_yaw, self.yaw_symmetry))
 
     def object_pose(self, state: PlanState, clouds: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Planar pose of the goal object in (B, N, 3) clouds of ``state``: (B, 2) xy, (B,) yaw."""

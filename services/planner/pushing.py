@@ -48,6 +48,7 @@ Shape legend: B samples, H horizon, N object particles, M end-effector points, K
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
 import torch
@@ -57,7 +58,24 @@ from services.planner.state import PlanState
 
 if TYPE_CHECKING:
     from services.planner.config import CostConfig
-    from services.planner.goal_kinds import PoseGoal
+
+
+@dataclass(frozen=True)
+class PoseTarget:
+    """Where a pose goal wants its object: what the heuristics need of the goal, settled when the
+    goal is set (``goal_kinds.PoseGoal`` makes it).
+
+    Attributes:
+        goal_object: the object's id.
+        goal_xy: (2,) its goal position (m).
+        goal_yaw: () its goal yaw (rad).
+        yaw_symmetry: the yaw period of its footprint (rad; pi for a box, pi/2 for a square one).
+    """
+
+    goal_object: int
+    goal_xy: torch.Tensor
+    goal_yaw: torch.Tensor
+    yaw_symmetry: float
 
 
 class Pushing:
@@ -65,10 +83,10 @@ class Pushing:
 
     Args:
         config: the cost's ``CostConfig`` (``contact_*``, ``reapproach*``, ``turn_*``, scales).
-        goal: the pose goal (object, goal position and yaw, yaw symmetry).
+        goal: where the pose goal wants its object.
     """
 
-    def __init__(self, config: CostConfig, goal: PoseGoal) -> None:
+    def __init__(self, config: CostConfig, goal: PoseTarget) -> None:
         self.config, self.goal = config, goal
         self._turn_memo: tuple[PlanState, tuple | None] | None = None  # (state, turn_geometry of it)
 
