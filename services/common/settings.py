@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import argparse
 import contextvars
+import ipaddress
 import json
 import os
 import tomllib
@@ -176,6 +177,17 @@ class ServiceSettings(BaseSettings):
             if "/" not in endpoint:
                 raise ValueError(f"a Zenoh endpoint looks like tcp/HOST:PORT, got {endpoint!r}")
         return value
+
+
+def is_loopback(host: str) -> bool:
+    """Whether a bind address only listens on this machine (``localhost`` or a loopback address; a
+    host name other than ``localhost`` is not known to be)."""
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False
 
 
 def stats_period_field(default: float = 1.0) -> Any:

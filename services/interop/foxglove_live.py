@@ -10,12 +10,12 @@ message arrives.
 from __future__ import annotations
 
 import dataclasses
-import ipaddress
 import logging
 from collections.abc import Callable
 
 from services.common import foxglove_channels as fc
 from services.common.codec import WireError
+from services.common.settings import is_loopback
 from services.interop.tap import VIEW_KEYS, BusTap
 
 log = logging.getLogger(__name__)
@@ -47,10 +47,7 @@ class FoxgloveConfig:
 
     @property
     def loopback(self) -> bool:
-        try:
-            return ipaddress.ip_address(self.host).is_loopback
-        except ValueError:
-            return self.host == "localhost"
+        return is_loopback(self.host)
 
 
 class FoxgloveBridge:

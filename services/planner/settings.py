@@ -2,25 +2,14 @@
 
 from __future__ import annotations
 
-import ipaddress
 from typing import Literal
 
 from pydantic import Field, field_validator, model_validator
 
 from services.common import keys
 from services.common.messages import RolloutReturn
-from services.common.settings import ServiceSettings, stats_period_field
+from services.common.settings import ServiceSettings, is_loopback, stats_period_field
 from services.planner.config import ControllerConfig, CostConfig, MPPISettings
-
-
-def is_loopback(host: str) -> bool:
-    """Whether an HTTP bind address only listens on this machine."""
-    if host == "localhost":
-        return True
-    try:
-        return ipaddress.ip_address(host).is_loopback
-    except ValueError:
-        return False
 
 
 class PlannerSettings(ServiceSettings):

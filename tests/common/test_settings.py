@@ -2,7 +2,7 @@ import argparse
 
 import pytest
 
-from services.common.settings import ServiceSettings, add_settings_arguments, settings_from_args
+from services.common.settings import ServiceSettings, add_settings_arguments, is_loopback, settings_from_args
 
 
 class DemoSettings(ServiceSettings):
@@ -48,3 +48,11 @@ def test_unknown_keys_in_file_are_refused(tmp_path):
     cfg.write_text("rate_hz: 5\nrat_hz: 6\n")
     with pytest.raises(ValueError, match="rat_hz"):
         parse(["--config", str(cfg)])
+
+
+@pytest.mark.parametrize("host,loopback", [("127.0.0.1", True), ("127.0.0.53", True), ("::1", True),
+                                           ("localhost", True), ("0.0.0.0", False), ("::", False),
+                                           ("192.168.1.20", False), ("example.com", False), ("", False)])
+def test_is_loopback_knows_the_addresses_that_only_this_machine_reaches(host, loopback):
+    """What the planner's API and `pf foxglove` both ask of a bind address (a token, a warning)."""
+    assert is_loopback(host) is loopback
