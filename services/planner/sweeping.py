@@ -89,4 +89,5 @@ class Sweeping:
             step = forward * ahead
             out[h, 0:2] = step - axis * inward
             out[h, 3:5] = step + axis * inward
-        return out  # each step max_step long: within the samples' bound of max_step per axis
+        # as long as the samples' bound (max_step per axis) allows: a path slower than the samples loses to them
+        return out * (max_step / out.abs().amax(dim=1, keepdim=True).clamp(min=1e-9))
