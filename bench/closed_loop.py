@@ -2,9 +2,21 @@
 
     python bench/closed_loop.py [--task box_pushing|rope_sweeping|cloth_gathering] [--goals 10]
                                 [--models particleformer,gbnd,particleformer-cd,oracle,dinowm]
-                                [--checkpoint-dir models/<task>] [--fallback PF.pt]
-                                [--max-steps 30] [--settle 2] [--per-goal]
+                                [--checkpoint-dir models/<task>] [--fallback PF.pt] [--truth]
+                                [--goal default|far|area] [--max-steps 30] [--settle 2] [--per-goal]
                                 [--planner-flags "--samples 32 --iterations 1 --horizon 5"]
+
+The planner plans on what the robot sees (the default): each step the rig's stereo pair is
+rendered from the simulator (``MUJOCO_GL=egl``), the task's perception pipeline
+(``services/perception/configs/<task>.yaml``, as `pf up` runs it) turns it into the cloud the
+planner gets, the tools placed from the arms' poses (``services.evaluation.perceived.PerceivedView``),
+all in process, the world waiting for the planner; a box goal then asks the planner for 0.7 cm and
+2 deg less than the verdict's tolerances, as `pf demo` does. Each step also measures perception's own
+error: per object the Chamfer distance of its perceived cloud to its ground-truth particles (the
+"perception CD" columns: the median over the steps, mm; two perfect draws of 150 points on one box
+are already 8-18 mm apart by it), and the steps it was not seen. ``--truth`` plans on the
+simulator's ground-truth particles instead (the earlier rows). The judge always reads the truth.
+``oracle`` always plans on the truth: it simulates from MuJoCo's own state, which no cloud gives.
 
 Each goal is an episode of the in-process closed loop (``services/evaluation/closed_loop.py``): the
 `pf planner` controller on the real MuJoCo box_pushing world, world seed = goal seed, the demo
@@ -40,6 +52,13 @@ the planner gets the disc's even fill as its goal cloud; success = at least 80 %
 inside the disc (the episode ends there); worlds where no draw gives a reachable disc with less
 than half the grains inside at the start are skipped, with a note.
 
+``--goal far`` is the paper's harder goals. box_pushing: 10-20 cm away within +-30 deg of straight
+ahead, turned by up to +-60 deg (``services.sim.goals.DRAWN_GOALS``), the same success rule (within
+2 cm and 10 deg) and at most 60 steps unless ``--max-steps`` says otherwise; the planner's re-approach
+(``--reapproach``, on) takes the pusher round to another side as the turn needs. cloth_gathering:
+several lifts of the held cloth (``services.sim.goals.gather_far_goal``), the grains' centroid 6-10 cm
+from the start, the same rule as its default goals.
+
 ``--task cloth_gathering`` is the paper's third control task: the gripper holds the cloth's edge
 (where world seed's episode grasped it) with 80 grains on the cloth; the goal is where a scripted
 lift the planner never sees leaves the grains (up 7-13 cm, then 0-5 cm level within +-45 deg of
@@ -66,11 +85,15 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from services.launcher.system import task_planner_flags  # noqa: E402
 from services.evaluation.closed_loop import (GRAIN_GOALS, AreaResult, EpisodeResult, SweepResult,  # noqa: E402
-                                             latent_plan_config, run_area_episode, run_box_episode, run_grains_episode,
-                                             run_latent_box_episode)
+                                             grain_goal_maker, latent_plan_config, run_area_episode, run_box_episode,
+                                             run_grains_episode, run_latent_box_episode)
+from services.evaluation.perceived import TruthView, describe_errors, make_observer  # noqa: E402
 from services.planner.dynamics import LocalDynamics  # noqa: E402
 from services.planner.settings import PlannerSettings  # noqa: E402
 from services.sim.area import AREA_OFFSET, AREA_RADIUS, AREA_SHARE, area_goal  # noqa: E402
+from services.sim.goals import DRAWN_GOALS, FAR_GRAIN_GOALS  # noqa: E402
+
+FAR_GRAIN_TASKS = tuple(FAR_GRAIN_GOALS)
 from services.sim.oracle import SimOracle  # noqa: E402
 
 MODELS = ("particleformer", "gbnd", "particleformer-cd", "oracle")  # the default rows; any folder of --checkpoint-dir works
@@ -135,7 +158,16 @@ def summary_row(model: str, note: str, results: list[EpisodeResult] | list[Sweep
     else:
         errors = f"{med([r.position_error_m for r in results]) * 100:.1f} | {med([r.yaw_error_deg for r in results]):.1f}"
     return (f"| {model} | {len(ok)}/{len(results)} ({100 * len(ok) / len(results):.0f}%) | {errors} "
-            f"| {steps} | {med([r.plan_s for r in results]):.2f} | {note} |")
+            f"| {steps} | {med([r.plan_s for r in results]):.2f} | {perception_medians(results)} | {note} |")
+
+
+def perception_medians(results: list[EpisodeResult] | list[SweepResult]) -> str:
+    """Per object, the median over the episodes of their median perception Chamfer (mm), and the
+    steps perception missed it in all; ``-`` on the truth."""
+    names = {k for r in results for k in r.perception}
+    merged = {k: (sum if k.startswith("absent:") else statistics.median)([r.perception[k] for r in results
+                                                                          if k in r.perception]) for k in sorted(names)}
+    return describe_errors(merged)
 
 
 def goal_row(model: str, r: EpisodeResult | SweepResult) -> str:
@@ -146,13 +178,17 @@ def goal_row(model: str, r: EpisodeResult | SweepResult) -> str:
                   f"| {r.start_chamfer_m * 100:.1f} | {r.chamfer_m * 100:.1f}")
     else:
         errors = f"{r.start_error_m * 100:.1f} | {r.position_error_m * 100:.1f} | {r.yaw_error_deg:.1f}"
-    return f"| {model} | {r.goal} | {'yes' if r.reached else 'no'} | {errors} | {r.steps} | {r.plan_s:.2f} |"
+    return (f"| {model} | {r.goal} | {'yes' if r.reached else 'no'} | {errors} | {r.steps} | {r.plan_s:.2f} "
+            f"| {describe_errors(r.perception)} |")
 
 
 def goal_seeds(task: str, first: int, count: int, notes: list[str], goal: str = "default") -> list[int]:
     """``count`` world seeds from ``first`` on; for the grains tasks, those with a valid goal (noted)."""
-    make = area_goal if goal == "area" else GRAIN_GOALS.get(task)
-    if make is None:
+    if goal == "area":
+        make = area_goal
+    elif task in GRAIN_GOALS:
+        make = grain_goal_maker(task, goal)
+    else:
         return list(range(first, first + count))
     seeds, seed = [], first
     while len(seeds) < count:
@@ -165,7 +201,7 @@ def goal_seeds(task: str, first: int, count: int, notes: list[str], goal: str = 
     return seeds
 
 
-def main() -> int:
+def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--task", default="box_pushing", choices=("box_pushing", *GRAIN_GOALS))
     parser.add_argument("--goals", type=int, default=10, help="goals (seeds 0..N-1) per model")
@@ -176,84 +212,120 @@ def main() -> int:
     parser.add_argument("--checkpoint-dir", default="", help="default models/<task>")
     parser.add_argument("--fallback", default="", help="ParticleFormer checkpoint used when the shipped one is missing")
     parser.add_argument("--work", default="/tmp/closedloop", help="where the fallback is copied")
-    parser.add_argument("--max-steps", type=int, default=30)
+    parser.add_argument("--max-steps", type=int, default=None, help="default 30; 60 for box_pushing's --goal far")
     parser.add_argument("--settle", type=int, default=2, help="idle control periods after each command")
     parser.add_argument("--planner-flags", default=None,
                         help="`pf planner` flags (default: the launcher's for the task, "
                              "services.launcher.system.task_planner_flags)")
-    parser.add_argument("--goal", choices=("default", "area"), default="default",
-                        help="rope_sweeping only: 'area' is the paper's sweeping test (services/sim/area.py: from the "
-                             "test layout, at least 80 %% of the grains into a 10 cm disc 8 cm beyond the pile); "
-                             "default: the task's goals above")
+    parser.add_argument("--goal", choices=("default", "far", "area"), default="default",
+                        help="'far': the paper's harder goals (box_pushing, cloth_gathering; above); 'area' "
+                             "(rope_sweeping) the paper's sweeping test (services/sim/area.py: from the test layout, at "
+                             "least 80 %% of the grains into a 10 cm disc 8 cm beyond the pile); default: the task's "
+                             "goals above")
+    parser.add_argument("--truth", action="store_true",
+                        help="plan on the simulator's ground-truth particles, not on perception's clouds")
     parser.add_argument("--per-goal", action="store_true", help="also print one row per goal")
     parser.add_argument("--device", default="cpu", help="torch device of the learned particle models (default cpu)")
-    args = parser.parse_args()
+    args = parser.parse_args(argv)
     if args.goal == "area" and args.task != "rope_sweeping":
         parser.error("--goal area is rope_sweeping's")
+    if args.goal == "far" and args.task not in ("box_pushing", *FAR_GRAIN_TASKS):
+        parser.error(f"--goal far is for box_pushing and {', '.join(FAR_GRAIN_TASKS)}")
+    if args.max_steps is None:
+        args.max_steps = 60 if (args.task, args.goal) == ("box_pushing", "far") else 30
     args.checkpoint_dir = args.checkpoint_dir or f"models/{args.task}"
     if args.models is None:
         args.models = ",".join(MODELS + (LATENT_MODELS if args.task == "box_pushing" else ()))
-    torch.set_num_threads(1)
-    logging.basicConfig(level=logging.WARNING)
     if args.planner_flags is None:
         args.planner_flags = " ".join(task_planner_flags(args.task))
-    flags = shlex.split(args.planner_flags)
-    notes: list[str] = []
-    seeds = goal_seeds(args.task, args.first_seed, args.goals, notes, args.goal)
-    area = args.goal == "area"
-    rows, per_goal = [], []
-    for model in [m.strip() for m in args.models.split(",") if m.strip()]:
-        latent = model in LATENT_MODELS
-        factory, note = (latent_model if latent else dynamics_factory)(model, args)
-        if factory is None:
-            notes.append(f"{model}: skipped ({note})")
-            continue
-        settings = planner_settings(flags, model)
-        results = []
-        for seed in seeds:
-            if latent:
-                r = run_latent_box_episode(factory, latent_plan_config(settings), seed, max_steps=args.max_steps,
-                                           settle_periods=args.settle)
-            elif area:
-                r = run_area_episode(settings, factory, seed, max_steps=args.max_steps, settle_periods=args.settle)
-            elif args.task in GRAIN_GOALS:
-                r = run_grains_episode(args.task, settings, factory, seed, max_steps=args.max_steps,
-                                       settle_periods=args.settle)
-            else:
-                r = run_box_episode(settings, factory, seed, max_steps=args.max_steps, settle_periods=args.settle)
-            results.append(r)
-            per_goal.append(goal_row(model, r))
-            print(per_goal[-1], file=sys.stderr, flush=True)
-        rows.append(summary_row(model, note, results))
-    sweep = args.task in GRAIN_GOALS
-    success = "grains' centroid within 2 cm of the goal's" if sweep else "within 2 cm and 10 deg"
-    if area:
-        success = (f"at least {AREA_SHARE * 100:.0f} % of the grains inside a {AREA_RADIUS * 100:.0f} cm disc "
-                   f"{AREA_OFFSET * 100:.0f} cm beyond the pile (test layout)")
-    print(f"\n{args.task} closed loop: {args.goals} random unseen goals (seeds {', '.join(map(str, seeds))}), "
-          f"`pf planner {args.planner_flags}`, at most {args.max_steps} steps, success = {success}\n")
+    return args
+
+
+def run_episode(args: argparse.Namespace, model: str, factory, settings: PlannerSettings, seed: int, observe):
+    """One goal's episode for ``model`` as the flags ask."""
+    steps, settle = args.max_steps, args.settle
+    if model in LATENT_MODELS:
+        return run_latent_box_episode(factory, latent_plan_config(settings), seed, max_steps=steps,
+                                      settle_periods=settle)
+    if model == "oracle":  # it simulates from MuJoCo's live state: only the truth is that state
+        observe = TruthView()
+    if args.goal == "area":
+        return run_area_episode(settings, factory, seed, max_steps=steps, settle_periods=settle, observe=observe)
+    if args.task in GRAIN_GOALS:
+        return run_grains_episode(args.task, settings, factory, seed, max_steps=steps, settle_periods=settle,
+                                  observe=observe, goal=args.goal)
+    goal = "far" if args.goal == "far" else "random"
+    return run_box_episode(settings, factory, seed, goal=goal, max_steps=steps, settle_periods=settle,
+                           observe=observe)
+
+
+def success_rule(args: argparse.Namespace) -> str:
+    if args.goal == "area":
+        return (f"at least {AREA_SHARE * 100:.0f} % of the grains inside a {AREA_RADIUS * 100:.0f} cm disc "
+                f"{AREA_OFFSET * 100:.0f} cm beyond the pile (test layout)")
+    if args.task in GRAIN_GOALS:
+        rule = "grains' centroid within 2 cm of the goal's"
+        return rule + ("; goals: several lifts, the grains' centroid 6-10 cm from the start" if args.goal == "far"
+                       else "")
+    (d0, d1), (a0, a1), (t0, t1) = DRAWN_GOALS["far" if args.goal == "far" else "random"]
+    return (f"within 2 cm and 10 deg; goals {d0 * 100:.0f}-{d1 * 100:.0f} cm away within {a0:+.0f}..{a1:+.0f} deg "
+            f"of straight ahead, turned by {t0:+.0f}..{t1:+.0f} deg")
+
+
+def print_tables(args: argparse.Namespace, seeds: list[int], rows: list[str], notes: list[str],
+                 per_goal: list[str]) -> None:
+    sweep, area = args.task in GRAIN_GOALS, args.goal == "area"
+    seen = "ground-truth particles" if args.truth else "perception's clouds of the rendered stereo pair"
+    print(f"\n{args.task} closed loop on {seen}: {args.goals} random unseen {args.goal} goals (seeds "
+          f"{', '.join(map(str, seeds))}), `pf planner {args.planner_flags}`, at most {args.max_steps} steps, "
+          f"success = {success_rule(args)}\n")
     errors = ("final centroid err. cm (median) | final grains Chamfer cm (median)" if sweep
               else "final pos. err. cm (median) | final yaw err. deg (median)")
     if area:
         errors = "grains inside at the end % (median) | final centroid to the disc's centre cm (median)"
-    print(f"| model | success | {errors} | steps (median, successes) | plan s/step (median) | checkpoint |")
-    print("|---|---|---|---|---|---|---|")
+    print(f"| model | success | {errors} | steps (median, successes) | plan s/step (median) "
+          f"| perception CD mm (median; steps unseen) | checkpoint |")
+    print("|---|---|---|---|---|---|---|---|")
     print("\n".join(rows))
     for n in notes:
         print(f"\n- {n}")
-    if args.per_goal:
-        if area:
-            print("\n| model | goal | reached | inside at the start % | inside at the end % | final centroid to the "
-                  "centre cm | steps | plan s |")
-            print("|---|---|---|---|---|---|---|---|")
-        elif sweep:
-            print("\n| model | goal | reached | start centroid err. cm | final centroid err. cm | start Chamfer cm "
-                  "| final Chamfer cm | steps | plan s |")
-            print("|---|---|---|---|---|---|---|---|---|")
-        else:
-            print("\n| model | goal | reached | start err. cm | final pos. err. cm | final yaw err. deg | steps | plan s |")
-            print("|---|---|---|---|---|---|---|---|")
-        print("\n".join(per_goal))
+    if not args.per_goal:
+        return
+    if area:
+        head = "inside at the start % | inside at the end % | final centroid to the centre cm"
+    elif sweep:
+        head = "start centroid err. cm | final centroid err. cm | start Chamfer cm | final Chamfer cm"
+    else:
+        head = "start err. cm | final pos. err. cm | final yaw err. deg"
+    print(f"\n| model | goal | reached | {head} | steps | plan s | perception CD mm |")
+    print("|" + "---|" * (head.count("|") + 7))
+    print("\n".join(per_goal))
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = parse_args(argv)
+    torch.set_num_threads(1)
+    logging.basicConfig(level=logging.WARNING)
+    flags = shlex.split(args.planner_flags)
+    notes: list[str] = []
+    seeds = goal_seeds(args.task, args.first_seed, args.goals, notes, args.goal)
+    observe = make_observer(args.task, perceived=not args.truth)
+    rows, per_goal = [], []
+    for model in [m.strip() for m in args.models.split(",") if m.strip()]:
+        factory, note = (latent_model if model in LATENT_MODELS else dynamics_factory)(model, args)
+        if factory is None:
+            notes.append(f"{model}: skipped ({note})")
+            continue
+        if model == "oracle" and not args.truth:
+            note += "; plans on the truth (it simulates from MuJoCo's live state)"
+        settings = planner_settings(flags, model)
+        results = []
+        for seed in seeds:
+            results.append(run_episode(args, model, factory, settings, seed, observe))
+            per_goal.append(goal_row(model, results[-1]))
+            print(per_goal[-1], file=sys.stderr, flush=True)
+        rows.append(summary_row(model, note, results))
+    print_tables(args, seeds, rows, notes, per_goal)
     return 0
 
 

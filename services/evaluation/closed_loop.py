@@ -1,7 +1,9 @@
 """The closed loop in one process: the `pf planner` controller driving the MuJoCo world directly.
 
-No Zenoh, no subprocesses: ``SimLink`` stands in for both the particle stream (ground-truth
-snapshots read from the world) and the robot bridge (an ``ee_delta`` per arm, then one control
+No Zenoh, no subprocesses: ``SimLink`` stands in for both the particle stream (the snapshot an
+*observer* makes of the world each step, ``services.evaluation.perceived``: the ground truth,
+``TruthView``, or the rendered stereo pair through the perception pipeline, ``PerceivedView``)
+and the robot bridge (an ``ee_delta`` per arm, then one control
 period of simulation), and the planning is the ``Controller`` that `pf planner` runs, built from
 the same ``PlannerSettings`` (its ``loop``, ``mppi`` and ``cost`` sections). What this
 loop leaves out is only transport and wall-clock pacing; what the real system adds in between
@@ -35,11 +37,12 @@ import torch
 from services.common.geometry import PlanarPose, rigid_pose, wrap
 from services.common.messages import GRANULAR, CommandAck, Goal, ParticleSnapshot, PlannerState, RobotCommand
 from services.common.tasks import TASKS, get_task_spec
+from services.evaluation.perceived import Observer, TruthView
 from services.planner.controller import Controller
 from services.planner.subset import planning_dynamics
 from services.planner.settings import PlannerSettings
 from services.sim.area import AREA_LAYOUT, AREA_SHARE, area_goal, grains_of
-from services.sim.goals import grain_errors
+from services.sim.goals import FAR_GRAIN_GOALS, grain_errors
 from services.sim.goals import box_goal as draw_box_goal
 from services.sim.simulator import Simulator
 from services.sim.world import WORKSPACE_HI, WORKSPACE_LO
@@ -55,15 +58,21 @@ class SimLink:
     Args:
         sim: the simulator (its current world is used at each call).
         settle_periods: control periods the world stands still after each commanded one.
+        observe: what the snapshot is (``observe(sim)``: the truth by default, or perception's);
+            made once per world state, as a camera gives one frame per period.
     """
 
-    def __init__(self, sim: Simulator, settle_periods: int = 0) -> None:
+    def __init__(self, sim: Simulator, settle_periods: int = 0, observe: Observer | None = None) -> None:
         self.sim = sim
         self.settle_periods = settle_periods
+        self.observe = observe if observe is not None else TruthView()
         self.commands = 0
+        self._seen: tuple[int, ParticleSnapshot] | None = None  # (sim frame, its snapshot)
 
     def snapshot(self) -> ParticleSnapshot:
-        return self.sim.snapshot("closed-loop")
+        if self._seen is None or self._seen[0] != self.sim.frame:
+            self._seen = (self.sim.frame, self.observe(self.sim))
+        return self._seen[1]
 
     def snapshots(self) -> tuple[ParticleSnapshot, float]:
         return self.snapshot(), 0.0
@@ -102,12 +111,16 @@ class EpisodeResult:
     planner_state: str
     plan_s: float  # median planning time per step
     wall_s: float
+    #: the observer's ``take_errors()``: perception's median Chamfer (m) per object over the steps,
+    #: ``absent:<name>`` steps it missed the object; empty on the truth
+    perception: dict[str, float] = dataclasses.field(default_factory=dict)
 
 
 def box_goal(sim: Simulator, name: str | tuple[float, float, float], seed: int, tolerance: float,
              yaw_tolerance: float) -> tuple[Goal, PlanarPose]:
     """The demo's goal for the box in ``sim``'s current world (``services.sim.goals.box_goal``), as
-    `pf demo` draws and sends it: (the Goal, the target pose relative to the box's start yaw)."""
+    `pf demo` draws and sends it: (the Goal with the planner's tolerances, the target pose relative
+    to the box's start yaw)."""
     w = sim.world
     rigid = next(o["id"] for o in w.spec.objects if o["material"] == 1)
     drawn = draw_box_goal(w.particles()[w.object_id == rigid], w.tool_points(), name, seed)
@@ -117,8 +130,9 @@ def box_goal(sim: Simulator, name: str | tuple[float, float, float], seed: int, 
 
 
 def _box_setup(seed: int, goal: str | tuple[float, float, float], settle_periods: int, tolerance: float,
-               yaw_tolerance_deg: float, state: str):
-    """The box_pushing world of ``seed`` in ``state``, its link, the goal drawn on it and the judge.
+               yaw_tolerance_deg: float, state: str, observe: Observer | None = None):
+    """The box_pushing world of ``seed`` in ``state``, its link, the goal drawn on it and the judge;
+    the goal asks the planner for ``observe``'s margin less than the judge's tolerances.
 
     Returns:
         (sim, link, goal message, target pose, (N, 3) box particles at the draw, ``errors()`` ->
@@ -126,8 +140,9 @@ def _box_setup(seed: int, goal: str | tuple[float, float, float], settle_periods
     """
     sim = Simulator("box_pushing", seed)
     sim.reset(state=state)
-    link = SimLink(sim, settle_periods)
-    goal_msg, target = box_goal(sim, goal, seed, tolerance, math.radians(yaw_tolerance_deg))
+    link = SimLink(sim, settle_periods, observe)
+    margin_m, margin_deg = link.observe.margin
+    goal_msg, target = box_goal(sim, goal, seed, tolerance - margin_m, math.radians(yaw_tolerance_deg - margin_deg))
     rigid = int(goal_msg.object_ids[0])
     start_pts = sim.world.particles()[sim.world.object_id == rigid]
 
@@ -142,7 +157,8 @@ def _box_setup(seed: int, goal: str | tuple[float, float, float], settle_periods
 def run_box_episode(settings: PlannerSettings, dynamics_for: Callable[[Simulator], Any], seed: int,
                     goal: str | tuple[float, float, float] = "random", max_steps: int = 40, settle_periods: int = 0, tolerance: float = 0.02,
                     yaw_tolerance_deg: float = 10.0, state: str = "demo",
-                    prepare: Callable[[Simulator], None] | None = None) -> EpisodeResult:
+                    prepare: Callable[[Simulator], None] | None = None,
+                    observe: Observer | None = None) -> EpisodeResult:
     """Run the planner on box_pushing (world ``seed``, the demo layout) until reached or ``max_steps``.
 
     Args:
@@ -150,27 +166,29 @@ def run_box_episode(settings: PlannerSettings, dynamics_for: Callable[[Simulator
         dynamics_for: ``dynamics_for(sim) -> dynamics`` (e.g. ``LocalDynamics(model)``, or the
             oracle of ``sim``'s world), called once the world is laid out.
         seed: world and goal seed (as `pf demo --seed`).
-        goal: ``random``, a named demo goal, or ``(distance m, direction deg, turn deg)``.
+        goal: ``random``, ``far``, a named demo goal, or ``(distance m, direction deg, turn deg)``.
         max_steps: most commands sent.
         settle_periods: idle periods after each command (the real planner's thinking time).
         tolerance, yaw_tolerance_deg: success thresholds (m, degrees).
         state: the simulator's named start state.
         prepare: ``prepare(sim)`` changes the world after the goal was drawn (e.g. puts the pusher
             somewhere else), before the planner starts.
+        observe: what the planner plans on (``services.evaluation.perceived``; default the truth);
+            the goal asks it for its ``margin`` less than the judge's tolerances.
     """
     t0 = time.perf_counter()
     sim, link, goal_msg, target, _, errors = _box_setup(seed, goal, settle_periods, tolerance, yaw_tolerance_deg,
-                                                         state)
+                                                         state, observe)
     if prepare is not None:
         prepare(sim)
     start_error, _ = errors()
-    ctl, plan_times = _drive(settings, sim, link, dynamics_for, goal_msg, max_steps)
+    ctl, plan_times, seen = _drive(settings, sim, link, dynamics_for, goal_msg, max_steps)
     pos_err, yaw_err = errors()
     result = EpisodeResult(seed=seed, goal=goal_msg.name, reached=pos_err <= tolerance and yaw_err <= yaw_tolerance_deg,
                            position_error_m=pos_err, yaw_error_deg=yaw_err, start_error_m=start_error,
                            steps=link.commands, planner_state=ctl.state,
                            plan_s=statistics.median(plan_times) if plan_times else 0.0,
-                           wall_s=time.perf_counter() - t0)
+                           wall_s=time.perf_counter() - t0, perception=seen)
     log.info("seed %d %s: %s, %.1f cm / %.1f deg after %d steps", seed, result.goal,
              "reached" if result.reached else "not reached", pos_err * 100, yaw_err, result.steps)
     return result
@@ -241,13 +259,16 @@ def run_latent_box_episode(wm, config: LatentPlanConfig, seed: int, goal: str | 
 
 
 def _drive(settings: PlannerSettings, sim: Simulator, link: SimLink, dynamics_for: Callable[[Simulator], Any],
-           goal: Goal, max_steps: int, done: Callable[[], bool] | None = None) -> tuple[Controller, list[float]]:
+           goal: Goal, max_steps: int,
+           done: Callable[[], bool] | None = None) -> tuple[Controller, list[float], dict[str, float]]:
     """Build the `pf planner` controller on ``sim``, set the goal, start, and step it until it stops,
     ``max_steps`` commands went out, or ``done()`` (the judge's verdict on the ground truth) holds.
 
     Returns:
-        (the controller, the planning time of each step that sent a command).
+        (the controller, the planning time of each step that sent a command, the link's observer's
+        errors over the episode: ``Observer.take_errors``).
     """
+    link.observe.take_errors()  # what it saw before this episode is not this episode's
     # the world stands still while the planner thinks here, so no snapshot goes stale: no wall-clock bounds
     loop = settings.loop.model_copy(update={"scene": "closed-loop", "arms": tuple(sim.arms), "timeout": 1e9,
                                             "snapshot_max_age": 1e9, "settle_time": 0.0, "max_steps": 0})
@@ -264,7 +285,7 @@ def _drive(settings: PlannerSettings, sim: Simulator, link: SimLink, dynamics_fo
             plan_times.append(ctl.last_plan.compute_s)
         elif ctl.state == PlannerState.PLANNING:  # a step that sent nothing and did not finish: a bug, not a plan
             raise RuntimeError(f"controller sent nothing: {ctl.reason}")
-    return ctl, plan_times
+    return ctl, plan_times, link.observe.take_errors()
 
 
 @dataclasses.dataclass
@@ -282,6 +303,7 @@ class SweepResult:
     planner_state: str
     plan_s: float
     wall_s: float
+    perception: dict[str, float] = dataclasses.field(default_factory=dict)  # as EpisodeResult's
 
 
 def grain_goals() -> dict[str, Callable[[int, float], tuple[Goal, np.ndarray]]]:
@@ -294,9 +316,20 @@ def grain_goals() -> dict[str, Callable[[int, float], tuple[Goal, np.ndarray]]]:
 GRAIN_GOALS = grain_goals()
 
 
+def grain_goal_maker(task: str, goal: str = "default") -> Callable[[int, float], tuple[Goal, np.ndarray]]:
+    """The grains goal generator of ``task`` (``GRAIN_GOALS``), or its ``far`` one (``FAR_GRAIN_GOALS``);
+    ValueError for a task or goal kind without one."""
+    table = {"default": grain_goals(), "far": FAR_GRAIN_GOALS}.get(goal)
+    if table is None or task not in table:
+        known = ", ".join(f"{kind}: {', '.join(t)}" for kind, t in (("default", grain_goals()), ("far", FAR_GRAIN_GOALS)))
+        raise ValueError(f"no {goal!r} grains goal for task {task!r}; known: {known}")
+    return table[task]
+
+
 def run_grains_episode(task: str, settings: PlannerSettings, dynamics_for: Callable[[Simulator], Any], seed: int,
                        max_steps: int = 30, settle_periods: int = 0, tolerance: float = 0.02,
-                       planner_tolerance: float = 0.005) -> SweepResult:
+                       planner_tolerance: float = 0.005, observe: Observer | None = None,
+                       goal: str = "default") -> SweepResult:
     """Run the planner on a grains task (``GRAIN_GOALS``: rope_sweeping with the rope held by both
     grippers, cloth_gathering with the cloth's edge held) for world ``seed`` towards where the
     task's unseen scripted motion left the grains, planning on the grains' cloud only
@@ -305,15 +338,15 @@ def run_grains_episode(task: str, settings: PlannerSettings, dynamics_for: Calla
     Success: the grains' centroid within ``tolerance`` of the goal's; the episode ends there (as a
     box episode ends when the planner reaches its pose tolerance), after ``max_steps`` commands, or
     if the planner stops itself (the grains' Chamfer distance to the goal under ``planner_tolerance``).
+    ``observe`` is what the planner plans on (default the truth); ``goal`` ``far`` takes the task's
+    far goals (``services.sim.goals.FAR_GRAIN_GOALS``: cloth_gathering's several-lift ones).
     """
-    goals = grain_goals()
-    if task not in goals:
-        raise ValueError(f"no grains goal for task {task!r}; known: {', '.join(goals)}")
+    make_goal = grain_goal_maker(task, goal)
     spec = get_task_spec(task)
     t0 = time.perf_counter()
     sim = Simulator(task, seed)
-    link = SimLink(sim, settle_periods)
-    goal_msg, target = goals[task](seed, planner_tolerance)
+    link = SimLink(sim, settle_periods, observe)
+    goal_msg, target = make_goal(seed, planner_tolerance)
     goal_pts = torch.from_numpy(goal_msg.points)  # (K, 3)
 
     def errors() -> tuple[float, float]:
@@ -323,13 +356,14 @@ def run_grains_episode(task: str, settings: PlannerSettings, dynamics_for: Calla
     # the task's own planning (``TaskSpec``): the goal's materials only, in 3-D where lifting is the point
     settings = settings.replace(goal_materials=list(spec.goal_materials), arm=list(sim.arms),
                                 planar=settings.mppi.planar and spec.planar)
-    ctl, plan_times = _drive(settings, sim, link, dynamics_for, goal_msg, max_steps,
-                             done=lambda: errors()[0] <= tolerance)
+    ctl, plan_times, seen = _drive(settings, sim, link, dynamics_for, goal_msg, max_steps,
+                                   done=lambda: errors()[0] <= tolerance)
     err, cd = errors()
     result = SweepResult(seed=seed, goal=goal_msg.name, reached=err <= tolerance, centroid_error_m=err,
                          start_centroid_error_m=start_err, chamfer_m=cd, start_chamfer_m=start_cd,
                          steps=link.commands, planner_state=ctl.state,
-                         plan_s=statistics.median(plan_times) if plan_times else 0.0, wall_s=time.perf_counter() - t0)
+                         plan_s=statistics.median(plan_times) if plan_times else 0.0, wall_s=time.perf_counter() - t0,
+                         perception=seen)
     log.info("%s seed %d %s: %s, centroid %.1f cm (from %.1f), Chamfer %.1f cm (from %.1f) after %d steps", task,
              seed, result.goal, "reached" if result.reached else "not reached", err * 100, start_err * 100, cd * 100,
              start_cd * 100, result.steps)
@@ -354,7 +388,8 @@ class AreaResult(SweepResult):
 
 
 def run_area_episode(settings: PlannerSettings, dynamics_for: Callable[[Simulator], Any], seed: int,
-                     max_steps: int = 30, settle_periods: int = 0, planner_tolerance: float = 0.005) -> AreaResult:
+                     max_steps: int = 30, settle_periods: int = 0, planner_tolerance: float = 0.005,
+                     observe: Observer | None = None) -> AreaResult:
     """The paper's sweeping test (``services.sim.area``): from rope_sweeping's ``--layout test`` world
     ``seed``, sweep the grains into the drawn disc, planning on the grains' cloud towards the disc's
     even fill. Success: at least ``AREA_SHARE`` of the grains inside (the episode ends there, after
@@ -362,7 +397,7 @@ def run_area_episode(settings: PlannerSettings, dynamics_for: Callable[[Simulato
     t0 = time.perf_counter()
     goal_msg, area = area_goal(seed, planner_tolerance)
     sim = Simulator("rope_sweeping", seed, layout=AREA_LAYOUT)
-    link = SimLink(sim, settle_periods)
+    link = SimLink(sim, settle_periods, observe)
     goal_pts = torch.from_numpy(goal_msg.points)
 
     def figures() -> tuple[float, float, float]:
@@ -372,13 +407,13 @@ def run_area_episode(settings: PlannerSettings, dynamics_for: Callable[[Simulato
 
     start_share, start_err, start_cd = figures()
     settings = settings.replace(goal_materials=[GRANULAR], arm=list(sim.arms))
-    ctl, plan_times = _drive(settings, sim, link, dynamics_for, goal_msg, max_steps,
-                             done=lambda: figures()[0] >= AREA_SHARE)
+    ctl, plan_times, seen = _drive(settings, sim, link, dynamics_for, goal_msg, max_steps,
+                                   done=lambda: figures()[0] >= AREA_SHARE)
     share, err, cd = figures()
     result = AreaResult(seed=seed, goal=goal_msg.name, reached=share >= AREA_SHARE, centroid_error_m=err,
                         start_centroid_error_m=start_err, chamfer_m=cd, start_chamfer_m=start_cd, steps=link.commands,
                         planner_state=ctl.state, plan_s=statistics.median(plan_times) if plan_times else 0.0,
-                        wall_s=time.perf_counter() - t0, start_share=start_share, share=share)
+                        wall_s=time.perf_counter() - t0, perception=seen, start_share=start_share, share=share)
     log.info("rope_sweeping area seed %d %s: %s, %.0f %% inside (from %.0f %%) after %d steps", seed, result.goal,
              "reached" if result.reached else "not reached", share * 100, start_share * 100, result.steps)
     return result

@@ -72,9 +72,11 @@ def register(sub: argparse._SubParsersAction) -> None:
         "grains, judged the same way (planned in 3-D).")
     _system_arguments(demo, DEMO_TASKS)
     demo.add_argument("--goal", default="random",
-                      help="box_pushing's goal: 'random' (an unseen goal drawn from --seed, the default) or a named "
-                      "goal: short, straight, left, right, turn; the grains' tasks draw theirs from --seed; rope_sweeping "
-                      "also takes 'area' (the paper's sweeping test: the grains into a disc, services/sim/area.py)")
+                      help="box_pushing's goal: 'random' (an unseen goal drawn from --seed, the default), 'far' (the "
+                      "paper's harder ones: 10-20 cm away, turned up to 60 deg) or a named goal: short, straight, left, "
+                      "right, turn; the grains' tasks draw theirs from --seed (cloth_gathering's 'far': several lifts, "
+                      "the grains' centroid 6-10 cm from the start); rope_sweeping also takes 'area' (the paper's "
+                      "sweeping test: the grains into a disc, services/sim/area.py)")
     demo.add_argument("--out", default="reports/demo", help="report folder (default reports/demo)")
     demo.add_argument("--max-steps", type=_at_least_one, default=150, metavar="N",
                       help="commands before giving up on a box goal (the planner's --max-steps; default 150): the "

@@ -31,7 +31,7 @@ from services.common.tasks import TASKS as TASK_SPECS
 from services.common.tasks import get_task_spec
 from services.launcher.system import SystemOptions
 from services.launcher.up import api_headers, install_stop_signals, running_system
-from services.sim.goals import box_goal, grain_errors
+from services.sim.goals import FAR_GRAIN_GOALS, PERCEIVED_MARGIN_DEG, PERCEIVED_MARGIN_M, box_goal, grain_errors
 
 log = logging.getLogger(__name__)
 
@@ -45,12 +45,10 @@ class DemoOptions:
     ready_timeout: float = 180.0
     tolerance: float = 0.02
     yaw_tolerance_deg: float = 10.0
-    #: how much tighter than the verdict the planner is asked to be with a perceived box (m, degrees):
-    #: its pose comes from perception, whose box centre is off by up to 0.7 cm and its yaw by up to
-    #: 2 deg (measured on the demo layouts, `tests/perception/test_with_sim.py` checks the centre);
-    #: a planner that stops at the verdict's edge by its own estimate misses it by the truth
-    perception_margin: float = 0.007
-    perception_margin_deg: float = 2.0
+    #: how much tighter than the verdict the planner is asked to be with a perceived box (m, degrees;
+    #: ``services.sim.goals.PERCEIVED_MARGIN_M``, as the closed-loop benchmark asks on perception)
+    perception_margin: float = PERCEIVED_MARGIN_M
+    perception_margin_deg: float = PERCEIVED_MARGIN_DEG
 
 
 @dataclasses.dataclass
@@ -116,8 +114,11 @@ def box_demo_goal(opts: DemoOptions, first: ParticleSnapshot) -> DemoGoal:
 def grains_demo_goal(opts: DemoOptions, first: ParticleSnapshot) -> DemoGoal:
     """rope_sweeping and cloth_gathering: where the task's unseen scripted motion leaves the grains
     (``services.sim.goals.GRAIN_GOALS``, as the closed-loop benchmark draws them: a sweep with the held rope, a lift of the held
-    cloth, for world ``--seed``); judged on the grains' centroid."""
-    goal, target = get_task_spec(opts.system.task).goal_generator()(opts.system.seed, SWEEP_PLANNER_TOLERANCE)
+    cloth, for world ``--seed``; ``--goal far``: ``FAR_GRAIN_GOALS``, cloth_gathering's several lifts); judged on the
+    grains' centroid."""
+    task = opts.system.task
+    make = FAR_GRAIN_GOALS[task] if opts.goal == "far" else get_task_spec(task).goal_generator()
+    goal, target = make(opts.system.seed, SWEEP_PLANNER_TOLERANCE)
     goal_pts = torch.from_numpy(goal.points)
 
     def grains(snap: ParticleSnapshot) -> np.ndarray:
@@ -170,11 +171,14 @@ def area_demo_goal(opts: DemoOptions, first: ParticleSnapshot) -> DemoGoal:
 
 
 def demo_goal_maker(task: str, goal: str) -> Callable[[DemoOptions, ParticleSnapshot], DemoGoal]:
-    """The goal maker of ``task`` for ``--goal goal`` (``area``: rope_sweeping's area goal)."""
+    """The goal maker of ``task`` for ``--goal goal`` (``area``: rope_sweeping's area goal; ``far``:
+    box_pushing's far goals or a grains task's ``FAR_GRAIN_GOALS``, as the benchmark's ``--goal far``)."""
     if goal == "area":
         if task != "rope_sweeping":
             raise ValueError(f"--goal area is rope_sweeping's; {task} has none")
         return area_demo_goal
+    if goal == "far" and DEMO_TASKS[task][1] is grains_demo_goal and task not in FAR_GRAIN_GOALS:
+        raise ValueError(f"--goal far is for box_pushing and {', '.join(FAR_GRAIN_GOALS)}; {task} has none")
     return DEMO_TASKS[task][1]
 
 

@@ -32,24 +32,39 @@ NAMED_GOALS = {
     "turn": (0.06, 0.0, 12.0),
 }
 GOAL_SEED_OFFSET = 1_000_003  # goal draws never share a stream with dataset seeds
+#: the drawn box goals, ``name: ((distance m), (direction deg), (turn deg))`` ranges: ``random`` is the
+#: demo's and the benchmark's default; ``far`` the paper's harder ones, long pushes and large turns
+#: that take the pusher round to another side of the box (``reapproach``) as the turn grows
+DRAWN_GOALS = {
+    "random": ((0.04, 0.08), (-30.0, 30.0), (-10.0, 10.0)),
+    "far": ((0.10, 0.20), (-30.0, 30.0), (-60.0, 60.0)),
+}
+#: how much tighter than the verdict (m, degrees) the planner is asked to be on a box it sees through
+#: perception: perception's box centre is off by up to 0.7 cm and its yaw by up to 2 deg (measured on
+#: the demo layouts, ``tests/perception/test_with_sim.py`` checks the centre); a planner that stops at
+#: the verdict's edge by its own estimate misses it by the truth
+PERCEIVED_MARGIN_M = 0.007
+PERCEIVED_MARGIN_DEG = 2.0
 
 
 def draw_goal(name: str, seed: int, push_heading: float = 0.0) -> tuple[str, tuple[float, float, float]]:
     """(label, (dx, dy, dyaw_rad)) for a named goal or `random` (seeded, unseen).
 
     `push_heading` is the direction (rad) from the pusher to the box; goals lie ahead of it,
-    where a pusher can take the box. Random goals: 4-8 cm, within +-30 deg of straight ahead,
-    turned by up to +-10 deg; drawn from a stream no dataset seed uses.
+    where a pusher can take the box. Drawn goals (``DRAWN_GOALS``): ``random`` 4-8 cm, within
+    +-30 deg of straight ahead, turned by up to +-10 deg; ``far`` 10-20 cm, within +-30 deg,
+    turned by up to +-60 deg; both drawn from a stream no dataset seed uses (``far-<seed>`` and
+    ``random-<seed>`` share it: the same uniforms, scaled to their ranges).
     """
     if name in NAMED_GOALS:
         dist, direction, dyaw = NAMED_GOALS[name]
         label = name
-    elif name == "random":
+    elif name in DRAWN_GOALS:
         rng = np.random.default_rng(seed + GOAL_SEED_OFFSET)
-        dist, direction, dyaw = rng.uniform(0.04, 0.08), rng.uniform(-30, 30), rng.uniform(-10, 10)
-        label = f"random-{seed}"
+        dist, direction, dyaw = (rng.uniform(*bounds) for bounds in DRAWN_GOALS[name])
+        label = f"{name}-{seed}"
     else:
-        raise ValueError(f"goal must be 'random' or one of {sorted(NAMED_GOALS)}, got {name!r}")
+        raise ValueError(f"goal must be one of {sorted(DRAWN_GOALS)} or {sorted(NAMED_GOALS)}, got {name!r}")
     heading = push_heading + math.radians(direction)
     return label, (dist * math.cos(heading), dist * math.sin(heading), math.radians(dyaw))
 
@@ -113,14 +128,14 @@ SWEEP_DRAWS = 8
 SWEEP_SEED_STREAM = 2_000_003  # goal draws use SeedSequence([seed, this]): no dataset draws from it
 
 
-def _grains_goal(world, centre: np.ndarray, min_shift: float, tolerance: float,
-                 label: str) -> tuple[Goal, np.ndarray] | None:
+def _grains_goal(world, centre: np.ndarray, min_shift: float, tolerance: float, label: str,
+                 max_shift: float = math.inf) -> tuple[Goal, np.ndarray] | None:
     """The grains of ``world`` as a goal (the Goal named ``label`` and their shift, and their (2,)
-    centroid) when their centroid lies at least ``min_shift`` from ``centre``; else None."""
+    centroid) when their centroid lies ``min_shift`` to ``max_shift`` from ``centre``; else None."""
     goal = world.particles()[world.material == GRANULAR]
     target = goal[:, :2].mean(0)
     shift = float(np.linalg.norm(target - centre))
-    if shift < min_shift:
+    if not min_shift <= shift <= max_shift:
         return None
     return Goal(points=goal.astype(np.float32), name=f"{label} {shift * 100:.1f} cm)", tolerance=tolerance), target
 
@@ -138,15 +153,16 @@ def _scripted_start(task: str, seed: int) -> tuple[Simulator, np.ndarray, float]
 
 
 def _scripted_goal(task: str, seed: int, stream: int, draws: int, min_shift: float, tolerance: float,
-                   motion: Callable[[Simulator, float, np.random.Generator], str]) -> tuple[Goal, np.ndarray] | None:
+                   motion: Callable[[Simulator, float, np.random.Generator], str],
+                   max_shift: float = math.inf) -> tuple[Goal, np.ndarray] | None:
     """The first of ``draws`` scripted motions (``motion(sim, heading, rng) -> label`` on a fresh world
-    ``seed``, its draws from ``SeedSequence([seed, stream])``) that moves the grains' centroid at least
-    ``min_shift``: where it leaves the grains, as a goal; None when none does."""
+    ``seed``, its draws from ``SeedSequence([seed, stream])``) that moves the grains' centroid
+    ``min_shift`` to ``max_shift``: where it leaves the grains, as a goal; None when none does."""
     rng = np.random.default_rng([seed, stream])
     for _ in range(draws):
         sim, centre, heading = _scripted_start(task, seed)
         label = motion(sim, heading, rng)
-        found = _grains_goal(sim.world, centre, min_shift, tolerance, label)
+        found = _grains_goal(sim.world, centre, min_shift, tolerance, label, max_shift)
         if found is not None:
             return found
     return None
@@ -232,3 +248,47 @@ def gather_goal(seed: int, tolerance: float) -> tuple[Goal, np.ndarray]:
         raise RuntimeError(f"cloth_gathering seed {seed}: no lift of {GATHER_DRAWS} draws moved the grains "
                            f"{GATHER_MIN_SHIFT * 100:.1f} cm")
     return found
+
+#: cloth_gathering's far goals (``--goal far``, the paper's several-lift gathering): where the grains
+#: end up after ``GATHER_FAR_LIFTS`` (a draw) lifts of the held edge, each up ``GATHER_FAR_LIFT`` (a
+#: draw, m), then ``GATHER_FAR_DRAG`` (a draw, m) level away from the grains within
+#: ``GATHER_SPREAD_DEG`` of the direction from them to the gripper (the cloth slides the grains
+#: after it), then down again, all but the last; a draw that leaves the grains' centroid outside
+#: ``GATHER_FAR_SHIFT`` of where it started is replaced by the next draw
+GATHER_FAR_LIFTS = (2, 3)
+GATHER_FAR_LIFT = (0.07, 0.11)
+GATHER_FAR_DRAG = (0.03, 0.06)
+GATHER_FAR_SHIFT = (0.06, 0.10)
+GATHER_FAR_DRAWS = 6
+GATHER_FAR_SEED_STREAM = 2_000_017
+
+
+def gather_far_goal(seed: int, tolerance: float) -> tuple[Goal, np.ndarray]:
+    """The cloth_gathering far goal for world ``seed`` (see ``GATHER_FAR_LIFTS``), made in a private
+    simulator: (the Goal: the grains' target cloud; the (2,) target centroid).
+
+    Raises:
+        RuntimeError: no draw left the grains' centroid ``GATHER_FAR_SHIFT`` from its start.
+    """
+    def lifts(sim: Simulator, heading: float, rng: np.random.Generator) -> str:
+        n = int(rng.integers(GATHER_FAR_LIFTS[0], GATHER_FAR_LIFTS[1] + 1))
+        up, drag = rng.uniform(*GATHER_FAR_LIFT), rng.uniform(*GATHER_FAR_DRAG)
+        turn = rng.uniform(-GATHER_SPREAD_DEG, GATHER_SPREAD_DEG)
+        angle = heading + math.pi + math.radians(turn)
+        for k in range(n):
+            _straight(sim, np.array([0.0, 0.0, up]), GATHER_STEP)
+            _straight(sim, np.array([drag * math.cos(angle), drag * math.sin(angle), 0.0]), GATHER_STEP)
+            if k < n - 1:
+                _straight(sim, np.array([0.0, 0.0, -up]), GATHER_STEP)
+        return f"{n} lifts {up * 100:.0f}cm, drag {drag * 100:.0f}cm@{turn:+.0f}deg each (grains"
+
+    lo, hi = GATHER_FAR_SHIFT
+    found = _scripted_goal("cloth_gathering", seed, GATHER_FAR_SEED_STREAM, GATHER_FAR_DRAWS, lo, tolerance, lifts, hi)
+    if found is None:
+        raise RuntimeError(f"cloth_gathering seed {seed}: no {GATHER_FAR_DRAWS} draws of several lifts left the "
+                           f"grains {lo * 100:.0f}-{hi * 100:.0f} cm from their start")
+    return found
+
+
+#: ``--goal far`` of the grains tasks that have one (box_pushing's far goals are ``DRAWN_GOALS["far"]``)
+FAR_GRAIN_GOALS: dict[str, Callable[[int, float], tuple[Goal, np.ndarray]]] = {"cloth_gathering": gather_far_goal}

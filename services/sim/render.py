@@ -101,15 +101,22 @@ class StereoRenderer:
                 geoms[m.body_geomadr[bid]:m.body_geomadr[bid] + m.body_geomnum[bid]] = tr.object_id
         return {int(mujoco.mjtObj.mjOBJ_GEOM): geoms, int(mujoco.mjtObj.mjOBJ_FLEX): flexes}
 
+    def pair(self, world) -> tuple[np.ndarray, np.ndarray]:
+        """The rectified stereo pair alone, (H, W, 3) uint8 each: what a camera gives (half the
+        renders of ``render``)."""
+        self._bind(world)
+        r, d = self._renderer, world.data
+        out = []
+        for cam in CAMERAS:
+            r.update_scene(d, cam)
+            out.append(r.render().copy())
+        return out[0], out[1]
+
     def render(self, world) -> dict[str, np.ndarray]:
         """One frame: left/right (H, W, 3) uint8, depth (H, W) f4 metres, segmentation (H, W) i4,
         and the dense ground-truth surface (`World.surface_points`) at the same instant."""
-        self._bind(world)
+        out = dict(zip(("left", "right"), self.pair(world)))
         r, d = self._renderer, world.data
-        out = {}
-        for key, cam in zip(("left", "right"), CAMERAS):
-            r.update_scene(d, cam)
-            out[key] = r.render().copy()
         r.update_scene(d, CAMERAS[0])
         r.enable_depth_rendering()
         out["depth"] = r.render().astype(np.float32)
