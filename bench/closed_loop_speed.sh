@@ -19,7 +19,7 @@ for task in box_pushing cloth_gathering rope_sweeping; do
   [[ $task == rope_sweeping ]] && variants+=("$base --plan-particles $K --samples 128")
   for flags in "${variants[@]}"; do
     echo "== $task: $flags"
-    "$PY" bench/closed_loop.py --task "$task" --goals "$GOALS" --first-seed 100 --models particleformer-cpu \
+    "$PY" bench/closed_loop.py --task "$task" --goals "$GOALS" --first-seed 100 --models particleformer-cpu --truth \
       --per-goal --planner-flags "$flags"
   done
 done

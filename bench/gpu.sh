@@ -71,7 +71,7 @@ echo "== 2. planner at $PLAN"
   --threads 2 2>&1 | grep -v '^\s*$' | tail -n 12
 
 echo "== 3. box_pushing closed loop, $GOALS goal(s) from seed 100, $SAMPLES samples x 1 iteration x horizon 5"
-"$PY" bench/closed_loop.py --task box_pushing --goals "$GOALS" --first-seed 100 --models particleformer-cpu \
+"$PY" bench/closed_loop.py --task box_pushing --goals "$GOALS" --first-seed 100 --models particleformer-cpu --truth \
   --max-steps "$MAX_STEPS" --device "$DEVICE" --per-goal \
   --planner-flags "--samples $SAMPLES --iterations 1 --horizon 5" 2>&1 | grep -v '^\s*$' | tail -n $((GOALS + 6))
 echo "gpu.sh: done ($OUT)"

@@ -24,6 +24,7 @@ it, and ``bench/closed_loop.py`` and the tests do.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import logging
 import math
 import statistics
@@ -317,13 +318,18 @@ GRAIN_GOALS = grain_goals()
 
 
 def grain_goal_maker(task: str, goal: str = "default") -> Callable[[int, float], tuple[Goal, np.ndarray]]:
-    """The grains goal generator of ``task`` (``GRAIN_GOALS``), or its ``far`` one (``FAR_GRAIN_GOALS``);
-    ValueError for a task or goal kind without one."""
+    """The grains goal generator of ``task`` (``GRAIN_GOALS``), or its ``far`` one (``FAR_GRAIN_GOALS``),
+    remembering the goals it made (a scripted motion of a cloth costs a minute of simulation, and the
+    benchmark asks for each goal twice: to choose its seeds, then to run it); ValueError for a task or
+    goal kind without one."""
     table = {"default": grain_goals(), "far": FAR_GRAIN_GOALS}.get(goal)
     if table is None or task not in table:
         known = ", ".join(f"{kind}: {', '.join(t)}" for kind, t in (("default", grain_goals()), ("far", FAR_GRAIN_GOALS)))
         raise ValueError(f"no {goal!r} grains goal for task {task!r}; known: {known}")
-    return table[task]
+    return _MADE_GOALS.setdefault((task, goal), functools.lru_cache(maxsize=64)(table[task]))
+
+
+_MADE_GOALS: dict[tuple[str, str], Callable[[int, float], tuple[Goal, np.ndarray]]] = {}
 
 
 def run_grains_episode(task: str, settings: PlannerSettings, dynamics_for: Callable[[Simulator], Any], seed: int,

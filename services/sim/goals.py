@@ -257,7 +257,7 @@ def gather_goal(seed: int, tolerance: float) -> tuple[Goal, np.ndarray]:
 #: ``GATHER_FAR_SHIFT`` of where it started is replaced by the next draw
 GATHER_FAR_LIFTS = (2, 3)
 GATHER_FAR_LIFT = (0.07, 0.11)
-GATHER_FAR_DRAG = (0.03, 0.06)
+GATHER_FAR_DRAG = (0.02, 0.035)
 GATHER_FAR_SHIFT = (0.06, 0.10)
 GATHER_FAR_DRAWS = 6
 GATHER_FAR_SEED_STREAM = 2_000_017
