@@ -15,14 +15,17 @@ An *observer* is ``observe(sim) -> ParticleSnapshot``, called once per control s
   error against the truth at the same instant: per object, the Chamfer distance of the perceived
   cloud to the object's ground-truth particles (``services.common.geometry.chamfer``: the mean
   nearest-neighbour distance both ways, summed; two perfect, independent draws of 150 points on
-  the same box are already 8-18 mm apart by it, ``services.perception.offline``), and the number
-  of steps it was not seen at all.
+  the same box are already 8-18 mm apart by it, ``services.perception.offline``), for a rigid
+  object also the error of the pose the planner reads from it (its centroid's distance in xy, and
+  its footprint's yaw, ``footprint_yaw``, against the truth's, modulo the box's half turn), and
+  the number of steps it was not seen at all.
 
 The judge never uses an observer: it reads the simulator's truth.
 """
 
 from __future__ import annotations
 
+import math
 import statistics
 from collections import Counter
 from typing import TYPE_CHECKING, Protocol
@@ -30,8 +33,8 @@ from typing import TYPE_CHECKING, Protocol
 import numpy as np
 import torch
 
-from services.common.geometry import chamfer
-from services.common.messages import ObjectInfo, ParticleSnapshot
+from services.common.geometry import chamfer, footprint_yaw, wrap_angle
+from services.common.messages import RIGID, ObjectInfo, ParticleSnapshot
 from services.perception.calibration import StereoCalibration
 from services.perception.config import PerceptionConfig, load_config
 from services.perception.pipeline import Pipeline, PerceptionResult
@@ -55,7 +58,8 @@ class Observer(Protocol):
 
     def take_errors(self) -> dict[str, float]:
         """Per object name, the median Chamfer (m) of its perceived cloud to the truth since the last
-        call, and ``absent:<name>`` steps it was not seen; cleared. Empty for the truth."""
+        call, for a rigid one ``centre:<name>`` (m) and ``yaw:<name>`` (deg) the median error of its
+        pose, and ``absent:<name>`` steps it was not seen; cleared. Empty for the truth."""
 
 
 class TruthView:
@@ -90,7 +94,7 @@ class PerceivedView:
         self.calib = StereoCalibration.rectified(self.renderer.K.astype(np.float64), BASELINE, (width, height),
                                                  camera_pose(0))
         self._tools = [t.local_points() for t in self.config.tools]  # (M_i, 3) per arm, tool frame
-        self._chamfer: dict[str, list[float]] = {o.name: [] for o in self.config.objects}
+        self._errors: dict[str, list[float]] = {}  # "<name>", "centre:<name>", "yaw:<name>" -> per step
         self._absent: Counter[str] = Counter()
         self.steps = 0
         self.last: PerceptionResult | None = None
@@ -119,14 +123,19 @@ class PerceivedView:
             if not obj.present:
                 self._absent[obj.name] += 1
                 continue
-            gt = np.ascontiguousarray(truth[w.object_id == obj.id], np.float32)  # (N_i, 3)
-            seen = np.ascontiguousarray(obj.points, np.float32)  # (K_i, 3)
-            self._chamfer[obj.name].append(float(chamfer(torch.from_numpy(seen)[None], torch.from_numpy(gt)[None])[0]))
+            gt = torch.from_numpy(np.ascontiguousarray(truth[w.object_id == obj.id], np.float32))  # (N_i, 3)
+            seen = torch.from_numpy(np.ascontiguousarray(obj.points, np.float32))  # (K_i, 3)
+            self._errors.setdefault(obj.name, []).append(float(chamfer(seen[None], gt[None])[0]))
+            if obj.material == RIGID:
+                centre = float(torch.linalg.norm(seen[:, :2].mean(0) - gt[:, :2].mean(0)))
+                turn = abs(float(wrap_angle(footprint_yaw(seen) - footprint_yaw(gt), math.pi)))  # a box's half turn
+                self._errors.setdefault(f"centre:{obj.name}", []).append(centre)
+                self._errors.setdefault(f"yaw:{obj.name}", []).append(math.degrees(turn))
 
     def take_errors(self) -> dict[str, float]:
-        out = {name: statistics.median(v) for name, v in self._chamfer.items() if v}
+        out = {key: statistics.median(v) for key, v in self._errors.items()}
         out.update({f"absent:{name}": float(n) for name, n in self._absent.items()})
-        self._chamfer = {name: [] for name in self._chamfer}
+        self._errors.clear()
         self._absent.clear()
         return out
 
@@ -140,8 +149,14 @@ def make_observer(task: str, perceived: bool) -> Observer:
 
 
 def describe_errors(errors: dict[str, float]) -> str:
-    """``box 13.2`` (mm, median Chamfer per object), ``; absent: box 2`` when perception missed
-    an object; ``-`` for the truth."""
-    seen = " ".join(f"{name} {v * 1000:.1f}" for name, v in errors.items() if not name.startswith("absent:"))
+    """``box 13.2 (centre 4.1 mm, yaw 1.2 deg)`` (mm, median Chamfer per object; a rigid object's pose
+    error), ``; absent: box 2`` when perception missed an object; ``-`` for the truth."""
+    parts = []
+    for name, v in errors.items():
+        if ":" in name:
+            continue
+        pose = (f" (centre {errors[f'centre:{name}'] * 1000:.1f} mm, yaw {errors[f'yaw:{name}']:.1f} deg)"
+                if f"centre:{name}" in errors else "")
+        parts.append(f"{name} {v * 1000:.1f}{pose}")
     absent = " ".join(f"{name[7:]} {v:.0f}" for name, v in errors.items() if name.startswith("absent:"))
-    return (seen or "-") + (f"; absent: {absent}" if absent else "")
+    return (" ".join(parts) or "-") + (f"; absent: {absent}" if absent else "")

@@ -62,6 +62,7 @@ def test_a_perceived_step_is_the_box_seen_by_the_rig_and_its_error_is_measured(b
     np.testing.assert_allclose(snap.ee_points[:, :2].mean(0), w.tool_pos()[0][:2], atol=1e-4)
     errors = box_view.take_errors()
     assert 0.0 < errors["box"] <= BOX_CHAMFER_BOUND, errors
+    assert errors["centre:box"] < 0.01 and errors["yaw:box"] < 5.0, errors  # the pose the planner reads
     assert box_view.take_errors() == {}  # taken: cleared
     assert describe_errors(errors).startswith("box ")
 
@@ -74,7 +75,8 @@ def test_a_perception_that_is_5_cm_off_fails_the_bound(box_view):
         box_view(sim)
     finally:
         box_view.pipeline = real
-    assert box_view.take_errors()["box"] > BOX_CHAMFER_BOUND  # 44 mm measured
+    errors = box_view.take_errors()
+    assert errors["box"] > BOX_CHAMFER_BOUND and errors["centre:box"] == pytest.approx(0.05, abs=0.01)  # 44 mm
 
 
 class StayPut(Dynamics):
