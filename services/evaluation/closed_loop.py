@@ -12,7 +12,7 @@ still after each command.
 
 The goals are the demo's (``services.sim.goals``): for box_pushing the box at the table centre,
 the pusher 8 cm beyond it, the box to be moved 4-8 cm ahead within +-30 deg and turned by up to
-+-10 deg (``box_goal``), success judged on the world's ground truth (position within
++-10 deg (``box_goal``; ``far``: 10-20 cm, turned by up to +-60 deg, ``DRAWN_GOALS``), success judged on the world's ground truth (position within
 ``tolerance``, yaw within ``yaw_tolerance_deg``) exactly as `pf demo` judges it; for the grains
 tasks where an unseen scripted motion leaves the grains (``GRAIN_GOALS``), success judged on the
 grains' centroid.
