@@ -276,6 +276,8 @@ def print_tables(args: argparse.Namespace, seeds: list[int], rows: list[str], no
                  per_goal: list[str]) -> None:
     sweep, area = args.task in GRAIN_GOALS, args.goal == "area"
     seen = "ground-truth particles" if args.truth else "perception's clouds of the rendered stereo pair"
+    if not args.truth and "oracle" in args.models.split(","):
+        seen += " (the oracle's row: the truth)"
     print(f"\n{args.task} closed loop on {seen}: {args.goals} random unseen {args.goal} goals (seeds "
           f"{', '.join(map(str, seeds))}), `pf planner {args.planner_flags}`, at most {args.max_steps} steps, "
           f"success = {success_rule(args)}\n")
