@@ -8,7 +8,6 @@ from __future__ import annotations
 import logging
 
 import numpy as np
-import open3d as o3d
 
 log = logging.getLogger(__name__)
 
@@ -50,6 +49,8 @@ def statistical_filter(points: np.ndarray, neighbors: int, std_ratio: float) -> 
     n = points.shape[0]
     if neighbors <= 0 or n <= neighbors:
         return np.ones(n, bool)
+    import open3d as o3d  # on the first frame that needs it: start-up and `--help` do not
+
     cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points.astype(np.float64)))
     _, kept = cloud.remove_statistical_outlier(nb_neighbors=neighbors, std_ratio=std_ratio)
     keep = np.zeros(n, bool)

@@ -14,16 +14,54 @@ Shapes: (6,) joint vector q in radians; (3,) positions in metres; (4,) quaternio
 
 from __future__ import annotations
 
+import importlib.util
 import logging
 import math
+import sys
 from dataclasses import dataclass, field
 from importlib import resources
 
 import numpy as np
-import pytorch_kinematics as pk
 import torch
 
 log = logging.getLogger(__name__)
+
+#: parts of pytorch-kinematics' package that this module never calls: its MJCF loader (the package
+#: imports it only if it can, so MuJoCo comes with it) and the plotting helpers of its IK module
+PK_OPTIONAL = "pytorch_kinematics.mjcf"
+PK_PLOTTING = ("matplotlib.pyplot", "matplotlib.cm")
+
+
+def _import_pytorch_kinematics():
+    """pytorch-kinematics without MuJoCo and pyplot: 40 MB and half a second of every bridge start.
+
+    The package's ``__init__`` imports its MJCF loader inside ``try/except ImportError``, so a
+    ``None`` in ``sys.modules`` for the loader's name skips it (the entry is removed after, so an
+    explicit ``import pytorch_kinematics.mjcf`` still works). Its IK module does ``from matplotlib
+    import pyplot, cm`` for plots; those two are registered as ``importlib.util.LazyLoader``
+    modules, executed only if something uses them.
+    """
+    for name in PK_PLOTTING:
+        if name not in sys.modules:
+            spec = importlib.util.find_spec(name)  # imports the matplotlib package itself (small)
+            spec.loader = importlib.util.LazyLoader(spec.loader)
+            module = importlib.util.module_from_spec(spec)
+            sys.modules[name] = module
+            spec.loader.exec_module(module)
+            parent, _, child = name.rpartition(".")
+            setattr(sys.modules[parent], child, module)  # so `from matplotlib import pyplot` does not load it
+    blocked = PK_OPTIONAL not in sys.modules
+    if blocked:
+        sys.modules[PK_OPTIONAL] = None
+    try:
+        import pytorch_kinematics
+    finally:
+        if blocked and sys.modules.get(PK_OPTIONAL, 0) is None:
+            del sys.modules[PK_OPTIONAL]
+    return pytorch_kinematics
+
+
+pk = _import_pytorch_kinematics()
 
 URDF_NAME = "xarm6.urdf"
 END_LINK = "link6"

@@ -21,7 +21,6 @@ from collections.abc import Iterable
 from pathlib import Path
 from typing import Any
 
-import h5py
 import numpy as np
 
 from services.common.messages import CLOTH, END_EFFECTOR, GRANULAR, MATERIALS, RIGID, ROPE  # noqa: F401 (re-exported)
@@ -255,6 +254,8 @@ def write_episode(path: str | os.PathLike, ep: Episode) -> Path:
     Returns:
         The final path.
     """
+    import h5py  # here, not at the top: the simulator service imports this module, never a file
+
     path = Path(path)
     tmp = _temp_path(path)
     try:
@@ -311,6 +312,8 @@ def read_episode(path: str | os.PathLike, render: bool = True) -> Episode:
     Raises:
         ValueError: the file lacks a required field or its arrays disagree.
     """
+    import h5py
+
     path = Path(path)
     with h5py.File(path, "r") as f:
         try:
