@@ -188,12 +188,16 @@ class StepModel(nn.Module):
                           for i in range(0, B, per)], dim=0)
 
     def chunk_samples(self, obj_x: torch.Tensor, tool_x: torch.Tensor) -> int:
-        """Samples per chunk of a rollout of ``obj_x`` (B, N, 3) with ``tool_x`` (B, M, 3): B (one chunk)
-        while autograd records, on other devices than the CPU, or with ``inference_chunk_tokens`` 0."""
+        """Samples per chunk of a rollout of ``obj_x`` (B, N, 3) with ``tool_x`` (B, M, 3): the fewest chunks of
+        at most ``inference_chunk_tokens`` tokens, split evenly (a small last chunk costs nearly a full one's
+        per-op overhead); B (one chunk) while autograd records, on other devices than the CPU, or with
+        ``inference_chunk_tokens`` 0."""
         B, N, _ = obj_x.shape
         if not self.inference_chunk_tokens or torch.is_grad_enabled() or obj_x.device.type != "cpu":
             return B
-        return max(1, self.inference_chunk_tokens // (N + tool_x.shape[1]))
+        most = max(1, self.inference_chunk_tokens // (N + tool_x.shape[1]))
+        chunks = -(-B // most)
+        return -(-B // chunks)  # as many chunks, of equal size: 64 samples of at most 61 go as 32 + 32, not 61 + 3
 
     def _rollout(self, obj_x, material, tool_x, tool_arm, actions, obj_mask, tool_mask) -> torch.Tensor:
         """``rollout`` of one chunk."""

@@ -22,6 +22,7 @@ C materials known to the model, A action width (3 per arm), D model width, h hea
 from __future__ import annotations
 
 import dataclasses
+import functools
 import logging
 
 import torch
@@ -35,7 +36,9 @@ from services.worldmodel.rigid import check_rigid_points
 log = logging.getLogger(__name__)
 
 KIND = "particleformer"
-_ACTIVATIONS = {"gelu": nn.GELU, "relu": nn.ReLU}
+# ReLU in place: it overwrites the Linear output it follows (autograd keeps what ReLU's backward needs),
+# which saves an allocation and a pass over the widest activation of each block; GELU has no in-place form
+_ACTIVATIONS = {"gelu": nn.GELU, "relu": functools.partial(nn.ReLU, inplace=True)}
 
 
 @dataclasses.dataclass

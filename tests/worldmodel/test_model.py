@@ -178,3 +178,15 @@ def test_an_inference_rollout_in_chunks_gives_the_whole_batch_result(arch):
         assert net.chunk_samples(x, tool) == 2
         net.inference_chunk_tokens = 1  # fewer tokens than one sample has: one sample a chunk
         assert net.chunk_samples(x, tool) == 1
+
+
+def test_an_inference_rollout_splits_the_batch_into_chunks_of_equal_size():
+    """64 samples of 67 tokens (64 particles and 3 tool points, the planner's subset) under 4096 tokens a chunk:
+    two chunks of 32, not 61 and a 3-sample chunk that costs nearly a full one's per-op overhead."""
+    net = _net()
+    x, tool = torch.zeros(64, 64, 3), torch.zeros(64, 3, 3)
+    net.inference_chunk_tokens = 4096
+    with torch.no_grad():
+        assert net.chunk_samples(x, tool) == 32
+        assert net.chunk_samples(x[:61], tool[:61]) == 61  # one chunk when it fits
+        assert net.chunk_samples(torch.zeros(130, 64, 3), torch.zeros(130, 3, 3)) == 44  # 3 chunks: 44, 44, 42
