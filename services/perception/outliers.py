@@ -33,6 +33,12 @@ def depth_mad_filter(depth: np.ndarray, k: float) -> np.ndarray:
     return np.abs(depth - med) <= k * MAD_TO_SIGMA * mad
 
 
+def preload() -> None:
+    """Import open3d (1-2 s of CPU) beside the service's start-up instead of before it, so the
+    service is up sooner and its first frame mostly finds open3d loaded."""
+    import open3d  # noqa: F401
+
+
 def statistical_filter(points: np.ndarray, neighbors: int, std_ratio: float) -> np.ndarray:
     """Drop points whose mean distance to their neighbours is unusually large.
 
@@ -49,7 +55,7 @@ def statistical_filter(points: np.ndarray, neighbors: int, std_ratio: float) -> 
     n = points.shape[0]
     if neighbors <= 0 or n <= neighbors:
         return np.ones(n, bool)
-    import open3d as o3d  # on the first frame that needs it: start-up and `--help` do not
+    import open3d as o3d  # here, not at the top: start-up and `--help` do not need it (`preload`)
 
     cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points.astype(np.float64)))
     _, kept = cloud.remove_statistical_outlier(nb_neighbors=neighbors, std_ratio=std_ratio)

@@ -21,6 +21,7 @@ from services.common.codec import WireError
 from services.common.messages import ObjectInfo, ParticleSnapshot, StereoFrame, Stats
 from services.common.service import Service, serve
 from services.perception.config import PerceptionConfig, load_config
+from services.perception.outliers import preload
 from services.perception.pipeline import STAGES, PerceptionResult, Pipeline
 from services.perception.rectify import FrameSizeError
 from services.perception.settings import PerceptionSettings
@@ -244,6 +245,8 @@ class PerceptionService(Service):
 
     def start(self) -> None:
         super().start()
+        if self.config.filters.stat_neighbors:
+            self.spawn(preload, "perception-preload")  # open3d, for the statistical filter
         self.spawn(self.worker, "perception-worker", essential=True)
         if self.source is not None:
             self.start_source(self.source.frames())
