@@ -3,7 +3,8 @@
     python bench/closed_loop.py [--task box_pushing|rope_sweeping|cloth_gathering] [--goals 10]
                                 [--models particleformer,gbnd,particleformer-cd,oracle,dinowm]
                                 [--checkpoint-dir models/<task>] [--fallback PF.pt] [--truth]
-                                [--goal default|far|area] [--max-steps 30] [--settle 2] [--per-goal]
+                                [--goal default|far|area] [--max-steps 30] [--steps-per-cm 0]
+                                [--settle 2] [--per-goal]
                                 [--planner-flags "--samples 32 --iterations 1 --horizon 5"]
 
 The planner plans on what the robot sees (the default): each step the rig's stereo pair is
@@ -213,6 +214,9 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--fallback", default="", help="ParticleFormer checkpoint used when the shipped one is missing")
     parser.add_argument("--work", default="/tmp/closedloop", help="where the fallback is copied")
     parser.add_argument("--max-steps", type=int, default=None, help="default 30; 60 for box_pushing's --goal far")
+    parser.add_argument("--steps-per-cm", type=float, default=0.0,
+                        help="box_pushing: each goal may take this many steps per cm of the box's start distance "
+                             "from it, where that is more than --max-steps (0: --max-steps for every goal)")
     parser.add_argument("--settle", type=int, default=2, help="idle control periods after each command")
     parser.add_argument("--planner-flags", default=None,
                         help="`pf planner` flags (default: the launcher's for the task, "
@@ -256,7 +260,7 @@ def run_episode(args: argparse.Namespace, model: str, factory, settings: Planner
                                   observe=observe, goal=args.goal)
     goal = "far" if args.goal == "far" else "random"
     return run_box_episode(settings, factory, seed, goal=goal, max_steps=steps, settle_periods=settle,
-                           observe=observe)
+                           observe=observe, steps_per_cm=args.steps_per_cm)
 
 
 def success_rule(args: argparse.Namespace) -> str:
@@ -278,8 +282,11 @@ def print_tables(args: argparse.Namespace, seeds: list[int], rows: list[str], no
     seen = "ground-truth particles" if args.truth else "perception's clouds of the rendered stereo pair"
     if not args.truth and "oracle" in args.models.split(","):
         seen += " (the oracle's row: the truth)"
+    budget = f"at most {args.max_steps} steps"
+    if args.steps_per_cm and not sweep:
+        budget = f"at most max({args.max_steps}, {args.steps_per_cm:g} x the start distance in cm) steps"
     print(f"\n{args.task} closed loop on {seen}: {args.goals} random unseen {args.goal} goals (seeds "
-          f"{', '.join(map(str, seeds))}), `pf planner {args.planner_flags}`, at most {args.max_steps} steps, "
+          f"{', '.join(map(str, seeds))}), `pf planner {args.planner_flags}`, {budget}, "
           f"success = {success_rule(args)}\n")
     errors = ("final centroid err. cm (median) | final grains Chamfer cm (median)" if sweep
               else "final pos. err. cm (median) | final yaw err. deg (median)")

@@ -115,6 +115,7 @@ class EpisodeResult:
     #: the observer's ``take_errors()``: perception's median Chamfer (m) per object over the steps,
     #: ``absent:<name>`` steps it missed the object; empty on the truth
     perception: dict[str, float] = dataclasses.field(default_factory=dict)
+    max_steps: int = 0  #: the step budget it was given (``step_budget``; 0: not recorded)
 
 
 def box_goal(sim: Simulator, name: str | tuple[float, float, float], seed: int, tolerance: float,
@@ -159,7 +160,7 @@ def run_box_episode(settings: PlannerSettings, dynamics_for: Callable[[Simulator
                     goal: str | tuple[float, float, float] = "random", max_steps: int = 40, settle_periods: int = 0, tolerance: float = 0.02,
                     yaw_tolerance_deg: float = 10.0, state: str = "demo",
                     prepare: Callable[[Simulator], None] | None = None,
-                    observe: Observer | None = None) -> EpisodeResult:
+                    observe: Observer | None = None, steps_per_cm: float = 0.0) -> EpisodeResult:
     """Run the planner on box_pushing (world ``seed``, the demo layout) until reached or ``max_steps``.
 
     Args:
@@ -176,6 +177,9 @@ def run_box_episode(settings: PlannerSettings, dynamics_for: Callable[[Simulator
             somewhere else), before the planner starts.
         observe: what the planner plans on (``services.evaluation.perceived``; default the truth);
             the goal asks it for its ``margin`` less than the judge's tolerances.
+        steps_per_cm: a step budget that grows with the push: at most
+            ``max(max_steps, ceil(steps_per_cm x the box's start distance from its goal in cm))``
+            commands (0: ``max_steps``); ``EpisodeResult.max_steps`` is the budget it got.
     """
     t0 = time.perf_counter()
     sim, link, goal_msg, target, _, errors = _box_setup(seed, goal, settle_periods, tolerance, yaw_tolerance_deg,
@@ -183,16 +187,25 @@ def run_box_episode(settings: PlannerSettings, dynamics_for: Callable[[Simulator
     if prepare is not None:
         prepare(sim)
     start_error, _ = errors()
-    ctl, plan_times, seen = _drive(settings, sim, link, dynamics_for, goal_msg, max_steps)
+    budget = step_budget(start_error, max_steps, steps_per_cm)
+    ctl, plan_times, seen = _drive(settings, sim, link, dynamics_for, goal_msg, budget)
     pos_err, yaw_err = errors()
     result = EpisodeResult(seed=seed, goal=goal_msg.name, reached=pos_err <= tolerance and yaw_err <= yaw_tolerance_deg,
                            position_error_m=pos_err, yaw_error_deg=yaw_err, start_error_m=start_error,
                            steps=link.commands, planner_state=ctl.state,
                            plan_s=statistics.median(plan_times) if plan_times else 0.0,
-                           wall_s=time.perf_counter() - t0, perception=seen)
+                           wall_s=time.perf_counter() - t0, perception=seen, max_steps=budget)
     log.info("seed %d %s: %s, %.1f cm / %.1f deg after %d steps", seed, result.goal,
              "reached" if result.reached else "not reached", pos_err * 100, yaw_err, result.steps)
     return result
+
+
+def step_budget(distance_m: float, max_steps: int, steps_per_cm: float = 0.0) -> int:
+    """The commands a box episode may send: ``max_steps``, or ``steps_per_cm`` per centimetre of the
+    box's start distance from its goal (rounded up) where that is more."""
+    if steps_per_cm < 0:
+        raise ValueError(f"steps_per_cm must be >= 0, got {steps_per_cm}")
+    return max(max_steps, math.ceil(steps_per_cm * distance_m * 100 - 1e-9))
 
 
 def latent_plan_config(settings: PlannerSettings) -> LatentPlanConfig:

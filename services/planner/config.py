@@ -104,10 +104,18 @@ class CostConfig(_Section):
     contact_turn: float = Field(0.5, ge=0, description="offset of the push point across the push line that turns "
                                 "the object towards its goal yaw, as a fraction of its half-width (0: through the "
                                 "centroid; see services/planner/pushing.py)")
+    contact_progress: float = Field(0.0, ge=0, description="the task-term gain over standing still at which a "
+                                    "sample's push-point shaping is gone (it fades linearly up to it; 0: never "
+                                    "fades; see services/planner/costs.py)")
     reapproach: bool = Field(True, description="give MPPI the goal's own paths beside its samples: ways back "
                              "behind the object when the tool has lost contact (pose goals, one arm; see "
                              "Pushing.proposals), a held rope bent and carried to the disc (area goals, two "
                              "arms; see Sweeping.proposals)")
+    contact_lane: bool = Field(False, description="the push point stands off the object's back in its own lane "
+                               "across the push, not at the object's furthest reach (pose goals; see "
+                               "services/planner/pushing.py)")
+    push_through: bool = Field(False, description="with --reapproach, also propose the push itself: to the push "
+                               "point and on towards the goal (pose goals, one arm; see Pushing.proposals)")
     reapproach_clearance: float = internal(0.02, "how far the ways back pass beside and behind the object (m)", gt=0)
     turn_lever: float = internal(0.7, "once a turn is what is left, where the tool pushes a long side, as a "
                                  "fraction of the half-length from the centre", gt=0)

@@ -6,6 +6,11 @@ The total cost of a sample is
 
 The task term is the goal's (``goal_kinds``: a goal cloud, an object's goal pose, or an area); so is the
 shaping term ``contact`` (pose goals: the pushing heuristics of ``pushing.py``; cloud goals: 0).
+The shaping orders the samples the task term cannot (those that leave the object where it is);
+with ``contact_progress`` > 0 it fades out for a sample as its task term improves on the current
+state's, and is gone once the gain reaches ``contact_progress``: a push that already brings the
+object closer is judged by the task alone, not charged for where it leaves the tool (a push
+that turns a box slides the tool along its side, which the shaping charges as contact lost).
 
 With ``pf planner --rollout-return cost`` the rollout service computes the cloud task term
 itself (``RemoteCosts``; the planner passes ``0.5 / CD_ref`` and ``0.5 / HD_ref`` as the
@@ -150,12 +155,16 @@ class PlanningCost:
         workspace = self._outside(tool).mean(dim=1)
         if c.object_workspace:
             workspace = workspace + self._outside(trajectory).mean(dim=1)
+        contact = self.goal.contact(state, tool, trajectory[:, -1])
+        if c.contact_progress > 0 and bool(contact.any()):  # fades with the task's gain on standing still (module docstring)
+            gain = self.goal.task(state, state.points[None]).to(task.device) - task  # (B,)
+            contact = contact * torch.clamp(1.0 - gain / c.contact_progress, 0.0, 1.0)
         return {
             "task": task,
             "workspace": workspace,
             "penetration": self._penetration(state, tool, trajectory),
             "action": ((actions / c.action_scale) ** 2).sum(-1).mean(-1),
-            "contact": self.goal.contact(state, tool, trajectory[:, -1]),
+            "contact": contact,
         }
 
     def __call__(self, state: PlanState, actions: torch.Tensor, trajectory: torch.Tensor) -> torch.Tensor:

@@ -17,8 +17,12 @@ seen from the goal,
     contact = min_arm sqrt((g * lateral)^2 + gap^2) / pos_scale * min(1, |goal_xy - c_now| / pos_scale)
 
 where ``c`` is the object's centroid (now, and as predicted at the end of the horizon),
-``extent`` how far the object reaches behind its centroid along ``-d`` (max over its particles)
-and ``tool_radius`` the tool points' mean distance from their centre in xy. A tool that pushes
+``extent`` how far the object reaches behind its centroid along ``-d`` (max over its particles;
+with ``contact_lane``, over those within ``tool_radius`` across ``d`` of the tool's centre, the
+tool's own lane, ``reach_at``, its whole reach where the lane misses it) and ``tool_radius`` the
+tool points' mean distance from their centre in xy. In its lane, not overall: a box turned
+against ``d`` reaches furthest back at one corner, and a tool held at that corner's depth in
+another lane stands short of the box (the far goals' turned boxes stalled so). A tool that pushes
 the object straight along ``d`` keeps both at 0 while the task term falls; one that loses
 contact is drawn back behind the object. The lateral offset is measured from the *observed*
 object, not the predicted one: a learned model that wrongly has the object follow a tool
@@ -58,6 +62,29 @@ from services.planner.state import PlanState
 
 if TYPE_CHECKING:
     from services.planner.config import CostConfig
+
+
+def reach_at(behind: torch.Tensor, across: torch.Tensor, at: torch.Tensor, band: torch.Tensor | float) -> torch.Tensor:
+    """How far an object reaches behind its centre in one lane across the push: the largest
+    ``behind`` among its particles whose ``across`` lies within ``band`` of ``at``, or its whole
+    reach (the largest ``behind``) where none does (a lane beside the object).
+
+    A box turned against the push direction reaches furthest back at a corner; a push point
+    offset across the push line (``contact_turn``) meets the box's back much nearer its centre
+    than that corner, so a tool held at the corner's depth there stands centimetres short of the
+    box, where a short horizon's samples do not reach it (the far goals stalled so).
+
+    Args:
+        behind: (..., n) each particle's distance behind the centre along the push direction.
+        across: (..., n) its offset across the push direction.
+        at: (..., 1) the lane's offset across; band: its half-width (broadcast as ``at``).
+
+    Returns:
+        (...) the reach in that lane.
+    """
+    lane = (across - at).abs() <= band
+    local = torch.where(lane, behind, torch.full_like(behind, -math.inf)).amax(-1)
+    return torch.where(lane.any(-1), local, behind.amax(-1))
 
 
 @dataclass(frozen=True)
@@ -103,7 +130,6 @@ class Pushing:
             d, line, fade = turning
         obj = final[:, sel][..., :2]  # (B, n, 2)
         centre = obj.mean(1)  # (B, 2)
-        extent = ((centre[:, None] - obj) @ d).amax(1)  # (B,) how far the object reaches behind its centre
         arm = state.ee_arm.long()
         n_arms = int(arm.max()) + 1
         ee = state.ee_points[:, :2]
@@ -114,6 +140,13 @@ class Pushing:
         final_tool = tool[:, -1, :, :2]  # (B, M, 2)
         tool_centre = torch.einsum("bmc,mk->bkc", final_tool, onehot) / count[:, None]  # (B, K, 2)
         normal = torch.stack([-d[1], d[0]])  # (2,)
+        behind = (centre[:, None] - obj) @ d  # (B, n) how far each particle lies behind the centre
+        across = (tool_centre - centre[:, None]) @ normal  # (B, K) where the tool is across d
+        if self.config.contact_lane:  # (B, K) the object's back in the tool's lane
+            extent = reach_at(behind[:, None], ((obj - centre[:, None]) @ normal)[:, None], across[..., None],
+                              radius[None, :, None])
+        else:  # (B, 1) its whole reach
+            extent = behind.amax(1, keepdim=True)
         lateral = (tool_centre - line) @ normal  # (B, K)
         if self.config.contact_turn > 0 and turning is None:
             # A push along d at offset l across it turns the object by torque -l (z up): to turn by
@@ -123,7 +156,7 @@ class Pushing:
             half_width = ((now - now.mean(0)) @ normal).abs().amax()
             turn = torch.clamp(dyaw / self.config.yaw_scale, -1.0, 1.0)
             lateral = lateral + self.config.contact_turn * turn * half_width
-        gap = (centre[:, None] - tool_centre) @ d - (extent[:, None] + radius[None] + self.config.contact_margin)
+        gap = (centre[:, None] - tool_centre) @ d - (extent + radius[None] + self.config.contact_margin)
         lateral = self.config.contact_lateral_gain * lateral
         dist = torch.sqrt(lateral**2 + gap**2)  # (B, K)
         if self.config.reapproach:
@@ -160,8 +193,9 @@ class Pushing:
         """Where the tool should stand to push the goal object now (pose goals).
 
         Returns:
-            (push point (2,), push direction d (2,), object centroid (2,), its reach behind the
-            centroid along -d, its half-width across d), all from the observed particles.
+            (push point (2,), push direction d (2,), object centroid (2,), its whole reach behind
+            the centroid along -d, its half-width across d), all from the observed particles; with
+            ``contact_lane`` the point stands off the object's back in its own lane (``reach_at``).
         """
         sel = state.object_id == self.goal.goal_object
         now = state.points[sel][:, :2]
@@ -179,7 +213,9 @@ class Pushing:
             dyaw = wrap_angle(self.goal.goal_yaw.to(now.device) - footprint_yaw(state.points[sel]),
                               self.goal.yaw_symmetry)
             offset = -self.config.contact_turn * float(torch.clamp(dyaw / self.config.yaw_scale, -1, 1)) * half_width
-        point = centre - d * (extent + radius + self.config.contact_margin) + normal * offset
+        back = float(reach_at(-(rel @ d), rel @ normal, torch.tensor(offset), radius)) if self.config.contact_lane \
+            else extent  # the back in the push point's lane, or the whole reach
+        point = centre - d * (back + radius + self.config.contact_margin) + normal * offset
         return point, d, centre, extent, half_width
 
     def proposals(self, state: PlanState, horizon: int, max_step: float, clearance: float) -> torch.Tensor | None:
@@ -193,9 +229,14 @@ class Pushing:
         ``max_step`` per axis and period, cut to ``horizon`` steps. The cost decides between them
         and the samples (the penetration term rules out a way through the object).
 
+        With ``push_through`` (and no turn left, ``turn_geometry``), one more: to the push point
+        and on along the push direction as far as the goal, the push a short horizon's random
+        samples seldom hold for long (their steps have mean zero); the model's prediction of it
+        is what MPPI weighs, as for every sample.
+
         Returns:
-            (3, H, 3) planar action sequences, or None (several arms, or the tool
-            already at the push point).
+            (E, H, 3) planar action sequences (E <= 5), or None (several arms, or the tool at the
+            push point with nothing to propose).
         """
         if int(state.ee_arm.max()) > 0:
             return None
@@ -213,6 +254,8 @@ class Pushing:
                 behind = centre - d * back + normal * sign * side
                 paths.append([tool, out, behind, point])
             paths.append([tool, point])
+        if self.config.push_through and self.turn_geometry(state) is None:  # and the push itself
+            paths.append([tool, point, point + d * float((self.goal.goal_xy.to(centre.device) - centre).norm())])
         if not paths:
             return None
         seqs = [self._steps(waypoints, horizon, max_step) for waypoints in paths]

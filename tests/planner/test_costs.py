@@ -190,6 +190,24 @@ def test_contact_shaping_draws_the_tool_behind_the_object_and_fades_at_the_goal(
     assert torch.allclose(total, cfg.contact_weight * contact, atol=1e-5)
 
 
+def test_contact_shaping_fades_for_samples_that_already_bring_the_box_closer() -> None:
+    # The tool ends 6 cm beside the box's back (lost contact, as after a push that turned the box);
+    # the box was predicted to stay, to come 0.5 cm closer, or 1 cm closer to its goal (+x).
+    state = make_state(box_cloud(), ee=((-0.3, 0.0, 0.02),))
+    beside = torch.tensor([[[0.3 - 0.083, 0.06, 0.0]]]).expand(3, 1, 3)
+    moved = torch.stack([box_cloud(dx, 0.0) for dx in (0.0, 0.005, 0.01)])[:, None]  # (3, 1, N, 3)
+
+    def contact(progress: float) -> torch.Tensor:
+        cost = PlanningCost(toy_cost(contact_progress=progress), goal_pose=(0, pose(0.1, 0.0, 0.0)))
+        return cost.terms(state, beside, moved)["contact"]
+
+    full, faded = contact(0.0), contact(0.2)  # a 1 cm gain is 0.2 of task (pos_scale 5 cm)
+    assert float(full.amin()) > 1.0  # charged for where it leaves the tool, whatever the box did
+    assert float(faded[0]) == pytest.approx(float(full[0]), rel=1e-5)  # no gain: shaped as before
+    assert float(faded[1]) == pytest.approx(0.5 * float(full[1]), rel=1e-3)  # half the gain: half the charge
+    assert float(faded[2]) == pytest.approx(0.0, abs=1e-5)  # the task alone judges a push that got there
+
+
 def _min_clearance(path_xy: torch.Tensor, obj_xy: torch.Tensor) -> float:
     """Smallest distance of a polyline (P, 2) to any point of (N, 2)."""
     a, b = path_xy[:-1], path_xy[1:]
@@ -204,13 +222,13 @@ def test_reapproach_proposals_go_around_the_object_to_the_push_point() -> None:
     # is on the other side; the ways around must not pass through the box and must end closer to it.
     box = box_cloud(0.0, 0.0)
     state = make_state(box, ee=((0.12, 0.0, 0.02), (0.12, 0.01, 0.02), (0.12, -0.01, 0.02)))
-    cfg = toy_cost(reapproach=True)
+    cfg = toy_cost(reapproach=True, push_through=True)
     cost = PlanningCost(cfg, goal_pose=(0, pose(0.08, 0.0, 0.0)), reference=state)
     point = cost.goal.push.push_point(state)[0]
     assert float(point[0]) < -0.08  # behind the box as seen from the goal (+x): on the -x side
     horizon, step = 12, 0.02
     seqs = cost.proposals(state, horizon, step, clearance=0.02)
-    assert seqs is not None and seqs.shape == (3, horizon, 3)
+    assert seqs is not None and seqs.shape == (4, horizon, 3)  # left, right, straight, and the push
     assert float(seqs.abs().amax()) <= step + 1e-6 and float(seqs[..., 2].abs().amax()) == 0.0
     start = state.ee_points[:, :2].mean(0)
     around = []
@@ -219,9 +237,45 @@ def test_reapproach_proposals_go_around_the_object_to_the_push_point() -> None:
         assert _min_clearance(path, box[:, :2]) > 0.015
         around.append(float((path[-1] - point).norm()))
     assert min(around) < float((start - point).norm()) - 0.1
-    # with the tool already at the push point there is nothing to propose
+    # with the tool already at the push point what is left to propose is the push: along +x, as far as the goal
     at = make_state(box, ee=((float(point[0]), float(point[1]), 0.02),))
-    assert cost.proposals(at, horizon, step, clearance=0.02) is None
+    push = cost.proposals(at, horizon, step, clearance=0.02)
+    assert push is not None and push.shape == (1, horizon, 3)
+    assert float(push[..., 1].abs().amax()) < 1e-6 and float(push[..., 0].amin()) >= 0.0
+    to_point = float(cost.goal.push.push_point(at)[0][0] - point[0])  # a one-point tool stands nearer
+    assert float(push[0, :, 0].sum()) == pytest.approx(to_point + 0.08, abs=1e-5)
+    plain = PlanningCost(toy_cost(reapproach=True), goal_pose=(0, pose(0.08, 0.0, 0.0)), reference=at)
+    assert plain.proposals(at, horizon, step, clearance=0.02) is None  # without push_through: nothing
+    assert plain.proposals(state, horizon, step, clearance=0.02).shape == (3, horizon, 3)
+
+
+def test_the_push_point_meets_the_back_of_a_turned_box_in_its_own_lane() -> None:
+    # A box turned 45 deg against the push (+x): its back reaches furthest at a corner on the push
+    # line. The push point offset across the line (contact_turn, to turn the box towards its goal
+    # yaw) must stand off the box's back in that lane, nearer the centre than the corner.
+    box = box_cloud(0.0, 0.0, math.radians(45.0), n=(17, 9))
+    state = make_state(box, ee=((-0.2, 0.0, 0.02), (-0.2, 0.01, 0.02), (-0.2, -0.01, 0.02)))
+    cfg = toy_cost(contact_turn=0.5, contact_lane=True)
+    cost = PlanningCost(cfg, goal_pose=(0, pose(0.15, 0.0, math.radians(75.0))), reference=state)
+    point, d, centre, extent, half_width = cost.goal.push.push_point(state)
+    assert d.tolist() == pytest.approx([1.0, 0.0], abs=1e-5)
+    offset = float(point[1])
+    assert abs(offset) > 0.02  # turned across the line
+    radius = 0.01 * 2 / 3  # the tool's mean distance from its centre: its lane's half-width
+    lane = box[(box[:, 1] - offset).abs() <= radius]
+    back = -float(lane[:, 0].min())  # how far the box reaches behind its centre in that lane
+    assert float(point[0]) == pytest.approx(-(back + radius + cfg.contact_margin), abs=2e-3)
+    assert back < extent - 0.012  # the corner's depth would leave the tool over a centimetre short of the box
+    unlaned = PlanningCost(toy_cost(contact_turn=0.5), goal_pose=(0, pose(0.15, 0.0, math.radians(75.0))),
+                           reference=state).goal.push.push_point(state)[0]
+    assert float(unlaned[0]) == pytest.approx(-(extent + radius + cfg.contact_margin), abs=1e-5)  # without the lane
+    # and the shaping asks the tool in that lane to close that gap: at the corner's depth it costs more
+    final = box[None]
+    short = torch.tensor([[[-(extent + radius + cfg.contact_margin), offset, 0.02]]])
+    touching = torch.tensor([[[float(point[0]), offset, 0.02]]])
+    costs = [float(cost.goal.contact(state, tool[:, :, None].expand(1, 1, 3, 3) + state.ee_points[None, None]
+                                      - state.ee_points.mean(0), final)[0]) for tool in (short, touching)]
+    assert costs[1] < 0.05 * costs[0] + 1e-4
 
 
 def test_mppi_evaluates_the_proposals_beside_its_samples() -> None:
