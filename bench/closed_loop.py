@@ -241,7 +241,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     if args.models is None:
         args.models = ",".join(MODELS + (LATENT_MODELS if args.task == "box_pushing" else ()))
     if args.planner_flags is None:
-        args.planner_flags = " ".join(task_planner_flags(args.task))
+        args.planner_flags = " ".join(task_planner_flags(args.task, args.goal))
     return args
 
 

@@ -29,7 +29,7 @@ from services.common.geometry import PlanarPose, rigid_pose, wrap
 from services.common.messages import GRANULAR, RIGID, ParticleSnapshot, PlannerState, SimControl, SimStatus
 from services.common.tasks import TASKS as TASK_SPECS
 from services.common.tasks import get_task_spec
-from services.launcher.system import SystemOptions
+from services.launcher.system import FAR_BOX_PLANNER, SystemOptions, planner_flags
 from services.launcher.up import api_headers, install_stop_signals, running_system
 from services.sim.goals import FAR_GRAIN_GOALS, PERCEIVED_MARGIN_DEG, PERCEIVED_MARGIN_M, box_goal, grain_errors
 
@@ -201,8 +201,9 @@ def run_demo(opts: DemoOptions) -> int:
         return 2
     # the episode is bounded in commands, not seconds: the world waits while the planner thinks, so a
     # loaded machine makes the demo slower, not different; the wall-clock budget is only a guard
+    far = planner_flags(FAR_BOX_PLANNER) if (sysopts.task, opts.goal) == ("box_pushing", "far") else []
     sysopts = dataclasses.replace(sysopts, planner_extra=(*sysopts.planner_extra, "--max-steps", str(opts.max_steps),
-                                                          "--timeout", f"{opts.budget_s:g}"))
+                                                          "--timeout", f"{opts.budget_s:g}", *far))
     state = DEMO_TASKS[sysopts.task][0]
     try:
         make_goal = demo_goal_maker(sysopts.task, opts.goal)

@@ -36,14 +36,22 @@ def planner_flags(settings: dict[str, object]) -> list[str]:
     return [arg for name, value in settings.items() for arg in (f"--{name.replace('_', '-')}", str(value))]
 
 
+#: what box_pushing's far goals (``--goal far``: long pushes, large turns) add to the planner: the push
+#: point in its own lane, the push itself among the proposals, and the shaping fading for samples
+#: that already bring the box closer (``CostConfig.contact_lane``, ``push_through``, ``contact_progress``;
+#: services/planner/pushing.py); the default goals plan without them
+FAR_BOX_PLANNER = {"contact_lane": True, "push_through": True, "contact_progress": 0.2}
+
 #: the CPU budget as `pf planner` flags
 PLANNER_CPU_FLAGS = tuple(planner_flags(PLANNER_CPU))
 
 
-def task_planner_flags(task: str) -> list[str]:
+def task_planner_flags(task: str, goal: str = "default") -> list[str]:
     """`pf planner` flags for ``task``: the CPU budget with the task's own changes (``--name value``
-    pairs; the task's value replaces the budget's, new flags follow it)."""
-    return planner_flags({**PLANNER_CPU, **get_task_spec(task).planner})
+    pairs; the task's value replaces the budget's, new flags follow it), and for box_pushing's
+    ``far`` goals ``FAR_BOX_PLANNER``."""
+    far = FAR_BOX_PLANNER if (task, goal) == ("box_pushing", "far") else {}
+    return planner_flags({**PLANNER_CPU, **get_task_spec(task).planner, **far})
 
 
 @dataclasses.dataclass(frozen=True)

@@ -174,3 +174,28 @@ def test_a_box_on_its_goal_position_turned_20_degrees_is_turned_there(weight: fl
         assert r.reached and r.yaw_error_deg <= 10.0, r
     else:
         assert not r.reached and r.yaw_error_deg > 15.0, r
+
+
+def test_the_step_budget_grows_with_the_push_and_never_below_the_floor() -> None:
+    from services.evaluation.closed_loop import step_budget
+
+    assert step_budget(0.05, 60) == 60  # 0: the floor for every goal
+    assert step_budget(0.05, 60, steps_per_cm=4.0) == 60  # a short push keeps the floor
+    assert step_budget(0.173, 60, steps_per_cm=4.0) == 70  # 17.3 cm x 4 = 69.2, rounded up
+    assert step_budget(0.20, 60, steps_per_cm=4.0) == 80  # exact products are not rounded past
+    with pytest.raises(ValueError, match="steps_per_cm"):
+        step_budget(0.1, 60, steps_per_cm=-1.0)
+
+
+def test_far_box_goals_plan_with_the_turning_fixes_and_default_goals_without() -> None:
+    from services.launcher.system import task_planner_flags
+
+    def planner(goal: str) -> PlannerSettings:
+        flags = task_planner_flags("box_pushing", goal)
+        return PlannerSettings(http_port=0, **{flags[i].lstrip("-").replace("-", "_"): flags[i + 1]
+                                               for i in range(0, len(flags), 2)})
+
+    far, default = planner("far"), planner("default")
+    assert far.cost.contact_lane and far.cost.push_through and far.cost.contact_progress > 0
+    assert not default.cost.contact_lane and not default.cost.push_through and default.cost.contact_progress == 0
+    assert far.mppi.samples == default.mppi.samples  # the same sample budget
