@@ -16,7 +16,8 @@ Each path: along the line from the pile's centroid to the disc's centre (and tur
 it, and a bent rope's middle trails its grippers, so the grippers' own position says little about
 where the pile will stop), each gripper first moves inwards along the rope's axis until the two are
 ``spread`` times the rope's length apart (``SPREADS``: as now, and two bends), using up to
-``INWARD_SHARE`` of each step's length on that, the rest (then all) forwards. The rope's length
+``INWARD_SHARE`` of each step's per-axis bound on that, the rest (then all) forwards, as fast as the
+samples' per-axis bound allows. The rope's length
 is measured once, on the reference cloud (its particles' widest extent in the table plane).
 
 Shape legend: H horizon, E paths (``len(SPREADS) * 3``), A = 3 K actions (K = 2 arms).
@@ -81,13 +82,16 @@ class Sweeping:
         apart = float(axis.norm())
         axis = axis / max(apart, 1e-9)  # from arm 1 to arm 0
         to_close = 0.0 if spread is None else max(0.0, 0.5 * (apart - spread * self.length))  # per gripper
+        # the samples are bounded per axis (max_step in x and in y), so the paths are too, and use all of it:
+        # a path slower than the samples loses to them. Per axis c: |forward_c| ahead + |axis_c| inward <= max_step.
+        f_abs, a_abs = forward.abs(), axis.abs()
         out = torch.zeros(horizon, 6)
         for h in range(horizon):
-            inward = min(to_close, INWARD_SHARE * max_step)
+            inward = min(to_close, INWARD_SHARE * max_step / float(a_abs.max().clamp(min=1e-9)))
             to_close -= inward
-            ahead = math.sqrt(max(max_step ** 2 - inward ** 2, 0.0))
+            room = max_step - a_abs * inward
+            ahead = float(min(room[c] / f_abs[c] for c in range(2) if float(f_abs[c]) > 1e-9))
             step = forward * ahead
             out[h, 0:2] = step - axis * inward
             out[h, 3:5] = step + axis * inward
-        # as long as the samples' bound (max_step per axis) allows: a path slower than the samples loses to them
-        return out * (max_step / out.abs().amax(dim=1, keepdim=True).clamp(min=1e-9))
+        return out

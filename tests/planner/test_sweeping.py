@@ -45,6 +45,8 @@ def test_each_path_bends_the_rope_to_its_spread_while_it_carries_it_to_the_disc(
     paths = Sweeping(torch.tensor([0.0, 0.3]), LENGTH).proposals(state, pile(state), horizon, max_step)
     assert paths.shape == (3 * len(SPREADS), horizon, 6)
     assert float(paths.abs().max()) <= max_step + 1e-7 and torch.all(paths[..., [2, 5]] == 0)
+    # as fast as the samples allow: every step reaches the per-axis bound on one axis of one gripper
+    assert torch.allclose(paths.abs().amax(-1), torch.tensor(max_step))
     start = state.ee_points[:, :2]
     for i, spread in enumerate(SPREADS):
         for j, turn in enumerate((-TURN_DEG, 0.0, TURN_DEG)):
