@@ -95,6 +95,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--match-weight", type=float,
                    help="add this weight x each particle's distance to its own target (simulator truth only; "
                    "not the paper's loss; default 0)")
+    p.add_argument("--favour-motion", type=float, metavar="SHARE",
+                   help="draw this share of each batch from the windows in which every material moves (the "
+                   "grains a rope pushes, a box a rope drags); default 0: uniform, as the paper")
     p.add_argument("--init", metavar="CHECKPOINT",
                    help="start from this checkpoint's weights (fine-tuning: same architecture and materials; "
                    "fresh optimizer and schedule)")
@@ -114,7 +117,8 @@ def build_config(args: argparse.Namespace):
              "k": args.k, "lr": args.lr, "alpha": args.alpha, "temperature": args.temperature, "smooth": args.smooth,
              "seed": args.seed,
              "device": args.device, "threads": args.threads, "max_minutes": args.max_minutes,
-             "loss_groups": args.loss_groups, "match_weight": args.match_weight, "init": args.init}
+             "loss_groups": args.loss_groups, "match_weight": args.match_weight, "init": args.init,
+             "favour_motion": args.favour_motion}
     kw.update({k: v for k, v in flags.items() if v is not None})
     for flag, field in ((args.d_model, "d_model"), (args.n_heads, "n_heads"), (args.rigid_points, "rigid_points")):
         if flag is not None:

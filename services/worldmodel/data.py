@@ -24,6 +24,7 @@ import numpy as np
 import torch
 
 from services.sim import dataset as ds
+from services.sim.stats import MOVE_THRESHOLD_M
 from services.worldmodel import rigid
 
 log = logging.getLogger(__name__)
@@ -97,6 +98,8 @@ class EpisodeWindows:
         # Window starts: every t with t + k < T of its episode.
         starts = [(i, t) for i, T in enumerate(self.frames) for t in range(int(T) - k)]
         self.starts = torch.tensor(starts, dtype=torch.long, device=self.device)  # (W, 2)
+        self.favoured: torch.Tensor | None = None  # (F,) window numbers ``sample`` draws a share from
+        self.favour_share = 0.0
         log.info("%d episodes, %d windows (k=%d, source=%s, N<=%d, M<=%d)", self.n_episodes, len(starts), k,
                  source, self.points.shape[2], self.tool.shape[2])
 
@@ -187,6 +190,35 @@ class EpisodeWindows:
     def __len__(self) -> int:
         return int(self.starts.shape[0])
 
+    def all_materials_move(self, threshold: float = MOVE_THRESHOLD_M) -> torch.Tensor:
+        """(W,) bool: the windows in which every material's centroid moves more than ``threshold`` (m)
+        from the window's first frame to its last: in a multi-material task, the windows where the tool
+        moves the material it does not hold too (rope_sweeping: the rope and the grains), as `pf data stats`
+        and `pf eval`'s interaction metrics count them (``services.sim.stats``). Needs ``source="truth"``
+        (a perceived cloud's centroid jitters with what the camera sees)."""
+        if self.source != "truth":
+            raise ValueError("all_materials_move needs source='truth'")
+        e, t = self.starts.unbind(1)  # (W,)
+        moving = torch.ones(len(self), dtype=torch.bool, device=self.device)
+        for code in self.materials:
+            mask = (self.valid & (self.material == code)[:, None, :]).float()  # (E, T, N)
+            count = mask.sum(-1).clamp(min=1.0)  # (E, T)
+            centroid = (self.points * mask[..., None]).sum(2) / count[..., None]  # (E, T, 3)
+            shift = (centroid[e, t + self.k] - centroid[e, t]).norm(dim=-1)  # (W,)
+            present = mask[e, t].sum(-1) > 0
+            moving &= ~present | (shift > threshold)
+        return moving
+
+    def favour(self, windows: torch.Tensor, share: float) -> None:
+        """Draw ``share`` of every ``sample`` batch from the windows flagged in ``windows`` (W,) bool,
+        the rest from all windows as before (``share`` 0: uniform, the paper's sampling)."""
+        if not 0.0 <= share <= 1.0:
+            raise ValueError(f"favour share must be in [0, 1], got {share}")
+        chosen = torch.nonzero(windows.to(self.device)).flatten()
+        if share > 0 and chosen.numel() == 0:
+            raise ValueError("no window to favour: none of the flagged windows exists")
+        self.favoured, self.favour_share = (chosen, float(share)) if share > 0 else (None, 0.0)
+
     def batch(self, index: torch.Tensor) -> Window:
         """Windows number ``index`` (B,) (long, any device) as one padded batch."""
         e, t = self.starts[index.to(self.device)].unbind(1)  # (B,), (B,)
@@ -207,11 +239,17 @@ class EpisodeWindows:
             shard: ``(rank, world_size)``: the rank-th of ``world_size`` contiguous equal slices of
                 the global batch (the default is all of it). The processes draw the same indices
                 and keep disjoint slices, so together they train on the batch one process would.
+
+        With ``favour`` set, the batch's first ``share`` of windows come from the favoured ones.
         """
         rank, world = shard
         if batch_size % world or not 0 <= rank < world:
             raise ValueError(f"shard {shard} does not split a batch of {batch_size}")
         idx = torch.randint(len(self), (batch_size,), generator=generator)  # (B,)
+        if self.favoured is not None:
+            n = round(self.favour_share * batch_size)
+            pick = torch.randint(self.favoured.numel(), (n,), generator=generator)
+            idx[:n] = self.favoured.cpu()[pick]
         per = batch_size // world
         return self.batch(idx[rank * per:(rank + 1) * per])
 

@@ -80,6 +80,9 @@ class TrainConfig:
             against its own target; needs ``source="truth"``); 0 = the paper's loss alone.
         init: a checkpoint whose weights and normalisation a new run starts from (fine-tuning:
             same architecture and materials; optimizer and schedule start fresh); None = random init.
+        favour_motion: share of each batch drawn from the train windows in which every material
+            moves (``EpisodeWindows.all_materials_move``: in rope_sweeping the grains the rope pushes,
+            in 33 % of its windows); 0 = uniform over all windows, as the paper. Needs ``source="truth"``.
     """
 
     kind: str = "particleformer"
@@ -105,6 +108,7 @@ class TrainConfig:
     loss_groups: str = "cloud"
     match_weight: float = 0.0
     init: str | None = None
+    favour_motion: float = 0.0
 
     def __post_init__(self) -> None:
         model_kind(self.kind)
@@ -122,6 +126,10 @@ class TrainConfig:
         for name in ("temperature", "lr"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
+        if not 0.0 <= self.favour_motion <= 1.0:
+            raise ValueError(f"favour_motion must be in [0, 1], got {self.favour_motion}")
+        if self.favour_motion and self.source != "truth":
+            raise ValueError("favour_motion needs source='truth' (a perceived centroid moves with what the camera sees)")
         if self.match_weight and self.source != "truth":
             raise ValueError("match_weight needs source='truth' (perceived clouds have no correspondence)")
         for name in ("smooth", "weight_decay", "warmup_steps", "grad_clip", "threads", "max_minutes", "match_weight"):
@@ -413,6 +421,12 @@ def _train(data_dir: Path, out_dir: Path, cfg: TrainConfig, task: str | None, re
     else:
         net_cfg = arch.config_cls(**{**cfg.net, "materials": tuple(materials), "action_dim": train_w.action_dim})
         net = arch.net_cls(net_cfg).to(device)
+    if cfg.favour_motion:
+        moving = train_w.all_materials_move()
+        train_w.favour(moving, cfg.favour_motion)
+        if main:
+            log.info("favour_motion=%.2f: %d of %d train windows move every material (%.1f %%)", cfg.favour_motion,
+                     int(moving.sum()), len(train_w), 100.0 * float(moving.float().mean()))
     rigid_points = getattr(net.cfg, "rigid_points", 0)
     if rigid_points:
         # Train on the reduced scenes; validation stays whole (rollouts move each full body by the

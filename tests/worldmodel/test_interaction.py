@@ -229,3 +229,61 @@ def test_the_interaction_section_can_come_from_held_out_runs_and_names_their_dat
     assert head == before  # the metric tables are the merged runs', byte for byte
     assert "rope_maneuver: rigid" in section and "| _moving windows_ | 7 of 20 |" in section
     assert "held-out evaluation sets that no model trained on (rope_maneuver: `data/heldout-rope_maneuver`)" in section
+
+
+def test_the_windows_where_every_material_moves_match_a_direct_computation(data):
+    w = load_split(data, "train", K)
+    got = w.all_materials_move()
+    want = []
+    for p in ds.episode_paths(data, "train"):
+        ep = ds.read_episode(p, render=False)
+        c = {code: ep.points[:, ep.material == code].astype(np.float64).mean(1) for code in (ds.ROPE, ds.GRANULAR)}
+        want += [all(np.linalg.norm(c[m][t + K] - c[m][t]) > MOVE_THRESHOLD_M for m in c)
+                 for t in window_starts(ep.n_frames, K)]
+    assert got.tolist() == want
+    # the grains move in the first windows of each episode only: some windows are flagged, not all
+    assert 0 < int(got.sum()) < len(w)
+
+
+def test_favoured_sampling_draws_its_share_from_the_moving_windows(data):
+    w = load_split(data, "train", K)
+    moving = w.all_materials_move()
+    share_of = lambda: float(moving[_drawn(w)].float().mean())  # noqa: E731
+    uniform = share_of()
+    w.favour(moving, 0.75)
+    assert share_of() >= 0.75 > uniform + 0.2
+    w.favour(moving, 1.0)
+    assert share_of() == 1.0
+    w.favour(moving, 0.0)
+    assert share_of() == pytest.approx(uniform)
+    with pytest.raises(ValueError, match="share"):
+        w.favour(moving, 1.5)
+    with pytest.raises(ValueError, match="no window"):
+        w.favour(torch.zeros_like(moving), 0.5)
+
+
+def _drawn(w) -> torch.Tensor:
+    """The window numbers of 64 sampled batches of 32 (seed 0), found from the batches' first frames."""
+    gen = torch.Generator().manual_seed(0)
+    firsts = w.points[w.starts[:, 0], w.starts[:, 1]]  # (W, N, 3)
+    found = []
+    for _ in range(64):
+        batch = w.sample(32, gen)
+        match = (batch.obj_x[:, None] == firsts[None]).flatten(2).all(-1)  # (B, W)
+        found.append(match.float().argmax(1))
+    return torch.cat(found)
+
+
+def test_training_with_favoured_windows_runs_records_it_and_refuses_perceived_clouds(data, tmp_path):
+    from services.worldmodel.checkpoint import read_checkpoint
+    from services.worldmodel.train import TrainConfig, train
+
+    torch.set_num_threads(1)
+    cfg = TrainConfig(k=K, epochs=1, steps_per_epoch=3, batch_size=8, warmup_steps=0, val_windows=8,
+                      net={"d_model": 16, "n_heads": 2, "n_layers": 1}, favour_motion=0.5)
+    result = train(data, tmp_path / "favoured", cfg, progress=False)
+    assert read_checkpoint(result.model_path)["train_config"]["favour_motion"] == 0.5
+    with pytest.raises(ValueError, match="favour_motion"):
+        TrainConfig(favour_motion=0.5, source="perceived")
+    with pytest.raises(ValueError, match="favour_motion"):
+        TrainConfig(favour_motion=-0.1)
