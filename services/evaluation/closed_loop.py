@@ -399,11 +399,12 @@ def run_area_episode(settings: PlannerSettings, dynamics_for: Callable[[Simulato
     """The paper's sweeping test (``services.sim.area``): from rope_sweeping's ``--layout test`` world
     ``seed``, sweep the grains into the drawn disc, planning on the grains' cloud towards the disc's
     even fill. Success: at least ``AREA_SHARE`` of the grains inside (the episode ends there, after
-    ``max_steps`` commands, or when the planner stops itself)."""
+    ``max_steps`` commands, or when the planner stops itself, which it does at ``observe``'s share margin
+    more than that by its own count)."""
     t0 = time.perf_counter()
-    goal_msg, area = area_goal(seed, planner_tolerance)
     sim = Simulator("rope_sweeping", seed, layout=AREA_LAYOUT)
     link = SimLink(sim, settle_periods, observe)
+    goal_msg, area = area_goal(seed, planner_tolerance, link.observe.share_margin)
     goal_pts = torch.from_numpy(goal_msg.points)
 
     def figures() -> tuple[float, float, float]:

@@ -39,7 +39,7 @@ from services.perception.calibration import StereoCalibration
 from services.perception.config import PerceptionConfig, load_config
 from services.perception.pipeline import Pipeline, PerceptionResult
 from services.perception.tools import place
-from services.sim.goals import PERCEIVED_MARGIN_DEG, PERCEIVED_MARGIN_M
+from services.sim.goals import PERCEIVED_MARGIN_DEG, PERCEIVED_MARGIN_M, PERCEIVED_MARGIN_SHARE
 
 if TYPE_CHECKING:
     from services.sim.simulator import Simulator
@@ -53,6 +53,9 @@ class Observer(Protocol):
     #: how much tighter than the verdict (m, degrees) the planner is asked to be on a box pose read from
     #: this observer's clouds (a planner that stops at the verdict's edge by its own estimate misses it)
     margin: tuple[float, float]
+    #: how much more of the grains than the verdict's share an area goal asks of the planner on this
+    #: observer's clouds
+    share_margin: float
 
     def __call__(self, sim: Simulator) -> ParticleSnapshot: ...
 
@@ -66,6 +69,7 @@ class TruthView:
     """The simulator's ground-truth snapshot (``Simulator.snapshot``)."""
 
     margin = (0.0, 0.0)
+    share_margin = 0.0
 
     def __call__(self, sim: Simulator) -> ParticleSnapshot:
         return sim.snapshot(SCENE)
@@ -84,6 +88,7 @@ class PerceivedView:
     """
 
     margin = (PERCEIVED_MARGIN_M, PERCEIVED_MARGIN_DEG)
+    share_margin = PERCEIVED_MARGIN_SHARE
 
     def __init__(self, task: str, width: int = 640, height: int = 360, config: PerceptionConfig | None = None):
         from services.sim.render import BASELINE, StereoRenderer, camera_pose  # mujoco's GL: at construction

@@ -31,7 +31,8 @@ from services.common.tasks import TASKS as TASK_SPECS
 from services.common.tasks import get_task_spec
 from services.launcher.system import SystemOptions
 from services.launcher.up import api_headers, install_stop_signals, running_system
-from services.sim.goals import FAR_GRAIN_GOALS, PERCEIVED_MARGIN_DEG, PERCEIVED_MARGIN_M, box_goal, grain_errors
+from services.sim.goals import (FAR_GRAIN_GOALS, PERCEIVED_MARGIN_DEG, PERCEIVED_MARGIN_M, PERCEIVED_MARGIN_SHARE,
+                                box_goal, grain_errors)
 
 log = logging.getLogger(__name__)
 
@@ -49,6 +50,8 @@ class DemoOptions:
     #: ``services.sim.goals.PERCEIVED_MARGIN_M``, as the closed-loop benchmark asks on perception)
     perception_margin: float = PERCEIVED_MARGIN_M
     perception_margin_deg: float = PERCEIVED_MARGIN_DEG
+    #: how much more of the grains than the verdict's share an area goal asks of a planner on perception
+    perception_margin_share: float = PERCEIVED_MARGIN_SHARE
 
 
 @dataclasses.dataclass
@@ -148,7 +151,8 @@ def area_demo_goal(opts: DemoOptions, first: ParticleSnapshot) -> DemoGoal:
     planner gets the disc as an area goal; judged on the share of grains inside."""
     from services.sim.area import AREA_SHARE, area_goal
 
-    goal, area = area_goal(opts.system.seed, SWEEP_PLANNER_TOLERANCE)
+    margin = 0.0 if opts.system.truth_particles else opts.perception_margin_share
+    goal, area = area_goal(opts.system.seed, SWEEP_PLANNER_TOLERANCE, margin)
 
     def errors(snap: ParticleSnapshot) -> dict:
         grains = np.array(snap.points[snap.material == GRANULAR])

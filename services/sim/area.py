@@ -95,8 +95,9 @@ def draw_area(sim: Simulator, rng: np.random.Generator) -> Area:
     return Area(centre + AREA_OFFSET * np.array([math.cos(angle), math.sin(angle)]), AREA_RADIUS)
 
 
-def area_goal(seed: int, tolerance: float) -> tuple[Goal, Area]:
-    """The area goal of rope_sweeping world ``seed`` on the test layout.
+def area_goal(seed: int, tolerance: float, share_margin: float = 0.0) -> tuple[Goal, Area]:
+    """The area goal of rope_sweeping world ``seed`` on the test layout; the planner is asked for
+    ``share_margin`` more of the grains inside than ``AREA_SHARE`` (a perceived cloud's count is noisy).
 
     Returns:
         (the Goal as the planner gets it: the disc filled with as many points as grains; the Area the
@@ -115,7 +116,8 @@ def area_goal(seed: int, tolerance: float) -> tuple[Goal, Area]:
         if start < AREA_MAX_START_SHARE and area.within(COMMAND_LO, COMMAND_HI):
             z = float(grains[:, 2].mean())
             name = f"{area.label()}, {start * 100:.0f} % inside at the start"
-            return Goal(area=np.array([*area.centre, area.radius, AREA_SHARE]), points=area.fill(len(grains), z),
+            share = min(AREA_SHARE + share_margin, 1.0)
+            return Goal(area=np.array([*area.centre, area.radius, share]), points=area.fill(len(grains), z),
                         name=name, tolerance=tolerance), area
     raise RuntimeError(f"rope_sweeping seed {seed}: no area of {AREA_DRAWS} draws lies within the grippers' "
                        f"reach with less than {AREA_MAX_START_SHARE * 100:.0f} % of the grains inside")

@@ -82,6 +82,7 @@ def test_area_goal_is_the_benchmark_area_and_is_judged_on_the_share_inside(tmp_p
     from services.launcher.demo import area_demo_goal, demo_goal_maker
     from services.sim.area import AREA_SHARE, area_goal
     from services.sim.dataset import GRANULAR
+    from services.sim.goals import PERCEIVED_MARGIN_SHARE
     from services.sim.simulator import Simulator
 
     assert demo_goal_maker("rope_sweeping", "area") is area_demo_goal
@@ -92,8 +93,12 @@ def test_area_goal_is_the_benchmark_area_and_is_judged_on_the_share_inside(tmp_p
     world = Simulator("rope_sweeping", 100, layout="test").world
     first = _snapshot(world)
     goal = area_demo_goal(DemoOptions(system=SystemOptions(task="rope_sweeping", seed=100), goal="area"), first)
-    bench, area = area_goal(100, 0.005)
-    assert goal.body["area"] == bench.area.tolist() == [*area.centre, area.radius, AREA_SHARE]  # the bench's area goal
+    bench, area = area_goal(100, 0.005, PERCEIVED_MARGIN_SHARE)
+    # the bench's area goal; on perception the planner is asked for more of the grains than the verdict's share
+    assert goal.body["area"] == bench.area.tolist() == [*area.centre, area.radius, AREA_SHARE + PERCEIVED_MARGIN_SHARE]
+    truth = area_demo_goal(DemoOptions(system=SystemOptions(task="rope_sweeping", seed=100, truth_particles=True),
+                                       goal="area"), first)
+    assert truth.body["area"] == [*area.centre, area.radius, AREA_SHARE]
     e = goal.errors(first)
     assert e["inside"] == pytest.approx(area.share_inside(world.particles()[world.material == GRANULAR]))
     assert not goal.reached(e)

@@ -47,6 +47,11 @@ def test_the_area_lies_beyond_the_pile_away_from_the_rope(seed):
     again, same = area_goal(seed, 0.005)
     np.testing.assert_array_equal(again.points, goal.points)
     np.testing.assert_array_equal(same.centre, area.centre)
+    # a share margin asks the planner for more of the grains in the same disc; the judge's area is unchanged
+    wider, judged = area_goal(seed, 0.005, 0.1)
+    assert wider.area.tolist() == [*goal.area[:3], pytest.approx(goal.area[3] + 0.1)]
+    np.testing.assert_array_equal(judged.centre, area.centre)
+    assert area_goal(seed, 0.005, 0.5)[0].area[3] == 1.0
 
 
 def test_a_straight_sweep_of_the_rope_brings_grains_into_the_area():
