@@ -46,10 +46,11 @@ DRAWN_GOALS = {
 PERCEIVED_MARGIN_M = 0.007
 PERCEIVED_MARGIN_DEG = 2.0
 #: how much more of the grains than the verdict's share the planner is asked to bring inside an area goal's disc
-#: when it sees them through perception: along scripted sweeps of the test layout the perceived share inside
-#: was up to 9 points off the truth's (0.78 perceived at 0.69 true); a planner that stopped at 80 % by its own
-#: count stopped at 71 % by the truth's
-PERCEIVED_MARGIN_SHARE = 0.10
+#: when it sees them through perception: along scripted sweeps of the test layout the perceived share inside was
+#: up to 9 points off the truth's, and in the closed loop the planner stopped at 92 % inside by perception's count
+#: with 74 % by the truth's (seed 100: grains the rope hides are missing from the cloud, which keeps its 100 points
+#: on the grains in view); 20 points asks it for every grain it sees, so it sweeps on until the verdict holds
+PERCEIVED_MARGIN_SHARE = 0.20
 
 
 def draw_goal(name: str, seed: int, push_heading: float = 0.0) -> tuple[str, tuple[float, float, float]]:
