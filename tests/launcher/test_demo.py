@@ -239,3 +239,26 @@ def test_a_tasks_planner_flags_replace_the_budgets_and_keep_the_rest():
     assert pairs["--horizon"] == "5" and pairs["--rollout-timeout"] == "10.0"
     planner = service_commands(SystemOptions(task="rope_sweeping"))["planner"]
     assert planner.count("--samples") == 1 and planner[planner.index("--samples") + 1] == "64"
+
+
+@pytest.mark.parametrize("goal, far", [("far", True), ("random", False)])
+def test_far_box_goals_start_the_planner_with_the_far_goal_flags(tmp_path, monkeypatch, goal, far):
+    from services.launcher import demo
+    from services.launcher.system import service_commands
+    from services.planner.settings import PlannerSettings
+
+    class Started(Exception):
+        pass
+
+    def running_system(opts, *args, **kwargs):
+        raise Started(opts)
+
+    monkeypatch.setattr(demo, "running_system", running_system)
+    monkeypatch.setattr(demo, "install_stop_signals", lambda: None)
+    with pytest.raises(Started) as started:
+        demo.run_demo(DemoOptions(system=SystemOptions(), goal=goal, out=tmp_path, max_steps=60, budget_s=500.0))
+    flags = service_commands(started.value.args[0])["planner"]
+    named = {flags[i].lstrip("-").replace("-", "_"): flags[i + 1] for i in range(len(flags) - 1)
+             if flags[i] in ("--contact-lane", "--push-through", "--contact-progress")}
+    cost = PlannerSettings(http_port=0, **named).cost
+    assert (cost.contact_lane, cost.push_through, cost.contact_progress > 0) == (far, far, far)
