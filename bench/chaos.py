@@ -1,7 +1,7 @@
 """Chaos benchmark: the closed loop under `pf up` while services are killed with SIGKILL.
 
     python bench/chaos.py [--kills 30] [--attacks 0] [--flood 300] [--seed 0] [--truth-particles]
-                          [--gap 3 8] [--recover-timeout 90] [--first-plan-timeout 120]
+                          [--gap 3 8] [--recover-timeout 90] [--first-plan-timeout 120] [--max-seconds 0]
 
 Runs the whole system (`running_system`, the processes `pf up` runs, its model included, logged in
 and behind the access control), gives the planner box goals one after the other, waits for its first
@@ -346,6 +346,8 @@ def main() -> int:
     ap.add_argument("--gap", type=float, nargs=2, default=(3.0, 8.0), metavar=("LO", "HI"),
                     help="seconds between a recovery and the next kill, uniform (default 3 8)")
     ap.add_argument("--recover-timeout", type=float, default=90.0, help="seconds a recovery may take (default 90)")
+    ap.add_argument("--max-seconds", type=float, default=0.0,
+                    help="start no event after this many seconds of events; the summary covers those done (0: no limit)")
     ap.add_argument("--first-plan-timeout", type=float, default=120.0,
                     help="seconds the planner may take to publish its first plan before any kill or attack (default 120)")
     ap.add_argument("--slack", type=float, default=0.3,
@@ -424,7 +426,11 @@ def main() -> int:
         latency = planner.status().get("step_latency_s")
         print(f"first plan seen; planning step {latency if latency is None else f'{latency:.2f} s'} "
               f"(load average {os.getloadavg()[0]:.1f})", flush=True)
+        t_events = time.monotonic()
         for i, event in enumerate(events):
+            if args.max_seconds and time.monotonic() - t_events > args.max_seconds:
+                print(f"chaos: --max-seconds {args.max_seconds:g} reached: {i} of {len(events)} events done", flush=True)
+                break
             t_gap = time.monotonic() + rng.uniform(*args.gap)
             while time.monotonic() < t_gap:
                 if planner.state() in ("reached", "failed", "idle", "stopped"):
@@ -506,8 +512,9 @@ def main() -> int:
         restarts = sup.restarts()
     ok = [r for r in rows if r["recovered"] is not None]
     print()
-    print(f"chaos: {args.kills} kills and {args.attacks} rounds of issue 40's attacks over {len({r['name'] for r in rows})} "
-          "services, box_pushing, "
+    kills_done = sum(r["name"] not in ATTACKS for r in rows)
+    print(f"chaos: {kills_done} kills (of {args.kills}) and {len(rows) - kills_done} attacks (of {args.attacks} rounds of "
+          f"{len(ATTACKS)}) over {len({r['name'] for r in rows})} services and attacks, box_pushing, "
           f"{'truth particles' if args.truth_particles else 'perception on'}, seed {args.seed}")
     print("| service (or attack) | kills (or rounds) | recovered (survived) | recovery s (median) | recovery s (max) |")
     print("|---|---|---|---|---|")
