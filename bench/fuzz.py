@@ -12,7 +12,9 @@ nested shapes; bad, foreign or non-string dtypes; short, long, NaN / inf / huge 
 arrays). One to three mutations are chained per input.
 
 Outcomes: `ok` (decoded), `WireError`, any other exception (by type name) and `hang` (one decode
-over 1 s; a decode still running after 10 s is interrupted). Prints a table per message type, a
+over 1 s of CPU; a decode still running after 10 s of CPU is interrupted). CPU time, not wall time:
+on a shared machine, and at a low priority, a 10 ms decode can wait seconds for a core, which is the
+scheduler's doing, not the decoder's (the slowest column is CPU time too). Prints a table per message type, a
 total line, the first example of every other outcome, the time and the peak RSS. Exits 1 when any
 outcome other than ok / WireError happened.
 
@@ -43,8 +45,8 @@ from services.common import messages as m  # noqa: E402
 from services.common import samples  # noqa: E402
 from services.common.codec import WireError  # noqa: E402
 
-HANG_S = 1.0  # a decode slower than this counts as a hang
-INTERRUPT_S = 10  # a decode still running after this is interrupted (and counts as a hang)
+HANG_S = 1.0  # a decode taking more CPU seconds than this counts as a hang
+INTERRUPT_S = 10  # a decode still running after this many CPU seconds is interrupted (and counts as a hang)
 OVERSIZE_CAP = 16 << 20  # oversized payloads straddle min(MAX_BYTES, this): keeps memory modest
 FIXED = ("ok", "WireError", "hang")
 
@@ -52,7 +54,7 @@ Tree = Any  # an unpacked msgpack value: dict, list, str, bytes, int, float, boo
 
 
 class _Interrupted(BaseException):
-    """Raised by SIGALRM inside a decode that runs past `INTERRUPT_S` (not an `Exception`)."""
+    """Raised by SIGPROF inside a decode that runs past `INTERRUPT_S` of CPU (not an `Exception`)."""
 
 
 # --- the payload under construction ---------------------------------------------------------
@@ -435,9 +437,9 @@ def build_case(rng: random.Random, payload: bytes, tree: Tree, limit: int,
 
 
 def decode_once(cls: type[m.Message], payload: bytes) -> tuple[str, float, str]:
-    """(outcome, seconds, detail) of one decode."""
-    signal.alarm(INTERRUPT_S)
-    t0 = time.perf_counter()
+    """(outcome, CPU seconds, detail) of one decode."""
+    signal.setitimer(signal.ITIMER_PROF, INTERRUPT_S)  # the process's CPU time: the decoder is its only thread
+    t0 = time.thread_time()
     try:
         cls.decode(payload)
         outcome, detail = "ok", ""
@@ -448,10 +450,10 @@ def decode_once(cls: type[m.Message], payload: bytes) -> tuple[str, float, str]:
     except Exception as exc:  # what the fuzzer is looking for
         outcome, detail = type(exc).__name__, str(exc)[:200]
     finally:
-        signal.alarm(0)
-    dt = time.perf_counter() - t0
+        signal.setitimer(signal.ITIMER_PROF, 0)
+    dt = time.thread_time() - t0
     if dt > HANG_S and outcome != "hang":
-        outcome, detail = "hang", f"{dt:.2f} s ({outcome})"
+        outcome, detail = "hang", f"{dt:.2f} s of CPU ({outcome})"
     return outcome, dt, detail
 
 
@@ -469,7 +471,7 @@ def main() -> int:
     def on_alarm(signum, frame):
         raise _Interrupted
 
-    signal.signal(signal.SIGALRM, on_alarm)
+    signal.signal(signal.SIGPROF, on_alarm)
     rng = random.Random(args.seed)
     types = m.message_types()
     seeds = {type(x).NAME: x for x in samples.all_messages(seed=args.seed)}
