@@ -482,15 +482,21 @@ def main() -> int:
             os.kill(old, signal.SIGKILL)
             t_kill = time.monotonic()
             recovered = None
+            back, token, codes = False, False, ["unchecked"]
             while time.monotonic() - t_kill < args.recover_timeout:
                 pid = sup.pids().get(name)
-                if pid and pid != old:
+                back = bool(pid and pid != old)
+                if back:
                     token = names[name] == "router" or any(f"/alive/{names[name]}/" in t for t in bus.alive())
-                    if token and planner.ready():
+                    ready, codes = planner.readiness()
+                    if token and ready:
                         recovered = time.monotonic() - t_kill
                         break
                 time.sleep(0.2)
             lost = ""
+            if recovered is None:  # which of the three conditions failed
+                lost = ("process not restarted" if not back else "no liveliness token" if not token
+                        else f"/readyz: {', '.join(codes)}")
             if recovered is not None:
                 state = planner.state()
                 if name == "sim":
