@@ -556,7 +556,7 @@ def http_fuzz(n: int, seed: int) -> int:
     outcomes, by_route, slowest, examples = fuzz_http.run(n, seed)
     elapsed = time.perf_counter() - t0
     print(f"\nHTTP fuzz: {sum(outcomes.values())} requests to the planner API, seed {seed}, {elapsed:.1f} s, "
-          f"slowest {slowest * 1e3:.1f} ms")
+          f"slowest {slowest * 1e3:.1f} ms of CPU")
     kinds = sorted(set(outcomes), key=lambda k: (k not in fuzz_http.ACCEPTED, k))
     print(f"{'method route':<22} " + " ".join(f"{k:>8}" for k in kinds))
     for route in sorted(by_route):
