@@ -11,7 +11,8 @@ the command; before it, the cost MPPI gave standing still (sample 0), the previo
 each proposal of the pushing heuristics (``Pushing.proposals``), the best random sample, and the
 weight of the heaviest sample. ``--terms`` also prints each proposal's cost terms (task, shaping and
 penalties, before weighting) and where the model predicts the box at the end of the horizon: what
-tells a stall of the shaping from one of the model. Slow: ``--terms`` runs the dynamics once more on
+tells a stall of the shaping from one of the model. On perception each step also prints what the plan
+saw of the box (its centre's and its footprint yaw's error against the truth). Slow: ``--terms`` runs the dynamics once more on
 the proposals.
 """
 
@@ -19,10 +20,12 @@ from __future__ import annotations
 
 import argparse
 import logging
+import math
 import shlex
 import sys
 from pathlib import Path
 
+import numpy as np
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
@@ -31,6 +34,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import closed_loop as bench  # noqa: E402
 import services.evaluation.closed_loop as loop  # noqa: E402
 import services.planner.mppi as mppi  # noqa: E402
+from services.common.geometry import footprint_yaw, wrap_angle  # noqa: E402
+from services.common.messages import RIGID  # noqa: E402
 from services.evaluation.perceived import TruthView, make_observer  # noqa: E402
 
 
@@ -87,6 +92,30 @@ def traced_setup(setup):
     return traced
 
 
+class TracedView:
+    """The perceived view, printing what the plan about to be made sees of the box: its centre's error
+    against the truth and its footprint yaw's signed error (deg, modulo a half turn)."""
+
+    def __init__(self, observe) -> None:
+        self._observe = observe
+
+    def __getattr__(self, name: str):
+        return getattr(self._observe, name)
+
+    def __call__(self, sim):
+        snap = self._observe(sim)
+        w = sim.world
+        for obj in self._observe.last.objects:
+            if obj.present and obj.material == RIGID:
+                gt = torch.from_numpy(np.ascontiguousarray(w.particles()[w.object_id == obj.id], np.float32))
+                seen = torch.from_numpy(np.ascontiguousarray(obj.points, np.float32))
+                centre = float(torch.linalg.norm(seen[:, :2].mean(0) - gt[:, :2].mean(0)))
+                turn = float(wrap_angle(footprint_yaw(seen) - footprint_yaw(gt), math.pi))
+                print(f"    seen: {obj.name} centre {centre * 1000:.1f} mm off, yaw {math.degrees(turn):+.1f} deg",
+                      flush=True)
+        return snap
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--seeds", default="201", help="comma-separated goal seeds")
@@ -110,6 +139,8 @@ def main(argv: list[str] | None = None) -> int:
         raise SystemExit(f"{own.models}: {note}")
     settings = bench.planner_settings(shlex.split(args.planner_flags), own.models)
     observe = TruthView() if own.truth or own.models == "oracle" else make_observer("box_pushing", perceived=True)
+    if not isinstance(observe, TruthView):
+        observe = TracedView(observe)
     mppi.MPPI.command = traced_command(own.terms)
     loop._box_setup = traced_setup(loop._box_setup)
     print(f"`pf planner {args.planner_flags}`, at most {args.max_steps} steps", flush=True)
