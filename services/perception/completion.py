@@ -3,8 +3,8 @@
 A camera sees a box's top and one or two sides; the hidden faces would be missing from the
 particles, and which faces are visible changes as the box turns, which a world model would
 read as motion. `complete_box` fits the box (footprint by the minimum-area rectangle of the
-points seen from above, checked against stray points by `footprint_angle`, height from the top
-face, bottom on the support plane) and returns points on all six faces. `offset_from_camera` moves surface points to the centres of the
+points seen from above, height from the top face, bottom on the support plane) and returns
+points on all six faces. `offset_from_camera` moves surface points to the centres of the
 spheres / tubes they lie on (grains, rope), which is what the simulator's particles track.
 
 Legend: N points, K surface samples.
@@ -18,46 +18,6 @@ import cv2
 import numpy as np
 
 log = logging.getLogger(__name__)
-
-
-def _trimmed_area(centred: np.ndarray, angles: np.ndarray, trim: float) -> np.ndarray:
-    """(A,) area of the rectangle at each angle (rad) that holds the points between the ``trim`` and
-    ``100 - trim`` percentiles along both of its axes; ``centred``: (N, 2)."""
-    c, s = np.cos(angles), np.sin(angles)
-    u = centred[:, :1] * c + centred[:, 1:] * s  # (N, A) along the rectangle's first axis
-    v = centred[:, 1:] * c - centred[:, :1] * s  # (N, A) along its second
-    lo_u, hi_u = np.percentile(u, [trim, 100 - trim], axis=0)
-    lo_v, hi_v = np.percentile(v, [trim, 100 - trim], axis=0)
-    return (hi_u - lo_u) * (hi_v - lo_v)
-
-
-def footprint_angle(top_face: np.ndarray, trim: float = 1.0, agree_deg: float = 3.0) -> float:
-    """The footprint rectangle's angle (degrees) from the top face's points seen from above.
-
-    The minimum-area rectangle is the exact fit of a clean outline, but it is the rectangle of the
-    convex hull: a few stray stereo points a centimetre or two off the box (beside the pusher, at
-    an occluded edge) turn it by 5-15 deg (the far box goals saw +6.9, +9.0 and +13.9 deg on a box
-    standing still). The rectangle of least *trimmed* area (``trim`` percent of the points ignored
-    at each end of each axis; searched by the degree, then by the tenth) does not see a few stray
-    points, but its percentiles make it noisier on a clean outline. So the minimum-area angle is
-    kept where the two agree within ``agree_deg`` and the trimmed one taken where they do not.
-
-    Args:
-        top_face: (N, 2) points, N >= 3.
-        trim: percent ignored at each end of each axis by the trimmed fit.
-        agree_deg: how far apart the two fits may be before stray points are assumed.
-
-    Returns:
-        The angle in degrees, as ``cv2.minAreaRect`` gives it (a rectangle's axis; modulo 90).
-    """
-    _, _, hull_angle = cv2.minAreaRect(top_face.astype(np.float32))
-    centred = top_face - top_face.mean(0)
-    coarse = np.radians(np.arange(0.0, 90.0, 1.0))
-    best = coarse[np.argmin(_trimmed_area(centred, coarse, trim))]
-    fine = best + np.radians(np.arange(-1.0, 1.05, 0.1))
-    trimmed = float(np.degrees(fine[np.argmin(_trimmed_area(centred, fine, trim))]))
-    apart = (trimmed - hull_angle + 45.0) % 90.0 - 45.0
-    return float(hull_angle) if abs(apart) <= agree_deg else trimmed
 
 
 def complete_box(points: np.ndarray, support_z: float = 0.0, spacing: float = 0.003,
@@ -85,10 +45,10 @@ def complete_box(points: np.ndarray, support_z: float = 0.0, spacing: float = 0.
     top_face = points[points[:, 2] > top - band][:, :2].astype(np.float64)
     if height <= spacing or top_face.shape[0] < 3:
         return points.astype(np.float32)
-    # Orientation from the minimum-area rectangle checked against stray points; extents from
-    # trimmed percentiles along its axes, so a few points that stereo placed off the box do not
-    # stretch it.
-    a = np.radians(footprint_angle(top_face, trim))
+    # Orientation from the minimum-area rectangle; extents from trimmed percentiles along its
+    # axes, so a few points that stereo placed off the box do not stretch it.
+    _, _, angle = cv2.minAreaRect(top_face.astype(np.float32))
+    a = np.radians(angle)
     R = np.array([[np.cos(a), -np.sin(a)], [np.sin(a), np.cos(a)]])
     local2 = top_face @ R  # (N, 2) in the rectangle's axes
     lo, hi = np.percentile(local2, trim, axis=0), np.percentile(local2, 100 - trim, axis=0)

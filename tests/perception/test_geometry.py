@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import cv2
 import numpy as np
 import pytest
 
@@ -92,39 +91,6 @@ def test_complete_box_recovers_a_rotated_box_from_its_visible_faces():
     local = (full[:, :2] - [0.45, 0.05]) @ R  # back into the box frame
     assert np.abs(local).max(axis=0) == pytest.approx(half[:2], abs=0.004)
     assert (full[:, 2] < 0.001).sum() > 100  # the hidden bottom face is there
-
-
-def _top_face(yaw_deg: float, rng: np.random.Generator) -> np.ndarray:
-    """(400, 2) a 9 x 8 cm box's top face seen from above at ``yaw_deg``, 1 mm noise."""
-    yaw = np.radians(yaw_deg)
-    R = np.array([[np.cos(yaw), -np.sin(yaw)], [np.sin(yaw), np.cos(yaw)]])
-    pts = np.c_[rng.uniform(-0.045, 0.045, 400), rng.uniform(-0.04, 0.04, 400)] @ R.T + [0.33, -0.05]
-    return pts + rng.normal(0, 0.001, pts.shape)
-
-
-def test_footprint_angle_is_the_minimum_area_rectangle_on_a_clean_outline():
-    from services.perception.completion import footprint_angle
-
-    rng = np.random.default_rng(6)
-    for yaw in (3.0, 25.0, 40.0, 71.0):
-        face = _top_face(yaw, rng)
-        assert footprint_angle(face) == pytest.approx(cv2.minAreaRect(face.astype(np.float32))[2])
-        assert abs((footprint_angle(face) - yaw + 45) % 90 - 45) < 1.5
-
-
-def test_footprint_angle_is_not_turned_by_a_few_stray_points_off_the_box():
-    """Three stray points 1.5-2 cm off two sides (as stereo left them beside the pusher on the far
-    box goals) turn the minimum-area rectangle by about 13 deg; the footprint stays within 3."""
-    from services.perception.completion import footprint_angle
-
-    rng = np.random.default_rng(7)
-    yaw = np.radians(25.0)
-    R = np.array([[np.cos(yaw), -np.sin(yaw)], [np.sin(yaw), np.cos(yaw)]])
-    stray = np.array([[0.045, 0.058], [0.04, 0.06], [-0.062, 0.035]]) @ R.T + [0.33, -0.05]  # box frame
-    face = np.concatenate([_top_face(25.0, rng), stray])
-    hull = cv2.minAreaRect(face.astype(np.float32))[2]
-    assert abs((hull - 25.0 + 45) % 90 - 45) > 8.0  # what the rectangle of the hull makes of it
-    assert abs((footprint_angle(face) - 25.0 + 45) % 90 - 45) < 3.0
 
 
 def test_offset_from_camera_moves_along_the_ray():
