@@ -1,7 +1,8 @@
 """The `pf` command: one subcommand per service and per job.
 
-Each package owns a `cli.py` with `register(subparsers)` that adds its subcommands and sets
-`set_defaults(func=handler)`, where `handler(args) -> int` is the exit code. Registration must
+Each package owns a `cli.py` with `register(subparsers)` that adds its subcommands, each with
+`services.common.commands.add_command(sub, name, handler, help=..., description=...)`, where
+`handler(args) -> int` is the exit code (a service: `services.common.service.add_service_command`). Registration must
 stay light: import heavy modules (torch, mujoco, open3d) inside the handlers, not at import time,
 so `pf --help` is instant.
 """

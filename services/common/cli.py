@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 
 from services.common import keys
+from services.common.commands import add_command
 from services.common.discovery import readable_keys, run_client_tool
 from services.common.settings import ServiceSettings
 
@@ -14,17 +15,17 @@ def register(sub: argparse._SubParsersAction) -> None:
 
     bus = sub.add_parser("bus", help="Zenoh bus tools: check, echo, router, endpoint", description="Zenoh bus tools")
     bus_sub = bus.add_subparsers(dest="bus_command", metavar="COMMAND", required=True)
-    check = bus_sub.add_parser(
-        "check", help="round-trip every message type over real Zenoh sessions",
+    check = add_command(
+        bus_sub, "check", _bus_check, help="round-trip every message type over real Zenoh sessions",
         description="Round-trip every message type through pub/sub and query and print "
         "latencies; exit 0 if all arrive intact, else 1. By default two sessions on "
         "tcp/127.0.0.1 in this process; with --connect, against a running `pf bus echo`.")
     check.add_argument("--rounds", type=int, default=20, help="round trips per message type")
     check.add_argument("--connect", nargs="*", default=None, metavar="ENDPOINT",
                        help="endpoints of a running `pf bus echo` (e.g. tcp/127.0.0.1:7447)")
-    check.set_defaults(func=_bus_check)
-    echo = bus_sub.add_parser(
-        "echo", help="print the samples of KEY... (e.g. pf/particles/**); with no KEY, the echo side of `pf bus check`",
+    echo = add_command(
+        bus_sub, "echo", _bus_echo,
+        help="print the samples of KEY... (e.g. pf/particles/**); with no KEY, the echo side of `pf bus check`",
         description="With KEY...: print one line per sample of those key expressions (key, message type, stamp, "
         "fields; arrays as dtype[shape]), as `ros2 topic echo` does; beside a running `pf up` it finds the bus and "
         "logs in as viewer by itself. With no KEY: a minimal service that echoes every message type for "
@@ -36,21 +37,20 @@ def register(sub: argparse._SubParsersAction) -> None:
     echo.add_argument("--duration", type=float, default=0.0, metavar="S",
                       help="with KEY: stop after S seconds (default 0: at Ctrl-C)")
     build_parser("bus-echo", ServiceSettings, parser=echo)
-    echo.set_defaults(func=_bus_echo)
-    bench = sub.add_parser(
-        "bench", help="run a benchmark script of bench/ (bus, datagen, worldmodel, perception, planner, ...)",
+    bench = add_command(
+        sub, "bench", _bench,
+        help="run a benchmark script of bench/ (bus, datagen, worldmodel, perception, planner, ...)",
         description="Run bench/NAME.py with the remaining arguments; each prints a table of figures.")
     bench.add_argument("name", help="benchmark name (a file bench/NAME.py)")
     bench.add_argument("bench_args", nargs=argparse.REMAINDER, help="arguments for the benchmark")
-    bench.set_defaults(func=_bench)
-    router = bus_sub.add_parser(
-        "router", help="run a Zenoh router (the embedded stand-in for zenohd)",
+    router = add_command(
+        bus_sub, "router", _bus_router, help="run a Zenoh router (the embedded stand-in for zenohd)",
         description="A Zenoh session in router mode that services connect to; `pf up` starts "
         "one on loopback. In a deployment the official zenohd image plays this part.")
     build_parser("router", ServiceSettings, parser=router)
-    router.set_defaults(func=_bus_router, mode="router")
-    endpoint = bus_sub.add_parser(
-        "endpoint", help="print the bus endpoint of a running `pf up` (for scripts)",
+    router.set_defaults(mode="router")
+    endpoint = add_command(
+        bus_sub, "endpoint", _bus_endpoint, help="print the bus endpoint of a running `pf up` (for scripts)",
         description="Print the endpoint of the router of a running `pf up` (tcp/127.0.0.1:PORT), which it keeps "
         "in a file beside its credentials folder (.pf/endpoint) while it is up; exit 1 when none runs. A tool "
         "connects with --mode client --connect $(pf bus endpoint) --credentials .pf/credentials --identity viewer.")
@@ -58,9 +58,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                           help="the credentials folder of that `pf up` (default .pf/credentials)")
     endpoint.add_argument("--wait", type=float, default=0.0, metavar="SECONDS",
                           help="wait up to SECONDS for a `pf up` to be up (default 0: answer at once)")
-    endpoint.set_defaults(func=_bus_endpoint)
-    alive = bus_sub.add_parser(
-        "alive", help="exit 0 when a service's liveliness token is on the bus (a container's health check)",
+    alive = add_command(
+        bus_sub, "alive", _bus_alive,
+        help="exit 0 when a service's liveliness token is on the bus (a container's health check)",
         description="Look for the liveliness token pf/alive/<SERVICE>/<instance> on the bus for up to --wait seconds; "
         "exit 0 and print it when found, 1 when not. A service declares its token once it can do its job (the "
         "planner: its API serving), so this is what a health check asks. In a container, log in with the "
@@ -71,10 +71,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                        help="only a token of a process on this host (default instance <host>-<pid>): in a container, "
                        "the container's own service, not another replica's")
     build_parser("bus alive", ServiceSettings, parser=alive)
-    alive.set_defaults(func=_bus_alive)
     _register_recording(sub, build_parser)
-    cred = sub.add_parser(
-        "credentials", help="make the logins and access control of a secured bus",
+    cred = add_command(
+        sub, "credentials", _credentials, help="make the logins and access control of a secured bus",
         description="Write a credentials folder: one <identity>.secret per login (sim, perception, worldmodel, "
         "planner, bridge, operator, viewer), and router/ with the password dictionary, the deny-by-default "
         "access control and a zenohd configuration. Services take it with --credentials DIR (PF_CREDENTIALS) "
@@ -94,12 +93,11 @@ def register(sub: argparse._SubParsersAction) -> None:
     cred.add_argument("--router-name", action="append", default=[], metavar="NAME",
                       help="a host name or address clients on other hosts reach the router by, put in the router's "
                       "certificate (repeatable; zenoh, localhost and 127.0.0.1 always are)")
-    cred.set_defaults(func=_credentials)
 
 
 def _register_recording(sub: argparse._SubParsersAction, build_parser) -> None:
-    record = sub.add_parser(
-        "record", help="record bus traffic into an MCAP file (`pf record info FILE`: what a file holds)",
+    record = add_command(
+        sub, "record", _record, help="record bus traffic into an MCAP file (`pf record info FILE`: what a file holds)",
         description="Record every sample on --keys into an MCAP file: one channel per key, message encoding "
         "application/msgpack, schema pf.<Message>.v1, the payload bytes as they were, the bus receive time. "
         "Stops at SIGINT/SIGTERM or after --duration and prints messages and bytes per key; a killed "
@@ -120,23 +118,23 @@ def _register_recording(sub: argparse._SubParsersAction, build_parser) -> None:
                         help="only the raw msgpack channels: no foxglove.PointCloud / SceneUpdate / FrameTransform "
                         "protobuf channels beside them (docs/interop.md)")
     build_parser("record", ServiceSettings, parser=record)
-    record.set_defaults(func=_record)
     record_sub = record.add_subparsers(dest="record_command", metavar="COMMAND")
-    rinfo = record_sub.add_parser("info", help="channels, message counts, time span and bytes of a recording",
-                                  description="Print the channels of an MCAP recording with their schema, "
-                                  "message counts and bytes, and its time span (also of a truncated file).")
+    rinfo = add_command(
+        record_sub, "info", _record_info,
+        help="channels, message counts, time span and bytes of a recording",
+        description="Print the channels of an MCAP recording with their schema, "
+        "message counts and bytes, and its time span (also of a truncated file).")
     rinfo.add_argument("file", help="an MCAP file of `pf record`")
-    rinfo.set_defaults(func=_record_info)
-    export = record_sub.add_parser(
-        "export-foxglove", help="copy a recording, adding the Foxglove protobuf channels",
+    export = add_command(
+        record_sub, "export-foxglove", _record_export_foxglove,
+        help="copy a recording, adding the Foxglove protobuf channels",
         description="Write OUT: every raw channel of IN as it was, plus particles as foxglove.PointCloud, tool, "
         "plan and predicted cloud as foxglove.SceneUpdate and end-effector poses as foxglove.FrameTransform, in "
         "the base frame: OUT opens in 3-D in Foxglove and Rerun (docs/interop.md).")
     export.add_argument("input", metavar="IN", help="an MCAP file of `pf record`")
     export.add_argument("output", metavar="OUT", help="the MCAP file to write")
-    export.set_defaults(func=_record_export_foxglove)
-    replay = sub.add_parser(
-        "replay", help="put a `pf record` MCAP file back on the bus",
+    replay = add_command(
+        sub, "replay", _replay, help="put a `pf record` MCAP file back on the bus",
         description="Put every message of FILE back on its key with its original payload bytes and encoding, at "
         "the recorded timing scaled by --rate. On a secured bus, log in as the identity allowed to publish "
         "those keys: replaying pf/particles/* needs --identity perception.")
@@ -150,7 +148,6 @@ def _register_recording(sub: argparse._SubParsersAction, build_parser) -> None:
     replay.add_argument("--wait", type=float, default=2.0, metavar="S",
                         help="wait up to S seconds for subscribers of every key before the first put (default 2)")
     build_parser("replay", ServiceSettings, parser=replay)
-    replay.set_defaults(func=_replay)
 
 
 def _record(args: argparse.Namespace) -> int:

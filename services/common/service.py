@@ -42,6 +42,7 @@ from typing import Any, ClassVar
 
 from services.common import keys
 from services.common.bus import Bus
+from services.common.commands import add_command
 from services.common.logs import FaultCounter
 from services.common.messages import Stats
 
@@ -228,9 +229,6 @@ def add_service_command(sub: argparse._SubParsersAction, name: str, settings: st
     from services.common.runner import build_parser
 
     settings_cls = _resolve(settings)
-    parser = sub.add_parser(name, help=help, description=description)
-    build_parser(name, settings_cls, parser=parser)
-
     def run(args: argparse.Namespace) -> int:
         from services.common.runner import run_service
 
@@ -238,7 +236,8 @@ def add_service_command(sub: argparse._SubParsersAction, name: str, settings: st
             prepare()
         return run_service(service or name, settings_cls, _resolve(entry), args=args, announce=announce)
 
-    parser.set_defaults(func=run)
+    parser = add_command(sub, name, run, help=help, description=description)
+    build_parser(name, settings_cls, parser=parser)
     return parser
 
 

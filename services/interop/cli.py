@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 
+from services.common.commands import add_command
 from services.common.discovery import readable_keys, run_client_tool
 from services.common.settings import ServiceSettings
 
@@ -11,8 +12,8 @@ from services.common.settings import ServiceSettings
 def register(sub: argparse._SubParsersAction) -> None:
     from services.common.runner import build_parser
 
-    fox = sub.add_parser(
-        "foxglove", help="serve the live bus to the Foxglove app (WebSocket, loopback by default)",
+    fox = add_command(
+        sub, "foxglove", _foxglove, help="serve the live bus to the Foxglove app (WebSocket, loopback by default)",
         description="Serve particles (foxglove.PointCloud), tool, plan and predicted cloud (foxglove.SceneUpdate) "
         "and end-effector poses (foxglove.FrameTransform), in the base frame, through the Foxglove SDK's WebSocket "
         "server; open ws://HOST:PORT in the Foxglove app. Beside a running `pf up` it finds the bus and logs in as "
@@ -22,10 +23,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     fox.add_argument("--port", type=int, default=8765, help="TCP port (default 8765, the app's default; 0: any)")
     fox.add_argument("--duration", type=float, default=0.0, metavar="S", help="stop after S seconds (default: at Ctrl-C)")
     build_parser("foxglove", ServiceSettings, parser=fox)
-    fox.set_defaults(func=_foxglove)
 
-    rer = sub.add_parser(
-        "rerun", help="log the live bus to the Rerun viewer or an .rrd file",
+    rer = add_command(
+        sub, "rerun", _rerun, help="log the live bus to the Rerun viewer or an .rrd file",
         description="Log particles, tool, predicted cloud, goal (rr.Points3D) and the planned tool path "
         "(rr.LineStrips3D) with the sender's time (timeline stamp) and the snapshot seq, into --save FILE.rrd, to "
         "a viewer at --connect ADDR, or to a viewer it starts (--spawn). Beside a running `pf up` it finds the bus "
@@ -37,7 +37,6 @@ def register(sub: argparse._SubParsersAction) -> None:
     where.add_argument("--spawn", action="store_true", help="start a local Rerun viewer and log to it")
     rer.add_argument("--duration", type=float, default=0.0, metavar="S", help="stop after S seconds (default: at Ctrl-C)")
     build_parser("rerun", ServiceSettings, parser=rer)
-    rer.set_defaults(func=_rerun)
 
 
 def _foxglove(args: argparse.Namespace) -> int:

@@ -6,6 +6,7 @@ import argparse
 from pathlib import Path
 
 from services.common import keys
+from services.common.commands import add_command
 from services.common.tasks import TASKS as TASK_SPECS
 from services.launcher.system import DEFAULT_CREDENTIALS, TASKS
 
@@ -44,8 +45,9 @@ def _live_system_arguments(p: argparse.ArgumentParser, command: str) -> None:
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    up = sub.add_parser(
-        "up", help="start the whole system on loopback Zenoh (sim, perception, world model, planner, bridges)",
+    up = add_command(
+        sub, "up", _up,
+        help="start the whole system on loopback Zenoh (sim, perception, world model, planner, bridges)",
         description="Start every service as a supervised local process on loopback Zenoh: a router, "
         "pf sim, pf perception (unless --truth-particles), pf worldmodel, pf planner and one "
         "pf robot-bridge per arm. Logs are prefixed per service; a crashed service is restarted "
@@ -62,9 +64,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     up.add_argument("--ros-namespace", default=keys.ROS_NAMESPACE, metavar="NS",
                     help=f"the namespace that bridge runs with (-n): the key is NS/TOPIC (default {keys.ROS_NAMESPACE}; "
                     "empty: none, the topic then outside /pf)")
-    up.set_defaults(func=_up)
-    demo = sub.add_parser(
-        "demo", help="closed-loop demo: push the box (or sweep or gather the grains) to an unseen goal, write a report",
+    demo = add_command(
+        sub, "demo", _demo,
+        help="closed-loop demo: push the box (or sweep or gather the grains) to an unseen goal, write a report",
         description="Run `pf up`, give the planner a goal the models never saw, print a line per "
         "control step, and write result.json and report.png into --out. box_pushing: a pose goal for the box "
         "(--goal). rope_sweeping: where an unseen scripted sweep leaves the grains for world --seed, judged on "
@@ -83,9 +85,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                       "episode's length, the same on a loaded machine")
     demo.add_argument("--budget", type=float, default=900.0,
                       help="seconds before giving up whatever the step count (default 900): a guard, not the bound")
-    demo.set_defaults(func=_demo)
-    collect = sub.add_parser(
-        "collect", help="collect a dataset on a live system: the random policy through the bridge, perceived clouds",
+    collect = add_command(
+        sub, "collect", _collect,
+        help="collect a dataset on a live system: the random policy through the bridge, perceived clouds",
         description="Drive the task's random interaction policy (the one pf datagen runs) from what perception "
         "sees, through the robot bridge (fence, step limits and watchdog in force), and write each episode in "
         "the dataset layout with its perceived clouds (perceived/*) and the simulator's ground truth "
@@ -102,9 +104,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     collect.add_argument("--scene", default="demo", help="scene name used in every key (default demo)")
     _live_system_arguments(collect, "collect")
     collect.add_argument("--no-progress", action="store_true", help="no progress bar")
-    collect.set_defaults(func=_collect)
-    cal = sub.add_parser(
-        "calibrate", help="hand-eye calibration of the camera pose (T_base_cam) with a ChArUco board on the arm",
+    cal = add_command(
+        sub, "calibrate", _calibrate,
+        help="hand-eye calibration of the camera pose (T_base_cam) with a ChArUco board on the arm",
         description="Move the arm that carries the ChArUco board (services/common/charuco.py) through --views poses "
         "around --centre (turned up to --turn degrees about each axis), through its robot bridge; find the board "
         "in each stereo frame taken after the arm stopped, solve the hand-eye problem (OpenCV calibrateHandEye, "
@@ -125,7 +127,6 @@ def register(sub: argparse._SubParsersAction) -> None:
     cal.add_argument("--zed-calibration", default=None, metavar="FILE",
                      help="the ZED's factory calibration SN<serial>.conf (with --zed)")
     _live_system_arguments(cal, "calibrate")
-    cal.set_defaults(func=_calibrate)
 
 
 def _collect(args: argparse.Namespace) -> int:

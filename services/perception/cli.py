@@ -9,6 +9,8 @@ import argparse
 import json
 import sys
 
+from services.common.commands import add_command
+
 
 def register(sub: argparse._SubParsersAction) -> None:
     from services.common.service import add_service_command
@@ -21,8 +23,8 @@ def register(sub: argparse._SubParsersAction) -> None:
         "budget per object; publish ParticleSnapshot on pf/particles/<scene> and serve the newest as a "
         "queryable there. Stale frames are dropped, bad frames counted; stats on pf/stats/perception/<id>.")
 
-    perceive = sub.add_parser(
-        "perceive", help="run the perception pipeline over a rendered dataset (stores perceived/*)",
+    perceive = add_command(
+        sub, "perceive", _perceive, help="run the perception pipeline over a rendered dataset (stores perceived/*)",
         description="For every episode with render/ data: perceive each frame and store perceived/points, "
         "perceived/valid, perceived/material in the episode file (manifest checksums updated). "
         "--eval prints Chamfer per object (median over frames) and mask IoU against the ground truth.")
@@ -38,7 +40,6 @@ def register(sub: argparse._SubParsersAction) -> None:
     perceive.add_argument("--split", choices=["train", "val", "test"], default=None, help="only this split")
     perceive.add_argument("--json", metavar="FILE", default=None, help="also write the accuracy table as JSON")
     perceive.add_argument("--log-level", default="INFO", help="logging level")
-    perceive.set_defaults(func=_perceive)
 
 
 def _perceive(args: argparse.Namespace) -> int:

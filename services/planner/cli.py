@@ -7,6 +7,8 @@ from __future__ import annotations
 
 import argparse
 
+from services.common.commands import add_command
+
 
 def register(sub: argparse._SubParsersAction) -> None:
     from services.common.service import add_service_command
@@ -19,8 +21,8 @@ def register(sub: argparse._SubParsersAction) -> None:
         "(over Zenoh or in process), first action to the robot bridge, Plan published. "
         "Serves the HTTP API (status, goal, start/stop, metrics, live page).")
 
-    goal = sub.add_parser("goal", help="send a goal to a running planner (HTTP)",
-                          description="POST a goal to a planner's HTTP API and optionally start it.")
+    goal = add_command(sub, "goal", _goal, help="send a goal to a running planner (HTTP)",
+                       description="POST a goal to a planner's HTTP API and optionally start it.")
     _api_arguments(goal)
     kind = goal.add_mutually_exclusive_group(required=True)
     kind.add_argument("--points", metavar="FILE", help=".npy file with a (K, 3) goal cloud")
@@ -30,13 +32,11 @@ def register(sub: argparse._SubParsersAction) -> None:
                       help="planar goal pose of object ID (yaw in radians)")
     goal.add_argument("--tolerance", type=float, default=None, help="goal tolerance (m)")
     goal.add_argument("--start", action="store_true", help="start planning after setting the goal")
-    goal.set_defaults(func=_goal)
 
-    status = sub.add_parser("status", help="print a running planner's status (HTTP)",
-                            description="GET /status of a planner's HTTP API and print it as JSON.")
+    status = add_command(sub, "status", _status, help="print a running planner's status (HTTP)",
+                         description="GET /status of a planner's HTTP API and print it as JSON.")
     _api_arguments(status)
     status.add_argument("--watch", type=float, default=0.0, metavar="S", help="repeat every S seconds")
-    status.set_defaults(func=_status)
 
 
 def _api_arguments(p: argparse.ArgumentParser) -> None:

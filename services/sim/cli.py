@@ -7,11 +7,13 @@ import logging
 import os
 import sys
 
+from services.common.commands import add_command
+
 
 def register(sub: argparse._SubParsersAction) -> None:
-    dg = sub.add_parser("datagen", help="generate a simulated dataset (one HDF5 file per episode)",
-                        description="Generate episodes of one task with random interactions; resumes an "
-                        "interrupted run in the same --out folder.")
+    dg = add_command(sub, "datagen", _datagen, help="generate a simulated dataset (one HDF5 file per episode)",
+                     description="Generate episodes of one task with random interactions; resumes an "
+                     "interrupted run in the same --out folder.")
     dg.add_argument("--task", required=True, help="box_pushing, rope, granular, cloth, cloth_gathering, "
                     "rope_maneuver or rope_sweeping")
     dg.add_argument("--episodes", type=int, required=True, help="episodes in the dataset")
@@ -30,52 +32,48 @@ def register(sub: argparse._SubParsersAction) -> None:
                     help="share of episodes in the test split, the last ones (default 0.1); a held-out evaluation "
                     "set for `pf eval`, which reads only the test split: --val-fraction 0 --test-fraction 0.96")
     dg.add_argument("--no-progress", action="store_true", help="no progress bar")
-    dg.set_defaults(func=_datagen)
 
     data = sub.add_parser("data", help="inspect a dataset: check, show, stats", description="Dataset tools")
     data_sub = data.add_subparsers(dest="data_command", metavar="COMMAND", required=True)
-    check = data_sub.add_parser("check", help="verify checksums and array shapes of a dataset",
-                                description="Verify every episode listed in manifest.json: present, SHA-256 "
-                                "matches, arrays consistent. Exit 0 if sound, 1 otherwise.")
+    check = add_command(data_sub, "check", _check, help="verify checksums and array shapes of a dataset",
+                        description="Verify every episode listed in manifest.json: present, SHA-256 "
+                        "matches, arrays consistent. Exit 0 if sound, 1 otherwise.")
     check.add_argument("dir", help="dataset folder")
-    check.set_defaults(func=_check)
-    show = data_sub.add_parser("show", help="draw a contact sheet of frames from several episodes",
-                               description="Top-down and side views of particles (coloured by material) and "
-                               "tool points, several frames of several episodes, in one PNG.")
+    show = add_command(data_sub, "show", _show, help="draw a contact sheet of frames from several episodes",
+                       description="Top-down and side views of particles (coloured by material) and "
+                       "tool points, several frames of several episodes, in one PNG.")
     show.add_argument("dir", help="dataset folder")
     show.add_argument("--out", required=True, help="PNG file to write")
     show.add_argument("--episodes", type=int, default=4, help="episodes (rows) to draw (default 4)")
     show.add_argument("--frames", type=int, default=5, help="frames (columns) per episode (default 5)")
-    show.set_defaults(func=_show)
-    export = data_sub.add_parser("export", help="write a dataset in another format (LeRobotDataset v3.0)",
-                                 description="Write the dataset IN as a LeRobotDataset v3.0 in OUT: parquet "
-                                 "frames (observation.particles (N, 3) float32, observation.material, "
-                                 "observation.state, action, ...), meta/info.json, stats, tasks, episodes, and "
-                                 "the stereo frames as video where IN was rendered (docs/interop.md).")
+    export = add_command(data_sub, "export", _export, help="write a dataset in another format (LeRobotDataset v3.0)",
+                         description="Write the dataset IN as a LeRobotDataset v3.0 in OUT: parquet "
+                         "frames (observation.particles (N, 3) float32, observation.material, "
+                         "observation.state, action, ...), meta/info.json, stats, tasks, episodes, and "
+                         "the stereo frames as video where IN was rendered (docs/interop.md).")
     export.add_argument("input", metavar="IN", help="dataset folder (with manifest.json)")
     export.add_argument("output", metavar="OUT", help="folder to write")
     export.add_argument("--format", choices=["lerobot"], default="lerobot", help="output format (default lerobot)")
     export.add_argument("--no-video", action="store_true", help="no videos, even of a rendered dataset")
     export.add_argument("--overwrite", action="store_true", help="replace OUT if it exists")
-    export.set_defaults(func=_export)
-    imp = data_sub.add_parser("import", help="read a dataset of another format (LeRobotDataset v3.0) into ours",
-                              description="Read the LeRobotDataset v3.0 IN (as `pf data export` writes it) into "
-                              "our layout in OUT (one HDF5 file per episode and manifest.json), so that "
-                              "`pf train` trains on it. Numbers come back bit for bit; videos are not imported.")
+    imp = add_command(
+        data_sub, "import", _import,
+        help="read a dataset of another format (LeRobotDataset v3.0) into ours",
+        description="Read the LeRobotDataset v3.0 IN (as `pf data export` writes it) into "
+        "our layout in OUT (one HDF5 file per episode and manifest.json), so that "
+        "`pf train` trains on it. Numbers come back bit for bit; videos are not imported.")
     imp.add_argument("input", metavar="IN", help="LeRobotDataset v3.0 folder")
     imp.add_argument("output", metavar="OUT", help="dataset folder to write")
     imp.add_argument("--format", choices=["lerobot"], default="lerobot", help="input format (default lerobot)")
     imp.add_argument("--overwrite", action="store_true", help="replace OUT if it exists")
-    imp.set_defaults(func=_import)
-    stats = data_sub.add_parser("stats", help="share of k-step windows in which each material moves",
-                                description="Per material, the share of k-step windows (all splits and per "
-                                "split) in which its centroid moves more than 5 mm between the window's first "
-                                "and last frame, with the window counts. Reads particles/points and "
-                                "particles/material only.")
+    stats = add_command(data_sub, "stats", _stats, help="share of k-step windows in which each material moves",
+                        description="Per material, the share of k-step windows (all splits and per "
+                        "split) in which its centroid moves more than 5 mm between the window's first "
+                        "and last frame, with the window counts. Reads particles/points and "
+                        "particles/material only.")
     stats.add_argument("dir", help="dataset folder")
     stats.add_argument("--k", type=int, default=5, help="window length in steps (default 5, as pf eval)")
     stats.add_argument("--json", action="store_true", help="print JSON instead of the table")
-    stats.set_defaults(func=_stats)
 
     from services.common.service import add_service_command
 

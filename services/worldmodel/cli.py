@@ -24,6 +24,8 @@ from __future__ import annotations
 import argparse
 import logging
 
+from services.common.commands import add_command
+
 _CPU_NET = {"d_model": 64, "n_heads": 2, "activation": "relu"}
 
 PRESETS = {
@@ -51,8 +53,8 @@ def register(sub: argparse._SubParsersAction) -> None:
         help="serve world-model rollouts over Zenoh (batched)",
         description="Serve pf/worldmodel/<model>/rollout and /info for each --model NAME=CHECKPOINT; "
         "concurrent queries are coalesced into batched forward passes on a worker thread.")
-    p = sub.add_parser(
-        "train", help="train a world model (ParticleFormer, its CD-only ablation, GBND) on a dataset",
+    p = add_command(
+        sub, "train", _train, help="train a world model (ParticleFormer, its CD-only ablation, GBND) on a dataset",
         description="Train a world model with the k-step hybrid loss on a dataset folder written by "
         "`pf datagen`. Writes model.pt, best.pt, last.pt, log.jsonl and loss.png into --out. Rerunning "
         "the same command after an interruption resumes from --out/last.pt. Data-parallel over N processes: "
@@ -104,7 +106,6 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--restart", action="store_true", help="ignore --out/last.pt and start over")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("--log-level", default="INFO", help="logging level (default INFO)")
-    p.set_defaults(func=_train)
 
 
 def build_config(args: argparse.Namespace):

@@ -11,6 +11,8 @@ import sys
 from collections.abc import Callable
 from pathlib import Path
 
+from services.common.commands import add_command
+
 
 def _report(command: str, run: Callable[[], object], page: Path) -> int:
     """Run ``run`` and print the page it wrote; a missing file or a bad value is the caller's
@@ -25,8 +27,8 @@ def _report(command: str, run: Callable[[], object], page: Path) -> int:
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    ev = sub.add_parser(
-        "eval", help="evaluate world models on a test split; paper-shaped tables and figures",
+    ev = add_command(
+        sub, "eval", _eval, help="evaluate world models on a test split; paper-shaped tables and figures",
         description="`pf eval --task T --data DIR --checkpoints A B C --out DIR` computes MSE, CD and CD+HD "
         "(one-step and over a k-step rollout) on the test split and writes results.json, table.md, "
         "rollout_error.png, overlay.png and attention.png. `pf eval --results R1 R2 ... --out DIR` merges "
@@ -44,7 +46,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     ev.add_argument("--device", default="cpu", help="torch device (default cpu)")
     ev.add_argument("--no-figures", action="store_true", help="skip the PNGs")
     ev.add_argument("--no-progress", action="store_true", help="no progress bars")
-    ev.set_defaults(func=_eval, eval_parser=ev)
+    ev.set_defaults(eval_parser=ev)
     ev_sub = ev.add_subparsers(dest="eval_command", metavar="COMMAND")
     _register_seeds(ev_sub)
     _register_sweep(ev_sub)
@@ -89,8 +91,8 @@ def _overrides(items: list[str] | None, flag: str) -> dict:
 
 
 def _register_seeds(ev_sub: argparse._SubParsersAction) -> None:
-    sd = ev_sub.add_parser(
-        "seeds", help="mean and spread over training seeds, from pf eval results",
+    sd = add_command(
+        ev_sub, "seeds", _seeds, help="mean and spread over training seeds, from pf eval results",
         description="Group the models of pf eval results by recipe (kind, architecture, training settings and data; "
         "seed, threads, time cap and device aside), and write seeds.md (every run, mean ± sd per recipe, "
         "\"nothing moves\", each pair of recipes: difference of means, its standard error, ratio), seeds.json and "
@@ -98,7 +100,6 @@ def _register_seeds(ev_sub: argparse._SubParsersAction) -> None:
     sd.add_argument("--results", nargs="+", required=True, metavar="DIR", help="pf eval output folders (results.json)")
     sd.add_argument("--out", required=True, help="output folder")
     sd.add_argument("--no-figures", action="store_true", help="skip seeds.png")
-    sd.set_defaults(func=_seeds)
 
 
 def _seeds(args: argparse.Namespace) -> int:
@@ -110,8 +111,8 @@ def _seeds(args: argparse.Namespace) -> int:
 
 
 def _register_sweep(ev_sub: argparse._SubParsersAction) -> None:
-    sw = ev_sub.add_parser(
-        "sweep", help="GBND top_k x max_dist sensitivity vs ParticleFormer: error, step time, memory",
+    sw = add_command(
+        ev_sub, "sweep", _sweep, help="GBND top_k x max_dist sensitivity vs ParticleFormer: error, step time, memory",
         description="Train a GBND for every (top_k, max_dist) and one ParticleFormer on the same dataset with the "
         "same settings, then report test error, training step time and memory as sweep.md and sweep.png. "
         "A rerun resumes unfinished trainings.")
@@ -135,7 +136,6 @@ def _register_sweep(ev_sub: argparse._SubParsersAction) -> None:
     sw.add_argument("--profile-steps", type=int, default=10, help="timed training steps per model (default 10)")
     sw.add_argument("--device", default="cpu", help="torch device (default cpu)")
     sw.add_argument("--no-progress", action="store_true", help="no progress bars")
-    sw.set_defaults(func=_sweep)
 
 
 def _sweep(args: argparse.Namespace) -> int:
@@ -159,8 +159,8 @@ def _register_all(ev_sub: argparse._SubParsersAction) -> None:
     from services.worldmodel.cli import PRESETS
     from services.worldmodel.evaluation.pipeline import ALL_TASKS, KNOWN_KINDS
 
-    al = ev_sub.add_parser(
-        "all", help="regenerate data from seeds, train every model per task, rebuild the whole table",
+    al = add_command(
+        ev_sub, "all", _all, help="regenerate data from seeds, train every model per task, rebuild the whole table",
         description="For each task: pf datagen (from --seed), pf data check, pf train for each model kind (reusing "
         "a finished model.pt unless --retrain; resuming an interrupted one), pf eval; then one merged table.md. "
         "Extra pf train flags go after --train-args.")
@@ -191,7 +191,6 @@ def _register_all(ev_sub: argparse._SubParsersAction) -> None:
                     "the schedule of results/cpu-small/)")
     al.add_argument("--train-args", nargs=argparse.REMAINDER, default=[],
                     help="the rest of the line is passed to every pf train (e.g. --epochs 2 --steps-per-epoch 5)")
-    al.set_defaults(func=_all)
 
 
 def _all(args: argparse.Namespace) -> int:
