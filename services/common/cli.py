@@ -7,6 +7,7 @@ import argparse
 from services.common import keys
 from services.common.commands import add_command
 from services.common.discovery import readable_keys, run_client_tool
+from services.common.endpoint import DEFAULT_CREDENTIALS
 from services.common.settings import ServiceSettings
 
 
@@ -54,8 +55,8 @@ def register(sub: argparse._SubParsersAction) -> None:
         description="Print the endpoint of the router of a running `pf up` (tcp/127.0.0.1:PORT), which it keeps "
         "in a file beside its credentials folder (.pf/endpoint) while it is up; exit 1 when none runs. A tool "
         "connects with --mode client --connect $(pf bus endpoint) --credentials .pf/credentials --identity viewer.")
-    endpoint.add_argument("--credentials", default=".pf/credentials",
-                          help="the credentials folder of that `pf up` (default .pf/credentials)")
+    endpoint.add_argument("--credentials", default=DEFAULT_CREDENTIALS,
+                          help=f"the credentials folder of that `pf up` (default {DEFAULT_CREDENTIALS})")
     endpoint.add_argument("--wait", type=float, default=0.0, metavar="SECONDS",
                           help="wait up to SECONDS for a `pf up` to be up (default 0: answer at once)")
     alive = add_command(
@@ -81,7 +82,7 @@ def register(sub: argparse._SubParsersAction) -> None:
         "openssl command it also makes a CA and one certificate per identity (tls/, router/tls/): a router "
         "listening on tls/HOST:PORT then requires a client certificate of that CA, and a client connecting to "
         "a tls/ endpoint presents its identity's (TLS across hosts).")
-    cred.add_argument("--out", default=".pf/credentials", help="folder to write (default .pf/credentials)")
+    cred.add_argument("--out", default=DEFAULT_CREDENTIALS, help=f"folder to write (default {DEFAULT_CREDENTIALS})")
     cred.add_argument("--rotate", action="store_true", help="new passwords for every identity")
     cred.add_argument("--sim-publishes-particles", action="store_true",
                       help="let the simulator publish pf/particles/* (a system without perception)")

@@ -17,13 +17,12 @@ import sys
 from collections.abc import Callable, Sequence
 from typing import TYPE_CHECKING, TextIO, TypeVar
 
-from services.common.endpoint import credentials_path, running_endpoint
+from services.common.endpoint import DEFAULT_CREDENTIALS, credentials_path, running_endpoint
 
 if TYPE_CHECKING:
     from services.common.bus import Bus
     from services.common.settings import ServiceSettings
 
-DEFAULT_CREDENTIALS = ".pf/credentials"
 #: the settings whose presence means "the user chose the transport": then nothing is discovered
 TRANSPORT_FIELDS = ("mode", "connect", "listen")
 C = TypeVar("C")

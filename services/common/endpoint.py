@@ -23,6 +23,8 @@ from collections.abc import Iterator
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[2]
+#: the credentials folder `pf up` makes on first use and every tool looks for by default
+DEFAULT_CREDENTIALS = ".pf/credentials"
 
 
 def credentials_path(folder: str | os.PathLike) -> Path:

@@ -267,9 +267,9 @@ def run_calibrate(opts: CalibrateOptions, connect: str | None = None, credential
                   zed_calibration: str | None = None) -> int:
     """`pf calibrate` on the system at ``connect``, or on a simulated one it starts (the board on the tool);
     images from the bus, or with ``zed`` (a device) from a ZED read directly."""
-    from services.common.endpoint import credentials_path
+    from services.common.endpoint import DEFAULT_CREDENTIALS, credentials_path
     from services.common.settings import ServiceSettings
-    from services.launcher.system import DEFAULT_CREDENTIALS, SystemOptions
+    from services.launcher.system import SystemOptions
     from services.launcher.up import install_stop_signals, running_system
 
     stop = install_stop_signals()

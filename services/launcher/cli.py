@@ -7,8 +7,9 @@ from pathlib import Path
 
 from services.common import keys
 from services.common.commands import add_command
+from services.common.endpoint import DEFAULT_CREDENTIALS
 from services.common.tasks import TASKS as TASK_SPECS
-from services.launcher.system import DEFAULT_CREDENTIALS, TASKS
+from services.launcher.system import TASKS
 
 #: the tasks `pf demo` has a demo for (a demo layout or a goal generator in their ``TaskSpec``)
 DEMO_TASKS = tuple(name for name, spec in TASK_SPECS.items() if spec.in_demo)

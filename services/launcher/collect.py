@@ -324,9 +324,9 @@ def run_collect(opts: CollectOptions, connect: str | None = None, credentials: s
     Returns 0 when every episode is in the dataset, 1 when the system failed (finished episodes kept),
     130 when stopped by a signal (likewise).
     """
-    from services.common.endpoint import credentials_path
+    from services.common.endpoint import DEFAULT_CREDENTIALS, credentials_path
     from services.common.settings import ServiceSettings
-    from services.launcher.system import DEFAULT_CREDENTIALS, SystemOptions
+    from services.launcher.system import SystemOptions
     from services.launcher.up import install_stop_signals, running_system
 
     stop = install_stop_signals()

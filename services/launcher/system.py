@@ -12,6 +12,7 @@ import sys
 from pathlib import Path
 
 from services.common import keys
+from services.common.endpoint import DEFAULT_CREDENTIALS  # where `pf up` keeps its logins (gitignored)
 from services.common.roster import SERVICE_OF_COMMAND  # the service each command's process declares
 from services.common.tasks import TASKS as TASK_SPECS
 from services.common.tasks import get_task_spec
@@ -22,8 +23,6 @@ MODELS_DIR = REPO / "models"
 #: the tasks (``services.common.tasks.TASKS``: arms, goal materials, 3-D planning, planner overrides)
 TASKS = tuple(TASK_SPECS)
 CAMERA = "zed"
-#: where `pf up` keeps its logins (gitignored; `pf credentials --out` makes others)
-DEFAULT_CREDENTIALS = ".pf/credentials"
 #: MPPI budget that replans within about a second on a 2-core CPU (0.45-0.7 s measured at N = 150-250
 #: with two trainings running), and a snapshot bound of about one such step plus one control period,
 #: with room for load: no command leaves from a snapshot older than 2 s. A task's ``TaskSpec.planner``

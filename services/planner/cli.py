@@ -8,6 +8,7 @@ from __future__ import annotations
 import argparse
 
 from services.common.commands import add_command
+from services.common.endpoint import DEFAULT_CREDENTIALS
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -44,8 +45,8 @@ def _api_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--url", default="http://127.0.0.1:8700", help="planner API base URL")
     p.add_argument("--token", default=None, help="API token (default: PF_API_TOKEN, else the api-token file "
                    "beside --credentials that `pf up` writes)")
-    p.add_argument("--credentials", default=".pf/credentials", help="the `pf up` credentials folder whose "
-                   "api-token file holds the token (default .pf/credentials)")
+    p.add_argument("--credentials", default=DEFAULT_CREDENTIALS, help="the `pf up` credentials folder whose "
+                   f"api-token file holds the token (default {DEFAULT_CREDENTIALS})")
 
 
 def _goal(args: argparse.Namespace) -> int:

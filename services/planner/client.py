@@ -10,10 +10,7 @@ import time
 
 import httpx
 
-from services.common.endpoint import read_api_token
-
-#: the credentials folder of a plain `pf up`, beside which its token file lies (services.launcher.system)
-DEFAULT_CREDENTIALS = ".pf/credentials"
+from services.common.endpoint import DEFAULT_CREDENTIALS, read_api_token
 
 
 def _headers(token: str | None, credentials: str = DEFAULT_CREDENTIALS) -> dict[str, str]:
