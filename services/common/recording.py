@@ -29,6 +29,7 @@ from pathlib import Path
 
 from services.common import keys
 from services.common.bus import Bus
+from services.common.checks import at_least
 from services.common.codec import SCHEMA_VERSION
 
 log = logging.getLogger(__name__)
@@ -73,9 +74,7 @@ class RecordConfig:
     def __post_init__(self) -> None:
         if not self.keys:
             raise ValueError("keys must name at least one key expression, got []")
-        for name in ("max_bytes", "max_seconds", "duration", "chunk_bytes", "flush_s"):
-            if getattr(self, name) < 0:
-                raise ValueError(f"{name} must be >= 0, got {getattr(self, name)!r}")
+        at_least(self, 0, "max_bytes", "max_seconds", "duration", "chunk_bytes", "flush_s")
         if not self.out.endswith(".mcap"):
             raise ValueError(f"out must end with .mcap, got {self.out!r}")
 

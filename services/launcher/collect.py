@@ -43,6 +43,7 @@ import numpy as np
 
 from services.common import keys
 from services.common.bus import Bus, Latest
+from services.common.checks import at_least
 from services.common.messages import ParticleSnapshot, RobotState, SimControl, SimStatus
 from services.common.tasks import TASKS as TASK_SPECS
 from services.planner.robot import BridgeLink, RobotUnavailable
@@ -98,8 +99,8 @@ class CollectOptions:
         if self.task not in COLLECT_TASKS:
             raise ValueError(f"pf collect drives the pushing tasks {', '.join(COLLECT_TASKS)}; {self.task!r} needs "
                              "a grasp it does not drive yet")
-        if self.episodes < 1 or self.frames < 2:
-            raise ValueError(f"episodes must be >= 1 and frames >= 2, got {self.episodes} and {self.frames}")
+        at_least(self, 1, "episodes")
+        at_least(self, 2, "frames")
         if not self.settle >= CONTROL_PERIOD:
             raise ValueError(f"settle must be at least one control period ({CONTROL_PERIOD} s), got {self.settle}")
 

@@ -24,6 +24,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from services.common.checks import at_least, box, positive
 from services.common.messages import COMMAND_KINDS, CommandAck, RobotCommand
 from services.robot_bridge.kinematics import XArm6Kinematics, quat_to_matrix, rotvec_matrix
 from services.robot_bridge.robot import (
@@ -81,22 +82,10 @@ class SafetyConfig:
     max_turn: float = 0.2
 
     def __post_init__(self) -> None:
-        lo, hi = np.asarray(self.fence_min, float), np.asarray(self.fence_max, float)
-        if lo.shape != (3,) or hi.shape != (3,) or not (np.isfinite(lo).all() and np.isfinite(hi).all()):
-            raise ValueError(f"fence_min/fence_max must be 3 finite numbers, got "
-                             f"{self.fence_min!r}, {self.fence_max!r}")
-        if not np.all(lo < hi):
-            raise ValueError(f"fence_min must be below fence_max on every axis, got "
-                             f"{self.fence_min!r} and {self.fence_max!r}")
-        for name in ("max_step", "max_speed", "min_speed", "control_period", "max_joint_step",
-                     "max_joint_speed", "watchdog_period", "max_command_age", "max_clock_ahead", "max_turn"):
-            value = getattr(self, name)
-            if not (math.isfinite(value) and value > 0):
-                raise ValueError(f"{name} must be a positive number, got {value!r}")
-        for name in ("joint_margin", "min_command_interval"):
-            value = getattr(self, name)
-            if not (math.isfinite(value) and value >= 0):
-                raise ValueError(f"{name} must be >= 0, got {value!r}")
+        box(self, "fence_min", "fence_max")
+        positive(self, "max_step", "max_speed", "min_speed", "control_period", "max_joint_step", "max_joint_speed",
+                 "watchdog_period", "max_command_age", "max_clock_ahead", "max_turn", finite=True)
+        at_least(self, 0, "joint_margin", "min_command_interval", finite=True)
         if self.min_speed > self.max_speed:
             raise ValueError(f"min_speed must be <= max_speed, got {self.min_speed!r}")
 

@@ -37,6 +37,7 @@ from typing import Any, Callable
 
 import numpy as np
 
+from services.common.checks import at_least, box, positive
 from services.common.messages import RobotCommand, RobotState
 from services.robot_bridge.kinematics import XArm6Kinematics, matrix_to_quat, quat_to_matrix, rotvec_matrix
 from services.robot_bridge.robot import (
@@ -114,19 +115,10 @@ class XArmConfig:
     max_joint_speed: float = SafetyConfig.max_joint_speed
 
     def __post_init__(self) -> None:
-        for name in ("tcp_speed", "tcp_acc", "joint_speed", "joint_acc", "streaming_window",
-                     "max_model_mismatch", "gripper_speed", "max_tcp_speed", "max_joint_speed"):
-            value = getattr(self, name)
-            if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
-                raise ValueError(f"{name} must be a positive number, got {value!r}")
-        if self.reconnect_attempts < 0:
-            raise ValueError(f"reconnect_attempts must be >= 0, got {self.reconnect_attempts!r}")
-        if self.reconnect_interval < 0:
-            raise ValueError(f"reconnect_interval must be >= 0, got {self.reconnect_interval!r}")
-        lo, hi = np.asarray(self.fence_min, float), np.asarray(self.fence_max, float)
-        if lo.shape != (3,) or hi.shape != (3,) or not np.all(lo < hi):
-            raise ValueError(f"fence_min must be below fence_max on 3 axes, got "
-                             f"{self.fence_min!r}, {self.fence_max!r}")
+        positive(self, "tcp_speed", "tcp_acc", "joint_speed", "joint_acc", "streaming_window", "max_model_mismatch",
+                 "gripper_speed", "max_tcp_speed", "max_joint_speed", finite=True)
+        at_least(self, 0, "reconnect_attempts", "reconnect_interval")
+        box(self, "fence_min", "fence_max")
 
 
 def _default_api_factory(address: str) -> Any:

@@ -18,6 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
+from services.common.checks import at_least
 from services.sim import dataset as ds
 
 log = logging.getLogger(__name__)
@@ -64,14 +65,9 @@ class DatagenConfig:
         get_task(self.task)  # raises ValueError naming the known tasks
         if self.layout not in LAYOUTS:
             raise ValueError(f"layout must be one of {', '.join(LAYOUTS)}, got {self.layout!r}")
-        if self.episodes < 1:
-            raise ValueError(f"episodes must be >= 1, got {self.episodes}")
-        if self.workers < 1:
-            raise ValueError(f"workers must be >= 1, got {self.workers}")
-        if self.frames < 2:
-            raise ValueError(f"frames must be >= 2, got {self.frames}")
-        if self.width < 16 or self.height < 16:
-            raise ValueError(f"width/height must be >= 16, got {self.width}x{self.height}")
+        at_least(self, 1, "episodes", "workers")
+        at_least(self, 2, "frames")
+        at_least(self, 16, "width", "height")
 
     def settings(self) -> dict:
         """Settings that define the data (recorded in the manifest; a resume must match them). The

@@ -38,6 +38,7 @@ import math
 import torch
 from torch import nn
 
+from services.common.checks import at_least
 from services.worldmodel.layers import StepModel, check_io
 from services.worldmodel.registry import register_arch
 
@@ -74,9 +75,7 @@ class GBNDConfig:
 
     def __post_init__(self) -> None:
         self.materials = check_io(self.materials, self.action_dim)
-        for name in ("top_k", "d_effect", "d_hidden", "n_prop"):
-            if getattr(self, name) < 1:
-                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        at_least(self, 1, "top_k", "d_effect", "d_hidden", "n_prop")
         if not (self.max_dist > 0 and math.isfinite(self.max_dist)):
             raise ValueError(f"max_dist must be a finite distance > 0 (metres), got {self.max_dist}")
         if self.tool_edges not in TOOL_EDGES:

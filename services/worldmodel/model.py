@@ -29,6 +29,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from services.common.checks import at_least
 from services.worldmodel.layers import StepModel, check_io
 from services.worldmodel.registry import register_arch
 from services.worldmodel.rigid import check_rigid_points
@@ -73,9 +74,7 @@ class ParticleFormerConfig:
     def __post_init__(self) -> None:
         self.materials = check_io(self.materials, self.action_dim)
         self.rigid_points = check_rigid_points(self.rigid_points)
-        for name in ("d_model", "n_heads", "n_layers", "ffn_ratio"):
-            if getattr(self, name) < 1:
-                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        at_least(self, 1, "d_model", "n_heads", "n_layers", "ffn_ratio")
         if self.d_model % self.n_heads:
             raise ValueError(f"d_model ({self.d_model}) must be divisible by n_heads ({self.n_heads})")
         if not 0.0 <= self.dropout < 1.0:

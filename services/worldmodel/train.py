@@ -35,6 +35,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
+from services.common.checks import at_least, positive
 from services.sim import dataset as ds
 from services.worldmodel import checkpoint as ckpt_io
 from services.worldmodel import distributed
@@ -120,21 +121,15 @@ class TrainConfig:
             raise ValueError(f"alpha must be in [0, 1], got {self.alpha}")
         if self.source not in SOURCES:
             raise ValueError(f"source must be one of {SOURCES}, got {self.source!r}")
-        for name in ("k", "batch_size", "epochs", "steps_per_epoch", "val_windows"):
-            if getattr(self, name) < 1:
-                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
-        for name in ("temperature", "lr"):
-            if not getattr(self, name) > 0:
-                raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
+        at_least(self, 1, "k", "batch_size", "epochs", "steps_per_epoch", "val_windows")
+        positive(self, "temperature", "lr")
         if not 0.0 <= self.favour_motion <= 1.0:
             raise ValueError(f"favour_motion must be in [0, 1], got {self.favour_motion}")
         if self.favour_motion and self.source != "truth":
             raise ValueError("favour_motion needs source='truth' (a perceived centroid moves with what the camera sees)")
         if self.match_weight and self.source != "truth":
             raise ValueError("match_weight needs source='truth' (perceived clouds have no correspondence)")
-        for name in ("smooth", "weight_decay", "warmup_steps", "grad_clip", "threads", "max_minutes", "match_weight"):
-            if getattr(self, name) < 0:
-                raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
+        at_least(self, 0, "smooth", "weight_decay", "warmup_steps", "grad_clip", "threads", "max_minutes", "match_weight")
         if not 0.0 <= self.min_lr_ratio <= 1.0:
             raise ValueError(f"min_lr_ratio must be in [0, 1], got {self.min_lr_ratio}")
 

@@ -5,7 +5,7 @@ from dataclasses import dataclass
 
 import pytest
 
-from services.common.checks import at_least, positive, whole_numbers
+from services.common.checks import at_least, box, positive, whole_numbers
 from services.worldmodel.batcher import BatcherConfig
 
 
@@ -47,3 +47,29 @@ def test_at_least_refuses_numbers_below_the_minimum_and_nan(width):
     with pytest.raises(ValueError, match=r"^Box\.width must be >= 0\.5, got "):
         at_least(Box(width=width), 0.5, "width")
     at_least(Box(width=0.5), 0.5, "width")
+
+
+@pytest.mark.parametrize("bad", [float("inf"), float("nan"), "1", None, 0.0])
+def test_finite_refuses_infinity_and_what_is_not_a_number(bad):
+    with pytest.raises(ValueError, match=r"^Box\.depth must be a finite number > 0, got "):
+        positive(Box(depth=bad), "depth", finite=True)
+    with pytest.raises(ValueError, match=r"^Box\.depth must be a finite number >= 0, got "):
+        at_least(Box(depth=bad if bad != 0.0 else -1.0), 0, "depth", finite=True)
+    positive(Box(depth=float("inf")), "depth")  # without finite, infinity is a positive number
+
+
+@dataclass
+class Fence:
+    lo: object = (0.0, -1.0, 0.0)
+    hi: object = (1, 1, 0.5)
+
+
+def test_box_returns_its_corners_as_floats():
+    assert box(Fence(), "lo", "hi") == ((0.0, -1.0, 0.0), (1.0, 1.0, 0.5))
+
+
+@pytest.mark.parametrize("lo, hi", [((0, 0, 1), (1, 1, 1)), ((0, 0), (1, 1)), ((0, 0, float("nan")), (1, 1, 1)),
+                                    ((0, 0, 0), (1, 1, float("inf"))), (None, (1, 1, 1)), (("a", 0, 0), (1, 1, 1))])
+def test_box_refuses_a_corner_not_below_the_other_or_not_three_finite_numbers(lo, hi):
+    with pytest.raises(ValueError, match=r"^Fence\.lo/hi must be 3 finite numbers each, lo below hi on every axis"):
+        box(Fence(lo=lo, hi=hi), "lo", "hi")

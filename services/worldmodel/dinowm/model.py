@@ -38,6 +38,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from services.common.checks import at_least
 from services.worldmodel.registry import register_arch
 
 EYES = 2
@@ -92,10 +93,8 @@ class DinoWMConfig:
         for name, heads in (("enc_dim", "enc_heads"), ("pred_dim", "pred_heads")):
             if getattr(self, name) % getattr(self, heads):
                 raise ValueError(f"{name} {getattr(self, name)} must be a multiple of {heads} {getattr(self, heads)}")
-        for name in ("enc_dim", "enc_layers", "enc_heads", "dec_layers", "pred_dim", "pred_layers", "pred_heads",
-                     "action_emb", "proprio_emb", "history", "ffn_ratio"):
-            if getattr(self, name) < 1:
-                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        at_least(self, 1, "enc_dim", "enc_layers", "enc_heads", "dec_layers", "pred_dim", "pred_layers", "pred_heads",
+                 "action_emb", "proprio_emb", "history", "ffn_ratio")
         if not 0.0 < self.ae_share < 1.0:
             raise ValueError(f"ae_share must be in (0, 1), got {self.ae_share}")
 

@@ -39,7 +39,7 @@ import mujoco
 import numpy as np
 import torch
 
-from services.common.checks import positive, whole_numbers
+from services.common.checks import box, positive, whole_numbers
 from services.common.geometry import rigid_pose
 from services.common.messages import RIGID
 from services.sim.world import WORKSPACE_HI, WORKSPACE_LO, World, quat_yaw
@@ -98,12 +98,7 @@ class LatentPlanConfig:
             raise ValueError(f"LatentPlanConfig.proprio_weight must be >= 0, got {self.proprio_weight!r}")
         if self.objective not in OBJECTIVES:
             raise ValueError(f"LatentPlanConfig.objective must be one of {OBJECTIVES}, got {self.objective!r}")
-        self.workspace_low = tuple(float(v) for v in self.workspace_low)
-        self.workspace_high = tuple(float(v) for v in self.workspace_high)
-        if len(self.workspace_low) != 3 or len(self.workspace_high) != 3 or any(
-                lo >= hi for lo, hi in zip(self.workspace_low, self.workspace_high)):
-            raise ValueError(f"LatentPlanConfig.workspace_low/high must be 3 values each, low < high; got "
-                             f"{self.workspace_low}, {self.workspace_high}")
+        self.workspace_low, self.workspace_high = box(self, "workspace_low", "workspace_high")
 
 
 @dataclasses.dataclass

@@ -25,6 +25,7 @@ import numpy as np
 import torch
 
 from services.common import geometry
+from services.common.checks import at_least
 from services.sim import dataset as ds
 
 log = logging.getLogger(__name__)
@@ -47,9 +48,7 @@ class EvalConfig:
     batch_size: int = 64
 
     def __post_init__(self) -> None:
-        for name in ("k", "stride", "batch_size"):
-            if getattr(self, name) < 1:
-                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        at_least(self, 1, "k", "stride", "batch_size")
 
 
 class NoMotion:

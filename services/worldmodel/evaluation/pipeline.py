@@ -33,6 +33,7 @@ import sys
 import time
 from pathlib import Path
 
+from services.common.checks import at_least
 from services.common.tasks import TASKS as TASK_SPECS
 
 log = logging.getLogger(__name__)
@@ -116,9 +117,8 @@ class PipelineConfig:
             raise ValueError(f"kinds must be among {KNOWN_KINDS}, got {list(self.kinds)}")
         if not 0.0 <= self.plateau_margin < 1.0:
             raise ValueError(f"plateau_margin must be in [0, 1), got {self.plateau_margin}")
-        for name in ("episodes", "frames", "workers", "eval_k", "seeds"):
-            if getattr(self, name) is not None and getattr(self, name) < 1:
-                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        at_least(self, 1, *(name for name in ("episodes", "frames", "workers", "eval_k", "seeds")
+                            if getattr(self, name) is not None))
         if self.frames <= self.eval_k:
             raise ValueError(f"frames ({self.frames}) must exceed eval_k ({self.eval_k})")
 

@@ -31,6 +31,7 @@ from pathlib import Path
 
 import torch
 
+from services.common.checks import at_least
 from services.sim import dataset as ds
 from services.worldmodel.evaluation.metrics import EvalConfig, evaluate_episodes, summarize
 from services.worldmodel.evaluation.table import fmt
@@ -68,9 +69,7 @@ class SweepConfig:
             raise ValueError(f"top_k must be non-empty values >= 1, got {self.top_k}")
         if not self.max_dist or min(self.max_dist) <= 0:
             raise ValueError(f"max_dist must be non-empty values > 0, got {self.max_dist}")
-        for name in ("eval_k", "profile_steps"):
-            if getattr(self, name) < 1:
-                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        at_least(self, 1, "eval_k", "profile_steps")
 
 
 def _sync(device: torch.device) -> None:
