@@ -267,37 +267,25 @@ def run_calibrate(opts: CalibrateOptions, connect: str | None = None, credential
                   zed_calibration: str | None = None) -> int:
     """`pf calibrate` on the system at ``connect``, or on a simulated one it starts (the board on the tool);
     images from the bus, or with ``zed`` (a device) from a ZED read directly."""
-    from services.common.endpoint import DEFAULT_CREDENTIALS, credentials_path
-    from services.common.settings import ServiceSettings
     from services.launcher.system import SystemOptions
-    from services.launcher.up import install_stop_signals, running_system
+    from services.launcher.up import install_stop_signals, operator_bus
 
     stop = install_stop_signals()
+    # a simulated system of its own: the board on the tool; its services' log beside the output
+    system = SystemOptions(task=task, planner=False, truth_particles=True, calibration=True)
+    log_path = Path(opts.out).with_suffix(".services.log")
+    frames = None
     try:
-        if connect:
-            settings = ServiceSettings(mode="client", connect=[connect], identity="operator",
-                                       credentials=str(credentials_path(credentials)) if credentials else "")
-            frames = ZedFrames(zed, zed_calibration) if zed else None
-            try:
-                with Bus.open(settings, "calibrate") as bus:
-                    report = calibrate(opts, bus, stop, frames)
-            finally:
-                if frames is not None:
-                    frames.close()
-        else:
-            system = SystemOptions(task=task, planner=False, truth_particles=True, calibration=True,
-                                   credentials=credentials or DEFAULT_CREDENTIALS)
-            log_path = Path(opts.out).with_suffix(".services.log")
-            log_path.parent.mkdir(parents=True, exist_ok=True)
-            with open(log_path, "w") as services_log, \
-                    running_system(system, ready_timeout, out=services_log) as (_sup, bus, ready):
-                if not ready:
-                    print(f"pf calibrate: the system did not come up; see {log_path}")
-                    return 1
-                report = calibrate(opts, bus, stop)
+        if zed and connect:
+            frames = ZedFrames(zed, zed_calibration)
+        with operator_bus("calibrate", connect, credentials, system, ready_timeout, log_path, "w") as bus:
+            report = calibrate(opts, bus, stop, frames)
     except (CalibrateError, handeye.HandEyeError, ConnectionError) as exc:
         print(f"pf calibrate: {exc}")
         return 1
+    finally:
+        if frames is not None:
+            frames.close()
     for row in report["views"]:
         print(f"view {row['view']:2d}: " + (f"{row['corners']} corners, reprojection {row['reprojection_px']:.2f} px"
                                           if row["corners"] else "board not seen"))

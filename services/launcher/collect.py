@@ -325,28 +325,19 @@ def run_collect(opts: CollectOptions, connect: str | None = None, credentials: s
     Returns 0 when every episode is in the dataset, 1 when the system failed (finished episodes kept),
     130 when stopped by a signal (likewise).
     """
-    from services.common.endpoint import DEFAULT_CREDENTIALS, credentials_path
-    from services.common.settings import ServiceSettings
     from services.launcher.system import SystemOptions
-    from services.launcher.up import install_stop_signals, running_system
+    from services.launcher.up import SystemNotReady, install_stop_signals, operator_bus
 
     stop = install_stop_signals()
     Path(opts.out).mkdir(parents=True, exist_ok=True)
+    services_log = Path(opts.out) / "services.log"
     try:
-        if connect:
-            settings = ServiceSettings(mode="client", connect=[connect], identity="operator",
-                                       credentials=str(credentials_path(credentials)) if credentials else "")
-            with Bus.open(settings, "collect") as bus:
-                man = collect(opts, bus, progress, stop)
-        else:
-            system = SystemOptions(task=opts.task, scene=opts.scene, planner=False, seed=opts.seed,
-                                   credentials=credentials or DEFAULT_CREDENTIALS)
-            with open(Path(opts.out) / "services.log", "a") as services_log, \
-                    running_system(system, ready_timeout, out=services_log) as (_sup, bus, ready):
-                if not ready:
-                    print(f"pf collect: the system did not come up; see {Path(opts.out) / 'services.log'}")
-                    return 1
-                man = collect(opts, bus, progress, stop)
+        system = SystemOptions(task=opts.task, scene=opts.scene, planner=False, seed=opts.seed)
+        with operator_bus("collect", connect, credentials, system, ready_timeout, services_log) as bus:
+            man = collect(opts, bus, progress, stop)
+    except SystemNotReady as exc:
+        print(f"pf collect: {exc}")
+        return 1
     except (CollectError, ValueError, ConnectionError) as exc:
         print(f"pf collect: {exc} (finished episodes are kept; rerun to resume)")
         return 1

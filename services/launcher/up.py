@@ -30,6 +30,7 @@ while waiting or while up and exits non-zero.
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import errno
 import logging
 import os
@@ -202,6 +203,35 @@ def running_system(opts: SystemOptions, ready_timeout: float = 120.0, log_level:
         finally:
             progress("stopping all services")
             sup.stop()
+
+
+class SystemNotReady(ConnectionError):
+    """The system a tool started for itself did not come up (its services' log says why)."""
+
+
+@contextlib.contextmanager
+def operator_bus(tool: str, connect: str | None, credentials: str, system: SystemOptions, ready_timeout: float,
+                 services_log: Path, log_mode: str = "a") -> Iterator[Bus]:
+    """A bus logged in as operator, for a tool that works on a live system (`pf collect`, `pf calibrate`):
+    the running system whose router is at ``connect`` (``credentials``: its logins; "" for an open bus),
+    or else ``system`` started here, with ``credentials`` (default its own), its services' output in
+    ``services_log`` (opened with ``log_mode``), stopped when the block ends.
+
+    Raises:
+        SystemNotReady: the system started here was not ready within ``ready_timeout`` seconds.
+    """
+    if connect:
+        settings = ServiceSettings(mode="client", connect=[connect], identity="operator",
+                                   credentials=str(credentials_path(credentials)) if credentials else "")
+        with Bus.open(settings, tool) as bus:
+            yield bus
+        return
+    system = dataclasses.replace(system, credentials=credentials or system.credentials)
+    services_log.parent.mkdir(parents=True, exist_ok=True)
+    with open(services_log, log_mode) as out, running_system(system, ready_timeout, out=out) as (_sup, bus, ready):
+        if not ready:
+            raise SystemNotReady(f"the system did not come up; see {services_log}")
+        yield bus
 
 
 class _Stop(Exception):
