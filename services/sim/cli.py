@@ -56,12 +56,11 @@ def register(sub: argparse._SubParsersAction) -> None:
     export.add_argument("--format", choices=["lerobot"], default="lerobot", help="output format (default lerobot)")
     export.add_argument("--no-video", action="store_true", help="no videos, even of a rendered dataset")
     export.add_argument("--overwrite", action="store_true", help="replace OUT if it exists")
-    imp = add_command(
-        data_sub, "import", _import,
-        help="read a dataset of another format (LeRobotDataset v3.0) into ours",
-        description="Read the LeRobotDataset v3.0 IN (as `pf data export` writes it) into "
-        "our layout in OUT (one HDF5 file per episode and manifest.json), so that "
-        "`pf train` trains on it. Numbers come back bit for bit; videos are not imported.")
+    imp = add_command(data_sub, "import", _import,
+                      help="read a dataset of another format (LeRobotDataset v3.0) into ours",
+                      description="Read the LeRobotDataset v3.0 IN (as `pf data export` writes it) into "
+                      "our layout in OUT (one HDF5 file per episode and manifest.json), so that "
+                      "`pf train` trains on it. Numbers come back bit for bit; videos are not imported.")
     imp.add_argument("input", metavar="IN", help="LeRobotDataset v3.0 folder")
     imp.add_argument("output", metavar="OUT", help="dataset folder to write")
     imp.add_argument("--format", choices=["lerobot"], default="lerobot", help="input format (default lerobot)")
