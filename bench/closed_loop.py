@@ -84,6 +84,7 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from services.common.settings import settings_from_flags  # noqa: E402
 from services.launcher.system import task_planner_flags  # noqa: E402
 from services.evaluation.closed_loop import (GRAIN_GOALS, AreaResult, EpisodeResult, SweepResult,  # noqa: E402
                                              grain_goal_maker, latent_plan_config, run_area_episode, run_box_episode,
@@ -103,11 +104,8 @@ LATENT_NOTE = "DINO-WM design, encoder trained here; latent cost vs goal image"
 
 
 def planner_settings(flags: list[str], model: str) -> PlannerSettings:
-    """PlannerSettings from `pf planner` flags (``--name value`` pairs) with no HTTP API."""
-    if len(flags) % 2:
-        raise SystemExit(f"--planner-flags takes --name value pairs, got {flags}")
-    kwargs = {flags[i].lstrip("-").replace("-", "_"): flags[i + 1] for i in range(0, len(flags), 2)}
-    return PlannerSettings(model=model, http_port=0, **kwargs)
+    """PlannerSettings from `pf planner` flags, read as `pf planner` reads them, with no HTTP API."""
+    return settings_from_flags(PlannerSettings, flags, model=model, http_port=0)
 
 
 def checkpoint_path(model: str, args: argparse.Namespace) -> Path:

@@ -273,6 +273,16 @@ def settings_from_args(cls: type[S], args: argparse.Namespace) -> S:
         _FILE_VALUES.reset(token)
 
 
+def settings_from_flags(cls: type[S], flags: list[str], **fixed: Any) -> S:
+    """Settings from a service's command-line flags, read as the service reads them (a flag given
+    twice: the later one; a boolean as ``--name`` / ``--no-name``), with ``fixed`` values over them."""
+    parser = argparse.ArgumentParser(prog=cls.__name__, add_help=False)
+    add_settings_arguments(parser, cls)
+    args = parser.parse_args(flags)
+    overrides = {name: getattr(args, name) for name in setting_fields(cls) if getattr(args, name, None) is not None}
+    return cls(**{**overrides, **fixed})
+
+
 def load_settings(cls: type[S], argv: list[str] | None = None, prog: str | None = None,
                   description: str | None = None) -> S:
     """Parse `argv` for a service whose only arguments are its settings."""

@@ -31,15 +31,28 @@ PLANNER_CPU = {"samples": 32, "iterations": 1, "horizon": 5, "snapshot_max_age":
 
 
 def planner_flags(settings: dict[str, object]) -> list[str]:
-    """`pf planner` flags (``--name value`` pairs) of ``PlannerSettings`` field values."""
-    return [arg for name, value in settings.items() for arg in (f"--{name.replace('_', '-')}", str(value))]
+    """`pf planner` flags of ``PlannerSettings`` field values: ``--name value``, a boolean as ``--name`` or
+    ``--no-name`` (how `pf planner` reads one; ``--contact-lane True`` is refused there)."""
+    def flag(name: str, value: object) -> list[str]:
+        dashed = name.replace("_", "-")
+        if isinstance(value, bool):
+            return [f"--{dashed}" if value else f"--no-{dashed}"]
+        return [f"--{dashed}", str(value)]
+
+    return [arg for name, value in settings.items() for arg in flag(name, value)]
 
 
-#: what box_pushing's far goals (``--goal far``: long pushes, large turns) add to the planner: the push
-#: point in its own lane, the push itself among the proposals, and the shaping fading for samples
-#: that already bring the box closer (``CostConfig.contact_lane``, ``push_through``, ``contact_progress``;
-#: services/planner/pushing.py); the default goals plan without them
-FAR_BOX_PLANNER = {"contact_lane": True, "push_through": True, "contact_progress": 0.2}
+#: the turning fixes of box_pushing's far goals (``--goal far``: long pushes, large turns): the push point
+#: in its own lane, the push itself among the proposals, and the shaping fading for samples that already
+#: bring the box closer (``CostConfig.contact_lane``, ``push_through``, ``contact_progress``;
+#: services/planner/pushing.py)
+FAR_BOX_TURNING = {"contact_lane": True, "push_through": True, "contact_progress": 0.2}
+
+#: what the far goals add to the planner: the turning fixes and twice the samples (on perception's clouds
+#: the end game, turning the box in place near its goal position, needs an off-centre push that 32 samples
+#: seldom find: far goals on perception 8/10 against 6/10 on seeds 200-209, where it was chosen, and 9/10
+#: against 7/10 on 100-109; bench/results_closed_loop_perceived.md); the default goals plan without them
+FAR_BOX_PLANNER = {**FAR_BOX_TURNING, "samples": 64}
 
 #: the CPU budget as `pf planner` flags
 PLANNER_CPU_FLAGS = tuple(planner_flags(PLANNER_CPU))

@@ -188,31 +188,30 @@ def test_the_step_budget_grows_with_the_push_and_never_below_the_floor() -> None
 
 
 def test_far_box_goals_plan_with_the_turning_fixes_and_default_goals_without() -> None:
+    from services.common.settings import settings_from_flags
     from services.launcher.system import task_planner_flags
 
     def planner(goal: str) -> PlannerSettings:
-        flags = task_planner_flags("box_pushing", goal)
-        return PlannerSettings(http_port=0, **{flags[i].lstrip("-").replace("-", "_"): flags[i + 1]
-                                               for i in range(0, len(flags), 2)})
+        return settings_from_flags(PlannerSettings, task_planner_flags("box_pushing", goal), http_port=0)
 
     far, default = planner("far"), planner("default")
     assert far.cost.contact_lane and far.cost.push_through and far.cost.contact_progress > 0
     assert not default.cost.contact_lane and not default.cost.push_through and default.cost.contact_progress == 0
-    assert far.mppi.samples == default.mppi.samples  # the same sample budget
+    assert far.mppi.samples == 2 * default.mppi.samples  # twice the samples for the end game's turn
 
 
 @pytest.mark.slow
 def test_far_goal_turning_fixes_keep_the_oracle_pushing_where_it_stalled() -> None:
     """Far goal seed 201 (14.8 cm away, turned 58 deg; a tuning seed of bench/results_closed_loop_perceived.md):
-    with the launcher's far-goal planner (``FAR_BOX_PLANNER``) the oracle brings the box within 6 cm and
+    with the launcher's far-goal turning fixes (``FAR_BOX_TURNING``, at the default goals' budget) the oracle brings the box within 6 cm and
     15 deg in 30 commands; with the same budget without it, the pushes stop with the box over 10 cm
     away (the tool standing short of the turned box, its turning pushes charged as contact lost)."""
-    from services.launcher.system import FAR_BOX_PLANNER
+    from services.launcher.system import FAR_BOX_TURNING
 
     def episode(**fixes) -> object:
         s = PlannerSettings(samples=32, iterations=1, horizon=5, http_port=0, snapshot_max_age=5.0, **fixes)
         return run_box_episode(s, oracle, seed=201, goal="far", max_steps=30, settle_periods=2)
 
-    fixed, before = episode(**FAR_BOX_PLANNER), episode()
+    fixed, before = episode(**FAR_BOX_TURNING), episode()
     assert fixed.position_error_m < 0.06 and fixed.yaw_error_deg < 15.0, fixed
     assert before.position_error_m > 0.10, before

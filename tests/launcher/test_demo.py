@@ -244,6 +244,8 @@ def test_a_tasks_planner_flags_replace_the_budgets_and_keep_the_rest():
 @pytest.mark.parametrize("goal, far", [("far", True), ("random", False)])
 def test_far_box_goals_start_the_planner_with_the_far_goal_flags(tmp_path, monkeypatch, goal, far):
     from services.launcher import demo
+    from services.cli import build_parser
+    from services.common.settings import settings_from_args
     from services.launcher.system import service_commands
     from services.planner.settings import PlannerSettings
 
@@ -258,7 +260,9 @@ def test_far_box_goals_start_the_planner_with_the_far_goal_flags(tmp_path, monke
     with pytest.raises(Started) as started:
         demo.run_demo(DemoOptions(system=SystemOptions(), goal=goal, out=tmp_path, max_steps=60, budget_s=500.0))
     flags = service_commands(started.value.args[0])["planner"]
-    named = {flags[i].lstrip("-").replace("-", "_"): flags[i + 1] for i in range(len(flags) - 1)
-             if flags[i] in ("--contact-lane", "--push-through", "--contact-progress")}
-    cost = PlannerSettings(http_port=0, **named).cost
+    argv = flags[flags.index("planner"):]  # the command line after the interpreter and `-m services.cli`
+    parsed = build_parser().parse_args(argv)  # as `pf planner` reads it: refused flags fail here
+    settings = settings_from_args(PlannerSettings, parsed)
+    cost = settings.cost
     assert (cost.contact_lane, cost.push_through, cost.contact_progress > 0) == (far, far, far)
+    assert settings.mppi.samples == (64 if far else 32)  # a flag given twice: the later one
