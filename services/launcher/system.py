@@ -51,8 +51,11 @@ FAR_BOX_TURNING = {"contact_lane": True, "push_through": True, "contact_progress
 #: what the far goals add to the planner: the turning fixes and twice the samples (on perception's clouds
 #: the end game, turning the box in place near its goal position, needs an off-centre push that 32 samples
 #: seldom find: far goals on perception 8/10 against 6/10 on seeds 200-209, where it was chosen, and 9/10
-#: against 7/10 on 100-109; bench/results_closed_loop_perceived.md); the default goals plan without them
-FAR_BOX_PLANNER = {**FAR_BOX_TURNING, "samples": 64}
+#: against 7/10 on 100-109; bench/results_closed_loop_perceived.md), and a snapshot bound that a plan of 64
+#: samples keeps in the running system (2.2-3.3 s a plan in `pf demo --goal far` here, all dropped as stale at
+#: the default 2 s; the in-process bench waits for the planner and has no bound); the default goals plan
+#: without them
+FAR_BOX_PLANNER = {**FAR_BOX_TURNING, "samples": 64, "snapshot_max_age": 5.0}
 
 #: the CPU budget as `pf planner` flags
 PLANNER_CPU_FLAGS = tuple(planner_flags(PLANNER_CPU))
