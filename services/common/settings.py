@@ -278,9 +278,7 @@ def settings_from_flags(cls: type[S], flags: list[str], **fixed: Any) -> S:
     twice: the later one; a boolean as ``--name`` / ``--no-name``), with ``fixed`` values over them."""
     parser = argparse.ArgumentParser(prog=cls.__name__, add_help=False)
     add_settings_arguments(parser, cls)
-    args = parser.parse_args(flags)
-    overrides = {name: getattr(args, name) for name in setting_fields(cls) if getattr(args, name, None) is not None}
-    return cls(**{**overrides, **fixed})
+    return settings_from_args(cls, parser.parse_args(flags)).replace(**fixed)
 
 
 def load_settings(cls: type[S], argv: list[str] | None = None, prog: str | None = None,
