@@ -188,7 +188,8 @@ def bench_zenoh(args) -> str:
                     "new, Zenoh": (ParticleSubset.around(new_remote, args.plan_particles), new_remote),
                 }
                 planners = {k: (make_planner(d, state, b, h), served) for k, (d, served) in paths.items()}
-                results.append((b, h, n, interleaved_stages(planners, state, args.steps)))
+                flops = {k: step_flops(planners[k][0], state) for k in ("previous, in process", "new, in process")}
+                results.append((b, h, n, interleaved_stages(planners, state, args.steps), flops))
     finally:
         proc.terminate()
         proc.wait(10)
@@ -206,17 +207,63 @@ def bench_zenoh(args) -> str:
     head = f"{'B':>4} {'H':>3} {'N':>4} {'path':<22}" + "".join(f"{c:>10}" for c in STAGE_COLUMNS) + f"{'transport':>10}"
     print(head)
     last = ""
-    for b, h, n, r in results:
+    for b, h, n, r, flops in results:
         for path, row in r.items():
             print(f"{b:>4} {h:>3} {n:>4} {path:<22}" + "".join(f"{row[c]:>10.4f}" for c in STAGE_COLUMNS)
                   + f"{row['transport'] / row['total']:>10.1%}")
         for where in ("in process", "Zenoh"):
             old, new = r[f"previous, {where}"]["total"], r[f"new, {where}"]["total"]
             print(f"{'':>13}{where}: new path {new:.3f} s, previous {old:.3f} s: {old / new:.2f}x")
+        print_floor(b, h, n, r, flops, args.threads, args.plan_particles)
         if (b, h, n) == (64, 5, 200) or not last:
             old, new = r["previous, Zenoh"]["total"], r["new, Zenoh"]["total"]
             last = f"planner: {new:.3f} s a step at {b}x{h}x{n}, {old / new:.2f} x the previous path"
     return last
+
+
+def step_flops(planner: MPPI, state: PlanState) -> float:
+    """The floating-point operations of one planning step (``MPPI.command``), counted by torch's
+    ``FlopCounterMode``: the network's matmuls and its attention (PyTorch's CPU flash-attention kernel,
+    which the counter does not know, counted as ``sdpa_flop_count`` counts the others)."""
+    from torch.utils.flop_counter import FlopCounterMode, sdpa_flop_count
+
+    def cpu_flash(query, key, value, *args, out_shape=None, **kwargs):
+        return sdpa_flop_count(query, key, value)
+
+    mapping = {torch.ops.aten._scaled_dot_product_flash_attention_for_cpu: cpu_flash}
+    with FlopCounterMode(display=False, custom_mapping=mapping) as counter:
+        planner.command(state)
+    return float(counter.get_total_flops())
+
+
+def matmul_rate(rows: int, inner: int, cols: int, repeats: int = 30) -> float:
+    """This machine's float32 matmul rate now (FLOP/s, median of ``repeats``) at one shape."""
+    a, w = torch.randn(rows, inner), torch.randn(inner, cols)
+    for _ in range(3):
+        a @ w
+    times = []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        a @ w
+        times.append(time.perf_counter() - t)
+    return 2.0 * rows * inner * cols / statistics.median(times)
+
+
+def print_floor(b: int, h: int, n: int, r: dict, flops: dict, threads: int, kept: int) -> None:
+    """How far each in-process path is from what this machine's matmuls allow: the step's counted FLOPs,
+    the matmul rate measured now at the network's widest shape (the MLP's first layer over one step's
+    tokens: B x (K kept + 3 tool points) by 64 by 256) and at 1024^3, and the floor that rate puts on the step."""
+    tokens = b * (min(n, kept or n) + 3)
+    widest, square = matmul_rate(tokens, 64, 256), matmul_rate(1024, 1024, 1024, repeats=10)
+    print(f"{'':>13}FLOPs (torch's FlopCounterMode: matmuls and attention): previous "
+          f"{flops['previous, in process'] / 1e9:.1f} GFLOP a step, new {flops['new, in process'] / 1e9:.1f}; this machine's float32 matmul now, {threads} "
+          f"thread(s): {widest / 1e9:.1f} GFLOP/s at the network's widest shape ({tokens}x64 by 64x256), "
+          f"{square / 1e9:.1f} at 1024^3")
+    for path in ("previous, in process", "new, in process"):
+        floor = flops[path] / widest
+        print(f"{'':>13}{path}: at least {floor:.3f} s at that rate; the step takes {r[path]['total']:.3f} s "
+              f"({floor / r[path]['total']:.0%} of the rate)")
+    print(f"{'':>13}a 0.2 s step of the new path needs {flops['new, in process'] / 0.2 / 1e9:.0f} GFLOP/s")
 
 
 class Camera:

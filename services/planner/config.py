@@ -19,6 +19,8 @@ from typing import TYPE_CHECKING, Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
+from services.common.reach import FENCE_HI, FENCE_LO
+
 if TYPE_CHECKING:
     from services.planner.mppi import MPPIConfig
 
@@ -70,12 +72,16 @@ class CostConfig(_Section):
     """Weights and scales of the planning cost (``costs.py``; the terms are explained there).
 
     ``pos_scale``, ``yaw_scale``, ``yaw_symmetry`` and ``square_tolerance`` are the pose goals'
-    (``goal_kinds.PoseGoal``), ``area_margin`` the area goals' (``goal_kinds.AreaGoal``); ``contact_*``, ``reapproach*`` and ``turn_*`` the pushing
+    (``goal_kinds.PoseGoal``), ``area_margin`` and ``area_min_spread`` the area goals' (``goal_kinds.AreaGoal``);
+    ``contact_*``, ``reapproach*`` and ``turn_*`` the pushing
     heuristics' (``pushing.Pushing``).
     """
 
-    workspace_low: tuple[float, float, float] = Field((-0.6, -0.6, -0.02), description="workspace box low corner (m)")
-    workspace_high: tuple[float, float, float] = Field((0.6, 0.6, 0.6), description="workspace box high corner (m)")
+    workspace_low: tuple[float, float, float] = Field(
+        (FENCE_LO[0], FENCE_LO[1], -0.02), description="workspace box low corner (m, base frame; default: the arm's "
+        "reach, services/common/reach.py, 2 cm below the table for a planar tool's points)")
+    workspace_high: tuple[float, float, float] = Field(FENCE_HI, description="workspace box high corner (m, base "
+                                                       "frame; default: the arm's reach)")
     workspace_margin: float = internal(0.02, "metres outside the workspace box that cost 1 per point-step", gt=0)
     workspace_weight: float = internal(1.0, "weight of the workspace penalty", ge=0)
     object_workspace: bool = internal(False, "also penalise predicted particles leaving the workspace box")
@@ -93,10 +99,15 @@ class CostConfig(_Section):
     yaw_symmetry: float = internal(math.pi, "yaw period of the object's shape (rad); pi for a box", gt=0)
     area_margin: float = internal(0.02, "an area goal's task term counts particles beyond a disc this much smaller "
                                   "than the target (m; see goal_kinds.AreaGoal)", ge=0)
+    area_min_spread: float = Field(0.55, ge=0, le=1, description="an area goal's samples whose grippers come "
+                                   "closer together than this fraction of the held rope's length are charged "
+                                   "(contact_weight x the shortfall's share, 0..1; 0: off; see "
+                                   "services/planner/sweeping.py)")
     square_tolerance: float = internal(
         0.08, "a pose goal's object whose footprint sides (as observed when the goal is set) differ by less than "
         "this fraction of the longer one is square: its yaw period becomes pi/2", ge=0)
-    contact_weight: float = Field(0.3, ge=0, description="weight of the push-point shaping for pose goals (0: off; "
+    contact_weight: float = Field(0.3, ge=0, description="weight of the goals' shaping: the push point for pose "
+                                  "goals, the grippers' spread for area goals (0: off; "
                                   "see services/planner/pushing.py)")
     contact_margin: float = internal(0.003, "gap between the tool and the object's back at the push point (m)", ge=0)
     contact_lateral_gain: float = Field(6.0, ge=0, description="how much more the shaping charges an offset across "

@@ -26,6 +26,7 @@ import numpy as np
 
 from services.common.checks import at_least, box, positive
 from services.common.messages import COMMAND_KINDS, CommandAck, RobotCommand
+from services.common.reach import FENCE_HI, FENCE_LO
 from services.robot_bridge.kinematics import XArm6Kinematics, quat_to_matrix, rotvec_matrix
 from services.robot_bridge.robot import (
     Robot,
@@ -65,8 +66,8 @@ class SafetyConfig:
         max_turn: an ee_target whose orientation is further than this from the tool's is refused, rad.
     """
 
-    fence_min: tuple[float, float, float] = (0.15, -0.40, 0.0)
-    fence_max: tuple[float, float, float] = (0.75, 0.40, 0.45)
+    fence_min: tuple[float, float, float] = FENCE_LO
+    fence_max: tuple[float, float, float] = FENCE_HI
     max_step: float = 0.03
     max_speed: float = 0.25
     min_speed: float = 0.005

@@ -17,6 +17,7 @@ import mujoco
 import numpy as np
 
 from services.common.messages import ObjectInfo, ParticleSnapshot
+from services.common.reach import FENCE_HI, FENCE_LO
 from services.sim.episode import make_world
 from services.sim.tasks import TASKS
 from services.sim.world import CONTROL_PERIOD, WORKSPACE_HI, WORKSPACE_LO
@@ -28,8 +29,8 @@ ARM_NAMES = ("left", "right")   # arm index 0, 1 (the launcher's names)
 #: enforces one whatever it is sent: the robot bridge's default fence. Commands from the bus move
 #: the tool only inside it and inside the world's workspace, at most ``max_step`` per period, so
 #: a peer that bypasses the bridge still cannot take the arm past it.
-ARM_LIMIT_LO = np.array([0.15, -0.40, 0.0])
-ARM_LIMIT_HI = np.array([0.75, 0.40, 0.45])
+ARM_LIMIT_LO = np.array(FENCE_LO)
+ARM_LIMIT_HI = np.array(FENCE_HI)
 COMMAND_LO = np.maximum(ARM_LIMIT_LO, WORKSPACE_LO)
 COMMAND_HI = np.minimum(ARM_LIMIT_HI, WORKSPACE_HI)
 NAMED_STATES = {

@@ -12,7 +12,7 @@ import torch
 from services.common.messages import GRANULAR, ROPE
 from services.planner.config import CostConfig
 from services.planner.goal_kinds import AreaGoal
-from services.planner.state import PlanState
+from services.planner.state import PlanState, tool_path
 from services.planner.sweeping import SPREADS, TURN_DEG, Sweeping, rope_length
 from services.sim.area import area_goal, grains_of
 from services.sim.simulator import Simulator
@@ -105,3 +105,35 @@ def test_in_the_simulator_the_scoop_holds_more_grains_in_the_disc_than_the_strai
     assert bent > kept + 0.05, (kept, bent)
     assert bent >= 0.75, bent
     assert np.isfinite([kept, bent]).all()
+
+
+def test_samples_whose_grippers_close_past_the_floor_are_charged_the_shortfall():
+    """``Sweeping.closing``: 0 while the grippers stay ``min_spread`` of the rope's length apart, the
+    shortfall's share of that bound (mean over steps) once they come closer, 0 for one arm."""
+    state = held_rope(apart=0.34)
+    sweep = Sweeping(torch.tensor([0.0, 0.3]), LENGTH, min_spread=0.5)  # bound 0.18 m
+    still = torch.zeros(1, 4, 6)
+    inward = torch.zeros(1, 4, 6)
+    inward[0, :, 0], inward[0, :, 3] = -0.02, 0.02  # each gripper 2 cm a step towards the other
+    tool = lambda actions: tool_path(state.ee_points, state.ee_arm, actions)  # noqa: E731
+    assert float(sweep.closing(state, tool(still))[0]) == 0.0
+    # apart 0.30, 0.26, 0.22, 0.18 m: never below the bound
+    assert float(sweep.closing(state, tool(inward))[0]) == pytest.approx(0.0, abs=1e-6)
+    deeper = inward * 2  # 0.26, 0.18, 0.10, 0.02
+    want = (torch.relu(0.18 - (0.34 - 0.08 * torch.arange(1, 5))) / 0.18).mean()
+    assert float(sweep.closing(state, tool(deeper))[0]) == pytest.approx(float(want), abs=1e-5)
+    one_arm = dataclasses.replace(state, ee_arm=torch.tensor([0, 0]))
+    assert float(sweep.closing(one_arm, tool_path(one_arm.ee_points, one_arm.ee_arm, deeper[..., :3]))[0]) == 0.0
+    off = Sweeping(torch.tensor([0.0, 0.3]), LENGTH, min_spread=0.0)
+    assert float(off.closing(state, tool(deeper))[0]) == 0.0
+
+
+def test_the_area_goal_charges_a_folding_rope_through_its_contact_term():
+    config = CostConfig(task_materials=(GRANULAR,), area_min_spread=0.5)
+    state = held_rope(apart=0.34)
+    goal = AreaGoal(config, torch.tensor([0.0, 0.3, 0.1, 0.8]), state)
+    fold = torch.zeros(2, 4, 6)
+    fold[1, :, 0], fold[1, :, 3] = -0.04, 0.04
+    tool = tool_path(state.ee_points, state.ee_arm, fold)
+    charged = goal.contact(state, tool, state.points.expand(2, -1, -1))
+    assert float(charged[0]) == 0.0 and float(charged[1]) > 0.3
