@@ -95,7 +95,13 @@ TASKS: dict[str, TaskSpec] = {t.name: t for t in (
     TaskSpec("rope", (ROPE,), collect=True),
     TaskSpec("granular", (GRANULAR,), collect=True),
     TaskSpec("cloth", (CLOTH,)),
-    TaskSpec("box_pushing", (RIGID,), demo_layout="demo", collect=True),
+    # box_pushing keeps the planner's workspace box short of the arm's reach in x (0.6 m, not 0.75): its demo
+    # layout starts the pusher at 0.57-0.60 m, beyond the box, and a box ending there charges the samples that
+    # back the pusher away from it. Its closed loop was tuned with that box (which was every task's until issue
+    # 39 gave the planner the arm's reach, services/common/reach.py): with the reach, the oracle's 1 cm push at
+    # 16 x 3 stopped at 1.2 cm and the in-place turn of seed 300 drifted 2.5 cm (tests/evaluation/test_closed_loop.py).
+    TaskSpec("box_pushing", (RIGID,), demo_layout="demo", collect=True,
+             planner={"workspace_high": (0.6, 0.40, 0.45)}),
     TaskSpec("cloth_gathering", (CLOTH, GRANULAR), planar=False, goal_materials=(GRANULAR,),
              goal="services.sim.goals:gather_goal"),
     TaskSpec("rope_maneuver", (ROPE, RIGID), arms=TWO_ARMS),

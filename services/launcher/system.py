@@ -32,11 +32,14 @@ PLANNER_CPU = {"samples": 32, "iterations": 1, "horizon": 5, "snapshot_max_age":
 
 def planner_flags(settings: dict[str, object]) -> list[str]:
     """`pf planner` flags of ``PlannerSettings`` field values: ``--name value``, a boolean as ``--name`` or
-    ``--no-name`` (how `pf planner` reads one; ``--contact-lane True`` is refused there)."""
+    ``--no-name`` (how `pf planner` reads one; ``--contact-lane True`` is refused there), a tuple or list as
+    ``--name v1 v2 ...``."""
     def flag(name: str, value: object) -> list[str]:
         dashed = name.replace("_", "-")
         if isinstance(value, bool):
             return [f"--{dashed}" if value else f"--no-{dashed}"]
+        if isinstance(value, (tuple, list)):
+            return [f"--{dashed}", *map(str, value)]
         return [f"--{dashed}", str(value)]
 
     return [arg for name, value in settings.items() for arg in flag(name, value)]

@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 import torch
 
+from services.common.tasks import get_task_spec
 from services.evaluation.closed_loop import SimLink, run_box_episode
 from services.planner.dynamics import Dynamics, LocalDynamics
 from services.planner.settings import PlannerSettings
@@ -24,8 +25,13 @@ def oracle(sim):
     return LocalDynamics(SimOracle(sim.world, max_step=sim.max_step))
 
 
+#: box_pushing's own planner settings (its workspace box; services/common/tasks.py), as the launcher gives them
+BOX = dict(get_task_spec("box_pushing").planner)
+
+
 def settings(**kw) -> PlannerSettings:
-    return PlannerSettings(samples=16, iterations=1, horizon=3, http_port=0, snapshot_max_age=5.0, **kw)
+    """box_pushing's planner at a small budget."""
+    return PlannerSettings(samples=16, iterations=1, horizon=3, http_port=0, snapshot_max_age=5.0, **{**BOX, **kw})
 
 
 def test_oracle_planner_pushes_the_box_to_a_short_goal() -> None:
@@ -168,7 +174,7 @@ def test_a_box_on_its_goal_position_turned_20_degrees_is_turned_there(weight: fl
     ``turn_position_weight`` once a turn is what is left, the planner pushes a long side near its end
     and gets the box within 10 deg; at full weight it stands beside the box."""
     s = PlannerSettings(samples=32, iterations=1, horizon=5, http_port=0, snapshot_max_age=5.0,
-                        turn_position_weight=weight)
+                        turn_position_weight=weight, **BOX)
     r = run_box_episode(s, oracle, seed=300, goal=(0.0, 0.0, 20.0), max_steps=20)
     if turns:
         assert r.reached and r.yaw_error_deg <= 10.0, r
@@ -209,7 +215,7 @@ def test_far_goal_turning_fixes_keep_the_oracle_pushing_where_it_stalled() -> No
     from services.launcher.system import FAR_BOX_TURNING
 
     def episode(**fixes) -> object:
-        s = PlannerSettings(samples=32, iterations=1, horizon=5, http_port=0, snapshot_max_age=5.0, **fixes)
+        s = PlannerSettings(samples=32, iterations=1, horizon=5, http_port=0, snapshot_max_age=5.0, **BOX, **fixes)
         return run_box_episode(s, oracle, seed=201, goal="far", max_steps=30, settle_periods=2)
 
     fixed, before = episode(**FAR_BOX_TURNING), episode()

@@ -230,7 +230,14 @@ def test_a_tasks_planner_flags_replace_the_budgets_and_keep_the_rest():
     each flag on the command line, whatever order a parser resolves repeats in); the others are kept."""
     from services.launcher.system import PLANNER_CPU_FLAGS, SystemOptions, service_commands, task_planner_flags
 
-    assert task_planner_flags("box_pushing") == list(PLANNER_CPU_FLAGS)
+    assert task_planner_flags("granular") == list(PLANNER_CPU_FLAGS)
+    box = task_planner_flags("box_pushing")  # its workspace box, a tuple written as three values
+    assert box[:len(PLANNER_CPU_FLAGS)] == list(PLANNER_CPU_FLAGS) and box[len(PLANNER_CPU_FLAGS):] == [
+        "--workspace-high", "0.6", "0.4", "0.45"]
+    from services.common.settings import settings_from_flags
+    from services.planner.settings import PlannerSettings
+
+    assert settings_from_flags(PlannerSettings, box, http_port=0).cost.workspace_high == (0.6, 0.4, 0.45)
     flags = task_planner_flags("rope_sweeping")
     names = flags[::2]
     assert len(names) == len(set(names)), flags
