@@ -72,7 +72,7 @@ class CostConfig(_Section):
     """Weights and scales of the planning cost (``costs.py``; the terms are explained there).
 
     ``pos_scale``, ``yaw_scale``, ``yaw_symmetry`` and ``square_tolerance`` are the pose goals'
-    (``goal_kinds.PoseGoal``), ``area_margin`` and ``area_min_spread`` the area goals' (``goal_kinds.AreaGoal``);
+    (``goal_kinds.PoseGoal``), ``area_margin`` and ``area_*_spread`` the area goals' (``goal_kinds.AreaGoal``);
     ``contact_*``, ``reapproach*`` and ``turn_*`` the pushing
     heuristics' (``pushing.Pushing``).
     """
@@ -103,6 +103,9 @@ class CostConfig(_Section):
                                    "closer together than this fraction of the held rope's length are charged "
                                    "(contact_weight x the shortfall's share, 0..1; 0: off; see "
                                    "services/planner/sweeping.py)")
+    area_max_spread: float = Field(0.0, ge=0, description="an area goal's samples whose grippers stay further "
+                                   "apart than this fraction of the held rope's length are charged the excess's "
+                                   "share (0: no upper bound; see services/planner/sweeping.py)")
     square_tolerance: float = internal(
         0.08, "a pose goal's object whose footprint sides (as observed when the goal is set) differ by less than "
         "this fraction of the longer one is square: its yaw period becomes pi/2", ge=0)

@@ -147,7 +147,8 @@ class AreaGoal:
         self.inner = max(self.radius - config.area_margin, 0.0)
         self.ref = float(self.outside(reference, reference.points[None])[0].clamp(min=1e-4))
         length = rope_length(reference)
-        self.sweep = Sweeping(self.centre, length, config.area_min_spread) if length is not None else None
+        self.sweep = (Sweeping(self.centre, length, config.area_min_spread, config.area_max_spread)
+                      if length is not None else None)
 
     def _mask(self, state: PlanState) -> torch.Tensor:
         if self.config.task_materials is None:
@@ -184,10 +185,11 @@ class AreaGoal:
         return None  # the rollout service computes cloud distances only
 
     def contact(self, state: PlanState, tool: torch.Tensor, final: torch.Tensor) -> torch.Tensor:
-        """The grippers closing on each other past ``area_min_spread`` (``Sweeping.closing``); 0 without a rope."""
+        """The grippers' spread outside ``area_min_spread`` .. ``area_max_spread`` (``Sweeping.spread_cost``);
+        0 without a rope."""
         if self.sweep is None:
             return tool.new_zeros(tool.shape[0])
-        return self.sweep.closing(state, tool)
+        return self.sweep.spread_cost(state, tool)
 
     def proposals(self, state: PlanState, horizon: int, max_step: float, clearance: float) -> torch.Tensor | None:
         """A held rope's bend-and-carry paths towards the disc (``sweeping.Sweeping``), or None."""

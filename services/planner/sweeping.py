@@ -20,12 +20,16 @@ where the pile will stop), each gripper first moves inwards along the rope's axi
 samples' per-axis bound allows. The rope's length
 is measured once, on the reference cloud (its particles' widest extent in the table plane).
 
-The grippers are also kept apart (``closing``, the area goal's shaping term): a sample whose two
-grippers come closer together than ``min_spread`` of the rope's length is charged the shortfall's
-share. Without it the planner of seed 101 (test layout) folded the rope, its grippers 41 cm apart at
-the start and 5 cm after 27 commands, while the grains' share inside fell from 43 to 31 %: the model
-ranks the closing ends as gathering grains, which a folded rope does not do; the scripted sweeps
-gather best at 60 % (above).
+The grippers' spread is the area goal's shaping term (``spread_cost``): a sample whose two grippers
+come closer together than ``min_spread`` of the rope's length is charged the shortfall's share of that
+bound, one whose grippers stay further apart than ``max_spread`` (0: no upper bound) the excess's share.
+Without the lower bound the planner of seed 101 (test layout) folded the rope, its grippers 41 cm apart
+at the start and 5 cm after 27 commands, while the grains' share inside fell from 43 to 31 %: the model
+ranks the closing ends as gathering grains, which a folded rope does not do. The upper bound asks for
+the scoop before the rope meets the grains: over a 5-step horizon the straight push moves more grains
+than the bend, so the planner pushes first and bends when the band of grains is already wider than the
+disc (seed 100: 68 % inside after 8 commands, then the bent rope's middle runs ahead of the band's ends);
+the scripted sweeps bend first (``bench/area_reach.py``).
 
 Shape legend: H horizon, E paths (``len(SPREADS) * 3``), A = 3 K actions (K = 2 arms).
 """
@@ -63,21 +67,28 @@ class Sweeping:
         length: the held rope's length (m), from ``rope_length`` of the reference state.
     """
 
-    def __init__(self, centre: torch.Tensor, length: float, min_spread: float = 0.0) -> None:
+    def __init__(self, centre: torch.Tensor, length: float, min_spread: float = 0.0, max_spread: float = 0.0) -> None:
         self.centre = torch.as_tensor(centre, dtype=torch.float32)
         self.length = float(length)
-        self.min_spread = float(min_spread)
+        self.min_spread, self.max_spread = float(min_spread), float(max_spread)
 
-    def closing(self, state: PlanState, tool: torch.Tensor) -> torch.Tensor:
-        """(B,) the mean over steps of how far the grippers of ``tool`` (B, H, M, 3) come closer together
-        than ``min_spread`` of the rope's length, as a share of that bound (0..1); 0 for one arm or no bound."""
-        if self.min_spread <= 0 or int(state.ee_arm.max()) != 1:
+    def spread_cost(self, state: PlanState, tool: torch.Tensor) -> torch.Tensor:
+        """(B,) the mean over steps of how far the grippers of ``tool`` (B, H, M, 3) come closer together than
+        ``min_spread`` of the rope's length, or stay further apart than ``max_spread`` of it, each as a share of
+        its bound; 0 for one arm or where both bounds are off (0)."""
+        if (self.min_spread <= 0 and self.max_spread <= 0) or int(state.ee_arm.max()) != 1:
             return tool.new_zeros(tool.shape[0])
         arm = state.ee_arm.to(tool.device)
         mids = torch.stack([tool[:, :, arm == k, :2].mean(dim=2) for k in (0, 1)])  # (2, B, H, 2)
-        bound = self.min_spread * self.length
         apart = torch.linalg.norm(mids[0] - mids[1], dim=-1)  # (B, H)
-        return (torch.relu(bound - apart) / bound).mean(dim=1)
+        charge = torch.zeros_like(apart)
+        if self.min_spread > 0:
+            low = self.min_spread * self.length
+            charge = charge + torch.relu(low - apart) / low
+        if self.max_spread > 0:
+            high = self.max_spread * self.length
+            charge = charge + torch.relu(apart - high) / high
+        return charge.mean(dim=1)
 
     def proposals(self, state: PlanState, pile: torch.Tensor, horizon: int, max_step: float) -> torch.Tensor | None:
         """(E, H, 6) action sequences for the two arms, carrying the ``pile`` (G, 3) the area goal wants

@@ -108,7 +108,7 @@ def test_in_the_simulator_the_scoop_holds_more_grains_in_the_disc_than_the_strai
 
 
 def test_samples_whose_grippers_close_past_the_floor_are_charged_the_shortfall():
-    """``Sweeping.closing``: 0 while the grippers stay ``min_spread`` of the rope's length apart, the
+    """``Sweeping.spread_cost``: 0 while the grippers stay ``min_spread`` of the rope's length apart, the
     shortfall's share of that bound (mean over steps) once they come closer, 0 for one arm."""
     state = held_rope(apart=0.34)
     sweep = Sweeping(torch.tensor([0.0, 0.3]), LENGTH, min_spread=0.5)  # bound 0.18 m
@@ -116,16 +116,16 @@ def test_samples_whose_grippers_close_past_the_floor_are_charged_the_shortfall()
     inward = torch.zeros(1, 4, 6)
     inward[0, :, 0], inward[0, :, 3] = -0.02, 0.02  # each gripper 2 cm a step towards the other
     tool = lambda actions: tool_path(state.ee_points, state.ee_arm, actions)  # noqa: E731
-    assert float(sweep.closing(state, tool(still))[0]) == 0.0
+    assert float(sweep.spread_cost(state, tool(still))[0]) == 0.0
     # apart 0.30, 0.26, 0.22, 0.18 m: never below the bound
-    assert float(sweep.closing(state, tool(inward))[0]) == pytest.approx(0.0, abs=1e-6)
+    assert float(sweep.spread_cost(state, tool(inward))[0]) == pytest.approx(0.0, abs=1e-6)
     deeper = inward * 2  # 0.26, 0.18, 0.10, 0.02
     want = (torch.relu(0.18 - (0.34 - 0.08 * torch.arange(1, 5))) / 0.18).mean()
-    assert float(sweep.closing(state, tool(deeper))[0]) == pytest.approx(float(want), abs=1e-5)
+    assert float(sweep.spread_cost(state, tool(deeper))[0]) == pytest.approx(float(want), abs=1e-5)
     one_arm = dataclasses.replace(state, ee_arm=torch.tensor([0, 0]))
-    assert float(sweep.closing(one_arm, tool_path(one_arm.ee_points, one_arm.ee_arm, deeper[..., :3]))[0]) == 0.0
+    assert float(sweep.spread_cost(one_arm, tool_path(one_arm.ee_points, one_arm.ee_arm, deeper[..., :3]))[0]) == 0.0
     off = Sweeping(torch.tensor([0.0, 0.3]), LENGTH, min_spread=0.0)
-    assert float(off.closing(state, tool(deeper))[0]) == 0.0
+    assert float(off.spread_cost(state, tool(deeper))[0]) == 0.0
 
 
 def test_the_area_goal_charges_a_folding_rope_through_its_contact_term():
@@ -137,3 +137,16 @@ def test_the_area_goal_charges_a_folding_rope_through_its_contact_term():
     tool = tool_path(state.ee_points, state.ee_arm, fold)
     charged = goal.contact(state, tool, state.points.expand(2, -1, -1))
     assert float(charged[0]) == 0.0 and float(charged[1]) > 0.3
+
+
+def test_grippers_kept_further_apart_than_the_upper_bound_are_charged_the_excess():
+    state = held_rope(apart=0.34)
+    sweep = Sweeping(torch.tensor([0.0, 0.3]), LENGTH, min_spread=0.5, max_spread=0.75)  # 0.18 .. 0.27 m
+    still = torch.zeros(1, 2, 6)
+    bend = torch.zeros(1, 2, 6)
+    bend[0, :, 0], bend[0, :, 3] = -0.02, 0.02  # apart 0.30 then 0.26
+    tool = lambda actions: tool_path(state.ee_points, state.ee_arm, actions)  # noqa: E731
+    high = 0.75 * LENGTH
+    assert float(sweep.spread_cost(state, tool(still))[0]) == pytest.approx((0.34 - high) / high, abs=1e-5)
+    assert float(sweep.spread_cost(state, tool(bend))[0]) == pytest.approx((0.30 - high) / high / 2, abs=1e-5)
+    assert float(Sweeping(torch.tensor([0.0, 0.3]), LENGTH).spread_cost(state, tool(still))[0]) == 0.0
