@@ -119,7 +119,7 @@ services:
     # moved; the arm stands still while the planner thinks, so what it planned still fits the world it sends to
     command: ["pf", "planner", "--scene", "demo", "--model", "particleformer-cpu", "--arm", "left",
               "--http-port", "8700", "--samples", "32", "--iterations", "1", "--horizon", "5",
-              "--snapshot-max-age", "8.0", "--rollout-timeout", "10.0"]
+              "--snapshot-max-age", "8.0", "--rollout-timeout", "10.0", "--workspace-high", "0.6", "0.4", "0.45"]
     volumes:
       - ../models:/app/models:ro
       - ../data:/app/data
