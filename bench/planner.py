@@ -256,8 +256,8 @@ def print_floor(b: int, h: int, n: int, r: dict, flops: dict, threads: int, kept
     tokens = b * (min(n, kept or n) + 3)
     widest, square = matmul_rate(tokens, 64, 256), matmul_rate(1024, 1024, 1024, repeats=10)
     print(f"{'':>13}FLOPs (torch's FlopCounterMode: matmuls and attention): previous "
-          f"{flops['previous, in process'] / 1e9:.1f} GFLOP a step, new {flops['new, in process'] / 1e9:.1f}; this machine's float32 matmul now, {threads} "
-          f"thread(s): {widest / 1e9:.1f} GFLOP/s at the network's widest shape ({tokens}x64 by 64x256), "
+          f"{flops['previous, in process'] / 1e9:.1f} GFLOP a step, new {flops['new, in process'] / 1e9:.1f}; "
+          f"this machine's float32 matmul now, {threads} thread(s): {widest / 1e9:.1f} GFLOP/s at the network's widest shape ({tokens}x64 by 64x256), "
           f"{square / 1e9:.1f} at 1024^3")
     for path in ("previous, in process", "new, in process"):
         floor = flops[path] / widest

@@ -26,6 +26,7 @@ from types import MappingProxyType
 from typing import Any
 
 from services.common.messages import CLOTH, GRANULAR, RIGID, ROPE
+from services.common.reach import FENCE_HI
 
 #: the arms of a one-arm and of a two-arm task (one robot bridge each)
 ONE_ARM = ("left",)
@@ -101,7 +102,7 @@ TASKS: dict[str, TaskSpec] = {t.name: t for t in (
     # 39 gave the planner the arm's reach, services/common/reach.py): with the reach, the oracle's 1 cm push at
     # 16 x 3 stopped at 1.2 cm and the in-place turn of seed 300 drifted 2.5 cm (tests/evaluation/test_closed_loop.py).
     TaskSpec("box_pushing", (RIGID,), demo_layout="demo", collect=True,
-             planner={"workspace_high": (0.6, 0.40, 0.45)}),
+             planner={"workspace_high": (0.6, *FENCE_HI[1:])}),
     TaskSpec("cloth_gathering", (CLOTH, GRANULAR), planar=False, goal_materials=(GRANULAR,),
              goal="services.sim.goals:gather_goal"),
     TaskSpec("rope_maneuver", (ROPE, RIGID), arms=TWO_ARMS),
