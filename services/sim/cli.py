@@ -27,6 +27,10 @@ def register(sub: argparse._SubParsersAction) -> None:
                     help="scene layout (default train): rope_sweeping's train scenes put the rope among the "
                     "grains, its test scene (the one `pf sim` and the closed loop use) the rope on one side and "
                     "the grains on the other; the other tasks have one scene for both")
+    dg.add_argument("--policy", default="", metavar="NAME",
+                    help="a variant of the task's data policy (default: the task's own, which the shipped data "
+                    "used); rope_sweeping's scoop: half the sweeps close the grippers to 55-80 %% of the rope's "
+                    "length as they drive, so the bent rope carries the grains, as the planner's area sweeps do")
     dg.add_argument("--val-fraction", type=float, default=0.1, help="share of episodes in the val split (default 0.1)")
     dg.add_argument("--test-fraction", type=float, default=0.1,
                     help="share of episodes in the test split, the last ones (default 0.1); a held-out evaluation "
@@ -98,7 +102,7 @@ def _datagen(args: argparse.Namespace) -> int:
         cfg = DatagenConfig(task=args.task, episodes=args.episodes, out=args.out, workers=args.workers,
                             seed=args.seed, frames=args.frames, render=args.render,
                             width=1280 if args.hd else 640, height=720 if args.hd else 360, layout=args.layout,
-                            val_fraction=args.val_fraction, test_fraction=args.test_fraction)
+                            policy=args.policy, val_fraction=args.val_fraction, test_fraction=args.test_fraction)
         man = generate(cfg, progress=not args.no_progress)
     except EpisodeFailures as exc:
         print(f"pf datagen: {exc}", file=sys.stderr)

@@ -45,6 +45,8 @@ class DatagenConfig:
         val_fraction, test_fraction: split sizes.
         layout: the scene layout (``services.sim.tasks.LAYOUTS``; rope_sweeping's differ, the other
             tasks have one scene for both and record no layout).
+        policy: the task's data policy variant (``Task.variants``, recorded in the manifest when
+            set; "" its default policy).
     """
 
     task: str
@@ -59,10 +61,14 @@ class DatagenConfig:
     val_fraction: float = 0.1
     test_fraction: float = 0.1
     layout: str = "train"
+    policy: str = ""
 
     def __post_init__(self) -> None:
         from services.sim.tasks import LAYOUTS, get_task
-        get_task(self.task)  # raises ValueError naming the known tasks
+        task = get_task(self.task)  # raises ValueError naming the known tasks
+        if self.policy and self.policy not in task.variants:
+            raise ValueError(f"task {self.task!r} has no policy {self.policy!r}; its variants: "
+                             f"{', '.join(task.variants) or 'none'}")
         if self.layout not in LAYOUTS:
             raise ValueError(f"layout must be one of {', '.join(LAYOUTS)}, got {self.layout!r}")
         at_least(self, 1, "episodes", "workers")
@@ -71,13 +77,16 @@ class DatagenConfig:
 
     def settings(self) -> dict:
         """Settings that define the data (recorded in the manifest; a resume must match them). The
-        layout is recorded for a task whose layouts differ, so other tasks' manifests stay as they were."""
+        layout is recorded for a task whose layouts differ and the policy where it is a variant, so the
+        other manifests stay as they were."""
         from services.sim.tasks import get_task
         out = {"seed": self.seed, "frames": self.frames, "render": self.render, "width": self.width,
                "height": self.height, "episodes": self.episodes, "val_fraction": self.val_fraction,
                "test_fraction": self.test_fraction}
         if get_task(self.task).build_test is not None:
             out["layout"] = self.layout
+        if self.policy:
+            out["policy"] = self.policy
         return out
 
 
@@ -87,7 +96,7 @@ _RENDERER = None
 def _work(job: tuple) -> dict:
     """Generate and write one episode (runs in a worker process)."""
     global _RENDERER
-    task, index, seed, folder, frames, render, width, height, layout = job
+    task, index, seed, folder, frames, render, width, height, layout, policy = job
     from services.sim.episode import EpisodeConfig, run_episode
     if render and (_RENDERER is None or (_RENDERER.width, _RENDERER.height) != (width, height)):
         # one renderer per worker process, made again when a later run in the same process asks another size
@@ -97,7 +106,7 @@ def _work(job: tuple) -> dict:
         _RENDERER = StereoRenderer(width=width, height=height)
     t0, c0 = time.perf_counter(), time.process_time()
     try:
-        ep, health = run_episode(task, seed, EpisodeConfig(frames=frames, layout=layout), renderer=_RENDERER if render else None)
+        ep, health = run_episode(task, seed, EpisodeConfig(frames=frames, layout=layout, policy=policy), renderer=_RENDERER if render else None)
     except (FloatingPointError, ValueError) as exc:  # a diverged simulation or an unplaceable layout
         return {"index": index, "seed": seed, "error": f"{type(exc).__name__}: {exc}"}
     name = ds.episode_filename(index)
@@ -166,7 +175,7 @@ def generate(cfg: DatagenConfig, progress: bool = True) -> dict:
     done = {e["file"] for e in man["episodes"] if (folder / e["file"]).exists()}
     man["episodes"] = [e for e in man["episodes"] if e["file"] in done]
     jobs = [(cfg.task, i, episode_seed(cfg.seed, i), str(folder), cfg.frames, cfg.render, cfg.width, cfg.height,
-             cfg.layout)
+             cfg.layout, cfg.policy)
             for i in range(cfg.episodes) if ds.episode_filename(i) not in done]
     log.info("%s: %d of %d episodes to generate in %s", cfg.task, len(jobs), cfg.episodes, folder)
     from tqdm import tqdm

@@ -30,11 +30,13 @@ class EpisodeConfig:
         frames: recorded frames T (T - 1 actions).
         check: compute the physics health figures (penetration, strain) every frame.
         layout: the scene layout (``services.sim.tasks.LAYOUTS``).
+        policy: the task's data policy variant (``Task.variants``; "" its default policy).
     """
 
     frames: int = 30
     check: bool = True
     layout: str = "train"
+    policy: str = ""
 
     def __post_init__(self) -> None:
         if self.frames < 2:
@@ -52,12 +54,13 @@ class Health:
     off_table: int = 0
 
 
-def make_world(task: str, seed: int, board: bool = False,
-               layout: str = "train") -> tuple[World, object, np.random.Generator]:
+def make_world(task: str, seed: int, board: bool = False, layout: str = "train",
+               policy: str = "") -> tuple[World, object, np.random.Generator]:
     """Build, settle (cached where the task allows) and prepare a task's world for ``seed``.
 
     ``board``: with the ChArUco calibration board on the first arm's tool (`pf calibrate`).
     ``layout``: the scene layout (``services.sim.tasks.LAYOUTS``).
+    ``policy``: the data policy variant (``Task.variants``; "" the task's default policy).
 
     Returns:
         (world, policy, rng) with the policy reset (tools placed, grasps made).
@@ -82,10 +85,10 @@ def make_world(task: str, seed: int, board: bool = False,
                 _SETTLED.popitem(last=False)
     if t.prepare is not None:
         t.prepare(world, spec, rng)
-    policy = t.policy(spec, rng)
-    policy.reset(world, rng)
+    actor = t.make_policy(spec, rng, policy)
+    actor.reset(world, rng)
     world.settle(0.02)
-    return world, policy, rng
+    return world, actor, rng
 
 
 def board_xml(xml: str, tool_body: str) -> str:
@@ -123,7 +126,7 @@ def run_episode(task: str, seed: int, config: EpisodeConfig | None = None, rende
         (episode, health).
     """
     cfg = config or EpisodeConfig()
-    world, policy, rng = make_world(task, seed, layout=cfg.layout)
+    world, policy, rng = make_world(task, seed, layout=cfg.layout, policy=cfg.policy)
     T = cfg.frames
     N, M, K = len(world.material), len(world.tool_arm), world.n_arms
     points = np.empty((T, N, 3), np.float32)

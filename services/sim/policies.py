@@ -204,10 +204,12 @@ class BimanualRopePolicy:
         world.grasp(0, self.flex, self.ends[0])
         world.grasp(1, self.flex, self.ends[1])
 
-    def _move_to(self, pos: np.ndarray, goal_mid: np.ndarray, side: np.ndarray, rng: np.random.Generator) -> None:
+    def _move_to(self, pos: np.ndarray, goal_mid: np.ndarray, side: np.ndarray, rng: np.random.Generator,
+                 spread: tuple[float, float] | None = None) -> None:
         """Queue equal steps that bring the grippers at ``pos`` (2, 3) to either side of ``goal_mid`` (3,)
-        along the unit ``side`` (3,), a new spread of the rope's length apart, at new heights."""
-        half = 0.5 * self.rope_length * rng.uniform(*self.spread)
+        along the unit ``side`` (3,), a new spread of the rope's length apart (drawn within ``spread``,
+        default ``self.spread``), at new heights."""
+        half = 0.5 * self.rope_length * rng.uniform(*(spread or self.spread))
         goals = np.stack([goal_mid + side * half, goal_mid - side * half])
         goals[:, 2] = rng.uniform(*self.z, size=2)
         goals = _clip(goals)
@@ -243,12 +245,15 @@ class SweepRopePolicy(BimanualRopePolicy):
     gripper spread within ``spread`` fractions of its length; the grippers stay low (``z``) so the
     whole rope touches the table. A rope that wandered more than ``leash`` from the grains' centroid
     sweeps back towards it. So the rope drives into the grains in most windows, from either layout:
-    among them (train) or beside them (test).
+    among them (train) or beside them (test). A share ``scoop`` of the sweeps (0 in the shipped data)
+    draws the spread within ``scoop_spread`` instead: the grippers close while they drive, the rope's
+    middle trails, and the rope carries the grains in its bend, as the planner's area sweeps do
+    (``services/planner/sweeping.py``).
 
     Attributes:
         flex, ends, rope_length, z, speed: as ``BimanualRopePolicy``'s (lower and faster here).
         target_id: object id of what the rope should sweep.
-        spread, reach, turn, twist, leash: as above.
+        spread, reach, turn, twist, leash, scoop, scoop_spread: as above.
     """
 
     z: tuple[float, float] = (0.005, 0.012)
@@ -258,6 +263,13 @@ class SweepRopePolicy(BimanualRopePolicy):
     turn: float = 0.5
     twist: float = 0.1
     leash: float = 0.12
+    scoop: float = 0.0
+    scoop_spread: tuple[float, float] = (0.55, 0.8)
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        if not 0 <= self.scoop <= 1:
+            raise ValueError(f"scoop must be a share in [0, 1], got {self.scoop}")
 
     def _direction(self, pos: np.ndarray, grains: np.ndarray, rng: np.random.Generator) -> np.ndarray:
         """(3,) unit sweep direction in the table plane from tool positions (2, 3) and grains (G, 3)."""
@@ -291,5 +303,7 @@ class SweepRopePolicy(BimanualRopePolicy):
             axis /= max(np.linalg.norm(axis), 1e-9)
             c, s = np.cos(tw := rng.uniform(-self.twist, self.twist)), np.sin(tw)
             side = np.array([c * axis[0] - s * axis[1], s * axis[0] + c * axis[1], 0.0])
-            self._move_to(pos, goal_mid, side, rng)
+            # drawn only where scoops are asked for, so the shipped data's random stream is unchanged
+            bend = self.scoop > 0 and rng.random() < self.scoop
+            self._move_to(pos, goal_mid, side, rng, self.scoop_spread if bend else None)
         return self._queue.popleft().astype(np.float32)

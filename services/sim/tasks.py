@@ -12,7 +12,7 @@ and moves the settled pile by a random planar rigid transform per episode.
 from __future__ import annotations
 
 import dataclasses
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from typing import Any
 
 import mujoco
@@ -50,6 +50,8 @@ class Task:
         prepare: optional (world, spec, rng) -> None run after settling (per-episode transforms).
         build_test: rng -> SceneSpec of the ``test`` layout, where it differs from ``build``'s (the
             ``train`` layout).
+        variants: other data policies by name, (spec, rng) -> policy (``pf datagen --policy NAME``;
+            ``policy`` is the default one, which the shipped data used).
     """
 
     name: str
@@ -57,6 +59,17 @@ class Task:
     policy: Callable[[SceneSpec, np.random.Generator], object]
     prepare: Callable[[World, SceneSpec, np.random.Generator], None] | None = None
     build_test: Callable[[np.random.Generator], SceneSpec] | None = None
+    variants: Mapping[str, Callable[[SceneSpec, np.random.Generator], object]] = dataclasses.field(
+        default_factory=dict)
+
+    def make_policy(self, spec: SceneSpec, rng: np.random.Generator, variant: str = "") -> object:
+        """The data policy ``variant`` ("" the default one) for scene ``spec``."""
+        if not variant:
+            return self.policy(spec, rng)
+        if variant not in self.variants:
+            known = ", ".join(self.variants) or "none"
+            raise ValueError(f"task {self.name!r} has no policy {variant!r}; its variants: {known}")
+        return self.variants[variant](spec, rng)
 
     @property
     def spec(self) -> TaskSpec:
@@ -360,9 +373,14 @@ def _bimanual_policy(spec: SceneSpec, rng: np.random.Generator) -> BimanualRopeP
     return BimanualRopePolicy("rope", (0, n - 1), spec.meta["length"], spec.meta["target_id"])
 
 
-def _sweep_policy(spec: SceneSpec, rng: np.random.Generator) -> SweepRopePolicy:
+def _sweep_policy(spec: SceneSpec, rng: np.random.Generator, scoop: float = 0.0) -> SweepRopePolicy:
     n = spec.meta["rope_vertices"]
-    return SweepRopePolicy("rope", (0, n - 1), spec.meta["length"], spec.meta["target_id"])
+    return SweepRopePolicy("rope", (0, n - 1), spec.meta["length"], spec.meta["target_id"], scoop=scoop)
+
+
+def _scoop_policy(spec: SceneSpec, rng: np.random.Generator) -> SweepRopePolicy:
+    """rope_sweeping's ``scoop`` data: half the sweeps with the rope bent (``SweepRopePolicy.scoop``)."""
+    return _sweep_policy(spec, rng, scoop=0.5)
 
 
 #: the scenes, one per row of the task table and in its order (``services.common.tasks.TASKS``; a test keeps
@@ -374,14 +392,16 @@ TASKS: dict[str, Task] = {t.name: t for t in (
     Task("box_pushing", build_box_pushing, _push_policy),
     Task("cloth_gathering", build_cloth_gathering, _gather_policy),
     Task("rope_maneuver", build_rope_maneuver, _bimanual_policy),
-    Task("rope_sweeping", build_rope_sweeping, _sweep_policy, build_test=build_rope_sweeping_test),
+    Task("rope_sweeping", build_rope_sweeping, _sweep_policy, build_test=build_rope_sweeping_test,
+         variants={"scoop": _scoop_policy}),
 )}
 
 
 def register_task(spec: TaskSpec, build: Callable[[np.random.Generator], SceneSpec],
                   policy: Callable[[SceneSpec, np.random.Generator], object], **scene: Any) -> Task:
     """Add a task in one call, at run time: its row (``services.common.tasks.register``) and its scene
-    (``Task(spec.name, build, policy, **scene)``; ``scene`` takes ``prepare`` and ``build_test``).
+    (``Task(spec.name, build, policy, **scene)``; ``scene`` takes ``prepare``, ``build_test`` and
+    ``variants``).
     It lives in this process only (``pf datagen --workers 1``); a task that ships is added to both
     tables instead (``docs/adding-a-task.md``)."""
     register(spec)

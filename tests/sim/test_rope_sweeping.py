@@ -6,6 +6,8 @@ layouts existed). A held rope pulled apart past its length used to fight the gra
 metre in one control period; the simulated arms now keep the grippers within the rope's length.
 """
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -139,3 +141,35 @@ def test_random_planner_steps_never_fling_a_grain():
     grain, rope, off, _ = _drive(sim, random)
     assert off == 0 and grain <= 1.1 * rope + 1e-3, (grain, rope)
     assert np.all(np.abs(sim.world.particles()[:, :2] - TABLE_CENTER) < TABLE_HALF)
+
+
+def _spreads(ep) -> np.ndarray:
+    """The grippers' spread in each frame, fractions of the rope's length (T,)."""
+    length = (ep.points[0, ep.material == ROPE][1:] - ep.points[0, ep.material == ROPE][:-1])
+    rope = np.linalg.norm(length, axis=1).sum()
+    return np.linalg.norm(ep.ee_pose[:, 0, :2] - ep.ee_pose[:, 1, :2], axis=1) / rope
+
+
+def test_the_scoop_policy_bends_the_rope_as_it_drives_and_the_default_does_not():
+    """rope_sweeping's `--policy scoop` closes the grippers to 55-80 % of the rope in about half its
+    sweeps (the planner's area sweeps carry the grains in the bent rope); the default never closes them
+    past 85 %, so the shipped data stays as it was."""
+    cfg = EpisodeConfig(frames=30, layout="train")
+    scoop, default = [], []
+    for seed in (8, 9, 10):
+        ep, health = run_episode("rope_sweeping", seed, dataclasses.replace(cfg, policy="scoop"))
+        assert health.off_table == 0
+        scoop.append(_spreads(ep))
+        default.append(_spreads(run_episode("rope_sweeping", seed, cfg)[0]))
+    assert min(s.min() for s in default) > 0.8, [s.min() for s in default]
+    assert min(s.min() for s in scoop) < 0.7, [s.min() for s in scoop]
+    bent = np.concatenate(scoop) < 0.8
+    assert 0.1 < bent.mean() < 0.9, bent.mean()
+
+
+def test_an_unknown_policy_variant_is_refused_with_the_known_ones():
+    from services.sim.datagen import DatagenConfig
+    with pytest.raises(ValueError, match="scoop"):
+        DatagenConfig(task="rope_sweeping", episodes=1, out="x", policy="sideways")
+    with pytest.raises(ValueError, match="none"):
+        DatagenConfig(task="box_pushing", episodes=1, out="x", policy="scoop")
