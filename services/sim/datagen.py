@@ -65,10 +65,7 @@ class DatagenConfig:
 
     def __post_init__(self) -> None:
         from services.sim.tasks import LAYOUTS, get_task
-        task = get_task(self.task)  # raises ValueError naming the known tasks
-        if self.policy and self.policy not in task.variants:
-            raise ValueError(f"task {self.task!r} has no policy {self.policy!r}; its variants: "
-                             f"{', '.join(task.variants) or 'none'}")
+        get_task(self.task).check_policy(self.policy)  # unknown tasks and variants: ValueError naming the known
         if self.layout not in LAYOUTS:
             raise ValueError(f"layout must be one of {', '.join(LAYOUTS)}, got {self.layout!r}")
         at_least(self, 1, "episodes", "workers")

@@ -62,14 +62,16 @@ class Task:
     variants: Mapping[str, Callable[[SceneSpec, np.random.Generator], object]] = dataclasses.field(
         default_factory=dict)
 
-    def make_policy(self, spec: SceneSpec, rng: np.random.Generator, variant: str = "") -> object:
-        """The data policy ``variant`` ("" the default one) for scene ``spec``."""
-        if not variant:
-            return self.policy(spec, rng)
-        if variant not in self.variants:
+    def check_policy(self, variant: str) -> None:
+        """Raise ValueError naming the known variants unless ``variant`` is one ("" the default policy)."""
+        if variant and variant not in self.variants:
             known = ", ".join(self.variants) or "none"
             raise ValueError(f"task {self.name!r} has no policy {variant!r}; its variants: {known}")
-        return self.variants[variant](spec, rng)
+
+    def make_policy(self, spec: SceneSpec, rng: np.random.Generator, variant: str = "") -> object:
+        """The data policy ``variant`` ("" the default one) for scene ``spec``."""
+        self.check_policy(variant)
+        return self.variants[variant](spec, rng) if variant else self.policy(spec, rng)
 
     @property
     def spec(self) -> TaskSpec:
