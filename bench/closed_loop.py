@@ -1,7 +1,7 @@
 """Closed-loop benchmark: goals reached per planner model (the paper's Fig. 5 in numbers).
 
     python bench/closed_loop.py [--task box_pushing|rope_sweeping|cloth_gathering] [--goals 10]
-                                [--models particleformer,gbnd,particleformer-cd,oracle,dinowm]
+                                [--models particleformer-cpu,gbnd-cpu,particleformer-cd-cpu,oracle,dinowm]
                                 [--checkpoint-dir models/<task>] [--fallback PF.pt] [--truth]
                                 [--goal default|far|area] [--max-steps 30] [--steps-per-cm 0]
                                 [--settle 2] [--per-goal]
@@ -26,7 +26,8 @@ draws it (4-8 cm ahead within +-30 deg, turned by up to +-10 deg), success = gro
 within 2 cm and yaw within 10 deg, at most ``--max-steps`` commands. The planner runs with the
 launcher's CPU budget for the task (``services.launcher.system.task_planner_flags``) unless ``--planner-flags``
 says otherwise. Learned models come from ``<checkpoint-dir>/<model>/model.pt`` (the `pf eval
-all` layout; ``<checkpoint-dir>/<model>.pt`` also works) (missing ones are
+all` layout; ``<checkpoint-dir>/<model>.pt`` also works; by default each kind's shipped ``-cpu`` folder,
+``default_rows``) (missing ones are
 skipped with a note; ``--fallback`` stands in for a missing ParticleFormer); ``oracle`` plans with
 the simulator itself (``services/sim/oracle.py``). One torch thread.
 
@@ -98,9 +99,16 @@ from services.sim.goals import DRAWN_GOALS, FAR_GRAIN_GOALS  # noqa: E402
 FAR_GRAIN_TASKS = tuple(FAR_GRAIN_GOALS)
 from services.sim.oracle import SimOracle  # noqa: E402
 
-MODELS = ("particleformer", "gbnd", "particleformer-cd", "oracle")  # the default rows; any folder of --checkpoint-dir works
+KINDS = ("particleformer", "gbnd", "particleformer-cd")  # the learned particle models of the default rows
 LATENT_MODELS = ("dinowm",)  # image models: planned in their latent space, box_pushing only (a default row there)
 LATENT_NOTE = "DINO-WM design, encoder trained here; latent cost vs goal image"
+
+
+def default_rows(checkpoint_dir: Path) -> list[str]:
+    """The rows run when ``--models`` names none: per kind its ``-cpu`` folder where the task ships one (the
+    long preset; `pf demo` plans with the ParticleFormer's), else the kind's own (the results table's
+    ``cpu-small``), then the oracle."""
+    return [f"{k}-cpu" if (checkpoint_dir / f"{k}-cpu" / "model.pt").is_file() else k for k in KINDS] + ["oracle"]
 
 
 def planner_settings(flags: list[str], model: str) -> PlannerSettings:
@@ -131,7 +139,7 @@ def dynamics_factory(model: str, args: argparse.Namespace):
     if model == "oracle":
         return (lambda sim: LocalDynamics(SimOracle(sim.world, max_step=sim.max_step))), "MuJoCo itself"
     path = checkpoint_path(model, args)
-    if not path.is_file() and model == "particleformer" and args.fallback:
+    if not path.is_file() and model in ("particleformer", "particleformer-cpu") and args.fallback:
         copy = Path(args.work) / "particleformer.pt"  # the fallback may be rewritten by a training run
         copy.parent.mkdir(parents=True, exist_ok=True)
         shutil.copyfile(args.fallback, copy)
@@ -206,8 +214,11 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--goals", type=int, default=10, help="goals (seeds 0..N-1) per model")
     parser.add_argument("--first-seed", type=int, default=0)
     parser.add_argument("--models", default=None,
-                        help=f"comma-separated, of {', '.join(MODELS + LATENT_MODELS)} (default: all, dinowm on "
-                             "box_pushing only)")
+                        help="comma-separated folders of --checkpoint-dir (NAME/model.pt: particleformer-cpu, "
+                             "gbnd-cpu, particleformer-cd-cpu are the shipped `cpu` preset, particleformer, gbnd, "
+                             "particleformer-cd the results table's cpu-small), oracle (MuJoCo as the model) or "
+                             f"{', '.join(LATENT_MODELS)} (default: each kind's -cpu folder where the task ships one, "
+                             "else its cpu-small one, the oracle, and dinowm on box_pushing)")
     parser.add_argument("--checkpoint-dir", default="", help="default models/<task>")
     parser.add_argument("--fallback", default="", help="ParticleFormer checkpoint used when the shipped one is missing")
     parser.add_argument("--work", default="/tmp/closedloop", help="where the fallback is copied")
@@ -237,7 +248,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         args.max_steps = 60 if (args.task, args.goal) == ("box_pushing", "far") else 30
     args.checkpoint_dir = args.checkpoint_dir or f"models/{args.task}"
     if args.models is None:
-        args.models = ",".join(MODELS + (LATENT_MODELS if args.task == "box_pushing" else ()))
+        rows = default_rows(Path(args.checkpoint_dir)) + (list(LATENT_MODELS) if args.task == "box_pushing" else [])
+        args.models = ",".join(rows)
     if args.planner_flags is None:
         args.planner_flags = " ".join(task_planner_flags(args.task, args.goal))
     return args

@@ -171,6 +171,21 @@ def _bench():
     return bench
 
 
+def test_the_benchs_default_rows_are_the_shipped_cpu_models_where_a_task_has_them(tmp_path):
+    """`pf demo` plans with ``particleformer-cpu``; the bench's default rows must be that model, not the
+    results table's cpu-small ``particleformer`` beside it (README's closed-loop command runs them)."""
+    bench = _bench()
+    for kind in ("particleformer-cpu", "particleformer", "gbnd"):
+        (tmp_path / kind).mkdir()
+        (tmp_path / kind / "model.pt").write_bytes(b"")
+    assert bench.default_rows(tmp_path) == ["particleformer-cpu", "gbnd", "particleformer-cd", "oracle"]
+    args = bench.parse_args(["--task", "rope_sweeping", "--checkpoint-dir", str(tmp_path)])
+    assert args.models == "particleformer-cpu,gbnd,particleformer-cd,oracle"
+    assert "dinowm" in bench.parse_args(["--checkpoint-dir", str(tmp_path)]).models  # box_pushing's latent row
+    shipped = bench.parse_args(["--task", "rope_sweeping"]).models.split(",")
+    assert shipped[0] == "particleformer-cpu" and all(m.endswith("-cpu") for m in shipped[:3])
+
+
 def test_the_bench_plans_on_perception_unless_told_truth_and_far_goals_get_more_steps():
     bench = _bench()
     args = bench.parse_args(["--goal", "far"])
