@@ -103,9 +103,11 @@ class CostConfig(_Section):
                                    "closer together than this fraction of the held rope's length are charged "
                                    "(contact_weight x the shortfall's share, 0..1; 0: off; see "
                                    "services/planner/sweeping.py)")
-    area_max_spread: float = Field(0.0, ge=0, description="an area goal's samples whose grippers stay further "
+    area_max_spread: float = Field(0.7, ge=0, description="an area goal's samples whose grippers stay further "
                                    "apart than this fraction of the held rope's length are charged the excess's "
-                                   "share (0: no upper bound; see services/planner/sweeping.py)")
+                                   "share, so the rope bends into a scoop before it meets the grains (0: no upper "
+                                   "bound; 0.7 chosen on the area sweep's goal seeds 200-213; see "
+                                   "services/planner/sweeping.py)")
     square_tolerance: float = internal(
         0.08, "a pose goal's object whose footprint sides (as observed when the goal is set) differ by less than "
         "this fraction of the longer one is square: its yaw period becomes pi/2", ge=0)

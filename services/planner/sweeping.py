@@ -29,7 +29,11 @@ ranks the closing ends as gathering grains, which a folded rope does not do. The
 the scoop before the rope meets the grains: over a 5-step horizon the straight push moves more grains
 than the bend, so the planner pushes first and bends when the band of grains is already wider than the
 disc (seed 100: 68 % inside after 8 commands, then the bent rope's middle runs ahead of the band's ends);
-the scripted sweeps bend first (``bench/area_reach.py``).
+the scripted sweeps bend first (``bench/area_reach.py``). The bound is on (0.7) since the model has seen the
+rope carry grains in its bend (``pf datagen --policy scoop``): on the area sweep's choice seeds 200-213, on
+perception, 10/10 goals with it against 9/10 without, 89 % of the grains inside at the end against 81 %
+(median; ``bench/results_closed_loop_rope_sweeping_area.md``, sixth round). Before that fine-tune it did no better
+(7/10 against 8/10), the model then ranking the bend as moving little.
 
 Shape legend: H horizon, E paths (``len(SPREADS) * 3``), A = 3 K actions (K = 2 arms).
 """

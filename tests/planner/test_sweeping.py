@@ -129,7 +129,7 @@ def test_samples_whose_grippers_close_past_the_floor_are_charged_the_shortfall()
 
 
 def test_the_area_goal_charges_a_folding_rope_through_its_contact_term():
-    config = CostConfig(task_materials=(GRANULAR,), area_min_spread=0.5)
+    config = CostConfig(task_materials=(GRANULAR,), area_min_spread=0.5, area_max_spread=0.0)  # the lower bound alone
     state = held_rope(apart=0.34)
     goal = AreaGoal(config, torch.tensor([0.0, 0.3, 0.1, 0.8]), state)
     fold = torch.zeros(2, 4, 6)
