@@ -86,7 +86,7 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from services.common.settings import settings_from_flags  # noqa: E402
-from services.launcher.system import task_planner_flags  # noqa: E402
+from services.launcher.system import shipped_model, task_planner_flags  # noqa: E402
 from services.evaluation.closed_loop import (GRAIN_GOALS, AreaResult, EpisodeResult, SweepResult,  # noqa: E402
                                              grain_goal_maker, latent_plan_config, run_area_episode, run_box_episode,
                                              run_grains_episode, run_latent_box_episode)
@@ -105,10 +105,10 @@ LATENT_NOTE = "DINO-WM design, encoder trained here; latent cost vs goal image"
 
 
 def default_rows(checkpoint_dir: Path) -> list[str]:
-    """The rows run when ``--models`` names none: per kind its ``-cpu`` folder where the task ships one (the
-    long preset; `pf demo` plans with the ParticleFormer's), else the kind's own (the results table's
-    ``cpu-small``), then the oracle."""
-    return [f"{k}-cpu" if (checkpoint_dir / f"{k}-cpu" / "model.pt").is_file() else k for k in KINDS] + ["oracle"]
+    """The rows run when ``--models`` names none: per kind the folder `pf demo` would take for it
+    (``services.launcher.system.shipped_model``: its ``-cpu`` one where the task ships it, else the
+    results table's ``cpu-small``), then the oracle."""
+    return [shipped_model(checkpoint_dir, k) for k in KINDS] + ["oracle"]
 
 
 def planner_settings(flags: list[str], model: str) -> PlannerSettings:

@@ -147,15 +147,20 @@ class SystemOptions:
         return self.checkpoint or f"models/{self.task}/{self.model}/model.pt"
 
 
-#: the ParticleFormers a task may ship, best first: the long `cpu` preset on 1,000 episodes, then
-#: the `cpu-small` one of the results table
-PLANNING_MODELS = ("particleformer-cpu", "particleformer")
+#: the presets a task's model of one kind may ship as, best first, by folder suffix: the long `cpu` preset on
+#: 1,000 episodes (``particleformer-cpu``), then the `cpu-small` one of the results table (the kind's own name)
+PRESET_SUFFIXES = ("-cpu", "")
+
+
+def shipped_model(task_dir: Path, kind: str) -> str:
+    """The folder of ``task_dir`` holding the best preset of ``kind`` (``PRESET_SUFFIXES``) that has a
+    ``model.pt``, else ``kind`` itself."""
+    return next((kind + s for s in PRESET_SUFFIXES if (task_dir / (kind + s) / "model.pt").is_file()), kind)
 
 
 def default_model(task: str) -> str:
-    """The model `pf up` and `pf demo` plan with when none is named: the first of
-    ``PLANNING_MODELS`` the task ships."""
-    return next((m for m in PLANNING_MODELS if shipped_checkpoint(task, m).is_file()), PLANNING_MODELS[-1])
+    """The model `pf up` and `pf demo` plan with when none is named: the task's best shipped ParticleFormer."""
+    return shipped_model(MODELS_DIR / task, "particleformer")
 
 
 def shipped_checkpoint(task: str, model: str = "particleformer") -> Path:
